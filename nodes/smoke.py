@@ -1,0 +1,75 @@
+"""Smoke-test nodes: a pose source and a rigid-transform node.
+
+``source`` consumes nothing and produces ``pose`` (pbd.PoseStamped/1): a point
+moving on a circle of ``radius`` m at ``omega`` rad/s in frame ``world``, stamped
+with its own simulated clock (tick count / tick_hz), so its output depends only
+on its parameters. ``transform`` consumes ``pose`` and produces ``pose``: the
+input pose premultiplied by T_<frame>_<input frame> built from ``offset`` (m)
+and ``yaw`` (rad) about z.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pbd.node import Input, Logic, NodeSpec, Output, Param
+from schemas import Header, Pose, PoseStamped
+from schemas.geometry import mat_to_quat, quat_to_mat
+
+
+class CircleSource(Logic):
+    def __init__(self, params):
+        super().__init__(params)
+        self.n = 0
+
+    def on_tick(self):
+        p = self.params
+        t = self.n / p.tick_hz
+        self.n += 1
+        a = p.omega * t
+        pos = np.array([p.radius * math.cos(a), p.radius * math.sin(a), p.height])
+        q = np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
+        msg = PoseStamped(header=Header(stamp_ns=round(t * 1e9), frame_id="world"), child_frame_id="tracked",
+                          pose=Pose(position=pos, orientation=q))
+        return [("pose", msg)]
+
+
+def transform_pose(msg: PoseStamped, offset, yaw: float, frame: str) -> PoseStamped:
+    """T_frame_child = T_frame_input @ T_input_child."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_mat([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+    T[:3, 3] = offset
+    out = T @ msg.pose.matrix()
+    return PoseStamped(header=Header(stamp_ns=msg.header.stamp_ns, frame_id=frame), child_frame_id=msg.child_frame_id,
+                       pose=Pose(position=out[:3, 3], orientation=mat_to_quat(out[:3, :3])))
+
+
+class Transform(Logic):
+    def on_message(self, input, msg):
+        p = self.params
+        return [("pose", transform_pose(msg, p.offset, p.yaw, p.frame))]
+
+
+SOURCE = NodeSpec(
+    name="source", logic=CircleSource,
+    outputs={"pose": Output(PoseStamped, doc="a pose on a circle")},
+    params={
+        "tick_hz": Param(50.0, "Hz", "publication rate"),
+        "radius": Param(0.2, "m", "circle radius"),
+        "omega": Param(1.0, "rad/s", "angular speed"),
+        "height": Param(0.5, "m", "z of the circle"),
+    },
+)
+
+TRANSFORM = NodeSpec(
+    name="transform", logic=Transform,
+    inputs={"pose": Input(PoseStamped, source="source/pose", policy="all", timeout_s=2.0)},
+    outputs={"pose": Output(PoseStamped, tolerance=1e-9)},
+    params={
+        "offset": Param([0.5, 0.0, 0.1], "m", "translation of T_frame_input"),
+        "yaw": Param(0.0, "rad", "rotation about z of T_frame_input"),
+        "frame": Param("base", "", "name of the output frame"),
+    },
+)

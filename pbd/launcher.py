@@ -1,0 +1,325 @@
+"""``pbd launch``: a router on loopback and every node as its own OS process.
+
+The launcher opens an in-process Zenoh router listening on 127.0.0.1 only
+(multicast scouting off; a free port unless the pipeline names one), starts
+each node with ``python -m pbd.node``, prefixes its log lines with its name,
+waits for its liveliness token, applies its restart policy, and on Ctrl-C or
+SIGTERM stops producers first and sinks (recorder, rerun mirror) last: SIGTERM,
+then SIGKILL after the node's stop timeout. Children die with the launcher
+(PR_SET_PDEATHSIG), so nothing is orphaned even by ``kill -9`` of the launcher.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import datetime
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from . import bus, node as node_mod
+from .pipeline import NodeConfig, Pipeline
+
+SINK_TYPES = ("recorder", "rerun_mirror")
+_libc = None
+
+
+def _set_pdeathsig():
+    global _libc
+    try:
+        _libc = _libc or ctypes.CDLL("libc.so.6", use_errno=True)
+        _libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def git_revision(root: str) -> str:
+    try:
+        rev = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return rev.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class _Child:
+    def __init__(self, cfg: NodeConfig):
+        self.cfg = cfg
+        self.proc: subprocess.Popen | None = None
+        self.restarts = 0
+        self.started_at = 0.0
+        self.alive_seen = False
+        self.restart_at: float | None = None
+        self.done = False  # exited for good
+        self.failed = False
+        self.reader: threading.Thread | None = None
+
+
+class Launcher:
+    def __init__(self, pipeline: Pipeline, record_dir: str | None = None, record: bool = True,
+                 rerun: str | None = None, replay: str | None = None, replace: list[str] | None = None,
+                 out=None, quiet: bool = False):
+        self.p = pipeline
+        self.out = out or sys.stdout
+        self.quiet = quiet
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.alive: set[str] = set()
+        self.exit_code = 0
+        self.reason = ""
+        nodes = dict(pipeline.nodes)
+        if not record:
+            nodes = {k: v for k, v in nodes.items() if v.type != "recorder"}
+        if rerun == "none":
+            nodes = {k: v for k, v in nodes.items() if v.type != "rerun_mirror"}
+        self.replace = list(replace or [])
+        for r in self.replace:
+            if r not in nodes:
+                raise ValueError(f"--replace names node {r!r}, which is not in {pipeline.path}")
+            del nodes[r]
+        self.replay_path = replay
+        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        self.run_dir = os.path.abspath(record_dir or os.path.join("recordings", pipeline.name, stamp))
+        from .pipeline import repo_root
+
+        rev = git_revision(repo_root())
+        for n in nodes.values():
+            if n.type in SINK_TYPES:
+                n.params.setdefault("run_dir", self.run_dir)
+                if record_dir:
+                    n.params["run_dir"] = self.run_dir
+                if "pipeline" in n.spec.params:
+                    n.params["pipeline"] = pipeline.name
+            if n.type == "recorder":
+                n.params["pipeline_yaml"] = pipeline.text
+                n.params["git_rev"] = rev
+                n.params["parameters"] = json.dumps({k: v.params for k, v in pipeline.nodes.items()
+                                                     if v.type not in SINK_TYPES}, default=str)
+            if n.type == "rerun_mirror" and rerun:
+                n.params["mode"] = rerun
+        for n in nodes.values():  # params the launcher injected must exist in the node's spec
+            for k in list(n.params):
+                if k not in n.spec.params:
+                    del n.params[k]
+        self.children = {k: _Child(v) for k, v in nodes.items()}
+        self.router: bus.Router | None = None
+        self._replayer = None
+
+    # ---------------------------------------------------------------- output
+    def say(self, text: str):
+        if not self.quiet:
+            print(f"[pbd] {text}", file=self.out, flush=True)
+
+    def _pump(self, child: _Child, stream):
+        name = child.cfg.name
+        for line in iter(stream.readline, b""):
+            if not self.quiet:
+                self.out.write(f"[{name}] {line.decode(errors='replace').rstrip()}\n")
+                self.out.flush()
+        stream.close()
+
+    # ---------------------------------------------------------------- processes
+    def _spawn(self, child: _Child):
+        cfg = child.cfg
+        env = dict(os.environ)
+        env[bus.ROUTER_ENV] = self.router.endpoint
+        env[bus.CELL_ENV] = self.p.cell
+        env["PYTHONUNBUFFERED"] = "1"
+        env.setdefault("MUJOCO_GL", "egl")
+        env[node_mod.CONFIG_ENV] = json.dumps({"type": cfg.type, "name": cfg.name, "cell": self.p.cell,
+                                               "params": cfg.params, "inputs": cfg.inputs})
+        from .pipeline import repo_root
+
+        root = repo_root()
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        child.proc = subprocess.Popen([sys.executable, "-m", "pbd.node"], env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                      preexec_fn=_set_pdeathsig)
+        child.started_at = time.monotonic()
+        child.alive_seen = False
+        child.restart_at = None
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
+        child.reader.start()
+        self.say(f"started {cfg.name} ({cfg.type}) pid {child.proc.pid}")
+
+    def _on_liveliness(self, sample):
+        import zenoh
+
+        k = str(sample.key_expr)
+        parts = k.split("/")
+        if len(parts) != 4 or parts[3] != "alive":
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(parts[2])
+            else:
+                self.alive.discard(parts[2])
+
+    def start(self):
+        self.router = bus.Router(port=self.p.port, extra_listen=self.p.extra_listen)
+        self.say(f"router listening on {self.router.endpoint} (cell '{self.p.cell}')")
+        self._live_sub = self.router.session.liveliness().declare_subscriber(
+            f"pbd/{self.p.cell}/*/alive", self._on_liveliness, history=True)
+        # sinks first, so they see the first messages of everyone else
+        order = sorted(self.children.values(), key=lambda c: c.cfg.type not in SINK_TYPES)
+        for c in order:
+            self._spawn(c)
+
+    def wait_alive(self, timeout: float | None = None) -> bool:
+        """Block until every started node holds its liveliness token."""
+        deadline = time.monotonic() + (timeout or max(c.cfg.startup_timeout_s for c in self.children.values()))
+        while time.monotonic() < deadline and not self._stop.is_set():
+            self._supervise()
+            with self._lock:
+                if all(c.cfg.name in self.alive or c.done for c in self.children.values()):
+                    return not any(c.failed for c in self.children.values())
+            time.sleep(0.05)
+        return False
+
+    def _supervise(self):
+        now = time.monotonic()
+        for c in self.children.values():
+            if c.done:
+                continue
+            if c.proc is None:
+                if c.restart_at is not None and now >= c.restart_at and not self._stop.is_set():
+                    self._spawn(c)
+                continue
+            with self._lock:
+                if c.cfg.name in self.alive and not c.alive_seen:
+                    c.alive_seen = True
+                    self.say(f"{c.cfg.name} is alive ({now - c.started_at:.1f} s)")
+            rc = c.proc.poll()
+            if rc is None:
+                if not c.alive_seen and now - c.started_at > c.cfg.startup_timeout_s:
+                    self.say(f"{c.cfg.name} did not come alive within {c.cfg.startup_timeout_s:.0f} s: killing it")
+                    self._kill(c)
+                    rc = c.proc.wait()
+                else:
+                    continue
+            c.proc = None
+            with self._lock:
+                self.alive.discard(c.cfg.name)
+            if self._stop.is_set():
+                c.done = True
+                continue
+            why = f"exit code {rc}" if rc >= 0 else f"killed by {signal.Signals(-rc).name}"
+            if rc == 0:
+                self.say(f"{c.cfg.name} finished ({why})")
+                c.done = True
+                continue
+            if c.cfg.restart == "on-failure" and c.restarts < c.cfg.max_restarts:
+                delay = min(c.cfg.backoff_s * (2 ** c.restarts), c.cfg.max_backoff_s)
+                c.restarts += 1
+                c.restart_at = now + delay
+                self.say(f"{c.cfg.name} failed ({why}); restart {c.restarts}/{c.cfg.max_restarts} in {delay:.2f} s")
+                continue
+            c.done = c.failed = True
+            if c.cfg.restart == "on-failure":
+                self.say(f"{c.cfg.name} failed ({why}) after {c.restarts} restarts: giving up")
+            else:
+                self.say(f"{c.cfg.name} failed ({why}); restart policy is never")
+            if c.cfg.required:
+                self.exit_code = 1
+                self.reason = f"required node {c.cfg.name} failed ({why})"
+                self._stop.set()
+
+    def _kill(self, c: _Child, sig=signal.SIGKILL):
+        if c.proc is not None and c.proc.poll() is None:
+            try:
+                os.killpg(c.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def request_stop(self, reason: str = ""):
+        if reason and not self.reason:
+            self.reason = reason
+        self._stop.set()
+
+    def run(self, duration: float | None = None) -> int:
+        """Supervise until stopped (signal, duration, or a required node failing)."""
+        end = time.monotonic() + duration if duration else None
+        if self.replay_path:
+            self._start_replay()
+        while not self._stop.is_set():
+            self._supervise()
+            if end is not None and time.monotonic() >= end:
+                self.request_stop(f"duration {duration:g} s elapsed")
+                break
+            if self.children and all(c.done for c in self.children.values()):
+                self.request_stop("all nodes finished")
+                break
+            self._stop.wait(0.1)
+        self.stop()
+        return self.exit_code
+
+    def _start_replay(self):
+        from .replay import Replayer
+
+        topics = [f"pbd/*/{n}/**" for n in self.replace] if self.replace else None
+        self._replayer = Replayer(self.router.session, self.replay_path, topics=topics, cell=self.p.cell)
+        self._replayer.start()
+        self.say(f"replaying {self.replay_path} for {', '.join(self.replace) or 'all streams'}")
+
+    def stop(self):
+        self._stop.set()
+        if self._replayer is not None:
+            self._replayer.stop()
+        waves = [[c for c in self.children.values() if c.cfg.type not in SINK_TYPES],
+                 [c for c in self.children.values() if c.cfg.type in SINK_TYPES]]
+        for wave in waves:
+            for c in wave:
+                self._kill(c, signal.SIGTERM)
+            deadline = time.monotonic() + max([c.cfg.stop_timeout_s for c in wave] or [0])
+            for c in wave:
+                if c.proc is None:
+                    continue
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.say(f"{c.cfg.name} did not stop within {c.cfg.stop_timeout_s:g} s: SIGKILL")
+                    self._kill(c)
+                    c.proc.wait()
+                if c.reader is not None:
+                    c.reader.join(1.0)
+                c.proc = None
+                c.done = True
+        try:
+            self._live_sub.undeclare()
+        except Exception:
+            pass
+        if self.router is not None:
+            self.router.close()
+            self.router = None
+        if self.exit_code:
+            self.say(f"pipeline failed: {self.reason}")
+        else:
+            self.say(f"stopped: {self.reason or 'requested'}")
+
+
+def launch(pipeline: Pipeline, duration: float | None = None, **kw) -> int:
+    """Run a pipeline in the foreground until Ctrl-C/SIGTERM, ``duration`` or failure."""
+    la = Launcher(pipeline, **kw)
+
+    def on_signal(signum, frame):
+        la.request_stop(f"{signal.Signals(signum).name} received")
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        la.start()
+        if not la.wait_alive() and not la._stop.is_set():
+            la.say("not every node came alive in time")
+        code = la.run(duration)
+    finally:
+        if la.router is not None:
+            la.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return code

@@ -1,0 +1,516 @@
+"""The node runtime: a node is pure logic plus a shell that binds it to Zenoh.
+
+A node module exports a :class:`NodeSpec` (usually as ``NODE``) that declares
+its inputs, outputs and parameters and names its logic class::
+
+    class Scale(Logic):
+        def on_message(self, input, msg):
+            return [("pose", scaled(msg, self.params.gain))]
+
+    NODE = NodeSpec(
+        name="scale", logic=Scale,
+        inputs={"pose": Input(PoseStamped, source="source/pose")},
+        outputs={"pose": Output(PoseStamped)},
+        params={"gain": Param(1.0, "1", "scale factor")},
+    )
+
+The logic imports no Zenoh and never reads the wall clock. The runtime
+(:class:`NodeRunner`) handles every input on one thread in arrival order; each
+input has a queue size and policy (``latest`` drops the oldest queued message
+of that input, for sensor streams; ``all`` never drops, for commands) and an
+optional staleness timeout (s) after which ``on_stale`` is called once until
+the input recovers. Every published sample carries a per-stream sequence number
+(in its header and attachment) so any receiver can count gaps. Each node holds
+a liveliness token and publishes ``diagnostics`` once a second; malformed
+messages are dropped, counted and logged, and the node keeps running.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import importlib
+import itertools
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+import schemas
+from schemas import Diagnostics, Header, Log, SchemaError, StreamStats
+
+from . import bus
+
+log = logging.getLogger("pbd.node")
+
+
+# ---------------------------------------------------------------- declarations
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """A parameter with a default, a unit ("1" for dimensionless, "" for text) and a doc line."""
+
+    default: Any
+    unit: str = ""
+    doc: str = ""
+    choices: tuple | None = None
+
+    @property
+    def type(self) -> type:
+        return type(self.default)
+
+    def coerce(self, value, where: str):
+        t = self.type
+        if t is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if t is tuple:
+            t = list
+        if t is list and isinstance(value, tuple):
+            value = list(value)
+        if not isinstance(value, t) or (t is int and isinstance(value, bool)):
+            raise TypeError(f"{where}: expected {t.__name__}, got {type(value).__name__} ({value!r})")
+        if self.choices is not None and value not in self.choices:
+            raise TypeError(f"{where}: must be one of {list(self.choices)}, got {value!r}")
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Input:
+    """An input stream.
+
+    ``schema``: the message class, or None for raw samples (:class:`RawSample`).
+    ``source``: default ``node/stream`` it reads (the pipeline may rewire it);
+    "**" means every stream of the cell. ``policy``: "latest" (keep the newest
+    ``queue`` messages, drop older ones) or "all" (never drop). ``timeout_s``:
+    staleness timeout in seconds (0 = none).
+    """
+
+    schema: type | None
+    source: str = ""
+    policy: str = "latest"
+    queue: int = 1
+    timeout_s: float = 0.0
+    required: bool = True
+    doc: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """An output stream: message class, ``reliable`` (block rather than drop
+    under congestion), ``express`` (send at once, no batching), and the
+    absolute tolerance used when replay compares recorded and fresh outputs."""
+
+    schema: type
+    reliable: bool = True
+    express: bool = True
+    tolerance: float = 1e-9
+    doc: str = ""
+
+
+class Params(dict):
+    """Parameter values, readable as attributes."""
+
+    def __getattr__(self, k):
+        try:
+            return self[k]
+        except KeyError:
+            raise AttributeError(k) from None
+
+
+@dataclasses.dataclass
+class RawSample:
+    """A raw input sample (for inputs declared with ``schema=None``)."""
+
+    key: str
+    payload: bytes
+    type: str | None
+    seq: int | None
+    stamp_ns: int | None
+    recv_wall_ns: int
+
+
+class Logic:
+    """Base class of a node's logic. Subclasses override what they need.
+
+    Handlers return an iterable of ``(output_name, message)`` (or None).
+    """
+
+    def __init__(self, params: Params):
+        self.params = params
+
+    def on_message(self, input: str, msg) -> Iterable[tuple[str, Any]] | None:
+        return None
+
+    def on_tick(self) -> Iterable[tuple[str, Any]] | None:
+        return None
+
+    def on_stale(self, input: str) -> Iterable[tuple[str, Any]] | None:
+        return None
+
+    def close(self) -> Iterable[tuple[str, Any]] | None:
+        return None
+
+
+class FatalError(RuntimeError):
+    """Raised by logic when it cannot go on; the process exits non-zero."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeSpec:
+    name: str
+    logic: type
+    inputs: dict[str, Input] = dataclasses.field(default_factory=dict)
+    outputs: dict[str, Output] = dataclasses.field(default_factory=dict)
+    params: dict[str, Param] = dataclasses.field(default_factory=dict)
+    tick_hz: float = 0.0  # 0: no on_tick; a param named "tick_hz" overrides
+    doc: str = ""
+
+    def make_params(self, values: dict | None = None, where: str = "") -> Params:
+        values = dict(values or {})
+        out = Params()
+        for k, p in self.params.items():
+            out[k] = p.coerce(values.pop(k), f"{where}params.{k}") if k in values else p.default
+        if values:
+            raise KeyError(f"{where}params: unknown parameter(s) {sorted(values)}; known: {sorted(self.params)}")
+        return out
+
+    def make_logic(self, values: dict | None = None):
+        return self.logic(self.make_params(values))
+
+
+BUILTIN = {
+    "recorder": "pbd.recorder:NODE",
+    "rerun_mirror": "pbd.rerun_mirror:NODE",
+}
+
+
+def load_spec(type_name: str) -> NodeSpec:
+    """Node type -> NodeSpec: a builtin name, ``name`` (``nodes.name``'s NODE), or
+    ``name:ATTR`` (module ``nodes.name``, else the absolute module ``name``)."""
+    target = BUILTIN.get(type_name, type_name)
+    mod, _, attr = target.partition(":")
+    m = None
+    tried = [f"nodes.{mod}", mod] if "." not in mod else [mod]
+    for cand in tried:
+        try:
+            m = importlib.import_module(cand)
+            break
+        except ModuleNotFoundError as e:
+            if not (e.name and (cand == e.name or cand.startswith(e.name + "."))):
+                raise  # the module exists but one of its imports is missing
+    if m is None:
+        raise LookupError(f"unknown node type {type_name!r} (no module {' or '.join(tried)})")
+    spec = getattr(m, attr or "NODE", None)
+    if not isinstance(spec, NodeSpec):
+        raise LookupError(f"unknown node type {type_name!r} ({m.__name__} has no NodeSpec {attr or 'NODE'})")
+    return spec
+
+
+# ---------------------------------------------------------------- the shell
+
+class _InputState:
+    def __init__(self, name: str, spec: Input, key: str):
+        self.name, self.spec, self.key = name, spec, key
+        maxlen = spec.queue if spec.policy == "latest" else None
+        self.queue: collections.deque = collections.deque(maxlen=maxlen)
+        self.received = self.dropped = self.rejected = self.gaps = 0
+        self.last_seq: dict[str, int] = {}
+        self.last_arrival = time.monotonic()
+        self.stale = False
+
+
+class _OutputState:
+    def __init__(self, name, spec, key, publisher):
+        self.name, self.spec, self.key, self.publisher = name, spec, key, publisher
+        self.seq = 0
+        self.type = schemas.type_name(spec.schema)
+
+
+class NodeRunner:
+    """Runs one node's logic on the bus. ``run()`` blocks until ``stop()``."""
+
+    DIAG_PERIOD_S = 1.0
+
+    def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
+                 inputs: dict[str, str] | None = None, endpoint: str | None = None):
+        import zenoh
+
+        self.spec, self.name, self.cell = spec, name, cell
+        self.params = spec.make_params(params)
+        tick = self.params.get("tick_hz", spec.tick_hz)
+        self.tick_period = 1.0 / tick if tick and tick > 0 else 0.0
+        self._stop = threading.Event()
+        self._cv = threading.Condition()
+        self._waiting = False
+        self._arrival = itertools.count()
+        self._latencies: list[float] = []
+        self._handler_errors = 0
+        self._reject_log_t = 0.0
+        self.session = bus.open_client(endpoint)
+        self._alive = self.session.liveliness().declare_token(bus.alive_key(cell, name))
+        self.outputs: dict[str, _OutputState] = {}
+        for oname, ospec in spec.outputs.items():
+            k = bus.key(cell, name, oname)
+            pub = self.session.declare_publisher(
+                k,
+                congestion_control=zenoh.CongestionControl.BLOCK if ospec.reliable else zenoh.CongestionControl.DROP,
+                express=ospec.express,
+            )
+            self.outputs[oname] = _OutputState(oname, ospec, k, pub)
+        self._diag_pub = self.session.declare_publisher(bus.key(cell, name, "diagnostics"))
+        self._log_pub = self.session.declare_publisher(bus.key(cell, name, "log"))
+        self._diag_seq = 0
+        self._log_seq = 0
+        self._last_stamp = 0
+        self.inputs: dict[str, _InputState] = {}
+        self._subs = []
+        wiring = dict(inputs or {})
+        for iname, ispec in spec.inputs.items():
+            source = wiring.pop(iname, ispec.source)
+            if not source:
+                continue  # optional input left unwired
+            st = _InputState(iname, ispec, bus.resolve_source(cell, source))
+            self.inputs[iname] = st
+            self._subs.append(self.session.declare_subscriber(st.key, self._make_callback(st)))
+        if wiring:
+            raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
+        self.logic = spec.logic(self.params)
+        self._log_handler = _BusLogHandler(self)
+        logging.getLogger().addHandler(self._log_handler)
+        self.t0 = time.monotonic()
+
+    # -- zenoh callback thread: count, enqueue, notify
+    def _make_callback(self, st: _InputState) -> Callable:
+        own_prefix = f"pbd/{self.cell}/{self.name}/"
+        wildcard = st.key.endswith("**")
+
+        def cb(sample):
+            k = str(sample.key_expr)
+            if wildcard and k.startswith(own_prefix):
+                return  # never consume our own outputs through a wildcard
+            payload = sample.payload.to_bytes()
+            att = sample.attachment
+            meta = bus.unpack_attachment(att.to_bytes() if att is not None else None)
+            with self._cv:
+                st.received += 1
+                if meta is not None:
+                    last = st.last_seq.get(k)
+                    if last is not None and meta[1] > last + 1:
+                        st.gaps += meta[1] - last - 1
+                    st.last_seq[k] = meta[1]
+                if st.queue.maxlen is not None and len(st.queue) == st.queue.maxlen:
+                    st.dropped += 1
+                st.queue.append((next(self._arrival), k, payload, meta, time.time_ns()))
+                st.last_arrival = time.monotonic()
+                if self._waiting:
+                    self._cv.notify()
+
+        return cb
+
+    # -- worker thread
+    def _next_item(self):
+        best = None
+        for st in self.inputs.values():
+            if st.queue and (best is None or st.queue[0][0] < best.queue[0][0]):
+                best = st
+        if best is None:
+            return None
+        return best, best.queue.popleft()
+
+    def run(self):
+        next_tick = time.monotonic() + self.tick_period if self.tick_period else float("inf")
+        next_diag = time.monotonic() + self.DIAG_PERIOD_S
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now >= next_tick:
+                    self._call(self.logic.on_tick)
+                    next_tick += self.tick_period
+                    if next_tick < now:  # fell behind: skip, don't burst
+                        next_tick = now + self.tick_period
+                    continue
+                if now >= next_diag:
+                    self._check_stale(now)
+                    self._publish_diagnostics(now)
+                    next_diag = now + self.DIAG_PERIOD_S
+                with self._cv:
+                    item = self._next_item()
+                    if item is None:
+                        timeout = min(next_tick, next_diag, self._next_stale_deadline(now)) - now
+                        self._waiting = True
+                        self._cv.wait(max(0.0, min(timeout, 0.5)))
+                        self._waiting = False
+                        continue
+                st, (_, k, payload, meta, recv_ns) = item
+                if st.stale:
+                    st.stale = False
+                    log.info("input %s recovered", st.name)
+                if st.spec.schema is None:
+                    msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
+                                    meta[2] if meta else None, recv_ns)
+                else:
+                    try:
+                        msg = schemas.decode(payload, st.spec.schema)
+                    except SchemaError as e:
+                        with self._cv:
+                            st.rejected += 1
+                        self._log_reject(st, k, e)
+                        continue
+                self._call(self.logic.on_message, st.name, msg)
+            self._call(self.logic.close)
+        finally:
+            self.shutdown()
+
+    def _next_stale_deadline(self, now):
+        d = float("inf")
+        for st in self.inputs.values():
+            if st.spec.timeout_s > 0 and not st.stale:
+                d = min(d, st.last_arrival + st.spec.timeout_s)
+        return d
+
+    def _check_stale(self, now):
+        for st in self.inputs.values():
+            if st.spec.timeout_s > 0 and not st.stale and now - st.last_arrival > st.spec.timeout_s:
+                st.stale = True
+                log.warning("input %s stale: nothing on %s for %.2f s", st.name, st.key, now - st.last_arrival)
+                self._call(self.logic.on_stale, st.name)
+
+    def _log_reject(self, st, k, err):
+        now = time.monotonic()
+        if now - self._reject_log_t > 1.0:  # rate-limited, the counters keep the totals
+            self._reject_log_t = now
+            log.warning("rejected message on %s (%s): %s [%d rejected so far]", st.name, k, err, st.rejected)
+
+    def _call(self, fn, *args):
+        t = time.perf_counter()
+        try:
+            out = fn(*args)
+            if out:
+                for oname, msg in out:
+                    self.publish(oname, msg)
+        except FatalError:
+            raise
+        except Exception:
+            self._handler_errors += 1
+            log.error("handler %s failed:\n%s", getattr(fn, "__name__", fn), traceback.format_exc())
+        self._latencies.append(time.perf_counter() - t)
+
+    def publish(self, output: str, msg):
+        o = self.outputs.get(output)
+        if o is None:
+            raise KeyError(f"node {self.name} has no output {output!r}; declared: {sorted(self.outputs)}")
+        if not isinstance(msg, o.spec.schema):
+            raise TypeError(f"output {output}: expected {o.type}, got {type(msg).__name__}")
+        o.seq += 1
+        hdr = getattr(msg, "header", None)
+        stamp = 0
+        if isinstance(hdr, Header):
+            hdr.seq = o.seq
+            stamp = hdr.stamp_ns
+            self._last_stamp = max(self._last_stamp, stamp)
+        o.publisher.put(schemas.encode(msg), attachment=bus.pack_attachment(o.type, o.seq, stamp))
+
+    def _publish_diagnostics(self, now):
+        lat = np.array(self._latencies) if self._latencies else np.zeros(1)
+        self._latencies = []
+        streams, level, notes = [], 0, []
+        with self._cv:
+            for st in self.inputs.values():
+                streams.append(StreamStats(name=st.name, key=st.key, received=st.received, dropped=st.dropped,
+                                           rejected=st.rejected, gaps=st.gaps, stale=st.stale))
+                if st.stale:
+                    level, notes = max(level, 1), notes + [f"{st.name} stale"]
+        for o in self.outputs.values():
+            streams.append(StreamStats(name=o.name, key=o.key, published=o.seq))
+        if self._handler_errors:
+            level, notes = 2, notes + [f"{self._handler_errors} handler errors"]
+        self._diag_seq += 1
+        d = Diagnostics(header=Header(stamp_ns=self._last_stamp, seq=self._diag_seq, frame_id=""),
+                        node=self.name, level=level, message="; ".join(notes), uptime_s=now - self.t0,
+                        streams=streams, latency_p50_s=float(np.percentile(lat, 50)),
+                        latency_p99_s=float(np.percentile(lat, 99)), latency_max_s=float(lat.max()))
+        self._diag_pub.put(schemas.encode(d), attachment=bus.pack_attachment("pbd.Diagnostics/1", self._diag_seq,
+                                                                              self._last_stamp))
+
+    def publish_log(self, level: int, text: str):
+        self._log_seq += 1
+        m = Log(header=Header(stamp_ns=self._last_stamp, seq=self._log_seq), node=self.name, level=level, text=text)
+        try:
+            self._log_pub.put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Log/1", self._log_seq,
+                                                                                 self._last_stamp))
+        except Exception:
+            pass
+
+    def stop(self):
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+
+    def shutdown(self):
+        logging.getLogger().removeHandler(self._log_handler)
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        try:
+            self._alive.undeclare()
+        except Exception:
+            pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+
+class _BusLogHandler(logging.Handler):
+    def __init__(self, runner: NodeRunner):
+        super().__init__(logging.INFO)
+        self.runner = runner
+
+    def emit(self, record):
+        if record.name.startswith("zenoh"):
+            return
+        self.runner.publish_log(record.levelno, self.format(record))
+
+
+# ---------------------------------------------------------------- process entry
+
+CONFIG_ENV = "PBD_NODE_CONFIG"
+
+
+def main(argv=None):
+    """Entry point of a node process: ``python -m pbd.node`` with $PBD_NODE_CONFIG
+    (JSON: type, name, cell, params, inputs) set by the launcher."""
+    cfg = json.loads(os.environ[CONFIG_ENV])
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    spec = load_spec(cfg["type"])
+    runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"))
+
+    def on_signal(signum, frame):
+        runner.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        runner.run()
+    except FatalError as e:
+        log.error("fatal: %s", e)
+        runner.shutdown()
+        sys.exit(1)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    # run the imported module's main, not this __main__ copy, so that NodeSpec
+    # and friends are the same classes the node modules import
+    from pbd.node import main as _main
+
+    _main()

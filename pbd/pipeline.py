@@ -1,0 +1,285 @@
+"""Pipeline files: load, validate (``pbd check``), describe (``pbd graph``).
+
+A pipeline YAML::
+
+    name: smoke                 # recordings go to recordings/<name>/...
+    cell: smoke                 # key prefix pbd/<cell>/...; default: name
+    router: {port: 0}           # 0: a free port on 127.0.0.1
+    nodes:
+      source:                   # node instance name (the <node> of its keys)
+        type: smoke:SOURCE      # builtin, nodes.<type>, or module:ATTR
+        params: {tick_hz: 50}
+        restart: on-failure     # never | on-failure
+        max_restarts: 3
+        backoff_s: 0.5          # first restart delay (s), doubled each time
+        max_backoff_s: 5.0
+        required: true          # the pipeline fails if this node fails for good
+      transform:
+        type: smoke:TRANSFORM
+        inputs: {pose: source/pose}   # input -> node/stream
+
+Every error names the file, the node and the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+import re
+
+import yaml
+
+from . import node as node_mod
+
+NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]*$"
+
+PIPELINE_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "pbd pipeline",
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["name", "nodes"],
+    "properties": {
+        "name": {"type": "string", "pattern": NAME_RE, "description": "pipeline name; recordings/<name>/"},
+        "cell": {"type": "string", "pattern": NAME_RE, "description": "key prefix pbd/<cell>/; default: name"},
+        "description": {"type": "string"},
+        "router": {
+            "type": "object", "additionalProperties": False,
+            "properties": {
+                "port": {"type": "integer", "minimum": 0, "maximum": 65535,
+                         "description": "router TCP port on 127.0.0.1; 0 = a free port"},
+                "extra_listen": {"type": "array", "items": {"type": "string"},
+                                 "description": "opt-in: more zenoh endpoints to listen on (e.g. tls/0.0.0.0:7447)"},
+            },
+        },
+        "nodes": {
+            "type": "object", "minProperties": 1,
+            "propertyNames": {"pattern": NAME_RE},
+            "additionalProperties": {
+                "type": "object", "additionalProperties": False, "required": ["type"],
+                "properties": {
+                    "type": {"type": "string"},
+                    "params": {"type": "object"},
+                    "inputs": {"type": "object", "additionalProperties": {"type": "string"}},
+                    "restart": {"enum": ["never", "on-failure"]},
+                    "max_restarts": {"type": "integer", "minimum": 0},
+                    "backoff_s": {"type": "number", "exclusiveMinimum": 0},
+                    "max_backoff_s": {"type": "number", "exclusiveMinimum": 0},
+                    "required": {"type": "boolean"},
+                    "startup_timeout_s": {"type": "number", "exclusiveMinimum": 0},
+                    "stop_timeout_s": {"type": "number", "exclusiveMinimum": 0},
+                },
+            },
+        },
+    },
+}
+
+
+class PipelineError(ValueError):
+    """One or more problems, each naming file, node and key."""
+
+    def __init__(self, errors: list[str]):
+        self.errors = errors
+        super().__init__("\n".join(errors))
+
+
+@dataclasses.dataclass
+class NodeConfig:
+    name: str
+    type: str
+    spec: node_mod.NodeSpec
+    params: dict
+    inputs: dict[str, str]  # input -> resolved source (node/stream or pbd/... or **)
+    restart: str = "never"
+    max_restarts: int = 3
+    backoff_s: float = 0.5
+    max_backoff_s: float = 5.0
+    required: bool = True
+    startup_timeout_s: float = 60.0
+    stop_timeout_s: float = 3.0
+
+
+@dataclasses.dataclass
+class Pipeline:
+    path: str
+    name: str
+    cell: str
+    text: str
+    raw: dict
+    nodes: dict[str, NodeConfig]
+    port: int = 0
+    extra_listen: list = dataclasses.field(default_factory=list)
+
+    def graph(self) -> dict:
+        """Nodes with their input and output key expressions and schema names."""
+        from . import bus
+        import schemas
+
+        out = {"pipeline": self.name, "cell": self.cell, "nodes": {}}
+        for n in self.nodes.values():
+            ins = {}
+            for iname, ispec in n.spec.inputs.items():
+                src = n.inputs.get(iname)
+                if src:
+                    ins[iname] = {"key": bus.resolve_source(self.cell, src),
+                                  "schema": schemas.type_name(ispec.schema) if ispec.schema else "*",
+                                  "policy": ispec.policy, "queue": ispec.queue, "timeout_s": ispec.timeout_s}
+            outs = {o: {"key": bus.key(self.cell, n.name, o), "schema": schemas.type_name(ospec.schema)}
+                    for o, ospec in n.spec.outputs.items()}
+            outs["diagnostics"] = {"key": bus.key(self.cell, n.name, "diagnostics"), "schema": "pbd.Diagnostics/1"}
+            outs["log"] = {"key": bus.key(self.cell, n.name, "log"), "schema": "pbd.Log/1"}
+            out["nodes"][n.name] = {"type": n.type, "inputs": ins, "outputs": outs, "params": n.params}
+        return out
+
+
+def _yaml_type(v) -> str:
+    return {bool: "bool", int: "int", float: "float", str: "str", list: "list", dict: "map"}.get(type(v), type(v).__name__)
+
+
+def _schema_errors(path, raw) -> list[str]:
+    import jsonschema
+
+    errs = []
+    v = jsonschema.Draft202012Validator(PIPELINE_SCHEMA)
+    for e in sorted(v.iter_errors(raw), key=lambda e: list(e.absolute_path)):
+        p = list(e.absolute_path)
+        if len(p) >= 2 and p[0] == "nodes":
+            where = f"node '{p[1]}': key '{'.'.join(map(str, p[2:])) or p[1]}'"
+            if e.validator == "additionalProperties" and len(p) == 2:
+                extra = re.findall(r"'([^']+)' was unexpected", e.message)
+                where = f"node '{p[1]}': key '{extra[0] if extra else '?'}'"
+        elif p:
+            where = f"key '{'.'.join(map(str, p))}'"
+        else:
+            where = "top level"
+            extra = re.findall(r"'([^']+)' was unexpected", e.message)
+            if extra:
+                where = f"key '{extra[0]}'"
+        errs.append(f"{path}: {where}: {e.message}")
+    return errs
+
+
+def load(path: str, overrides: list[str] | None = None, only: list[str] | None = None,
+         text: str | None = None) -> Pipeline:
+    """Load and validate a pipeline; raise PipelineError listing every problem.
+
+    ``overrides``: ``node.param=value`` strings (value parsed as YAML).
+    ``only``: keep just these nodes (their other inputs are left dangling on purpose).
+    """
+    if text is None:
+        try:
+            with open(path) as f:
+                text = f.read()
+        except OSError as e:
+            raise PipelineError([f"{path}: cannot read: {e.strerror}"]) from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1} column {mark.column + 1}" if mark else ""
+        raise PipelineError([f"{path}:{where}: not valid YAML: {getattr(e, 'problem', e)}"]) from None
+    if not isinstance(raw, dict):
+        raise PipelineError([f"{path}: top level: expected a mapping with 'name' and 'nodes'"])
+    raw = copy.deepcopy(raw)
+    errors = _schema_errors(path, raw)
+    if errors:
+        raise PipelineError(errors)
+
+    for ov in overrides or []:
+        k, eq, val = ov.partition("=")
+        nname, dot, pname = k.partition(".")
+        if not eq or not dot:
+            errors.append(f"{path}: --set {ov!r}: expected node.param=value")
+            continue
+        if nname not in raw["nodes"]:
+            errors.append(f"{path}: node '{nname}': --set {ov!r}: no such node")
+            continue
+        raw["nodes"][nname].setdefault("params", {})[pname] = yaml.safe_load(val)
+    if only:
+        missing = [n for n in only if n not in raw["nodes"]]
+        for n in missing:
+            errors.append(f"{path}: node '{n}': --only names a node that is not in the pipeline")
+        raw["nodes"] = {k: v for k, v in raw["nodes"].items() if k in only}
+
+    nodes: dict[str, NodeConfig] = {}
+    for nname, ncfg in raw["nodes"].items():
+        try:
+            spec = node_mod.load_spec(ncfg["type"])
+        except LookupError as e:
+            errors.append(f"{path}: node '{nname}': key 'type': {e}")
+            continue
+        except Exception as e:  # a node module that fails to import is a pipeline error too
+            errors.append(f"{path}: node '{nname}': key 'type': cannot load {ncfg['type']!r}: {type(e).__name__}: {e}")
+            continue
+        params = dict(ncfg.get("params") or {})
+        for pname, val in params.items():
+            p = spec.params.get(pname)
+            if p is None:
+                errors.append(f"{path}: node '{nname}': key 'params.{pname}': unknown parameter of {ncfg['type']} "
+                              f"(known: {', '.join(sorted(spec.params)) or 'none'})")
+                continue
+            try:
+                params[pname] = p.coerce(val, "x")
+            except TypeError as e:
+                msg = str(e).split(": ", 1)[1]
+                errors.append(f"{path}: node '{nname}': key 'params.{pname}': {msg} [unit: {p.unit or '-'}]")
+        inputs = {}
+        for iname, src in (ncfg.get("inputs") or {}).items():
+            if iname not in spec.inputs:
+                errors.append(f"{path}: node '{nname}': key 'inputs.{iname}': {ncfg['type']} has no input "
+                              f"'{iname}' (inputs: {', '.join(sorted(spec.inputs)) or 'none'})")
+                continue
+            inputs[iname] = src
+        for iname, ispec in spec.inputs.items():
+            inputs.setdefault(iname, ispec.source)
+        kw = {k: ncfg[k] for k in ("restart", "max_restarts", "backoff_s", "max_backoff_s", "required",
+                                   "startup_timeout_s", "stop_timeout_s") if k in ncfg}
+        nodes[nname] = NodeConfig(nname, ncfg["type"], spec, params, inputs, **kw)
+
+    # dangling inputs: node/stream must name a node of the pipeline and one of its outputs
+    if not only:
+        for n in nodes.values():
+            for iname, src in n.inputs.items():
+                if not src or src == "**" or src.startswith("pbd/"):
+                    if not src and n.spec.inputs[iname].required:
+                        errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': required input is not wired")
+                    continue
+                parts = src.split("/")
+                if len(parts) != 2:
+                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not node/stream")
+                    continue
+                sn, ss = parts
+                if sn not in nodes:
+                    if sn in raw["nodes"]:
+                        continue  # the node exists but failed to load: already reported
+                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': dangling input {src!r}: "
+                                  f"no node '{sn}' in the pipeline")
+                    continue
+                outs = set(nodes[sn].spec.outputs) | {"diagnostics", "log"}
+                if ss not in outs:
+                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': dangling input {src!r}: "
+                                  f"node '{sn}' has no output '{ss}' (outputs: {', '.join(sorted(outs))})")
+                    continue
+                want = n.spec.inputs[iname].schema
+                have = nodes[sn].spec.outputs[ss].schema if ss in nodes[sn].spec.outputs else None
+                if want is not None and have is not None and want is not have:
+                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
+                                  f"{have.__msg_name__} but the input wants {want.__msg_name__}")
+    if errors:
+        raise PipelineError(errors)
+    return Pipeline(path=path, name=raw["name"], cell=raw.get("cell", raw["name"]), text=text, raw=raw, nodes=nodes,
+                    port=(raw.get("router") or {}).get("port", 0),
+                    extra_listen=(raw.get("router") or {}).get("extra_listen", []))
+
+
+def write_schema(path: str):
+    import json
+
+    with open(path, "w") as f:
+        json.dump(PIPELINE_SCHEMA, f, indent=2)
+        f.write("\n")
+
+
+def repo_root() -> str:
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

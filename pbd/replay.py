@@ -1,0 +1,198 @@
+"""Replay of recorded runs.
+
+* :class:`Replayer` republishes recorded streams into a running cell with their
+  original timing (log time), scaled by ``rate`` or as fast as possible, over
+  a window, optionally looping. Recorded keys ``pbd/<rec_cell>/<node>/<stream>``
+  are republished as ``pbd/<cell>/<node>/<stream>``; sequence numbers and sim
+  stamps are kept, so receivers count gaps exactly as in the original run.
+* :func:`run_through` is regression mode: it feeds a node's recorded inputs to
+  a fresh instance of its logic (no Zenoh) and compares the outputs with the
+  recorded ones within each output's declared tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import threading
+import time
+
+import schemas
+
+from . import bus
+from .mcap_io import key_matches, read_messages, read_metadata
+
+
+def _remap(key: str, cell: str | None) -> str:
+    if not cell:
+        return key
+    parts = key.split("/", 2)
+    return f"pbd/{cell}/{parts[2]}" if len(parts) == 3 and parts[0] == "pbd" else key
+
+
+def _topic_ok(key: str, topics: list[str] | None) -> bool:
+    if not topics:
+        return True
+    return any(key_matches(t, key) or fnmatch.fnmatchcase(key, t) for t in topics)
+
+
+class Replayer:
+    """Republish ``path`` on ``session``. ``rate``: speed factor (1 = real time);
+    ``max_rate``: no waiting; ``start_s``/``end_s``: window in seconds from the
+    first message; ``loop``: start over at the end."""
+
+    def __init__(self, session, path: str, topics: list[str] | None = None, rate: float = 1.0,
+                 max_rate: bool = False, start_s: float | None = None, end_s: float | None = None,
+                 loop: bool = False, cell: str | None = None):
+        if rate <= 0:
+            raise ValueError("rate must be > 0")
+        self.session, self.path, self.topics = session, path, topics
+        self.rate, self.max_rate, self.loop, self.cell = rate, max_rate, loop, cell
+        self.start_s, self.end_s = start_s, end_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._pubs: dict[str, object] = {}
+        self.published = 0
+
+    def _pub(self, key: str):
+        p = self._pubs.get(key)
+        if p is None:
+            import zenoh
+
+            p = self._pubs[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        return p
+
+    def run(self):
+        t_first = None
+        for rec in read_messages(self.path):
+            t_first = rec[3]
+            break
+        if t_first is None:
+            return
+        lo = t_first + int((self.start_s or 0) * 1e9)
+        hi = t_first + int(self.end_s * 1e9) if self.end_s is not None else None
+        while not self._stop.is_set():
+            wall0 = time.monotonic()
+            for key, schema_name, payload, log_ns, pub_ns, seq in read_messages(self.path, start_ns=lo, end_ns=hi):
+                if self._stop.is_set():
+                    return
+                if not _topic_ok(key, self.topics):
+                    continue
+                if not self.max_rate:
+                    due = wall0 + (log_ns - lo) / 1e9 / self.rate
+                    delay = due - time.monotonic()
+                    if delay > 0 and self._stop.wait(delay):
+                        return
+                att = bus.pack_attachment(schema_name or "", seq, pub_ns)
+                self._pub(_remap(key, self.cell)).put(payload, attachment=att)
+                self.published += 1
+            if not self.loop:
+                return
+
+    def start(self):
+        self._thread = threading.Thread(target=self.run, name="replay", daemon=True)
+        self._thread.start()
+
+    def stop(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+
+
+@dataclasses.dataclass
+class ThroughReport:
+    node: str
+    inputs_fed: int = 0
+    compared: int = 0
+    diffs: list = dataclasses.field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.diffs and self.compared > 0
+
+    def text(self) -> str:
+        head = f"{self.node}: fed {self.inputs_fed} inputs, compared {self.compared} outputs"
+        if self.ok:
+            return head + ": match"
+        if not self.compared and not self.diffs:
+            return head + ": nothing to compare (no recorded outputs)"
+        lines = [head + f": {len(self.diffs)} mismatches"]
+        lines += [f"  {d}" for d in self.diffs[:50]]
+        if len(self.diffs) > 50:
+            lines.append(f"  ... and {len(self.diffs) - 50} more")
+        return "\n".join(lines)
+
+
+def run_through(path: str, node: str, params: dict | None = None) -> ThroughReport:
+    """Feed ``node``'s recorded inputs to a fresh instance of its logic and compare
+    its outputs with the recorded ones (matched per stream by sim stamp and order).
+
+    A node without inputs (a source) has its ``on_tick`` called once per recorded
+    output. ``params`` override the recorded parameters (to test a change).
+    """
+    from . import pipeline as pl
+
+    meta = read_metadata(path)
+    text = meta.get("pipeline_yaml")
+    if not text:
+        raise ValueError(f"{path}: no pipeline YAML in the recording's metadata")
+    p = pl.load(f"{path}#pipeline", text=text)
+    if node not in p.nodes:
+        raise ValueError(f"{path}: node {node!r} is not in the recorded pipeline (nodes: {', '.join(p.nodes)})")
+    cfg = p.nodes[node]
+    spec = cfg.spec
+    vals = dict(cfg.params)
+    vals.update(params or {})
+    logic = spec.make_logic({k: v for k, v in vals.items() if k in spec.params})
+    in_keys = {}
+    for iname, src in cfg.inputs.items():
+        if src and spec.inputs[iname].schema is not None:
+            in_keys[iname] = bus.resolve_source(p.cell, src)
+    out_keys = {bus.key(p.cell, node, o): o for o in spec.outputs}
+    report = ThroughReport(node)
+    fresh: dict[str, list] = {o: [] for o in spec.outputs}
+    recorded: dict[str, list] = {o: [] for o in spec.outputs}
+
+    def collect(res):
+        for oname, msg in res or []:
+            fresh[oname].append(msg)
+
+    for key, _schema, payload, _log, _pub, _seq in read_messages(path):
+        if key in out_keys:
+            recorded[out_keys[key]].append(schemas.decode(payload))
+            continue
+        for iname, pattern in in_keys.items():
+            if key_matches(pattern, key):
+                try:
+                    msg = schemas.decode(payload, spec.inputs[iname].schema)
+                except schemas.SchemaError:
+                    continue  # the live node rejected it too
+                report.inputs_fed += 1
+                collect(logic.on_message(iname, msg))
+    if not in_keys:
+        first = next(iter(spec.outputs), None)
+        for _ in range(len(recorded.get(first, []))):
+            collect(logic.on_tick())
+    collect(logic.close())
+
+    for oname, recs in recorded.items():
+        tol = spec.outputs[oname].tolerance
+        pool: dict[int, list] = {}
+        for m in fresh[oname]:
+            pool.setdefault(getattr(getattr(m, "header", None), "stamp_ns", 0), []).append(m)
+        for r in recs:
+            stamp = getattr(getattr(r, "header", None), "stamp_ns", 0)
+            cands = pool.get(stamp)
+            if not cands:
+                report.diffs.append(f"{oname} @ {stamp} ns: recorded output has no fresh counterpart")
+                continue
+            m = cands.pop(0)
+            report.compared += 1
+            report.diffs += [f"{oname} @ {stamp} ns: {d}" for d in schemas.fields_equal(r, m, atol=tol)]
+    return report

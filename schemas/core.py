@@ -1,0 +1,532 @@
+"""Typed, versioned, self-describing messages with a validating msgpack codec.
+
+A message type is a dataclass decorated with :func:`message`, which gives it a
+name and a version (``pbd.JointState/1``). Its fields are annotated with
+
+* ``float`` (must be finite), ``int``, ``bool``, ``str``, ``bytes``;
+* another message type (nested, encoded without its own type tag);
+* ``list[T]`` or ``dict[str, T]`` of the above;
+* ``T | None`` for an optional field;
+* an array: ``Arr("<f8", (3,))`` used as ``Annotated[np.ndarray, Arr(...)]``
+  (helpers :func:`F64`, :func:`F32`, :func:`U16`, ...). A shape entry is an
+  int (fixed), ``None`` (any) or a letter (any, but equal wherever the same
+  letter appears in the message, e.g. ``("n",)`` for joint vectors).
+
+Wire format: a msgpack map ``{"_t": "pbd.Name/version", field: value, ...}``.
+Arrays travel as ``{"d": dtype, "s": shape, "b": raw little-endian bytes}``,
+never as lists. Decoding checks every field's type, shape and finiteness and
+raises :class:`SchemaError` naming the message and the field.
+
+Conventions: SI units; quaternions are (w, x, y, z); a pose's
+``header.frame_id`` is the frame it is expressed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import typing
+from typing import Annotated, Any, get_args, get_origin, get_type_hints
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "Arr", "F64", "F32", "U16", "U8", "I32", "SchemaError", "message", "encode", "decode",
+    "json_schema", "registry", "type_name", "peek_type",
+]
+
+
+class SchemaError(ValueError):
+    """A message failed validation; the text names the type and the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Arr:
+    """Array field spec: numpy dtype string, shape (int | None | letter), finite check."""
+
+    dtype: str
+    shape: tuple
+    finite: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "dtype", np.dtype(self.dtype).newbyteorder("<").str)
+
+
+def F64(*shape, finite=True):
+    return Annotated[np.ndarray, Arr("<f8", shape, finite)]
+
+
+def F32(*shape, finite=True):
+    return Annotated[np.ndarray, Arr("<f4", shape, finite)]
+
+
+def U16(*shape):
+    return Annotated[np.ndarray, Arr("<u2", shape, False)]
+
+
+def U8(*shape):
+    return Annotated[np.ndarray, Arr("|u1", shape, False)]
+
+
+def I32(*shape):
+    return Annotated[np.ndarray, Arr("<i4", shape, False)]
+
+
+_REGISTRY: dict[str, type] = {}
+
+
+def registry() -> dict[str, type]:
+    """Name (without version) -> message class, for every registered type."""
+    return dict(_REGISTRY)
+
+
+def type_name(cls_or_msg) -> str:
+    """``pbd.Name/version`` of a message class or instance."""
+    cls = cls_or_msg if isinstance(cls_or_msg, type) else type(cls_or_msg)
+    return f"{cls.__msg_name__}/{cls.__msg_version__}"
+
+
+# ---------------------------------------------------------------- field specs
+# A compiled spec is a tuple: (kind, extra). kinds: float int bool str bytes msg
+# list dict opt arr.
+
+def _compile(tp) -> tuple:
+    origin = get_origin(tp)
+    if origin is Annotated:
+        base, *meta = get_args(tp)
+        for m in meta:
+            if isinstance(m, Arr):
+                return ("arr", m)
+        return _compile(base)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if len(args) != 1 or len(get_args(tp)) != 2:
+            raise TypeError(f"only `T | None` unions are supported, got {tp}")
+        return ("opt", _compile(args[0]))
+    if origin is list:
+        (a,) = get_args(tp)
+        return ("list", _compile(a))
+    if origin is dict:
+        k, v = get_args(tp)
+        if k is not str:
+            raise TypeError("dict keys must be str")
+        return ("dict", _compile(v))
+    if tp is float:
+        return ("float", None)
+    if tp is int:
+        return ("int", None)
+    if tp is bool:
+        return ("bool", None)
+    if tp is str:
+        return ("str", None)
+    if tp is bytes:
+        return ("bytes", None)
+    if isinstance(tp, type) and hasattr(tp, "__msg_fields__"):
+        return ("msg", tp)
+    raise TypeError(f"unsupported field type {tp!r}")
+
+
+def message(name: str, version: int):
+    """Class decorator: make a dataclass a registered, versioned message type."""
+
+    def wrap(cls):
+        cls = dataclasses.dataclass(cls)
+        hints = get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]), include_extras=True)
+        fields = []
+        for f in dataclasses.fields(cls):
+            fields.append((f.name, _compile(hints[f.name])))
+        cls.__msg_name__ = name
+        cls.__msg_version__ = version
+        cls.__msg_fields__ = tuple(fields)
+        if name in _REGISTRY and _REGISTRY[name] is not cls:
+            raise TypeError(f"message type {name} registered twice")
+        _REGISTRY[name] = cls
+        return cls
+
+    return wrap
+
+
+# ---------------------------------------------------------------- codecs
+# Each field spec is compiled once into an encoder and a decoder closure. They
+# take (value, dims) and raise _Err(text) without a path; each enclosing level
+# prepends its field name while the error unwinds, so the success path never
+# formats a string.
+
+class _Err(Exception):
+    def __init__(self, text):
+        self.text, self.parts = text, []
+
+
+def _num_ok(v):
+    return isinstance(v, (float, int, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _mk_codec(spec):
+    kind, extra = spec
+    isfinite = math.isfinite
+    if kind == "float":
+        def enc(v, dims):
+            if not _num_ok(v):
+                raise _Err(f"expected float, got {type(v).__name__}")
+            v = float(v)
+            if not isfinite(v):
+                raise _Err(f"must be finite, got {v}")
+            return v
+
+        def dec(v, dims):
+            if type(v) is not float and (type(v) is not int):
+                raise _Err(f"expected float, got {type(v).__name__}")
+            if not isfinite(v):
+                raise _Err(f"must be finite, got {v}")
+            return float(v)
+        return enc, dec
+    if kind in ("int", "bool", "str", "bytes"):
+        want = {"int": int, "bool": bool, "str": str, "bytes": bytes}[kind]
+
+        def enc(v, dims):
+            if kind == "int":
+                if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                    raise _Err(f"expected int, got {type(v).__name__}")
+                return int(v)
+            if kind == "bool":
+                if not isinstance(v, (bool, np.bool_)):
+                    raise _Err(f"expected bool, got {type(v).__name__}")
+                return bool(v)
+            if kind == "bytes":
+                if not isinstance(v, (bytes, bytearray, memoryview)):
+                    raise _Err(f"expected bytes, got {type(v).__name__}")
+                return v
+            if not isinstance(v, str):
+                raise _Err(f"expected str, got {type(v).__name__}")
+            return v
+
+        def dec(v, dims):
+            if type(v) is not want:
+                raise _Err(f"expected {kind}, got {type(v).__name__}")
+            return v
+        return enc, dec
+    if kind == "opt":
+        ie, id_ = _mk_codec(extra)
+        return (lambda v, dims: None if v is None else ie(v, dims)), (lambda v, dims: None if v is None else id_(v, dims))
+    if kind in ("list", "dict"):
+        ie, id_ = _mk_codec(extra)
+        tname = "list" if kind == "list" else "map"
+        ctype = list if kind == "list" else dict
+
+        def wrap(fn, i, x, dims):
+            try:
+                return fn(x, dims)
+            except _Err as e:
+                e.parts.insert(0, f"[{i}]" if kind == "list" else f".{i}")
+                raise
+
+        if kind == "list":
+            def enc(v, dims):
+                if not isinstance(v, (list, tuple)):
+                    raise _Err(f"expected list, got {type(v).__name__}")
+                return [wrap(ie, i, x, dims) for i, x in enumerate(v)]
+
+            def dec(v, dims):
+                if type(v) is not list:
+                    raise _Err(f"expected list, got {type(v).__name__}")
+                return [wrap(id_, i, x, dims) for i, x in enumerate(v)]
+        else:
+            def enc(v, dims):
+                if not isinstance(v, dict):
+                    raise _Err(f"expected dict, got {type(v).__name__}")
+                return {str(k): wrap(ie, k, x, dims) for k, x in v.items()}
+
+            def dec(v, dims):
+                if type(v) is not ctype:
+                    raise _Err(f"expected {tname}, got {type(v).__name__}")
+                return {k: wrap(id_, k, x, dims) for k, x in v.items()}
+        return enc, dec
+    if kind == "msg":
+        cls = extra
+
+        def enc(v, dims):
+            if not isinstance(v, cls):
+                raise _Err(f"expected {cls.__msg_name__}, got {type(v).__name__}")
+            return _enc_body(v, {})
+
+        def dec(v, dims):
+            if type(v) is not dict:
+                raise _Err(f"expected map for {cls.__msg_name__}, got {type(v).__name__}")
+            return _dec_body(cls, v, {})
+        return enc, dec
+    if kind == "arr":
+        want_dt = np.dtype(extra.dtype)
+        finite = extra.finite and want_dt.kind == "f"
+        ndim = len(extra.shape)
+
+        def enc(v, dims):
+            a = v if isinstance(v, np.ndarray) else np.asarray(v)
+            if a.dtype != want_dt:
+                if a.dtype.kind in "biuf" and np.can_cast(a.dtype, want_dt, "same_kind"):
+                    a = a.astype(want_dt)
+                else:
+                    raise _Err(f"expected dtype {extra.dtype}, got {a.dtype.str}")
+            _check_shape(a.shape, extra, dims)
+            if finite and a.size and not np.isfinite(a).all():
+                raise _Err("must be finite (contains NaN or inf)")
+            return {"d": extra.dtype, "s": list(a.shape), "b": np.ascontiguousarray(a).reshape(-1).view(np.uint8).data}
+
+        def dec(v, dims):
+            if type(v) is not dict or len(v) != 3:
+                raise _Err("expected array map with keys d, s, b")
+            try:
+                d, s, b = v["d"], v["s"], v["b"]
+            except KeyError:
+                raise _Err("expected array map with keys d, s, b") from None
+            if d != extra.dtype:
+                raise _Err(f"expected dtype {extra.dtype}, got {d!r}")
+            if type(s) is not list or len(s) != ndim or not all(type(x) is int and x >= 0 for x in s):
+                raise _Err(f"expected shape {_fmt_shape(extra.shape)} as a list of {ndim} non-negative ints, got {s!r}")
+            if type(b) is not bytes:
+                raise _Err("array data must be bytes")
+            _check_shape(s, extra, dims)
+            n = 1
+            for x in s:
+                n *= x
+            if len(b) != n * want_dt.itemsize:
+                raise _Err(f"{len(b)} data bytes for shape {tuple(s)} of {d} (need {n * want_dt.itemsize})")
+            a = np.frombuffer(b, dtype=want_dt).reshape(s)
+            if finite and n and not np.isfinite(a).all():
+                raise _Err("must be finite (contains NaN or inf)")
+            return a
+        return enc, dec
+    raise AssertionError(kind)
+
+
+def _check_shape(shape, spec: Arr, dims):
+    if len(shape) != len(spec.shape):
+        raise _Err(f"expected {len(spec.shape)}-d array of shape {_fmt_shape(spec.shape)}, got shape {tuple(shape)}")
+    for got, want in zip(shape, spec.shape):
+        if want is None:
+            continue
+        if type(want) is int:
+            if got != want:
+                raise _Err(f"expected shape {_fmt_shape(spec.shape)}, got {tuple(shape)}")
+        else:
+            prev = dims.setdefault(want, got)
+            if prev != got:
+                raise _Err(f"dimension '{want}' is {got} here but {prev} elsewhere in the message")
+
+
+def _fmt_shape(shape):
+    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _codecs(cls):
+    c = cls.__dict__.get("_pbd_codecs")
+    if c is None:
+        c = tuple((name, *_mk_codec(spec)) for name, spec in cls.__msg_fields__)
+        cls._pbd_codecs = c
+        cls._pbd_names = frozenset(n for n, _ in cls.__msg_fields__) | {"_t"}
+    return c
+
+
+def _enc_body(msg, dims):
+    out = {}
+    for name, enc, _ in _codecs(type(msg)):
+        try:
+            out[name] = enc(getattr(msg, name), dims)
+        except _Err as e:
+            e.parts.insert(0, "." + name)
+            raise
+    check = getattr(msg, "__validate__", None)
+    if check is not None:
+        err = check()
+        if err:
+            raise _Err(err)
+    return out
+
+
+def _dec_body(cls, body, dims):
+    kwargs = {}
+    for name, _, dec in _codecs(cls):
+        try:
+            v = body[name]
+        except KeyError:
+            e = _Err("missing field")
+            e.parts.insert(0, "." + name)
+            raise e from None
+        try:
+            kwargs[name] = dec(v, dims)
+        except _Err as e:
+            e.parts.insert(0, "." + name)
+            raise
+    if len(body) > len(kwargs) + ("_t" in body):
+        extra = set(body) - cls._pbd_names
+        raise _Err(f"unknown field(s) {sorted(extra)}")
+    msg = cls(**kwargs)
+    check = getattr(msg, "__validate__", None)
+    if check is not None:
+        err = check()
+        if err:
+            raise _Err(err)
+    return msg
+
+
+def _raise(name, e: _Err):
+    raise SchemaError(f"{name}{''.join(e.parts)}: {e.text}") from None
+
+
+def encode(msg) -> bytes:
+    """Validate ``msg`` and return its msgpack bytes. Raises SchemaError."""
+    if not hasattr(msg, "__msg_fields__"):
+        raise SchemaError(f"not a message: {type(msg).__name__}")
+    name = type_name(msg)
+    try:
+        body = _enc_body(msg, {})
+    except _Err as e:
+        _raise(name, e)
+    body["_t"] = name
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _split_tag(tag) -> tuple[str, int]:
+    if not isinstance(tag, str) or "/" not in tag:
+        raise SchemaError(f"missing or malformed type tag _t={tag!r}")
+    name, _, ver = tag.rpartition("/")
+    try:
+        return name, int(ver)
+    except ValueError:
+        raise SchemaError(f"malformed type version in tag {tag!r}") from None
+
+
+def decode(data: bytes | bytearray | memoryview, expected: type | None = None):
+    """Decode and validate msgpack bytes into a message. Raises SchemaError.
+
+    With ``expected``, the message must be of that type.
+    """
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several exception types for bad bytes
+        raise SchemaError(f"not a msgpack message ({type(e).__name__}: {e})") from None
+    if not isinstance(body, dict):
+        raise SchemaError(f"expected a msgpack map at top level, got {type(body).__name__}")
+    name, ver = _split_tag(body.get("_t"))
+    cls = _REGISTRY.get(name)
+    if cls is None:
+        raise SchemaError(f"unknown message type {name!r}")
+    if ver != cls.__msg_version__:
+        raise SchemaError(f"unknown schema version {name}/{ver} (this build knows {type_name(cls)})")
+    if expected is not None and cls is not expected:
+        raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
+    try:
+        return _dec_body(cls, body, {})
+    except _Err as e:
+        _raise(f"{name}/{ver}", e)
+
+
+def peek_type(data) -> str | None:
+    """The ``_t`` tag of encoded bytes without full validation, or None."""
+    try:
+        body = msgpack.unpackb(data, raw=False)
+        return body.get("_t") if isinstance(body, dict) else None
+    except Exception:
+        return None
+
+
+# ---------------------------------------------------------------- JSON schema
+
+def _js(spec) -> dict:
+    kind, extra = spec
+    if kind == "float":
+        return {"type": "number"}
+    if kind == "int":
+        return {"type": "integer"}
+    if kind == "bool":
+        return {"type": "boolean"}
+    if kind == "str":
+        return {"type": "string"}
+    if kind == "bytes":
+        return {"type": "string", "contentEncoding": "base64"}
+    if kind == "opt":
+        return {"anyOf": [_js(extra), {"type": "null"}]}
+    if kind == "list":
+        return {"type": "array", "items": _js(extra)}
+    if kind == "dict":
+        return {"type": "object", "additionalProperties": _js(extra)}
+    if kind == "msg":
+        return _js_obj(extra)
+    if kind == "arr":
+        return {
+            "type": "object",
+            "description": f"ndarray dtype {extra.dtype} shape {_fmt_shape(extra.shape)}, raw little-endian bytes",
+            "properties": {
+                "d": {"const": extra.dtype},
+                "s": {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems": len(extra.shape), "maxItems": len(extra.shape)},
+                "b": {"type": "string", "contentEncoding": "base64"},
+            },
+            "required": ["d", "s", "b"],
+        }
+    raise AssertionError(kind)
+
+
+def _js_obj(cls) -> dict:
+    props = {name: _js(spec) for name, spec in cls.__msg_fields__}
+    out = {"type": "object", "title": type_name(cls), "properties": props, "required": list(props)}
+    if cls.__doc__:
+        out["description"] = cls.__doc__.strip()
+    return out
+
+
+def json_schema(cls) -> dict:
+    """The JSON schema of a message type (used as the MCAP channel schema)."""
+    s = _js_obj(cls)
+    s["properties"]["_t"] = {"const": type_name(cls)}
+    s["required"].append("_t")
+    s["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return s
+
+
+def fields_equal(a: Any, b: Any, atol: float = 0.0, skip: tuple = ("seq",)) -> list[str]:
+    """Compare two messages field by field; return a list of differences.
+
+    Floats and float arrays compare within ``atol``; fields named in ``skip``
+    (at any depth) are ignored (sequence numbers differ between runs).
+    """
+    diffs: list[str] = []
+
+    def cmp(x, y, path):
+        if hasattr(x, "__msg_fields__"):
+            if type(x) is not type(y):
+                diffs.append(f"{path}: type {type(x).__name__} != {type(y).__name__}")
+                return
+            for name, _ in x.__msg_fields__:
+                if name in skip:
+                    continue
+                cmp(getattr(x, name), getattr(y, name), f"{path}.{name}")
+        elif isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            x, y = np.asarray(x), np.asarray(y)
+            if x.shape != y.shape:
+                diffs.append(f"{path}: shape {x.shape} != {y.shape}")
+            elif x.dtype.kind == "f":
+                if x.size and not np.allclose(x, y, atol=atol, rtol=0):
+                    diffs.append(f"{path}: max abs diff {np.max(np.abs(x - y)):.3g} > {atol:g}")
+            elif not np.array_equal(x, y):
+                diffs.append(f"{path}: arrays differ")
+        elif isinstance(x, float) and isinstance(y, float):
+            if abs(x - y) > atol:
+                diffs.append(f"{path}: {x!r} != {y!r} (atol {atol:g})")
+        elif isinstance(x, list) and isinstance(y, list):
+            if len(x) != len(y):
+                diffs.append(f"{path}: length {len(x)} != {len(y)}")
+            else:
+                for i, (p, q) in enumerate(zip(x, y)):
+                    cmp(p, q, f"{path}[{i}]")
+        elif isinstance(x, dict) and isinstance(y, dict):
+            if set(x) != set(y):
+                diffs.append(f"{path}: keys {sorted(x)} != {sorted(y)}")
+            else:
+                for k in x:
+                    cmp(x[k], y[k], f"{path}.{k}")
+        elif x != y:
+            diffs.append(f"{path}: {x!r} != {y!r}")
+
+    cmp(a, b, type_name(a) if hasattr(a, "__msg_fields__") else "msg")
+    return diffs

@@ -1,0 +1,190 @@
+"""The node shell against a real in-process Zenoh router: queues, policies,
+staleness, sequence numbers and gaps, rejection of malformed input, diagnostics."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import schemas
+from pbd import bus
+from pbd.node import Input, Logic, NodeRunner, NodeSpec, Output, Param
+from schemas import Header, Scalar
+
+
+class Slow(Logic):
+    """Records what it sees; sleeps ``delay_s`` per message so queues fill."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        self.seen = []
+        self.stale = []
+
+    def on_message(self, input, msg):
+        self.seen.append((input, msg.value))
+        time.sleep(self.params.delay_s)
+        return [("out", Scalar(header=Header(stamp_ns=msg.header.stamp_ns), value=msg.value * 2))]
+
+    def on_stale(self, input):
+        self.stale.append(input)
+
+
+SPEC = NodeSpec(
+    name="slow", logic=Slow,
+    inputs={
+        "sensor": Input(Scalar, source="src/sensor", policy="latest", queue=1, timeout_s=0.3),
+        "command": Input(Scalar, source="src/command", policy="all"),
+    },
+    outputs={"out": Output(Scalar)},
+    params={"delay_s": Param(0.02, "s", "work per message")},
+)
+
+
+@pytest.fixture
+def router():
+    r = bus.Router()
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def node(router):
+    runner = NodeRunner(SPEC, "slow", "t", endpoint=router.endpoint)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    yield runner
+    runner.stop()
+    th.join(3)
+    assert not th.is_alive(), "node did not stop within 3 s"
+
+
+def _pub(session, key, value, seq, stamp=0):
+    m = Scalar(header=Header(stamp_ns=stamp, seq=seq), value=float(value))
+    session.put(key, schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", seq, stamp))
+
+
+def _wait(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_latest_wins_drops_and_never_drop_keeps_all(router, node):
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        for i in range(1, 51):
+            _pub(s, "pbd/t/src/sensor", i, i)
+            _pub(s, "pbd/t/src/command", 1000 + i, i)
+        assert _wait(lambda: len([v for k, v in node.logic.seen if k == "command"]) == 50, 10)
+        time.sleep(0.1)
+        sensor = [v for k, v in node.logic.seen if k == "sensor"]
+        command = [v for k, v in node.logic.seen if k == "command"]
+        assert command == [1000.0 + i for i in range(1, 51)]  # never-drop, in order
+        assert len(sensor) < 50 and sensor[-1] == 50.0  # latest-wins: the newest survives
+        st = node.inputs["sensor"]
+        assert st.received == 50 and st.dropped == 50 - len(sensor) and st.gaps == 0
+        assert node.inputs["command"].dropped == 0
+    finally:
+        s.close()
+
+
+def test_arrival_order_across_inputs(router, node):
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        node.logic.params["delay_s"] = 0.0
+        for i in range(1, 21):
+            _pub(s, "pbd/t/src/command", i, i)
+        assert _wait(lambda: len(node.logic.seen) == 20)
+        assert [v for _, v in node.logic.seen] == [float(i) for i in range(1, 21)]
+    finally:
+        s.close()
+
+
+def test_gaps_counted_from_sequence_numbers(router, node):
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        for seq in (1, 2, 5, 6, 10):
+            _pub(s, "pbd/t/src/command", seq, seq)
+        assert _wait(lambda: node.inputs["command"].received == 5)
+        assert node.inputs["command"].gaps == 2 + 3
+    finally:
+        s.close()
+
+
+def test_outputs_carry_per_stream_sequence_numbers(router, node):
+    s = bus.open_client(router.endpoint)
+    got = []
+    sub = s.declare_subscriber("pbd/t/slow/out", lambda smp: got.append(
+        (bus.unpack_attachment(smp.attachment.to_bytes()), schemas.decode(smp.payload.to_bytes()))))
+    try:
+        time.sleep(0.3)
+        node.logic.params["delay_s"] = 0.0
+        for i in range(1, 6):
+            _pub(s, "pbd/t/src/command", i, i, stamp=i * 1000)
+        assert _wait(lambda: len(got) == 5)
+        assert [m.header.seq for _, m in got] == [1, 2, 3, 4, 5]
+        assert [a[1] for a, _ in got] == [1, 2, 3, 4, 5]
+        assert [a[0] for a, _ in got] == ["pbd.Scalar/1"] * 5
+        assert [a[2] for a, _ in got] == [1000, 2000, 3000, 4000, 5000]
+        assert [m.value for _, m in got] == [2.0, 4.0, 6.0, 8.0, 10.0]
+    finally:
+        sub.undeclare()
+        s.close()
+
+
+def test_malformed_messages_rejected_counted_and_node_keeps_running(router, node):
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        node.logic.params["delay_s"] = 0.0
+        bad = [b"", b"\xff\xfe garbage", schemas.encode(schemas.Log(text="wrong type")),
+               schemas.encode(Scalar(value=1.0))[:-3]]
+        for b in bad:
+            s.put("pbd/t/src/command", b)
+        _pub(s, "pbd/t/src/command", 7, 1)
+        assert _wait(lambda: node.logic.seen == [("command", 7.0)])
+        assert node.inputs["command"].rejected == len(bad)
+        assert node.inputs["command"].received == len(bad) + 1
+    finally:
+        s.close()
+
+
+def test_staleness_reported_once_until_recovery(router, node):
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        _pub(s, "pbd/t/src/sensor", 1, 1)
+        assert _wait(lambda: node.logic.stale == ["sensor"], 5)
+        time.sleep(1.5)
+        assert node.logic.stale == ["sensor"]  # once, not every period
+        _pub(s, "pbd/t/src/sensor", 2, 2)
+        assert _wait(lambda: not node.inputs["sensor"].stale)
+        assert _wait(lambda: node.logic.stale == ["sensor", "sensor"], 5)
+    finally:
+        s.close()
+
+
+def test_diagnostics_and_liveliness(router, node):
+    s = bus.open_client(router.endpoint)
+    diags = []
+    sub = s.declare_subscriber("pbd/t/slow/diagnostics", lambda smp: diags.append(schemas.decode(smp.payload.to_bytes())))
+    try:
+        tokens = [str(r.ok.key_expr) for r in s.liveliness().get("pbd/t/*/alive", timeout=2.0) if r.ok]
+        assert tokens == ["pbd/t/slow/alive"]
+        s.put("pbd/t/src/command", b"junk")
+        assert _wait(lambda: any(d.streams and any(x.rejected for x in d.streams) for d in diags), 5)
+        d = diags[-1]
+        assert d.node == "slow"
+        names = {x.name for x in d.streams}
+        assert {"sensor", "command", "out"} <= names
+        assert d.level in (0, 1, 2) and d.latency_p99_s >= d.latency_p50_s >= 0
+    finally:
+        sub.undeclare()
+        s.close()
