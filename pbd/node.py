@@ -245,7 +245,8 @@ class NodeRunner:
         self.spec, self.name, self.cell = spec, name, cell
         self.params = spec.make_params(params)
         tick = self.params.get("tick_hz", spec.tick_hz)
-        self.tick_period = 1.0 / tick if tick and tick > 0 else 0.0
+        # tick_hz > 0: that rate; < 0: as fast as possible (inputs still interleave); 0: no ticks
+        self.tick_period = 1.0 / tick if tick and tick > 0 else (0.0 if tick and tick < 0 else None)
         self._stop = threading.Event()
         self._cv = threading.Condition()
         self._waiting = False
@@ -325,17 +326,18 @@ class NodeRunner:
         return best, best.queue.popleft()
 
     def run(self):
-        next_tick = time.monotonic() + self.tick_period if self.tick_period else float("inf")
+        next_tick = time.monotonic() + self.tick_period if self.tick_period is not None else float("inf")
         next_diag = time.monotonic() + self.DIAG_PERIOD_S
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
+                ticked = False
                 if now >= next_tick:
                     self._call(self.logic.on_tick)
+                    ticked = True
                     next_tick += self.tick_period
                     if next_tick < now:  # fell behind: skip, don't burst
                         next_tick = now + self.tick_period
-                    continue
                 if now >= next_diag:
                     self._check_stale(now)
                     self._publish_diagnostics(now)
@@ -343,6 +345,8 @@ class NodeRunner:
                 with self._cv:
                     item = self._next_item()
                     if item is None:
+                        if ticked:
+                            continue  # ticks and inputs interleave; never wait right after a tick
                         timeout = min(next_tick, next_diag, self._next_stale_deadline(now)) - now
                         self._waiting = True
                         self._cv.wait(max(0.0, min(timeout, 0.5)))

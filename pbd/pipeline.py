@@ -245,7 +245,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                     if not src and n.spec.inputs[iname].required:
                         errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': required input is not wired")
                     continue
-                parts = src.split("/")
+                parts = src.split("/", 1)
                 if len(parts) != 2:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not node/stream")
                     continue

@@ -362,9 +362,12 @@ class Scalar:
 @message("pbd.SceneState", 1)
 class SceneState:
     """Compact full-scene state for renderers: the sim's generalized positions
-    ``qpos`` and the world poses of all movable bodies."""
+    ``qpos`` and the world poses of all movable bodies. ``cell`` identifies the
+    cell description (parameters and seed) the qpos belongs to; a renderer built
+    from another description must refuse it."""
 
     header: Header = _h()
+    cell: str = ""
     qpos: F64(None) = _arr(0)
     body_names: list[str] = _dc.field(default_factory=list)
     positions: F64("k", 3) = _arr(0, 3)
@@ -379,6 +382,30 @@ class Contacts:
     pairs: list[str] = _dc.field(default_factory=list)
     forces: F64("k") = _arr(0)
     positions: F64("k", 3) = _arr(0, 3)
+
+
+@message("pbd.Stop", 1)
+class Stop:
+    """Stop the robot in place (hold the measured position), saying why."""
+
+    header: Header = _h()
+    reason: str = ""
+
+
+@message("pbd.RobotStatus", 1)
+class RobotStatus:
+    """The sim robot's mode ("hold", "trajectory", "servo", "freedrive",
+    "stopped"), why it last stopped, and the result of the last command."""
+
+    header: Header = _h()
+    mode: str = ""
+    stopped: bool = False
+    reason: str = ""
+    last_command: str = ""
+    accepted: bool = True
+    detail: str = ""
+    commands_accepted: int = 0
+    commands_rejected: int = 0
 
 
 @message("pbd.StreamStats", 1)

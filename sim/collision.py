@@ -1,0 +1,233 @@
+"""The planners' collision model, built from the same cell as the sim (DESIGN.md rule 5).
+
+`CollisionModel(cell)` owns a private ``MjModel``/``MjData`` copy of the cell and answers "is the robot in
+collision at joint positions q?" with ``mj_kinematics`` + ``mj_collision`` (no dynamics), i.e. with exactly the
+geometry MuJoCo simulates (robot links: the convex hulls of the URDF collision meshes; the carrier disk: the convex
+tiling with its holes, see `sim.mjcf`).
+
+What counts as a collision (`contact_counts`, the documented filter):
+
+* only contacts that involve the robot (arm links, flange/gripper housing, camera housing, fingers, pads) or the
+  held object; contacts among the environment and free samples (samples resting on the tray) are ignored;
+* minus the *allowed* contacts: finger/pad geoms against the held object (that is the grasp), and pairs MuJoCo
+  already never generates (parent/child links, bodies welded together, the ``<exclude>`` pairs of the MJCF);
+* and only when they penetrate by more than ``penetration_tolerance`` [m] (touching is not colliding).
+
+The scene state the planner believes in (where the other samples are, the disk angle) is set explicitly with
+`set_scene_qpos`, `set_object_pose` and `set_disk_angle`; by default it is the cell's initial keyframe. A held
+object is attached rigidly at ``T_tcp_object`` for the query.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from sim.cell import Cell, set_disk_angle
+from sim.kinematics import T_from_pose, pose_from_T
+
+
+@dataclass(frozen=True)
+class HeldObject:
+    """A sample attached rigidly to the TCP: ``name`` (sample body) at ``T_tcp_object`` (4x4, object in TCP)."""
+
+    name: str
+    T_tcp_object: np.ndarray
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One counted contact: geom and body names and the signed distance [m] (negative = penetration depth)."""
+
+    geom1: str
+    geom2: str
+    body1: str
+    body2: str
+    distance: float
+
+
+def geom_sets(model: mujoco.MjModel, cell: Cell) -> dict[str, np.ndarray]:
+    """Boolean masks over the model's geoms: ``robot`` (all robot bodies incl. the static base), ``grip``
+    (fingers and pads), ``sample`` (every sample), plus ``sample_index`` (int, -1 for non-samples)."""
+    body_of = model.geom_bodyid
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(model.nbody)]
+    robot_bodies = set(cell.robot_body_names) | {"base_link"}
+    grip_bodies = set(cell.gripper_body_names)
+    robot = np.array([names[b] in robot_bodies for b in body_of])
+    grip = np.array([names[b] in grip_bodies for b in body_of])
+    sidx = np.full(model.ngeom, -1)
+    for i, s in enumerate(cell.sample_body_names):
+        sidx[body_of == model.body(s).id] = i
+    return {"robot": robot, "grip": grip, "sample": sidx >= 0, "sample_index": sidx}
+
+
+def contact_counts(g1: np.ndarray, g2: np.ndarray, dist: np.ndarray, sets: dict, held_index: int,
+                   penetration_tolerance: float) -> np.ndarray:
+    """Vectorized filter: which of the contacts (geom ids ``g1``, ``g2``, distances ``dist`` [m]) are collisions,
+    given the held sample's index (-1 for none). See the module docstring."""
+    robot, grip, sidx = sets["robot"], sets["grip"], sets["sample_index"]
+    held1 = (sidx[g1] == held_index) & (held_index >= 0)
+    held2 = (sidx[g2] == held_index) & (held_index >= 0)
+    involved = robot[g1] | robot[g2] | held1 | held2
+    allowed = (grip[g1] & held2) | (grip[g2] & held1)
+    return involved & ~allowed & (dist < -penetration_tolerance)
+
+
+class CollisionModel:
+    """Collision checker for the planners; see the module docstring for what counts.
+
+    penetration_tolerance: contacts shallower than this [m] are not collisions.
+    n_threads: worker threads for `in_collision_batch` (each with its own MjData; MuJoCo releases the GIL).
+    """
+
+    def __init__(self, cell: Cell, penetration_tolerance: float = 2e-4, n_threads: int = 1):
+        self.cell = cell
+        self.penetration_tolerance = float(penetration_tolerance)
+        self.model = cell.model()
+        self.data = mujoco.MjData(self.model)
+        cell.reset_data(self.model, self.data)
+        m = self.model
+        self.sets = geom_sets(m, cell)
+        self._arm_qadr = np.array([m.joint(j).qposadr[0] for j in cell.arm_joint_names])
+        self._finger_qadr = np.array([m.joint(j).qposadr[0] for j in cell.finger_joint_names])
+        self._pad_qadr = np.array([m.joint(j).qposadr[0] for j in cell.pad_joint_names])
+        self._free_qadr = {s: m.joint(f"{s}_free").qposadr[0] for s in cell.sample_body_names}
+        self._tcp_site = m.site(cell.tcp_site).id
+        self.lower, self.upper = cell.joint_position_lower, cell.joint_position_upper
+        # Prune pairs the filter can never count (environment or free samples among themselves): environment
+        # geoms only test robot geoms, samples only robot geoms; the held sample is re-enabled per query.
+        env = ~self.sets["robot"] & ~self.sets["sample"]
+        m.geom_conaffinity[env] = 1
+        m.geom_conaffinity[self.sets["sample"]] = 1
+        self._sample_geoms = {s: np.nonzero(self.sets["sample_index"] == i)[0]
+                              for i, s in enumerate(cell.sample_body_names)}
+        self._aff_default = m.geom_conaffinity.copy()
+        self.n_threads = max(1, int(n_threads))
+        self._scene_qpos = self.data.qpos.copy()
+        self._pool = None
+
+    # ---------------------------------------------------------------- scene the planner believes in
+    def set_scene_qpos(self, qpos: np.ndarray) -> None:
+        """Take the whole scene (sample poses, disk angle, ...) from a full ``qpos`` (e.g. the sim's state)."""
+        qpos = np.asarray(qpos, dtype=float)
+        if qpos.shape != (self.model.nq,):
+            raise ValueError(f"qpos needs shape ({self.model.nq},), got {qpos.shape}")
+        self._scene_qpos = qpos.copy()
+
+    def set_object_pose(self, name: str, T_base_object: np.ndarray) -> None:
+        """Place sample ``name`` at ``T_base_object`` (4x4) in the scene."""
+        a = self._free_qadr[name]
+        self._scene_qpos[a:a + 7] = pose_from_T(np.asarray(T_base_object, dtype=float))
+
+    def set_disk_angle(self, angle: float) -> None:
+        """Turn the carrier disk to ``angle`` [rad] (samples in its holes turn with it)."""
+        self.data.qpos[:] = self._scene_qpos
+        set_disk_angle(self.model, self.data, self.cell, angle)
+        self._scene_qpos = self.data.qpos.copy()
+
+    # ---------------------------------------------------------------- queries
+    def _held(self, held_object) -> HeldObject | None:
+        if held_object is None:
+            return None
+        if isinstance(held_object, HeldObject):
+            return held_object
+        name, T = held_object
+        return HeldObject(str(name), np.asarray(T, dtype=float))
+
+    def _check_q(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape[-1] != 6 or not np.all(np.isfinite(q)):
+            raise ValueError(f"q must be finite with 6 joint values, got shape {q.shape}")
+        return q
+
+    def _pose(self, data: mujoco.MjData, q, gripper_opening, held: HeldObject | None) -> int:
+        """Write the query into ``data`` and run kinematics + collision; returns the held sample index or -1."""
+        m = self.model
+        data.qpos[:] = self._scene_qpos
+        data.qpos[self._arm_qadr] = q
+        if gripper_opening is not None:
+            data.qpos[self._finger_qadr] = float(gripper_opening) / 2.0
+        data.qpos[self._pad_qadr] = 0.0
+        held_index = -1
+        if held is not None:
+            mujoco.mj_kinematics(m, data)
+            T_base_tcp = np.eye(4)
+            T_base_tcp[:3, :3] = data.site_xmat[self._tcp_site].reshape(3, 3)
+            T_base_tcp[:3, 3] = data.site_xpos[self._tcp_site]
+            a = self._free_qadr[held.name]
+            data.qpos[a:a + 7] = pose_from_T(T_base_tcp @ held.T_tcp_object)
+            held_index = self.cell.sample_body_names.index(held.name)
+        mujoco.mj_kinematics(m, data)
+        mujoco.mj_collision(m, data)
+        return held_index
+
+    def _enable_held(self, held: HeldObject | None) -> None:
+        self.model.geom_conaffinity[:] = self._aff_default
+        if held is not None:
+            if held.name not in self._free_qadr:
+                raise ValueError(f"unknown held object {held.name!r}; samples are {self.cell.sample_body_names}")
+            self.model.geom_conaffinity[self._sample_geoms[held.name]] = 7
+
+    def _counted(self, data: mujoco.MjData, held_index: int) -> np.ndarray:
+        n = data.ncon
+        c = data.contact
+        return contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
+                              self.penetration_tolerance)
+
+    def in_collision(self, q, gripper_opening: float | None = None, held_object=None) -> bool:
+        """True if the robot at ``q`` [rad] (gripper ``gripper_opening`` [m], default: as in the scene; holding
+        ``held_object`` = `HeldObject` or (name, T_tcp_object)) has a counted contact."""
+        q = self._check_q(q)
+        held = self._held(held_object)
+        self._enable_held(held)
+        hi = self._pose(self.data, q, gripper_opening, held)
+        return bool(np.any(self._counted(self.data, hi)))
+
+    def contacts(self, q, gripper_opening: float | None = None, held_object=None) -> list[Contact]:
+        """The counted contacts at ``q`` (see `in_collision`), with geom/body names and signed distance [m]."""
+        q = self._check_q(q)
+        held = self._held(held_object)
+        self._enable_held(held)
+        hi = self._pose(self.data, q, gripper_opening, held)
+        mask = self._counted(self.data, hi)
+        m = self.model
+        out = []
+        for i in np.nonzero(mask)[0]:
+            g1, g2 = int(self.data.contact.geom1[i]), int(self.data.contact.geom2[i])
+            out.append(Contact(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g1),
+                               mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g2),
+                               mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g1]),
+                               mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g2]),
+                               float(self.data.contact.dist[i])))
+        return out
+
+    def in_collision_batch(self, Q, gripper_opening: float | None = None, held_object=None) -> np.ndarray:
+        """`in_collision` for every row of ``Q`` (N, 6) [rad]; returns a bool array (N,). With ``n_threads`` > 1
+        the rows are split over threads, each with its own MjData (results are identical)."""
+        Q = self._check_q(np.atleast_2d(Q))
+        held = self._held(held_object)
+        self._enable_held(held)
+        out = np.zeros(len(Q), dtype=bool)
+
+        def run(data: mujoco.MjData, rows: np.ndarray) -> None:
+            for r in rows:
+                hi = self._pose(data, Q[r], gripper_opening, held)
+                out[r] = bool(np.any(self._counted(data, hi)))
+
+        if self.n_threads == 1 or len(Q) < 2 * self.n_threads:
+            run(self.data, np.arange(len(Q)))
+            return out
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.n_threads)
+            self._datas = [mujoco.MjData(self.model) for _ in range(self.n_threads)]
+        chunks = np.array_split(np.arange(len(Q)), self.n_threads)
+        list(self._pool.map(run, self._datas, chunks))
+        return out
+
+    def T_base_object(self, name: str) -> np.ndarray:
+        """Pose of sample ``name`` in the scene the model believes in (4x4)."""
+        a = self._free_qadr[name]
+        return T_from_pose(self._scene_qpos[a:a + 7])

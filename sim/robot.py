@@ -1,0 +1,801 @@
+"""The simulated robot cell as plain logic (no bus, no wall clock): `SimRobot`.
+
+`SimRobot(cell, seed)` steps MuJoCo with the cell's UR5 under joint position servos, the adaptive gripper and the
+scene; commands are validated and either take effect or raise `CommandRejected` naming the joint, value and limit,
+leaving the robot untouched. Outputs are plain dataclasses of numpy arrays; the node shell wraps them into
+messages. Time is sim time [s] (``SimRobot.time``), advanced only by `step`.
+
+Units and frames: m, rad, s, N, N m; poses in the robot base frame (= MuJoCo world, see `sim.kinematics`) as
+position (x, y, z) [m] + quaternion (w, x, y, z).
+
+Modes (``status().mode``): "hold" (servo to a fixed position), "trajectory", "servo" (streamed targets, also used
+by "jog"), "freedrive" (gravity compensated, position gains off, only damping: an external wrench moves the arm)
+and "stopped" (holds where it was stopped, by `stop` or by an unexpected contact; any valid motion command
+resumes). Servo tracking: the joint servo set point is ``q_d + (kv/kp) qdot_d`` so the servo's damping term acts on
+the velocity error (velocity feed-forward).
+
+Unexpected contact (checked every step): a contact between a robot geom and anything, except finger/pad geoms on a
+sample, or between the grasped sample and anything but the pads; when the summed normal force of one geom pair
+exceeds ``RobotParams.contact_force_threshold`` the robot stops and holds; ``status().reason`` says which pair and
+how hard. Pairs already pressing when a new motion command arrives are acknowledged: they re-trigger only if their
+force grows by more than the threshold over its value at that moment (or after they separate and touch again), so
+the robot can be moved out of a contact but not pushed further into it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim.cell import Cell, disk_angle_of, set_disk_angle
+from sim.collision import geom_sets
+from sim.kinematics import Kinematics, R_from_quat_wxyz, pose_from_T
+
+
+class CommandRejected(ValueError):
+    """A command failed validation; ``reason`` says which joint/value/limit. The robot state is unchanged."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# outputs
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Arm joint state: names, position [rad], velocity [rad/s], effort [N m] (servo torque + gravity comp.)."""
+
+    time: float
+    name: tuple[str, ...]
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A pose in the base frame: position (3,) [m], quaternion_wxyz (4,) (w, x, y, z)."""
+
+    position: np.ndarray
+    quaternion_wxyz: np.ndarray
+
+    def T(self) -> np.ndarray:
+        """The pose as a 4x4 transform."""
+        T = np.eye(4)
+        T[:3, :3] = R_from_quat_wxyz(self.quaternion_wxyz)
+        T[:3, 3] = self.position
+        return T
+
+
+@dataclass(frozen=True)
+class EEPose:
+    """Flange (``tool0``) and TCP poses in the base frame."""
+
+    time: float
+    flange: Pose
+    tcp: Pose
+
+
+@dataclass(frozen=True)
+class GripperState:
+    """opening [m] (pad apex to apex), force [N] (finger servo force), grasped, object_name ("" if none)."""
+
+    time: float
+    opening: float
+    force: float
+    grasped: bool
+    object_name: str
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """Enough for a renderer's copy of the model to reproduce the scene: set ``qpos`` and run ``mj_kinematics``
+    followed by ``mj_camlight`` (camera poses are computed there, not in ``mj_kinematics``), or ``mj_forward``.
+
+    time [s]; qpos: full MuJoCo qpos (nq,); body_names: every movable body; body_poses (n, 7): their poses
+    (x, y, z [m], qw, qx, qy, qz) in the base frame.
+    """
+
+    time: float
+    qpos: np.ndarray
+    body_names: tuple[str, ...]
+    body_poses: np.ndarray
+
+
+@dataclass(frozen=True)
+class ContactInfo:
+    """An active contact: geom and body names, signed distance [m] (< 0: penetration), normal force [N]."""
+
+    geom1: str
+    geom2: str
+    body1: str
+    body2: str
+    distance: float
+    normal_force: float
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Ground truth for evaluation only (DESIGN.md rule 6): sample poses (n, 7), hole poses (n_holes, 7) (hole frame
+    on the disk top, z up), disk_angle [rad], all active contacts."""
+
+    time: float
+    sample_names: tuple[str, ...]
+    sample_poses: np.ndarray
+    hole_names: tuple[str, ...]
+    hole_poses: np.ndarray
+    disk_angle: float
+    contacts: tuple[ContactInfo, ...]
+
+
+@dataclass(frozen=True)
+class Status:
+    """mode (see module docstring), stopped (mode == "stopped"), reason: why it last stopped ("" if never)."""
+
+    time: float
+    mode: str
+    stopped: bool
+    reason: str
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# trajectory math (cubic Hermite, vectorized)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def pchip_velocities(t: np.ndarray, p: np.ndarray, v0: np.ndarray, vN: np.ndarray) -> np.ndarray:
+    """Monotone (Fritsch-Butland) knot velocities for knots ``t`` (K,) and positions ``p`` (K, n) with given end
+    velocities; the interpolant does not overshoot the waypoints."""
+    h = np.diff(t)[:, None]
+    d = np.diff(p, axis=0) / h
+    v = np.zeros_like(p)
+    v[0], v[-1] = v0, vN
+    if len(t) > 2:
+        d0, d1 = d[:-1], d[1:]
+        h0, h1 = h[:-1], h[1:]
+        same = (d0 * d1) > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hm = 3 * (h0 + h1) / ((2 * h1 + h0) / d0 + (h1 + 2 * h0) / d1)
+        v[1:-1] = np.where(same, hm, 0.0)
+    return v
+
+
+@dataclass
+class HermiteTrajectory:
+    """Piecewise cubic Hermite joint trajectory: absolute knot times ``t`` (K,) [s], positions ``p`` (K, 6) [rad],
+    velocities ``v`` (K, 6) [rad/s]."""
+
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+
+    def coefficients(self) -> tuple[np.ndarray, ...]:
+        """(h (S,1), a0, a1, a2, a3 (S, 6)): p(s) = a0 + a1 s + a2 s^2 + a3 s^3 on each segment, s in [0, h]."""
+        h = np.diff(self.t)[:, None]
+        p0, p1, v0, v1 = self.p[:-1], self.p[1:], self.v[:-1], self.v[1:]
+        a2 = (3 * (p1 - p0) / h - 2 * v0 - v1) / h
+        a3 = (2 * (p0 - p1) / h + v0 + v1) / h**2
+        return h, p0, v0, a2, a3
+
+    def evaluate(self, time: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) at absolute ``time``, clamped to the trajectory's span."""
+        if time <= self.t[0]:
+            return self.p[0].copy(), self.v[0].copy(), np.zeros(6)
+        if time >= self.t[-1]:
+            return self.p[-1].copy(), self.v[-1].copy(), np.zeros(6)
+        k = int(np.searchsorted(self.t, time, side="right") - 1)
+        h = self.t[k + 1] - self.t[k]
+        s = time - self.t[k]
+        p0, p1, v0, v1 = self.p[k], self.p[k + 1], self.v[k], self.v[k + 1]
+        a2 = (3 * (p1 - p0) / h - 2 * v0 - v1) / h
+        a3 = (2 * (p0 - p1) / h + v0 + v1) / h**2
+        return (p0 + v0 * s + a2 * s**2 + a3 * s**3, v0 + 2 * a2 * s + 3 * a3 * s**2, 2 * a2 + 6 * a3 * s)
+
+    def extremes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Exact per-segment extremes: 'pmin', 'pmax', 'vabs', 'aabs' as (value (S, 6), time (S, 6)) arrays."""
+        h, a0, a1, a2, a3 = self.coefficients()
+        t0 = self.t[:-1, None]
+        # acceleration is linear on a segment: extremes at the ends
+        acc0, acc1 = 2 * a2, 2 * a2 + 6 * a3 * h
+        aabs = np.maximum(np.abs(acc0), np.abs(acc1))
+        a_t = np.where(np.abs(acc0) >= np.abs(acc1), t0, t0 + h)
+        # velocity is quadratic: ends and the vertex s* = -a2 / (3 a3)
+        vel = lambda s: a1 + 2 * a2 * s + 3 * a3 * s**2  # noqa: E731
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sv = np.where(np.abs(a3) > 1e-15, -a2 / (3 * a3), 0.0)
+        sv = np.where((sv > 0) & (sv < h), sv, 0.0)
+        cand_v = np.stack([np.abs(vel(np.zeros_like(h))), np.abs(vel(h + 0 * a1)), np.abs(vel(sv))])
+        cand_vs = np.stack([np.zeros_like(a1), h + 0 * a1, sv])
+        iv = np.argmax(cand_v, axis=0)
+        vabs = np.take_along_axis(cand_v, iv[None], 0)[0]
+        v_t = t0 + np.take_along_axis(cand_vs, iv[None], 0)[0]
+        # position: ends and roots of the velocity quadratic
+        pos = lambda s: a0 + a1 * s + a2 * s**2 + a3 * s**3  # noqa: E731
+        disc = (2 * a2) ** 2 - 4 * (3 * a3) * a1
+        sq = np.sqrt(np.clip(disc, 0, None))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r1 = np.where(np.abs(a3) > 1e-15, (-2 * a2 + sq) / (6 * a3),
+                          np.where(np.abs(a2) > 1e-15, -a1 / (2 * a2), 0.0))
+            r2 = np.where(np.abs(a3) > 1e-15, (-2 * a2 - sq) / (6 * a3), r1)
+        cands = [np.zeros_like(a1), h + 0 * a1]
+        for r in (r1, r2):
+            cands.append(np.where((disc >= 0) & (r > 0) & (r < h), r, 0.0))
+        S = np.stack(cands)
+        P = pos(S)
+        imin, imax = np.argmin(P, axis=0), np.argmax(P, axis=0)
+        pmin = np.take_along_axis(P, imin[None], 0)[0]
+        pmax = np.take_along_axis(P, imax[None], 0)[0]
+        return {"pmin": (pmin, t0 + np.take_along_axis(S, imin[None], 0)[0]),
+                "pmax": (pmax, t0 + np.take_along_axis(S, imax[None], 0)[0]),
+                "vabs": (vabs, v_t), "aabs": (aabs, a_t)}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the robot
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Servo:
+    target: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    a: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+
+@dataclass
+class _Command:
+    mode: str = "hold"
+    q_hold: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    traj: HermiteTrajectory | None = None
+    servo: _Servo | None = None
+
+
+class SimRobot:
+    """The simulated cell: UR5 + adaptive gripper + D435 mount + scene, stepped in sim time.
+
+    seed: seeds the generator that draws the next cycles' disk angles (`next_cycle`); the initial scene comes from
+    the cell (whose own seed drew the first angle and the samples). timestep: MuJoCo time step [s].
+    jog_max_linear [m/s] / jog_max_angular [rad/s]: largest accepted jog twist. max_wrench_force [N] /
+    max_wrench_torque [N m]: largest accepted external wrench.
+    """
+
+    def __init__(self, cell: Cell, seed: int = 0, timestep: float = 0.002, jog_max_linear: float = 0.25,
+                 jog_max_angular: float = 1.0, max_wrench_force: float = 200.0, max_wrench_torque: float = 30.0):
+        if not (np.isfinite(timestep) and 0 < timestep <= 0.005):
+            raise ValueError(f"timestep must be in (0, 0.005] s, got {timestep}")
+        self.cell = cell
+        self.rng = np.random.default_rng(seed)
+        self.model = cell.model()
+        self.model.opt.timestep = float(timestep)
+        self.data = mujoco.MjData(self.model)
+        cell.reset_data(self.model, self.data)
+        m = self.model
+        rp, gp = cell.params.robot, cell.params.gripper
+        self.jog_max_linear, self.jog_max_angular = float(jog_max_linear), float(jog_max_angular)
+        self.max_wrench_force, self.max_wrench_torque = float(max_wrench_force), float(max_wrench_torque)
+        self.names = cell.arm_joint_names
+        self.lower, self.upper = cell.joint_position_lower, cell.joint_position_upper
+        self.vmax, self.amax = cell.joint_velocity_limit, cell.joint_acceleration_limit
+        self._qadr = np.array([m.joint(j).qposadr[0] for j in self.names])
+        self._dadr = np.array([m.joint(j).dofadr[0] for j in self.names])
+        self._act = np.array([m.actuator(j).id for j in self.names])
+        self._kp = np.array(rp.kp, dtype=float)
+        self._kv = np.array(rp.kv, dtype=float)
+        self._kv_over_kp = self._kv / self._kp
+        self._grip_act = m.actuator(cell.gripper_actuator).id
+        self._finger_qadr = m.joint(cell.finger_joint_names[0]).qposadr[0]
+        self._flange_site = m.site(cell.flange_site).id
+        self._tcp_site = m.site(cell.tcp_site).id
+        self._tcp_body = m.site_bodyid[self._tcp_site]
+        self._grip_lo, self._grip_hi = gp.opening_range
+        self._grip_target = float(self.data.ctrl[self._grip_act])  # half opening [m]
+        self._grip_ctrl = self._grip_target
+        m.actuator_forcerange[self._grip_act] = (-gp.default_force, gp.default_force)
+        self._wrench = np.zeros(6)
+        self._wrench_frame = "base"
+        self._kin: Kinematics | None = None
+        self.sets = geom_sets(m, cell)
+        self._pad_side = np.full(m.ngeom, -1)  # 0: left finger/pad geom, 1: right, -1: neither
+        for side, name in enumerate(("left", "right")):
+            for b in (f"pad_{name}", f"finger_{name}"):
+                self._pad_side[m.geom_bodyid == m.body(b).id] = side
+        self._acknowledged: dict[tuple[int, int], float] = {}
+        self._reason = ""
+        self._cmd = _Command(mode="hold", q_hold=self.data.qpos[self._qadr].copy())
+        self._acc_full = np.zeros(m.nv)
+        self._tau_full = np.zeros(m.nv)
+        movable = [b for b in range(1, m.nbody) if m.body_weldid[b] != 0]
+        self._movable = np.array(movable)
+        self._movable_names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in movable)
+        self._sample_bodies = np.array([m.body(s).id for s in cell.sample_body_names])
+        self._hole_sites = np.array([m.site(s).id for s in cell.hole_site_names])
+        self._apply_ctrl(self._cmd.q_hold, np.zeros(6))
+        self._synced_time = self.data.time
+
+    # ---------------------------------------------------------------- basics
+    @property
+    def time(self) -> float:
+        """Sim time [s]."""
+        return float(self.data.time)
+
+    @property
+    def dt(self) -> float:
+        """Time step [s]."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def kinematics(self) -> Kinematics:
+        """The pinocchio kinematics of the same cell (created on first use)."""
+        if self._kin is None:
+            self._kin = Kinematics(self.cell)
+        return self._kin
+
+    def q(self) -> np.ndarray:
+        """Measured arm joint positions [rad]."""
+        return self.data.qpos[self._qadr].copy()
+
+    def qd(self) -> np.ndarray:
+        """Measured arm joint velocities [rad/s]."""
+        return self.data.qvel[self._dadr].copy()
+
+    def reference(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded (position [rad], velocity [rad/s]) at sim time ``t`` [s] (default now). For a future ``t``
+        this is where the running trajectory will be (what a preempting trajectory's first point must match); in
+        the other modes it is the current set point."""
+        return self._reference(self.time if t is None else float(t))
+
+    def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        c = self._cmd
+        if c.mode == "trajectory" and c.traj is not None:
+            p, v, _ = c.traj.evaluate(t)
+            return p, v
+        if c.mode in ("servo",) and c.servo is not None:
+            return c.servo.q.copy(), c.servo.v.copy()
+        if c.mode == "freedrive":
+            return self.q(), self.qd()
+        return c.q_hold.copy(), np.zeros(6)
+
+    def _apply_ctrl(self, q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray | None = None) -> None:
+        """Servo set points: position + velocity feed-forward, plus inertial feed-forward M(q) qdd_d / kp (mass
+        matrix of the last step) when an acceleration is given."""
+        u = q_d + self._kv_over_kp * qd_d
+        if qdd_d is not None and np.any(qdd_d):
+            self._acc_full[self._dadr] = qdd_d
+            mujoco.mj_mulM(self.model, self.data, self._tau_full, self._acc_full)
+            u = u + self._tau_full[self._dadr] / self._kp
+        self.data.ctrl[self._act] = u
+
+    # ---------------------------------------------------------------- stepping
+    def step(self, n: int = 1) -> None:
+        """Advance the sim by ``n`` time steps."""
+        d, m = self.data, self.model
+        dt = self.dt
+        for _ in range(int(n)):
+            # the servo force over [t, t + dt] is computed from the state at t, so set points are those of time t
+            t_now = d.time
+            c = self._cmd
+            if c.mode == "trajectory":
+                p, v, a = c.traj.evaluate(t_now)
+                self._apply_ctrl(p, v, a)
+                if t_now >= c.traj.t[-1]:
+                    c.mode, c.q_hold, c.traj = "hold", c.traj.p[-1].copy(), None
+            elif c.mode == "servo":
+                sv = c.servo
+                self._apply_ctrl(sv.q, sv.v, sv.a)
+                # advance the set point towards the target: velocity and acceleration limited, no overshoot
+                e = sv.target - sv.q
+                v_des = np.sign(e) * np.minimum(self.vmax, np.sqrt(2.0 * self.amax * np.abs(e)))
+                v_new = sv.v + np.clip(v_des - sv.v, -self.amax * dt, self.amax * dt)
+                step_q = v_new * dt
+                arrive = np.abs(step_q) >= np.abs(e)
+                q_new = np.where(arrive, sv.target, sv.q + step_q)
+                v_new = np.where(arrive, np.where(np.abs(v_new) <= self.amax * dt, 0.0, v_new), v_new)
+                sv.a = (v_new - sv.v) / dt
+                sv.q, sv.v = q_new, v_new
+            elif c.mode == "freedrive":
+                self.data.ctrl[self._act] = self.data.qpos[self._qadr]
+            else:
+                self._apply_ctrl(c.q_hold, np.zeros(6))
+            # gripper set point ramps at the gripper speed (opening rate -> half per finger)
+            dg = np.clip(self._grip_target - self._grip_ctrl, -self.cell.params.gripper.speed / 2 * dt,
+                         self.cell.params.gripper.speed / 2 * dt)
+            self._grip_ctrl += dg
+            d.ctrl[self._grip_act] = self._grip_ctrl
+            # external wrench at the TCP
+            d.qfrc_applied[:] = 0.0
+            if np.any(self._wrench):
+                f, tq = self._wrench[:3], self._wrench[3:]
+                if self._wrench_frame == "tool":
+                    R = d.site_xmat[self._tcp_site].reshape(3, 3)
+                    f, tq = R @ f, R @ tq
+                mujoco.mj_applyFT(m, d, f, tq, d.site_xpos[self._tcp_site], self._tcp_body, d.qfrc_applied)
+            mujoco.mj_step(m, d)
+            self._monitor_contacts()
+
+    def _unexpected_pairs(self) -> dict[tuple[int, int], float]:
+        """Geom pairs of unexpected contacts and their summed normal force [N] (forces computed only for those)."""
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return {}
+        g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+        robot, grip, sidx = self.sets["robot"], self.sets["grip"], self.sets["sample_index"]
+        gi = self._grasped_index()
+        held1 = (sidx[g1] == gi) & (gi >= 0)
+        held2 = (sidx[g2] == gi) & (gi >= 0)
+        involved = robot[g1] | robot[g2] | held1 | held2
+        expected = (grip[g1] & (sidx[g2] >= 0)) | (grip[g2] & (sidx[g1] >= 0))
+        idx = np.nonzero(involved & ~expected)[0]
+        out: dict[tuple[int, int], float] = {}
+        f6 = np.zeros(6)
+        for i in idx:
+            mujoco.mj_contactForce(self.model, d, int(i), f6)
+            key = (int(min(g1[i], g2[i])), int(max(g1[i], g2[i])))
+            out[key] = out.get(key, 0.0) + float(f6[0])
+        return out
+
+    def _monitor_contacts(self) -> None:
+        pairs = self._unexpected_pairs()
+        thr = self.cell.params.robot.contact_force_threshold
+        # an acknowledged pair is exempt only up to its force at acknowledgement + the threshold, until it separates
+        self._acknowledged = {k: v for k, v in self._acknowledged.items() if k in pairs}
+        over = {k: f for k, f in pairs.items() if f > max(thr, self._acknowledged.get(k, 0.0))}
+        if over and self._cmd.mode != "stopped":
+            (g1, g2), f = max(over.items(), key=lambda kv: kv[1])
+            name = lambda g: mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g)  # noqa: E731
+            self._halt(f"unexpected contact {name(g1)} / {name(g2)}: {f:.1f} N > {thr:.1f} N at t={self.time:.3f} s")
+
+    def _halt(self, reason: str) -> None:
+        self._cmd = _Command(mode="stopped", q_hold=self.q())
+        self._reason = reason
+        self._restore_gains()
+
+    def _begin_motion(self) -> None:
+        """A valid motion command arrived: acknowledge contacts pressing now, leave freedrive/stopped."""
+        thr = self.cell.params.robot.contact_force_threshold
+        self._acknowledged = {k: f + thr for k, f in self._unexpected_pairs().items()}
+        self._restore_gains()
+
+    # ---------------------------------------------------------------- validation helpers
+    def _check_finite(self, what: str, x: np.ndarray) -> None:
+        bad = ~np.isfinite(x)
+        if np.any(bad):
+            idx = np.argwhere(bad)[0]
+            j = self.names[idx[-1]] if x.ndim >= 1 and x.shape[-1] == 6 else f"index {tuple(idx)}"
+            raise CommandRejected(f"{what}: non-finite value {x[tuple(idx)]} for {j}")
+
+    def _check_q_limits(self, what: str, q: np.ndarray, t: np.ndarray | None = None) -> None:
+        q2 = np.atleast_2d(q)
+        lo = q2 < self.lower - 1e-12
+        hi = q2 > self.upper + 1e-12
+        for bad, lim, word in ((lo, self.lower, "below lower"), (hi, self.upper, "above upper")):
+            if np.any(bad):
+                k, j = np.argwhere(bad)[0]
+                at = f" at t={t[k]:.4f} s" if t is not None else ""
+                raise CommandRejected(f"{what}: {self.names[j]} position {q2[k, j]:.6f} rad is {word} limit "
+                                      f"{lim[j]:.6f} rad{at}")
+
+    # ---------------------------------------------------------------- commands
+    def set_trajectory(self, times, positions, velocities=None, start_time: float | None = None) -> None:
+        """Execute a joint trajectory: knot ``times`` [s] relative to ``start_time`` (times[0] must be 0, strictly
+        increasing), ``positions`` (K, 6) [rad], optional ``velocities`` (K, 6) [rad/s].
+
+        Interpolation is piecewise cubic Hermite through the knots: with the given velocities, else with monotone
+        (non-overshooting) PCHIP velocities, the first one equal to the running reference's velocity at
+        start_time and the last one zero. ``start_time`` [s] (sim time, default now) must not be in the past. If a
+        trajectory is running at start_time, the new one replaces its tail from start_time (preemption) and its
+        first point must match the running reference there (position within
+        ``RobotParams.start_position_tolerance``, velocity within ``start_velocity_tolerance``); otherwise the first
+        point must match the held position (or the measured one) within the position tolerance, at rest.
+        The whole interpolated curve is checked (exactly, per segment) against position, velocity and acceleration
+        limits. Raises `CommandRejected` and changes nothing if any check fails.
+        """
+        rp = self.cell.params.robot
+        now = self.time
+        try:
+            t = np.asarray(times, dtype=float).reshape(-1)
+            P = np.asarray(positions, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise CommandRejected(f"trajectory: cannot read times/positions: {exc}") from exc
+        if P.ndim != 2 or P.shape[1] != 6 or P.shape[0] != t.shape[0] or t.shape[0] < 2:
+            raise CommandRejected(f"trajectory: need K >= 2 times and (K, 6) positions, got times {t.shape}, "
+                                  f"positions {P.shape}")
+        self._check_finite("trajectory times", t)
+        self._check_finite("trajectory positions", P)
+        if abs(t[0]) > 1e-9:
+            raise CommandRejected(f"trajectory: times[0] must be 0 (relative to start_time), got {t[0]}")
+        dtk = np.diff(t)
+        if np.any(dtk <= 0):
+            k = int(np.argmax(dtk <= 0))
+            raise CommandRejected(f"trajectory: non-monotonic times: times[{k + 1}]={t[k + 1]} <= times[{k}]={t[k]}")
+        if start_time is None:
+            t0 = now
+        else:
+            t0 = float(start_time)
+            if not np.isfinite(t0):
+                raise CommandRejected(f"trajectory: non-finite start_time {start_time}")
+            if t0 < now - 1e-9:
+                raise CommandRejected(f"trajectory: start_time {t0:.4f} s is in the past (now {now:.4f} s)")
+        T = t0 + t
+        self._check_q_limits("trajectory", P, T)
+        running = self._cmd.mode == "trajectory" and self._cmd.traj is not None and t0 < self._cmd.traj.t[-1]
+        if running:
+            p_ref, v_ref, _ = self._cmd.traj.evaluate(t0)
+        else:
+            p_ref, v_ref = self._reference(now)
+            if self._cmd.mode == "freedrive":
+                v_ref = np.zeros(6)
+            if t0 > now + 1e-12 and np.any(np.abs(v_ref) > rp.start_velocity_tolerance):
+                raise CommandRejected("trajectory: a future start_time needs the robot at rest or a running "
+                                      "trajectory to splice into; the servo set point is still moving")
+        if velocities is None:
+            V = pchip_velocities(t, P, v_ref, np.zeros(6))
+        else:
+            V = np.asarray(velocities, dtype=float)
+            if V.shape != P.shape:
+                raise CommandRejected(f"trajectory: velocities shape {V.shape} differs from positions {P.shape}")
+            self._check_finite("trajectory velocities", V)
+        # first point vs the running/held state
+        dp = np.abs(P[0] - p_ref)
+        if not running:
+            dp = np.minimum(dp, np.abs(P[0] - self.q()))
+        if np.any(dp > rp.start_position_tolerance):
+            j = int(np.argmax(dp))
+            what = "running trajectory" if running else "held position"
+            raise CommandRejected(f"trajectory: first point {self.names[j]} = {P[0, j]:.6f} rad differs from the "
+                                  f"{what} {p_ref[j]:.6f} rad at t={t0:.4f} s by {dp[j]:.2e} > "
+                                  f"{rp.start_position_tolerance:.1e} rad")
+        dv = np.abs(V[0] - v_ref)  # v_ref: running trajectory at t0, else the servo set point's velocity (or 0)
+        if np.any(dv > rp.start_velocity_tolerance):
+            j = int(np.argmax(dv))
+            raise CommandRejected(f"trajectory: first point velocity {self.names[j]} = {V[0, j]:.4f} rad/s differs "
+                                  f"from the reference {v_ref[j]:.4f} rad/s at t={t0:.4f} s")
+        new = HermiteTrajectory(T, P, V)
+        ex = new.extremes()
+        for key, lim, unit, word in (("vabs", self.vmax, "rad/s", "velocity"),
+                                     ("aabs", self.amax, "rad/s^2", "acceleration")):
+            val, tt = ex[key]
+            bad = val > lim * (1 + 1e-9) + 1e-12
+            if np.any(bad):
+                k, j = np.argwhere(bad)[0]
+                raise CommandRejected(f"trajectory: {self.names[j]} {word} {val[k, j]:.4f} {unit} exceeds limit "
+                                      f"{lim[j]:.4f} {unit} at t={tt[k, j] - t0:.4f} s (relative)")
+        self._check_q_limits("trajectory (interpolated)", ex["pmin"][0], ex["pmin"][1][:, 0] - t0)
+        self._check_q_limits("trajectory (interpolated)", ex["pmax"][0], ex["pmax"][1][:, 0] - t0)
+        # splice: keep the running trajectory up to t0 (or hold until t0), then the new one
+        if running:
+            old = self._cmd.traj
+            keep = old.t < t0 - 1e-12
+            kt, kp, kv = old.t[keep], old.p[keep], old.v[keep]
+            if len(kt):
+                kt, kp, kv = np.append(kt, t0), np.vstack([kp, p_ref]), np.vstack([kv, v_ref])
+                # the new first knot replaces the old state at t0 (within tolerance)
+                new = HermiteTrajectory(np.concatenate([kt[:-1], T]), np.vstack([kp[:-1], P]),
+                                        np.vstack([kv[:-1], V]))
+        elif t0 > now + 1e-12:
+            new = HermiteTrajectory(np.concatenate([[now], T]), np.vstack([P[0], P]), np.vstack([np.zeros(6), V]))
+        self._begin_motion()
+        self._cmd = _Command(mode="trajectory", q_hold=P[-1].copy(), traj=new)
+
+    def servo(self, q_target) -> None:
+        """Stream a servo target ``q_target`` (6,) [rad]: the set point moves towards it no faster than the joint
+        velocity limits and with the acceleration limits (teleoperation). A new target replaces the previous one."""
+        q = np.asarray(q_target, dtype=float).reshape(-1)
+        if q.shape != (6,):
+            raise CommandRejected(f"servo: need 6 joint values, got {q.shape}")
+        self._check_finite("servo target", q)
+        self._check_q_limits("servo target", q)
+        if self._cmd.mode == "servo" and self._cmd.servo is not None:
+            self._cmd.servo.target = q.copy()
+            self._cmd.q_hold = q.copy()
+            return
+        p, v = self._reference(self.time)
+        if self._cmd.mode == "freedrive":
+            v = np.zeros(6)
+        self._begin_motion()
+        self._cmd = _Command(mode="servo", q_hold=q.copy(), servo=_Servo(target=q.copy(), q=p, v=v))
+
+    def jog(self, twist, frame: str = "tool", dt: float = 0.1) -> None:
+        """Cartesian jog step (pendant): move the TCP with ``twist`` = (vx, vy, vz [m/s], wx, wy, wz [rad/s]) for
+        ``dt`` [s]. frame="tool": twist in TCP axes; "base": in base axes (linear part = TCP point velocity).
+        Joint rates come from the damped pseudo-inverse of the TCP Jacobian (pinocchio), scaled uniformly to the
+        joint velocity limits; the resulting target is executed by the servo (velocity/acceleration limited)."""
+        w = np.asarray(twist, dtype=float).reshape(-1)
+        if w.shape != (6,):
+            raise CommandRejected(f"jog: twist needs 6 values, got {w.shape}")
+        self._check_finite("jog twist", w)
+        if frame not in ("tool", "base"):
+            raise CommandRejected(f"jog: frame must be 'tool' or 'base', got {frame!r}")
+        if not (np.isfinite(dt) and 0 < dt <= 1.0):
+            raise CommandRejected(f"jog: dt must be in (0, 1] s, got {dt}")
+        if np.linalg.norm(w[:3]) > self.jog_max_linear:
+            raise CommandRejected(f"jog: linear speed {np.linalg.norm(w[:3]):.3f} m/s exceeds {self.jog_max_linear} m/s")
+        if np.linalg.norm(w[3:]) > self.jog_max_angular:
+            raise CommandRejected(f"jog: angular speed {np.linalg.norm(w[3:]):.3f} rad/s exceeds "
+                                  f"{self.jog_max_angular} rad/s")
+        if self._cmd.mode == "servo" and self._cmd.servo is not None:
+            q0 = self._cmd.servo.target.copy()
+        else:
+            q0 = self._reference(self.time)[0]
+        J = self.kinematics.jacobian(q0, "tcp", reference=frame)
+        lam = 1e-2
+        qd = J.T @ np.linalg.solve(J @ J.T + lam**2 * np.eye(6), w)
+        scale = np.max(np.abs(qd) / self.vmax)
+        if scale > 1.0:
+            qd /= scale
+        q_t = q0 + qd * dt
+        self._check_q_limits("jog target", q_t)
+        self.servo(q_t)
+
+    def freedrive(self, enabled: bool) -> None:
+        """Enable/disable freedrive (kinesthetic teaching): the arm's weight is compensated, the position gains are
+        off and only ``RobotParams.freedrive_damping`` resists, so `apply_wrench` (a hand) moves it. Disabling
+        holds the current position."""
+        m = self.model
+        if enabled:
+            self._begin_motion()
+            self._cmd = _Command(mode="freedrive", q_hold=self.q())
+            kd = np.array(self.cell.params.robot.freedrive_damping, dtype=float)
+            m.actuator_gainprm[self._act, 0] = 0.0
+            m.actuator_biasprm[self._act, 1] = 0.0
+            m.actuator_biasprm[self._act, 2] = -kd
+        else:
+            if self._cmd.mode == "freedrive":
+                self._restore_gains()
+                self._cmd = _Command(mode="hold", q_hold=self.q())
+
+    def _restore_gains(self) -> None:
+        m = self.model
+        m.actuator_gainprm[self._act, 0] = self._kp
+        m.actuator_biasprm[self._act, 1] = -self._kp
+        m.actuator_biasprm[self._act, 2] = -self._kv
+
+    def apply_wrench(self, wrench, frame: str = "base") -> None:
+        """Apply an external wrench (fx, fy, fz [N], tx, ty, tz [N m]) at the TCP from now on (zeros removes it);
+        frame="base": components in base axes, "tool": in TCP axes (turning with the tool)."""
+        w = np.asarray(wrench, dtype=float).reshape(-1)
+        if w.shape != (6,):
+            raise CommandRejected(f"apply_wrench: need 6 values, got {w.shape}")
+        self._check_finite("apply_wrench", w)
+        if frame not in ("tool", "base"):
+            raise CommandRejected(f"apply_wrench: frame must be 'tool' or 'base', got {frame!r}")
+        if np.linalg.norm(w[:3]) > self.max_wrench_force or np.linalg.norm(w[3:]) > self.max_wrench_torque:
+            raise CommandRejected(f"apply_wrench: |f| {np.linalg.norm(w[:3]):.1f} N / |t| {np.linalg.norm(w[3:]):.1f} "
+                                  f"N m exceed {self.max_wrench_force} N / {self.max_wrench_torque} N m")
+        self._wrench, self._wrench_frame = w.copy(), frame
+
+    def gripper(self, command, force: float | None = None) -> None:
+        """Gripper command: "open", "close", or an opening [m] (pad apex to apex) within
+        ``GripperParams.opening_range``; ``force`` [N] (0, max_force] limits the finger servo (default
+        ``GripperParams.default_force``). The fingers move at ``GripperParams.speed`` and stop on contact."""
+        gp = self.cell.params.gripper
+        if isinstance(command, str):
+            if command == "open":
+                target = gp.opening_range[1]
+            elif command == "close":
+                target = gp.opening_range[0]
+            else:
+                raise CommandRejected(f"gripper: command must be 'open', 'close' or an opening in m, got {command!r}")
+        else:
+            try:
+                target = float(command)
+            except (TypeError, ValueError) as exc:
+                raise CommandRejected(f"gripper: cannot read opening {command!r}") from exc
+            if not np.isfinite(target):
+                raise CommandRejected(f"gripper: non-finite opening {target}")
+            if not gp.opening_range[0] <= target <= gp.opening_range[1]:
+                raise CommandRejected(f"gripper: opening {target:.4f} m outside [{gp.opening_range[0]}, "
+                                      f"{gp.opening_range[1]}] m")
+        f = gp.default_force if force is None else float(force)
+        if not (np.isfinite(f) and 0 < f <= gp.max_force):
+            raise CommandRejected(f"gripper: force {f} N outside (0, {gp.max_force}] N")
+        self._grip_target = target / 2.0
+        self.model.actuator_forcerange[self._grip_act] = (-f, f)
+
+    def stop(self, reason: str = "stop requested") -> None:
+        """Stop: clear any trajectory/servo/freedrive and hold the measured position; records ``reason``."""
+        self._halt(reason)
+
+    def next_cycle(self, angle: float | None = None) -> float:
+        """Start a new polishing cycle: the carrier disk stops at ``angle`` [rad] (default: drawn uniformly in
+        [0, 2 pi) from this robot's seeded generator), carrying samples that sit in its holes. Returns the angle."""
+        a = float(self.rng.uniform(0.0, 2 * np.pi)) if angle is None else float(angle)
+        set_disk_angle(self.model, self.data, self.cell, a)
+        return a
+
+    # ---------------------------------------------------------------- outputs
+    def _sync(self) -> None:
+        """Make the derived poses (bodies, sites, cameras) match the current qpos: ``mj_step`` leaves them at the
+        start of the last step. Harmless for the simulation (the next step recomputes them)."""
+        if self._synced_time != self.data.time:
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_camlight(self.model, self.data)
+            self._synced_time = self.data.time
+
+    def joint_state(self) -> JointState:
+        """Arm joint state; effort = servo torque + gravity compensation torque [N m]."""
+        d = self.data
+        eff = d.actuator_force[self._act] + d.qfrc_gravcomp[self._dadr]
+        return JointState(self.time, self.names, self.q(), self.qd(), eff.copy())
+
+    def _site_pose(self, sid: int) -> Pose:
+        self._sync()
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[sid]
+        p = pose_from_T(T)
+        return Pose(p[:3], p[3:])
+
+    def ee_pose(self) -> EEPose:
+        """Flange and TCP poses in the base frame."""
+        return EEPose(self.time, self._site_pose(self._flange_site), self._site_pose(self._tcp_site))
+
+    def _grasped_index(self) -> int:
+        d = self.data
+        n = d.ncon
+        if n == 0:
+            return -1
+        g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+        sidx = self.sets["sample_index"]
+        side = self._pad_side
+        s = np.concatenate([np.where(side[g1] >= 0, sidx[g2], -1), np.where(side[g2] >= 0, sidx[g1], -1)])
+        sd = np.concatenate([side[g1], side[g2]])
+        ok = s >= 0
+        for i in np.unique(s[ok]):
+            if {0, 1} <= set(sd[ok & (s == i)].tolist()):
+                return int(i)
+        return -1
+
+    def gripper_state(self) -> GripperState:
+        """Gripper opening [m], finger force [N], whether (and which) sample is held between both pads."""
+        gi = self._grasped_index()
+        return GripperState(self.time, float(2.0 * self.data.qpos[self._finger_qadr]),
+                            float(abs(self.data.actuator_force[self._grip_act])), gi >= 0,
+                            self.cell.sample_body_names[gi] if gi >= 0 else "")
+
+    def state(self) -> SceneState:
+        """Scene state for renderers: time, full qpos, and names + poses of all movable bodies."""
+        self._sync()
+        d = self.data
+        poses = np.concatenate([d.xpos[self._movable], d.xquat[self._movable]], axis=1)
+        return SceneState(self.time, d.qpos.copy(), self._movable_names, poses)
+
+    def truth(self) -> GroundTruth:
+        """Ground truth (evaluation only): sample and hole poses, disk angle, all active contacts with forces."""
+        self._sync()
+        d, m = self.data, self.model
+        sp = np.concatenate([d.xpos[self._sample_bodies], d.xquat[self._sample_bodies]], axis=1)
+        hp = np.empty((len(self._hole_sites), 7))
+        for i, sid in enumerate(self._hole_sites):
+            T = np.eye(4)
+            T[:3, :3] = d.site_xmat[sid].reshape(3, 3)
+            T[:3, 3] = d.site_xpos[sid]
+            hp[i] = pose_from_T(T)
+        f6 = np.zeros(6)
+        contacts = []
+        name = lambda o, i: mujoco.mj_id2name(m, o, int(i))  # noqa: E731
+        for i in range(d.ncon):
+            c = d.contact[i]
+            mujoco.mj_contactForce(m, d, i, f6)
+            contacts.append(ContactInfo(name(mujoco.mjtObj.mjOBJ_GEOM, c.geom1), name(mujoco.mjtObj.mjOBJ_GEOM, c.geom2),
+                                        name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[c.geom1]),
+                                        name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[c.geom2]),
+                                        float(c.dist), float(f6[0])))
+        return GroundTruth(self.time, self.cell.sample_body_names, sp, self.cell.hole_site_names, hp,
+                           disk_angle_of(m, d, self.cell), tuple(contacts))
+
+    def status(self) -> Status:
+        """Mode, whether stopped, and the last stop reason."""
+        return Status(self.time, self._cmd.mode, self._cmd.mode == "stopped", self._reason)
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warning counters that are non-zero (empty dict: no warnings)."""
+        return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(self.data.warning)
+                if i < int(mujoco.mjtWarning.mjNWARNING) and w.number > 0}

@@ -1,0 +1,103 @@
+"""The planners' collision model (sim.collision) against a full MuJoCo MjData of the same cell."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim.cell import build_cell
+from sim.collision import CollisionModel, HeldObject
+from sim.kinematics import make_T
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return build_cell(seed=3)
+
+
+def _reference_collisions(cell, q, opening=None, held=None, tol=2e-4):
+    """Independent reference: full mj_forward on a fresh MjData, the documented filter written out per contact."""
+    m = cell.model()
+    d = mujoco.MjData(m)
+    cell.reset_data(m, d)
+    qadr = [m.joint(j).qposadr[0] for j in cell.arm_joint_names]
+    d.qpos[qadr] = q
+    if opening is not None:
+        for j in cell.finger_joint_names:
+            d.qpos[m.joint(j).qposadr[0]] = opening / 2
+    for j in cell.pad_joint_names:
+        d.qpos[m.joint(j).qposadr[0]] = 0.0
+    if held is not None:
+        mujoco.mj_kinematics(m, d)
+        s = m.site(cell.tcp_site).id
+        T = make_T(d.site_xmat[s].reshape(3, 3), d.site_xpos[s]) @ held.T_tcp_object
+        a = m.joint(f"{held.name}_free").qposadr[0]
+        q_wxyz = np.empty(4)
+        mujoco.mju_mat2Quat(q_wxyz, T[:3, :3].reshape(-1))
+        d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = T[:3, 3], q_wxyz
+    mujoco.mj_forward(m, d)
+    body = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])  # noqa: E731
+    robot = set(cell.robot_body_names) | {"base_link"}
+    grip = set(cell.gripper_body_names)
+    pairs = set()
+    for i in range(d.ncon):
+        c = d.contact[i]
+        b1, b2 = body(c.geom1), body(c.geom2)
+        h1 = held is not None and b1 == held.name
+        h2 = held is not None and b2 == held.name
+        if not (b1 in robot or b2 in robot or h1 or h2):
+            continue
+        if (b1 in grip and h2) or (b2 in grip and h1):
+            continue
+        if c.dist < -tol:
+            pairs.add(tuple(sorted((b1, b2))))
+    return pairs
+
+
+def test_agrees_with_full_mujoco_on_random_configurations(cell):
+    cm = CollisionModel(cell)
+    rng = np.random.default_rng(7)
+    home = np.array(cell.params.robot.home_q)
+    # half uniform over the joint ranges (mostly colliding), half near home (mostly free)
+    Q = np.vstack([rng.uniform(cell.joint_position_lower, cell.joint_position_upper, size=(150, 6)),
+                   home + rng.uniform(-0.8, 0.8, size=(150, 6))])
+    got = cm.in_collision_batch(Q)
+    n_coll = 0
+    for q, g in zip(Q, got):
+        ref = _reference_collisions(cell, q)
+        assert g == bool(ref), (q, ref)
+        assert {tuple(sorted((c.body1, c.body2))) for c in cm.contacts(q)} == ref
+        n_coll += bool(ref)
+    assert 60 < n_coll < 290, n_coll  # both outcomes well represented
+    single = np.array([cm.in_collision(q) for q in Q])
+    np.testing.assert_array_equal(single, got)
+    np.testing.assert_array_equal(CollisionModel(cell, n_threads=2).in_collision_batch(Q), got)
+
+
+def test_held_object_contacts_with_pads_are_allowed_but_not_with_the_world(cell):
+    cm = CollisionModel(cell)
+    name = cell.sample_body_names[0]
+    home = np.array(cell.params.robot.home_q)
+    # object centred between the pads, gripper closed onto it (pads touch/penetrate it): allowed
+    held = HeldObject(name, make_T(np.diag([1.0, -1.0, -1.0]), (0.0, 0.0, 0.0)))
+    opening = 2 * (cell.params.tray.sample_diameter / 2) / np.sin(cell.params.gripper.pad_half_angle) - 0.001
+    assert not cm.in_collision(home, gripper_opening=opening, held_object=held)
+    assert _reference_collisions(cell, home, opening, held) == set()
+    # without the object attached nothing touches the pads either
+    assert not cm.in_collision(home, gripper_opening=opening)
+    # the same object hanging far below the TCP hits the table: counted
+    low = HeldObject(name, make_T(np.eye(3), (0.0, 0.0, 0.30)))  # TCP at home is ~0.297 m above the table
+    hits = cm.contacts(home, gripper_opening=opening, held_object=low)
+    assert any({c.body1, c.body2} == {name, "table"} for c in hits), hits
+    assert _reference_collisions(cell, home, opening, low) == {tuple(sorted((name, "table")))}
+
+
+def test_known_configurations(cell):
+    cm = CollisionModel(cell)
+    home = np.array(cell.params.robot.home_q)
+    assert not cm.in_collision(home)
+    # shoulder lift pointing the arm down into the table
+    q = home.copy()
+    q[1] = 0.6
+    hits = cm.contacts(q)
+    assert any("table" in (c.body1, c.body2) for c in hits)
+    assert all(c.distance < -cm.penetration_tolerance for c in hits)

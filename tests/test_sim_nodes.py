@@ -1,0 +1,146 @@
+"""The sim_robot and depth_camera node logic (no bus), and the cell pipeline end to end."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+import schemas
+from nodes.depth_camera import NODE as CAMERA
+from nodes.sim_robot import NODE as SIM
+from schemas import GripperCommand, Header, JointTrajectory, Scalar, Stop
+from tests.e2e import ROOT, Launch, client
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return SIM.make_logic({"truth_hz": 10.0})
+
+
+def _run(logic, seconds):
+    outs = []
+    for _ in range(int(round(seconds * logic.params.tick_hz))):
+        outs += logic.on_tick()
+    return outs
+
+
+def test_streams_and_rates_in_sim_time(sim):
+    t0 = sim.robot.time
+    outs = _run(sim, 1.0)
+    assert abs(sim.robot.time - t0 - 1.0) < 1e-9
+    names = [n for n, _ in outs]
+    assert names.count("joint_states") == 125  # >= 125 Hz
+    assert 59 <= names.count("state") <= 61
+    assert 9 <= names.count("truth/disk_angle") <= 11
+    js = [m for n, m in outs if n == "joint_states"]
+    stamps = np.array([m.header.stamp_ns for m in js])
+    assert np.all(np.diff(stamps) == 8_000_000)
+    st = [m for n, m in outs if n == "state"][-1]
+    assert st.cell == sim.cell.id and len(st.qpos) == sim.robot.model.nq
+    for _, m in outs:
+        schemas.decode(schemas.encode(m))  # every output is a valid message
+
+
+def _traj(q0, q1, T):
+    return JointTrajectory(joint_names=list(SIM_JOINTS), times=np.array([0.0, T]), positions=np.stack([q0, q1]))
+
+
+SIM_JOINTS = ()
+
+
+def test_trajectory_executes_and_bad_ones_are_refused(sim):
+    global SIM_JOINTS
+    SIM_JOINTS = sim.cell.arm_joint_names
+    q0 = sim.robot.q()
+    # beyond the joint limit: refused, robot does not move
+    bad = q0.copy()
+    bad[1] = sim.cell.joint_position_upper[1] + 0.5
+    (name, status), = sim.on_message("trajectory", _traj(q0, bad, 2.0))
+    assert name == "status" and not status.accepted and "limit" in status.detail
+    # over the velocity limit: refused
+    fast = q0.copy()
+    fast[0] += 1.0
+    (_, status), = sim.on_message("trajectory", _traj(q0, fast, 0.05))
+    assert not status.accepted and "veloc" in status.detail.lower()
+    _run(sim, 0.2)
+    assert np.allclose(sim.robot.q(), q0, atol=2e-3)
+    # a good one: executes
+    good = q0.copy()
+    good[0] += 0.2
+    (_, status), = sim.on_message("trajectory", _traj(q0, good, 1.0))
+    assert status.accepted, status.detail
+    _run(sim, 1.5)
+    assert np.allclose(sim.robot.q(), good, atol=5e-3)
+    assert status.commands_rejected == 2
+
+
+def test_wrong_joint_names_and_gripper_and_stop(sim):
+    q = sim.robot.q()
+    m = JointTrajectory(joint_names=["a", "b", "c", "d", "e", "f"], times=np.array([0.0, 1.0]),
+                        positions=np.stack([q, q]))
+    (_, status), = sim.on_message("trajectory", m)
+    assert not status.accepted and "joint_names" in status.detail
+    (_, status), = sim.on_message("gripper", GripperCommand(action="position", position=5.0))
+    assert not status.accepted and "opening" in status.detail
+    (_, status), = sim.on_message("stop", Stop(reason="operator"))
+    assert status.accepted and status.mode == "stopped" and status.reason == "operator"
+
+
+def test_cycle_moves_the_disk(sim):
+    before = [m for n, m in sim.outputs() if n == "truth/disk_angle"]
+    sim.on_message("cycle", Scalar(value=1.0, unit="rad"))
+    sim._next_truth = 0.0
+    after = [m for n, m in sim.on_tick() if n == "truth/disk_angle"][0]
+    assert abs(after.value - 1.0) < 1e-6
+
+
+def test_camera_renders_at_its_rate_in_sim_time(sim):
+    cam = CAMERA.make_logic({"mode": "424x240"})
+    frames = []
+    for n, m in _run(sim, 1.0):
+        if n == "state":
+            frames += cam.on_message("state", m) or []
+    depth = [m for n, m in frames if n == "depth"]
+    assert 29 <= len(depth) <= 31
+    d = depth[-1]
+    assert d.data.shape == (240, 424) and d.data.dtype == np.uint16
+    info = [m for n, m in frames if n == "camera_info"][-1]
+    assert (info.width, info.height) == (424, 240) and info.fx > 0
+    pts = [m for n, m in frames if n == "points"][-1].points
+    assert pts.dtype == np.float32 and pts.shape[1] == 3 and np.all(pts[:, 2] > 0)
+    pose = [m for n, m in frames if n == "pose"][-1]
+    assert pose.header.frame_id == "base" and pose.child_frame_id == "d435_optical"
+    cam.close()
+
+
+def test_camera_refuses_a_state_of_another_cell(sim):
+    cam = CAMERA.make_logic({"mode": "424x240", "cell_seed": 7})
+    st = [m for n, m in sim.outputs() if n == "state"] or [m for n, m in _run(sim, 0.05) if n == "state"]
+    assert cam.on_message("state", st[0]) is None
+    cam.close()
+
+
+def test_cell_pipeline_end_to_end(tmp_path):
+    """sim_robot + depth_camera + recorder as real processes: joint_states >= 125 Hz, depth ~30 Hz, truth."""
+    with Launch(ROOT / "pipelines" / "cell.yaml", "--record", tmp_path / "run", "--rerun", "none") as la:
+        la.wait_alive(["sim_robot", "depth_camera", "recorder"], timeout=120)
+        s = client(la.endpoint)
+        counts = {"joint_states": 0, "depth": 0, "truth/disk_angle": 0}
+        subs = [s.declare_subscriber("pbd/cell/sim_robot/joint_states", lambda _: counts.__setitem__("joint_states", counts["joint_states"] + 1)),
+                s.declare_subscriber("pbd/cell/depth_camera/depth", lambda _: counts.__setitem__("depth", counts["depth"] + 1)),
+                s.declare_subscriber("pbd/cell/sim_robot/truth/disk_angle", lambda _: counts.__setitem__("truth/disk_angle", counts["truth/disk_angle"] + 1))]
+        time.sleep(1.0)
+        for k in counts:
+            counts[k] = 0
+        time.sleep(3.0)
+        for x in subs:
+            x.undeclare()
+        s.close()
+        la.signal(signal.SIGINT)
+        assert la.wait(30) == 0, la.text()
+    assert counts["joint_states"] / 3.0 >= 115, counts  # 125 Hz nominal at rtf 1 on a loaded 2-core machine
+    assert counts["depth"] / 3.0 >= 20, counts
+    assert counts["truth/disk_angle"] > 0
+    assert (tmp_path / "run" / "run.mcap").exists()
