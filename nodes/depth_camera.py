@@ -97,9 +97,9 @@ NODE = NodeSpec(
     name="depth_camera", logic=DepthCameraLogic,
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0)},
     outputs={
-        "depth": Output(DepthImage, reliable=False, express=False),
+        "depth": Output(DepthImage, express=False),
         "camera_info": Output(CameraInfo),
-        "points": Output(PointCloud, reliable=False, express=False, tolerance=1e-6),
+        "points": Output(PointCloud, express=False, tolerance=1e-6),
         "pose": Output(PoseStamped, tolerance=1e-9),
     },
     params={

@@ -202,25 +202,60 @@ def bench_bus(seconds: float = 3.0) -> dict:
             except subprocess.TimeoutExpired:
                 p.kill()
         router.close()
-    try:
-        from .mcap_io import bench_writer
+    from .recorder import bench_writer
 
-        w = bench_writer(seconds=seconds)
-        res["recorder_mb_per_s"] = w.get("recorder_mb_per_s")
-        res["recorder"] = w
-    except ImportError as e:
-        res["recorder_mb_per_s"] = None
-        res["recorder_error"] = str(e)
+    w = bench_writer(seconds=seconds)
+    res["recorder_mb_per_s"] = w.get("recorder_mb_per_s")
+    res["recorder"] = w
     return res
+
+
+def bench_recorder_live(pipeline: str = "pipelines/cell.yaml", seconds: float = 10.0) -> dict:
+    """Run a real pipeline (default: the simulated cell with its 30 Hz 848x480 depth camera) with the recorder
+    and the rerun mirror, then read what the recorder wrote: per-stream counts and gaps, MB/s."""
+    import tempfile
+
+    from . import pipeline as pl
+    from .launcher import Launcher
+    from .mcap_io import info
+
+    p = pl.load(pipeline)
+    with tempfile.TemporaryDirectory() as tmp:
+        la = Launcher(p, record_dir=tmp, quiet=True)
+        try:
+            la.start()
+            la.wait_alive()
+            la.run(duration=seconds)
+        finally:
+            if la.router is not None:
+                la.stop()
+        with open(os.path.join(tmp, "summary.json")) as f:
+            summary = json.load(f)
+        d = info(os.path.join(tmp, "run.mcap"))
+        size = os.path.getsize(os.path.join(tmp, "run.mcap"))
+    rec = summary.get("recorder", {})
+    streams = rec.get("streams", {})
+    depth = {k: v for k, v in streams.items() if k.endswith("/depth")}
+    return {
+        "pipeline": pipeline, "seconds": seconds,
+        "messages": d.get("message_count"),
+        "gaps_total": sum(int(v.get("gaps", 0)) for v in streams.values()),
+        "depth_frames": sum(int(v.get("count", 0)) for v in depth.values()),
+        "depth_hz": round(sum(int(v.get("count", 0)) for v in depth.values()) / max(d.get("duration_s") or seconds, 1e-9), 1),
+        "file_mb": round(size / 1e6, 1),
+        "recorded_mb_per_s": round(size / 1e6 / max(d.get("duration_s") or seconds, 1e-9), 1),
+    }
 
 
 def run(what: str, seconds: float = 3.0) -> dict:
     if what == "bus":
         return bench_bus(seconds)
     if what == "recorder":
-        from .mcap_io import bench_writer
+        from .recorder import bench_writer
 
-        return bench_writer(seconds=seconds)
+        out = bench_writer(seconds=seconds)
+        out["live"] = bench_recorder_live(seconds=max(seconds, 5.0))
+        return out
     if what == "sim":
         from sim.bench import bench_sim
 

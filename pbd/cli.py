@@ -78,7 +78,11 @@ def cmd_replay(args):
     if args.through:
         from .replay import run_through
 
-        rep = run_through(args.run, args.through)
+        try:
+            rep = run_through(args.run, args.through)
+        except (ValueError, OSError) as e:
+            print(f"pbd replay: {e}", file=sys.stderr)
+            return 2
         print(rep.text())
         return 0 if rep.ok else 1
     from . import bus

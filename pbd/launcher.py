@@ -100,7 +100,7 @@ class Launcher:
             if n.type == "recorder":
                 n.params["pipeline_yaml"] = pipeline.text
                 n.params["git_rev"] = rev
-                n.params["parameters"] = json.dumps({k: v.params for k, v in pipeline.nodes.items()
+                n.params["params_json"] = json.dumps({k: v.params for k, v in pipeline.nodes.items()
                                                      if v.type not in SINK_TYPES}, default=str)
             if n.type == "rerun_mirror" and rerun:
                 n.params["mode"] = rerun

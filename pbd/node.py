@@ -142,6 +142,9 @@ class Logic:
     Handlers return an iterable of ``(output_name, message)`` (or None).
     """
 
+    node_name = ""  # the instance name and cell name, set by the shell once the logic is made
+    cell_name = ""
+
     def __init__(self, params: Params):
         self.params = params
 
@@ -237,6 +240,7 @@ class NodeRunner:
     """Runs one node's logic on the bus. ``run()`` blocks until ``stop()``."""
 
     DIAG_PERIOD_S = 1.0
+    DRAIN_S = 1.0  # on stop, at most this long handing queued never-drop messages to the logic
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
                  inputs: dict[str, str] | None = None, endpoint: str | None = None):
@@ -254,6 +258,7 @@ class NodeRunner:
         self._latencies: list[float] = []
         self._handler_errors = 0
         self._reject_log_t = 0.0
+        self._error_log_t = 0.0
         self.session = bus.open_client(endpoint)
         self._alive = self.session.liveliness().declare_token(bus.alive_key(cell, name))
         self.outputs: dict[str, _OutputState] = {}
@@ -283,6 +288,7 @@ class NodeRunner:
         if wiring:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
         self.logic = spec.logic(self.params)
+        self.logic.node_name, self.logic.cell_name = name, cell
         self._log_handler = _BusLogHandler(self)
         logging.getLogger().addHandler(self._log_handler)
         self.t0 = time.monotonic()
@@ -356,21 +362,38 @@ class NodeRunner:
                 if st.stale:
                     st.stale = False
                     log.info("input %s recovered", st.name)
-                if st.spec.schema is None:
-                    msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
-                                    meta[2] if meta else None, recv_ns)
-                else:
-                    try:
-                        msg = schemas.decode(payload, st.spec.schema)
-                    except SchemaError as e:
-                        with self._cv:
-                            st.rejected += 1
-                        self._log_reject(st, k, e)
-                        continue
-                self._call(self.logic.on_message, st.name, msg)
+                self._deliver(st, k, payload, meta, recv_ns)
+            self._drain(time.monotonic() + self.DRAIN_S)
             self._call(self.logic.close)
         finally:
             self.shutdown()
+
+    def _drain(self, deadline: float):
+        """On stop: hand what is still queued on never-drop inputs to the logic (bounded in time)."""
+        while time.monotonic() < deadline:
+            with self._cv:
+                best = None
+                for st in self.inputs.values():
+                    if st.spec.policy == "all" and st.queue and (best is None or st.queue[0][0] < best.queue[0][0]):
+                        best = st
+                if best is None:
+                    return
+                _, k, payload, meta, recv_ns = best.queue.popleft()
+            self._deliver(best, k, payload, meta, recv_ns)
+
+    def _deliver(self, st, k, payload, meta, recv_ns):
+        if st.spec.schema is None:
+            msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
+                            meta[2] if meta else None, recv_ns)
+        else:
+            try:
+                msg = schemas.decode(payload, st.spec.schema)
+            except SchemaError as e:
+                with self._cv:
+                    st.rejected += 1
+                self._log_reject(st, k, e)
+                return
+        self._call(self.logic.on_message, st.name, msg)
 
     def _next_stale_deadline(self, now):
         d = float("inf")
@@ -403,7 +426,11 @@ class NodeRunner:
             raise
         except Exception:
             self._handler_errors += 1
-            log.error("handler %s failed:\n%s", getattr(fn, "__name__", fn), traceback.format_exc())
+            now = time.monotonic()
+            if now - self._error_log_t > 1.0:  # rate-limited; diagnostics carry the count
+                self._error_log_t = now
+                log.error("handler %s failed (%d errors so far):\n%s", getattr(fn, "__name__", fn),
+                          self._handler_errors, traceback.format_exc())
         self._latencies.append(time.perf_counter() - t)
 
     def publish(self, output: str, msg):
@@ -432,7 +459,7 @@ class NodeRunner:
                 if st.stale:
                     level, notes = max(level, 1), notes + [f"{st.name} stale"]
         for o in self.outputs.values():
-            streams.append(StreamStats(name=o.name, key=o.key, published=o.seq))
+            streams.append(StreamStats(name=o.name, direction="out", key=o.key, published=o.seq))
         if self._handler_errors:
             level, notes = 2, notes + [f"{self._handler_errors} handler errors"]
         self._diag_seq += 1
@@ -495,6 +522,7 @@ def main(argv=None):
     (JSON: type, name, cell, params, inputs) set by the launcher."""
     cfg = json.loads(os.environ[CONFIG_ENV])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
     spec = load_spec(cfg["type"])
     runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"))
 

@@ -138,7 +138,9 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
     """
     from . import pipeline as pl
 
-    meta = read_metadata(path)
+    import json
+
+    meta = read_metadata(path).get("pbd", {})
     text = meta.get("pipeline_yaml")
     if not text:
         raise ValueError(f"{path}: no pipeline YAML in the recording's metadata")
@@ -148,6 +150,10 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
     cfg = p.nodes[node]
     spec = cfg.spec
     vals = dict(cfg.params)
+    try:  # the parameters the run actually used (the pipeline's, with --set overrides)
+        vals.update(json.loads(meta.get("params") or "{}").get(node, {}))
+    except (ValueError, AttributeError):
+        pass
     vals.update(params or {})
     logic = spec.make_logic({k: v for k, v in vals.items() if k in spec.params})
     in_keys = {}

@@ -21,5 +21,8 @@ nodes:
     restart: on-failure
   rerun:
     type: rerun_mirror
-    params: {mode: save}
+    params:
+      mode: save
+      scene: "sim.rerun_scene:log_scene"    # the cell's meshes, posed by sim_robot/state
+      scene_args: '{"cell_seed": 0}'
     required: false

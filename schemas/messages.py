@@ -410,9 +410,10 @@ class RobotStatus:
 
 @message("pbd.StreamStats", 1)
 class StreamStats:
-    """Counters of one input or output stream of a node."""
+    """Counters of one stream of a node; ``direction`` is "in" or "out"."""
 
     name: str = ""
+    direction: str = "in"
     key: str = ""
     received: int = 0
     published: int = 0

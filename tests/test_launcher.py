@@ -161,7 +161,7 @@ def test_garbage_on_every_input_is_rejected_and_counted(tmp_path):
         assert {"source", "transform", "recorder"} <= tokens
         for name, pid in la.pids().items():
             assert alive(pid), f"{name} died"
-        tr = {x.name: x for x in diags["transform"].streams}
+        tr = {x.name: x for x in diags["transform"].streams if x.direction == "in"}
         assert tr["pose"].rejected >= 5 * len(garbage)
         la.signal(signal.SIGINT)
         assert la.wait(20) == 0

@@ -110,3 +110,26 @@ def test_shipped_pipeline_schema_matches_code():
 @pytest.mark.parametrize("path", sorted(p.name for p in (ROOT / "pipelines").glob("*.yaml")))
 def test_every_shipped_pipeline_checks(path):
     load(str(ROOT / "pipelines" / path))
+
+
+TRUTH_READERS = {"sim_robot", "recorder", "rerun_mirror"}  # the sim, recording and mirroring only
+
+
+@pytest.mark.parametrize("path", sorted(p.name for p in (ROOT / "pipelines").glob("*.yaml")))
+def test_ground_truth_is_quarantined(path):
+    """DESIGN rule 6: no perception, planning or master node may read sim ground truth."""
+    g = load(str(ROOT / "pipelines" / path)).graph()
+    for name, n in g["nodes"].items():
+        if n["type"] in TRUTH_READERS:
+            continue
+        for iname, i in n["inputs"].items():
+            assert "/truth" not in i["key"], f"{path}: node {name} input {iname} reads ground truth {i['key']}"
+            assert "**" not in i["key"], f"{path}: node {name} input {iname} subscribes to everything"
+
+
+def test_quarantine_check_catches_a_truth_reader(tmp_path):
+    p = tmp_path / "leak.yaml"
+    p.write_text("name: leak\nnodes:\n  sim_robot: {type: sim_robot}\n"
+                 "  cam: {type: depth_camera, inputs: {state: sim_robot/truth/samples}}\n")
+    with pytest.raises(PipelineError, match="carries pbd.PoseArray but the input wants pbd.SceneState"):
+        load(str(p))

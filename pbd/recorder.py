@@ -1,0 +1,332 @@
+"""The recorder node: every stream of the cell to ``<run_dir>/run.mcap``.
+
+Consumes ``streams``: every sample on ``pbd/<cell>/**`` (raw, undecoded; its own outputs are
+excluded by the runtime), in arrival order, never dropped. Produces ``stats``
+(pbd.Diagnostics/1, once a second): per recorded key the messages written (``received``) and the
+missing sequence numbers (``gaps``); level 1 once any gap was seen.
+
+Each sample is written as it arrives (:class:`pbd.mcap_io.McapRunWriter`): log time = the receive
+wall time the runtime stamped, publish time = the header stamp (sim time), sequence = the stream's
+seq. The open chunk is flushed at least every ``flush_s`` (<= 1 s), so a ``kill -9`` loses at most
+that much and leaves a file that :func:`pbd.mcap_io.read_messages` and mcap's streaming reader
+read up to the last flushed chunk. On close (SIGTERM/SIGINT) the file gets its summary and
+``summary.json`` is written next to it (key ``recorder``: files, per-stream counts, bytes, gaps).
+
+:func:`bench_writer` measures the sustained write rate of the MCAP layer alone on a depth-camera
+like load; it chose the defaults below (see its docstring).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import schemas
+from schemas import Diagnostics, Header, StreamStats
+
+from .mcap_io import COMPRESSIONS, MiB, McapRunWriter
+from .node import Input, Logic, NodeSpec, Output, Param
+
+log = logging.getLogger("pbd.recorder")
+
+RUN_DIR_ENV = "PBD_RUN_DIR"  # the launcher may set it so that recorder and rerun_mirror share a run dir
+TICK_HZ = 10.0
+STATS_PERIOD_S = 1.0
+# Chosen with bench_writer() on the 2-core target (30 Hz depth + cloud + small streams = 61 MB/s):
+#   zstd (level 3, mcap's fixed level) 4 MiB chunks: ~220 MB/s, file = 0.51 x payload  (~0.27 core)
+#   lz4                                4 MiB chunks: ~570 MB/s, file = 0.81 x payload  (~0.11 core)
+#   none                               4 MiB chunks: ~1900 MB/s
+# CPU is the scarce resource on 2 cores shared with the sim, the renderer and perception, so lz4;
+# chunk size barely matters between 1 and 16 MiB (4 MiB was fastest).
+DEFAULT_COMPRESSION = "lz4"
+DEFAULT_CHUNK_BYTES = 4 * MiB
+
+
+def utc_stamp(wall_ns: int) -> str:
+    """``YYYYmmdd-HHMMSSZ`` of a wall time in ns (UTC)."""
+    return time.strftime("%Y%m%d-%H%M%SZ", time.gmtime(wall_ns * 1e-9))
+
+
+def resolve_run_dir(run_dir: str, pipeline: str, root: str | os.PathLike = "recordings") -> Path:
+    """The run folder: ``run_dir`` if given, else $PBD_RUN_DIR, else
+    ``<root>/<pipeline>/<UTC timestamp>/`` (a new folder; ``-1``, ``-2`` ... appended if taken).
+    Reading the wall clock here is the recorder's job (it names the run)."""
+    if run_dir:
+        return Path(run_dir)
+    env = os.environ.get(RUN_DIR_ENV)
+    if env:
+        return Path(env)
+    base = Path(root) / (pipeline or "default") / utc_stamp(time.time_ns())
+    p, i = base, 0
+    while p.exists():
+        i += 1
+        p = base.with_name(f"{base.name}-{i}")
+    return p
+
+
+def git_revision(where: str | os.PathLike | None = None) -> str:
+    """``<sha>`` (``+dirty`` with uncommitted changes to tracked files) of the repository holding
+    ``where`` (default: this package), or "unknown"."""
+    where = str(where or Path(__file__).resolve().parent)
+    try:
+        rev = subprocess.run(["git", "-C", where, "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5).stdout.strip()
+        if not rev:
+            return "unknown"
+        dirty = subprocess.run(["git", "-C", where, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except Exception:
+        return "unknown"
+
+
+def cell_pattern(pattern: str) -> str:
+    """A pattern not starting with ``pbd/`` is relative to the cell: ``sim/truth/**`` -> ``pbd/*/sim/truth/**``."""
+    return pattern if pattern.startswith("pbd/") or pattern == "**" else "pbd/*/" + pattern
+
+
+class Recorder(Logic):
+    def __init__(self, params):
+        super().__init__(params)
+        p = params
+        if not 0 < p.flush_s <= 1.0:
+            raise ValueError(f"recorder: flush_s must be in (0, 1] s, got {p.flush_s}")
+        self.run_dir = resolve_run_dir(p.run_dir, p.pipeline)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        meta = {
+            "pipeline": p.pipeline,
+            "pipeline_yaml": p.pipeline_yaml,
+            "params": p.params_json or "{}",
+            "git_rev": p.git_rev or git_revision(),
+            "run_id": self.run_dir.name,
+            "recorder_params": json.dumps({k: v for k, v in p.items() if k not in ("pipeline_yaml", "params_json")}),
+            "started_utc": utc_stamp(time.time_ns()),
+        }
+        self.writer = McapRunWriter(self.run_dir / "run.mcap", meta, compression=p.compression,
+                                    chunk_size=p.chunk_bytes, split_bytes=p.split_bytes, split_s=p.split_s,
+                                    include=[cell_pattern(x) for x in p.include],
+                                    exclude=[cell_pattern(x) for x in p.exclude])
+        self._flush_ns = int(p.flush_s * 1e9)
+        self._flush_ticks = max(1, int(p.flush_s * TICK_HZ))
+        self._stats_ticks = max(1, int(round(STATS_PERIOD_S * TICK_HZ)))
+        self._ticks = 0
+        self._last_flush_log_ns: int | None = None
+        self._dirty = False
+        self._first_log_ns: int | None = None
+        self._last_log_ns = 0
+        self._last_stamp = 0
+        self._reported_gaps = 0
+        self._seq = 0
+        log.info("recording to %s", self.writer.path)
+
+    def on_message(self, input, s):
+        w = self.writer
+        if not w.write(s.key, s.type, s.payload, s.seq, s.stamp_ns, s.recv_wall_ns):
+            return None
+        t = s.recv_wall_ns
+        if self._first_log_ns is None:
+            self._first_log_ns = self._last_flush_log_ns = t
+        self._last_log_ns = t
+        if s.stamp_ns and s.stamp_ns > self._last_stamp:
+            self._last_stamp = s.stamp_ns
+        self._dirty = True
+        # flush by receive time too: under load ticks can come late
+        if t - self._last_flush_log_ns >= self._flush_ns:
+            self._flush(t)
+        return None
+
+    def _flush(self, log_ns=None):
+        self.writer.flush()
+        self._dirty = False
+        if log_ns is not None:
+            self._last_flush_log_ns = log_ns
+        elif self._last_log_ns:
+            self._last_flush_log_ns = self._last_log_ns
+
+    def on_tick(self):
+        self._ticks += 1
+        if self._dirty and self._ticks % self._flush_ticks == 0:
+            self._flush()
+        if self._ticks % self._stats_ticks == 0:
+            return [("stats", self.stats_message())]
+        return None
+
+    def stats_message(self) -> Diagnostics:
+        w = self.writer
+        gaps = w.total_gaps
+        if gaps > self._reported_gaps:
+            worst = sorted(((g, k) for k, g in w.gaps().items() if g), reverse=True)[:5]
+            log.warning("recorder: %d missing messages so far (%s)", gaps, ", ".join(f"{k}: {g}" for g, k in worst))
+            self._reported_gaps = gaps
+        streams = [StreamStats(name=k, key=k, received=st["count"], gaps=st["gaps"]) for k, st in w.stats().items()]
+        self._seq += 1
+        msg = f"{w.message_count} msgs, {w.payload_bytes / MiB:.1f} MiB to {w.path}"
+        if gaps:
+            msg += f"; {gaps} missing"
+        return Diagnostics(header=Header(stamp_ns=self._last_stamp, seq=self._seq), node=self.node_name or "recorder",
+                           level=1 if gaps else 0, message=msg, uptime_s=self._ticks / TICK_HZ, streams=streams)
+
+    def close(self):
+        self.writer.close()
+        summary = self.summary()
+        write_summary(self.run_dir / "summary.json", "recorder", summary)
+        log.info("recorder: %d messages, %d missing, in %s", summary["message_count"], summary["gaps"],
+                 ", ".join(summary["files"]))
+        return [("stats", self.stats_message())]
+
+    def summary(self) -> dict:
+        w = self.writer
+        return {
+            "files": [p.name for p in w.files],
+            "message_count": w.message_count,
+            "payload_bytes": w.payload_bytes,
+            "file_bytes": sum(p.stat().st_size for p in w.files if p.exists()),
+            "gaps": w.total_gaps,
+            "skipped": w.skipped,
+            "streams": w.stats(),
+        }
+
+
+def write_summary(path: Path, section: str, figures: dict):
+    """Merge ``{section: figures}`` into the JSON file ``path`` (other sections are kept), atomically."""
+    data = {}
+    if path.exists():
+        try:
+            data = json.loads(path.read_text())
+        except ValueError:
+            data = {}
+    data[section] = figures
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".summary.", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+NODE = NodeSpec(
+    name="recorder", logic=Recorder,
+    doc="Records every stream of the cell to <run_dir>/run.mcap (MCAP, msgpack messages, JSON schemas).",
+    inputs={"streams": Input(None, source="**", policy="all", doc="every stream of the cell, raw")},
+    outputs={"stats": Output(Diagnostics, doc="per recorded key: messages written (received) and gaps")},
+    tick_hz=TICK_HZ,
+    params={
+        "run_dir": Param("", "", f"run folder; '' = ${RUN_DIR_ENV} or recordings/<pipeline>/<UTC timestamp>/"),
+        "pipeline": Param("default", "", "pipeline name (folder name and metadata)"),
+        "pipeline_yaml": Param("", "", "the pipeline YAML text, stored in the 'pbd' metadata record"),
+        "params_json": Param("", "", "resolved parameters of every node as JSON, stored as metadata 'params'"),
+        "git_rev": Param("", "", "git revision to store; '' = detect from the repository (or 'unknown')"),
+        "include": Param(["**"], "", "key globs to record (* one chunk, ** any); relative ones are under pbd/<cell>/"),
+        "exclude": Param([], "", "key globs not to record, e.g. ['sim/truth/**']"),
+        "compression": Param(DEFAULT_COMPRESSION, "", "chunk compression", choices=tuple(COMPRESSIONS)),
+        "chunk_bytes": Param(DEFAULT_CHUNK_BYTES, "B", "uncompressed chunk size"),
+        "split_bytes": Param(0, "B", "start run_001.mcap, ... once a file holds this many bytes (0 = never)"),
+        "split_s": Param(0.0, "s", "start a new file after this much log time (0 = never)"),
+        "flush_s": Param(0.5, "s", "flush the open chunk at least this often (<= 1 s: what a kill -9 may lose)"),
+    },
+)
+
+
+# ---------------------------------------------------------------- benchmark
+
+def synthetic_depth(rng: np.random.Generator, h: int = 480, w: int = 848, unit_m: float = 0.001) -> np.ndarray:
+    """A depth frame (uint16 counts of ``unit_m``) with the statistics that matter for compression:
+    a tilted table plane and a box (0.65 .. 1.4 m), D435-like noise sigma = 3.7e-3 * z^2 m, an
+    invalid band on the left and 5 % invalid 8x8 patches."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    z = 0.8 + 0.6 * yy / h
+    z[h // 3: 2 * h // 3, w // 4: w // 2] = 0.65 + 2e-4 * xx[h // 3: 2 * h // 3, w // 4: w // 2]
+    z = z + 3.7e-3 * z * z * rng.standard_normal((h, w), dtype=np.float32)
+    d = np.round(z / unit_m).astype(np.uint16)
+    d[:, : w // 20] = 0
+    holes = rng.random((h // 8 + 1, w // 8 + 1)) < 0.05
+    d[np.repeat(np.repeat(holes, 8, 0), 8, 1)[:h, :w]] = 0
+    return d
+
+
+def _bench_payloads(rng, n_frames: int = 12):
+    """Encoded messages of one 1/30 s period of the target load, ``n_frames`` distinct variants."""
+    from schemas import DepthImage, JointState, PointCloud, TrackerFrame
+
+    fx = 430.0
+    periods = []
+    for i in range(n_frames):
+        d = synthetic_depth(rng)
+        stamp = int(i * 1e9 / 30)
+        v, u = np.nonzero(d)
+        pick = rng.choice(len(v), 100_000, replace=False)
+        z = d[v[pick], u[pick]].astype(np.float32) * 1e-3
+        pts = np.stack([(u[pick] - 423.5) * z / fx, (v[pick] - 239.5) * z / fx, z], axis=1).astype(np.float32)
+        small = []
+        for j in range(17):  # joint_states at 500 Hz
+            js = JointState(header=Header(stamp_ns=stamp + j * 2_000_000, seq=17 * i + j, frame_id="base"),
+                            name=[f"joint{k}" for k in range(7)], position=rng.standard_normal(7),
+                            velocity=rng.standard_normal(7), effort=rng.standard_normal(7))
+            small.append(("pbd/bench/sim_robot/joint_states", js))
+        for j in range(8):  # tracker at 240 Hz
+            q = rng.standard_normal((6, 4))
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            tf = TrackerFrame(header=Header(stamp_ns=stamp + j * 4_166_667, seq=8 * i + j, frame_id="tx"),
+                              sensor_names=[f"s{k}" for k in range(6)], positions=rng.standard_normal((6, 3)),
+                              orientations=q)
+            small.append(("pbd/bench/glove/liberty", tf))
+        big = [("pbd/bench/depth_camera/depth", DepthImage(header=Header(stamp_ns=stamp, seq=i, frame_id="cam"), data=d)),
+               ("pbd/bench/depth_camera/points", PointCloud(header=Header(stamp_ns=stamp, seq=i, frame_id="cam"), points=pts))]
+        periods.append([(k, schemas.type_name(m), schemas.encode(m), m.header.stamp_ns) for k, m in big + small])
+    return periods
+
+
+def bench_writer(seconds: float = 3.0, compression: str = DEFAULT_COMPRESSION, chunk_size: int = DEFAULT_CHUNK_BYTES,
+                 directory: str | os.PathLike | None = None, seed: int = 0) -> dict:
+    """Sustained write rate of :class:`McapRunWriter` alone (no Zenoh) on the target load: per 1/30 s
+    one 848x480 uint16 depth frame (814 KB, :func:`synthetic_depth`), one 100k-point float32 cloud
+    (1.2 MB) back-projected from it, 17 JointState (500 Hz) and 8 TrackerFrame (240 Hz); 12 distinct
+    frames cycled, so chunks never hold repeats. Writes for ``seconds`` (plus the final close) to
+    a temporary folder (or ``directory``) with a flush every 0.5 s of simulated time as the node does.
+
+    Returns ``recorder_mb_per_s`` (payload MB/s, 1 MB = 1e6 B), ``msgs_per_s``, ``required_mb_per_s``
+    (the 30 Hz load), ``headroom`` (ratio of the two), ``file_ratio`` (file bytes / payload bytes),
+    ``compression``, ``chunk_size``.
+    """
+    rng = np.random.default_rng(seed)
+    periods = _bench_payloads(rng)
+    period_bytes = sum(len(p) for _, _, p, _ in periods[0])
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        w = McapRunWriter(Path(tmp) / "run.mcap", {"pipeline": "bench"}, compression=compression, chunk_size=chunk_size)
+        seq: dict[str, int] = {}
+        n = nbytes = 0
+        log_ns = 1_700_000_000_000_000_000
+        i = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for key, tn, payload, stamp in periods[i % len(periods)]:
+                s = seq[key] = seq.get(key, 0) + 1
+                w.write(key, tn, payload, s, stamp, log_ns)
+                n += 1
+                nbytes += len(payload)
+            log_ns += 33_333_333
+            i += 1
+            if i % 15 == 0:
+                w.flush()
+        w.close()
+        dt = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in w.files)
+    mbps = nbytes / dt / 1e6
+    required = period_bytes * 30 / 1e6
+    return {"recorder_mb_per_s": mbps, "msgs_per_s": n / dt, "required_mb_per_s": required,
+            "headroom": mbps / required, "file_ratio": size / nbytes, "compression": compression,
+            "chunk_size": chunk_size, "seconds": dt, "messages": n}
+
+
+if __name__ == "__main__":  # python -m pbd.recorder: print the benchmark for each compression
+    for comp in ("zstd", "lz4", "none"):
+        for cs in (1 * MiB, 4 * MiB, 16 * MiB):
+            r = bench_writer(3.0, comp, cs)
+            print(f"{comp:5s} chunk {cs // MiB:2d} MiB: {r['recorder_mb_per_s']:7.1f} MB/s "
+                  f"({r['msgs_per_s']:7.0f} msg/s, headroom x{r['headroom']:.1f}, file/payload {r['file_ratio']:.2f})")

@@ -1,0 +1,603 @@
+"""Streams to rerun: ONE mapping from pbd messages to rerun entities, used live and offline.
+
+Entity paths mirror the key expressions: ``pbd/<cell>/<node>/<stream>`` -> ``/<cell>/<node>/<stream>``
+(chunks escaped with ``rr.escape_entity_path_part``); a mapping may add children below it
+(``.../position/<joint>``). Exception: :class:`schemas.SceneState` goes to ``/<cell>/scene/<body>``.
+Every sample is logged on the ``sim_time`` timeline (duration, the header stamp in ns) and, when
+known, on ``log_time`` (timestamp, the receive wall time the recorder also stores; rerun's own
+injected ``log_time``/``log_tick`` are switched off on recordings made by :func:`new_recording`).
+``/<cell>`` is declared right-handed z-up (the sim's world frame). Quaternions arrive (w, x, y, z)
+and are handed to rerun as (x, y, z, w).
+
+Mapping (see ``MAPPERS``; add a type with ``@mapper(Cls)``):
+
+===================================  ==========================================================
+PoseStamped, Pose, EndEffectorTarget  Transform3D + TransformAxes3D (children live in the pose); a
+                                     node's stream ``pose`` goes on the node's entity ``/<cell>/<node>``
+                                     so that its other streams (clouds in its frame) sit in that frame
+PoseArray, TrackerFrame              Points3D (labels = names) + per-pose axes as Arrows3D at ``.../axes``
+JointState, HandJoints, JointServo   Scalars per joint at ``.../position/<name>``
+DepthImage                           DepthImage, meter = 1 / depth_unit
+CameraInfo                           Pinhole (RDF optical frame)
+PointCloud                           Points3D
+Path                                 LineStrips3D of the waypoints if its first joints are x, y, z
+                                     (Cartesian); always Scalars length, tcp_length, planning_time_s,
+                                     waypoints (joint-space paths have nothing to draw in 3D yet)
+HoleEstimate                         Transform3D + axes at ``.../pose``, Points3D ``.../candidates``
+ObjectPose                           Transform3D + axes, Scalars ``.../fitness``, ``.../rmse``
+TaskState, Log                       TextLog (+ Scalars ``.../progress`` for TaskState)
+Diagnostics                          Scalars ``.../latency_{p50,p99,max}_s``, ``.../level``
+Scalar                               Scalars
+SceneState                           Transform3D + axes per body at ``/<cell>/scene/<body>``
+GripperState                         Scalars ``.../opening``, ``.../force``, ``.../grasped``
+Contacts                             Points3D at the contact positions (labels = pairs)
+anything else                        TextLog: type name + top-level text/number fields (summary_line)
+undecodable payload                  TextLog: the type name and the decode error (never raises)
+===================================  ==========================================================
+
+Live (:data:`NODE`, ``mode`` save | serve | none) each sample is logged as it arrives; offline
+(:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import re
+import signal
+import subprocess
+import weakref
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import rerun as rr
+
+import schemas
+from schemas import (
+    CameraInfo, Contacts, DepthImage, Diagnostics, EndEffectorTarget, GripperState, HandJoints, HoleEstimate,
+    JointServo, JointState, Log, ObjectPose, Path as PathMsg, PointCloud, Pose, PoseArray, PoseStamped, Scalar,
+    SceneState, SchemaError, TaskState, TrackerFrame,
+)
+
+from .mcap_io import key_matches, read_messages, read_metadata
+from .node import Input, Logic, NodeSpec, Param
+from .recorder import cell_pattern, resolve_run_dir
+
+log = logging.getLogger("pbd.rerun_mirror")
+
+APP_ID = "pbd"
+SIM_TIME = "sim_time"
+LOG_TIME = "log_time"
+AXIS_M = 0.05  # length of the axes drawn at a pose (m)
+POINT_RADIUS_M = 0.002  # radius of cloud points (m)
+MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
+_AXIS_RGB = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
+_LEVELS = ((40, rr.TextLogLevel.ERROR), (30, rr.TextLogLevel.WARN), (20, rr.TextLogLevel.INFO))
+
+
+# ---------------------------------------------------------------- paths and conversions
+
+@lru_cache(maxsize=4096)
+def entity_path(key: str) -> str:
+    """``pbd/<cell>/<node>/<stream>`` -> ``/<cell>/<node>/<stream>`` (each chunk escaped)."""
+    parts = key.split("/")
+    if parts and parts[0] == "pbd":
+        parts = parts[1:]
+    return "/" + "/".join(rr.escape_entity_path_part(p) for p in parts if p)
+
+
+@lru_cache(maxsize=65536)
+def child(ent: str, *names: str) -> str:
+    return ent + "".join("/" + rr.escape_entity_path_part(n) for n in names)
+
+
+def xyzw(q_wxyz) -> np.ndarray:
+    """(w, x, y, z) -> (x, y, z, w), for one quaternion or an (k, 4) array."""
+    return np.asarray(q_wxyz, np.float64)[..., [1, 2, 3, 0]]
+
+
+def quat_matrices(q_wxyz) -> np.ndarray:
+    """Rotation matrices (k, 3, 3) of unit quaternions (k, 4) in (w, x, y, z)."""
+    q = np.asarray(q_wxyz, np.float64).reshape(-1, 4)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def axes_arrows(positions, orientations_wxyz, length: float = AXIS_M) -> rr.Arrows3D:
+    """x, y, z axes (red, green, blue) of k poses as one batch of 3k arrows."""
+    p = np.asarray(positions, np.float64).reshape(-1, 3)
+    R = quat_matrices(orientations_wxyz)
+    vectors = np.swapaxes(R, 1, 2).reshape(-1, 3) * length  # rows: R[i,:,0], R[i,:,1], R[i,:,2]
+    return rr.Arrows3D(origins=np.repeat(p, 3, axis=0), vectors=vectors, colors=np.tile(_AXIS_RGB, (len(p), 1)))
+
+
+def transform(pose: Pose) -> rr.Transform3D:
+    return rr.Transform3D(translation=pose.position, quaternion=rr.Quaternion(xyzw=xyzw(pose.orientation)))
+
+
+def summary_line(msg: Any, limit: int = 200) -> str:
+    """The type name of a message plus its top-level text, number and flag fields, e.g.
+    ``pbd.Stop/1 reason='operator'`` (the mirror's line for types without a mapping)."""
+    if not hasattr(msg, "__msg_fields__"):
+        return type(msg).__name__
+    parts = [f"{n}={getattr(msg, n)!r}" for n, (kind, _) in msg.__msg_fields__
+             if kind in ("str", "int", "float", "bool") and getattr(msg, n) not in ("", None)]
+    line = " ".join([schemas.type_name(msg)] + parts)
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def new_recording(application_id: str = APP_ID, recording_id: str | None = None) -> rr.RecordingStream:
+    """A recording stream with rerun's own wall-clock ``log_time``/``log_tick`` injection off
+    (the mirror sets ``log_time`` from the receive time itself)."""
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    return rec
+
+
+def log_static(rec: rr.RecordingStream, entity: str, *archetypes) -> None:
+    """Log timeless data (meshes, the static scene) at ``entity``."""
+    rec.log(entity, *archetypes, static=True)
+
+
+# ---------------------------------------------------------------- the mirror
+
+class Mirror:
+    """Maps messages onto one recording stream. ``batch_scalars``: buffer scalars per entity and
+    send them as columns (offline conversion); otherwise every call logs at once (live)."""
+
+    BATCH_ROWS = 4096
+
+    def __init__(self, rec: rr.RecordingStream, batch_scalars: bool = False):
+        self.rec = rec
+        self.batch = batch_scalars
+        self.errors = 0
+        self._cells: set[str] = set()
+        self._buf: dict[str, tuple[list, list, list]] = {}
+        self._stamp = 0
+        self._log_ns: int | None = None
+        self._has_log_time = False
+
+    # -- operations the mappers use
+    def log(self, ent: str, *archetypes) -> None:
+        self.rec.log(ent, *archetypes)
+
+    def scalar(self, ent: str, value: float) -> None:
+        if not self.batch:
+            self.rec.log(ent, rr.Scalars(float(value)))
+            return
+        b = self._buf.get(ent)
+        if b is None:
+            b = self._buf[ent] = ([], [], [])
+        b[0].append(self._stamp)
+        b[1].append(self._log_ns)
+        b[2].append(float(value))
+        if len(b[2]) >= self.BATCH_ROWS:
+            self._send(ent)
+
+    def scalars(self, ent: str, names, values) -> None:
+        """One scalar per name at ``<ent>/<name>``."""
+        for n, v in zip(names, np.asarray(values, np.float64).tolist()):
+            self.scalar(child(ent, n), v)
+
+    def _send(self, ent: str) -> None:
+        stamps, logs, vals = self._buf.pop(ent)
+        idx = [rr.TimeColumn(SIM_TIME, duration=np.array(stamps, dtype="timedelta64[ns]"))]
+        if all(t is not None for t in logs):
+            idx.append(rr.TimeColumn(LOG_TIME, timestamp=np.array(logs, dtype="datetime64[ns]")))
+        self.rec.send_columns(ent, indexes=idx, columns=rr.Scalars.columns(scalars=np.array(vals)))
+
+    def flush(self) -> None:
+        """Send buffered scalar columns."""
+        for ent in list(self._buf):
+            self._send(ent)
+
+    # -- entry points
+    def _set_time(self, key: str, stamp_ns: int, log_time_ns: int | None) -> None:
+        cell = key.split("/")[1] if key.startswith("pbd/") and key.count("/") >= 2 else None
+        if cell is not None and cell not in self._cells:
+            self._cells.add(cell)
+            log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP)
+        self._stamp, self._log_ns = int(stamp_ns), log_time_ns
+        self.rec.set_time(SIM_TIME, duration=np.timedelta64(int(stamp_ns), "ns"))
+        if log_time_ns is not None:
+            self.rec.set_time(LOG_TIME, timestamp=np.datetime64(int(log_time_ns), "ns"))
+            self._has_log_time = True
+        elif self._has_log_time:  # set_time is sticky: don't leave the previous sample's time
+            self.rec.disable_timeline(LOG_TIME)
+            self._has_log_time = False
+
+    def log_sample(self, key: str, msg: Any, stamp_ns: int | None = None, log_time_ns: int | None = None) -> None:
+        """Log a decoded message received on ``key``. ``stamp_ns`` defaults to its header stamp."""
+        if stamp_ns is None:
+            hdr = getattr(msg, "header", None)
+            stamp_ns = getattr(hdr, "stamp_ns", 0) or 0
+        self._set_time(key, stamp_ns, log_time_ns)
+        ent = entity_path(key)
+        fn = MAPPERS.get(type(msg))
+        try:
+            if fn is None:
+                self.log(ent, rr.TextLog(summary_line(msg), level=rr.TextLogLevel.DEBUG))
+            else:
+                fn(self, ent, msg)
+        except Exception as e:  # a bug in one mapping must not take the mirror down
+            self.errors += 1
+            if self.errors <= 10 or self.errors % 1000 == 0:
+                log.warning("rerun mirror: cannot map %s on %s: %s (%d errors)", type(msg).__name__, key, e, self.errors)
+            self.log(ent, rr.TextLog(f"{type(msg).__name__}: not mirrored ({e})", level=rr.TextLogLevel.WARN))
+
+    def log_raw(self, key: str, payload: bytes, type_name: str | None, stamp_ns: int | None,
+                log_time_ns: int | None = None) -> bool:
+        """Decode and log a raw sample; an undecodable one becomes a TextLog line. True if decoded."""
+        try:
+            msg = schemas.decode(payload)
+        except SchemaError as e:
+            self._set_time(key, stamp_ns or 0, log_time_ns)
+            self.log(entity_path(key), rr.TextLog(f"{type_name or 'untyped payload'} ({len(payload)} B): {e}",
+                                                  level=rr.TextLogLevel.WARN))
+            return False
+        self.log_sample(key, msg, stamp_ns if stamp_ns else None, log_time_ns)
+        return True
+
+
+_MIRRORS: "weakref.WeakKeyDictionary[rr.RecordingStream, Mirror]" = weakref.WeakKeyDictionary()
+
+
+def log_sample(rec: rr.RecordingStream, key: str, msg: Any, stamp_ns: int | None = None,
+               log_time_ns: int | None = None) -> None:
+    """Log one decoded message received on ``key`` to ``rec`` (see the module's mapping table)."""
+    m = _MIRRORS.get(rec)
+    if m is None:
+        m = _MIRRORS[rec] = Mirror(rec)
+    m.log_sample(key, msg, stamp_ns, log_time_ns)
+
+
+# ---------------------------------------------------------------- the mapping
+
+MAPPERS: dict[type, Callable[[Mirror, str, Any], None]] = {}
+
+
+def mapper(*classes):
+    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes."""
+
+    def reg(fn):
+        for c in classes:
+            MAPPERS[c] = fn
+        return fn
+
+    return reg
+
+
+@mapper(Pose)
+def _pose(m: Mirror, ent, msg: Pose):
+    m.log(ent, transform(msg), rr.TransformAxes3D(AXIS_M))
+
+
+@mapper(PoseStamped)
+def _pose_stamped(m: Mirror, ent, msg: PoseStamped):
+    # Convention: a node's stream named ``pose`` is the pose of the node's own frame (a sensor's
+    # T_base_<sensor>), so it is logged on the node's entity and every other stream of that node
+    # (a point cloud in the sensor frame, say) is drawn in place.
+    if ent.rsplit("/", 1)[-1] == "pose" and ent.count("/") == 3:
+        ent = ent.rsplit("/", 1)[0]
+    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+
+
+@mapper(EndEffectorTarget)
+def _ee_target(m: Mirror, ent, msg: EndEffectorTarget):
+    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+    m.scalar(child(ent, "gripper_opening"), msg.gripper_opening)
+
+
+@mapper(PoseArray)
+def _pose_array(m: Mirror, ent, msg: PoseArray):
+    m.log(ent, rr.Points3D(msg.positions, labels=msg.names, radii=MARKER_RADIUS_M))
+    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
+
+
+@mapper(TrackerFrame)
+def _tracker(m: Mirror, ent, msg: TrackerFrame):
+    m.log(ent, rr.Points3D(msg.positions, labels=msg.sensor_names, radii=MARKER_RADIUS_M))
+    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
+
+
+@mapper(JointState, HandJoints)
+def _joints(m: Mirror, ent, msg):
+    m.scalars(child(ent, "position"), msg.name, msg.position)
+
+
+@mapper(JointServo)
+def _servo(m: Mirror, ent, msg: JointServo):
+    m.scalars(child(ent, "position"), msg.joint_names, msg.position)
+
+
+@mapper(DepthImage)
+def _depth(m: Mirror, ent, msg: DepthImage):
+    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit))
+
+
+@mapper(CameraInfo)
+def _camera_info(m: Mirror, ent, msg: CameraInfo):
+    m.log(ent, rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy], width=msg.width,
+                          height=msg.height, camera_xyz=rr.ViewCoordinates.RDF))
+
+
+@mapper(PointCloud)
+def _cloud(m: Mirror, ent, msg: PointCloud):
+    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M))
+
+
+@mapper(PathMsg)
+def _path(m: Mirror, ent, msg: PathMsg):
+    if [n.lower() for n in msg.joint_names[:3]] == ["x", "y", "z"] and len(msg.waypoints):
+        m.log(ent, rr.LineStrips3D([msg.waypoints[:, :3]]))
+    m.scalar(child(ent, "length"), msg.length)
+    m.scalar(child(ent, "tcp_length"), msg.tcp_length)
+    m.scalar(child(ent, "planning_time_s"), msg.planning_time_s)
+    m.scalar(child(ent, "waypoints"), len(msg.waypoints))
+
+
+@mapper(HoleEstimate)
+def _hole(m: Mirror, ent, msg: HoleEstimate):
+    m.log(child(ent, "pose"), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+    m.log(child(ent, "candidates"), rr.Points3D(msg.candidates, radii=MARKER_RADIUS_M,
+                                                labels=[f"{r:.2f}" for r in msg.area_ratios.tolist()]))
+    m.scalar(child(ent, "found"), float(msg.found))
+    m.scalar(child(ent, "inliers"), msg.inliers)
+
+
+@mapper(ObjectPose)
+def _object_pose(m: Mirror, ent, msg: ObjectPose):
+    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+    m.scalar(child(ent, "fitness"), msg.fitness)
+    m.scalar(child(ent, "rmse"), msg.rmse)
+
+
+@mapper(TaskState)
+def _task(m: Mirror, ent, msg: TaskState):
+    m.log(ent, rr.TextLog(f"{msg.state}: {msg.detail}" if msg.detail else msg.state, level=rr.TextLogLevel.INFO))
+    m.scalar(child(ent, "progress"), msg.progress)
+
+
+@mapper(Log)
+def _log(m: Mirror, ent, msg: Log):
+    level = next((lv for n, lv in _LEVELS if msg.level >= n), rr.TextLogLevel.DEBUG)
+    m.log(ent, rr.TextLog(f"[{msg.node}] {msg.text}" if msg.node else msg.text, level=level))
+
+
+@mapper(Diagnostics)
+def _diag(m: Mirror, ent, msg: Diagnostics):
+    m.scalar(child(ent, "latency_p50_s"), msg.latency_p50_s)
+    m.scalar(child(ent, "latency_p99_s"), msg.latency_p99_s)
+    m.scalar(child(ent, "latency_max_s"), msg.latency_max_s)
+    m.scalar(child(ent, "level"), msg.level)
+    if msg.level and msg.message:
+        m.log(child(ent, "message"), rr.TextLog(msg.message, level=rr.TextLogLevel.WARN if msg.level == 1
+                                                else rr.TextLogLevel.ERROR))
+
+
+@mapper(Scalar)
+def _scalar(m: Mirror, ent, msg: Scalar):
+    m.scalar(ent, msg.value)
+
+
+@mapper(SceneState)
+def _scene(m: Mirror, ent, msg: SceneState):
+    root = "/" + ent.split("/")[1] + "/scene"
+    pos, quats = msg.positions, xyzw(msg.orientations)
+    for i, body in enumerate(msg.body_names):
+        m.log(child(root, body), rr.Transform3D(translation=pos[i], quaternion=rr.Quaternion(xyzw=quats[i])),
+              rr.TransformAxes3D(AXIS_M))
+
+
+@mapper(GripperState)
+def _gripper(m: Mirror, ent, msg: GripperState):
+    m.scalar(child(ent, "opening"), msg.opening)
+    m.scalar(child(ent, "force"), msg.force)
+    m.scalar(child(ent, "grasped"), float(msg.grasped))
+
+
+@mapper(Contacts)
+def _contacts(m: Mirror, ent, msg: Contacts):
+    m.log(ent, rr.Points3D(msg.positions, labels=msg.pairs, radii=MARKER_RADIUS_M))
+
+
+# ---------------------------------------------------------------- static scene
+
+def log_scene_hook(rec, cell: str, target: str, args_json: str = "{}") -> None:
+    """Call ``module:function(rec, "/<cell>", **json.loads(args_json))`` to log static geometry."""
+    import importlib
+    import json
+
+    if not target:
+        return
+    mod, _, fn = target.partition(":")
+    kwargs = json.loads(args_json or "{}")
+    getattr(importlib.import_module(mod), fn)(rec, f"/{cell}", **kwargs)
+
+
+def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
+    """(cell, scene, scene_args) of the recorded pipeline's rerun mirror, if it had a scene hook."""
+    import yaml
+
+    text = meta.get("pbd", {}).get("pipeline_yaml")
+    if not text:
+        return None
+    try:
+        raw = yaml.safe_load(text)
+        for n in (raw.get("nodes") or {}).values():
+            if n.get("type") == "rerun_mirror" and (n.get("params") or {}).get("scene"):
+                return raw.get("cell", raw.get("name", "cell")), n["params"]["scene"], n["params"].get("scene_args", "{}")
+    except Exception:
+        return None
+    return None
+
+
+# ---------------------------------------------------------------- offline
+
+def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None) -> dict:
+    """Convert a recording (one file or the list of a split run's files) to a rerun ``.rrd``
+    through the same mapping as the live mirror. Returns ``messages``, ``undecodable``, ``errors``."""
+    paths = [mcap_path] if isinstance(mcap_path, (str, Path)) else list(mcap_path)
+    if recording_id is None:
+        recording_id = read_metadata(paths[0]).get("pbd", {}).get("run_id") or None
+    rrd_path = Path(rrd_path)
+    rrd_path.parent.mkdir(parents=True, exist_ok=True)
+    rec = new_recording(application_id, recording_id)
+    rec.save(rrd_path)
+    m = Mirror(rec, batch_scalars=True)
+    n = bad = 0
+    scene = _recorded_scene(read_metadata(paths[0]))
+    try:
+        if scene is not None:
+            log_scene_hook(rec, *scene)
+        for msg in read_messages(paths if len(paths) > 1 else paths[0]):
+            n += 1
+            if not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns):
+                bad += 1
+        m.flush()
+        rec.flush()
+    finally:
+        rec.disconnect()
+    return {"messages": n, "undecodable": bad, "errors": m.errors, "path": str(rrd_path)}
+
+
+# ---------------------------------------------------------------- the node
+
+_MEMORY = re.compile(r"^\s*\d+(\.\d+)?\s*(%|[KMGT]i?B|B)\s*$", re.IGNORECASE)
+
+
+try:  # resolved at import: after fork() the child must not dlopen
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):
+    _prctl = None
+
+
+def _die_with_parent():  # runs in the web viewer child before exec: SIGTERM it if the mirror dies
+    if _prctl is not None:
+        _prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+def rerun_cli_binary() -> str:
+    """The rerun CLI executable shipped with the SDK (run directly, so that terminating it and
+    the parent-death signal reach the viewer process itself, not a Python wrapper)."""
+    import rerun_cli
+
+    exe = os.environ.get("RERUN_CLI_PATH") or str(Path(rerun_cli.__file__).with_name("rerun"))
+    if not os.path.exists(exe):
+        raise FileNotFoundError(f"rerun CLI not found at {exe}")
+    return exe
+
+
+class RerunMirror(Logic):
+    def __init__(self, params):
+        super().__init__(params)
+        p = params
+        if not _MEMORY.match(p.memory_limit):
+            raise ValueError(f"rerun_mirror: memory_limit must look like '25%' or '1GB', got {p.memory_limit!r}")
+        self.include = [cell_pattern(x) for x in p.include]
+        self.exclude = [cell_pattern(x) for x in p.exclude]
+        self._keep: dict[str, bool] = {}
+        self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
+        self._last_stamp: dict[str, int] = {}
+        self._web = None
+        self.rec = None
+        self.mirror = None
+        self.target = ""
+        if p.mode == "none":
+            return
+        if p.mode == "save":
+            path = Path(p.path) if p.path else resolve_run_dir(p.run_dir, p.pipeline) / "run.rrd"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec = new_recording(APP_ID, recording_id=path.parent.name)
+            self.rec.save(path)
+            self.target = str(path)
+        else:  # serve, loopback only: the gRPC server in-process, the web viewer from the rerun CLI
+            self.rec = new_recording(APP_ID)
+            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=p.grpc_port, server_memory_limit=p.memory_limit)
+            self.rec.set_sinks(sink)
+            self.target = sink.uri
+            if p.web_port:
+                self._web = subprocess.Popen(
+                    [rerun_cli_binary(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
+                     str(p.web_port), sink.uri],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                    preexec_fn=_die_with_parent)
+                self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
+        self.mirror = Mirror(self.rec)
+        self._scene_done = not p.scene
+        log.info("rerun mirror: %s %s", p.mode, self.target)
+
+    def _log_scene(self, key: str):
+        """Log the static scene once, under ``/<cell>`` (the cell's name from the first key)."""
+        self._scene_done = True
+        cell = key.split("/")[1] if key.startswith("pbd/") else "cell"
+        try:
+            log_scene_hook(self.rec, cell, self.params.scene, self.params.scene_args)
+        except Exception as e:  # a broken hook must not take the mirror down
+            log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
+
+    def _wants(self, key):
+        k = self._keep.get(key)
+        if k is None:
+            k = self._keep[key] = (any(key_matches(x, key) for x in self.include)
+                                   and not any(key_matches(x, key) for x in self.exclude))
+        return k
+
+    def on_message(self, input, s):
+        if self.mirror is None or not self._wants(s.key):
+            return None
+        if not self._scene_done:
+            self._log_scene(s.key)
+        if self._min_dt_ns and s.stamp_ns is not None:
+            last = self._last_stamp.get(s.key)
+            if last is not None and 0 <= s.stamp_ns - last < self._min_dt_ns:
+                return None
+            self._last_stamp[s.key] = s.stamp_ns
+        self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
+        return None
+
+    def close(self):
+        if self.rec is not None:
+            try:
+                self.rec.flush(timeout_sec=5.0)
+            finally:
+                self.rec.disconnect()
+        if self._web is not None:
+            self._web.terminate()
+            try:
+                self._web.wait(5)
+            except subprocess.TimeoutExpired:
+                self._web.kill()
+                self._web.wait()
+        return None
+
+
+NODE = NodeSpec(
+    name="rerun_mirror", logic=RerunMirror,
+    doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer).",
+    inputs={"streams": Input(None, source="**", policy="latest", queue=64,
+                             doc="every stream, raw; a slow viewer drops the oldest rather than stall the cell")},
+    params={
+        "mode": Param("save", "", "save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
+                      choices=("save", "serve", "none")),
+        "run_dir": Param("", "", "run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/"),
+        "pipeline": Param("default", "", "pipeline name (run folder)"),
+        "path": Param("", "", "explicit .rrd path for save (overrides run_dir)"),
+        "grpc_port": Param(9876, "1", "serve: gRPC port on 127.0.0.1"),
+        "web_port": Param(9090, "1", "serve: web viewer port on 127.0.0.1 (0 = no web viewer)"),
+        "memory_limit": Param("25%", "", "serve: memory the gRPC server buffers for late viewers ('25%', '1GB')"),
+        "include": Param(["**"], "", "key globs to mirror; relative ones are under pbd/<cell>/"),
+        "exclude": Param([], "", "key globs not to mirror"),
+        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time (0 = every message); the MCAP keeps everything"),
+        "scene": Param("", "", "'module:function(rec, root, **scene_args)' logging the static scene (meshes) once"),
+        "scene_args": Param("{}", "", "JSON object of keyword arguments for the scene function"),
+    },
+)
