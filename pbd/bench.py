@@ -261,7 +261,10 @@ def run(what: str, seconds: float = 3.0) -> dict:
 
         return bench_sim(seconds)
     if what == "camera":
+        from sim.bench import bench_cell_camera
         from sim.camera import bench_camera
 
-        return bench_camera(seconds)
+        out = bench_camera(seconds)
+        out.update(bench_cell_camera(min(seconds, 2.0)))
+        return out
     raise ValueError(what)

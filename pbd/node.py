@@ -523,14 +523,20 @@ def main(argv=None):
     cfg = json.loads(os.environ[CONFIG_ENV])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
-    spec = load_spec(cfg["type"])
-    runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"))
+    stop_requested = threading.Event()
+    runner = None
 
-    def on_signal(signum, frame):
-        runner.stop()
+    def on_signal(signum, frame):  # installed before the liveliness token exists: no window for a default kill
+        stop_requested.set()
+        if runner is not None:
+            runner.stop()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    spec = load_spec(cfg["type"])
+    runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"))
+    if stop_requested.is_set():
+        runner.stop()
     try:
         runner.run()
     except FatalError as e:

@@ -72,3 +72,34 @@ def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 
 
 if __name__ == "__main__":
     print(json.dumps(bench_sim(), indent=2))
+
+
+def bench_cell_camera(seconds: float = 2.0, seed: int = 0) -> dict:
+    """The depth camera in the full cell, as the node runs it: pose the scene from the sim's qpos while the arm
+    moves, render, apply the D435 model, make the stride-2 point cloud. Frames per second per mode (one thread)."""
+    from sim.camera import D435Params, DepthRenderer, depth_to_points
+
+    cell = build_cell(CellParams(), seed=seed)
+    robot = SimRobot(cell, seed=seed)
+    ts, P = _bench_trajectory(robot, 4.0)
+    robot.set_trajectory(ts, P)
+    qs = []
+    for _ in range(120):
+        robot.step(16)
+        qs.append(robot.state().qpos)
+    out = {}
+    cam = D435Params()
+    for mode in ("848x480", "424x240"):
+        r = DepthRenderer(cell.model(), cell.camera_name, mode=mode, params=cam)
+        intr = cam.intrinsics(mode)
+        rng = np.random.default_rng(seed)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            r.set_qpos(qs[n % len(qs)])
+            depth = r.render(rng)
+            depth_to_points(depth, intr, stride=2)
+            n += 1
+        out[f"fps_{mode}_cell"] = n / (time.perf_counter() - t0)
+        out[f"valid_fraction_{mode}_cell"] = float((depth > 0).mean())
+        r.close()
+    return out

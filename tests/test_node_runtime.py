@@ -188,3 +188,64 @@ def test_diagnostics_and_liveliness(router, node):
     finally:
         sub.undeclare()
         s.close()
+
+
+class Spinner(Logic):
+    def __init__(self, params):
+        super().__init__(params)
+        self.ticks = 0
+        self.seen = []
+
+    def on_tick(self):
+        self.ticks += 1
+
+    def on_message(self, input, msg):
+        self.seen.append(msg.value)
+
+
+SPIN = NodeSpec(name="spin", logic=Spinner, inputs={"command": Input(Scalar, source="src/command", policy="all")},
+                params={"tick_hz": Param(-1.0, "Hz", "as fast as possible")})
+
+
+def test_ticking_as_fast_as_possible_still_handles_inputs(router):
+    runner = NodeRunner(SPIN, "spin", "t", endpoint=router.endpoint)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        for i in range(1, 11):
+            _pub(s, "pbd/t/src/command", i, i)
+        assert _wait(lambda: len(runner.logic.seen) == 10)
+        assert runner.logic.ticks > 100
+    finally:
+        s.close()
+        runner.stop()
+        th.join(3)
+
+
+def test_node_process_stops_within_2s_on_sigterm_and_sigint(router):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests.e2e import ROOT
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        cfg = {"type": "smoke:TRANSFORM", "name": "transform", "cell": "t", "params": {}, "inputs": {}}
+        env = dict(os.environ, PBD_NODE_CONFIG=json.dumps(cfg), PBD_ROUTER=router.endpoint, PYTHONPATH=str(ROOT))
+        p = subprocess.Popen([sys.executable, "-m", "pbd.node"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        s = bus.open_client(router.endpoint)
+        try:
+            assert _wait(lambda: any(r.ok for r in s.liveliness().get("pbd/t/transform/alive", timeout=0.5)), 20)
+            t0 = time.monotonic()
+            p.send_signal(sig)
+            assert p.wait(5) == 0
+            assert time.monotonic() - t0 < 2.0
+        finally:
+            s.close()
+            if p.poll() is None:
+                p.kill()

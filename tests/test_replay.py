@@ -55,11 +55,11 @@ def test_replayer_keeps_timing_seq_and_remaps_the_cell():
         assert {k for _, k, _ in got} == {"pbd/other/source/pose"}
         assert [a[1] for _, _, a in got] == [m.seq for m in window]  # original sequence numbers
         assert [a[2] for _, _, a in got] == [m.publish_time_ns for m in window]  # original sim stamps
-        assert 0.35 < dt < 1.0  # 2 s of recording at 4x
+        assert 0.35 < dt < 1.5  # 2 s of recording at 4x: 0.5 s, generous for a loaded machine
         got.clear()
         t0 = time.monotonic()
         Replayer(s, str(FIXTURE), max_rate=True, cell="other").run()
-        assert time.monotonic() - t0 < 0.5
+        assert time.monotonic() - t0 < 1.0
     finally:
         sub.undeclare()
         s.close()

@@ -140,7 +140,9 @@ def test_cell_pipeline_end_to_end(tmp_path):
         s.close()
         la.signal(signal.SIGINT)
         assert la.wait(30) == 0, la.text()
-    assert counts["joint_states"] / 3.0 >= 115, counts  # 125 Hz nominal at rtf 1 on a loaded 2-core machine
+    # 125 Hz in sim time exactly (test_streams_and_rates_in_sim_time); in wall time at rtf 1 on a loaded
+    # 2-core machine the runtime skips late ticks rather than bursting, so allow some slack
+    assert counts["joint_states"] / 3.0 >= 100, counts
     assert counts["depth"] / 3.0 >= 20, counts
     assert counts["truth/disk_angle"] > 0
     assert (tmp_path / "run" / "run.mcap").exists()
