@@ -10,7 +10,7 @@ Produces, each stamped with the sim time of the rendered state:
   ``points``      pbd.PointCloud  float32 XYZ (m) in the optical frame ``d435_optical`` (z forward, x right,
                                   y down), every ``points_stride``-th pixel of each row and column
   ``pose``        pbd.PoseStamped T_base_d435_optical
-Noise is seeded per frame from ``seed`` and the frame index: same inputs and seed give the same frames.
+Noise is seeded from ``seed`` and the rendered state's stamp: same inputs and seed give the same frames.
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ class DepthCameraLogic(Logic):
             log.error("scene state has %d qpos, the model %d", len(msg.qpos), r.data.qpos.shape[0])
             return None
         r.set_qpos(msg.qpos)
-        rng = np.random.default_rng([self.params.seed, self.frame])
+        rng = np.random.default_rng([self.params.seed, msg.header.stamp_ns])  # a function of the input only
         self.frame += 1
         depth = r.render(rng)
         T = r.camera_pose()
@@ -94,7 +94,7 @@ class DepthCameraLogic(Logic):
 
 
 NODE = NodeSpec(
-    name="depth_camera", logic=DepthCameraLogic,
+    name="depth_camera", logic=DepthCameraLogic, role="renderer",
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0)},
     outputs={
         "depth": Output(DepthImage, express=False),

@@ -49,7 +49,7 @@ class SimRobotLogic(Logic):
     def __init__(self, params):
         super().__init__(params)
         self.cell = build_cell(CellParams(), seed=params.cell_seed)
-        self.robot = SimRobot(self.cell, seed=params.seed, timestep=params.timestep)
+        self.robot = SimRobot(self.cell, seed=params.seed)
         self.dt = self.robot.dt
         self.sim_per_tick = params.rtf / params.tick_hz if params.rtf > 0 and params.tick_hz > 0 else params.afap_step_s
         self._carry = 0.0
@@ -147,7 +147,7 @@ class SimRobotLogic(Logic):
         if t + 1e-12 >= self._next_state:
             self._next_state = max(self._next_state + 1.0 / p.state_hz, t)
             st = r.state()
-            out.append(("state", SceneState(header=h("world"), cell=self.cell.id, qpos=st.qpos,
+            out.append(("state", SceneState(header=h("base"), cell=self.cell.id, qpos=st.qpos,
                                             body_names=list(st.body_names), positions=st.body_poses[:, :3],
                                             orientations=st.body_poses[:, 3:])))
         if p.truth_hz > 0 and t + 1e-12 >= self._next_truth:
@@ -172,7 +172,7 @@ class SimRobotLogic(Logic):
             ("truth/disk_angle", Scalar(header=h(), value=tr.disk_angle, unit="rad")),
             ("truth/contacts", Contacts(header=h(), pairs=[f"{x.body1}|{x.body2}" for x in c],
                                         forces=np.array([x.normal_force for x in c], float),
-                                        positions=np.zeros((len(c), 3)))),
+                                        positions=np.array([x.position for x in c], float).reshape(-1, 3))),
         ]
 
     def _status(self):
@@ -184,7 +184,7 @@ class SimRobotLogic(Logic):
 
 
 NODE = NodeSpec(
-    name="sim_robot", logic=SimRobotLogic,
+    name="sim_robot", logic=SimRobotLogic, tick_catch_up_s=0.25,
     inputs={
         "trajectory": Input(JointTrajectory, policy="all", required=False, doc="joint trajectory (preempts the tail)"),
         "servo": Input(JointServo, policy="latest", queue=1, required=False, doc="streamed joint target"),
@@ -205,7 +205,6 @@ NODE = NodeSpec(
         "tick_hz": Param(125.0, "Hz", "publication rate of joint_states and friends; -1: as fast as possible"),
         "rtf": Param(1.0, "1", "real-time factor (sim s per wall s); 0: afap_step_s per tick"),
         "afap_step_s": Param(0.008, "s", "sim time per tick when rtf is 0"),
-        "timestep": Param(0.002, "s", "MuJoCo time step"),
         "cell_seed": Param(0, "1", "seed of the cell description (disk angle, sample heights); renderers must match"),
         "seed": Param(0, "1", "seed of the next cycles' disk angles"),
         "state_hz": Param(60.0, "Hz", "rate of the scene state for renderers (sim time)"),

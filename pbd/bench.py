@@ -231,8 +231,8 @@ def bench_recorder_live(pipeline: str = "pipelines/cell.yaml", seconds: float = 
                 la.stop()
         with open(os.path.join(tmp, "summary.json")) as f:
             summary = json.load(f)
-        d = info(os.path.join(tmp, "run.mcap"))
-        size = os.path.getsize(os.path.join(tmp, "run.mcap"))
+        d = info(os.path.join(tmp, "run.mcap"))  # every part of the run
+        size = d["size_bytes"]
     rec = summary.get("recorder", {})
     streams = rec.get("streams", {})
     depth = {k: v for k, v in streams.items() if k.endswith("/depth")}

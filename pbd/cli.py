@@ -25,8 +25,10 @@ def cmd_launch(args):
     only = args.only.split(",") if args.only else None
     p = _load(args, args.pipeline, overrides=args.set, only=only)
     replace = args.replace.split(",") if args.replace else None
-    if replace and not args.replay:
-        print("--replace needs --replay RUN.mcap", file=sys.stderr)
+    if bool(replace) != bool(args.replay):
+        print("--replay RUN.mcap and --replace N1,N2 go together: the recorded outputs of the replaced nodes "
+              "stand in for them (replaying everything would put two publishers on every live stream)",
+              file=sys.stderr)
         return 2
     try:
         return launch(p, duration=args.duration, record_dir=args.record, record=not args.no_record,
@@ -68,7 +70,8 @@ def cmd_info(args):
 def cmd_rerun(args):
     from .rerun_mirror import mcap_to_rrd
 
-    out = args.output or os.path.join(os.path.dirname(os.path.abspath(args.run)), "run.rrd")
+    # default next to the recording, never over the live mirror's run.rrd
+    out = args.output or os.path.join(os.path.dirname(os.path.abspath(args.run)), "run.offline.rrd")
     mcap_to_rrd(args.run, out)
     print(out)
     return 0

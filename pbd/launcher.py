@@ -12,7 +12,6 @@ then SIGKILL after the node's stop timeout. Children die with the launcher
 from __future__ import annotations
 
 import ctypes
-import datetime
 import json
 import os
 import signal
@@ -24,29 +23,15 @@ import time
 from . import bus, node as node_mod
 from .pipeline import NodeConfig, Pipeline
 
-SINK_TYPES = ("recorder", "rerun_mirror")
-_libc = None
+try:  # resolved here, at import: after fork() in a threaded parent the child must not dlopen
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):
+    _prctl = None
 
 
-def _set_pdeathsig():
-    global _libc
-    try:
-        _libc = _libc or ctypes.CDLL("libc.so.6", use_errno=True)
-        _libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def git_revision(root: str) -> str:
-    try:
-        rev = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        if rev.returncode != 0:
-            return "unknown"
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return rev.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+def _set_pdeathsig():  # runs in the child between fork and exec
+    if _prctl is not None:
+        _prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the launcher
 
 
 class _Child:
@@ -85,23 +70,24 @@ class Launcher:
                 raise ValueError(f"--replace names node {r!r}, which is not in {pipeline.path}")
             del nodes[r]
         self.replay_path = replay
-        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        self.run_dir = os.path.abspath(record_dir or os.path.join("recordings", pipeline.name, stamp))
         from .pipeline import repo_root
+        from .recorder import git_revision, resolve_run_dir
 
+        has_sinks = any(n.spec.sink for n in nodes.values())
+        # one run folder for all sinks; a new one (never an existing run) unless --record names it
+        self.run_dir = str(resolve_run_dir(record_dir or "", pipeline.name, create=has_sinks))
         rev = git_revision(repo_root())
         for n in nodes.values():
-            if n.type in SINK_TYPES:
-                n.params.setdefault("run_dir", self.run_dir)
-                if record_dir:
-                    n.params["run_dir"] = self.run_dir
+            if n.spec.sink:
+                n.params["run_dir"] = self.run_dir
                 if "pipeline" in n.spec.params:
                     n.params["pipeline"] = pipeline.name
-            if n.type == "recorder":
+            if "pipeline_yaml" in n.spec.params:
                 n.params["pipeline_yaml"] = pipeline.text
                 n.params["git_rev"] = rev
-                n.params["params_json"] = json.dumps({k: v.params for k, v in pipeline.nodes.items()
-                                                     if v.type not in SINK_TYPES}, default=str)
+                # every node's parameters as the run used them: defaults resolved, --set applied
+                n.params["params_json"] = json.dumps({k: dict(v.spec.make_params(v.params))
+                                                     for k, v in pipeline.nodes.items()}, default=str)
             if n.type == "rerun_mirror" and rerun:
                 n.params["mode"] = rerun
         for n in nodes.values():  # params the launcher injected must exist in the node's spec
@@ -167,20 +153,28 @@ class Launcher:
         self.say(f"router listening on {self.router.endpoint} (cell '{self.p.cell}')")
         self._live_sub = self.router.session.liveliness().declare_subscriber(
             f"pbd/{self.p.cell}/*/alive", self._on_liveliness, history=True)
-        # sinks first, so they see the first messages of everyone else
-        order = sorted(self.children.values(), key=lambda c: c.cfg.type not in SINK_TYPES)
-        for c in order:
+        # sinks first, and alive (subscribed) before anything else starts, so they see every first message
+        sinks = [c for c in self.children.values() if c.cfg.spec.sink]
+        for c in sinks:
             self._spawn(c)
+        if sinks:
+            self.wait_alive(names=[c.cfg.name for c in sinks])
+        for c in self.children.values():
+            if not c.cfg.spec.sink:
+                self._spawn(c)
 
-    def wait_alive(self, timeout: float | None = None) -> bool:
-        """Block until every started node holds its liveliness token."""
-        deadline = time.monotonic() + (timeout or max(c.cfg.startup_timeout_s for c in self.children.values()))
+    def wait_alive(self, timeout: float | None = None, names: list[str] | None = None) -> bool:
+        """Block until every started node (or those in ``names``) holds its liveliness token."""
+        kids = [c for c in self.children.values() if names is None or c.cfg.name in names]
+        if not kids:
+            return True
+        deadline = time.monotonic() + (timeout or max(c.cfg.startup_timeout_s for c in kids))
         while time.monotonic() < deadline and not self._stop.is_set():
             self._supervise()
             with self._lock:
-                if all(c.cfg.name in self.alive or c.done for c in self.children.values()):
-                    return not any(c.failed for c in self.children.values())
-            time.sleep(0.05)
+                if all(c.cfg.name in self.alive or c.done for c in kids):
+                    return not any(c.failed for c in kids)
+            time.sleep(0.02)
         return False
 
     def _supervise(self):
@@ -238,6 +232,10 @@ class Launcher:
             except ProcessLookupError:
                 pass
 
+    def _fail(self, reason: str):
+        self.exit_code = 1
+        self.reason = f"{self.reason}; {reason}" if self.reason else reason
+
     def request_stop(self, reason: str = ""):
         if reason and not self.reason:
             self.reason = reason
@@ -272,8 +270,8 @@ class Launcher:
         self._stop.set()
         if self._replayer is not None:
             self._replayer.stop()
-        waves = [[c for c in self.children.values() if c.cfg.type not in SINK_TYPES],
-                 [c for c in self.children.values() if c.cfg.type in SINK_TYPES]]
+        waves = [[c for c in self.children.values() if not c.cfg.spec.sink],
+                 [c for c in self.children.values() if c.cfg.spec.sink]]
         for wave in waves:
             for c in wave:
                 self._kill(c, signal.SIGTERM)
@@ -282,11 +280,15 @@ class Launcher:
                 if c.proc is None:
                     continue
                 try:
-                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                    rc = c.proc.wait(max(0.0, deadline - time.monotonic()))
+                    if rc not in (0, -signal.SIGTERM) and c.cfg.required:
+                        self._fail(f"required node {c.cfg.name} failed while stopping (exit code {rc})")
                 except subprocess.TimeoutExpired:
                     self.say(f"{c.cfg.name} did not stop within {c.cfg.stop_timeout_s:g} s: SIGKILL")
                     self._kill(c)
                     c.proc.wait()
+                    if c.cfg.required:
+                        self._fail(f"required node {c.cfg.name} had to be killed on stop")
                 if c.reader is not None:
                     c.reader.join(1.0)
                 c.proc = None

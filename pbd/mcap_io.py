@@ -13,8 +13,17 @@ Layout of a file written by :class:`McapRunWriter`:
   header stamp (sim time, ns), ``sequence`` = the stream's sequence number (mod 2**32, MCAP's field
   is 32 bits; gap accounting uses the full number);
 * a metadata record ``pbd`` (pipeline YAML, parameters, git revision ... as given by the caller),
-  ``pbd.part`` (index of this file in a split run), and at close ``pbd.stats`` (per-stream counts,
-  bytes and gaps as JSON).
+  ``pbd.part`` (index of this file in a split run, the run's first file, the previous file), at
+  every flush ``pbd.seq`` (key -> last sequence number written so far, cumulative over the run), and
+  at close ``pbd.stats`` (per-stream counts, bytes and gaps as JSON).
+
+A run is one or more files in one folder: ``run.mcap``, ``run_001.mcap``, ``run_002.mcap`` ...
+(:func:`part_path`). A writer rolls over to the next part when a file is full (``split_bytes`` /
+``split_s``), and a writer opened on a run that already has files (a restarted recorder) never
+truncates one: it continues as the next free part, with the sequence numbers of the last ``pbd.seq``
+record as its baseline for gap accounting. :func:`run_files` lists the parts of a run;
+:func:`read_messages`, :func:`info` and :func:`read_metadata` given a run's first file (or its folder)
+read the whole run.
 
 Crash safety: :meth:`McapRunWriter.flush` closes the open chunk and hands the bytes to the OS, so
 after a ``kill -9`` the file holds every flushed chunk. Such a file has no summary or footer;
@@ -29,6 +38,7 @@ import heapq
 import io
 import json
 import os
+import re
 import struct
 from functools import lru_cache
 from pathlib import Path
@@ -48,8 +58,9 @@ import schemas
 from . import __version__
 
 __all__ = [
-    "McapRunWriter", "McapMessage", "key_matches", "read_messages", "read_metadata", "info", "format_info",
-    "run_files", "part_path", "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING",
+    "McapRunWriter", "McapMessage", "KeyFilter", "key_matches", "cell_pattern", "read_messages", "read_metadata",
+    "last_sequences", "info", "format_info", "run_files", "resolve_files", "part_path", "part_index", "RUN_FILE",
+    "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING",
 ]
 
 MiB = 1 << 20
@@ -58,6 +69,8 @@ MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 LIBRARY = f"pbd/{__version__} mcap-python/{_mcap_version}"
+RUN_FILE = "run.mcap"  # the first file of a run in its folder
+SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (cumulative)
 
 
 # ---------------------------------------------------------------- key expressions
@@ -92,20 +105,150 @@ def key_matches(pattern: str, key: str) -> bool:
     return m(0, 0)
 
 
+def cell_pattern(pattern: str) -> str:
+    """A pattern not starting with ``pbd/`` is relative to the cell:
+    ``sim_robot/truth/**`` -> ``pbd/*/sim_robot/truth/**``; ``**`` stays ``**``."""
+    return pattern if pattern.startswith("pbd/") or pattern == "**" else "pbd/*/" + pattern
+
+
+class KeyFilter:
+    """Which keys a sink takes: those matching some ``include`` glob and no ``exclude`` glob
+    (:func:`key_matches`; the answer is cached per key). Shared by the recorder and the rerun
+    mirror, so one pattern means the same in both."""
+
+    def __init__(self, include: Sequence[str] = ("**",), exclude: Sequence[str] = ()):
+        if isinstance(include, str) or isinstance(exclude, str):
+            raise TypeError("include and exclude are lists of patterns, not strings")
+        self.include = tuple(include)
+        self.exclude = tuple(exclude)
+        self._cache: dict[str, bool] = {}
+
+    @classmethod
+    def for_cell(cls, include: Sequence[str] = ("**",), exclude: Sequence[str] = ()) -> "KeyFilter":
+        """A filter from node parameters, where relative patterns are under ``pbd/<cell>/`` (:func:`cell_pattern`)."""
+        return cls([cell_pattern(x) for x in include], [cell_pattern(x) for x in exclude])
+
+    def __call__(self, key: str) -> bool:
+        keep = self._cache.get(key)
+        if keep is None:
+            keep = self._cache[key] = (any(key_matches(p, key) for p in self.include)
+                                       and not any(key_matches(p, key) for p in self.exclude))
+        return keep
+
+    def __repr__(self):
+        return f"KeyFilter(include={list(self.include)}, exclude={list(self.exclude)})"
+
+
 # ---------------------------------------------------------------- file names of a split run
 
 def part_path(first: str | os.PathLike, index: int) -> Path:
-    """Path of part ``index`` of a run whose first file is ``first``: run.mcap, run_001.mcap, ..."""
+    """Path of part ``index`` of a run whose first file is ``first``: run.mcap, run_001.mcap, ...
+    (also used for run.rrd, run_001.rrd, ...)."""
     first = Path(first)
     return first if index == 0 else first.with_name(f"{first.stem}_{index:03d}{first.suffix}")
 
 
-def run_files(first: str | os.PathLike) -> list[Path]:
-    """The existing files of a (possibly split) run, in order, given its first file."""
-    out, i = [], 0
-    while part_path(first, i).exists():
-        out.append(part_path(first, i))
-        i += 1
+_PART = re.compile(r"^(?P<stem>.+)_(?P<index>\d{3,})$")
+
+
+def part_index(first: str | os.PathLike, path: str | os.PathLike) -> int | None:
+    """The index of ``path`` in the run whose first file is ``first`` by name (0 for ``first``
+    itself), or None if the name is not one of that run's."""
+    first, path = Path(first), Path(path)
+    if path.name == first.name:
+        return 0
+    m = _PART.match(path.stem)
+    if m and m["stem"] == first.stem and path.suffix == first.suffix and int(m["index"]) > 0:
+        return int(m["index"])
+    return None
+
+
+def _leading_metadata(path: Path) -> dict[str, dict[str, str]] | None:
+    """The metadata records before the first data record (where the writer puts ``pbd`` and
+    ``pbd.part``), read without touching the rest of the file; None if unreadable."""
+    out: dict[str, dict[str, str]] = {}
+    try:
+        with open(path, "rb") as f:
+            for op, off, length in _record_heads(f):
+                if op == Opcode.HEADER:
+                    continue
+                if op != Opcode.METADATA:
+                    break
+                f.seek(off)
+                m = Metadata.read(_stream(f.read(length)))
+                out[m.name] = dict(m.metadata)
+    except (OSError, ValueError, struct.error):
+        return None
+    return out
+
+
+def _part_of(path: Path) -> tuple[Path, int]:
+    """(first file, index) of the run ``path`` belongs to. The ``pbd.part`` record decides (so a
+    file that merely looks like ``name_001.mcap`` is its own run); without one (a file cut
+    before its header was out), the name and an existing first file do."""
+    m = _PART.match(path.stem)
+    if not m:
+        return path, 0
+    part = (_leading_metadata(path) or {}).get("pbd.part")
+    if part is not None:
+        try:
+            index = int(part.get("index") or 0)
+        except ValueError:
+            index = 0
+        first = part.get("first_file", "")
+        if index > 0 and first and part_index(path.with_name(first), path) is not None:
+            return path.with_name(first), index
+        return path, 0
+    base = path.with_name(m["stem"] + path.suffix)
+    return (base, int(m["index"])) if base.exists() and int(m["index"]) > 0 else (path, 0)
+
+
+def _existing_parts(first: Path) -> list[tuple[int, Path]]:
+    """(index, path) of every file in ``first``'s folder named as a part of its run, in index order."""
+    try:
+        names = os.listdir(first.parent)
+    except OSError:
+        return []
+    out = []
+    for n in names:
+        i = part_index(first, first.with_name(n))
+        if i is not None:
+            out.append((i, first.with_name(n)))
+    return sorted(out)
+
+
+def run_files(path: str | os.PathLike) -> list[Path]:
+    """All existing files of the (possibly split or restarted) run that ``path`` belongs to, in
+    order: given the first file (``run.mcap``), any later part (``run_003.mcap``) or the run's
+    folder. A file named like a part whose ``pbd.part`` record names another first file (or
+    none) is not a part of this run. Empty if nothing exists."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / RUN_FILE
+    first, _ = _part_of(path)
+    out = []
+    for i, p in _existing_parts(first):
+        if i > 0:
+            part = (_leading_metadata(p) or {}).get("pbd.part")
+            if part is not None and (part.get("first_file") != first.name or part.get("index") in ("", "0", None)):
+                continue  # named like a part but written as a file of its own
+        out.append(p)
+    return out
+
+
+def resolve_files(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """The files a reader reads for ``path``: a run's folder or first file -> every part of the
+    run (:func:`run_files`); a later part -> that part alone; a list -> exactly those files."""
+    if isinstance(path, (str, os.PathLike)):
+        p = Path(path)
+        if p.is_dir():
+            p = p / RUN_FILE
+        if _part_of(p)[1] == 0:
+            return run_files(p) or [p]  # [p] when missing: opening it gives the error
+        return [p]
+    out = [Path(x) for x in path]
+    if not out:
+        raise ValueError("no files given")
     return out
 
 
@@ -148,12 +291,19 @@ class McapRunWriter:
     ``run_002.mcap``, ... in the same folder once the current file holds that many bytes (counting
     the open chunk uncompressed, so a file stays under about ``split_bytes`` plus one message and
     the summary) or spans that long; every file is complete on its own (schemas, channels,
-    metadata). ``include`` / ``exclude``: key-expression globs (:func:`key_matches`); a key is
+    metadata). ``include`` / ``exclude``: key-expression globs (:class:`KeyFilter`); a key is
     recorded if it matches some include pattern and no exclude pattern.
 
-    Gap accounting: per key, a sequence number more than one above the previous one counts the
-    missing numbers as gaps (see :meth:`gaps`); a number at or below the previous one counts as a
-    reset (the publisher restarted). Both are kept in :meth:`stats` and in the ``pbd.stats`` record.
+    No file is ever truncated: files are created with ``open(..., "xb")``. If the run already has
+    files (a recorder restarted on the same run folder), the writer starts at the part after the
+    last existing one (:attr:`first_index` > 0) and takes the last ``pbd.seq`` record of the run
+    as the previous sequence number of each key.
+
+    Gap accounting (sequence numbers start at 1 per stream): per key, a sequence number more than
+    one above the previous one counts the missing numbers as gaps (see :meth:`gaps`); the first
+    number of a key counts ``seq - 1`` (a recorder that started late, or restarted, says what it
+    missed); a number at or below the previous one counts as a reset (the publisher restarted).
+    Both are in :meth:`stats` and in the ``pbd.stats`` record.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str], compression: str = "zstd",
@@ -165,32 +315,44 @@ class McapRunWriter:
             raise ValueError("chunk_size must be > 0, split_bytes and split_s >= 0")
         self.first_path = Path(path)
         self.first_path.parent.mkdir(parents=True, exist_ok=True)
+        existing = run_files(self.first_path)
+        # a run that has files already: continue after the last one, from its last sequence numbers
+        self.first_index = max((part_index(self.first_path, p) or 0 for p in existing), default=-1) + 1
+        self.baseline_seq: dict[str, int] = last_sequences(existing) if existing else {}
+        self._previous_name = existing[-1].name if existing else ""
         self.metadata = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
         self.compression = compression
         self.chunk_size = int(chunk_size)
         self.split_bytes = int(split_bytes)
         self.split_ns = int(round(split_s * 1e9))
-        self.include = tuple(include)
-        self.exclude = tuple(exclude)
+        self.filter = KeyFilter(include, exclude)
+        self.include, self.exclude = self.filter.include, self.filter.exclude
         self.files: list[Path] = []
         self.skipped = 0  # messages excluded by the filters
-        self._keep: dict[str, bool] = {}
         self._streams: dict[str, _Stream] = {}
         self._total_gaps = 0
+        self._seq_dirty = False  # sequence numbers written since the last pbd.seq record
         self._f = None
         self._w: Writer | None = None
         self._closed = False
-        self._open(0)
+        self._open(self.first_index)
 
     # -- files
     def _open(self, index: int):
-        p = part_path(self.first_path, index)
-        self._f = open(p, "wb")
+        while True:  # never truncate: a part that appeared meanwhile is skipped
+            p = part_path(self.first_path, index)
+            try:
+                self._f = open(p, "xb")
+                break
+            except FileExistsError:
+                index += 1
+        previous = self.files[-1].name if self.files else self._previous_name
         self._w = Writer(self._f, chunk_size=self.chunk_size, compression=COMPRESSIONS[self.compression])
         self._w.start(profile="", library=LIBRARY)
         self._w.add_metadata("pbd", self.metadata)
         self._w.add_metadata("pbd.part", {"index": str(index), "first_file": self.first_path.name,
-                                          "previous_file": part_path(self.first_path, index - 1).name if index else ""})
+                                          "previous_file": previous,
+                                          "writer_first_index": str(self.first_index)})
         self._f.flush()  # header and metadata on disk at once: a file killed early is still an MCAP
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[tuple[str, str | None], int] = {}
@@ -203,10 +365,23 @@ class McapRunWriter:
     def _finish_file(self):
         w, f = self._w, self._f
         self._w = self._f = None
-        w.add_metadata("pbd.stats", {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
-                                     "files": json.dumps([p.name for p in self.files])})
-        w.finish()
-        f.close()
+        try:
+            self._add_seq_record(w)
+            w.add_metadata("pbd.stats", {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
+                                         "files": json.dumps([p.name for p in self.files])})
+            w.finish()
+        finally:
+            f.close()
+
+    def last_seq(self) -> dict[str, int]:
+        """Key -> last sequence number of the run so far (the baseline plus what this writer wrote)."""
+        out = dict(self.baseline_seq)
+        out.update({k: s.last_seq for k, s in self._streams.items() if s.last_seq is not None})
+        return out
+
+    def _add_seq_record(self, w: Writer):
+        w.add_metadata(SEQ_RECORD, {k: str(v) for k, v in sorted(self.last_seq().items())})
+        self._seq_dirty = False
 
     @property
     def path(self) -> Path:
@@ -216,11 +391,7 @@ class McapRunWriter:
     # -- writing
     def wants(self, key: str) -> bool:
         """Whether ``key`` passes the include/exclude filters (cached per key)."""
-        keep = self._keep.get(key)
-        if keep is None:
-            keep = any(key_matches(p, key) for p in self.include) and not any(key_matches(p, key) for p in self.exclude)
-            self._keep[key] = keep
-        return keep
+        return self.filter(key)
 
     def write(self, key: str, type_name: str | None, payload: bytes, seq: int | None, stamp_ns: int | None,
               log_time_ns: int) -> bool:
@@ -241,13 +412,15 @@ class McapRunWriter:
             st = self._streams[key] = _Stream(type_name, log_time_ns, stamp)
         if seq is not None:
             last = st.last_seq
-            if last is not None:
-                if seq > last + 1:
-                    st.gaps += seq - last - 1
-                    self._total_gaps += seq - last - 1
-                elif seq <= last:
-                    st.resets += 1
+            if last is None:
+                last = self.baseline_seq.get(key, 0)  # streams start at 1: a late start misses seq - 1
+            if seq > last + 1:
+                st.gaps += seq - last - 1
+                self._total_gaps += seq - last - 1
+            elif seq <= last:  # the publisher restarted
+                st.resets += 1
             st.last_seq = seq
+            self._seq_dirty = True
         if self._w is None:
             self._open(self._part + 1)
         elif self.split_ns and self._file_first_log is not None and log_time_ns - self._file_first_log >= self.split_ns:
@@ -288,9 +461,13 @@ class McapRunWriter:
         return cid
 
     def flush(self):
-        """Close the open chunk and hand everything to the OS (survives a kill of the process)."""
+        """Close the open chunk, then write a ``pbd.seq`` record (the last sequence numbers now on
+        disk) if any were written, and hand everything to the OS (survives a kill of the process)."""
         if self._w is not None:
             self._w.flush()
+            if self._seq_dirty:
+                self._add_seq_record(self._w)
+                self._f.flush()
             self._disk, self._pending = self._f.tell(), 0
 
     def close(self):
@@ -491,22 +668,30 @@ def read_messages(path: str | os.PathLike | Sequence[str | os.PathLike], topics:
                   start_ns: int | None = None, end_ns: int | None = None) -> Iterator[McapMessage]:
     """Messages (key, schema_name, payload, log_time_ns, publish_time_ns, seq) in log-time order.
 
-    ``path``: one file, or a list of files (the parts of a split run, see :func:`run_files`),
-    merged by log time. ``topics``: keys to keep (None = all). ``[start_ns, end_ns)``: log-time
-    window. Complete files are read through their index; a file without summary/footer (the
-    recorder was killed) is read as a stream up to its last complete chunk.
+    ``path``: a run's first file or folder (every part of the run is read, :func:`run_files`),
+    one later part (that file alone), or a list of files (exactly those), merged by log time.
+    ``topics``: keys to keep (None = all). ``[start_ns, end_ns)``: log-time window. Complete files
+    are read through their index; a file without summary/footer (the recorder was killed) is read
+    as a stream up to its last complete chunk.
     """
     if isinstance(topics, str):
         topics = [topics]
-    if isinstance(path, (str, os.PathLike)):
-        yield from _iter_file(path, topics, start_ns, end_ns)
+    files = resolve_files(path)
+    if len(files) == 1:
+        yield from _iter_file(files[0], topics, start_ns, end_ns)
         return
-    its = [_iter_file(p, topics, start_ns, end_ns) for p in path]
+    its = [_iter_file(p, topics, start_ns, end_ns) for p in files]
     yield from heapq.merge(*its, key=lambda m: m.log_time_ns)
 
 
-def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
-    """All metadata records of a file: name -> {key: value} (e.g. ``["pbd"]["git_rev"]``)."""
+def read_metadata(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, dict[str, str]]:
+    """All metadata records of one file: name -> {key: value} (e.g. ``["pbd"]["git_rev"]``); of a
+    record written more than once (``pbd.seq``), the last. ``path``: a file, a run's folder (its
+    first file), or a list of files (the first)."""
+    if not isinstance(path, (str, os.PathLike)):
+        path = resolve_files(path)[0]
+    elif Path(path).is_dir():
+        path = Path(path) / RUN_FILE
     out: dict[str, dict[str, str]] = {}
     with open(path, "rb") as f:
         r = _complete_reader(f)
@@ -520,6 +705,49 @@ def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
         for kind, m in _scan(f, metadata_only=True):
             out[m.name] = dict(m.metadata)
     return out
+
+
+def _last_seq_record(path: Path) -> dict[str, str] | None:
+    """The last ``pbd.seq`` record of one file, None if it has none. A complete file is read
+    through its metadata index; a truncated one by walking its record headers (no chunk is read)."""
+    with open(path, "rb") as f:
+        r = _complete_reader(f)
+        if r is not None:
+            summary = r.get_summary()
+            idx = [m for m in summary.metadata_indexes if m.name == SEQ_RECORD] if summary is not None else []
+            if idx:
+                f.seek(idx[-1].offset + 9)
+                return dict(Metadata.read(_stream(f.read(idx[-1].length - 9))).metadata)
+            return None
+        last = None
+        name = SEQ_RECORD.encode()
+        try:
+            for op, off, length in _record_heads(f):
+                if op == Opcode.METADATA and length >= 4 + len(name):
+                    f.seek(off)
+                    n = struct.unpack("<I", f.read(4))[0]
+                    if n == len(name) and f.read(n) == name:
+                        last = (off, length)
+        except ValueError:
+            return None
+        if last is None:
+            return None
+        f.seek(last[0])
+        return dict(Metadata.read(_stream(f.read(last[1]))).metadata)
+
+
+def last_sequences(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, int]:
+    """Key -> the last sequence number on disk in a run (``path`` as for :func:`read_messages`),
+    from its newest ``pbd.seq`` record (the writer adds one at every flush, cumulative over the
+    run); {} if none was written. Cheap: no message is read."""
+    for p in reversed(resolve_files(path)):
+        try:
+            rec = _last_seq_record(p)
+        except OSError:
+            continue
+        if rec is not None:
+            return {k: int(v) for k, v in rec.items()}
+    return {}
 
 
 # ---------------------------------------------------------------- info
@@ -568,12 +796,8 @@ def _add_stream(streams, topic, schema, n, t0, t1):
             e["schema"] += ", " + schema
 
 
-def info(path: str | os.PathLike) -> dict:
-    """Figures of one MCAP file: ``streams`` (topic -> topic, schema, count, rate_hz, first_ns,
-    last_ns, log time), ``message_count``, ``start_ns``/``end_ns``/``duration_s`` (log time),
-    ``metadata`` (record name -> keys), ``complete`` (False: no summary, e.g. after kill -9),
-    ``size_bytes``, ``parts`` (all files of the run when ``path`` is the first of a split run)."""
-    path = Path(path)
+def _file_info(path: Path) -> dict:
+    """Figures of one file (see :func:`info`), ``rate_hz`` not yet filled in."""
     streams = None
     with open(path, "rb") as f:
         r = _complete_reader(f)
@@ -595,20 +819,49 @@ def info(path: str | os.PathLike) -> dict:
             streams = {}
             for (topic, schema), (n, t0, t1) in acc.items():
                 _add_stream(streams, topic, schema, n, t0, t1)
+    meta = read_metadata(path)
+    return {"path": str(path), "size_bytes": path.stat().st_size, "complete": complete,
+            "message_count": sum(e["count"] for e in streams.values()),
+            "start_ns": min((e["first_ns"] for e in streams.values()), default=0),
+            "end_ns": max((e["last_ns"] for e in streams.values()), default=0),
+            "streams": streams, "metadata": {name: sorted(d) for name, d in meta.items()}}
+
+
+def info(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict:
+    """Figures of a recording; ``path`` as for :func:`read_messages` (a run's first file or
+    folder: the whole run, every part; a later part: that file; a list: those files).
+
+    ``streams`` (topic -> topic, schema, count, rate_hz, first_ns, last_ns, log time),
+    ``message_count``, ``start_ns``/``end_ns``/``duration_s`` (log time), ``metadata`` (record
+    name -> keys, over all files), ``complete`` (False: some file has no summary, e.g. after
+    kill -9), ``size_bytes`` (all files), ``path`` (the first file), ``parts`` (names of the files
+    the figures cover) and ``files`` (per file: name, size_bytes, complete, message_count,
+    start_ns, end_ns)."""
+    files = resolve_files(path)
+    per = [_file_info(p) for p in files]
+    streams: dict[str, dict] = {}
+    meta: dict[str, set] = {}
+    for d in per:
+        for e in d["streams"].values():
+            _add_stream(streams, e["topic"], e["schema"], e["count"], e["first_ns"], e["last_ns"])
+        for name, keys in d["metadata"].items():
+            meta.setdefault(name, set()).update(keys)
     for e in streams.values():
         span = (e["last_ns"] - e["first_ns"]) * 1e-9
         e["rate_hz"] = (e["count"] - 1) / span if e["count"] > 1 and span > 0 else 0.0
-    meta = read_metadata(path)
-    start = min((e["first_ns"] for e in streams.values()), default=0)
-    end = max((e["last_ns"] for e in streams.values()), default=0)
-    parts = run_files(path) if path.name == part_path(path, 0).name and part_path(path, 1).exists() else [path]
+    counted = [d for d in per if d["message_count"]]
+    start = min((d["start_ns"] for d in counted), default=0)
+    end = max((d["end_ns"] for d in counted), default=0)
     return {
-        "path": str(path), "size_bytes": path.stat().st_size, "complete": complete,
-        "parts": [p.name for p in parts],  # the files of a split run, when given its first file
-        "message_count": sum(e["count"] for e in streams.values()),
+        "path": str(files[0]), "size_bytes": sum(d["size_bytes"] for d in per),
+        "complete": all(d["complete"] for d in per),
+        "parts": [p.name for p in files],
+        "files": [{"name": Path(d["path"]).name, **{k: d[k] for k in ("size_bytes", "complete", "message_count",
+                                                                     "start_ns", "end_ns")}} for d in per],
+        "message_count": sum(d["message_count"] for d in per),
         "start_ns": start, "end_ns": end, "duration_s": (end - start) * 1e-9,
         "streams": dict(sorted(streams.items())),
-        "metadata": {name: sorted(d) for name, d in meta.items()},
+        "metadata": {name: sorted(keys) for name, keys in meta.items()},
     }
 
 
@@ -620,9 +873,12 @@ def _fmt_time(ns: int) -> str:
 
 def format_info(d: dict) -> str:
     """Human-readable text of :func:`info`'s dict."""
+    files = d.get("files", ())
+    incomplete = [f["name"] for f in files if not f["complete"]]
     lines = [
         f"file:     {d['path']} ({d['size_bytes'] / MiB:.1f} MiB{'' if d['complete'] else ', INCOMPLETE: no summary, read up to the last complete chunk'})",
-        *([f"parts:    {len(d['parts'])} files ({d['parts'][0]} .. {d['parts'][-1]}); figures below are for this file"]
+        *([f"parts:    {len(d['parts'])} files ({d['parts'][0]} .. {d['parts'][-1]}); figures below cover all of them"
+           + (f"; incomplete: {', '.join(incomplete)}" if incomplete else "")]
           if len(d.get("parts", ())) > 1 else []),
         f"messages: {d['message_count']}",
         f"duration: {d['duration_s']:.3f} s" + (f" ({_fmt_time(d['start_ns'])} .. {_fmt_time(d['end_ns'])})" if d["message_count"] else ""),

@@ -173,7 +173,18 @@ class NodeSpec:
     outputs: dict[str, Output] = dataclasses.field(default_factory=dict)
     params: dict[str, Param] = dataclasses.field(default_factory=dict)
     tick_hz: float = 0.0  # 0: no on_tick; a param named "tick_hz" overrides
+    # Late ticks: within this lag (s) the runtime catches up by calling on_tick for each missed period (a
+    # simulator keeps sim time in step with wall time); beyond it, or when 0, it skips them instead.
+    tick_catch_up_s: float = 0.0
+    # Ground-truth quarantine (DESIGN rule 6): "" for ordinary nodes; "renderer" may read the sim's full scene
+    # state (pbd.SceneState, true poses of every body) to draw sensor data; "evaluator" may also read truth/**.
+    role: str = ""
     doc: str = ""
+
+    @property
+    def sink(self) -> bool:
+        """A sink (recorder, mirror) subscribes to every stream of the cell: it starts first and stops last."""
+        return any(i.source == "**" for i in self.inputs.values())
 
     def make_params(self, values: dict | None = None, where: str = "") -> Params:
         values = dict(values or {})
@@ -240,7 +251,7 @@ class NodeRunner:
     """Runs one node's logic on the bus. ``run()`` blocks until ``stop()``."""
 
     DIAG_PERIOD_S = 1.0
-    DRAIN_S = 1.0  # on stop, at most this long handing queued never-drop messages to the logic
+    DRAIN_S = 0.8  # on stop, at most this long handing queued never-drop messages to the logic
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
                  inputs: dict[str, str] | None = None, endpoint: str | None = None):
@@ -256,11 +267,12 @@ class NodeRunner:
         self._waiting = False
         self._arrival = itertools.count()
         self._latencies: list[float] = []
+        self._queue_delays: list[float] = []
+        self._ticks_skipped = 0
         self._handler_errors = 0
         self._reject_log_t = 0.0
         self._error_log_t = 0.0
         self.session = bus.open_client(endpoint)
-        self._alive = self.session.liveliness().declare_token(bus.alive_key(cell, name))
         self.outputs: dict[str, _OutputState] = {}
         for oname, ospec in spec.outputs.items():
             k = bus.key(cell, name, oname)
@@ -289,6 +301,8 @@ class NodeRunner:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
         self.logic = spec.logic(self.params)
         self.logic.node_name, self.logic.cell_name = name, cell
+        # last: "alive" means subscribed, logic built, ready to handle messages
+        self._alive = self.session.liveliness().declare_token(bus.alive_key(cell, name))
         self._log_handler = _BusLogHandler(self)
         logging.getLogger().addHandler(self._log_handler)
         self.t0 = time.monotonic()
@@ -342,10 +356,11 @@ class NodeRunner:
                     self._call(self.logic.on_tick)
                     ticked = True
                     next_tick += self.tick_period
-                    if next_tick < now:  # fell behind: skip, don't burst
+                    if next_tick < now - self.spec.tick_catch_up_s:  # too far behind: skip, don't burst
+                        self._ticks_skipped += 1
                         next_tick = now + self.tick_period
+                self._check_stale(now)
                 if now >= next_diag:
-                    self._check_stale(now)
                     self._publish_diagnostics(now)
                     next_diag = now + self.DIAG_PERIOD_S
                 with self._cv:
@@ -364,7 +379,9 @@ class NodeRunner:
                     log.info("input %s recovered", st.name)
                 self._deliver(st, k, payload, meta, recv_ns)
             self._drain(time.monotonic() + self.DRAIN_S)
-            self._call(self.logic.close)
+            out = self.logic.close()  # a failing close (file not finished) must fail the process
+            for oname, msg in out or []:
+                self.publish(oname, msg)
         finally:
             self.shutdown()
 
@@ -380,8 +397,17 @@ class NodeRunner:
                     return
                 _, k, payload, meta, recv_ns = best.queue.popleft()
             self._deliver(best, k, payload, meta, recv_ns)
+        with self._cv:
+            for st in self.inputs.values():
+                if st.queue:
+                    st.dropped += len(st.queue)
+                    if st.spec.policy == "all":
+                        log.error("stopping: %d queued messages on never-drop input %s not handled within %.1f s",
+                                  len(st.queue), st.name, self.DRAIN_S)
+                    st.queue.clear()
 
     def _deliver(self, st, k, payload, meta, recv_ns):
+        self._queue_delays.append((time.time_ns() - recv_ns) * 1e-9)
         if st.spec.schema is None:
             msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
                             meta[2] if meta else None, recv_ns)
@@ -450,12 +476,15 @@ class NodeRunner:
 
     def _publish_diagnostics(self, now):
         lat = np.array(self._latencies) if self._latencies else np.zeros(1)
-        self._latencies = []
+        qd = np.array(self._queue_delays) if self._queue_delays else np.zeros(1)
+        self._latencies, self._queue_delays = [], []
         streams, level, notes = [], 0, []
+        if self._ticks_skipped:
+            level, notes = 1, notes + [f"{self._ticks_skipped} late ticks skipped"]
         with self._cv:
             for st in self.inputs.values():
                 streams.append(StreamStats(name=st.name, key=st.key, received=st.received, dropped=st.dropped,
-                                           rejected=st.rejected, gaps=st.gaps, stale=st.stale))
+                                           rejected=st.rejected, gaps=st.gaps, stale=st.stale, queued=len(st.queue)))
                 if st.stale:
                     level, notes = max(level, 1), notes + [f"{st.name} stale"]
         for o in self.outputs.values():
@@ -466,7 +495,9 @@ class NodeRunner:
         d = Diagnostics(header=Header(stamp_ns=self._last_stamp, seq=self._diag_seq, frame_id=""),
                         node=self.name, level=level, message="; ".join(notes), uptime_s=now - self.t0,
                         streams=streams, latency_p50_s=float(np.percentile(lat, 50)),
-                        latency_p99_s=float(np.percentile(lat, 99)), latency_max_s=float(lat.max()))
+                        latency_p99_s=float(np.percentile(lat, 99)), latency_max_s=float(lat.max()),
+                        queue_delay_p99_s=float(np.percentile(qd, 99)), queue_delay_max_s=float(qd.max()),
+                        ticks_skipped=self._ticks_skipped)
         self._diag_pub.put(schemas.encode(d), attachment=bus.pack_attachment("pbd.Diagnostics/1", self._diag_seq,
                                                                               self._last_stamp))
 

@@ -266,11 +266,70 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                 if want is not None and have is not None and want is not have:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
                                   f"{have.__msg_name__} but the input wants {want.__msg_name__}")
+    if not errors:
+        errors += quarantine_errors(path, nodes)
+        errors += cell_seed_errors(path, nodes)
     if errors:
         raise PipelineError(errors)
     return Pipeline(path=path, name=raw["name"], cell=raw.get("cell", raw["name"]), text=text, raw=raw, nodes=nodes,
                     port=(raw.get("router") or {}).get("port", 0),
                     extra_listen=(raw.get("router") or {}).get("extra_listen", []))
+
+
+def _is_truth(src: str) -> bool:
+    parts = src.split("/")
+    return "truth" in parts or "**" in parts
+
+
+def quarantine_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
+    """DESIGN rule 6: sim ground truth (``<node>/truth/**``) reaches only sinks and evaluators; the sim's full
+    scene state (pbd.SceneState: true poses of every body) only renderers, evaluators and sinks."""
+    import schemas
+
+    errs = []
+    for n in nodes.values():
+        if n.spec.sink or n.spec.role == "evaluator":
+            continue
+        for iname, src in n.inputs.items():
+            if not src:
+                continue
+            ispec = n.spec.inputs[iname]
+            if _is_truth(src.removeprefix("pbd/")):
+                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads sim ground truth {src!r}; only "
+                            f"the sim, sinks and evaluators may (DESIGN rule 6)")
+            elif ispec.schema is schemas.SceneState and n.spec.role != "renderer":
+                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads the sim's scene state (true "
+                            f"poses of every body); only renderers, sinks and evaluators may (DESIGN rule 6)")
+    return errs
+
+
+def _scene_seed(n: NodeConfig):
+    import json
+
+    args = n.params.get("scene_args")
+    if isinstance(args, str):
+        try:
+            return json.loads(args).get("cell_seed")
+        except (ValueError, AttributeError):
+            return None
+    return None
+
+
+def cell_seed_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
+    """Every node that builds the cell (a ``cell_seed`` parameter, or a rerun scene's ``cell_seed``) must build
+    the same one (DESIGN rule 5: one cell description)."""
+    seeds = {}
+    for n in nodes.values():
+        if "cell_seed" in n.spec.params:
+            seeds[(n.name, "params.cell_seed")] = n.params.get("cell_seed", n.spec.params["cell_seed"].default)
+        s = _scene_seed(n)
+        if s is not None:
+            seeds[(n.name, "params.scene_args")] = s
+    if len(set(seeds.values())) <= 1:
+        return []
+    listing = ", ".join(f"{k[0]}: {v}" for k, v in seeds.items())
+    return [f"{path}: node '{name}': key '{key}': cell_seed differs across the pipeline ({listing}); every node "
+            f"must build the same cell" for (name, key) in seeds]
 
 
 def write_schema(path: str):

@@ -12,6 +12,14 @@ that much and leaves a file that :func:`pbd.mcap_io.read_messages` and mcap's st
 read up to the last flushed chunk. On close (SIGTERM/SIGINT) the file gets its summary and
 ``summary.json`` is written next to it (key ``recorder``: files, per-stream counts, bytes, gaps).
 
+A recorder restarted on the same run folder (the launcher's restart policy) never truncates: it
+continues the run as the next part (``run_001.mcap``, ...), and counts what it missed while down as
+gaps. Failing to write (disk full, ...) raises :class:`pbd.node.FatalError`: the process exits
+non-zero and the pipeline's restart policy or failure applies.
+
+:func:`resolve_run_dir` and :func:`git_revision` are the runtime's one way to name a run folder
+and to read the revision; the launcher uses them too.
+
 :func:`bench_writer` measures the sustained write rate of the MCAP layer alone on a depth-camera
 like load; it chose the defaults below (see its docstring).
 """
@@ -31,8 +39,8 @@ import numpy as np
 import schemas
 from schemas import Diagnostics, Header, StreamStats
 
-from .mcap_io import COMPRESSIONS, MiB, McapRunWriter
-from .node import Input, Logic, NodeSpec, Output, Param
+from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_files
+from .node import FatalError, Input, Logic, NodeSpec, Output, Param
 
 log = logging.getLogger("pbd.recorder")
 
@@ -49,47 +57,59 @@ DEFAULT_COMPRESSION = "lz4"
 DEFAULT_CHUNK_BYTES = 4 * MiB
 
 
+RUN_STAMP_FORMAT = "%Y%m%dT%H%M%SZ"
+
+
 def utc_stamp(wall_ns: int) -> str:
-    """``YYYYmmdd-HHMMSSZ`` of a wall time in ns (UTC)."""
-    return time.strftime("%Y%m%d-%H%M%SZ", time.gmtime(wall_ns * 1e-9))
+    """``YYYYmmddTHHMMSSZ`` of a wall time in ns (UTC): the name of a run folder."""
+    return time.strftime(RUN_STAMP_FORMAT, time.gmtime(wall_ns * 1e-9))
 
 
-def resolve_run_dir(run_dir: str, pipeline: str, root: str | os.PathLike = "recordings") -> Path:
-    """The run folder: ``run_dir`` if given, else $PBD_RUN_DIR, else
-    ``<root>/<pipeline>/<UTC timestamp>/`` (a new folder; ``-1``, ``-2`` ... appended if taken).
-    Reading the wall clock here is the recorder's job (it names the run)."""
-    if run_dir:
-        return Path(run_dir)
-    env = os.environ.get(RUN_DIR_ENV)
-    if env:
-        return Path(env)
-    base = Path(root) / (pipeline or "default") / utc_stamp(time.time_ns())
+def resolve_run_dir(run_dir: str | os.PathLike = "", pipeline: str = "default",
+                    root: str | os.PathLike = "recordings", create: bool = True,
+                    wall_ns: int | None = None) -> Path:
+    """The run folder, as an absolute path: ``run_dir`` if given, else $PBD_RUN_DIR if set (both
+    used as they are: a restarted sink must find its run), else a new folder
+    ``<root>/<pipeline>/<UTC timestamp>`` (:func:`utc_stamp` of ``wall_ns``, default now), with
+    ``-1``, ``-2`` ... appended while that name is taken, so an existing folder is never returned.
+    ``create``: make the folder (a new one is claimed atomically with ``mkdir``, so two runs
+    started in the same second get two folders); with ``create=False`` the new name is only
+    checked against what exists now. Reading the wall clock here is the runtime's job (it names the run)."""
+    given = run_dir or os.environ.get(RUN_DIR_ENV, "")
+    if given:
+        p = Path(given).absolute()
+        if create:
+            p.mkdir(parents=True, exist_ok=True)
+        return p
+    base = (Path(root) / (pipeline or "default") / utc_stamp(time.time_ns() if wall_ns is None else wall_ns)).absolute()
     p, i = base, 0
-    while p.exists():
+    while True:
+        if create:
+            base.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                p.mkdir()
+                return p
+            except FileExistsError:
+                pass
+        elif not p.exists():
+            return p
         i += 1
         p = base.with_name(f"{base.name}-{i}")
-    return p
 
 
 def git_revision(where: str | os.PathLike | None = None) -> str:
-    """``<sha>`` (``+dirty`` with uncommitted changes to tracked files) of the repository holding
-    ``where`` (default: this package), or "unknown"."""
+    """``<sha>`` of HEAD (``<sha>-dirty`` with uncommitted changes to tracked files) of the git
+    repository holding ``where`` (default: this package), or "unknown" (no git, not a repository)."""
     where = str(where or Path(__file__).resolve().parent)
     try:
-        rev = subprocess.run(["git", "-C", where, "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=5).stdout.strip()
-        if not rev:
+        rev = subprocess.run(["git", "-C", where, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if rev.returncode != 0 or not rev.stdout.strip():
             return "unknown"
         dirty = subprocess.run(["git", "-C", where, "status", "--porcelain", "--untracked-files=no"],
                                capture_output=True, text=True, timeout=5).stdout.strip()
-        return rev + ("+dirty" if dirty else "")
-    except Exception:
+        return rev.stdout.strip() + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def cell_pattern(pattern: str) -> str:
-    """A pattern not starting with ``pbd/`` is relative to the cell: ``sim/truth/**`` -> ``pbd/*/sim/truth/**``."""
-    return pattern if pattern.startswith("pbd/") or pattern == "**" else "pbd/*/" + pattern
 
 
 class Recorder(Logic):
@@ -99,7 +119,6 @@ class Recorder(Logic):
         if not 0 < p.flush_s <= 1.0:
             raise ValueError(f"recorder: flush_s must be in (0, 1] s, got {p.flush_s}")
         self.run_dir = resolve_run_dir(p.run_dir, p.pipeline)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         meta = {
             "pipeline": p.pipeline,
             "pipeline_yaml": p.pipeline_yaml,
@@ -124,11 +143,20 @@ class Recorder(Logic):
         self._last_stamp = 0
         self._reported_gaps = 0
         self._seq = 0
+        if self.writer.first_index:
+            log.warning("recorder: %s already holds a run; continuing it as %s", self.run_dir, self.writer.path.name)
         log.info("recording to %s", self.writer.path)
+
+    def _fatal(self, what: str, e: Exception) -> FatalError:
+        return FatalError(f"recorder: {what} {self.writer.path}: {e}")
 
     def on_message(self, input, s):
         w = self.writer
-        if not w.write(s.key, s.type, s.payload, s.seq, s.stamp_ns, s.recv_wall_ns):
+        try:
+            written = w.write(s.key, s.type, s.payload, s.seq, s.stamp_ns, s.recv_wall_ns)
+        except OSError as e:  # disk full, device gone: the recording is broken, say so loudly
+            raise self._fatal("cannot write", e) from e
+        if not written:
             return None
         t = s.recv_wall_ns
         if self._first_log_ns is None:
@@ -143,7 +171,10 @@ class Recorder(Logic):
         return None
 
     def _flush(self, log_ns=None):
-        self.writer.flush()
+        try:
+            self.writer.flush()
+        except OSError as e:
+            raise self._fatal("cannot flush", e) from e
         self._dirty = False
         if log_ns is not None:
             self._last_flush_log_ns = log_ns
@@ -174,9 +205,14 @@ class Recorder(Logic):
                            level=1 if gaps else 0, message=msg, uptime_s=self._ticks / TICK_HZ, streams=streams)
 
     def close(self):
-        self.writer.close()
-        summary = self.summary()
-        write_summary(self.run_dir / "summary.json", "recorder", summary)
+        # every failure here means an unfinished recording: never a warning in the log, always
+        # a non-zero exit (the runtime logs and swallows any other exception from a handler)
+        try:
+            self.writer.close()
+            summary = self.summary()
+            write_summary(self.run_dir / "summary.json", "recorder", summary)
+        except Exception as e:
+            raise self._fatal("cannot finish", e) from e
         log.info("recorder: %d messages, %d missing, in %s", summary["message_count"], summary["gaps"],
                  ", ".join(summary["files"]))
         return [("stats", self.stats_message())]
@@ -184,7 +220,8 @@ class Recorder(Logic):
     def summary(self) -> dict:
         w = self.writer
         return {
-            "files": [p.name for p in w.files],
+            "files": [p.name for p in w.files],  # what this recorder wrote; the figures below are for these
+            "run_files": [p.name for p in run_files(w.first_path)],  # every part of the run (a restart adds parts)
             "message_count": w.message_count,
             "payload_bytes": w.payload_bytes,
             "file_bytes": sum(p.stat().st_size for p in w.files if p.exists()),
@@ -223,7 +260,7 @@ NODE = NodeSpec(
         "params_json": Param("", "", "resolved parameters of every node as JSON, stored as metadata 'params'"),
         "git_rev": Param("", "", "git revision to store; '' = detect from the repository (or 'unknown')"),
         "include": Param(["**"], "", "key globs to record (* one chunk, ** any); relative ones are under pbd/<cell>/"),
-        "exclude": Param([], "", "key globs not to record, e.g. ['sim/truth/**']"),
+        "exclude": Param([], "", "key globs not to record, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
         "compression": Param(DEFAULT_COMPRESSION, "", "chunk compression", choices=tuple(COMPRESSIONS)),
         "chunk_bytes": Param(DEFAULT_CHUNK_BYTES, "B", "uncompressed chunk size"),
         "split_bytes": Param(0, "B", "start run_001.mcap, ... once a file holds this many bytes (0 = never)"),

@@ -131,10 +131,14 @@ class ThroughReport:
 
 def run_through(path: str, node: str, params: dict | None = None) -> ThroughReport:
     """Feed ``node``'s recorded inputs to a fresh instance of its logic and compare
-    its outputs with the recorded ones (matched per stream by sim stamp and order).
+    its outputs with the recorded ones (matched per stream by sim stamp and order);
+    fresh outputs the run did not produce are mismatches too.
 
     A node without inputs (a source) has its ``on_tick`` called once per recorded
-    output. ``params`` override the recorded parameters (to test a change).
+    output. A node with inputs is fed all of them in log-time order and its ticks
+    are not replayed: regression mode is for input-driven logic (a node whose
+    outputs come from ticks and inputs together, like the sim, is checked by its
+    own tests). ``params`` override the recorded parameters (to test a change).
     """
     from . import pipeline as pl
 
@@ -156,6 +160,7 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
         pass
     vals.update(params or {})
     logic = spec.make_logic({k: v for k, v in vals.items() if k in spec.params})
+    logic.node_name, logic.cell_name = node, p.cell
     in_keys = {}
     for iname, src in cfg.inputs.items():
         if src and spec.inputs[iname].schema is not None:
@@ -187,13 +192,14 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
             collect(logic.on_tick())
     collect(logic.close())
 
+    stamp_of = lambda m: getattr(getattr(m, "header", None), "stamp_ns", 0)  # noqa: E731
     for oname, recs in recorded.items():
         tol = spec.outputs[oname].tolerance
         pool: dict[int, list] = {}
         for m in fresh[oname]:
-            pool.setdefault(getattr(getattr(m, "header", None), "stamp_ns", 0), []).append(m)
+            pool.setdefault(stamp_of(m), []).append(m)
         for r in recs:
-            stamp = getattr(getattr(r, "header", None), "stamp_ns", 0)
+            stamp = stamp_of(r)
             cands = pool.get(stamp)
             if not cands:
                 report.diffs.append(f"{oname} @ {stamp} ns: recorded output has no fresh counterpart")
@@ -201,4 +207,8 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
             m = cands.pop(0)
             report.compared += 1
             report.diffs += [f"{oname} @ {stamp} ns: {d}" for d in schemas.fields_equal(r, m, atol=tol)]
+        if recs:  # fresh outputs the run did not produce (within the recorded span: the recorder saw that part)
+            lo, hi = min(map(stamp_of, recs)), max(map(stamp_of, recs))
+            extra = sorted(st for st, ms in pool.items() for _ in ms if lo <= st <= hi)
+            report.diffs += [f"{oname} @ {st} ns: fresh output the recorded run did not produce" for st in extra]
     return report

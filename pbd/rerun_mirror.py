@@ -18,7 +18,9 @@ PoseStamped, Pose, EndEffectorTarget  Transform3D + TransformAxes3D (children li
 PoseArray, TrackerFrame              Points3D (labels = names) + per-pose axes as Arrows3D at ``.../axes``
 JointState, HandJoints, JointServo   Scalars per joint at ``.../position/<name>``
 DepthImage                           DepthImage, meter = 1 / depth_unit
-CameraInfo                           Pinhole (RDF optical frame)
+CameraInfo                           Pinhole (RDF optical frame); a node's stream ``camera_info`` goes on
+                                     the entity of the node's ``depth`` stream, ``/<cell>/<node>/depth``,
+                                     so the depth image sits under its pinhole (see below)
 PointCloud                           Points3D
 Path                                 LineStrips3D of the waypoints if its first joints are x, y, z
                                      (Cartesian); always Scalars length, tcp_length, planning_time_s,
@@ -35,8 +37,20 @@ anything else                        TextLog: type name + top-level text/number 
 undecodable payload                  TextLog: the type name and the decode error (never raises)
 ===================================  ==========================================================
 
+A depth camera node (``depth_camera``: ``pose``, ``camera_info``, ``depth``, ``points``) thus lands as
+
+* ``/<cell>/<node>``          Transform3D of ``pose`` (T_base_<optical>: where the optical frame is)
+* ``/<cell>/<node>/depth``    Pinhole of ``camera_info`` + DepthImage of ``depth``: the image is
+                              projected into 3D from the optical frame
+* ``/<cell>/<node>/points``   Points3D of ``points``, in the optical frame: in place in 3D
+
 Live (:data:`NODE`, ``mode`` save | serve | none) each sample is logged as it arrives; offline
 (:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls.
+Save mode never overwrites: if ``run.rrd`` exists (a restarted mirror), it writes ``run_001.rrd``,
+... with the same recording id (the run folder's name), so the viewer shows the files as one
+recording (``rerun run*.rrd``). ``max_hz`` thins continuous streams only: text-mapped types (Log,
+TaskState, Diagnostics, and types without a mapping, e.g. commands) and samples without a stamp
+are never dropped.
 """
 
 from __future__ import annotations
@@ -62,9 +76,9 @@ from schemas import (
     SceneState, SchemaError, TaskState, TrackerFrame,
 )
 
-from .mcap_io import key_matches, read_messages, read_metadata
+from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
 from .node import Input, Logic, NodeSpec, Param
-from .recorder import cell_pattern, resolve_run_dir
+from .recorder import resolve_run_dir
 
 log = logging.getLogger("pbd.rerun_mirror")
 
@@ -76,6 +90,8 @@ POINT_RADIUS_M = 0.002  # radius of cloud points (m)
 MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
 _AXIS_RGB = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
 _LEVELS = ((40, rr.TextLogLevel.ERROR), (30, rr.TextLogLevel.WARN), (20, rr.TextLogLevel.INFO))
+CLOSE_FLUSH_S = 1.0  # close() waits at most this long for rerun to write out (the stop budget is 2 s)
+VIEWER_STOP_S = 0.5  # then this long for the web viewer to exit after SIGTERM, before SIGKILL
 
 
 # ---------------------------------------------------------------- paths and conversions
@@ -325,6 +341,11 @@ def _depth(m: Mirror, ent, msg: DepthImage):
 
 @mapper(CameraInfo)
 def _camera_info(m: Mirror, ent, msg: CameraInfo):
+    # Convention: a node's ``camera_info`` describes its ``depth`` stream, so the pinhole goes on
+    # that entity (the depth image then sits under it) and, like the image, below the node's entity
+    # that its ``pose`` places: the camera frame of the pinhole is the node's (optical) frame.
+    if ent.rsplit("/", 1)[-1] == "camera_info" and ent.count("/") == 3:
+        ent = child(ent.rsplit("/", 1)[0], "depth")
     m.log(ent, rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy], width=msg.width,
                           height=msg.height, camera_xyz=rr.ViewCoordinates.RDF))
 
@@ -443,9 +464,12 @@ def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
 # ---------------------------------------------------------------- offline
 
 def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None) -> dict:
-    """Convert a recording (one file or the list of a split run's files) to a rerun ``.rrd``
-    through the same mapping as the live mirror. Returns ``messages``, ``undecodable``, ``errors``."""
-    paths = [mcap_path] if isinstance(mcap_path, (str, Path)) else list(mcap_path)
+    """Convert a recording to a rerun ``.rrd`` through the same mapping as the live mirror.
+    ``mcap_path`` as for :func:`pbd.mcap_io.read_messages`: a run's first file or folder (every
+    part of the run), a later part (that file), or a list of files. ``recording_id`` defaults to
+    the run id in the first file's metadata. Returns ``messages``, ``undecodable``, ``errors``,
+    ``path``, ``parts`` (the files read)."""
+    paths = resolve_files(mcap_path)
     if recording_id is None:
         recording_id = read_metadata(paths[0]).get("pbd", {}).get("run_id") or None
     rrd_path = Path(rrd_path)
@@ -458,7 +482,7 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
     try:
         if scene is not None:
             log_scene_hook(rec, *scene)
-        for msg in read_messages(paths if len(paths) > 1 else paths[0]):
+        for msg in read_messages(paths):
             n += 1
             if not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns):
                 bad += 1
@@ -466,7 +490,8 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
         rec.flush()
     finally:
         rec.disconnect()
-    return {"messages": n, "undecodable": bad, "errors": m.errors, "path": str(rrd_path)}
+    return {"messages": n, "undecodable": bad, "errors": m.errors, "path": str(rrd_path),
+            "parts": [p.name for p in paths]}
 
 
 # ---------------------------------------------------------------- the node
@@ -496,15 +521,45 @@ def rerun_cli_binary() -> str:
     return exe
 
 
+def new_rrd_path(path: str | os.PathLike) -> Path:
+    """``path`` if it does not exist, else the first free ``<stem>_001<suffix>``, ``_002`` ...
+    (:func:`pbd.mcap_io.part_path`); the file is created empty (``open(..., "xb")``) so that no
+    other writer can take it: an existing recording is never overwritten."""
+    first, i = Path(path), 0
+    first.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        p = part_path(first, i)
+        try:
+            with open(p, "xb"):
+                return p
+        except FileExistsError:
+            i += 1
+
+
+# Types drawn as text: a rate cap would drop lines, not thin a signal, so they are never capped.
+TEXT_TYPES = (Log, TaskState, Diagnostics)
+
+
+@lru_cache(maxsize=1024)
+def rate_capped(type_name: str | None) -> bool:
+    """Whether ``max_hz`` may thin samples of ``type_name``: only types with a mapping that draws
+    a continuous signal (not :data:`TEXT_TYPES`, not the TextLog fallback, not unknown types)."""
+    if not type_name:
+        return False
+    try:
+        cls = schemas.by_name(type_name)
+    except KeyError:
+        return False
+    return cls in MAPPERS and cls not in TEXT_TYPES
+
+
 class RerunMirror(Logic):
     def __init__(self, params):
         super().__init__(params)
         p = params
         if not _MEMORY.match(p.memory_limit):
             raise ValueError(f"rerun_mirror: memory_limit must look like '25%' or '1GB', got {p.memory_limit!r}")
-        self.include = [cell_pattern(x) for x in p.include]
-        self.exclude = [cell_pattern(x) for x in p.exclude]
-        self._keep: dict[str, bool] = {}
+        self.filter = KeyFilter.for_cell(p.include, p.exclude)
         self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
         self._last_stamp: dict[str, int] = {}
         self._web = None
@@ -514,8 +569,10 @@ class RerunMirror(Logic):
         if p.mode == "none":
             return
         if p.mode == "save":
-            path = Path(p.path) if p.path else resolve_run_dir(p.run_dir, p.pipeline) / "run.rrd"
-            path.parent.mkdir(parents=True, exist_ok=True)
+            wanted = Path(p.path) if p.path else resolve_run_dir(p.run_dir, p.pipeline) / "run.rrd"
+            path = new_rrd_path(wanted)
+            if path != wanted:
+                log.warning("rerun mirror: %s exists (a restart?); writing %s", wanted, path.name)
             self.rec = new_recording(APP_ID, recording_id=path.parent.name)
             self.rec.save(path)
             self.target = str(path)
@@ -544,19 +601,12 @@ class RerunMirror(Logic):
         except Exception as e:  # a broken hook must not take the mirror down
             log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
 
-    def _wants(self, key):
-        k = self._keep.get(key)
-        if k is None:
-            k = self._keep[key] = (any(key_matches(x, key) for x in self.include)
-                                   and not any(key_matches(x, key) for x in self.exclude))
-        return k
-
     def on_message(self, input, s):
-        if self.mirror is None or not self._wants(s.key):
+        if self.mirror is None or not self.filter(s.key):
             return None
         if not self._scene_done:
             self._log_scene(s.key)
-        if self._min_dt_ns and s.stamp_ns is not None:
+        if self._min_dt_ns and s.stamp_ns and rate_capped(s.type):  # stamp 0 / None: no time to thin by
             last = self._last_stamp.get(s.key)
             if last is not None and 0 <= s.stamp_ns - last < self._min_dt_ns:
                 return None
@@ -565,15 +615,18 @@ class RerunMirror(Logic):
         return None
 
     def close(self):
+        # bounded: CLOSE_FLUSH_S + VIEWER_STOP_S, inside the 2 s a node has to stop
         if self.rec is not None:
             try:
-                self.rec.flush(timeout_sec=5.0)
+                self.rec.flush(timeout_sec=CLOSE_FLUSH_S)
+            except Exception as e:  # rerun raises when the timeout is reached
+                log.warning("rerun mirror: not everything reached %s within %.1f s: %s", self.target, CLOSE_FLUSH_S, e)
             finally:
                 self.rec.disconnect()
         if self._web is not None:
             self._web.terminate()
             try:
-                self._web.wait(5)
+                self._web.wait(VIEWER_STOP_S)
             except subprocess.TimeoutExpired:
                 self._web.kill()
                 self._web.wait()
@@ -590,13 +643,14 @@ NODE = NodeSpec(
                       choices=("save", "serve", "none")),
         "run_dir": Param("", "", "run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/"),
         "pipeline": Param("default", "", "pipeline name (run folder)"),
-        "path": Param("", "", "explicit .rrd path for save (overrides run_dir)"),
+        "path": Param("", "", "explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)"),
         "grpc_port": Param(9876, "1", "serve: gRPC port on 127.0.0.1"),
         "web_port": Param(9090, "1", "serve: web viewer port on 127.0.0.1 (0 = no web viewer)"),
         "memory_limit": Param("25%", "", "serve: memory the gRPC server buffers for late viewers ('25%', '1GB')"),
         "include": Param(["**"], "", "key globs to mirror; relative ones are under pbd/<cell>/"),
-        "exclude": Param([], "", "key globs not to mirror"),
-        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time (0 = every message); the MCAP keeps everything"),
+        "exclude": Param([], "", "key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
+        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time (0 = every message; never on text types or "
+                                   "unstamped samples); the MCAP keeps everything"),
         "scene": Param("", "", "'module:function(rec, root, **scene_args)' logging the static scene (meshes) once"),
         "scene_args": Param("{}", "", "JSON object of keyword arguments for the scene function"),
     },

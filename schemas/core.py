@@ -264,8 +264,13 @@ def _mk_codec(spec):
         def enc(v, dims):
             a = v if isinstance(v, np.ndarray) else np.asarray(v)
             if a.dtype != want_dt:
-                if a.dtype.kind in "biuf" and np.can_cast(a.dtype, want_dt, "same_kind"):
+                # lossless casts only, plus float64 -> float32 (point clouds); never wrap integers
+                if a.dtype.kind in "biuf" and (np.can_cast(a.dtype, want_dt, "safe")
+                                               or (a.dtype.kind == "f" and want_dt.kind == "f")):
                     a = a.astype(want_dt)
+                elif a.dtype.kind in "iu" and want_dt.kind in "iu" and (
+                        a.size == 0 or (np.iinfo(want_dt).min <= a.min() and a.max() <= np.iinfo(want_dt).max)):
+                    a = a.astype(want_dt)  # integers that fit
                 else:
                     raise _Err(f"expected dtype {extra.dtype}, got {a.dtype.str}")
             _check_shape(a.shape, extra, dims)

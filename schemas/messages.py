@@ -172,8 +172,8 @@ class Jog:
 @message("pbd.FreeDrive", 1)
 class FreeDrive:
     """Free-drive (kinesthetic teaching): gravity compensated, moved by an
-    external wrench (fx, fy, fz N, tx, ty, tz N*m) applied at the flange,
-    expressed in ``header.frame_id``."""
+    external wrench (fx, fy, fz N, tx, ty, tz N*m) applied at the TCP,
+    with components in ``header.frame_id`` ("base" or "tool")."""
 
     header: Header = _h()
     enabled: bool = False
@@ -394,7 +394,7 @@ class Stop:
 
 @message("pbd.RobotStatus", 1)
 class RobotStatus:
-    """The sim robot's mode ("hold", "trajectory", "servo", "freedrive",
+    """The sim robot's mode ("hold", "trajectory", "servo", "jog", "freedrive",
     "stopped"), why it last stopped, and the result of the last command."""
 
     header: Header = _h()
@@ -421,12 +421,14 @@ class StreamStats:
     rejected: int = 0
     gaps: int = 0
     stale: bool = False
+    queued: int = 0
 
 
 @message("pbd.Diagnostics", 1)
 class Diagnostics:
     """A node's health: level 0 ok, 1 warn, 2 error; per-stream counters;
-    handler latency percentiles (s) over the last reporting period."""
+    over the last reporting period: handler latency percentiles (s) and the
+    time inputs waited in the node's queues (s); late ticks skipped in total."""
 
     header: Header = _h()
     node: str = ""
@@ -437,6 +439,9 @@ class Diagnostics:
     latency_p50_s: float = 0.0
     latency_p99_s: float = 0.0
     latency_max_s: float = 0.0
+    queue_delay_p99_s: float = 0.0
+    queue_delay_max_s: float = 0.0
+    ticks_skipped: int = 0
 
 
 @message("pbd.Log", 1)

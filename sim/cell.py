@@ -50,8 +50,9 @@ class RobotParams:
         shoulder by about 1.5 mrad).
     armature: reflected rotor inertia per joint [kg m^2]. joint_damping: passive joint damping [N m s/rad].
     freedrive_damping: joint damping felt in freedrive (the servo's velocity gain while kp = 0) [N m s/rad].
-    contact_force_threshold: normal force [N] of an unexpected contact (anything but finger pads on a sample and
-        samples resting on the environment) above which the robot stops and holds.
+    contact_force_threshold: normal force [N] of an unexpected contact above which the robot stops and holds;
+        what counts as unexpected is the one rule of `sim.collision.unexpected_contacts` (robot vs world, fingers
+        vs a sample that is not held, the held sample vs the world), shared with the planners' collision model.
     start_position_tolerance: max |q_new(t0) - q_running(t0)| [rad] for a preempting trajectory's first point.
     start_velocity_tolerance: the same for the first point's velocity [rad/s].
     """

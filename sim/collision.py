@@ -5,13 +5,21 @@ collision at joint positions q?" with ``mj_kinematics`` + ``mj_collision`` (no d
 geometry MuJoCo simulates (robot links: the convex hulls of the URDF collision meshes; the carrier disk: the convex
 tiling with its holes, see `sim.mjcf`).
 
-What counts as a collision (`contact_counts`, the documented filter):
+The contact rule (`unexpected_contacts`; the one place it is written down, used by this collision model *and* by
+the sim's protective stop in `sim.robot.SimRobot`, so that the planner and the sim agree):
 
 * only contacts that involve the robot (arm links, flange/gripper housing, camera housing, fingers, pads) or the
-  held object; contacts among the environment and free samples (samples resting on the tray) are ignored;
-* minus the *allowed* contacts: finger/pad geoms against the held object (that is the grasp), and pairs MuJoCo
-  already never generates (parent/child links, bodies welded together, the ``<exclude>`` pairs of the MJCF);
-* and only when they penetrate by more than ``penetration_tolerance`` [m] (touching is not colliding).
+  held object count; contacts among the environment and free samples (samples resting on the tray) are ignored;
+* minus the *allowed* contacts: finger/pad geoms against the held object, i.e. the one sample held between both
+  pads (that is the grasp). Fingers/pads against any other sample count, and so do the held sample's contacts
+  with anything but the fingers/pads (the world, other samples, the rest of the robot);
+* pairs MuJoCo never generates (parent/child links, bodies welded together, the ``<exclude>`` pairs of the MJCF)
+  cannot count.
+
+What an unexpected contact *is* then differs only in the measure each user has: the collision model counts one
+when it penetrates by more than ``penetration_tolerance`` [m] (touching is not colliding, `contact_counts`); the
+sim stops the robot when its normal force exceeds ``RobotParams.contact_force_threshold`` [N] (light touches,
+e.g. a held sample seated in a hole, are tolerated below it).
 
 The scene state the planner believes in (where the other samples are, the disk angle) is set explicitly with
 `set_scene_qpos`, `set_object_pose` and `set_disk_angle`; by default it is the cell's initial keyframe. A held
@@ -64,16 +72,24 @@ def geom_sets(model: mujoco.MjModel, cell: Cell) -> dict[str, np.ndarray]:
     return {"robot": robot, "grip": grip, "sample": sidx >= 0, "sample_index": sidx}
 
 
-def contact_counts(g1: np.ndarray, g2: np.ndarray, dist: np.ndarray, sets: dict, held_index: int,
-                   penetration_tolerance: float) -> np.ndarray:
-    """Vectorized filter: which of the contacts (geom ids ``g1``, ``g2``, distances ``dist`` [m]) are collisions,
-    given the held sample's index (-1 for none). See the module docstring."""
+def unexpected_contacts(g1: np.ndarray, g2: np.ndarray, sets: dict, held_index: int) -> np.ndarray:
+    """The contact rule (module docstring), vectorized: which of the contacts between geoms ``g1`` and ``g2``
+    (int arrays) are unexpected, given the masks of `geom_sets` and the index of the sample held between both pads
+    (into ``Cell.sample_body_names``; -1 for none). Returns a bool array; how deep or how hard a contact must be
+    to matter is up to the caller."""
     robot, grip, sidx = sets["robot"], sets["grip"], sets["sample_index"]
     held1 = (sidx[g1] == held_index) & (held_index >= 0)
     held2 = (sidx[g2] == held_index) & (held_index >= 0)
     involved = robot[g1] | robot[g2] | held1 | held2
     allowed = (grip[g1] & held2) | (grip[g2] & held1)
-    return involved & ~allowed & (dist < -penetration_tolerance)
+    return involved & ~allowed
+
+
+def contact_counts(g1: np.ndarray, g2: np.ndarray, dist: np.ndarray, sets: dict, held_index: int,
+                   penetration_tolerance: float) -> np.ndarray:
+    """Vectorized collision filter: which of the contacts (geom ids ``g1``, ``g2``, distances ``dist`` [m]) are
+    collisions, i.e. `unexpected_contacts` that penetrate by more than ``penetration_tolerance`` [m]."""
+    return unexpected_contacts(g1, g2, sets, held_index) & (dist < -penetration_tolerance)
 
 
 class CollisionModel:

@@ -1,23 +1,26 @@
 """The simulated robot cell as plain logic (no bus, no wall clock): `SimRobot`.
 
 `SimRobot(cell, seed)` steps MuJoCo with the cell's UR5 under joint position servos, the adaptive gripper and the
-scene; commands are validated and either take effect or raise `CommandRejected` naming the joint, value and limit,
-leaving the robot untouched. Outputs are plain dataclasses of numpy arrays; the node shell wraps them into
-messages. Time is sim time [s] (``SimRobot.time``), advanced only by `step`.
+scene, at the cell's time step (``CellParams.timestep``, the one source: the cell description, its ``Cell.id`` and
+the sim cannot disagree); commands are validated and either take effect or raise `CommandRejected` naming the
+joint, value and limit, leaving the robot untouched. Outputs are plain dataclasses of numpy arrays; the node shell
+wraps them into messages. Time is sim time [s] (``SimRobot.time``), advanced only by `step`.
 
 Units and frames: m, rad, s, N, N m; poses in the robot base frame (= MuJoCo world, see `sim.kinematics`) as
 position (x, y, z) [m] + quaternion (w, x, y, z).
 
-Modes (``status().mode``): "hold" (servo to a fixed position), "trajectory", "servo" (streamed targets, also used
-by "jog"), "freedrive" (gravity compensated, position gains off, only damping: an external wrench moves the arm)
-and "stopped" (holds where it was stopped, by `stop` or by an unexpected contact; any valid motion command
-resumes). Servo tracking: the joint servo set point is ``q_d + (kv/kp) qdot_d`` so the servo's damping term acts on
-the velocity error (velocity feed-forward).
+Modes (``status().mode``): "hold" (servo to a fixed position), "trajectory", "servo" (streamed joint targets),
+"jog" (Cartesian TCP twist integrated at the commanded rate, see `SimRobot.jog`), "freedrive" (gravity compensated,
+position gains off, only damping: an external wrench moves the arm) and "stopped" (holds where it was stopped, by
+`stop` or by an unexpected contact; any valid motion command resumes). Servo tracking: the joint servo set point is
+``q_d + (kv/kp) qdot_d`` so the servo's damping term acts on the velocity error (velocity feed-forward).
 
-Unexpected contact (checked every step): a contact between a robot geom and anything, except finger/pad geoms on a
-sample, or between the grasped sample and anything but the pads; when the summed normal force of one geom pair
-exceeds ``RobotParams.contact_force_threshold`` the robot stops and holds; ``status().reason`` says which pair and
-how hard. Pairs already pressing when a new motion command arrives are acknowledged: they re-trigger only if their
+Unexpected contact (checked every step) follows the one contact rule of `sim.collision.unexpected_contacts`, the
+same the planners' collision model uses: contacts involving the robot or the sample held between both pads, except
+finger/pad geoms on that held sample (fingers/pads on any other sample are unexpected, so are the held sample's
+contacts with the world). When the summed normal force of one unexpected geom pair exceeds
+``RobotParams.contact_force_threshold`` the robot stops and holds; ``status().reason`` says which pair and how
+hard. Pairs already pressing when a new motion command arrives are acknowledged: they re-trigger only if their
 force grows by more than the threshold over its value at that moment (or after they separate and touch again), so
 the robot can be moved out of a contact but not pushed further into it.
 """
@@ -30,8 +33,13 @@ import mujoco
 import numpy as np
 
 from sim.cell import Cell, disk_angle_of, set_disk_angle
-from sim.collision import geom_sets
+from sim.collision import geom_sets, unexpected_contacts
 from sim.kinematics import Kinematics, R_from_quat_wxyz, pose_from_T
+
+
+_GRASP_NORMAL_COS = 0.5  # a finger/pad contact holds a sample if its normal is within 60 deg of the closing axis
+_JOG_DAMPING = 1e-2  # damping of the jog's pseudo-inverse (m or rad): bounded joint rates near singularities
+_JOG_LIMIT_MARGIN = 2e-3  # [rad] a jog brakes to a stop this far inside the joint position limits
 
 
 class CommandRejected(ValueError):
@@ -110,7 +118,8 @@ class SceneState:
 
 @dataclass(frozen=True)
 class ContactInfo:
-    """An active contact: geom and body names, signed distance [m] (< 0: penetration), normal force [N]."""
+    """An active contact: geom and body names, signed distance [m] (< 0: penetration), normal force [N], and
+    position (3,) [m] in the base frame (MuJoCo's contact point, midway between the two surfaces)."""
 
     geom1: str
     geom2: str
@@ -118,6 +127,7 @@ class ContactInfo:
     body2: str
     distance: float
     normal_force: float
+    position: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -250,35 +260,63 @@ class _Servo:
 
 
 @dataclass
+class _Jog:
+    """A running jog: the commanded twist (6,) in ``frame`` until sim time ``t_end`` [s], and the joint set point
+    (position q, velocity v, acceleration a) it integrates."""
+
+    twist: np.ndarray
+    frame: str
+    t_end: float
+    q: np.ndarray
+    v: np.ndarray
+    a: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+
+@dataclass
 class _Command:
     mode: str = "hold"
     q_hold: np.ndarray = field(default_factory=lambda: np.zeros(6))
     traj: HermiteTrajectory | None = None
     servo: _Servo | None = None
+    jog: _Jog | None = None
 
 
 class SimRobot:
     """The simulated cell: UR5 + adaptive gripper + D435 mount + scene, stepped in sim time.
 
     seed: seeds the generator that draws the next cycles' disk angles (`next_cycle`); the initial scene comes from
-    the cell (whose own seed drew the first angle and the samples). timestep: MuJoCo time step [s].
-    jog_max_linear [m/s] / jog_max_angular [rad/s]: largest accepted jog twist. max_wrench_force [N] /
-    max_wrench_torque [N m]: largest accepted external wrench.
+    the cell (whose own seed drew the first angle and the samples). The time step is the cell's
+    (``CellParams.timestep``); it must be positive and at most half the contact time constant
+    (``ContactParams.solref[0]``), else ``ValueError``.
+    jog_max_linear [m/s] / jog_max_angular [rad/s]: largest accepted jog twist. jog_linear_acceleration [m/s^2] /
+    jog_angular_acceleration [rad/s^2]: how fast a jog's TCP twist ramps in, out and between streamed jog
+    commands (the joint acceleration limits apply as well). max_wrench_force [N] / max_wrench_torque [N m]:
+    largest accepted external wrench.
     """
 
-    def __init__(self, cell: Cell, seed: int = 0, timestep: float = 0.002, jog_max_linear: float = 0.25,
-                 jog_max_angular: float = 1.0, max_wrench_force: float = 200.0, max_wrench_torque: float = 30.0):
-        if not (np.isfinite(timestep) and 0 < timestep <= 0.005):
-            raise ValueError(f"timestep must be in (0, 0.005] s, got {timestep}")
+    def __init__(self, cell: Cell, seed: int = 0, *, jog_max_linear: float = 0.25, jog_max_angular: float = 1.0,
+                 jog_linear_acceleration: float = 1.0, jog_angular_acceleration: float = 5.0,
+                 max_wrench_force: float = 200.0, max_wrench_torque: float = 30.0):
+        ts, tc = float(cell.params.timestep), float(cell.params.contact.solref[0])
+        if not (np.isfinite(ts) and ts > 0 and (tc <= 0 or 2 * ts <= tc + 1e-15)):
+            raise ValueError(f"CellParams.timestep {ts} s: must be > 0 and <= ContactParams.solref[0] / 2 = "
+                             f"{tc / 2} s (contact time constant >= 2 time steps)")
+        for nm, val in (("jog_linear_acceleration", jog_linear_acceleration),
+                        ("jog_angular_acceleration", jog_angular_acceleration)):
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"{nm} must be > 0, got {val}")
         self.cell = cell
         self.rng = np.random.default_rng(seed)
         self.model = cell.model()
-        self.model.opt.timestep = float(timestep)
+        if not np.isclose(self.model.opt.timestep, ts, rtol=1e-8, atol=0.0):
+            raise ValueError(f"the cell's model has timestep {self.model.opt.timestep} s, CellParams.timestep {ts} s")
         self.data = mujoco.MjData(self.model)
         cell.reset_data(self.model, self.data)
         m = self.model
         rp, gp = cell.params.robot, cell.params.gripper
         self.jog_max_linear, self.jog_max_angular = float(jog_max_linear), float(jog_max_angular)
+        self.jog_linear_acceleration = float(jog_linear_acceleration)
+        self.jog_angular_acceleration = float(jog_angular_acceleration)
         self.max_wrench_force, self.max_wrench_torque = float(max_wrench_force), float(max_wrench_torque)
         self.names = cell.arm_joint_names
         self.lower, self.upper = cell.joint_position_lower, cell.joint_position_upper
@@ -306,6 +344,7 @@ class SimRobot:
         for side, name in enumerate(("left", "right")):
             for b in (f"pad_{name}", f"finger_{name}"):
                 self._pad_side[m.geom_bodyid == m.body(b).id] = side
+        self._finger_bodies = (m.body("finger_left").id, m.body("finger_right").id)
         self._acknowledged: dict[tuple[int, int], float] = {}
         self._reason = ""
         self._cmd = _Command(mode="hold", q_hold=self.data.qpos[self._qadr].copy())
@@ -327,7 +366,7 @@ class SimRobot:
 
     @property
     def dt(self) -> float:
-        """Time step [s]."""
+        """Time step [s] (the cell's ``CellParams.timestep``)."""
         return float(self.model.opt.timestep)
 
     @property
@@ -356,8 +395,10 @@ class SimRobot:
         if c.mode == "trajectory" and c.traj is not None:
             p, v, _ = c.traj.evaluate(t)
             return p, v
-        if c.mode in ("servo",) and c.servo is not None:
+        if c.mode == "servo" and c.servo is not None:
             return c.servo.q.copy(), c.servo.v.copy()
+        if c.mode == "jog" and c.jog is not None:
+            return c.jog.q.copy(), c.jog.v.copy()
         if c.mode == "freedrive":
             return self.q(), self.qd()
         return c.q_hold.copy(), np.zeros(6)
@@ -399,6 +440,11 @@ class SimRobot:
                 v_new = np.where(arrive, np.where(np.abs(v_new) <= self.amax * dt, 0.0, v_new), v_new)
                 sv.a = (v_new - sv.v) / dt
                 sv.q, sv.v = q_new, v_new
+            elif c.mode == "jog":
+                jg = c.jog
+                self._apply_ctrl(jg.q, jg.v, jg.a)
+                if self._advance_jog(jg, t_now, dt):
+                    c.mode, c.q_hold, c.jog = "hold", jg.q.copy(), None
             elif c.mode == "freedrive":
                 self.data.ctrl[self._act] = self.data.qpos[self._qadr]
             else:
@@ -419,20 +465,64 @@ class SimRobot:
             mujoco.mj_step(m, d)
             self._monitor_contacts()
 
+    def _jog_rates(self, q: np.ndarray, twist: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """(J (6, 6), qdot (6,) [rad/s]): the TCP Jacobian at ``q`` in ``frame`` and the joint rates of ``twist``
+        from its damped pseudo-inverse, scaled uniformly so that no joint exceeds its velocity limit."""
+        J = self.kinematics.jacobian(q, "tcp", reference=frame)
+        qd = J.T @ np.linalg.solve(J @ J.T + _JOG_DAMPING**2 * np.eye(6), twist)
+        scale = float(np.max(np.abs(qd) / self.vmax))
+        if scale > 1.0:
+            qd = qd / scale
+        return J, qd
+
+    def _advance_jog(self, jg: _Jog, t: float, dt: float) -> bool:
+        """Advance the jog set point from ``t`` to ``t + dt``; True once the jog has ended and come to rest.
+
+        While ``t < t_end`` the desired joint rates are those of the twist at the current set point (re-solved
+        every step, so the TCP follows the Cartesian axis, not a joint-space line); after ``t_end`` they are zero.
+        The set point's velocity moves towards them by a uniformly scaled step that respects the joint
+        acceleration limits and the jog's TCP acceleration limits, so the path stays on the axis while ramping; a
+        ramp-out after ``t_end`` mirrors the ramp-in, so the distance travelled is the commanded twist times its
+        duration. Near a joint position limit all joints are slowed alike so that the joint brakes (at its
+        acceleration limit) to a stop ``_JOG_LIMIT_MARGIN`` short of the limit."""
+        active = t < jg.t_end - 1e-12
+        if active:
+            J, qd_des = self._jog_rates(jg.q, jg.twist, jg.frame)
+        else:
+            J, qd_des = self.kinematics.jacobian(jg.q, "tcp", reference=jg.frame), np.zeros(6)
+        # acceleration-limited, uniformly scaled change of the set point velocity
+        dv = qd_des - jg.v
+        dtw = J @ dv  # the TCP twist change it makes
+        need = np.concatenate([np.abs(dv) / (self.amax * dt),
+                               [np.linalg.norm(dtw[:3]) / (self.jog_linear_acceleration * dt),
+                                np.linalg.norm(dtw[3:]) / (self.jog_angular_acceleration * dt)]])
+        v_new = jg.v + dv / max(1.0, float(np.max(need)))
+        # joint position limits: every joint must still be able to stop (braking at its acceleration limit) a
+        # margin short of its limit (the servo's tracking error while braking); slow all joints alike
+        room = np.where(v_new > 0, self.upper - jg.q, np.where(v_new < 0, jg.q - self.lower, np.inf))
+        v_cap = np.sqrt(2.0 * self.amax * np.clip(room - _JOG_LIMIT_MARGIN, 0.0, None))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(v_new != 0, v_cap / np.abs(v_new), np.inf)
+        v_new = v_new * min(1.0, float(np.min(ratio)))
+        q_new = jg.q + 0.5 * (jg.v + v_new) * dt
+        clipped = (q_new < self.lower) | (q_new > self.upper)
+        if np.any(clipped):  # safety net: the set point never leaves the joint range
+            q_new = np.clip(q_new, self.lower, self.upper)
+            v_new = np.where(clipped, 0.0, v_new)
+        jg.a = (v_new - jg.v) / dt
+        jg.q, jg.v = q_new, v_new
+        return not active and not np.any(v_new)
+
     def _unexpected_pairs(self) -> dict[tuple[int, int], float]:
-        """Geom pairs of unexpected contacts and their summed normal force [N] (forces computed only for those)."""
+        """Geom pairs of unexpected contacts (`sim.collision.unexpected_contacts`, the rule the planners' collision
+        model uses, with the sample held between both pads) and their summed normal force [N] (forces computed only
+        for those)."""
         d = self.data
         n = d.ncon
         if n == 0:
             return {}
         g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
-        robot, grip, sidx = self.sets["robot"], self.sets["grip"], self.sets["sample_index"]
-        gi = self._grasped_index()
-        held1 = (sidx[g1] == gi) & (gi >= 0)
-        held2 = (sidx[g2] == gi) & (gi >= 0)
-        involved = robot[g1] | robot[g2] | held1 | held2
-        expected = (grip[g1] & (sidx[g2] >= 0)) | (grip[g2] & (sidx[g1] >= 0))
-        idx = np.nonzero(involved & ~expected)[0]
+        idx = np.nonzero(unexpected_contacts(g1, g2, self.sets, self._grasped_index()))[0]
         out: dict[tuple[int, int], float] = {}
         f6 = np.zeros(6)
         for i in idx:
@@ -603,10 +693,18 @@ class SimRobot:
         self._cmd = _Command(mode="servo", q_hold=q.copy(), servo=_Servo(target=q.copy(), q=p, v=v))
 
     def jog(self, twist, frame: str = "tool", dt: float = 0.1) -> None:
-        """Cartesian jog step (pendant): move the TCP with ``twist`` = (vx, vy, vz [m/s], wx, wy, wz [rad/s]) for
-        ``dt`` [s]. frame="tool": twist in TCP axes; "base": in base axes (linear part = TCP point velocity).
-        Joint rates come from the damped pseudo-inverse of the TCP Jacobian (pinocchio), scaled uniformly to the
-        joint velocity limits; the resulting target is executed by the servo (velocity/acceleration limited)."""
+        """Cartesian jog (pendant): move the TCP with ``twist`` = (vx, vy, vz [m/s], wx, wy, wz [rad/s]) for ``dt``
+        [s], then stop and hold. frame="tool": twist in TCP axes (turning with the tool); "base": in base axes
+        (linear part = TCP point velocity).
+
+        Mode "jog": every control step the twist is turned into joint rates with the damped pseudo-inverse of the
+        TCP Jacobian (pinocchio) at the current set point, scaled uniformly so that no joint exceeds its velocity
+        limit, and integrated, so the TCP moves at the commanded speed along the commanded Cartesian axis. The
+        twist ramps in and out within the joint acceleration limits and ``jog_linear_acceleration`` /
+        ``jog_angular_acceleration`` (the ramp-out begins at ``dt`` and mirrors the ramp-in, so the TCP travels
+        twist * dt). A jog command while jogging replaces the twist and restarts ``dt`` from now without stopping
+        in between (pendants stream jog steps); the ramp then blends the old twist into the new one. Refused if
+        the twist is too fast or the joint target predicted ``dt`` ahead is outside the joint limits."""
         w = np.asarray(twist, dtype=float).reshape(-1)
         if w.shape != (6,):
             raise CommandRejected(f"jog: twist needs 6 values, got {w.shape}")
@@ -620,19 +718,19 @@ class SimRobot:
         if np.linalg.norm(w[3:]) > self.jog_max_angular:
             raise CommandRejected(f"jog: angular speed {np.linalg.norm(w[3:]):.3f} rad/s exceeds "
                                   f"{self.jog_max_angular} rad/s")
-        if self._cmd.mode == "servo" and self._cmd.servo is not None:
-            q0 = self._cmd.servo.target.copy()
-        else:
-            q0 = self._reference(self.time)[0]
-        J = self.kinematics.jacobian(q0, "tcp", reference=frame)
-        lam = 1e-2
-        qd = J.T @ np.linalg.solve(J @ J.T + lam**2 * np.eye(6), w)
-        scale = np.max(np.abs(qd) / self.vmax)
-        if scale > 1.0:
-            qd /= scale
-        q_t = q0 + qd * dt
-        self._check_q_limits("jog target", q_t)
-        self.servo(q_t)
+        q0, v0 = self._reference(self.time)
+        if self._cmd.mode == "freedrive":
+            v0 = np.zeros(6)
+        _, qd = self._jog_rates(q0, w, frame)
+        self._check_q_limits("jog target", q0 + qd * dt)
+        t_end = self.time + float(dt)
+        if self._cmd.mode == "jog" and self._cmd.jog is not None:
+            jg = self._cmd.jog
+            jg.twist, jg.frame, jg.t_end = w.copy(), frame, t_end
+            return
+        self._begin_motion()
+        self._cmd = _Command(mode="jog", q_hold=q0.copy(), jog=_Jog(twist=w.copy(), frame=frame, t_end=t_end,
+                                                                    q=q0.copy(), v=v0.copy()))
 
     def freedrive(self, enabled: bool) -> None:
         """Enable/disable freedrive (kinesthetic teaching): the arm's weight is compensated, the position gains are
@@ -738,6 +836,9 @@ class SimRobot:
         return EEPose(self.time, self._site_pose(self._flange_site), self._site_pose(self._tcp_site))
 
     def _grasped_index(self) -> int:
+        """Index of the sample held between both pads, or -1: a sample touched by the left and by the right
+        finger/pad geoms, each pushing it towards the other finger (contact normal within 60 deg of the closing
+        axis), i.e. squeezed between them. Pads merely resting on a sample's top face do not hold it."""
         d = self.data
         n = d.ncon
         if n == 0:
@@ -745,11 +846,23 @@ class SimRobot:
         g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
         sidx = self.sets["sample_index"]
         side = self._pad_side
-        s = np.concatenate([np.where(side[g1] >= 0, sidx[g2], -1), np.where(side[g2] >= 0, sidx[g1], -1)])
-        sd = np.concatenate([side[g1], side[g2]])
-        ok = s >= 0
-        for i in np.unique(s[ok]):
-            if {0, 1} <= set(sd[ok & (s == i)].tolist()):
+        # (contact, side, sample, sign) for finger/pad vs sample contacts; sign turns the normal (geom1 -> geom2)
+        # into the direction from the finger/pad into the sample
+        a = (side[g1] >= 0) & (sidx[g2] >= 0)
+        b = (side[g2] >= 0) & (sidx[g1] >= 0)
+        if not (np.any(a) or np.any(b)):
+            return -1
+        ci = np.concatenate([np.nonzero(a)[0], np.nonzero(b)[0]])
+        sd = np.concatenate([side[g1[a]], side[g2[b]]])
+        smp = np.concatenate([sidx[g2[a]], sidx[g1[b]]])
+        sign = np.concatenate([np.ones(int(a.sum())), -np.ones(int(b.sum()))])
+        u = d.xpos[self._finger_bodies[1]] - d.xpos[self._finger_bodies[0]]  # closing axis, left -> right finger
+        u = u / max(float(np.linalg.norm(u)), 1e-12)
+        push = sign * (d.contact.frame[ci, :3] @ u)  # > 0: pushes the sample towards the right finger
+        inward = np.where(sd == 0, push, -push) > _GRASP_NORMAL_COS
+        for i in np.unique(smp[inward]):
+            on = inward & (smp == i)
+            if np.any(on & (sd == 0)) and np.any(on & (sd == 1)):
                 return int(i)
         return -1
 
@@ -787,7 +900,7 @@ class SimRobot:
             contacts.append(ContactInfo(name(mujoco.mjtObj.mjOBJ_GEOM, c.geom1), name(mujoco.mjtObj.mjOBJ_GEOM, c.geom2),
                                         name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[c.geom1]),
                                         name(mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[c.geom2]),
-                                        float(c.dist), float(f6[0])))
+                                        float(c.dist), float(f6[0]), c.pos.copy()))
         return GroundTruth(self.time, self.cell.sample_body_names, sp, self.cell.hole_site_names, hp,
                            disk_angle_of(m, d, self.cell), tuple(contacts))
 

@@ -165,3 +165,44 @@ def test_garbage_on_every_input_is_rejected_and_counted(tmp_path):
         assert tr["pose"].rejected >= 5 * len(garbage)
         la.signal(signal.SIGINT)
         assert la.wait(20) == 0
+
+
+def test_required_node_killed_on_stop_fails_the_run(tmp_path):
+    p = _write(tmp_path, """
+        name: e2e
+        cell: e2e_stubborn
+        nodes:
+          stubborn: {type: "tests.e2e_nodes:STUBBORN", stop_timeout_s: 0.5}
+    """)
+    with Launch(p, "--no-record", "--duration", "1") as la:
+        assert la.wait(30) == 1, la.text()
+        assert "stubborn did not stop within 0.5 s: SIGKILL" in la.text()
+        assert "required node stubborn had to be killed on stop" in la.text()
+
+
+def test_replay_without_replace_is_refused():
+    r = subprocess.run([sys.executable, "-m", "pbd.cli", "launch", "pipelines/smoke.yaml", "--replay",
+                        "tests/fixtures/smoke.mcap"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "--replay RUN.mcap and --replace N1,N2 go together" in r.stderr
+
+
+def test_a_restarted_recorder_continues_the_run(tmp_path):
+    """SIGKILL of the recorder under on-failure: the restarted one writes the next part, nothing is wiped."""
+    from pbd.mcap_io import info, run_files
+
+    out = tmp_path / "run"
+    with Launch(ROOT / "pipelines" / "smoke.yaml", "--record", out, "--rerun", "none") as la:
+        la.wait_alive(["source", "transform", "recorder"])
+        time.sleep(2.0)
+        os.kill(la.pids()["recorder"], signal.SIGKILL)
+        la.wait_for(r"recorder failed \(killed by SIGKILL\); restart 1/")
+        n0 = len(la.lines)
+        la.wait_for(r"\[pbd\] recorder is alive", start=n0)
+        time.sleep(1.5)
+        la.signal(signal.SIGINT)
+        assert la.wait(30) == 0, la.text()
+    files = run_files(out / "run.mcap")
+    assert [f.name for f in files] == ["run.mcap", "run_001.mcap"]
+    d = info(out / "run.mcap")
+    pose = d["streams"]["pbd/smoke/transform/pose"]
+    assert pose["count"] > 50 * 2.5  # the first part survived: ~2 s + ~1.5 s at 50 Hz, minus the outage

@@ -156,17 +156,22 @@ def test_malformed_messages_rejected_counted_and_node_keeps_running(router, node
         s.close()
 
 
-def test_staleness_reported_once_until_recovery(router, node):
+def test_staleness_reported_once_until_recovery_and_on_time(router, node):
     s = bus.open_client(router.endpoint)
     try:
-        time.sleep(0.3)
-        _pub(s, "pbd/t/src/sensor", 1, 1)
+        # an input that never delivered anything goes stale after its timeout, once
         assert _wait(lambda: node.logic.stale == ["sensor"], 5)
-        time.sleep(1.5)
+        time.sleep(1.0)
         assert node.logic.stale == ["sensor"]  # once, not every period
         _pub(s, "pbd/t/src/sensor", 2, 2)
-        assert _wait(lambda: not node.inputs["sensor"].stale)
+        assert _wait(lambda: not node.inputs["sensor"].stale and node.logic.seen)
+        t_msg = time.monotonic()
         assert _wait(lambda: node.logic.stale == ["sensor", "sensor"], 5)
+        late = time.monotonic() - t_msg - SPEC.inputs["sensor"].timeout_s
+        assert late < 0.25, f"on_stale came {late:.3f} s after the timeout"
+        cpu0 = time.process_time()
+        time.sleep(1.0)  # idle and stale: the worker must sleep, not spin
+        assert time.process_time() - cpu0 < 0.3
     finally:
         s.close()
 
@@ -184,7 +189,8 @@ def test_diagnostics_and_liveliness(router, node):
         assert d.node == "slow"
         names = {x.name for x in d.streams}
         assert {"sensor", "command", "out"} <= names
-        assert d.level in (0, 1, 2) and d.latency_p99_s >= d.latency_p50_s >= 0
+        assert d.level == 1 and "sensor stale" in d.message  # the sensor never spoke: a warning, said why
+        assert d.latency_p99_s >= d.latency_p50_s >= 0 and d.queue_delay_max_s >= 0
     finally:
         sub.undeclare()
         s.close()

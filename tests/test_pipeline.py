@@ -112,24 +112,38 @@ def test_every_shipped_pipeline_checks(path):
     load(str(ROOT / "pipelines" / path))
 
 
-TRUTH_READERS = {"sim_robot", "recorder", "rerun_mirror"}  # the sim, recording and mirroring only
+def test_quarantine_check_catches_truth_and_scene_state_readers(tmp_path):
+    """DESIGN rule 6, enforced by `pbd check`: types match, so only the quarantine can refuse these."""
+    p = tmp_path / "leak.yaml"
+    p.write_text(textwrap.dedent("""
+        name: leak
+        nodes:
+          sim_robot: {type: sim_robot}
+          spy: {type: "tests.e2e_nodes:SPY", inputs: {poses: sim_robot/truth/samples, scene: sim_robot/state}}
+    """))
+    with pytest.raises(PipelineError) as ei:
+        load(str(p))
+    errs = ei.value.errors
+    assert f"{p}: node 'spy': key 'inputs.poses': reads sim ground truth 'sim_robot/truth/samples'; only the sim, " \
+           "sinks and evaluators may (DESIGN rule 6)" in errs
+    assert any(e.startswith(f"{p}: node 'spy': key 'inputs.scene': reads the sim's scene state") for e in errs)
+    # the same wiring is fine for an evaluator
+    p.write_text(p.read_text().replace("tests.e2e_nodes:SPY", "tests.e2e_nodes:EVALUATOR"))
+    load(str(p))
 
 
 @pytest.mark.parametrize("path", sorted(p.name for p in (ROOT / "pipelines").glob("*.yaml")))
-def test_ground_truth_is_quarantined(path):
-    """DESIGN rule 6: no perception, planning or master node may read sim ground truth."""
+def test_shipped_pipelines_keep_truth_quarantined(path):
     g = load(str(ROOT / "pipelines" / path)).graph()
-    for name, n in g["nodes"].items():
-        if n["type"] in TRUTH_READERS:
-            continue
-        for iname, i in n["inputs"].items():
-            assert "/truth" not in i["key"], f"{path}: node {name} input {iname} reads ground truth {i['key']}"
-            assert "**" not in i["key"], f"{path}: node {name} input {iname} subscribes to everything"
+    readers = {n for n, v in g["nodes"].items() for i in v["inputs"].values() if "/truth" in i["key"]}
+    assert readers <= {n for n, v in g["nodes"].items() if v["type"] in ("recorder", "rerun_mirror")}
 
 
-def test_quarantine_check_catches_a_truth_reader(tmp_path):
-    p = tmp_path / "leak.yaml"
-    p.write_text("name: leak\nnodes:\n  sim_robot: {type: sim_robot}\n"
-                 "  cam: {type: depth_camera, inputs: {state: sim_robot/truth/samples}}\n")
-    with pytest.raises(PipelineError, match="carries pbd.PoseArray but the input wants pbd.SceneState"):
+def test_cell_seed_must_agree(tmp_path):
+    p = tmp_path / "seeds.yaml"
+    p.write_text("name: s\nnodes:\n  sim_robot: {type: sim_robot, params: {cell_seed: 1}}\n"
+                 "  cam: {type: depth_camera, inputs: {state: sim_robot/state}, params: {cell_seed: 2}}\n")
+    with pytest.raises(PipelineError) as ei:
         load(str(p))
+    assert any(e.startswith(f"{p}: node 'cam': key 'params.cell_seed': cell_seed differs across the pipeline")
+               for e in ei.value.errors)

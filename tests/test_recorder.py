@@ -86,8 +86,8 @@ def mcap_streaming_prefix(data: bytes):
     ("pbd/c/**/s", "pbd/c/s", True),
     ("pbd/c/**/s", "pbd/c/a/b/s", True),
     ("pbd/c/**/s", "pbd/c/a/b/t", False),
-    ("pbd/c/sim/truth/**", "pbd/c/sim/truth/box/pose", True),
-    ("pbd/c/sim/truth/**", "pbd/c/sim/state", False),
+    ("pbd/c/sim_robot/truth/**", "pbd/c/sim_robot/truth/holes", True),
+    ("pbd/c/sim_robot/truth/**", "pbd/c/sim_robot/state", False),
     ("pbd/c/n", "pbd/c/n/s", False),
     ("pbd/c/n/s", "pbd/c/n", False),
     ("**/depth", "pbd/c/cam/depth", True),
@@ -153,17 +153,17 @@ def test_round_trip_schemas_times_metadata(tmp_path):
 
 
 def test_filters_include_exclude(tmp_path):
-    keys = ["pbd/c/robot/joint_states", "pbd/c/robot/debug", "pbd/c/cam/depth", "pbd/c/sim/truth/box",
-            "pbd/c/sim/truth/peg/pose", "pbd/c/sim/state"]
-    w = McapRunWriter(tmp_path / "run.mcap", META, include=["pbd/*/robot/**", "pbd/c/sim/**"],
-                      exclude=["**/debug", "pbd/c/sim/truth/**"])
+    keys = ["pbd/c/robot/joint_states", "pbd/c/robot/debug", "pbd/c/cam/depth", "pbd/c/sim_robot/truth/holes",
+            "pbd/c/sim_robot/truth/disk_angle", "pbd/c/sim_robot/state"]
+    w = McapRunWriter(tmp_path / "run.mcap", META, include=["pbd/*/robot/**", "pbd/c/sim_robot/**"],
+                      exclude=["**/debug", "pbd/c/sim_robot/truth/**"])
     for i, k in enumerate(keys):
         assert w.write(k, "pbd.JointState/1", schemas.encode(joint_state(1)), 1, 0, T0 + i) == (
-            k in ("pbd/c/robot/joint_states", "pbd/c/sim/state"))
+            k in ("pbd/c/robot/joint_states", "pbd/c/sim_robot/state"))
     w.close()
-    assert {m.key for m in read_messages(tmp_path / "run.mcap")} == {"pbd/c/robot/joint_states", "pbd/c/sim/state"}
+    assert {m.key for m in read_messages(tmp_path / "run.mcap")} == {"pbd/c/robot/joint_states", "pbd/c/sim_robot/state"}
     assert w.skipped == 4
-    assert set(w.stats()) == {"pbd/c/robot/joint_states", "pbd/c/sim/state"}
+    assert set(w.stats()) == {"pbd/c/robot/joint_states", "pbd/c/sim_robot/state"}
 
 
 def test_split_by_size_gives_complete_files_holding_everything(tmp_path):
@@ -186,7 +186,7 @@ def test_split_by_size_gives_complete_files_holding_everything(tmp_path):
             s = SeekingReader(fh).get_summary()  # complete: summary and footer present
             assert s is not None and s.chunk_indexes
             schema_names = {c.name for c in s.schemas.values()}
-        msgs = list(read_messages(f))
+        msgs = list(read_messages([f]))  # a list: exactly that file
         assert schema_names == {m.schema_name for m in msgs}  # each file embeds the schemas it uses
         meta = read_metadata(f)
         assert meta["pbd"] == META and meta["pbd.part"]["index"] == str(k)
@@ -196,6 +196,15 @@ def test_split_by_size_gives_complete_files_holding_everything(tmp_path):
     merged = list(read_messages(files))
     assert [m.log_time_ns for m in merged] == sorted(m.log_time_ns for m in merged)
     assert len(merged) == len(expect)
+    # the first file (or the folder) stands for the whole run; a later part for itself
+    assert list(read_messages(first)) == merged == list(read_messages(tmp_path))
+    assert {(m.key, m.seq) for m in read_messages(files[1])} == {(m.key, m.seq) for m in read_messages([files[1]])}
+    d = info(first)
+    assert d["parts"] == [f.name for f in files] and d["complete"]
+    assert d["message_count"] == len(expect) and d["streams"]["pbd/c/cam/depth"]["count"] == n
+    assert d["size_bytes"] == sum(f.stat().st_size for f in files)
+    assert "figures below cover all of them" in mi.format_info(d)
+    assert info(files[1])["parts"] == [files[1].name]
 
 
 def test_split_by_duration(tmp_path):
@@ -206,7 +215,7 @@ def test_split_by_duration(tmp_path):
     assert len(w.files) == 4
     spans = []
     for f in w.files:
-        t = [m.log_time_ns for m in read_messages(f)]
+        t = [m.log_time_ns for m in read_messages([f])]
         spans.append((len(t), (t[-1] - t[0]) * 1e-9))
     assert [c for c, _ in spans] == [10, 10, 10, 5]
     assert all(s < 1.0 for _, s in spans)
@@ -221,12 +230,15 @@ def test_gap_accounting(tmp_path):
     write_js(w, "pbd/c/b/js", 1, seq=1)  # the publisher restarted: a reset, not a gap
     write_js(w, "pbd/c/b/js", 2, seq=2)
     w.write("pbd/c/raw/x", None, b"x", None, None, T0)  # no sequence numbers: nothing to count
-    assert w.gaps() == {"pbd/c/a/js": 4, "pbd/c/b/js": 0, "pbd/c/raw/x": 0}
-    assert w.total_gaps == 4
+    for s in [6, 7]:  # first seen at 6: the recorder started late and missed 1 .. 5
+        write_js(w, "pbd/c/late/js", s)
+    assert w.gaps() == {"pbd/c/a/js": 4, "pbd/c/b/js": 0, "pbd/c/raw/x": 0, "pbd/c/late/js": 5}
+    assert w.total_gaps == 9
     assert w.stats()["pbd/c/b/js"]["resets"] == 1
     w.close()
     stats = json.loads(read_metadata(tmp_path / "run.mcap")["pbd.stats"]["streams"])
     assert stats["pbd/c/a/js"]["gaps"] == 4 and stats["pbd/c/a/js"]["count"] == 6
+    assert stats["pbd/c/late/js"]["gaps"] == 5
 
 
 def test_seq_beyond_32_bits_is_stored_mod_2_32_but_counted_in_full(tmp_path):
@@ -234,7 +246,7 @@ def test_seq_beyond_32_bits_is_stored_mod_2_32_but_counted_in_full(tmp_path):
     for s in (2**32 - 1, 2**32, 2**32 + 2):
         write_js(w, "pbd/c/a/js", 1, seq=s)
     w.close()
-    assert w.gaps()["pbd/c/a/js"] == 1
+    assert w.gaps()["pbd/c/a/js"] == (2**32 - 2) + 1  # 1 .. 2**32 - 2 before the first, then 2**32 + 1
     assert [m.seq for m in read_messages(tmp_path / "run.mcap")] == [2**32 - 1, 0, 2]
 
 
@@ -322,6 +334,96 @@ def test_read_messages_rejects_non_mcap(tmp_path):
         list(read_messages(p))
 
 
+# ---------------------------------------------------------------- runs of several files (restart, split)
+
+def crash_copy(w: McapRunWriter, path: Path) -> bytes:
+    """Bytes of ``path`` as a kill -9 of the writer now would leave them (what was flushed)."""
+    data = path.read_bytes()
+    w.close()
+    path.write_bytes(data)
+    return data
+
+
+@pytest.mark.parametrize("crashed", [False, True], ids=["closed", "killed"])
+def test_restarted_writer_appends_a_part_and_never_truncates(tmp_path, crashed):
+    first = tmp_path / "run.mcap"
+    a = McapRunWriter(first, META, chunk_size=1 << 20)
+    for i in range(1, 51):
+        write_js(a, "pbd/c/r/js", i)
+    a.flush()  # on disk: seq 1 .. 50 (and a pbd.seq record saying so)
+    for i in range(51, 61):  # in the open chunk: lost if the recorder is killed now
+        write_js(a, "pbd/c/r/js", i)
+    before = crash_copy(a, first) if crashed else (a.close(), first.read_bytes())[1]
+
+    b = McapRunWriter(first, {**META, "git_rev": "second"})  # the launcher restarts the recorder
+    assert b.first_index == 1 and b.path == tmp_path / "run_001.mcap"
+    assert b.baseline_seq == {"pbd/c/r/js": 50 if crashed else 60}
+    for i in range(61, 101):  # the publisher went on; these arrive after the restart
+        write_js(b, "pbd/c/r/js", i)
+    write_js(b, "pbd/c/new/js", 3)  # a stream first seen now: 1 and 2 were missed
+    b.close()
+    assert first.read_bytes() == before  # the first part is untouched
+    # lost in the crash / while down: 51 .. 60 if killed; a clean restart lost nothing
+    assert b.gaps() == {"pbd/c/r/js": 10 if crashed else 0, "pbd/c/new/js": 2}
+    assert b.stats()["pbd/c/r/js"]["resets"] == 0
+
+    assert mi.run_files(first) == [first, tmp_path / "run_001.mcap"]
+    kept = list(range(1, 51 if crashed else 61)) + list(range(61, 101))
+    assert [m.seq for m in read_messages(first, topics=["pbd/c/r/js"])] == kept  # the whole run, in order
+    d = info(first)
+    assert d["parts"] == ["run.mcap", "run_001.mcap"] and d["complete"] is not crashed
+    assert d["message_count"] == len(kept) + 1 and d["streams"]["pbd/c/r/js"]["count"] == len(kept)
+    assert [f["complete"] for f in d["files"]] == [not crashed, True]
+    assert read_metadata(first)["pbd"]["git_rev"] == "0123abc"  # the first part's
+    part = read_metadata(tmp_path / "run_001.mcap")["pbd.part"]
+    assert (part["index"], part["first_file"], part["previous_file"]) == ("1", "run.mcap", "run.mcap")
+    assert mi.last_sequences(first) == {"pbd/c/r/js": 100, "pbd/c/new/js": 3}
+
+    c = McapRunWriter(first, META)  # a third start: the next free part, again never truncating
+    c.close()
+    assert c.path.name == "run_002.mcap" and len(mi.run_files(first)) == 3
+    assert mi.last_sequences(first) == {"pbd/c/r/js": 100, "pbd/c/new/js": 3}  # carried over
+
+
+def test_restart_after_a_split_continues_after_the_last_part(tmp_path):
+    first = tmp_path / "run.mcap"
+    a = McapRunWriter(first, META, split_s=1.0)
+    for i in range(25):  # 2.5 s: run.mcap, run_001.mcap, run_002.mcap
+        write_js(a, "pbd/c/r/js", i + 1, T0 + i * 100_000_000)
+    a.close()
+    b = McapRunWriter(first, META)
+    write_js(b, "pbd/c/r/js", 26, T0 + 3_000_000_000)
+    b.close()
+    assert [p.name for p in mi.run_files(first)] == ["run.mcap", "run_001.mcap", "run_002.mcap", "run_003.mcap"]
+    assert b.total_gaps == 0
+    assert [m.seq for m in read_messages(first)] == list(range(1, 27))
+
+
+def test_run_files_from_any_part_or_the_folder(tmp_path):
+    first = tmp_path / "run.mcap"
+    w = McapRunWriter(first, META, split_s=1.0)
+    for i in range(25):
+        write_js(w, "pbd/c/r/js", i + 1, T0 + i * 100_000_000)
+    w.close()
+    parts = [first, tmp_path / "run_001.mcap", tmp_path / "run_002.mcap"]
+    for given in (first, parts[2], tmp_path, str(parts[1])):
+        assert mi.run_files(given) == parts, given
+    assert mi.resolve_files(parts[2]) == [parts[2]] and mi.resolve_files(tmp_path) == parts
+    assert mi.resolve_files([parts[2], parts[0]]) == [parts[2], parts[0]]
+    # a file that merely looks like a part (its own first file) is neither a part nor followed
+    other = McapRunWriter(tmp_path / "cut.mcap", META)
+    other.close()
+    lookalike = McapRunWriter(tmp_path / "cut_001_src.mcap", META)  # written as a run of its own ...
+    lookalike.close()
+    os.replace(tmp_path / "cut_001_src.mcap", tmp_path / "cut_001.mcap")  # ... then named like a part
+    assert mi.run_files(tmp_path / "cut.mcap") == [tmp_path / "cut.mcap"]
+    assert mi.run_files(tmp_path / "cut_001.mcap") == [tmp_path / "cut_001.mcap"]
+    assert mi.resolve_files(tmp_path / "cut_001.mcap") == [tmp_path / "cut_001.mcap"]
+    assert mi.run_files(tmp_path / "none.mcap") == []
+    with pytest.raises(FileNotFoundError):
+        list(read_messages(tmp_path / "none.mcap"))
+
+
 # ---------------------------------------------------------------- info
 
 def test_info_figures_complete_and_truncated(tmp_path):
@@ -363,11 +465,11 @@ def raw(key, msg, recv_ns, seq=None):
 
 def test_recorder_logic_flushes_by_receive_time_and_summarizes(tmp_path):
     rec = NODE.make_logic({"run_dir": str(tmp_path), "pipeline": "t", "pipeline_yaml": "x: 1", "git_rev": "feed",
-                           "flush_s": 0.5, "exclude": ["sim/truth/**"], "compression": "zstd"})
+                           "flush_s": 0.5, "exclude": ["sim_robot/truth/**"], "compression": "zstd"})
     p = tmp_path / "run.mcap"
     for i in range(1, 11):  # 10 messages over 0.45 s of receive time: no flush yet
         rec.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 50_000_000))
-    rec.on_message("streams", raw("pbd/c/sim/truth/box", PoseStamped(header=Header(seq=1)), T0))
+    rec.on_message("streams", raw("pbd/c/sim_robot/truth/holes", PoseStamped(header=Header(seq=1)), T0))
     assert list(read_messages(p)) == []  # still in the open chunk
     rec.on_message("streams", raw("pbd/c/r/js", joint_state(13), T0 + 600_000_000))  # 0.55 s since the first
     got = [m.seq for m in read_messages(p)]  # a kill now would keep these
@@ -408,6 +510,113 @@ def test_recorder_params_are_documented():
     assert NODE.tick_hz >= 1.0 / NODE.params["flush_s"].default
 
 
+def test_recorder_restarted_on_its_run_dir_continues_the_run(tmp_path):
+    params = {"run_dir": str(tmp_path), "pipeline": "t", "git_rev": "feed"}
+    a = NODE.make_logic(params)
+    for i in range(1, 21):
+        a.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 1_000_000))
+    a.close()
+    b = NODE.make_logic(params)  # what the launcher's restart policy does: same run_dir
+    for i in range(24, 31):  # 21 .. 23 went by while it was down
+        b.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 1_000_000))
+    b.close()
+    assert [m.seq for m in read_messages(tmp_path / "run.mcap")] == list(range(1, 21)) + list(range(24, 31))
+    r = json.loads((tmp_path / "summary.json").read_text())["recorder"]
+    assert r["files"] == ["run_001.mcap"] and r["run_files"] == ["run.mcap", "run_001.mcap"]
+    assert r["message_count"] == 7 and r["gaps"] == 3
+    assert b.stats_message().level == 1
+
+
+def _disk_full(*args, **kw):
+    raise OSError(28, "No space left on device")
+
+
+@pytest.mark.parametrize("where", ["write", "flush", "close", "close-bug"])
+def test_recorder_write_failure_is_fatal(tmp_path, monkeypatch, where):
+    """Disk full while writing a message, flushing or finishing the file (or any failure to
+    finish it): FatalError, so the process exits non-zero and the restart policy applies; never
+    a handler error that the runtime logs and goes on from. (The e2e test below makes a real one.)"""
+    from pbd.node import FatalError
+
+    rec = NODE.make_logic({"run_dir": str(tmp_path)})
+    rec.on_message("streams", raw("pbd/c/r/js", joint_state(1), T0))
+    if where == "close-bug":
+        monkeypatch.setattr(rec.writer, "close", lambda: 1 / 0)
+    else:
+        monkeypatch.setattr(rec.writer, where, _disk_full)
+    with pytest.raises(FatalError, match="No space left" if where != "close-bug" else "division"):
+        if where == "write":
+            rec.on_message("streams", raw("pbd/c/r/js", joint_state(2), T0 + 1))
+        elif where == "flush":
+            for _ in range(10):  # 1 s of ticks: the pending message is flushed
+                rec.on_tick()
+        else:
+            rec.close()
+
+
+def test_truth_exclusion_matches_the_cell_pipeline(tmp_path):
+    """``exclude: ['sim_robot/truth/**']`` (the documented example) drops exactly the sim's
+    ground-truth streams of the shipped cell pipeline, in the recorder and the rerun mirror alike."""
+    from pbd.pipeline import load
+    from pbd.rerun_mirror import NODE as MIRROR
+
+    g = load(str(REPO / "pipelines" / "cell.yaml")).graph()
+    keys = {o["key"] for n in g["nodes"].values() for o in n["outputs"].values()}
+    truth = {o["key"] for name, o in g["nodes"]["sim_robot"]["outputs"].items() if name.startswith("truth/")}
+    assert truth and truth < keys
+    example = NODE.params["exclude"].doc.split("e.g. ")[1].split(" ")[0]
+    assert example == "['sim_robot/truth/**']"
+    rec = NODE.make_logic({"run_dir": str(tmp_path), "exclude": ["sim_robot/truth/**"]})
+    try:
+        assert {k for k in keys if not rec.writer.wants(k)} == truth
+    finally:
+        rec.writer.close()
+    mirror = MIRROR.make_logic({"mode": "none", "exclude": ["sim_robot/truth/**"]})
+    assert {k for k in keys if not mirror.filter(k)} == truth
+
+
+def test_key_filter_relative_patterns_and_cache():
+    f = mi.KeyFilter.for_cell(["sim_robot/**", "pbd/*/glove/imu"], ["sim_robot/truth/**"])
+    assert f.include == ("pbd/*/sim_robot/**", "pbd/*/glove/imu") and f.exclude == ("pbd/*/sim_robot/truth/**",)
+    assert f("pbd/cell/sim_robot/state") and f("pbd/other/glove/imu")
+    assert not f("pbd/cell/sim_robot/truth/holes") and not f("pbd/cell/glove/liberty")
+    assert mi.KeyFilter()("pbd/a/b/c") and mi.cell_pattern("**") == "**"
+    with pytest.raises(TypeError):
+        mi.KeyFilter("**")  # a string is not a list of patterns
+
+
+def test_resolve_run_dir_never_reuses_a_run_it_was_not_given(tmp_path, monkeypatch):
+    from pbd.recorder import RUN_DIR_ENV, resolve_run_dir, utc_stamp
+
+    monkeypatch.delenv(RUN_DIR_ENV, raising=False)
+    t = 1_700_000_000_123_000_000  # 2023-11-14 22:13:20 UTC
+    assert utc_stamp(t) == "20231114T221320Z"
+    a = resolve_run_dir("", "cell", root=tmp_path, wall_ns=t)
+    assert a == tmp_path / "cell" / "20231114T221320Z" and a.is_dir() and a.is_absolute()
+    (a / "run.mcap").write_bytes(b"x")
+    b = resolve_run_dir("", "cell", root=tmp_path, wall_ns=t)  # same second: a new folder
+    c = resolve_run_dir("", "cell", root=tmp_path, wall_ns=t)  # even while b is still empty
+    assert (b.name, c.name) == ("20231114T221320Z-1", "20231114T221320Z-2")
+    d = resolve_run_dir("", "cell", root=tmp_path, wall_ns=t, create=False)  # a name only
+    assert d.name == "20231114T221320Z-3" and not d.exists()
+    assert resolve_run_dir(str(a), "cell") == a  # given: used as it is (a restarted sink finds its run)
+    monkeypatch.setenv(RUN_DIR_ENV, str(b))
+    assert resolve_run_dir("", "cell", root=tmp_path) == b
+    monkeypatch.chdir(tmp_path)
+    assert resolve_run_dir("rel/run", "cell") == tmp_path / "rel" / "run"
+
+
+def test_git_revision(tmp_path):
+    from pbd.recorder import git_revision
+
+    rev = git_revision(REPO)
+    sha = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    assert rev == (sha + ("-dirty" if dirty else "") if sha else "unknown")  # a checkout without git: unknown
+    assert git_revision(tmp_path) == "unknown"  # not a repository
+
+
 def test_bench_writer_reports_its_figures():
     """The figures only (speed is measured by `pbd bench recorder`, never asserted here)."""
     r = bench_writer(seconds=0.5)
@@ -418,13 +627,13 @@ def test_bench_writer_reports_its_figures():
 
 # ---------------------------------------------------------------- end to end, on a router
 
-def spawn_recorder(router, tmp_path, cell, **params):
+def spawn_recorder(router, tmp_path, cell, preexec_fn=None, **params):
     cfg = {"type": "recorder", "name": "recorder", "cell": cell,
            "params": {"run_dir": str(tmp_path), "pipeline": "e2e", "git_rev": "e2e", **params}}
     env = dict(os.environ, PBD_NODE_CONFIG=json.dumps(cfg), PBD_ROUTER=router.endpoint,
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.Popen([sys.executable, "-m", "pbd.node"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+                            stderr=subprocess.PIPE, preexec_fn=preexec_fn)
 
 
 def wait_running(session, cell, proc, timeout=15.0):
@@ -439,6 +648,26 @@ def wait_running(session, cell, proc, timeout=15.0):
             time.sleep(0.02)
     finally:
         sub.undeclare()
+
+
+class ReceivedCount:
+    """What the recorder's runtime says arrived on its input (its diagnostics, once a second)."""
+
+    def __init__(self, session, cell):
+        self.n = -1
+        self._sub = session.declare_subscriber(bus.key(cell, "recorder", "diagnostics"), self._on)
+
+    def _on(self, sample):
+        d = schemas.decode(sample.payload.to_bytes())
+        self.n = max([self.n] + [s.received for s in d.streams if s.name == "streams"])
+
+    def wait_for(self, n, proc, timeout=15.0):
+        t = time.monotonic()
+        while self.n < n:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() - t < timeout, f"recorder saw {self.n} of {n} messages"
+            time.sleep(0.02)
+        self._sub.undeclare()
 
 
 def publish_for(session, cell, seconds, hz=100.0):
@@ -506,8 +735,11 @@ def test_e2e_sigterm_finishes_file_and_summary(router, tmp_path):
     session = bus.open_client(router.endpoint)
     try:
         wait_running(session, cell, proc)
+        arrived = ReceivedCount(session, cell)
         sent = publish_for(session, cell, 0.8)
-        time.sleep(0.5)  # let the recorder drain its queue (see the report: the runtime drops a queue on stop)
+        # every message is in the recorder's queue (not necessarily written): from here the stop
+        # must lose nothing, the runtime hands what is queued on a never-drop input to the logic
+        arrived.wait_for(len(sent), proc)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
     finally:
@@ -522,3 +754,41 @@ def test_e2e_sigterm_finishes_file_and_summary(router, tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())["recorder"]
     assert s["message_count"] == len(sent) and s["gaps"] == 0
     assert s["streams"][bus.key(cell, "src", "joint_states")]["count"] == sum(1 for k, _, _ in sent if k.endswith("joint_states"))
+
+
+def _small_disk(limit_bytes):
+    """preexec_fn: files of the child may not grow past ``limit_bytes`` (writes fail with EFBIG,
+    like a full disk, instead of SIGXFSZ killing it)."""
+    import resource
+
+    def f():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return f
+
+
+def test_e2e_write_failure_exits_non_zero(router, tmp_path):
+    cell = "e2efull"
+    proc = spawn_recorder(router, tmp_path, cell, preexec_fn=_small_disk(64_000), flush_s=0.1)
+    session = bus.open_client(router.endpoint)
+    try:
+        wait_running(session, cell, proc)
+        pub = session.declare_publisher(bus.key(cell, "src", "joint_states"))
+        t, i = time.monotonic(), 0
+        while proc.poll() is None:  # ~200 B a message: 64 kB is full within a few hundred
+            assert time.monotonic() - t < 20.0, "the recorder kept running on a full disk"
+            i += 1
+            m = joint_state(i)
+            pub.put(schemas.encode(m), attachment=bus.pack_attachment("pbd.JointState/1", i, m.header.stamp_ns))
+            time.sleep(0.001)
+        err = proc.stderr.read().decode()
+    finally:
+        session.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0
+    assert "fatal: recorder: cannot" in err and "File too large" in err
+    got = [m.seq for m in read_messages(tmp_path / "run.mcap")]  # what was flushed stays readable
+    assert got and got == list(range(1, len(got) + 1))

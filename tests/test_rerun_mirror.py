@@ -256,16 +256,155 @@ def raw(key, msg, recv):
 def test_node_save_mode_writes_run_rrd_with_filters_and_rate_cap(tmp_path):
     from pbd.rerun_mirror import NODE
 
-    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path), "exclude": ["sim/truth/**"], "max_hz": 100.0})
+    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path), "exclude": ["sim_robot/truth/**"], "max_hz": 100.0})
     for i in range(100):  # 1 kHz of sim time for 0.1 s: a 100 Hz cap keeps every 10th
-        s = Scalar(header=Header(stamp_ns=i * 1_000_000, seq=i + 1), value=float(i))
+        s = Scalar(header=Header(stamp_ns=(i + 1) * 1_000_000, seq=i + 1), value=float(i))
         logic.on_message("streams", raw("pbd/cell/a/x", s, T0 + i))
-    logic.on_message("streams", raw("pbd/cell/sim/truth/peg", PoseStamped(header=Header(seq=1)), T0))
+    logic.on_message("streams", raw("pbd/cell/sim_robot/truth/holes", PoseStamped(header=Header(seq=1)), T0))
     logic.close()
     comps, batches = rrd_contents(tmp_path / "run.rrd")
-    assert column(batches["/cell/a/x"], "sim_time") == [i * 1_000_000 for i in range(0, 100, 10)]
-    assert not any(e.startswith("/cell/sim") for e in comps)
+    assert column(batches["/cell/a/x"], "sim_time") == [(i + 1) * 1_000_000 for i in range(0, 100, 10)]
+    assert not any(e.startswith("/cell/sim_robot") for e in comps)
     assert RrdReader(str(tmp_path / "run.rrd")).recordings()[0].recording_id == tmp_path.name
+
+
+def texts(batches):
+    """The TextLog lines logged at an entity, in order."""
+    return [t for rb in batches for row in rb.column(rb.schema.get_field_index("TextLog:text")).to_pylist()
+            for t in row]
+
+
+def test_rate_cap_never_drops_text_or_unstamped_samples(tmp_path):
+    from pbd.rerun_mirror import NODE
+
+    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path), "max_hz": 100.0})
+    stamp = 5_000_000
+    for i in range(3):  # a node's log lines share the stamp of its last output
+        logic.on_message("streams", raw("pbd/cell/a/log", Log(header=Header(stamp_ns=stamp, seq=i + 1), level=20,
+                                                                  text=f"line {i}"), T0 + i))
+        logic.on_message("streams", raw("pbd/cell/m/task_state", TaskState(header=Header(stamp_ns=stamp, seq=i + 1),
+                                                                           state=f"s{i}"), T0 + i))
+        logic.on_message("streams", raw("pbd/cell/a/diagnostics", Diagnostics(
+            header=Header(stamp_ns=stamp + i, seq=i + 1), node="a", level=1, message=f"d{i}"), T0 + i))
+        logic.on_message("streams", raw("pbd/cell/m/gripper", GripperCommand(header=Header(stamp_ns=stamp, seq=i + 1),
+                                                                             action="close"), T0 + i))
+    for i in range(5):  # a stream without sim time (stamp 0): every sample, nothing to thin by
+        logic.on_message("streams", raw("pbd/cell/b/x", Scalar(header=Header(stamp_ns=0, seq=i + 1), value=float(i)), T0 + i))
+    for i in range(5):  # a stamped continuous stream at 1 kHz is still thinned to 100 Hz
+        logic.on_message("streams", raw("pbd/cell/c/x", Scalar(header=Header(stamp_ns=stamp + i * 1_000_000, seq=i + 1),
+                                                               value=float(i)), T0 + i))
+    logic.close()
+    comps, batches = rrd_contents(tmp_path / "run.rrd")
+    assert texts(batches["/cell/a/log"]) == ["line 0", "line 1", "line 2"]
+    assert texts(batches["/cell/m/task_state"]) == ["s0", "s1", "s2"]
+    assert texts(batches["/cell/a/diagnostics/message"]) == ["d0", "d1", "d2"]
+    assert len(texts(batches["/cell/m/gripper"])) == 3  # a command drawn as text: never thinned either
+    assert len(column(batches["/cell/b/x"], "log_time")) == 5
+    assert column(batches["/cell/c/x"], "sim_time") == [stamp]
+
+
+def test_restarted_mirror_never_overwrites_run_rrd(tmp_path):
+    from pbd.rerun_mirror import NODE
+
+    def run(values):
+        logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path)})
+        for i, v in enumerate(values):
+            logic.on_message("streams", raw("pbd/cell/a/x", Scalar(header=Header(stamp_ns=v, seq=i + 1), value=v), T0 + v))
+        logic.close()
+        return logic.target
+
+    assert run([1, 2, 3]) == str(tmp_path / "run.rrd")
+    first = (tmp_path / "run.rrd").read_bytes()
+    assert run([4, 5]) == str(tmp_path / "run_001.rrd")  # the launcher restarted it on the same run_dir
+    assert run([6]) == str(tmp_path / "run_002.rrd")
+    assert (tmp_path / "run.rrd").read_bytes() == first
+    for name, stamps in (("run.rrd", [1, 2, 3]), ("run_001.rrd", [4, 5]), ("run_002.rrd", [6])):
+        _, batches = rrd_contents(tmp_path / name)
+        assert column(batches["/cell/a/x"], "sim_time") == stamps
+        assert RrdReader(str(tmp_path / name)).recordings()[0].recording_id == tmp_path.name  # one recording
+    explicit = tmp_path / "mine.rrd"
+    explicit.write_bytes(b"keep")
+    logic = NODE.make_logic({"mode": "save", "path": str(explicit)})
+    logic.close()
+    assert explicit.read_bytes() == b"keep" and logic.target == str(tmp_path / "mine_001.rrd")
+
+
+class _FlushSpy:
+    """A recording stream that notes the timeout of every flush (and can fail like rerun's does
+    when the timeout is reached)."""
+
+    def __init__(self, rec, fail=False):
+        self.rec, self.fail, self.timeouts, self.disconnected = rec, fail, [], False
+
+    def flush(self, **kw):
+        self.timeouts.append(kw.get("timeout_sec", float("inf")))
+        if self.fail:
+            raise RuntimeError("flush timed out")
+        self.rec.flush(**kw)
+
+    def disconnect(self):
+        self.disconnected = True
+        self.rec.disconnect()
+
+    def __getattr__(self, name):
+        return getattr(self.rec, name)
+
+
+@pytest.mark.parametrize("fail", [False, True], ids=["flushed", "timed-out"])
+def test_close_waits_at_most_one_second_for_rerun(tmp_path, fail):
+    from pbd.rerun_mirror import NODE
+
+    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path)})
+    logic.on_message("streams", raw("pbd/cell/a/x", Scalar(header=Header(stamp_ns=1, seq=1), value=1.0), T0))
+    spy = logic.rec = _FlushSpy(logic.rec, fail)
+    logic.close()  # a timed-out flush is a warning, and the file is still closed
+    assert spy.timeouts and all(t <= 1.0 for t in spy.timeouts) and spy.disconnected
+
+
+def test_depth_camera_image_sits_under_its_pinhole_in_the_camera_frame(tmp_path):
+    """The depth camera of the shipped cell pipeline: ``pose`` places the node's entity,
+    ``camera_info``'s Pinhole goes on the ``depth`` entity with the depth image, and the cloud
+    (optical frame) is a sibling under the node: the image is projected in 3D, the cloud in place."""
+    from pbd.pipeline import load
+
+    REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
+    outs = load(str(REPO / "pipelines" / "cell.yaml")).graph()["nodes"]["depth_camera"]["outputs"]
+    msgs = {
+        "pose": PoseStamped(header=H(), child_frame_id="camera_optical", pose=Pose(position=np.ones(3), orientation=Q)),
+        "camera_info": CameraInfo(header=H(), width=6, height=4, fx=5.0, fy=5.0, cx=2.5, cy=1.5),
+        "depth": DepthImage(header=H(), depth_unit=0.001, data=np.full((4, 6), 900, np.uint16)),
+        "points": PointCloud(header=H(), points=np.random.default_rng(0).random((10, 3)).astype(np.float32)),
+    }
+    p = tmp_path / "cam.rrd"
+    rec = rm.new_recording("pbd_test", "cam")
+    rec.save(p)
+    m = rm.Mirror(rec)
+    for stream, msg in msgs.items():
+        assert outs[stream]["schema"] == schemas.type_name(msg)
+        assert m.log_raw(outs[stream]["key"], schemas.encode(msg), schemas.type_name(msg), 1, T0)
+    rec.flush()
+    rec.disconnect()
+    comps, _ = rrd_contents(p)
+    node = rm.entity_path(outs["pose"]["key"]).rsplit("/", 1)[0]
+    assert node == "/cell/depth_camera"
+    assert "Transform3D:translation" in comps[node]
+    assert {"Pinhole:image_from_camera", "DepthImage:buffer"} <= comps[node + "/depth"]
+    assert "Points3D:positions" in comps[node + "/points"]
+    assert node + "/camera_info" not in comps and node + "/pose" not in comps
+
+
+def test_mcap_to_rrd_follows_the_parts_of_a_run(tmp_path):
+    mp = tmp_path / "run.mcap"
+    with McapRunWriter(mp, {"pipeline": "t", "run_id": "split"}, split_s=1.0) as w:
+        for i in range(1, 31):  # 3 s at 10 Hz: three parts
+            s = Scalar(header=Header(stamp_ns=i, seq=i), value=float(i))
+            w.write("pbd/cell/a/x", "pbd.Scalar/1", schemas.encode(s), i, i, T0 + i * 100_000_000)
+    assert len(w.files) == 3
+    r = rm.mcap_to_rrd(mp, tmp_path / "out.rrd")
+    assert r["messages"] == 30 and r["parts"] == ["run.mcap", "run_001.mcap", "run_002.mcap"]
+    _, batches = rrd_contents(tmp_path / "out.rrd")
+    assert column(batches["/cell/a/x"], "sim_time") == list(range(1, 31))
+    assert rm.mcap_to_rrd(tmp_path / "run_002.mcap", tmp_path / "part.rrd")["messages"] == 10
 
 
 def test_node_params():

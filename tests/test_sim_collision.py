@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from sim.cell import build_cell
-from sim.collision import CollisionModel, HeldObject
-from sim.kinematics import make_T
+from sim.collision import CollisionModel, HeldObject, geom_sets, unexpected_contacts
+from sim.kinematics import Kinematics, inv_T, make_T
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +101,41 @@ def test_known_configurations(cell):
     hits = cm.contacts(q)
     assert any("table" in (c.body1, c.body2) for c in hits)
     assert all(c.distance < -cm.penetration_tolerance for c in hits)
+
+
+def test_the_contact_rule(cell):
+    """`unexpected_contacts`, the one rule shared by the collision model and the sim's protective stop."""
+    m = cell.model()
+    sets = geom_sets(m, cell)
+    g = lambda name: m.geom(name).id  # noqa: E731
+    pad, finger, link = g("pad_left_0"), g("finger_right_plate"), m.body("wrist_3_link").id
+    link = int(np.nonzero(m.geom_bodyid == link)[0][0])
+    s0, s1 = g("sample_0"), g("sample_1")
+    table = int(np.nonzero(m.geom_bodyid == m.body("table").id)[0][0])
+    g1 = np.array([pad, s0, pad, finger, s0, s1, link, s0, table])
+    g2 = np.array([s0, finger, s1, s1, table, table, s0, s1, s1])
+    #             held  held  other other held-world free-world link-held held-other free
+    np.testing.assert_array_equal(unexpected_contacts(g1, g2, sets, held_index=0),
+                                  [False, False, True, True, True, False, True, True, False])
+    # nothing held: fingers/pads on any sample count, samples on the world do not
+    np.testing.assert_array_equal(unexpected_contacts(g1, g2, sets, held_index=-1),
+                                  [True, True, True, True, False, False, True, False, False])
+
+
+def test_fingers_on_a_sample_that_is_not_held_collide(cell):
+    cm = CollisionModel(cell)
+    kin = Kinematics(cell)
+    i = 4
+    name, h, xy = cell.sample_body_names[i], cell.sample_heights[i], cell.sample_xy[i]
+    top = cell.params.tray.plate_size[2] + h
+    # closed gripper with its pads 5 mm down into the sample's top
+    T = make_T(np.diag([1.0, -1.0, -1.0]), (xy[0], xy[1], top + cell.params.gripper.pad_height / 2 - 0.005))
+    res = kin.ik(T, np.array(cell.params.robot.home_q))
+    assert res.success
+    closed = cell.params.gripper.opening_range[0]
+    hits = cm.contacts(res.q, gripper_opening=closed)
+    assert hits and all(name in (c.body1, c.body2) for c in hits)
+    assert all({c.body1, c.body2} & set(cell.gripper_body_names) for c in hits)
+    # the same contacts with that sample declared held are the grasp (the sample stays where it is)
+    held = HeldObject(name, inv_T(kin.T_base_tcp(res.q)) @ cm.T_base_object(name))
+    assert not cm.in_collision(res.q, gripper_opening=closed, held_object=held)

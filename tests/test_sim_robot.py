@@ -5,8 +5,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.cell import build_cell
-from sim.kinematics import make_T
+from sim.cell import CellParams, ContactParams, build_cell
+from sim.collision import CollisionModel
+from sim.kinematics import log_SO3, make_T
 from sim.robot import CommandRejected, SimRobot
 
 
@@ -171,6 +172,96 @@ def test_jog_moves_the_tcp_along_the_commanded_axis(robot):
     np.testing.assert_allclose(d2, [0, 0.01, 0], atol=1e-3)
 
 
+def _record_tcp(robot, max_steps, until=None):
+    """Step until ``until()`` is true (checked before each step) or ``max_steps``; TCP positions (n, 3), incl. the
+    start, and the speeds between consecutive steps (n - 1,) [m/s]."""
+    P = [robot.ee_pose().tcp.position]
+    for _ in range(max_steps):
+        if until is not None and until():
+            break
+        robot.step()
+        P.append(robot.ee_pose().tcp.position)
+    P = np.array(P)
+    return P, np.linalg.norm(np.diff(P, axis=0), axis=1) / robot.dt
+
+
+def _lateral(P, axis):
+    d = P - P[0]
+    return float(np.max(np.linalg.norm(d - np.outer(d @ axis, axis), axis=1)))
+
+
+def test_jog_runs_at_the_commanded_speed_along_the_axis(robot):
+    # base frame, downwards at 5 cm/s for 1 s
+    axis = np.array([0.0, 0.0, -1.0])
+    robot.jog(0.05 * np.r_[axis, 0, 0, 0], frame="base", dt=1.0)
+    assert robot.status().mode == "jog"
+    P, v = _record_tcp(robot, 1000, until=lambda: robot.status().mode != "jog")
+    assert robot.status().mode == "hold" and not robot.status().stopped
+    assert len(v) * robot.dt == pytest.approx(1.0, abs=0.1)  # stops (holds) at dt, after the ramp-out
+    assert np.max(v) < 0.05 * 1.1, np.max(v)
+    assert np.median(v) == pytest.approx(0.05, rel=0.02)
+    assert _lateral(P, axis) < 1e-3
+    assert (P[-1] - P[0]) @ axis == pytest.approx(0.05, abs=2e-3)
+    # tool frame: along the tool's y axis (which does not turn: no angular part) ...
+    T0 = robot.ee_pose().tcp.T()
+    robot.jog([0.0, 0.05, 0.0, 0.0, 0.0, 0.0], frame="tool", dt=0.6)
+    P, v = _record_tcp(robot, 1000, until=lambda: robot.status().mode != "jog")
+    assert np.max(v) < 0.05 * 1.1
+    assert _lateral(P, T0[:3, 1]) < 1e-3
+    assert (P[-1] - P[0]) @ T0[:3, 1] == pytest.approx(0.03, abs=2e-3)
+    # ... and a turn about the tool axis keeps the TCP in place
+    T0 = robot.ee_pose().tcp.T()
+    robot.jog([0.0, 0.0, 0.0, 0.0, 0.0, 0.5], frame="tool", dt=1.0)
+    P, _ = _record_tcp(robot, 1000, until=lambda: robot.status().mode != "jog")
+    robot.step(100)
+    T1 = robot.ee_pose().tcp.T()
+    assert np.max(np.linalg.norm(P - P[0], axis=1)) < 1e-3
+    np.testing.assert_allclose(log_SO3(T0[:3, :3].T @ T1[:3, :3]), [0, 0, 0.5], atol=5e-3)
+
+
+def test_streamed_jog_steps_continue_without_a_stop(robot):
+    axis = np.array([1.0, 0.0, 0.0])
+    P = [robot.ee_pose().tcp.position]
+    V = []
+    for _ in range(10):  # a pendant streaming 0.1 s jog steps every 0.1 s
+        robot.jog(0.05 * np.r_[axis, 0, 0, 0], frame="base", dt=0.1)
+        p, v = _record_tcp(robot, 50)
+        P.extend(p[1:])
+        V.extend(v)
+        assert robot.status().mode == "jog"
+    p, v = _record_tcp(robot, 500, until=lambda: robot.status().mode != "jog")
+    P, V = np.array(P + list(p[1:])), np.array(V + list(v))
+    assert robot.status().mode == "hold"
+    assert np.max(V) < 0.05 * 1.1
+    assert np.min(V[50:500]) > 0.05 * 0.95  # past the ramp-in, no dip between the steps
+    assert _lateral(P, axis) < 1e-3
+    assert (P[-1] - P[0]) @ axis == pytest.approx(0.05, abs=2e-3)
+
+
+def test_streamed_jog_stops_before_a_joint_limit(robot, cell):
+    q = robot.reference()[0]
+    q[5] = cell.joint_position_upper[5] - 0.08
+    robot.set_trajectory(*quintic(robot.reference()[0], q, 4.5))
+    run_until_idle(robot)
+    J = robot.kinematics.jacobian(q, "tcp", reference="tool")
+    w = np.r_[0, 0, 0, 0, 0, np.sign(J[5, 5])]  # turn about the tool axis so that wrist 3 goes up, at 1 rad/s
+    refused = 0
+    for _ in range(20):
+        try:
+            robot.jog(w, frame="tool", dt=0.02)
+        except CommandRejected as exc:
+            assert "wrist_3_joint" in exc.reason and "above upper limit" in exc.reason
+            refused += 1
+        for _ in range(10):
+            robot.step()
+            assert robot.reference()[0][5] <= cell.joint_position_upper[5]
+            assert robot.q()[5] <= cell.joint_position_upper[5] + 1e-4
+    assert refused > 0
+    robot.step(200)
+    assert robot.status().mode == "hold" and not robot.status().stopped
+    assert robot.q()[5] > cell.joint_position_upper[5] - 0.03
+
+
 def test_freedrive_moves_with_force_and_holds_without(robot):
     robot.freedrive(True)
     p0 = robot.ee_pose().flange.position
@@ -220,10 +311,69 @@ def test_gripper_closes_on_a_sample_and_holds_it_when_lifted(robot, cell):
     robot.step(250)
     assert robot.data.xpos[b][2] - z_before == pytest.approx(0.10, abs=2e-3)
     assert robot.gripper_state().grasped and not robot.status().stopped
+    # the held sample's contacts with the world are unexpected: pressing it into the tray plate stops the robot
+    _move_tcp(robot, make_T(R_down, (xy[0], xy[1], z - 0.02)), 1.5)
+    st = robot.status()
+    assert st.stopped and name in st.reason and "tray" in st.reason, st
+    assert robot.gripper_state().grasped
     robot.gripper("open")
     robot.step(500)
     assert not robot.gripper_state().grasped
     assert robot.warnings() == {}
+
+
+@pytest.mark.parametrize("offset_y", [0.0, 0.02])
+def test_closed_gripper_pushed_onto_a_sample_stops(robot, cell, offset_y):
+    """Fingers/pads on a sample that is not held between them are unexpected contact (as in the collision model):
+    the closed, empty gripper driven down onto a tray sample (both pads on its top, or one finger) stops."""
+    i = 4
+    name, h, xy = cell.sample_body_names[i], cell.sample_heights[i], cell.sample_xy[i]
+    top = cell.params.tray.plate_size[2] + h
+    R_down = np.diag([1.0, -1.0, -1.0])
+    robot.gripper("close")
+    _move_tcp(robot, make_T(R_down, (xy[0], xy[1] + offset_y, top + 0.06)), 2.0)
+    assert not robot.status().stopped
+    pad_bottom = cell.params.gripper.pad_height / 2  # pads centred on the TCP
+    T_deep = make_T(R_down, (xy[0], xy[1] + offset_y, top + pad_bottom - 0.03))  # 3 cm into the sample
+    q_deep = robot.kinematics.ik(T_deep, robot.reference()[0]).q
+    # the planners' collision model counts the same contact
+    hits = CollisionModel(cell).contacts(q_deep, gripper_opening=cell.params.gripper.opening_range[0])
+    assert any(name in (c.body1, c.body2) and ({c.body1, c.body2} & set(cell.gripper_body_names)) for c in hits)
+    robot.set_trajectory(*quintic(robot.reference()[0], q_deep, 2.0))
+    run_until_idle(robot)
+    st = robot.status()
+    assert st.stopped and name in st.reason and ("pad" in st.reason or "finger" in st.reason), st
+    assert not robot.gripper_state().grasped  # resting on its top is not holding it
+    assert robot.ee_pose().tcp.position[2] > T_deep[2, 3] + 0.02  # stopped right at the contact
+
+
+def test_sim_and_collision_model_agree_on_free_and_colliding_paths(robot, cell):
+    cm = CollisionModel(cell)
+    cm.set_scene_qpos(robot.state().qpos)
+    q0 = robot.reference()[0]
+    # a straight joint move in free space: free for the planner, no stop in the sim
+    q1 = q0 + np.array([0.6, -0.25, 0.35, 0.4, -0.5, 1.0])
+    ts, P = quintic(q0, q1, 2.0, n=201)
+    assert not np.any(cm.in_collision_batch(P))
+    robot.set_trajectory(ts, P)
+    run_until_idle(robot)
+    robot.step(50)
+    assert not robot.status().stopped, robot.status()
+    np.testing.assert_allclose(robot.q(), q1, atol=1e-3)
+    # a straight joint move down into the table: the planner sees the collision, the sim stops there
+    q2 = q1.copy()
+    q2[1] = 0.6
+    ts, P = quintic(q1, q2, 2.0, n=401)
+    coll = cm.in_collision_batch(P)
+    assert coll[-1]
+    t_first = ts[np.argmax(coll)]
+    t0 = robot.time
+    robot.set_trajectory(ts, P)
+    run_until_idle(robot)
+    st = robot.status()
+    assert st.stopped and "table" in st.reason, st
+    t_stop = float(st.reason.rsplit("t=", 1)[1].split()[0]) - t0
+    assert t_first - 0.05 < t_stop < t_first + 0.1, (t_first, t_stop)
 
 
 def test_unexpected_contact_stops_the_robot(robot, cell):
@@ -276,6 +426,29 @@ def test_outputs_reproduce_the_scene_in_a_renderer_copy(robot, cell):
     assert gt.disk_angle == pytest.approx(cell.disk_angle, abs=1e-6)
     np.testing.assert_allclose(gt.hole_poses[:, :3], cell.hole_poses()[:, :3, 3], atol=1e-6)
     assert len(gt.contacts) > 0 and all(c.normal_force >= 0 for c in gt.contacts)
+    # contact positions (base frame): the samples stand on the tray plate's top face within their footprint
+    plate_top = cell.params.tray.plate_size[2]
+    r_sample = cell.params.tray.sample_diameter / 2
+    on_tray = [c for c in gt.contacts if {c.body1, c.body2} & set(cell.sample_body_names) and "tray" in
+               (c.body1, c.body2)]
+    assert on_tray
+    for c in on_tray:
+        assert c.position.shape == (3,) and abs(c.position[2] - plate_top) < 1e-3
+        k = gt.sample_names.index(c.body1 if c.body1 in gt.sample_names else c.body2)
+        assert np.linalg.norm(c.position[:2] - gt.sample_poses[k, :2]) < r_sample + 1e-3
+
+
+def test_timestep_comes_from_the_cell_only():
+    cell = build_cell(CellParams(timestep=0.001), seed=0)
+    r = SimRobot(cell)
+    assert r.dt == 0.001 and r.model.opt.timestep == 0.001
+    r.step(100)
+    assert r.time == pytest.approx(0.1)
+    with pytest.raises(TypeError):
+        SimRobot(cell, timestep=0.002)  # no second source
+    with pytest.raises(ValueError, match="solref"):  # contact time constant 4 ms < 2 time steps
+        SimRobot(build_cell(CellParams(timestep=0.003), seed=0))
+    SimRobot(build_cell(CellParams(timestep=0.003, contact=ContactParams(solref=(0.006, 1.0))), seed=0))
 
 
 def test_next_cycle_turns_the_disk_deterministically(cell):
