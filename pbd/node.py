@@ -336,10 +336,12 @@ class NodeRunner:
         return cb
 
     # -- worker thread
-    def _next_item(self):
+    def _next_item(self, policy: str | None = None):
+        """The input whose head arrived first (of inputs with ``policy``, if given) and that head."""
         best = None
         for st in self.inputs.values():
-            if st.queue and (best is None or st.queue[0][0] < best.queue[0][0]):
+            if st.queue and (policy is None or st.spec.policy == policy) and (
+                    best is None or st.queue[0][0] < best.queue[0][0]):
                 best = st
         if best is None:
             return None
@@ -389,14 +391,11 @@ class NodeRunner:
         """On stop: hand what is still queued on never-drop inputs to the logic (bounded in time)."""
         while time.monotonic() < deadline:
             with self._cv:
-                best = None
-                for st in self.inputs.values():
-                    if st.spec.policy == "all" and st.queue and (best is None or st.queue[0][0] < best.queue[0][0]):
-                        best = st
-                if best is None:
-                    return
-                _, k, payload, meta, recv_ns = best.queue.popleft()
-            self._deliver(best, k, payload, meta, recv_ns)
+                item = self._next_item("all")
+            if item is None:
+                break
+            st, (_, k, payload, meta, recv_ns) = item
+            self._deliver(st, k, payload, meta, recv_ns)
         with self._cv:
             for st in self.inputs.values():
                 if st.queue:

@@ -138,11 +138,14 @@ def test_cell_pipeline_end_to_end(tmp_path):
         for x in subs:
             x.undeclare()
         s.close()
+        t0 = time.monotonic()
         la.signal(signal.SIGINT)
         assert la.wait(30) == 0, la.text()
-    # 125 Hz in sim time exactly (test_streams_and_rates_in_sim_time); in wall time at rtf 1 on a loaded
-    # 2-core machine the runtime skips late ticks rather than bursting, so allow some slack
-    assert counts["joint_states"] / 3.0 >= 100, counts
+        # producers stop within 2 s, then the sinks within 2 s
+        assert time.monotonic() - t0 < 4.5, la.text()
+    # 125 Hz in sim time exactly (test_streams_and_rates_in_sim_time); in wall time the sim's runtime catches
+    # up late ticks (up to 0.25 s behind), so the wall rate is 125 Hz but for scheduling jitter at the edges
+    assert counts["joint_states"] / 3.0 >= 118, counts
     assert counts["depth"] / 3.0 >= 20, counts
     assert counts["truth/disk_angle"] > 0
     assert (tmp_path / "run" / "run.mcap").exists()
