@@ -312,13 +312,19 @@ class NodeRunner:
         own_prefix = f"pbd/{self.cell}/{self.name}/"
         wildcard = st.key.endswith("**")
 
-        def cb(sample):
-            k = str(sample.key_expr)
-            if wildcard and k.startswith(own_prefix):
-                return  # never consume our own outputs through a wildcard
+        fixed_key = st.key
+        unpack = bus.unpack_attachment
+
+        def cb(sample):  # zenoh's thread: keep it short, the worker decodes
+            if wildcard:
+                k = str(sample.key_expr)
+                if k.startswith(own_prefix):
+                    return  # never consume our own outputs through a wildcard
+            else:
+                k = fixed_key
             payload = sample.payload.to_bytes()
             att = sample.attachment
-            meta = bus.unpack_attachment(att.to_bytes() if att is not None else None)
+            meta = unpack(att.to_bytes()) if att is not None else None
             with self._cv:
                 st.received += 1
                 if meta is not None:
@@ -350,6 +356,7 @@ class NodeRunner:
     def run(self):
         next_tick = time.monotonic() + self.tick_period if self.tick_period is not None else float("inf")
         next_diag = time.monotonic() + self.DIAG_PERIOD_S
+        next_stale_check = 0.0
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
@@ -361,7 +368,9 @@ class NodeRunner:
                     if next_tick < now - self.spec.tick_catch_up_s:  # too far behind: skip, don't burst
                         self._ticks_skipped += 1
                         next_tick = now + self.tick_period
-                self._check_stale(now)
+                if now >= next_stale_check:
+                    self._check_stale(now)
+                    next_stale_check = now + 0.01
                 if now >= next_diag:
                     self._publish_diagnostics(now)
                     next_diag = now + self.DIAG_PERIOD_S
@@ -370,7 +379,7 @@ class NodeRunner:
                     if item is None:
                         if ticked:
                             continue  # ticks and inputs interleave; never wait right after a tick
-                        timeout = min(next_tick, next_diag, self._next_stale_deadline(now)) - now
+                        timeout = min(next_tick, next_diag, max(self._next_stale_deadline(now), next_stale_check)) - now
                         self._waiting = True
                         self._cv.wait(max(0.0, min(timeout, 0.5)))
                         self._waiting = False

@@ -239,11 +239,15 @@ class ContactParams:
 
     solref: (time constant [s], damping ratio); the time constant must stay >= 2 * timestep.
     solimp: (dmin, dmax, width [m], midpoint, power). friction: (sliding, torsional [m], rolling [m]).
+    noslip_iterations: MuJoCo's no-slip solver passes per step (1): without them soft friction lets a held sample
+        creep down through the pads (~0.3 mm/s measured at 25 N grip); with them it stays put and its in-hand pose
+        depends on how it was grasped, as with the real adaptive gripper (tests/test_sim_grasp.py).
     """
 
     solref: tuple[float, float] = (0.004, 1.0)
     solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.0005, 0.5, 2.0)
     friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
+    noslip_iterations: int = 10
 
 
 @dataclass(frozen=True)

@@ -309,7 +309,8 @@ def build_mjcf(params: "CellParams", urdf: UrdfRobot, sample_heights: np.ndarray
     w = out.append
     w(f'<mujoco model="pbd_cell">')
     w(f'<compiler angle="radian" meshdir="{mesh_dir}" inertiafromgeom="auto" autolimits="true"/>')
-    w(f'<option timestep="{P.timestep:.9g}" integrator="implicitfast" cone="pyramidal" gravity="0 0 -9.81"/>')
+    w(f'<option timestep="{P.timestep:.9g}" integrator="implicitfast" cone="pyramidal" gravity="0 0 -9.81" '
+      f'noslip_iterations="{int(P.contact.noslip_iterations)}"/>')
     w(f'<size memory="{P.arena_memory_mb}M"/>')
     w('<visual><global offwidth="1280" offheight="720"/><quality shadowsize="2048"/>'
       '<map znear="0.01" zfar="20"/></visual>')
