@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import threading
 import typing
 from typing import Annotated, Any, get_args, get_origin, get_type_hints
 
@@ -333,63 +334,384 @@ def _codecs(cls):
     return c
 
 
-def _enc_body(msg, dims):
-    out = {}
-    for name, enc, _ in _codecs(type(msg)):
-        try:
-            out[name] = enc(getattr(msg, name), dims)
-        except _Err as e:
-            e.parts.insert(0, "." + name)
-            raise
-    check = getattr(msg, "__validate__", None)
-    if check is not None:
-        err = check()
-        if err:
-            raise _Err(err)
+# ---------------------------------------------------------------- generated codecs
+# The closures above define the behaviour. For speed, each message class also
+# gets an encoder and a decoder generated as Python source (once per class):
+# the loop over fields is unrolled, and each field first tries an inline fast
+# path that is equivalent to its closure for the common exact types (``type(v)
+# is float`` and finite, a C-contiguous ndarray of the exact dtype, ...). Any
+# other value goes to the field's closure, so acceptance (numpy scalars, lists
+# for arrays, lossless casts), results and error texts are those of the
+# closures. Shape letters live in locals and are handed to a closure as a
+# ``dims`` dict (and read back) when it has to run.
+
+_SMALL = 64  # arrays up to this size are checked for finiteness via Python floats
+
+
+def _letters(spec, out):
+    kind, extra = spec
+    if kind == "arr":
+        for s in extra.shape:
+            if s is not None and type(s) is not int and s not in out:
+                out.append(s)
+    elif kind in ("opt", "list", "dict"):
+        _letters(extra, out)
     return out
 
 
+def _ident(n):
+    return n.isidentifier() and not __import__("keyword").iskeyword(n)
+
+
+def _init_mode(cls):
+    """How decode builds an instance: "set" (``__new__`` + attribute stores,
+    only for a plain dataclass ``__init__``), "pos" or "kw" (call the class)."""
+    import inspect
+
+    names = [n for n, _ in cls.__msg_fields__]
+    try:
+        params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    except (TypeError, ValueError):
+        return "kw"
+    pos = ([p.name for p in params] == names
+           and all(p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD for p in params))
+    if not pos:
+        return "kw"
+    dp = getattr(cls, "__dataclass_params__", None)
+    init = cls.__dict__.get("__init__")
+    if (dp is not None and not dp.frozen and init is not None and cls.__new__ is object.__new__
+            and not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
+            and getattr(getattr(init, "__code__", None), "co_filename", None) == "<string>"
+            and init.__qualname__ == f"{cls.__qualname__}.__init__"
+            and all(f.init for f in dataclasses.fields(cls)) and all(_ident(n) for n in names)):
+        return "set"
+    return "pos"
+
+
+class _Src:
+    def __init__(self):
+        self.lines, self.ns, self.ind = [], {}, 1
+
+    def __call__(self, line):
+        self.lines.append("    " * self.ind + line)
+
+    def const(self, prefix, value):
+        key = f"{prefix}{len(self.ns)}"
+        self.ns[key] = value
+        return key
+
+
+def _fallback(src, fn, lets, lv, label, var="v"):
+    """Run a field's closure on ``var`` (dims rebuilt from / written back to locals)."""
+    if lets:
+        src("dims = {}")
+        for L in lets:
+            src(f"if {lv[L]} is not None: dims[{L!r}] = {lv[L]}")
+        arg = "dims"
+    else:
+        arg = "{}"
+    src("try:")
+    src(f"    {var} = {fn}({var}, {arg})")
+    src("except _Err as e:")
+    src(f"    e.parts.insert(0, {label!r})")
+    src("    raise")
+    for L in lets:
+        src(f"{lv[L]} = dims.get({L!r})")
+
+
+_SCALAR_ENC = {"float": "type({v}) is float and {v} - {v} == 0.0", "int": "type({v}) is int",
+               "bool": "type({v}) is bool", "str": "type({v}) is str", "bytes": "type({v}) is bytes"}
+_SCALAR_DEC = dict(_SCALAR_ENC)
+
+
+def _shape_fast(src, spec: Arr, lv, svar, dec):
+    """Emit ``ok = <shape matches>`` for shape entries s0..s{n-1}; binds nothing."""
+    conds = []
+    for j, want in enumerate(spec.shape):
+        if dec:
+            conds.append(f"type(s{j}) is int and s{j} >= 0")
+        if want is None:
+            continue
+        if type(want) is int:
+            conds.append(f"s{j} == {want}")
+        elif want in spec.shape[:j]:
+            conds.append(f"s{j} == s{spec.shape.index(want)}")
+        else:
+            conds.append(f"({lv[want]} is None or s{j} == {lv[want]})")
+    return " and ".join(conds) or "True"
+
+
+def _bind_letters(src, spec: Arr, lv):
+    done = set()
+    for j, want in enumerate(spec.shape):
+        if want is not None and type(want) is not int and want not in done:
+            done.add(want)
+            src(f"{lv[want]} = s{j}")
+
+
+def _finite_fast(src, spec: Arr, var):
+    """Emit code setting ``ok`` to whether ``var`` is all finite (True may be
+    conservative: False only sends the field to its closure)."""
+    nd = len(spec.shape)
+    src("n = " + " * ".join(f"s{j}" for j in range(nd)))  # the size, from the checked shape
+    if nd <= 2:
+        src(f"if n <= {_SMALL}:")
+        # a sum over Python floats is finite only if every element is
+        src(f"    t = sum({var}.tolist())" if nd == 1 else f"    t = sum(map(sum, {var}.tolist()))")
+        src("    ok = t - t == 0.0")
+        src("else:")
+        src(f"    ok = bool(_isfinite({var}).all())")
+    else:
+        src(f"ok = n == 0 or bool(_isfinite({var}).all())")
+
+
+def _arr_enc_fast(src, spec: Arr, lv):
+    dt = src.const("DT", np.dtype(spec.dtype))
+    nd = len(spec.shape)
+    finite = spec.finite and np.dtype(spec.dtype).kind == "f"
+    src("ok = False")
+    src(f"if type(v) is _ndarray and ((dt := v.dtype) is {dt} or dt == {dt}) and v.flags.c_contiguous:")
+    src.ind += 1
+    src("s = v.shape")
+    src(f"if len(s) == {nd}:")
+    src.ind += 1
+    src(", ".join(f"s{j}" for j in range(nd)) + ", = s")
+    src(f"ok = {_shape_fast(src, spec, lv, 's', False)}")
+    if finite:
+        src("if ok:")
+        src.ind += 1
+        _finite_fast(src, spec, "v")
+        src.ind -= 1
+    src.ind -= 2
+    src("if ok:")
+    src.ind += 1
+    _bind_letters(src, spec, lv)
+    src(f"v = {{'d': {spec.dtype!r}, 's': [{', '.join(f's{j}' for j in range(nd))}], 'b': v.data}}")
+    src.ind -= 1
+
+
+def _arr_dec_fast(src, spec: Arr, lv):
+    want_dt = np.dtype(spec.dtype)
+    dt = src.const("DT", want_dt)
+    nd = len(spec.shape)
+    finite = spec.finite and want_dt.kind == "f"
+    src("ok = False")
+    src(f"if type(v) is dict and len(v) == 3 and v.get('d') == {spec.dtype!r} and type(s := v.get('s')) is list "
+        f"and len(s) == {nd} and type(b := v.get('b')) is bytes:")
+    src.ind += 1
+    src(", ".join(f"s{j}" for j in range(nd)) + ", = s")
+    size = " * ".join(f"s{j}" for j in range(nd))
+    src(f"if {_shape_fast(src, spec, lv, 's', True)} and len(b) == {size} * {want_dt.itemsize}:")
+    src.ind += 1
+    src(f"a = _frombuffer(b, dtype={dt})" + ("" if nd == 1 else f".reshape({', '.join(f's{j}' for j in range(nd))})"))
+    if finite:
+        _finite_fast(src, spec, "a")
+    else:
+        src("ok = True")
+    src.ind -= 2
+    src("if ok:")
+    src.ind += 1
+    _bind_letters(src, spec, lv)
+    src("v = a")
+    src.ind -= 1
+
+
+def _list_fast(src, spec, table):
+    cond = table[spec[0]].format(v="x")
+    src("ok = type(v) is list")
+    src("if ok:")
+    src("    for x in v:")
+    src(f"        if not ({cond}):")
+    src("            ok = False")
+    src("            break")
+
+
+def _field_code(src, spec, fn, lets, lv, label, dec):
+    """Emit code turning local ``v`` into the field's encoded/decoded value."""
+    kind, extra = spec
+    table = _SCALAR_DEC if dec else _SCALAR_ENC
+    if kind == "opt":
+        src("if v is not None:")
+        src.ind += 1
+        _field_code(src, extra, fn, lets, lv, label, dec)
+        src.ind -= 1
+        return
+    if kind in table:
+        src(f"if not ({table[kind].format(v='v')}):")
+        src.ind += 1
+        _fallback(src, fn, lets, lv, label)
+        src.ind -= 1
+        return
+    if kind == "msg":
+        sub = src.const("C", extra)
+        subfn = src.const("M", _gen_codec_ref(extra, dec))
+        src("try:")
+        if dec:
+            src(f"    v = {subfn}(v) if type(v) is dict else {fn}(v, {{}})")
+        else:
+            src(f"    v = {subfn}(v) if type(v) is {sub} else {fn}(v, {{}})")
+        src("except _Err as e:")
+        src(f"    e.parts.insert(0, {label!r})")
+        src("    raise")
+        return
+    if kind == "arr":
+        (_arr_dec_fast if dec else _arr_enc_fast)(src, extra, lv)
+    elif kind == "list" and extra[0] in table:
+        _list_fast(src, extra, table)
+    else:
+        _fallback(src, fn, lets, lv, label)
+        return
+    src("if not ok:")
+    src.ind += 1
+    _fallback(src, fn, lets, lv, label)
+    src.ind -= 1
+
+
+_GEN: dict = {}          # (cls, dec, top) -> generated function
+_GEN_BUSY: set = set()   # classes being generated (guards self-reference)
+_GEN_LOCK = threading.RLock()
+
+
+def _gen_codec_ref(cls, dec):
+    """The body codec of a nested class for a generated function to call."""
+    if cls in _GEN_BUSY:  # a class containing itself: go through the dispatcher
+        return (lambda body: _dec_body(cls, body, {})) if dec else (lambda msg: _enc_body(msg, {}))
+    return _gen(cls, dec, False)
+
+
+def _gen(cls, dec: bool, top: bool):
+    """Generate (once) a class's body encoder ``enc(msg) -> dict`` / decoder
+    ``dec(body) -> msg`` (raising _Err), or with ``top`` the full
+    ``encode(msg) -> bytes`` / ``decode(body) -> msg`` (raising SchemaError)."""
+    key = (cls, dec, top)
+    fn = _GEN.get(key)
+    if fn is not None:
+        return fn
+    with _GEN_LOCK:  # one generation at a time, so _GEN_BUSY is this thread's chain
+        fn = _GEN.get(key)
+        if fn is None:
+            codecs = _codecs(cls)
+            _GEN_BUSY.add(cls)
+            try:
+                fn = _gen_fn(cls, codecs, dec, top)
+            finally:
+                _GEN_BUSY.discard(cls)
+            _GEN[key] = fn
+    return fn
+
+
+def _gen_fn(cls, codecs, dec, top):
+    src = _Src()
+    ns = src.ns
+    ns.update(_Err=_Err, _ndarray=np.ndarray, _frombuffer=np.frombuffer, _isfinite=np.isfinite,
+              _raise=_raise, CLS=cls, NAMES=cls._pbd_names, _new=object.__new__, NAME=type_name(cls))
+    allets: list = []
+    for name, spec in cls.__msg_fields__:
+        _letters(spec, allets)
+    lv = {L: f"d{i}" for i, L in enumerate(allets)}
+    arg = "body" if dec else "msg"
+    if top:
+        src.ind = 2
+    for L in allets:
+        src(f"{lv[L]} = None")
+    outs = []
+    for i, ((name, spec), (_, enc_fn, dec_fn)) in enumerate(zip(cls.__msg_fields__, codecs)):
+        fn = src.const("F", dec_fn if dec else enc_fn)
+        label = "." + name
+        if dec:
+            src("try:")
+            src(f"    v = body[{name!r}]")
+            src("except KeyError:")
+            src("    e = _Err('missing field')")
+            src(f"    e.parts.insert(0, {label!r})")
+            src("    raise e from None")
+        else:
+            src(f"v = getattr(msg, {name!r})" if not _ident(name) else f"v = msg.{name}")
+        _field_code(src, spec, fn, _letters(spec, []), lv, label, dec)
+        src(f"f{i} = v")
+        outs.append((name, f"f{i}"))
+    n = len(outs)
+    if dec:
+        if top:  # the tag resolved to this class, so "_t" is in body
+            src(f"if len(body) > {n + 1}:")
+        else:
+            src(f"if len(body) > {n} + ('_t' in body):")
+        src("    raise _Err(f'unknown field(s) {sorted(set(body) - NAMES)}')")
+        mode = _init_mode(cls)
+        if mode == "set":
+            src("m = _new(CLS)")
+            for name, f in outs:
+                src(f"m.{name} = {f}")
+        elif mode == "pos":
+            src(f"m = CLS({', '.join(f for _, f in outs)})")
+        else:
+            src(f"m = CLS(**{{{', '.join(f'{name!r}: {f}' for name, f in outs)}}})")
+        obj = "m"
+    else:
+        obj = "msg"
+    if hasattr(cls, "__validate__"):
+        src(f"err = {obj}.__validate__()")
+        src("if err:")
+        src("    raise _Err(err)")
+    body = "{" + ", ".join(f"{name!r}: {f}" for name, f in outs) + (", '_t': NAME}" if top else "}")
+    if top:
+        src.ind = 1
+        src("except _Err as e:")
+        src("    _raise(NAME, e)")
+        if dec:
+            src("return m")
+        else:
+            ns.update(_pool=_PACKERS, _Packer=msgpack.Packer)
+            src(f"out = {body}")
+            src("try:")
+            src("    p = _pool.pop()")
+            src("except IndexError:")
+            src("    p = _Packer(use_bin_type=True)")
+            src("b = p.pack(out)")
+            src("_pool.append(p)")
+            src("return b")
+        lines = [f"def _f({arg}):", "    try:"] + src.lines
+    else:
+        src(f"return {obj}" if dec else f"return {body}")
+        lines = [f"def _f({arg}):"] + src.lines
+    text = "\n".join(lines) + "\n"
+    code = compile(text, f"<pbd codec {'dec' if dec else 'enc'}{' top' if top else ''} {type_name(cls)}>", "exec")
+    exec(code, ns)
+    fn = ns["_f"]
+    fn.__pbd_source__ = text
+    return fn
+
+
+# Packers reused by encode (a Packer holds a buffer, so each call takes one
+# from the pool and puts it back: thread- and reentrancy-safe under the GIL).
+_PACKERS: list = []
+
+
+def _enc_body(msg, dims):
+    """Fields of ``msg`` as a dict (a nested message starts fresh ``dims``)."""
+    return _gen(type(msg), False, False)(msg)
+
+
 def _dec_body(cls, body, dims):
-    kwargs = {}
-    for name, _, dec in _codecs(cls):
-        try:
-            v = body[name]
-        except KeyError:
-            e = _Err("missing field")
-            e.parts.insert(0, "." + name)
-            raise e from None
-        try:
-            kwargs[name] = dec(v, dims)
-        except _Err as e:
-            e.parts.insert(0, "." + name)
-            raise
-    if len(body) > len(kwargs) + ("_t" in body):
-        extra = set(body) - cls._pbd_names
-        raise _Err(f"unknown field(s) {sorted(extra)}")
-    msg = cls(**kwargs)
-    check = getattr(msg, "__validate__", None)
-    if check is not None:
-        err = check()
-        if err:
-            raise _Err(err)
-    return msg
+    return _gen(cls, True, False)(body)
 
 
 def _raise(name, e: _Err):
     raise SchemaError(f"{name}{''.join(e.parts)}: {e.text}") from None
 
 
+_TOP_ENC: dict = {}   # class -> generated encode
+_TOP_DEC: dict = {}   # "pbd.Name/version" -> (class, generated decode)
+
+
 def encode(msg) -> bytes:
     """Validate ``msg`` and return its msgpack bytes. Raises SchemaError."""
-    if not hasattr(msg, "__msg_fields__"):
-        raise SchemaError(f"not a message: {type(msg).__name__}")
-    name = type_name(msg)
-    try:
-        body = _enc_body(msg, {})
-    except _Err as e:
-        _raise(name, e)
-    body["_t"] = name
-    return msgpack.packb(body, use_bin_type=True)
+    fn = _TOP_ENC.get(type(msg))
+    if fn is None:
+        if not hasattr(msg, "__msg_fields__"):
+            raise SchemaError(f"not a message: {type(msg).__name__}")
+        fn = _TOP_ENC[type(msg)] = _gen(type(msg), False, True)
+    return fn(msg)
 
 
 def _split_tag(tag) -> tuple[str, int]:
@@ -402,18 +724,28 @@ def _split_tag(tag) -> tuple[str, int]:
         raise SchemaError(f"malformed type version in tag {tag!r}") from None
 
 
+_unpackb = msgpack.unpackb
+
+
 def decode(data: bytes | bytearray | memoryview, expected: type | None = None):
     """Decode and validate msgpack bytes into a message. Raises SchemaError.
 
     With ``expected``, the message must be of that type.
     """
     try:
-        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        body = _unpackb(data, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several exception types for bad bytes
         raise SchemaError(f"not a msgpack message ({type(e).__name__}: {e})") from None
+    if type(body) is dict:
+        tag = body.get("_t")
+        if type(tag) is str:
+            hit = _TOP_DEC.get(tag)
+            if hit is not None and (expected is None or hit[0] is expected):
+                return hit[1](body)
     if not isinstance(body, dict):
         raise SchemaError(f"expected a msgpack map at top level, got {type(body).__name__}")
-    name, ver = _split_tag(body.get("_t"))
+    tag = body.get("_t")
+    name, ver = _split_tag(tag)
     cls = _REGISTRY.get(name)
     if cls is None:
         raise SchemaError(f"unknown message type {name!r}")
@@ -421,10 +753,10 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None):
         raise SchemaError(f"unknown schema version {name}/{ver} (this build knows {type_name(cls)})")
     if expected is not None and cls is not expected:
         raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
-    try:
-        return _dec_body(cls, body, {})
-    except _Err as e:
-        _raise(f"{name}/{ver}", e)
+    fn = _gen(cls, True, True)  # reports errors as type_name(cls), which is f"{name}/{ver}"
+    if tag == type_name(cls):
+        _TOP_DEC[tag] = (cls, fn)
+    return fn(body)
 
 
 def peek_type(data) -> str | None:

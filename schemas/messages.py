@@ -20,7 +20,8 @@ _QTOL = 1e-3
 
 
 def _unit_quat(q, what="orientation"):
-    n = float(np.linalg.norm(q))
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q  # plain floats: np.linalg.norm is slow on 4 values
+    n = (w * w + x * x + y * y + z * z) ** 0.5
     if abs(n - 1.0) > _QTOL:
         return f"{what}: quaternion (w, x, y, z) must have unit norm, got {n:.6g}"
     return None

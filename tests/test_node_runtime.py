@@ -184,8 +184,8 @@ def test_diagnostics_and_liveliness(router, node):
         tokens = [str(r.ok.key_expr) for r in s.liveliness().get("pbd/t/*/alive", timeout=2.0) if r.ok]
         assert tokens == ["pbd/t/slow/alive"]
         s.put("pbd/t/src/command", b"junk")
-        assert _wait(lambda: any(d.streams and any(x.rejected for x in d.streams) for d in diags), 5)
-        d = diags[-1]
+        assert _wait(lambda: any(any(x.rejected for x in d.streams) and d.level == 1 for d in diags), 5)
+        d = [d for d in diags if any(x.rejected for x in d.streams) and d.level == 1][-1]
         assert d.node == "slow"
         names = {x.name for x in d.streams}
         assert {"sensor", "command", "out"} <= names

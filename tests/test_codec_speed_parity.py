@@ -1,0 +1,640 @@
+"""The generated per-class codecs of schemas.core against the original
+closure-based codec (kept verbatim below as the reference): for random valid
+and broken messages and wire bodies, both must give the same bytes, the same
+decoded objects and the same exceptions with the same text."""
+
+from __future__ import annotations
+
+import dataclasses
+import copy
+import math
+import random
+import zlib
+
+import msgpack
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.filterwarnings("ignore")
+
+import schemas  # noqa: F401  (registers the message types)
+from schemas.core import _REGISTRY, _TOP_DEC, F32, F64, I32, U8, Arr, SchemaError, decode, encode, message, type_name
+
+# ---------------------------------------------------------------- reference
+# The codec as it was before code generation (class attribute caches renamed).
+
+class _Err(Exception):
+    def __init__(self, text):
+        self.text, self.parts = text, []
+
+
+def _num_ok(v):
+    return isinstance(v, (float, int, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _mk_codec(spec):
+    kind, extra = spec
+    isfinite = math.isfinite
+    if kind == "float":
+        def enc(v, dims):
+            if not _num_ok(v):
+                raise _Err(f"expected float, got {type(v).__name__}")
+            v = float(v)
+            if not isfinite(v):
+                raise _Err(f"must be finite, got {v}")
+            return v
+
+        def dec(v, dims):
+            if type(v) is not float and (type(v) is not int):
+                raise _Err(f"expected float, got {type(v).__name__}")
+            if not isfinite(v):
+                raise _Err(f"must be finite, got {v}")
+            return float(v)
+        return enc, dec
+    if kind in ("int", "bool", "str", "bytes"):
+        want = {"int": int, "bool": bool, "str": str, "bytes": bytes}[kind]
+
+        def enc(v, dims):
+            if kind == "int":
+                if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                    raise _Err(f"expected int, got {type(v).__name__}")
+                return int(v)
+            if kind == "bool":
+                if not isinstance(v, (bool, np.bool_)):
+                    raise _Err(f"expected bool, got {type(v).__name__}")
+                return bool(v)
+            if kind == "bytes":
+                if not isinstance(v, (bytes, bytearray, memoryview)):
+                    raise _Err(f"expected bytes, got {type(v).__name__}")
+                return v
+            if not isinstance(v, str):
+                raise _Err(f"expected str, got {type(v).__name__}")
+            return v
+
+        def dec(v, dims):
+            if type(v) is not want:
+                raise _Err(f"expected {kind}, got {type(v).__name__}")
+            return v
+        return enc, dec
+    if kind == "opt":
+        ie, id_ = _mk_codec(extra)
+        return (lambda v, dims: None if v is None else ie(v, dims)), (lambda v, dims: None if v is None else id_(v, dims))
+    if kind in ("list", "dict"):
+        ie, id_ = _mk_codec(extra)
+        tname = "list" if kind == "list" else "map"
+        ctype = list if kind == "list" else dict
+
+        def wrap(fn, i, x, dims):
+            try:
+                return fn(x, dims)
+            except _Err as e:
+                e.parts.insert(0, f"[{i}]" if kind == "list" else f".{i}")
+                raise
+
+        if kind == "list":
+            def enc(v, dims):
+                if not isinstance(v, (list, tuple)):
+                    raise _Err(f"expected list, got {type(v).__name__}")
+                return [wrap(ie, i, x, dims) for i, x in enumerate(v)]
+
+            def dec(v, dims):
+                if type(v) is not list:
+                    raise _Err(f"expected list, got {type(v).__name__}")
+                return [wrap(id_, i, x, dims) for i, x in enumerate(v)]
+        else:
+            def enc(v, dims):
+                if not isinstance(v, dict):
+                    raise _Err(f"expected dict, got {type(v).__name__}")
+                return {str(k): wrap(ie, k, x, dims) for k, x in v.items()}
+
+            def dec(v, dims):
+                if type(v) is not ctype:
+                    raise _Err(f"expected {tname}, got {type(v).__name__}")
+                return {k: wrap(id_, k, x, dims) for k, x in v.items()}
+        return enc, dec
+    if kind == "msg":
+        cls = extra
+
+        def enc(v, dims):
+            if not isinstance(v, cls):
+                raise _Err(f"expected {cls.__msg_name__}, got {type(v).__name__}")
+            return _enc_body(v, {})
+
+        def dec(v, dims):
+            if type(v) is not dict:
+                raise _Err(f"expected map for {cls.__msg_name__}, got {type(v).__name__}")
+            return _dec_body(cls, v, {})
+        return enc, dec
+    if kind == "arr":
+        want_dt = np.dtype(extra.dtype)
+        finite = extra.finite and want_dt.kind == "f"
+        ndim = len(extra.shape)
+
+        def enc(v, dims):
+            a = v if isinstance(v, np.ndarray) else np.asarray(v)
+            if a.dtype != want_dt:
+                # lossless casts only, plus float64 -> float32 (point clouds); never wrap integers
+                if a.dtype.kind in "biuf" and (np.can_cast(a.dtype, want_dt, "safe")
+                                               or (a.dtype.kind == "f" and want_dt.kind == "f")):
+                    a = a.astype(want_dt)
+                elif a.dtype.kind in "iu" and want_dt.kind in "iu" and (
+                        a.size == 0 or (np.iinfo(want_dt).min <= a.min() and a.max() <= np.iinfo(want_dt).max)):
+                    a = a.astype(want_dt)  # integers that fit
+                else:
+                    raise _Err(f"expected dtype {extra.dtype}, got {a.dtype.str}")
+            _check_shape(a.shape, extra, dims)
+            if finite and a.size and not np.isfinite(a).all():
+                raise _Err("must be finite (contains NaN or inf)")
+            return {"d": extra.dtype, "s": list(a.shape), "b": np.ascontiguousarray(a).reshape(-1).view(np.uint8).data}
+
+        def dec(v, dims):
+            if type(v) is not dict or len(v) != 3:
+                raise _Err("expected array map with keys d, s, b")
+            try:
+                d, s, b = v["d"], v["s"], v["b"]
+            except KeyError:
+                raise _Err("expected array map with keys d, s, b") from None
+            if d != extra.dtype:
+                raise _Err(f"expected dtype {extra.dtype}, got {d!r}")
+            if type(s) is not list or len(s) != ndim or not all(type(x) is int and x >= 0 for x in s):
+                raise _Err(f"expected shape {_fmt_shape(extra.shape)} as a list of {ndim} non-negative ints, got {s!r}")
+            if type(b) is not bytes:
+                raise _Err("array data must be bytes")
+            _check_shape(s, extra, dims)
+            n = 1
+            for x in s:
+                n *= x
+            if len(b) != n * want_dt.itemsize:
+                raise _Err(f"{len(b)} data bytes for shape {tuple(s)} of {d} (need {n * want_dt.itemsize})")
+            a = np.frombuffer(b, dtype=want_dt).reshape(s)
+            if finite and n and not np.isfinite(a).all():
+                raise _Err("must be finite (contains NaN or inf)")
+            return a
+        return enc, dec
+    raise AssertionError(kind)
+
+
+def _check_shape(shape, spec: Arr, dims):
+    if len(shape) != len(spec.shape):
+        raise _Err(f"expected {len(spec.shape)}-d array of shape {_fmt_shape(spec.shape)}, got shape {tuple(shape)}")
+    for got, want in zip(shape, spec.shape):
+        if want is None:
+            continue
+        if type(want) is int:
+            if got != want:
+                raise _Err(f"expected shape {_fmt_shape(spec.shape)}, got {tuple(shape)}")
+        else:
+            prev = dims.setdefault(want, got)
+            if prev != got:
+                raise _Err(f"dimension '{want}' is {got} here but {prev} elsewhere in the message")
+
+
+def _fmt_shape(shape):
+    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _codecs(cls):
+    c = cls.__dict__.get("_pbd_ref_codecs")
+    if c is None:
+        c = tuple((name, *_mk_codec(spec)) for name, spec in cls.__msg_fields__)
+        cls._pbd_ref_codecs = c
+        cls._pbd_ref_names = frozenset(n for n, _ in cls.__msg_fields__) | {"_t"}
+    return c
+
+
+def _enc_body(msg, dims):
+    out = {}
+    for name, enc, _ in _codecs(type(msg)):
+        try:
+            out[name] = enc(getattr(msg, name), dims)
+        except _Err as e:
+            e.parts.insert(0, "." + name)
+            raise
+    check = getattr(msg, "__validate__", None)
+    if check is not None:
+        err = check()
+        if err:
+            raise _Err(err)
+    return out
+
+
+def _dec_body(cls, body, dims):
+    kwargs = {}
+    for name, _, dec in _codecs(cls):
+        try:
+            v = body[name]
+        except KeyError:
+            e = _Err("missing field")
+            e.parts.insert(0, "." + name)
+            raise e from None
+        try:
+            kwargs[name] = dec(v, dims)
+        except _Err as e:
+            e.parts.insert(0, "." + name)
+            raise
+    if len(body) > len(kwargs) + ("_t" in body):
+        extra = set(body) - cls._pbd_ref_names
+        raise _Err(f"unknown field(s) {sorted(extra)}")
+    msg = cls(**kwargs)
+    check = getattr(msg, "__validate__", None)
+    if check is not None:
+        err = check()
+        if err:
+            raise _Err(err)
+    return msg
+
+
+def _raise(name, e: _Err):
+    raise SchemaError(f"{name}{''.join(e.parts)}: {e.text}") from None
+
+
+def ref_encode(msg) -> bytes:
+    """Validate ``msg`` and return its msgpack bytes. Raises SchemaError."""
+    if not hasattr(msg, "__msg_fields__"):
+        raise SchemaError(f"not a message: {type(msg).__name__}")
+    name = type_name(msg)
+    try:
+        body = _enc_body(msg, {})
+    except _Err as e:
+        _raise(name, e)
+    body["_t"] = name
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _split_tag(tag) -> tuple[str, int]:
+    if not isinstance(tag, str) or "/" not in tag:
+        raise SchemaError(f"missing or malformed type tag _t={tag!r}")
+    name, _, ver = tag.rpartition("/")
+    try:
+        return name, int(ver)
+    except ValueError:
+        raise SchemaError(f"malformed type version in tag {tag!r}") from None
+
+
+def ref_decode(data: bytes | bytearray | memoryview, expected: type | None = None):
+    """Decode and validate msgpack bytes into a message. Raises SchemaError.
+
+    With ``expected``, the message must be of that type.
+    """
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several exception types for bad bytes
+        raise SchemaError(f"not a msgpack message ({type(e).__name__}: {e})") from None
+    if not isinstance(body, dict):
+        raise SchemaError(f"expected a msgpack map at top level, got {type(body).__name__}")
+    name, ver = _split_tag(body.get("_t"))
+    cls = _REGISTRY.get(name)
+    if cls is None:
+        raise SchemaError(f"unknown message type {name!r}")
+    if ver != cls.__msg_version__:
+        raise SchemaError(f"unknown schema version {name}/{ver} (this build knows {type_name(cls)})")
+    if expected is not None and cls is not expected:
+        raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
+    try:
+        return _dec_body(cls, body, {})
+    except _Err as e:
+        _raise(f"{name}/{ver}", e)
+
+
+# ---------------------------------------------------------------- random values
+
+CLASSES = sorted(_REGISTRY.values(), key=lambda c: c.__msg_name__)
+
+
+def _letters_of(cls):
+    out = []
+    for _, (kind, extra) in _flat(cls.__msg_fields__):
+        if kind == "arr":
+            out += [s for s in extra.shape if isinstance(s, str) and s not in out]
+    return out
+
+
+def _flat(fields):
+    for name, spec in fields:
+        while spec[0] == "opt":
+            spec = spec[1]
+        yield name, spec
+
+
+def _rand_arr(rng, name, spec: Arr, dims, lsize):
+    shape = []
+    for s in spec.shape:
+        if s is None:
+            shape.append(rng.choice([0, 1, 3, 70]))
+        elif type(s) is int:
+            shape.append(s)
+        else:
+            shape.append(dims.setdefault(s, rng.choice([0, 1, 2, 6, 9]) if lsize is None else lsize))
+    dt = np.dtype(spec.dtype)
+    if dt.kind == "f":
+        a = np.asarray(np.random.default_rng(rng.randrange(1 << 30)).normal(size=shape), dt)
+        if name.startswith("orientation") and a.shape[-1] == 4:
+            a = a / np.linalg.norm(a, axis=-1, keepdims=True) if a.size else a
+            a = np.nan_to_num(a, nan=0.5).astype(dt)
+        if name == "times":
+            a = np.arange(a.size, dtype=dt).reshape(shape)
+    else:
+        a = np.asarray(np.random.default_rng(rng.randrange(1 << 30)).integers(0, 200, size=shape), dt)
+    return a
+
+
+def _rand_value(rng, name, spec, dims, nlist):
+    kind, extra = spec
+    if kind == "float":
+        return rng.choice([0.0, 1.5, 2.25, 1e300, 3.0, 0.5])
+    if kind == "int":
+        return rng.choice([0, 1, 7, 2**63 - 1, -5, 123456789])
+    if kind == "bool":
+        return rng.choice([True, False])
+    if kind == "str":
+        return rng.choice(["", "base", "tool", "open", "close", "position", "é"])
+    if kind == "bytes":
+        return bytes(rng.randrange(256) for _ in range(rng.choice([0, 3, 256])))
+    if kind == "opt":
+        return None if rng.random() < 0.3 else _rand_value(rng, name, extra, dims, nlist)
+    if kind == "list":
+        n = nlist if nlist is not None and extra[0] == "str" else rng.choice([0, 1, 2])
+        return [_rand_value(rng, name, extra, dims, None) for _ in range(n)]
+    if kind == "dict":
+        return {f"k{i}": _rand_value(rng, name, extra, dims, None) for i in range(rng.choice([0, 2]))}
+    if kind == "msg":
+        return rand_msg(rng, extra)
+    if kind == "arr":
+        return _rand_arr(rng, name, extra, dims, None)
+    raise AssertionError(kind)
+
+
+def rand_msg(rng, cls):
+    dims: dict = {}
+    lets = _letters_of(cls)
+    size = rng.choice([0, 1, 2, 6, 9])
+    for L in lets:
+        dims[L] = size if L in ("n", "k") else rng.choice([0, 1, 2, 5])
+    nlist = dims.get("n", dims.get("k"))
+    kw = {name: _rand_value(rng, name, spec, dims, nlist) for name, spec in cls.__msg_fields__}
+    if cls.__msg_name__ == "pbd.Jog":
+        kw["frame"] = rng.choice(["tool", "base", "tool", "x"])
+    if cls.__msg_name__ == "pbd.GripperCommand":
+        kw["action"] = rng.choice(["open", "close", "position", "nope"])
+    return cls(**kw)
+
+
+def _bad_values(rng):
+    return [
+        None, True, False, np.bool_(True), 0, -3, 2**70, np.int64(4), np.int8(-2), np.uint16(9),
+        1.5, float("nan"), float("inf"), -float("inf"), np.float64(2.5), np.float32(0.5), np.float64("nan"),
+        "s", b"b", bytearray(b"ba"), memoryview(b"mv"), [], [1, 2, 3], [1.0, 2.0, 3.0], (1, 2, 3), ["a", 1],
+        ["a", "b"], ("x", "y"), {"a": 1}, {}, object(),
+        np.zeros(3), np.zeros(4), np.array([1.0, 0, 0, 0]), np.zeros(6), np.zeros((2, 3)), np.zeros((2, 4)),
+        np.zeros(3, np.float32), np.zeros(3, np.int64), np.arange(3, dtype=np.int32), np.zeros(3, ">f8"),
+        np.zeros(3, np.uint16), np.array([70000, 1]), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((4, 3))[:, 0],
+        np.zeros((3, 4)).T, np.full(3, np.nan), np.full(100, np.inf), np.full(6, 1e308), np.zeros((480, 848), np.uint16),
+        np.zeros((6, 2), np.uint16)[::2], np.array(3.0), np.array(["a"]), np.zeros(3, complex), np.matrix([[1.0, 0, 0]]),
+        np.full((10, 10), 1e308), np.full((70, 3), np.nan, np.float32),
+    ]
+
+
+def _same(x, y, path="msg"):
+    assert type(x) is type(y), path
+    if hasattr(x, "__msg_fields__"):
+        assert list(vars(x)) == list(vars(y)), path
+        for name in vars(x):
+            _same(getattr(x, name), getattr(y, name), f"{path}.{name}")
+    elif isinstance(x, np.ndarray):
+        assert (x.dtype, x.shape, x.flags.writeable, x.flags.c_contiguous) == \
+            (y.dtype, y.shape, y.flags.writeable, y.flags.c_contiguous), path
+        assert x.tobytes() == y.tobytes(), path
+    elif isinstance(x, (list, tuple)):
+        assert len(x) == len(y), path
+        for i, (p, q) in enumerate(zip(x, y)):
+            _same(p, q, f"{path}[{i}]")
+    elif isinstance(x, dict):
+        assert list(x) == list(y), path
+        for k in x:
+            _same(x[k], y[k], f"{path}.{k}")
+    elif isinstance(x, float) and math.isnan(x):
+        assert math.isnan(y), path
+    else:
+        assert x == y, path
+
+
+def _outcome(fn, *args):
+    try:
+        return ("ok", fn(*args))
+    except Exception as e:  # noqa: BLE001 - the exception is what is compared
+        return ("err", type(e), str(e))
+
+
+def _check_same(new, ref, what):
+    assert new[0] == ref[0], (what, new, ref)
+    if new[0] == "ok":
+        _same(new[1], ref[1])
+    else:
+        assert new[1:] == ref[1:], what
+
+
+def _pick(rng, values):
+    v = rng.choice(values)
+    return copy.deepcopy(v) if isinstance(v, (list, dict)) else v
+
+
+def _mutate_msg(rng, msg, bad):
+    """Replace one field somewhere in ``msg`` (in place) with a random value."""
+    target = msg
+    while True:
+        names = [n for n, _ in target.__msg_fields__]
+        name = rng.choice(names)
+        cur = getattr(target, name)
+        if hasattr(cur, "__msg_fields__") and rng.random() < 0.5:
+            target = cur
+            continue
+        if isinstance(cur, list) and cur and rng.random() < 0.5:
+            i = rng.randrange(len(cur))
+            if hasattr(cur[i], "__msg_fields__"):
+                target = cur[i]
+                continue
+            cur[i] = _pick(rng, bad)
+            return
+        setattr(target, name, _pick(rng, bad))
+        return
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__msg_name__)
+def test_encode_matches_reference(cls):
+    rng = random.Random(zlib.crc32(cls.__msg_name__.encode()))
+    bad = _bad_values(rng)
+    for i in range(150):
+        msg = rand_msg(rng, cls)
+        if i % 3:
+            for _ in range(rng.choice([1, 1, 2])):
+                _mutate_msg(rng, msg, bad)
+        ref = _outcome(ref_encode, msg)
+        new = _outcome(encode, msg)
+        _check_same(new, ref, f"encode {msg!r}"[:400])
+
+
+def _mutate_body(rng, body, bad):
+    target = body
+    while True:
+        if not target:
+            target["x"] = 1
+            return
+        k = rng.choice(list(target))
+        if isinstance(target[k], dict) and rng.random() < 0.6:
+            target = target[k]
+            continue
+        r = rng.random()
+        if r < 0.15:
+            del target[k]
+        elif r < 0.25:
+            target["extra_" + k] = 1
+        elif r < 0.35 and isinstance(target[k], list) and target[k]:
+            target[k][rng.randrange(len(target[k]))] = _pick(rng, bad)
+        elif r < 0.45 and isinstance(target[k], bytes) and target[k]:
+            b = bytearray(target[k])
+            if rng.random() < 0.5:
+                b[rng.randrange(len(b))] = 0xFF  # 0xFF.. bytes in a float are NaN
+                b[-1] = 0x7F
+                b[-2] = 0xF8
+            else:
+                del b[-1:]
+            target[k] = bytes(b)
+        else:
+            target[k] = _pick(rng, bad)
+        return
+
+
+def _wire_bad(rng):
+    out = [None, True, 0, -1, 2**63, 1.5, float("nan"), float("inf"), "s", "<f8", "|u1", b"xx", [], [1],
+           [0, 3], [True], [-1], [2, 2], {}, {"d": "<f8"}, [1.0], ["a", 1], ["a"]]
+    return out
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__msg_name__)
+def test_decode_matches_reference(cls):
+    rng = random.Random(zlib.crc32(cls.__msg_name__.encode()))
+    bad = _wire_bad(rng)
+    n_ok = 0
+    for i in range(200):
+        msg = rand_msg(rng, cls)
+        try:
+            data = ref_encode(msg)
+        except SchemaError:
+            continue
+        n_ok += 1
+        if i % 4:
+            body = msgpack.unpackb(data, raw=False)
+            for _ in range(rng.choice([1, 1, 2])):
+                _mutate_body(rng, body, bad)
+            data = msgpack.packb(body, use_bin_type=True)
+        expected = rng.choice([None, None, cls, CLASSES[0]])
+        ref = _outcome(ref_decode, data, expected)
+        new = _outcome(decode, data, expected)
+        _check_same(new, ref, f"decode {cls.__msg_name__}: {msgpack.unpackb(data, raw=False)!r}"[:400])
+        # and again, now that the tag is cached
+        _check_same(_outcome(decode, data, expected), ref, "decode (cached)")
+    assert n_ok > 20
+
+
+def test_edge_cases_match_reference():
+    from schemas.messages import Bytes, Header, JointState, PointCloud, Pose, Scalar
+
+    msgs = [
+        Scalar(header=Header(frame_id=np.str_("w")), value=np.float64(1.0)),
+        Scalar(value=True), Scalar(value=2**1100), Scalar(value=10**400), Scalar(value=np.int64(3)),
+        Scalar(value=float("nan")), Scalar(header=Header(stamp_ns=np.int64(5), seq=np.uint8(1))),
+        Scalar(header=Header(stamp_ns=np.True_)), Scalar(unit="\ud800"),
+        Bytes(data=bytearray(b"ab")), Bytes(data=memoryview(b"ab")), Bytes(data="ab"),
+        Pose(position=[1, 2, 3]), Pose(position=(1.0, 2.0, 3.0)), Pose(position=np.arange(3)),
+        Pose(orientation=np.array([2.0, 0, 0, 0])), Pose(position=np.full(3, 1e308)),
+        JointState(name=["a"], position=np.zeros(1), velocity=np.zeros(2), effort=np.zeros(1)),
+        JointState(name=["a", "b"], position=np.zeros(2), velocity=np.zeros((2, 2))[:, 0], effort=np.zeros(2)),
+        JointState(name=("a",), position=[0.0], velocity=[0], effort=np.zeros(1, np.float32)),
+        JointState(position=np.zeros(0), velocity=np.zeros(0), effort=np.zeros(0)),
+        PointCloud(points=np.zeros((5, 3))), PointCloud(points=np.full((100, 3), np.nan, np.float32)),
+        PointCloud(points=np.full((100, 3), 3e38, np.float32)), PointCloud(points=np.zeros((3, 3), np.float32).T),
+        "not a message", Header,
+    ]
+    for m in msgs:
+        _check_same(_outcome(encode, m), _outcome(ref_encode, m), repr(m)[:200])
+    good = ref_encode(JointState(name=["a"], position=np.ones(1), velocity=np.ones(1), effort=np.ones(1)))
+    datas = [good, b"", b"\xc1", msgpack.packb([1]), msgpack.packb({"_t": 3}), msgpack.packb({"_t": "pbd.JointState/01"}),
+             msgpack.packb({"_t": "pbd.Nope/1"}), msgpack.packb({"_t": "pbd.JointState/x"}), good[:-3]]
+    body = msgpack.unpackb(good)
+    body["_t"] = "pbd.JointState/01"
+    datas.append(msgpack.packb(body))
+    for d in datas:
+        for exp in (None, JointState, Pose):
+            _check_same(_outcome(decode, d, exp), _outcome(ref_decode, d, exp), repr(d)[:200])
+
+
+# ---------------------------------------------------------------- unusual specs
+# Registered only while the test runs (other test modules list the registry).
+
+class _XInner:
+    a: float
+    arr: F64("n")
+
+    def __validate__(self):
+        return "a must be >= 0" if self.a < 0 else None
+
+
+class _XOuter:
+    inner: _XInner
+    maybe: _XInner | None
+    items: list[_XInner]
+    floats: list[float]
+    ints: list[int]
+    flags: list[bool]
+    table: dict[str, float]
+    nested: dict[str, list[int]]
+    sq: F64("n", "n")
+    cube: F32(2, None, "c")
+    raw: U8(None)
+    idx: I32("c")
+    opt_arr: F64("c") | None
+    flag: bool
+    blob: bytes | None
+    name: str | None
+
+
+class _XPost:
+    a: int = 0
+    b: str = ""
+
+    def __post_init__(self):
+        self.seen = getattr(self, "seen", 0) + 1
+
+
+class _XKw:
+    a: int = 0
+    b: float = dataclasses.field(default=0.0, kw_only=True)
+
+
+def test_unusual_specs_match_reference():
+    names = ["test.XInner", "test.XOuter", "test.XPost", "test.XKw"]
+    try:
+        classes = [message(n, 1)(c) for n, c in zip(names, [_XInner, _XOuter, _XPost, _XKw])]
+        rng = random.Random(7)
+        bad = _bad_values(rng) + [[[1]], {"a": [1, 2]}, {"a": 1.5, "b": float("nan")}, {1: 2.0}]
+        wbad = _wire_bad(rng)
+        for cls in classes:
+            for i in range(300):
+                msg = rand_msg(rng, cls)
+                if i % 3:
+                    _mutate_msg(rng, msg, bad)
+                ref = _outcome(ref_encode, msg)
+                _check_same(_outcome(encode, msg), ref, f"encode {msg!r}"[:400])
+                if ref[0] != "ok":
+                    continue
+                data = ref[1]
+                if i % 2:
+                    body = msgpack.unpackb(data, raw=False)
+                    _mutate_body(rng, body, wbad)
+                    data = msgpack.packb(body, use_bin_type=True)
+                ref = _outcome(ref_decode, data)
+                _check_same(_outcome(decode, data), ref, f"decode {msgpack.unpackb(data, raw=False)!r}"[:400])
+    finally:
+        for n in names:
+            _REGISTRY.pop(n, None)
+            _TOP_DEC.pop(f"{n}/1", None)
