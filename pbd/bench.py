@@ -135,6 +135,15 @@ def _wait_token(session, key, timeout=30.0):
     raise TimeoutError(f"no liveliness token {key}")
 
 
+ROUNDS = 3
+
+
+def _median_round(rounds: list[dict]) -> dict:
+    """Per figure, the median over the rounds (latency percentiles and throughput alike)."""
+    keys = set().union(*rounds)
+    return {k: round(float(np.median([r[k] for r in rounds if k in r])), 1) for k in sorted(keys)}
+
+
 def _schedule(size):
     """(latency messages, latency rate Hz, throughput messages) for a payload size."""
     return (2000, 1000.0, 20000) if size <= 4096 else (200, 50.0, 300)
@@ -170,24 +179,25 @@ def bench_bus(seconds: float = 3.0) -> dict:
         for size, label in ((256, "256B"), (1 << 20, "1MiB")):
             n_lat, hz, n_thr = _schedule(size)
             payload = os.urandom(size)
-            # pbd
-            for i in range(n_lat):
-                src.publish("data", Bytes(header=Header(frame_id="lat"), data=payload, sent_wall_ns=time.time_ns()))
-                time.sleep(1.0 / hz)
-            for i in range(n_thr):
-                src.publish("data", Bytes(header=Header(frame_id="thr"), data=payload, sent_wall_ns=0))
-            src.publish("data", Bytes(header=Header(frame_id="end")))
-            pbd_fig = json.loads(results.get(60))
-            # raw zenoh
-            for i in range(n_lat):
-                raw_pub.put(b"\x01" + time.time_ns().to_bytes(8, "little") + payload[9:])
-                time.sleep(1.0 / hz)
-            for i in range(n_thr):
-                raw_pub.put(b"\x02" + bytes(8) + payload[9:])
-            raw_pub.put(b"\x03" + bytes(8))
-            raw_fig = json.loads(raw_results.get(60))
-            res[label] = {"pbd": pbd_fig, "raw_zenoh": raw_fig,
-                          "pbd_vs_raw_throughput": round(pbd_fig.get("msgs_per_s", 0) / max(raw_fig.get("msgs_per_s", 1), 1e-9), 3)}
+            rounds = {"pbd": [], "raw_zenoh": []}
+            for _ in range(ROUNDS):  # alternate, so both see the same machine; report the median round
+                for i in range(n_lat // ROUNDS):
+                    src.publish("data", Bytes(header=Header(frame_id="lat"), data=payload, sent_wall_ns=time.time_ns()))
+                    time.sleep(1.0 / hz)
+                for i in range(n_thr):
+                    src.publish("data", Bytes(header=Header(frame_id="thr"), data=payload, sent_wall_ns=0))
+                src.publish("data", Bytes(header=Header(frame_id="end")))
+                rounds["pbd"].append(json.loads(results.get(60)))
+                for i in range(n_lat // ROUNDS):
+                    raw_pub.put(b"\x01" + time.time_ns().to_bytes(8, "little") + payload[9:])
+                    time.sleep(1.0 / hz)
+                for i in range(n_thr):
+                    raw_pub.put(b"\x02" + bytes(8) + payload[9:])
+                raw_pub.put(b"\x03" + bytes(8))
+                rounds["raw_zenoh"].append(json.loads(raw_results.get(60)))
+            figs = {k: _median_round(v) for k, v in rounds.items()}
+            res[label] = {**figs, "pbd_vs_raw_throughput": round(
+                figs["pbd"].get("msgs_per_s", 0) / max(figs["raw_zenoh"].get("msgs_per_s", 1), 1e-9), 3)}
         raw_pub.put(b"\x04")
         sub.undeclare()
         raw_sub.undeclare()
