@@ -1,17 +1,17 @@
 """Zenoh session set-up, key expressions and the per-sample attachment.
 
 Keys are ``pbd/<cell>/<node>/<stream>``. Every sample a pbd node publishes
-carries an attachment ``msgpack([type, seq, stamp_ns])`` so that receivers
-(the recorder, gap counters) learn the schema, sequence number and sim stamp
-without decoding the payload.
+carries an attachment with its schema, sequence number and sim stamp so that
+receivers (the recorder, gap counters) learn them without decoding the payload:
+the byte ``0x01``, ``seq`` and ``stamp_ns`` as little-endian int64, then the
+type name in UTF-8 (17 fixed bytes, the sequence number at bytes 1..8).
 """
 
 from __future__ import annotations
 
 import os
 import socket
-
-import msgpack
+import struct
 
 ROUTER_ENV = "PBD_ROUTER"  # e.g. "tcp/127.0.0.1:7447": the endpoint nodes connect to
 CELL_ENV = "PBD_CELL"
@@ -34,20 +34,31 @@ def resolve_source(cell: str, source: str) -> str:
     return f"pbd/{cell}/{source}"
 
 
+ATT_V1 = 1  # first byte of the attachment: its layout version
+ATT_HEAD = struct.Struct("<Bqq")  # version, seq, stamp_ns; the type name (UTF-8) follows
+_unpack_head = ATT_HEAD.unpack_from
+_HEAD_LEN = ATT_HEAD.size
+
+
 def pack_attachment(type_name: str, seq: int, stamp_ns: int) -> bytes:
-    return msgpack.packb([type_name, seq, stamp_ns])
+    return ATT_HEAD.pack(ATT_V1, seq, stamp_ns) + type_name.encode()
 
 
 def unpack_attachment(raw: bytes | None) -> tuple[str, int, int] | None:
     """(type, seq, stamp_ns) or None if absent or malformed."""
-    if not raw:
+    if not raw or raw[0] != ATT_V1 or len(raw) < _HEAD_LEN:
         return None
     try:
-        t, seq, stamp = msgpack.unpackb(raw)
-        if isinstance(t, str) and isinstance(seq, int) and isinstance(stamp, int):
-            return t, seq, stamp
-    except Exception:
-        pass
+        _, seq, stamp = _unpack_head(raw)
+        return bytes(raw[_HEAD_LEN:]).decode(), seq, stamp
+    except (struct.error, UnicodeDecodeError):
+        return None
+
+
+def attachment_seq(raw: bytes) -> int | None:
+    """Just the sequence number of an attachment (cheaper than :func:`unpack_attachment`); None if malformed."""
+    if raw and raw[0] == ATT_V1 and len(raw) >= _HEAD_LEN:
+        return _unpack_head(raw)[1]
     return None
 
 

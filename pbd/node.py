@@ -50,6 +50,9 @@ from . import bus
 
 log = logging.getLogger("pbd.node")
 
+_encode, _decode = schemas.encode, schemas.decode
+_pack_head, _ATT_V1 = bus.ATT_HEAD.pack, bus.ATT_V1
+
 
 # ---------------------------------------------------------------- declarations
 
@@ -245,6 +248,10 @@ class _OutputState:
         self.name, self.spec, self.key, self.publisher = name, spec, key, publisher
         self.seq = 0
         self.type = schemas.type_name(spec.schema)
+        # per-output constants of the publish path
+        self.schema = spec.schema
+        self.put = publisher.put
+        self.type_bytes = self.type.encode()
 
 
 class NodeRunner:
@@ -263,7 +270,8 @@ class NodeRunner:
         # tick_hz > 0: that rate; < 0: as fast as possible (inputs still interleave); 0: no ticks
         self.tick_period = 1.0 / tick if tick and tick > 0 else (0.0 if tick and tick < 0 else None)
         self._stop = threading.Event()
-        self._cv = threading.Condition()
+        self._lock = threading.Lock()  # guards the input queues and counters; `with self._lock` is cheaper
+        self._cv = threading.Condition(self._lock)  # than `with self._cv` on the per-message paths
         self._waiting = False
         self._arrival = itertools.count()
         self._latencies: list[float] = []
@@ -299,6 +307,7 @@ class NodeRunner:
             self._subs.append(self.session.declare_subscriber(st.key, self._make_callback(st)))
         if wiring:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
+        self._input_list = list(self.inputs.values())
         self.logic = spec.logic(self.params)
         self.logic.node_name, self.logic.cell_name = name, cell
         # last: "alive" means subscribed, logic built, ready to handle messages
@@ -314,6 +323,11 @@ class NodeRunner:
 
         fixed_key = st.key
         unpack = bus.unpack_attachment
+        seq_of = bus.attachment_seq
+        raw = st.spec.schema is None  # only raw inputs hand the attachment's fields to the logic
+        lock, cv, arrival = self._lock, self._cv, self._arrival
+        queue, maxlen, last_seq = st.queue, st.queue.maxlen, st.last_seq
+        monotonic, time_ns = time.monotonic, time.time_ns
 
         def cb(sample):  # zenoh's thread: keep it short, the worker decodes
             if wildcard:
@@ -324,31 +338,45 @@ class NodeRunner:
                 k = fixed_key
             payload = sample.payload.to_bytes()
             att = sample.attachment
-            meta = unpack(att.to_bytes()) if att is not None else None
-            with self._cv:
+            if att is None:
+                meta = seq = None
+            elif raw:
+                meta = unpack(att.to_bytes())
+                seq = meta[1] if meta is not None else None
+            else:
+                meta, seq = None, seq_of(att.to_bytes())
+            wall = time_ns() if raw else 0
+            with lock:
                 st.received += 1
-                if meta is not None:
-                    last = st.last_seq.get(k)
-                    if last is not None and meta[1] > last + 1:
-                        st.gaps += meta[1] - last - 1
-                    st.last_seq[k] = meta[1]
-                if st.queue.maxlen is not None and len(st.queue) == st.queue.maxlen:
+                if seq is not None:
+                    last = last_seq.get(k)
+                    if last is not None and seq > last + 1:
+                        st.gaps += seq - last - 1
+                    last_seq[k] = seq
+                if maxlen is not None and len(queue) == maxlen:
                     st.dropped += 1
-                st.queue.append((next(self._arrival), k, payload, meta, time.time_ns()))
-                st.last_arrival = time.monotonic()
+                st.last_arrival = t = monotonic()
+                queue.append((next(arrival), k, payload, meta, t, wall))
                 if self._waiting:
-                    self._cv.notify()
+                    self._waiting = False  # one wake-up is enough
+                    cv.notify()
 
         return cb
 
     # -- worker thread
     def _next_item(self, policy: str | None = None):
         """The input whose head arrived first (of inputs with ``policy``, if given) and that head."""
+        if len(self._input_list) == 1:  # the common single-input node: no scan
+            st = self._input_list[0]
+            if st.queue and (policy is None or st.spec.policy == policy):
+                return st, st.queue.popleft()
+            return None
         best = None
-        for st in self.inputs.values():
-            if st.queue and (policy is None or st.spec.policy == policy) and (
-                    best is None or st.queue[0][0] < best.queue[0][0]):
-                best = st
+        head = 0
+        for st in self._input_list:
+            q = st.queue
+            if q and (policy is None or st.spec.policy == policy) and (best is None or q[0][0] < head):
+                best, head = st, q[0][0]
         if best is None:
             return None
         return best, best.queue.popleft()
@@ -374,7 +402,7 @@ class NodeRunner:
                 if now >= next_diag:
                     self._publish_diagnostics(now)
                     next_diag = now + self.DIAG_PERIOD_S
-                with self._cv:
+                with self._lock:
                     item = self._next_item()
                     if item is None:
                         if ticked:
@@ -384,11 +412,11 @@ class NodeRunner:
                         self._cv.wait(max(0.0, min(timeout, 0.5)))
                         self._waiting = False
                         continue
-                st, (_, k, payload, meta, recv_ns) = item
+                st, it = item
                 if st.stale:
                     st.stale = False
                     log.info("input %s recovered", st.name)
-                self._deliver(st, k, payload, meta, recv_ns)
+                self._deliver(st, it)
             self._drain(time.monotonic() + self.DRAIN_S)
             out = self.logic.close()  # a failing close (file not finished) must fail the process
             for oname, msg in out or []:
@@ -399,13 +427,12 @@ class NodeRunner:
     def _drain(self, deadline: float):
         """On stop: hand what is still queued on never-drop inputs to the logic (bounded in time)."""
         while time.monotonic() < deadline:
-            with self._cv:
+            with self._lock:
                 item = self._next_item("all")
             if item is None:
                 break
-            st, (_, k, payload, meta, recv_ns) = item
-            self._deliver(st, k, payload, meta, recv_ns)
-        with self._cv:
+            self._deliver(*item)
+        with self._lock:
             for st in self.inputs.values():
                 if st.queue:
                     st.dropped += len(st.queue)
@@ -414,20 +441,32 @@ class NodeRunner:
                                   len(st.queue), st.name, self.DRAIN_S)
                     st.queue.clear()
 
-    def _deliver(self, st, k, payload, meta, recv_ns):
-        self._queue_delays.append((time.time_ns() - recv_ns) * 1e-9)
-        if st.spec.schema is None:
+    def _deliver(self, st, item):
+        _, k, payload, meta, t_recv, wall_ns = item
+        self._queue_delays.append(time.monotonic() - t_recv)
+        schema = st.spec.schema
+        if schema is None:
             msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
-                            meta[2] if meta else None, recv_ns)
+                            meta[2] if meta else None, wall_ns)
         else:
             try:
-                msg = schemas.decode(payload, st.spec.schema)
+                msg = _decode(payload, schema)
             except SchemaError as e:
-                with self._cv:
+                with self._lock:
                     st.rejected += 1
                 self._log_reject(st, k, e)
                 return
-        self._call(self.logic.on_message, st.name, msg)
+        t = time.perf_counter()
+        try:  # as _call(self.logic.on_message, ...), inlined: this is the per-message path
+            out = self.logic.on_message(st.name, msg)
+            if out:
+                for oname, m in out:
+                    self.publish(oname, m)
+        except FatalError:
+            raise
+        except Exception:
+            self._handler_failed(self.logic.on_message)
+        self._latencies.append(time.perf_counter() - t)
 
     def _next_stale_deadline(self, now):
         d = float("inf")
@@ -459,28 +498,33 @@ class NodeRunner:
         except FatalError:
             raise
         except Exception:
-            self._handler_errors += 1
-            now = time.monotonic()
-            if now - self._error_log_t > 1.0:  # rate-limited; diagnostics carry the count
-                self._error_log_t = now
-                log.error("handler %s failed (%d errors so far):\n%s", getattr(fn, "__name__", fn),
-                          self._handler_errors, traceback.format_exc())
+            self._handler_failed(fn)
         self._latencies.append(time.perf_counter() - t)
+
+    def _handler_failed(self, fn):
+        self._handler_errors += 1
+        now = time.monotonic()
+        if now - self._error_log_t > 1.0:  # rate-limited; diagnostics carry the count
+            self._error_log_t = now
+            log.error("handler %s failed (%d errors so far):\n%s", getattr(fn, "__name__", fn),
+                      self._handler_errors, traceback.format_exc())
 
     def publish(self, output: str, msg):
         o = self.outputs.get(output)
         if o is None:
             raise KeyError(f"node {self.name} has no output {output!r}; declared: {sorted(self.outputs)}")
-        if not isinstance(msg, o.spec.schema):
+        if type(msg) is not o.schema and not isinstance(msg, o.schema):
             raise TypeError(f"output {output}: expected {o.type}, got {type(msg).__name__}")
-        o.seq += 1
+        o.seq = seq = o.seq + 1
         hdr = getattr(msg, "header", None)
         stamp = 0
-        if isinstance(hdr, Header):
-            hdr.seq = o.seq
+        if type(hdr) is Header or isinstance(hdr, Header):
+            hdr.seq = seq
             stamp = hdr.stamp_ns
-            self._last_stamp = max(self._last_stamp, stamp)
-        o.publisher.put(schemas.encode(msg), attachment=bus.pack_attachment(o.type, o.seq, stamp))
+            if stamp > self._last_stamp:
+                self._last_stamp = stamp
+        payload = _encode(msg)
+        o.put(payload, attachment=_pack_head(_ATT_V1, seq, stamp) + o.type_bytes)  # = bus.pack_attachment(...)
 
     def _publish_diagnostics(self, now):
         lat = np.array(self._latencies) if self._latencies else np.zeros(1)
@@ -489,7 +533,7 @@ class NodeRunner:
         streams, level, notes = [], 0, []
         if self._ticks_skipped:
             level, notes = 1, notes + [f"{self._ticks_skipped} late ticks skipped"]
-        with self._cv:
+        with self._lock:
             for st in self.inputs.values():
                 streams.append(StreamStats(name=st.name, key=st.key, received=st.received, dropped=st.dropped,
                                            rejected=st.rejected, gaps=st.gaps, stale=st.stale, queued=len(st.queue)))

@@ -307,7 +307,7 @@ def build_mjcf(params: "CellParams", urdf: UrdfRobot, sample_heights: np.ndarray
     mesh_dir = urdf.links["base_link"].mesh.parent
     out: list[str] = []
     w = out.append
-    w(f'<mujoco model="pbd_cell">')
+    w('<mujoco model="pbd_cell">')
     w(f'<compiler angle="radian" meshdir="{mesh_dir}" inertiafromgeom="auto" autolimits="true"/>')
     w(f'<option timestep="{P.timestep:.9g}" integrator="implicitfast" cone="pyramidal" gravity="0 0 -9.81" '
       f'noslip_iterations="{int(P.contact.noslip_iterations)}"/>')
@@ -390,7 +390,7 @@ def build_mjcf(params: "CellParams", urdf: UrdfRobot, sample_heights: np.ndarray
     hz = gp.adapter_length + gh[2] / 2
     w(f'<inertial pos="0 0 {hz:.9g}" mass="{gp.housing_mass:.9g}" '
       f'diaginertia="{_f(np.array([gh[1] ** 2 + gh[2] ** 2, gh[0] ** 2 + gh[2] ** 2, gh[0] ** 2 + gh[1] ** 2]) * gp.housing_mass / 12)}"/>')
-    w(f'<site name="flange" pos="0 0 0" size="0.004" group="4" rgba="1 0 0 1"/>')
+    w('<site name="flange" pos="0 0 0" size="0.004" group="4" rgba="1 0 0 1"/>')
     w(f'<site name="tcp" pos="0 0 {geo["z_tcp"]:.9g}" size="0.004" group="4" rgba="0 1 0 1"/>')
     w(f'<geom name="gripper_adapter" class="robot" type="cylinder" pos="0 0 {gp.adapter_length / 2:.9g}" '
       f'size="{gp.adapter_radius:.9g} {gp.adapter_length / 2:.9g}" rgba="0.2 0.2 0.22 1"/>')

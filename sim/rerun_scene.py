@@ -10,7 +10,6 @@ Quaternions: MuJoCo and pbd use (w, x, y, z); rerun takes (x, y, z, w).
 from __future__ import annotations
 
 import mujoco
-import numpy as np
 
 
 def _xyzw(q_wxyz) -> list[float]:

@@ -8,10 +8,8 @@ import sys
 import textwrap
 import time
 
-import pytest
 
 import schemas
-from pbd import bus
 from tests.e2e import ROOT, Launch, alive, client
 
 PIPE = """

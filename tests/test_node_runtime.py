@@ -4,7 +4,6 @@ staleness, sequence numbers and gaps, rejection of malformed input, diagnostics.
 import threading
 import time
 
-import numpy as np
 import pytest
 
 import schemas

@@ -1,6 +1,5 @@
 """The sim_robot and depth_camera node logic (no bus), and the cell pipeline end to end."""
 
-import os
 import signal
 import time
 
@@ -10,7 +9,7 @@ import pytest
 import schemas
 from nodes.depth_camera import NODE as CAMERA
 from nodes.sim_robot import NODE as SIM
-from schemas import GripperCommand, Header, JointTrajectory, Scalar, Stop
+from schemas import GripperCommand, JointTrajectory, Scalar, Stop
 from tests.e2e import ROOT, Launch, client
 
 
@@ -89,7 +88,6 @@ def test_wrong_joint_names_and_gripper_and_stop(sim):
 
 
 def test_cycle_moves_the_disk(sim):
-    before = [m for n, m in sim.outputs() if n == "truth/disk_angle"]
     sim.on_message("cycle", Scalar(value=1.0, unit="rad"))
     sim._next_truth = 0.0
     after = [m for n, m in sim.on_tick() if n == "truth/disk_angle"][0]
