@@ -456,17 +456,7 @@ class NodeRunner:
                     st.rejected += 1
                 self._log_reject(st, k, e)
                 return
-        t = time.perf_counter()
-        try:  # as _call(self.logic.on_message, ...), inlined: this is the per-message path
-            out = self.logic.on_message(st.name, msg)
-            if out:
-                for oname, m in out:
-                    self.publish(oname, m)
-        except FatalError:
-            raise
-        except Exception:
-            self._handler_failed(self.logic.on_message)
-        self._latencies.append(time.perf_counter() - t)
+        self._call(self.logic.on_message, st.name, msg)
 
     def _next_stale_deadline(self, now):
         d = float("inf")

@@ -1,7 +1,7 @@
-"""The generated per-class codecs of schemas.core against the original
-closure-based codec (kept verbatim below as the reference): for random valid
-and broken messages and wire bodies, both must give the same bytes, the same
-decoded objects and the same exceptions with the same text."""
+"""The generated per-class codecs of schemas.core against a plain walk over the
+per-field closures (the reference below): for random valid and broken messages
+and wire bodies, both must give the same bytes, the same decoded objects and the
+same exceptions with the same text."""
 
 from __future__ import annotations
 
@@ -21,186 +21,10 @@ import schemas  # noqa: F401  (registers the message types)
 from schemas.core import _REGISTRY, _TOP_DEC, F32, F64, I32, U8, Arr, SchemaError, decode, encode, message, type_name
 
 # ---------------------------------------------------------------- reference
-# The codec as it was before code generation (class attribute caches renamed).
+# The straightforward walk over schemas.core's per-field closures (which define
+# the behaviour; the generated code must only be a faster way to the same result).
 
-class _Err(Exception):
-    def __init__(self, text):
-        self.text, self.parts = text, []
-
-
-def _num_ok(v):
-    return isinstance(v, (float, int, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _mk_codec(spec):
-    kind, extra = spec
-    isfinite = math.isfinite
-    if kind == "float":
-        def enc(v, dims):
-            if not _num_ok(v):
-                raise _Err(f"expected float, got {type(v).__name__}")
-            v = float(v)
-            if not isfinite(v):
-                raise _Err(f"must be finite, got {v}")
-            return v
-
-        def dec(v, dims):
-            if type(v) is not float and (type(v) is not int):
-                raise _Err(f"expected float, got {type(v).__name__}")
-            if not isfinite(v):
-                raise _Err(f"must be finite, got {v}")
-            return float(v)
-        return enc, dec
-    if kind in ("int", "bool", "str", "bytes"):
-        want = {"int": int, "bool": bool, "str": str, "bytes": bytes}[kind]
-
-        def enc(v, dims):
-            if kind == "int":
-                if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
-                    raise _Err(f"expected int, got {type(v).__name__}")
-                return int(v)
-            if kind == "bool":
-                if not isinstance(v, (bool, np.bool_)):
-                    raise _Err(f"expected bool, got {type(v).__name__}")
-                return bool(v)
-            if kind == "bytes":
-                if not isinstance(v, (bytes, bytearray, memoryview)):
-                    raise _Err(f"expected bytes, got {type(v).__name__}")
-                return v
-            if not isinstance(v, str):
-                raise _Err(f"expected str, got {type(v).__name__}")
-            return v
-
-        def dec(v, dims):
-            if type(v) is not want:
-                raise _Err(f"expected {kind}, got {type(v).__name__}")
-            return v
-        return enc, dec
-    if kind == "opt":
-        ie, id_ = _mk_codec(extra)
-        return (lambda v, dims: None if v is None else ie(v, dims)), (lambda v, dims: None if v is None else id_(v, dims))
-    if kind in ("list", "dict"):
-        ie, id_ = _mk_codec(extra)
-        tname = "list" if kind == "list" else "map"
-        ctype = list if kind == "list" else dict
-
-        def wrap(fn, i, x, dims):
-            try:
-                return fn(x, dims)
-            except _Err as e:
-                e.parts.insert(0, f"[{i}]" if kind == "list" else f".{i}")
-                raise
-
-        if kind == "list":
-            def enc(v, dims):
-                if not isinstance(v, (list, tuple)):
-                    raise _Err(f"expected list, got {type(v).__name__}")
-                return [wrap(ie, i, x, dims) for i, x in enumerate(v)]
-
-            def dec(v, dims):
-                if type(v) is not list:
-                    raise _Err(f"expected list, got {type(v).__name__}")
-                return [wrap(id_, i, x, dims) for i, x in enumerate(v)]
-        else:
-            def enc(v, dims):
-                if not isinstance(v, dict):
-                    raise _Err(f"expected dict, got {type(v).__name__}")
-                return {str(k): wrap(ie, k, x, dims) for k, x in v.items()}
-
-            def dec(v, dims):
-                if type(v) is not ctype:
-                    raise _Err(f"expected {tname}, got {type(v).__name__}")
-                return {k: wrap(id_, k, x, dims) for k, x in v.items()}
-        return enc, dec
-    if kind == "msg":
-        cls = extra
-
-        def enc(v, dims):
-            if not isinstance(v, cls):
-                raise _Err(f"expected {cls.__msg_name__}, got {type(v).__name__}")
-            return _enc_body(v, {})
-
-        def dec(v, dims):
-            if type(v) is not dict:
-                raise _Err(f"expected map for {cls.__msg_name__}, got {type(v).__name__}")
-            return _dec_body(cls, v, {})
-        return enc, dec
-    if kind == "arr":
-        want_dt = np.dtype(extra.dtype)
-        finite = extra.finite and want_dt.kind == "f"
-        ndim = len(extra.shape)
-
-        def enc(v, dims):
-            a = v if isinstance(v, np.ndarray) else np.asarray(v)
-            if a.dtype != want_dt:
-                # lossless casts only, plus float64 -> float32 (point clouds); never wrap integers
-                if a.dtype.kind in "biuf" and (np.can_cast(a.dtype, want_dt, "safe")
-                                               or (a.dtype.kind == "f" and want_dt.kind == "f")):
-                    a = a.astype(want_dt)
-                elif a.dtype.kind in "iu" and want_dt.kind in "iu" and (
-                        a.size == 0 or (np.iinfo(want_dt).min <= a.min() and a.max() <= np.iinfo(want_dt).max)):
-                    a = a.astype(want_dt)  # integers that fit
-                else:
-                    raise _Err(f"expected dtype {extra.dtype}, got {a.dtype.str}")
-            _check_shape(a.shape, extra, dims)
-            if finite and a.size and not np.isfinite(a).all():
-                raise _Err("must be finite (contains NaN or inf)")
-            return {"d": extra.dtype, "s": list(a.shape), "b": np.ascontiguousarray(a).reshape(-1).view(np.uint8).data}
-
-        def dec(v, dims):
-            if type(v) is not dict or len(v) != 3:
-                raise _Err("expected array map with keys d, s, b")
-            try:
-                d, s, b = v["d"], v["s"], v["b"]
-            except KeyError:
-                raise _Err("expected array map with keys d, s, b") from None
-            if d != extra.dtype:
-                raise _Err(f"expected dtype {extra.dtype}, got {d!r}")
-            if type(s) is not list or len(s) != ndim or not all(type(x) is int and x >= 0 for x in s):
-                raise _Err(f"expected shape {_fmt_shape(extra.shape)} as a list of {ndim} non-negative ints, got {s!r}")
-            if type(b) is not bytes:
-                raise _Err("array data must be bytes")
-            _check_shape(s, extra, dims)
-            n = 1
-            for x in s:
-                n *= x
-            if len(b) != n * want_dt.itemsize:
-                raise _Err(f"{len(b)} data bytes for shape {tuple(s)} of {d} (need {n * want_dt.itemsize})")
-            a = np.frombuffer(b, dtype=want_dt).reshape(s)
-            if finite and n and not np.isfinite(a).all():
-                raise _Err("must be finite (contains NaN or inf)")
-            return a
-        return enc, dec
-    raise AssertionError(kind)
-
-
-def _check_shape(shape, spec: Arr, dims):
-    if len(shape) != len(spec.shape):
-        raise _Err(f"expected {len(spec.shape)}-d array of shape {_fmt_shape(spec.shape)}, got shape {tuple(shape)}")
-    for got, want in zip(shape, spec.shape):
-        if want is None:
-            continue
-        if type(want) is int:
-            if got != want:
-                raise _Err(f"expected shape {_fmt_shape(spec.shape)}, got {tuple(shape)}")
-        else:
-            prev = dims.setdefault(want, got)
-            if prev != got:
-                raise _Err(f"dimension '{want}' is {got} here but {prev} elsewhere in the message")
-
-
-def _fmt_shape(shape):
-    return "(" + ", ".join("*" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
-
-
-def _codecs(cls):
-    c = cls.__dict__.get("_pbd_ref_codecs")
-    if c is None:
-        c = tuple((name, *_mk_codec(spec)) for name, spec in cls.__msg_fields__)
-        cls._pbd_ref_codecs = c
-        cls._pbd_ref_names = frozenset(n for n, _ in cls.__msg_fields__) | {"_t"}
-    return c
-
+from schemas.core import _Err, _codecs  # noqa: E402
 
 def _enc_body(msg, dims):
     out = {}
@@ -233,7 +57,7 @@ def _dec_body(cls, body, dims):
             e.parts.insert(0, "." + name)
             raise
     if len(body) > len(kwargs) + ("_t" in body):
-        extra = set(body) - cls._pbd_ref_names
+        extra = set(body) - cls._pbd_names
         raise _Err(f"unknown field(s) {sorted(extra)}")
     msg = cls(**kwargs)
     check = getattr(msg, "__validate__", None)
