@@ -1,7 +1,7 @@
 """pbd's message types, their validating msgpack codec and their JSON schemas."""
 
 from .core import (  # noqa: F401
-    Arr, F32, F64, I32, U8, U16, SchemaError, decode, encode, fields_equal, json_schema, peek_type,
+    Arr, F32, F64, I32, U8, U16, SchemaError, decode, decoder, encode, encoder, fields_equal, json_schema, peek_type,
     registry, type_name,
 )
 from .messages import *  # noqa: F401,F403

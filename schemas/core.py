@@ -759,6 +759,36 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None):
     return fn(body)
 
 
+def encoder(cls):
+    """``encode`` for messages of exactly ``cls`` (the generated function itself): same bytes, same errors."""
+    if not hasattr(cls, "__msg_fields__"):
+        raise SchemaError(f"not a message class: {getattr(cls, '__name__', cls)!r}")
+    fn = _TOP_ENC.get(cls)
+    if fn is None:
+        fn = _TOP_ENC[cls] = _gen(cls, False, True)
+    return fn
+
+
+def decoder(cls):
+    """``decoder(cls)(data)`` is ``decode(data, cls)``, without the per-call type lookup: the fast path of
+    an input of one known type. Anything but a well-tagged map of ``cls`` takes ``decode``'s path, so
+    errors read the same."""
+    if not hasattr(cls, "__msg_fields__"):
+        raise SchemaError(f"not a message class: {getattr(cls, '__name__', cls)!r}")
+    tag, fn, unpackb = type_name(cls), _gen(cls, True, True), _unpackb
+
+    def dec(data):
+        try:
+            body = unpackb(data, raw=False, strict_map_key=True)
+        except Exception:
+            return decode(data, cls)  # reports the msgpack error
+        if type(body) is dict and body.get("_t") == tag:
+            return fn(body)
+        return decode(data, cls)
+
+    return dec
+
+
 def peek_type(data) -> str | None:
     """The ``_t`` tag of encoded bytes without full validation, or None."""
     try:

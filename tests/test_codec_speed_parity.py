@@ -295,6 +295,7 @@ def test_encode_matches_reference(cls):
         ref = _outcome(ref_encode, msg)
         new = _outcome(encode, msg)
         _check_same(new, ref, f"encode {msg!r}"[:400])
+        _check_same(_outcome(schemas.encoder(cls), msg), ref, f"encoder(cls) {msg!r}"[:400])  # per-output path
 
 
 def _mutate_body(rng, body, bad):
@@ -357,6 +358,10 @@ def test_decode_matches_reference(cls):
         _check_same(new, ref, f"decode {cls.__msg_name__}: {msgpack.unpackb(data, raw=False)!r}"[:400])
         # and again, now that the tag is cached
         _check_same(_outcome(decode, data, expected), ref, "decode (cached)")
+        # the per-input path: decoder(cls)(data) is decode(data, cls)
+        _check_same(_outcome(schemas.decoder(cls), data), _outcome(ref_decode, data, cls), "decoder(cls)")
+    for junk in (b"", b"\xc1", data[:-1], msgpack.packb([1, 2]), msgpack.packb({"_t": 3})):
+        _check_same(_outcome(schemas.decoder(cls), junk), _outcome(ref_decode, junk, cls), f"decoder junk {junk!r}")
     assert n_ok > 20
 
 
