@@ -55,11 +55,29 @@ def unpack_attachment(raw: bytes | None) -> tuple[str, int, int] | None:
         return None
 
 
-def attachment_seq(raw: bytes) -> int | None:
-    """Just the sequence number of an attachment (cheaper than :func:`unpack_attachment`); None if malformed."""
-    if raw and raw[0] == ATT_V1 and len(raw) >= _HEAD_LEN:
-        return _unpack_head(raw)[1]
-    return None
+MALLOC_TUNE_ENV = "PBD_MALLOC_TUNE"  # "0" leaves the C allocator as it is
+_MALLOC_TUNED = False
+
+
+def tune_malloc() -> bool:
+    """Keep MiB-sized buffers (depth images, point clouds, their encoded messages and zenoh's copies) on the
+    heap: glibc serves allocations above its mmap threshold with a fresh mmap, and every message then pays
+    hundreds of page faults (a 1 MiB publish costs about 330 us instead of 70 us). Sets M_MMAP_THRESHOLD to
+    32 MiB (glibc's maximum) and M_TRIM_THRESHOLD to 64 MiB, once per process; a no-op without glibc or with
+    $PBD_MALLOC_TUNE=0. Returns whether the allocator is tuned."""
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED or os.environ.get(MALLOC_TUNE_ENV, "1") == "0":
+        return _MALLOC_TUNED
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+        _MALLOC_TUNED = bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(
+            libc.mallopt(m_trim_threshold, 64 << 20))
+    except (OSError, AttributeError):
+        _MALLOC_TUNED = False
+    return _MALLOC_TUNED
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -104,6 +122,7 @@ def router_config(listen: list[str]):
 
 
 def open_client(endpoint: str | None = None):
+    tune_malloc()
     return _zenoh().open(client_config(endpoint))
 
 
@@ -112,6 +131,7 @@ class Router:
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1", extra_listen: list[str] | None = None):
         zenoh = _zenoh()
+        tune_malloc()  # the router copies every sample it forwards
         last = None
         for _ in range(5):
             p = port or free_port(host)

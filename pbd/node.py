@@ -15,11 +15,13 @@ its inputs, outputs and parameters and names its logic class::
     )
 
 The logic imports no Zenoh and never reads the wall clock. The runtime
-(:class:`NodeRunner`) handles every input on one thread in arrival order; each
-input has a queue size and policy (``latest`` drops the oldest queued message
-of that input, for sensor streams; ``all`` never drops, for commands) and an
-optional staleness timeout (s) after which ``on_stale`` is called once until
-the input recovers. Every published sample carries a per-stream sequence number
+(:class:`NodeRunner`) handles every input on one thread: each input in the
+order it was published, and queued messages of different inputs in the order
+they reached the router (its arrival stamp). Each input has a queue size and
+policy (``latest`` drops the oldest queued message of that input, for sensor
+streams; ``all`` never drops, for commands: a node whose one input is ``all``
+holds zenoh back rather than buffer without bound) and an optional staleness
+timeout (s) after which ``on_stale`` is called once until the input recovers. Every published sample carries a per-stream sequence number
 (in its header and attachment) so any receiver can count gaps. Each node holds
 a liveliness token and publishes ``diagnostics`` once a second; malformed
 messages are dropped, counted and logged, and the node keeps running.
@@ -30,11 +32,11 @@ from __future__ import annotations
 import collections
 import dataclasses
 import importlib
-import itertools
 import json
 import logging
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -232,6 +234,64 @@ def load_spec(type_name: str) -> NodeSpec:
 
 # ---------------------------------------------------------------- the shell
 
+_zenoh = bus._zenoh
+
+
+class _Closed(Exception):
+    """An input's channel is closed: its subscriber was undeclared (the node is stopping)."""
+
+
+class _Bell:
+    """Wakes a worker that waits in its input channel's ``recv``: a DELETE sample on the input's key, sent to
+    this session only (never the network; ingest drops DELETEs). Its thread rings at the armed deadline (a
+    tick, the stale check or diagnostics is due); ``ring_now`` rings from that thread at once (stop, which may
+    run in a signal handler on the worker itself, must not block on the worker's own full channel)."""
+
+    def __init__(self, session, key: str):
+        zenoh = _zenoh()
+        self._ring = lambda: session.delete(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._cv = threading.Condition()
+        self._deadline: float | None = None  # monotonic s; None: disarmed
+        self._sleeping_until = float("inf")
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, daemon=True, name="bell")
+        self._thread.start()
+
+    def arm(self, deadline: float):
+        with self._cv:
+            self._deadline = deadline
+            if deadline < self._sleeping_until:  # the thread would sleep past it: have it plan again
+                self._cv.notify()
+
+    def disarm(self):
+        self._deadline = None
+
+    def ring_now(self):
+        self.arm(0.0)
+
+    def close(self):
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+
+    def _run(self):
+        mono = time.monotonic
+        with self._cv:
+            while not self._closed:
+                d = self._deadline
+                now = mono()
+                if d is not None and now >= d:
+                    self._deadline = None
+                    self._sleeping_until = float("inf")
+                    try:
+                        self._ring()  # may wait while the channel is full: the worker is draining it
+                    except Exception:
+                        return  # session closed
+                    continue
+                self._sleeping_until = d if d is not None else float("inf")
+                self._cv.wait(None if d is None else d - now)
+
+
 class _InputState:
     def __init__(self, name: str, spec: Input, key: str):
         self.name, self.spec, self.key = name, spec, key
@@ -241,6 +301,7 @@ class _InputState:
         self.last_seq: dict[str, int] = {}
         self.last_arrival = time.monotonic()
         self.stale = False
+        self.decode = schemas.decoder(spec.schema) if spec.schema is not None else None  # None: raw samples
 
 
 class _OutputState:
@@ -252,6 +313,9 @@ class _OutputState:
         self.schema = spec.schema
         self.put = publisher.put
         self.type_bytes = self.type.encode()
+        self.encode = schemas.encoder(spec.schema)
+        self.has_header = any(f == "header" for f, _ in spec.schema.__msg_fields__)
+        self.pack_att = struct.Struct(bus.ATT_HEAD.format + f"{len(self.type_bytes)}s").pack  # head + type name
 
 
 class NodeRunner:
@@ -259,6 +323,8 @@ class NodeRunner:
 
     DIAG_PERIOD_S = 1.0
     DRAIN_S = 0.8  # on stop, at most this long handing queued never-drop messages to the logic
+    RX_CHANNEL = 256  # samples zenoh may hold per input before the receiver thread takes them (then it blocks)
+    RX_BATCH = 256  # samples a receiver thread takes per wake-up
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
                  inputs: dict[str, str] | None = None, endpoint: str | None = None):
@@ -273,7 +339,6 @@ class NodeRunner:
         self._lock = threading.Lock()  # guards the input queues and counters; `with self._lock` is cheaper
         self._cv = threading.Condition(self._lock)  # than `with self._cv` on the per-message paths
         self._waiting = False
-        self._arrival = itertools.count()
         self._latencies: list[float] = []
         self._queue_delays: list[float] = []
         self._ticks_skipped = 0
@@ -297,71 +362,179 @@ class NodeRunner:
         self._last_stamp = 0
         self.inputs: dict[str, _InputState] = {}
         self._subs = []
+        self._rx: list[threading.Thread] = []
+        self._direct = None  # (input, pull) when the worker reads its one input's channel itself
+        self._bell = None
         wiring = dict(inputs or {})
         for iname, ispec in spec.inputs.items():
             source = wiring.pop(iname, ispec.source)
-            if not source:
-                continue  # optional input left unwired
-            st = _InputState(iname, ispec, bus.resolve_source(cell, source))
-            self.inputs[iname] = st
-            self._subs.append(self.session.declare_subscriber(st.key, self._make_callback(st)))
+            if source:  # else: optional input left unwired
+                self.inputs[iname] = _InputState(iname, ispec, bus.resolve_source(cell, source))
         if wiring:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
+        lone = len(self.inputs) == 1 and next(iter(self.inputs.values())).spec.policy == "all"
+        for st in self.inputs.values():
+            sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))
+            self._subs.append(sub)
+            # the Handler, not the Subscriber: undeclaring a Subscriber that a thread is blocked on fails
+            ingest = self._make_ingest(st)
+            if lone:
+                self._direct = (st, self._make_pull(sub.handler, ingest))
+                self._bell = _Bell(self.session, st.key if not st.key.endswith("**") else
+                                   bus.key(cell, name, "_wake"))
+            else:
+                self._rx.append(threading.Thread(target=self._make_receiver(sub.handler, ingest), daemon=True,
+                                                 name=f"rx:{st.name}"))
         self._input_list = list(self.inputs.values())
         self.logic = spec.logic(self.params)
         self.logic.node_name, self.logic.cell_name = name, cell
+        for t in self._rx:
+            t.start()
         # last: "alive" means subscribed, logic built, ready to handle messages
         self._alive = self.session.liveliness().declare_token(bus.alive_key(cell, name))
         self._log_handler = _BusLogHandler(self)
         logging.getLogger().addHandler(self._log_handler)
         self.t0 = time.monotonic()
 
-    # -- zenoh callback thread: count, enqueue, notify
-    def _make_callback(self, st: _InputState) -> Callable:
+    # -- from zenoh to the input queues
+    #
+    # Zenoh pushes each input's samples into a FIFO channel without taking the GIL. They are taken from there
+    # in batches, so that under load the GIL changes hands once per batch rather than once per sample:
+    # - a node with one never-drop input (a sink, a command follower) has its worker read the channel itself:
+    #   it handles what is there and, when idle, blocks in ``recv`` (GIL released) until a sample comes or the
+    #   bell rings (a tick or diagnostics is due, or stop). A full channel holds zenoh back: never-drop inputs
+    #   get backpressure, not unbounded memory;
+    # - other nodes have a receiver thread per input that blocks in ``recv``, then queues whatever else is
+    #   there in one go and wakes the worker; it keeps draining while the logic is busy, so ``latest`` inputs
+    #   drop the oldest rather than hold zenoh back.
+    # The worker decodes.
+
+    def _make_ingest(self, st: _InputState) -> Callable:
+        """``ingest(samples) -> n``: count, check sequence numbers, queue (with the input's drop policy) and
+        wake a waiting worker. Called by one thread per input (its receiver, or the worker in direct mode)."""
         own_prefix = f"pbd/{self.cell}/{self.name}/"
         wildcard = st.key.endswith("**")
-
         fixed_key = st.key
         unpack = bus.unpack_attachment
-        seq_of = bus.attachment_seq
+        unpack_head, head_len, att_v1 = bus.ATT_HEAD.unpack_from, bus.ATT_HEAD.size, bus.ATT_V1
         raw = st.spec.schema is None  # only raw inputs hand the attachment's fields to the logic
-        lock, cv, arrival = self._lock, self._cv, self._arrival
+        delete = _zenoh().SampleKind.DELETE  # the bell; pbd never publishes deletions
+        # Across inputs the worker goes by router arrival time (the router's HLC stamp), so that messages that
+        # wait in different queues are handled in the order they reached the router; one input needs no key.
+        ordered = len(self.spec.inputs) > 1
+        lock, cv = self._lock, self._cv
         queue, maxlen, last_seq = st.queue, st.queue.maxlen, st.last_seq
         monotonic, time_ns = time.monotonic, time.time_ns
 
-        def cb(sample):  # zenoh's thread: keep it short, the worker decodes
-            if wildcard:
-                k = str(sample.key_expr)
-                if k.startswith(own_prefix):
-                    return  # never consume our own outputs through a wildcard
-            else:
-                k = fixed_key
-            payload = sample.payload.to_bytes()
-            att = sample.attachment
-            if att is None:
-                meta = seq = None
-            elif raw:
-                meta = unpack(att.to_bytes())
-                seq = meta[1] if meta is not None else None
-            else:
-                meta, seq = None, seq_of(att.to_bytes())
-            wall = time_ns() if raw else 0
+        def enqueue(items, t) -> int:
             with lock:
-                st.received += 1
-                if seq is not None:
+                st.received += len(items)
+                if maxlen is not None:
+                    st.dropped += max(0, len(queue) + len(items) - maxlen)
+                st.last_arrival = t
+                queue.extend(items)
+                if self._waiting:
+                    self._waiting = False  # one wake-up is enough
+                    cv.notify()
+            return len(items)
+
+        if not (wildcard or raw or ordered):  # the common case, kept lean: one key, typed, no order key
+            def ingest_one_key(batch) -> int:
+                items = []
+                t = monotonic()
+                last = last_seq.get(fixed_key)
+                gaps = 0
+                for sample in batch:
+                    att = sample.attachment
+                    if att is not None:
+                        ab = att.to_bytes()
+                        if len(ab) >= head_len and ab[0] == att_v1:
+                            seq = unpack_head(ab)[1]
+                            if last is not None and seq > last + 1:
+                                gaps += seq - last - 1
+                            last = seq
+                    elif sample.kind == delete:
+                        continue
+                    items.append((0, fixed_key, sample.payload.to_bytes(), None, t, 0))
+                if last is not None:  # only this thread touches last_seq and gaps
+                    last_seq[fixed_key] = last
+                    st.gaps += gaps
+                return enqueue(items, t) if items else 0
+
+            return ingest_one_key
+
+        def ingest(batch) -> int:
+            items = []
+            t = monotonic()
+            for sample in batch:
+                if wildcard:
+                    k = str(sample.key_expr)
+                    if k.startswith(own_prefix):
+                        continue  # never consume our own outputs (or the bell) through a wildcard
+                else:
+                    k = fixed_key
+                att = sample.attachment
+                meta = seq = None
+                if att is not None:
+                    ab = att.to_bytes()
+                    if raw:
+                        meta = unpack(ab)
+                        if meta is not None:
+                            seq = meta[1]
+                    elif len(ab) >= head_len and ab[0] == att_v1:
+                        seq = unpack_head(ab)[1]
+                elif sample.kind == delete:
+                    continue
+                if seq is not None:  # only this thread touches last_seq and gaps
                     last = last_seq.get(k)
                     if last is not None and seq > last + 1:
                         st.gaps += seq - last - 1
                     last_seq[k] = seq
-                if maxlen is not None and len(queue) == maxlen:
-                    st.dropped += 1
-                st.last_arrival = t = monotonic()
-                queue.append((next(arrival), k, payload, meta, t, wall))
-                if self._waiting:
-                    self._waiting = False  # one wake-up is enough
-                    cv.notify()
+                if ordered:
+                    ts = sample.timestamp
+                    order = ts.get_time_as_ntp64().as_nanos() if ts is not None else time_ns()
+                else:
+                    order = 0
+                items.append((order, k, sample.payload.to_bytes(), meta, t, time_ns() if raw else 0))
+            return enqueue(items, t) if items else 0
 
-        return cb
+        return ingest
+
+    def _make_pull(self, handler, ingest) -> Callable:
+        """``pull(block) -> n``: take what the channel holds (at most RX_BATCH) into the queue; with ``block``,
+        first wait for one sample. Raises ``_Closed`` once the subscriber is gone."""
+        recv, try_recv, batch_max = handler.recv, handler.try_recv, self.RX_BATCH
+
+        def pull(block: bool) -> int:
+            batch = []
+            try:
+                if block:
+                    batch.append(recv())  # GIL released; returns early when the bell rings
+                while len(batch) < batch_max:
+                    s = try_recv()
+                    if s is None:
+                        break
+                    batch.append(s)
+            except Exception:
+                if batch:
+                    ingest(batch)
+                raise _Closed() from None
+            return ingest(batch) if batch else 0
+
+        return pull
+
+    def _make_receiver(self, handler, ingest) -> Callable:
+        """The loop of an input's receiver thread (see above); it ends when the subscriber is undeclared."""
+        pull = self._make_pull(handler, ingest)
+
+        def loop():
+            try:
+                while True:
+                    pull(True)
+            except _Closed:
+                return
+
+        return loop
 
     # -- worker thread
     def _next_item(self, policy: str | None = None):
@@ -382,12 +555,21 @@ class NodeRunner:
         return best, best.queue.popleft()
 
     def run(self):
-        next_tick = time.monotonic() + self.tick_period if self.tick_period is not None else float("inf")
-        next_diag = time.monotonic() + self.DIAG_PERIOD_S
-        next_stale_check = 0.0
+        mono = time.monotonic
+        inf = float("inf")
+        next_tick = mono() + self.tick_period if self.tick_period is not None else inf
+        next_diag = mono() + self.DIAG_PERIOD_S
+        next_stale_check = 0.0 if any(st.spec.timeout_s > 0 for st in self._input_list) else inf
+        lock, stop_set = self._lock, self._stop.is_set
+        next_item, deliver = self._next_item, self._deliver
+        if self._direct is not None:  # the worker reads its one never-drop input's channel itself
+            lone, pull = self._direct
+            lone_pop = lone.queue.popleft  # no lock: only bounded queues need it, to count drops
+        else:
+            lone = pull = lone_pop = None
         try:
-            while not self._stop.is_set():
-                now = time.monotonic()
+            while not stop_set():
+                now = mono()
                 ticked = False
                 if now >= next_tick:
                     self._call(self.logic.on_tick)
@@ -402,21 +584,48 @@ class NodeRunner:
                 if now >= next_diag:
                     self._publish_diagnostics(now)
                     next_diag = now + self.DIAG_PERIOD_S
-                with self._lock:
-                    item = self._next_item()
-                    if item is None:
-                        if ticked:
-                            continue  # ticks and inputs interleave; never wait right after a tick
-                        timeout = min(next_tick, next_diag, max(self._next_stale_deadline(now), next_stale_check)) - now
-                        self._waiting = True
-                        self._cv.wait(max(0.0, min(timeout, 0.5)))
-                        self._waiting = False
+                # handle what is queued, in arrival order, until a tick, stale check or diagnostics is due
+                due = min(next_tick, next_diag, next_stale_check)
+                while True:
+                    if lone_pop is not None:
+                        try:
+                            it = lone_pop()
+                        except IndexError:
+                            if pull(False):
+                                continue
+                            break
+                        st = lone
+                    else:
+                        with lock:
+                            item = next_item()
+                        if item is None:
+                            break
+                        st, it = item
+                    if st.stale:
+                        st.stale = False
+                        log.info("input %s recovered", st.name)
+                    if deliver(st, it) >= due or stop_set():
+                        break
+                if ticked:
+                    continue  # ticks and inputs interleave; never wait right after a tick
+                now = mono()
+                timeout = min(next_tick, next_diag, max(self._next_stale_deadline(now), next_stale_check)) - now
+                if pull is not None:
+                    if lone.queue or stop_set():
                         continue
-                st, it = item
-                if st.stale:
-                    st.stale = False
-                    log.info("input %s recovered", st.name)
-                self._deliver(st, it)
+                    self._bell.arm(now + max(0.0, min(timeout, 0.5)))
+                    pull(True)  # a sample, or the bell
+                    self._bell.disarm()
+                    continue
+                with lock:
+                    if any(st.queue for st in self._input_list):
+                        continue
+                    self._waiting = True
+                    self._cv.wait(max(0.0, min(timeout, 0.5)))
+                    self._waiting = False
+        except _Closed:
+            pass  # shut down under us
+        try:
             self._drain(time.monotonic() + self.DRAIN_S)
             out = self.logic.close()  # a failing close (file not finished) must fail the process
             for oname, msg in out or []:
@@ -426,10 +635,16 @@ class NodeRunner:
 
     def _drain(self, deadline: float):
         """On stop: hand what is still queued on never-drop inputs to the logic (bounded in time)."""
+        pull = self._direct[1] if self._direct is not None else None
         while time.monotonic() < deadline:
             with self._lock:
                 item = self._next_item("all")
             if item is None:
+                try:
+                    if pull is not None and pull(False):  # what zenoh still holds for us
+                        continue
+                except _Closed:
+                    pass
                 break
             self._deliver(*item)
         with self._lock:
@@ -441,22 +656,37 @@ class NodeRunner:
                                   len(st.queue), st.name, self.DRAIN_S)
                     st.queue.clear()
 
-    def _deliver(self, st, item):
+    def _deliver(self, st, item) -> float:
+        """Decode one queued message and hand it to the logic; returns the monotonic time when done. The
+        handling time (decode included) and the time it waited in the queue go to the diagnostics."""
         _, k, payload, meta, t_recv, wall_ns = item
-        self._queue_delays.append(time.monotonic() - t_recv)
-        schema = st.spec.schema
-        if schema is None:
+        mono = time.monotonic
+        t = mono()
+        self._queue_delays.append(t - t_recv)
+        dec = st.decode
+        if dec is None:
             msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
                             meta[2] if meta else None, wall_ns)
         else:
             try:
-                msg = _decode(payload, schema)
+                msg = dec(payload)
             except SchemaError as e:
                 with self._lock:
                     st.rejected += 1
                 self._log_reject(st, k, e)
-                return
-        self._call(self.logic.on_message, st.name, msg)
+                return mono()
+        try:
+            out = self.logic.on_message(st.name, msg)
+            if out:
+                for oname, m in out:
+                    self.publish(oname, m)
+        except FatalError:
+            raise
+        except Exception:
+            self._handler_failed(self.logic.on_message)
+        t1 = mono()
+        self._latencies.append(t1 - t)
+        return t1
 
     def _next_stale_deadline(self, now):
         d = float("inf")
@@ -478,8 +708,8 @@ class NodeRunner:
             self._reject_log_t = now
             log.warning("rejected message on %s (%s): %s [%d rejected so far]", st.name, k, err, st.rejected)
 
-    def _call(self, fn, *args):
-        t = time.perf_counter()
+    def _call(self, fn, *args):  # ticks, stale, close; messages take _deliver's inlined copy of this
+        t = time.monotonic()
         try:
             out = fn(*args)
             if out:
@@ -489,7 +719,7 @@ class NodeRunner:
             raise
         except Exception:
             self._handler_failed(fn)
-        self._latencies.append(time.perf_counter() - t)
+        self._latencies.append(time.monotonic() - t)
 
     def _handler_failed(self, fn):
         self._handler_errors += 1
@@ -503,18 +733,22 @@ class NodeRunner:
         o = self.outputs.get(output)
         if o is None:
             raise KeyError(f"node {self.name} has no output {output!r}; declared: {sorted(self.outputs)}")
-        if type(msg) is not o.schema and not isinstance(msg, o.schema):
+        if type(msg) is o.schema:
+            enc = o.encode
+        elif isinstance(msg, o.schema):
+            enc = _encode
+        else:
             raise TypeError(f"output {output}: expected {o.type}, got {type(msg).__name__}")
         o.seq = seq = o.seq + 1
-        hdr = getattr(msg, "header", None)
         stamp = 0
-        if type(hdr) is Header or isinstance(hdr, Header):
-            hdr.seq = seq
-            stamp = hdr.stamp_ns
-            if stamp > self._last_stamp:
-                self._last_stamp = stamp
-        payload = _encode(msg)
-        o.put(payload, attachment=_pack_head(_ATT_V1, seq, stamp) + o.type_bytes)  # = bus.pack_attachment(...)
+        if o.has_header:
+            hdr = msg.header
+            if type(hdr) is Header or isinstance(hdr, Header):
+                hdr.seq = seq
+                stamp = hdr.stamp_ns
+                if stamp > self._last_stamp:
+                    self._last_stamp = stamp
+        o.put(enc(msg), attachment=o.pack_att(_ATT_V1, seq, stamp, o.type_bytes))  # = bus.pack_attachment(...)
 
     def _publish_diagnostics(self, now):
         lat = np.array(self._latencies) if self._latencies else np.zeros(1)
@@ -553,7 +787,10 @@ class NodeRunner:
             pass
 
     def stop(self):
+        """Ask the worker to stop (any thread, or a signal handler)."""
         self._stop.set()
+        if self._bell is not None:
+            self._bell.ring_now()
         with self._cv:
             self._cv.notify_all()
 
@@ -561,9 +798,14 @@ class NodeRunner:
         logging.getLogger().removeHandler(self._log_handler)
         for s in self._subs:
             try:
-                s.undeclare()
+                s.undeclare()  # closes the input's channel: its receiver thread returns
             except Exception:
                 pass
+        for t in self._rx:
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(1.0)
+        if self._bell is not None:
+            self._bell.close()
         try:
             self._alive.undeclare()
         except Exception:

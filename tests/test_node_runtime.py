@@ -254,3 +254,92 @@ def test_node_process_stops_within_2s_on_sigterm_and_sigint(router):
             s.close()
             if p.poll() is None:
                 p.kill()
+
+
+TICKER = NodeSpec(name="ticker", logic=Spinner, inputs={"command": Input(Scalar, source="src/command", policy="all")},
+                  params={"tick_hz": Param(50.0, "Hz", "tick rate")})
+
+
+def test_lone_never_drop_input_worker_waits_in_the_channel_yet_ticks_on_time_and_stops(router):
+    """One never-drop input: the worker blocks in the zenoh channel itself; the bell still brings ticks on time,
+    messages are handled in order, a deletion on the key is no message, and stop() ends the wait."""
+    runner = NodeRunner(TICKER, "ticker", "t", endpoint=router.endpoint)
+    assert runner._direct is not None and not runner._rx  # no receiver thread for this shape
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        t0 = runner.logic.ticks
+        time.sleep(1.0)
+        assert 40 <= runner.logic.ticks - t0 <= 60  # idle, 50 Hz
+        s.delete("pbd/t/src/command")
+        for i in range(1, 201):
+            _pub(s, "pbd/t/src/command", i, i)
+        assert _wait(lambda: len(runner.logic.seen) == 200)
+        assert runner.logic.seen == [float(i) for i in range(1, 201)]
+        st = runner.inputs["command"]
+        assert st.received == 200 and st.rejected == 0 and st.gaps == 0
+    finally:
+        s.close()
+        t_stop = time.monotonic()
+        runner.stop()
+        th.join(3)
+    assert not th.is_alive() and time.monotonic() - t_stop < 1.0
+
+
+class FirstSlow(Logic):
+    """Sleeps on the first message, so that both inputs queue up behind it; records (input, value)."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        self.seen = []
+
+    def on_message(self, input, msg):
+        if not self.seen:
+            time.sleep(0.5)
+        self.seen.append((input, msg.value))
+
+
+TWO = NodeSpec(name="two", logic=FirstSlow, inputs={"a": Input(Scalar, source="src/a", policy="all"),
+                                                     "b": Input(Scalar, source="src/b", policy="all")})
+
+
+def test_queued_messages_on_different_inputs_are_handled_in_router_arrival_order(router):
+    """Each input's receiver thread queues its own batch; the worker merges them by the router's arrival stamp,
+    so a backlog on two inputs comes out in the order it was published."""
+    runner = NodeRunner(TWO, "two", "t", endpoint=router.endpoint)
+    assert runner._direct is None and len(runner._rx) == 2
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        _pub(s, "pbd/t/src/a", 0, 1)
+        time.sleep(0.1)  # the worker is now asleep in the first handler
+        for i in range(1, 61):
+            _pub(s, "pbd/t/src/a" if i % 2 else "pbd/t/src/b", i, i // 2 + 1)
+        assert _wait(lambda: len(runner.logic.seen) == 61)
+        assert [v for _, v in runner.logic.seen] == [float(i) for i in range(61)]
+        assert [k for k, _ in runner.logic.seen[1:5]] == ["a", "b", "a", "b"]
+    finally:
+        s.close()
+        runner.stop()
+        th.join(3)
+
+
+def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
+    """Sessions opened through pbd.bus keep MiB-sized buffers on the heap (glibc); PBD_MALLOC_TUNE=0 opts out."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.e2e import ROOT
+
+    code = ("import ctypes.util, sys; from pbd import bus; "
+            "print(bus.tune_malloc(), bus.tune_malloc(), bool(ctypes.util.find_library('c')))")
+    for env_value, expect in (("1", "True True True"), ("0", "False False True")):
+        out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT),
+                             PBD_MALLOC_TUNE=env_value), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == expect.split()
