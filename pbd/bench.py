@@ -5,7 +5,11 @@ and 1 MiB payloads through the launcher's router on loopback, for pbd nodes
 (the publish path of the node runtime in this process -> a pbd node process)
 and for raw zenoh-python publishers/subscribers in the same run; plus the
 recorder's sustained MCAP write rate. Latency is measured with the system-wide
-CLOCK_REALTIME, shared by processes on one host.
+CLOCK_REALTIME, shared by processes on one host. Throughput rounds alternate
+pbd and raw and are compared pairwise; ``pbd_vs_raw_throughput`` is the median
+of the pairs. Every process here, raw ones included, opens its sessions through
+``pbd.bus`` and so runs with the same allocator set-up (``bus.tune_malloc``;
+``PBD_MALLOC_TUNE=0`` measures glibc's defaults).
 """
 
 from __future__ import annotations
@@ -135,18 +139,19 @@ def _wait_token(session, key, timeout=30.0):
     raise TimeoutError(f"no liveliness token {key}")
 
 
-ROUNDS = 3
+LAT_ROUNDS = 3  # latency rounds per payload size (the latency messages are split over them)
+THR_ROUNDS = 7  # throughput rounds per payload size, each pbd then raw
 
 
 def _median_round(rounds: list[dict]) -> dict:
-    """Per figure, the median over the rounds (latency percentiles and throughput alike)."""
+    """Per figure, the median over the rounds that have it (latency percentiles and throughput alike)."""
     keys = set().union(*rounds)
     return {k: round(float(np.median([r[k] for r in rounds if k in r])), 1) for k in sorted(keys)}
 
 
 def _schedule(size):
     """(latency messages, latency rate Hz, throughput messages) for a payload size."""
-    return (2000, 1000.0, 20000) if size <= 4096 else (200, 50.0, 300)
+    return (2000, 1000.0, 50000) if size <= 4096 else (200, 50.0, 300)
 
 
 def bench_bus(seconds: float = 3.0) -> dict:
@@ -180,24 +185,50 @@ def bench_bus(seconds: float = 3.0) -> dict:
             n_lat, hz, n_thr = _schedule(size)
             payload = os.urandom(size)
             rounds = {"pbd": [], "raw_zenoh": []}
-            for _ in range(ROUNDS):  # alternate, so both see the same machine; report the median round
-                for i in range(n_lat // ROUNDS):
+            ratios = []
+
+            def pbd_lat():
+                for i in range(n_lat // LAT_ROUNDS):
                     src.publish("data", Bytes(header=Header(frame_id="lat"), data=payload, sent_wall_ns=time.time_ns()))
                     time.sleep(1.0 / hz)
+
+            def pbd_thr():
                 for i in range(n_thr):
                     src.publish("data", Bytes(header=Header(frame_id="thr"), data=payload, sent_wall_ns=0))
-                src.publish("data", Bytes(header=Header(frame_id="end")))
-                rounds["pbd"].append(json.loads(results.get(60)))
-                for i in range(n_lat // ROUNDS):
+
+            def raw_lat():
+                for i in range(n_lat // LAT_ROUNDS):
                     raw_pub.put(b"\x01" + time.time_ns().to_bytes(8, "little") + payload[9:])
                     time.sleep(1.0 / hz)
+
+            def raw_thr():
                 for i in range(n_thr):
                     raw_pub.put(b"\x02" + bytes(8) + payload[9:])
+
+            def pbd_round(send):
+                send()
+                src.publish("data", Bytes(header=Header(frame_id="end")))
+                return json.loads(results.get(60))
+
+            def raw_round(send):
+                send()
                 raw_pub.put(b"\x03" + bytes(8))
-                rounds["raw_zenoh"].append(json.loads(raw_results.get(60)))
+                return json.loads(raw_results.get(60))
+
+            # Latency and throughput rounds alternate pbd and raw, so both see the same machine; throughput is
+            # compared pairwise (each pbd round with the raw round next to it), which cancels most of this
+            # machine's drift. Figures are medians over the rounds; the ratio is the median of the pairs.
+            for _ in range(LAT_ROUNDS):
+                rounds["pbd"].append(pbd_round(pbd_lat))
+                rounds["raw_zenoh"].append(raw_round(raw_lat))
+            for _ in range(THR_ROUNDS):
+                a, b = pbd_round(pbd_thr), raw_round(raw_thr)
+                rounds["pbd"].append(a)
+                rounds["raw_zenoh"].append(b)
+                ratios.append(a.get("msgs_per_s", 0) / max(b.get("msgs_per_s", 1), 1e-9))
             figs = {k: _median_round(v) for k, v in rounds.items()}
-            res[label] = {**figs, "pbd_vs_raw_throughput": round(
-                figs["pbd"].get("msgs_per_s", 0) / max(figs["raw_zenoh"].get("msgs_per_s", 1), 1e-9), 3)}
+            res[label] = {**figs, "pbd_vs_raw_throughput": round(float(np.median(ratios)), 3),
+                          "pbd_vs_raw_throughput_rounds": [round(r, 3) for r in ratios]}
         raw_pub.put(b"\x04")
         sub.undeclare()
         raw_sub.undeclare()
