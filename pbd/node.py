@@ -323,7 +323,7 @@ class NodeRunner:
 
     DIAG_PERIOD_S = 1.0
     DRAIN_S = 0.8  # on stop, at most this long handing queued never-drop messages to the logic
-    RX_CHANNEL = 256  # samples zenoh may hold per input before the receiver thread takes them (then it blocks)
+    RX_CHANNEL = 256  # samples zenoh may hold per input before the worker or receiver takes them (then it waits)
     RX_BATCH = 256  # samples a receiver thread takes per wake-up
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
