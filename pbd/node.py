@@ -21,8 +21,9 @@ they reached the router (its arrival stamp). Each input has a queue size and
 policy (``latest`` drops the oldest queued message of that input, for sensor
 streams; ``all`` never drops, for commands: a node whose one input is ``all``
 holds zenoh back rather than buffer without bound) and an optional staleness
-timeout (s) after which ``on_stale`` is called once until the input recovers. Every published sample carries a per-stream sequence number
-(in its header and attachment) so any receiver can count gaps. Each node holds
+timeout (s) after which ``on_stale`` is called once until the input recovers.
+Every published sample carries a per-stream sequence number (in its header
+and attachment) so any receiver can count gaps. Each node holds
 a liveliness token and publishes ``diagnostics`` once a second; malformed
 messages are dropped, counted and logged, and the node keeps running.
 """
@@ -52,8 +53,8 @@ from . import bus
 
 log = logging.getLogger("pbd.node")
 
-_encode, _decode = schemas.encode, schemas.decode
-_pack_head, _ATT_V1 = bus.ATT_HEAD.pack, bus.ATT_V1
+_encode = schemas.encode
+_ATT_V1 = bus.ATT_V1
 
 
 # ---------------------------------------------------------------- declarations
@@ -237,6 +238,11 @@ def load_spec(type_name: str) -> NodeSpec:
 _zenoh = bus._zenoh
 
 
+def _concrete_key(key_expr: str) -> str:
+    """A key that ``key_expr`` matches (wildcard chunks become ``_wake``): where the bell rings."""
+    return "/".join("_wake" if c in ("*", "**") else c.replace("$*", "") or "_wake" for c in key_expr.split("/"))
+
+
 class _Closed(Exception):
     """An input's channel is closed: its subscriber was undeclared (the node is stopping)."""
 
@@ -380,8 +386,7 @@ class NodeRunner:
             ingest = self._make_ingest(st)
             if lone:
                 self._direct = (st, self._make_pull(sub.handler, ingest))
-                self._bell = _Bell(self.session, st.key if not st.key.endswith("**") else
-                                   bus.key(cell, name, "_wake"))
+                self._bell = _Bell(self.session, _concrete_key(st.key))
             else:
                 self._rx.append(threading.Thread(target=self._make_receiver(sub.handler, ingest), daemon=True,
                                                  name=f"rx:{st.name}"))
@@ -437,31 +442,6 @@ class NodeRunner:
                     self._waiting = False  # one wake-up is enough
                     cv.notify()
             return len(items)
-
-        if not (wildcard or raw or ordered):  # the common case, kept lean: one key, typed, no order key
-            def ingest_one_key(batch) -> int:
-                items = []
-                t = monotonic()
-                last = last_seq.get(fixed_key)
-                gaps = 0
-                for sample in batch:
-                    att = sample.attachment
-                    if att is not None:
-                        ab = att.to_bytes()
-                        if len(ab) >= head_len and ab[0] == att_v1:
-                            seq = unpack_head(ab)[1]
-                            if last is not None and seq > last + 1:
-                                gaps += seq - last - 1
-                            last = seq
-                    elif sample.kind == delete:
-                        continue
-                    items.append((0, fixed_key, sample.payload.to_bytes(), None, t, 0))
-                if last is not None:  # only this thread touches last_seq and gaps
-                    last_seq[fixed_key] = last
-                    st.gaps += gaps
-                return enqueue(items, t) if items else 0
-
-            return ingest_one_key
 
         def ingest(batch) -> int:
             items = []
@@ -675,18 +655,7 @@ class NodeRunner:
                     st.rejected += 1
                 self._log_reject(st, k, e)
                 return mono()
-        try:
-            out = self.logic.on_message(st.name, msg)
-            if out:
-                for oname, m in out:
-                    self.publish(oname, m)
-        except FatalError:
-            raise
-        except Exception:
-            self._handler_failed(self.logic.on_message)
-        t1 = mono()
-        self._latencies.append(t1 - t)
-        return t1
+        return self._call(self.logic.on_message, st.name, msg, t0=t)
 
     def _next_stale_deadline(self, now):
         d = float("inf")
@@ -708,8 +677,10 @@ class NodeRunner:
             self._reject_log_t = now
             log.warning("rejected message on %s (%s): %s [%d rejected so far]", st.name, k, err, st.rejected)
 
-    def _call(self, fn, *args):  # ticks, stale, close; messages take _deliver's inlined copy of this
-        t = time.monotonic()
+    def _call(self, fn, *args, t0: float | None = None) -> float:
+        """Call a handler and publish what it returns; its time since ``t0`` (default: now) goes to the
+        diagnostics. Returns the monotonic time when done."""
+        t = time.monotonic() if t0 is None else t0
         try:
             out = fn(*args)
             if out:
@@ -719,7 +690,9 @@ class NodeRunner:
             raise
         except Exception:
             self._handler_failed(fn)
-        self._latencies.append(time.monotonic() - t)
+        t1 = time.monotonic()
+        self._latencies.append(t1 - t)
+        return t1
 
     def _handler_failed(self, fn):
         self._handler_errors += 1

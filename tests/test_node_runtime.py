@@ -260,10 +260,12 @@ TICKER = NodeSpec(name="ticker", logic=Spinner, inputs={"command": Input(Scalar,
                   params={"tick_hz": Param(50.0, "Hz", "tick rate")})
 
 
-def test_lone_never_drop_input_worker_waits_in_the_channel_yet_ticks_on_time_and_stops(router):
-    """One never-drop input: the worker blocks in the zenoh channel itself; the bell still brings ticks on time,
-    messages are handled in order, a deletion on the key is no message, and stop() ends the wait."""
-    runner = NodeRunner(TICKER, "ticker", "t", endpoint=router.endpoint)
+@pytest.mark.parametrize("source", ["src/command", "pbd/t/src/**", "pbd/t/*/command"])
+def test_lone_never_drop_input_worker_waits_in_the_channel_yet_ticks_on_time_and_stops(router, source):
+    """One never-drop input: the worker blocks in the zenoh channel itself; the bell (rung on a key the input
+    matches, wildcards included) still brings ticks on time, messages are handled in order, a deletion on the
+    key is no message, and stop() ends the wait."""
+    runner = NodeRunner(TICKER, "ticker", "t", endpoint=router.endpoint, inputs={"command": source})
     assert runner._direct is not None and not runner._rx  # no receiver thread for this shape
     th = threading.Thread(target=runner.run, daemon=True)
     th.start()
