@@ -308,6 +308,7 @@ class _InputState:
         self.last_arrival = time.monotonic()
         self.stale = False
         self.decode = schemas.decoder(spec.schema) if spec.schema is not None else None  # None: raw samples
+        self.handle: Callable = None  # see NodeRunner._make_handle
 
 
 class _OutputState:
@@ -383,16 +384,18 @@ class NodeRunner:
             sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))
             self._subs.append(sub)
             # the Handler, not the Subscriber: undeclaring a Subscriber that a thread is blocked on fails
-            ingest = self._make_ingest(st)
+            admit, enqueue = self._make_ingest(st)
             if lone:
-                self._direct = (st, self._make_pull(sub.handler, ingest))
+                self._direct = (st, self._make_pull(sub.handler, admit, enqueue), enqueue)
                 self._bell = _Bell(self.session, _concrete_key(st.key))
             else:
-                self._rx.append(threading.Thread(target=self._make_receiver(sub.handler, ingest), daemon=True,
-                                                 name=f"rx:{st.name}"))
+                self._rx.append(threading.Thread(target=self._make_receiver(sub.handler, admit, enqueue),
+                                                 daemon=True, name=f"rx:{st.name}"))
         self._input_list = list(self.inputs.values())
         self.logic = spec.logic(self.params)
         self.logic.node_name, self.logic.cell_name = name, cell
+        for st in self._input_list:
+            st.handle = self._make_handle(st)
         for t in self._rx:
             t.start()
         # last: "alive" means subscribed, logic built, ready to handle messages
@@ -414,9 +417,11 @@ class NodeRunner:
     #   drop the oldest rather than hold zenoh back.
     # The worker decodes.
 
-    def _make_ingest(self, st: _InputState) -> Callable:
-        """``ingest(samples) -> n``: count, check sequence numbers, queue (with the input's drop policy) and
-        wake a waiting worker. Called by one thread per input (its receiver, or the worker in direct mode)."""
+    def _make_ingest(self, st: _InputState) -> tuple[Callable, Callable]:
+        """``(admit, enqueue)`` for one input. ``admit(samples) -> items``: the messages among the samples
+        (sequence gaps counted), as queue items ``(order, key, payload, meta, t_recv, wall_ns)``.
+        ``enqueue(items) -> n``: count them, queue them (with the input's drop policy) and wake a waiting
+        worker. Called by one thread per input (its receiver, or the worker in direct mode)."""
         own_prefix = f"pbd/{self.cell}/{self.name}/"
         wildcard = st.key.endswith("**")
         fixed_key = st.key
@@ -431,19 +436,7 @@ class NodeRunner:
         queue, maxlen, last_seq = st.queue, st.queue.maxlen, st.last_seq
         monotonic, time_ns = time.monotonic, time.time_ns
 
-        def enqueue(items, t) -> int:
-            with lock:
-                st.received += len(items)
-                if maxlen is not None:
-                    st.dropped += max(0, len(queue) + len(items) - maxlen)
-                st.last_arrival = t
-                queue.extend(items)
-                if self._waiting:
-                    self._waiting = False  # one wake-up is enough
-                    cv.notify()
-            return len(items)
-
-        def ingest(batch) -> int:
+        def admit(batch) -> list:
             items = []
             t = monotonic()
             for sample in batch:
@@ -476,41 +469,54 @@ class NodeRunner:
                 else:
                     order = 0
                 items.append((order, k, sample.payload.to_bytes(), meta, t, time_ns() if raw else 0))
-            return enqueue(items, t) if items else 0
+            return items
 
-        return ingest
+        def enqueue(items) -> int:
+            if not items:
+                return 0
+            with lock:
+                st.received += len(items)
+                if maxlen is not None:
+                    st.dropped += max(0, len(queue) + len(items) - maxlen)
+                st.last_arrival = items[-1][4]
+                queue.extend(items)
+                if self._waiting:
+                    self._waiting = False  # one wake-up is enough
+                    cv.notify()
+            return len(items)
 
-    def _make_pull(self, handler, ingest) -> Callable:
-        """``pull(block) -> n``: take what the channel holds (at most RX_BATCH) into the queue; with ``block``,
-        first wait for one sample. Raises ``_Closed`` once the subscriber is gone."""
+        return admit, enqueue
+
+    def _make_pull(self, handler, admit, enqueue) -> Callable:
+        """``pull(block) -> items``: admit what the channel holds (at most RX_BATCH); with ``block``, first
+        wait for one sample. Raises ``_Closed`` once the subscriber is gone (after queueing what it took)."""
         recv, try_recv, batch_max = handler.recv, handler.try_recv, self.RX_BATCH
 
-        def pull(block: bool) -> int:
+        def pull(block: bool) -> list:
             batch = []
             try:
                 if block:
                     batch.append(recv())  # GIL released; returns early when the bell rings
-                while len(batch) < batch_max:
+                for _ in range(batch_max - len(batch)):
                     s = try_recv()
                     if s is None:
                         break
                     batch.append(s)
             except Exception:
-                if batch:
-                    ingest(batch)
+                enqueue(admit(batch))
                 raise _Closed() from None
-            return ingest(batch) if batch else 0
+            return admit(batch) if batch else []
 
         return pull
 
-    def _make_receiver(self, handler, ingest) -> Callable:
+    def _make_receiver(self, handler, admit, enqueue) -> Callable:
         """The loop of an input's receiver thread (see above); it ends when the subscriber is undeclared."""
-        pull = self._make_pull(handler, ingest)
+        pull = self._make_pull(handler, admit, enqueue)
 
         def loop():
             try:
                 while True:
-                    pull(True)
+                    enqueue(pull(True))
             except _Closed:
                 return
 
@@ -541,12 +547,12 @@ class NodeRunner:
         next_diag = mono() + self.DIAG_PERIOD_S
         next_stale_check = 0.0 if any(st.spec.timeout_s > 0 for st in self._input_list) else inf
         lock, stop_set = self._lock, self._stop.is_set
-        next_item, deliver = self._next_item, self._deliver
+        next_item = self._next_item
         if self._direct is not None:  # the worker reads its one never-drop input's channel itself
-            lone, pull = self._direct
-            lone_pop = lone.queue.popleft  # no lock: only bounded queues need it, to count drops
+            lone, pull, enqueue = self._direct
+            lone_q = lone.queue  # no lock: only this thread touches it (bounded queues need one, to count drops)
         else:
-            lone = pull = lone_pop = None
+            lone = pull = enqueue = lone_q = None
         try:
             while not stop_set():
                 now = mono()
@@ -566,25 +572,34 @@ class NodeRunner:
                     next_diag = now + self.DIAG_PERIOD_S
                 # handle what is queued, in arrival order, until a tick, stale check or diagnostics is due
                 due = min(next_tick, next_diag, next_stale_check)
-                while True:
-                    if lone_pop is not None:
-                        try:
-                            it = lone_pop()
-                        except IndexError:
-                            if pull(False):
-                                continue
-                            break
-                        st = lone
+                while lone is not None:  # whole batches straight from the channel
+                    if lone_q:  # what a batch cut short, the wait below or a closing channel left queued
+                        items = list(lone_q)
+                        lone_q.clear()
                     else:
-                        with lock:
-                            item = next_item()
-                        if item is None:
+                        items = pull(False)
+                        if not items:
                             break
-                        st, it = item
+                        lone.received += len(items)
+                        lone.last_arrival = items[-1][4]
+                    if lone.stale:
+                        lone.stale = False
+                        log.info("input %s recovered", lone.name)
+                    n, t = lone.handle(items, due)
+                    if n < len(items):
+                        lone_q.extend(items[n:])
+                    if t >= due or stop_set():
+                        break
+                while lone is None:
+                    with lock:
+                        item = next_item()
+                    if item is None:
+                        break
+                    st, it = item
                     if st.stale:
                         st.stale = False
                         log.info("input %s recovered", st.name)
-                    if deliver(st, it) >= due or stop_set():
+                    if st.handle([it], due)[1] >= due or stop_set():
                         break
                 if ticked:
                     continue  # ticks and inputs interleave; never wait right after a tick
@@ -594,7 +609,7 @@ class NodeRunner:
                     if lone.queue or stop_set():
                         continue
                     self._bell.arm(now + max(0.0, min(timeout, 0.5)))
-                    pull(True)  # a sample, or the bell
+                    enqueue(pull(True))  # a sample, or the bell
                     self._bell.disarm()
                     continue
                 with lock:
@@ -615,18 +630,20 @@ class NodeRunner:
 
     def _drain(self, deadline: float):
         """On stop: hand what is still queued on never-drop inputs to the logic (bounded in time)."""
-        pull = self._direct[1] if self._direct is not None else None
+        _, pull, enqueue = self._direct if self._direct is not None else (None, None, None)
+        inf = float("inf")
         while time.monotonic() < deadline:
             with self._lock:
                 item = self._next_item("all")
             if item is None:
                 try:
-                    if pull is not None and pull(False):  # what zenoh still holds for us
+                    if pull is not None and enqueue(pull(False)):  # what zenoh still holds for us
                         continue
                 except _Closed:
                     pass
                 break
-            self._deliver(*item)
+            st, it = item
+            st.handle([it], inf)
         with self._lock:
             for st in self.inputs.values():
                 if st.queue:
@@ -636,26 +653,54 @@ class NodeRunner:
                                   len(st.queue), st.name, self.DRAIN_S)
                     st.queue.clear()
 
-    def _deliver(self, st, item) -> float:
-        """Decode one queued message and hand it to the logic; returns the monotonic time when done. The
-        handling time (decode included) and the time it waited in the queue go to the diagnostics."""
-        _, k, payload, meta, t_recv, wall_ns = item
-        mono = time.monotonic
-        t = mono()
-        self._queue_delays.append(t - t_recv)
-        dec = st.decode
-        if dec is None:
-            msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
-                            meta[2] if meta else None, wall_ns)
-        else:
-            try:
-                msg = dec(payload)
-            except SchemaError as e:
-                with self._lock:
-                    st.rejected += 1
-                self._log_reject(st, k, e)
-                return mono()
-        return self._call(self.logic.on_message, st.name, msg, t0=t)
+    def _make_handle(self, st: _InputState) -> Callable:
+        """``handle(items, due) -> (n, t)``: decode queue items of input ``st`` (a list) and hand them to the
+        logic in order, publishing what it returns, until one ends at or after ``due`` (monotonic s) or stop
+        is set; the first ``n`` items were handled (and set to None), the last ending at ``t``. Per message, the handling time (decode included)
+        and the time it waited since it was taken from zenoh go to the diagnostics; a message that fails to
+        decode is counted, logged (rate-limited) and dropped; a handler that raises is counted and logged."""
+        name, dec, mono, stop_set = st.name, st.decode, time.monotonic, self._stop.is_set
+        on_message, publish = self.logic.on_message, self.publish
+
+        def handle(items, due):
+            lat, waited = self._latencies.append, self._queue_delays.append  # lists renewed by diagnostics
+            t = mono()
+            n = 0
+            for n in range(1, len(items) + 1):
+                _, k, payload, meta, t_recv, wall_ns = items[n - 1]
+                items[n - 1] = None  # a handled message's bytes go back to the allocator now (MiB messages)
+                waited(t - t_recv)
+                if dec is None:
+                    msg = RawSample(k, payload, meta[0] if meta else None, meta[1] if meta else None,
+                                    meta[2] if meta else None, wall_ns)
+                else:
+                    try:
+                        msg = dec(payload)
+                    except SchemaError as e:
+                        with self._lock:
+                            st.rejected += 1
+                        self._log_reject(st, k, e)
+                        t = mono()
+                        if t >= due or stop_set():
+                            break
+                        continue
+                try:
+                    out = on_message(name, msg)
+                    if out:
+                        for oname, m in out:
+                            publish(oname, m)
+                except FatalError:
+                    raise
+                except Exception:
+                    self._handler_failed(on_message)
+                t1 = mono()
+                lat(t1 - t)
+                t = t1
+                if t >= due or stop_set():
+                    break
+            return n, t
+
+        return handle
 
     def _next_stale_deadline(self, now):
         d = float("inf")
@@ -677,10 +722,10 @@ class NodeRunner:
             self._reject_log_t = now
             log.warning("rejected message on %s (%s): %s [%d rejected so far]", st.name, k, err, st.rejected)
 
-    def _call(self, fn, *args, t0: float | None = None) -> float:
-        """Call a handler and publish what it returns; its time since ``t0`` (default: now) goes to the
-        diagnostics. Returns the monotonic time when done."""
-        t = time.monotonic() if t0 is None else t0
+    def _call(self, fn, *args):
+        """Call a handler (tick, stale, close) and publish what it returns; its time goes to the diagnostics
+        (messages go through an input's ``handle``)."""
+        t = time.monotonic()
         try:
             out = fn(*args)
             if out:
@@ -690,9 +735,7 @@ class NodeRunner:
             raise
         except Exception:
             self._handler_failed(fn)
-        t1 = time.monotonic()
-        self._latencies.append(t1 - t)
-        return t1
+        self._latencies.append(time.monotonic() - t)
 
     def _handler_failed(self, fn):
         self._handler_errors += 1

@@ -526,14 +526,15 @@ def _list_fast(src, spec, table):
     src("            break")
 
 
-def _field_code(src, spec, fn, lets, lv, label, dec):
-    """Emit code turning local ``v`` into the field's encoded/decoded value."""
+def _field_code(src, spec, fn, lets, lv, label, dec, depth):
+    """Emit code turning local ``v`` into the field's encoded/decoded value (``depth``: how deep in inlined
+    nested messages this field is)."""
     kind, extra = spec
     table = _SCALAR_DEC if dec else _SCALAR_ENC
     if kind == "opt":
         src("if v is not None:")
         src.ind += 1
-        _field_code(src, extra, fn, lets, lv, label, dec)
+        _field_code(src, extra, fn, lets, lv, label, dec, depth)
         src.ind -= 1
         return
     if kind in table:
@@ -544,6 +545,27 @@ def _field_code(src, spec, fn, lets, lv, label, dec):
         return
     if kind == "msg":
         sub = src.const("C", extra)
+        if depth < _INLINE_DEPTH and extra not in _GEN_BUSY:
+            # the nested message's own unrolled code, inline (its locals prefixed); anything but a map (a
+            # decode) or an instance of exactly its class (an encode) goes to the field's closure
+            _GEN_BUSY.add(extra)
+            try:
+                src("try:")
+                src(f"    if type(v) is {'dict' if dec else sub}:")
+                src.ind += 2
+                a = f"a{depth + 1}"
+                src(f"{a} = v")
+                res = _emit_msg(src, extra, dec, a, f"n{depth + 1}_", depth + 1, tagged=False)
+                src(f"v = {res}")
+                src.ind -= 2
+                src("    else:")
+                src(f"        v = {fn}(v, {{}})")
+                src("except _Err as e:")
+                src(f"    e.parts.insert(0, {label!r})")
+                src("    raise")
+            finally:
+                _GEN_BUSY.discard(extra)
+            return
         subfn = src.const("M", _gen_codec_ref(extra, dec))
         src("try:")
         if dec:
@@ -582,7 +604,8 @@ def _gen_codec_ref(cls, dec):
 def _gen(cls, dec: bool, top: bool):
     """Generate (once) a class's body encoder ``enc(msg) -> dict`` / decoder
     ``dec(body) -> msg`` (raising _Err), or with ``top`` the full
-    ``encode(msg) -> bytes`` / ``decode(body) -> msg`` (raising SchemaError)."""
+    ``encode(msg) -> bytes`` / ``decode(body) -> msg`` (raising SchemaError);
+    ``top="data"`` (decode only): ``decode(data, cls)`` itself, unpacking included."""
     key = (cls, dec, top)
     fn = _GEN.get(key)
     if fn is not None:
@@ -590,28 +613,29 @@ def _gen(cls, dec: bool, top: bool):
     with _GEN_LOCK:  # one generation at a time, so _GEN_BUSY is this thread's chain
         fn = _GEN.get(key)
         if fn is None:
-            codecs = _codecs(cls)
+            _codecs(cls)
             _GEN_BUSY.add(cls)
             try:
-                fn = _gen_fn(cls, codecs, dec, top)
+                fn = _gen_fn(cls, dec, top)
             finally:
                 _GEN_BUSY.discard(cls)
             _GEN[key] = fn
     return fn
 
 
-def _gen_fn(cls, codecs, dec, top):
-    src = _Src()
-    ns = src.ns
-    ns.update(_Err=_Err, _ndarray=np.ndarray, _frombuffer=np.frombuffer, _isfinite=np.isfinite,
-              _raise=_raise, CLS=cls, NAMES=cls._pbd_names, _new=object.__new__, NAME=type_name(cls))
+_INLINE_DEPTH = 2  # nested messages are inlined into the generated code of the enclosing one up to this depth
+
+
+def _emit_msg(src, cls, dec, arg, pfx, depth, tagged):
+    """Emit the unrolled code of one message class on local ``arg`` (a body map to decode, or an instance
+    to encode); its locals are prefixed with ``pfx``, so a nested message inlined into an enclosing one keeps
+    its own. ``tagged``: the map is known to hold ``_t``. Returns the result's expression: the decoded
+    instance's local, or the encoded body's map literal (without ``_t``)."""
+    codecs = _codecs(cls)
     allets: list = []
     for name, spec in cls.__msg_fields__:
         _letters(spec, allets)
-    lv = {L: f"d{i}" for i, L in enumerate(allets)}
-    arg = "body" if dec else "msg"
-    if top:
-        src.ind = 2
+    lv = {L: f"{pfx}d{i}" for i, L in enumerate(allets)}
     for L in allets:
         src(f"{lv[L]} = None")
     outs = []
@@ -620,49 +644,70 @@ def _gen_fn(cls, codecs, dec, top):
         label = "." + name
         if dec:
             src("try:")
-            src(f"    v = body[{name!r}]")
+            src(f"    v = {arg}[{name!r}]")
             src("except KeyError:")
             src("    e = _Err('missing field')")
             src(f"    e.parts.insert(0, {label!r})")
             src("    raise e from None")
         else:
-            src(f"v = getattr(msg, {name!r})" if not _ident(name) else f"v = msg.{name}")
-        _field_code(src, spec, fn, _letters(spec, []), lv, label, dec)
-        src(f"f{i} = v")
-        outs.append((name, f"f{i}"))
+            src(f"v = getattr({arg}, {name!r})" if not _ident(name) else f"v = {arg}.{name}")
+        _field_code(src, spec, fn, _letters(spec, []), lv, label, dec, depth)
+        src(f"{pfx}f{i} = v")
+        outs.append((name, f"{pfx}f{i}"))
     n = len(outs)
     if dec:
-        if top:  # the tag resolved to this class, so "_t" is in body
-            src(f"if len(body) > {n + 1}:")
-        else:
-            src(f"if len(body) > {n} + ('_t' in body):")
-        src("    raise _Err(f'unknown field(s) {sorted(set(body) - NAMES)}')")
+        names = src.const("NAMES", cls._pbd_names)
+        src(f"if len({arg}) > {n + 1}:" if tagged else f"if len({arg}) > {n} + ('_t' in {arg}):")
+        src(f"    raise _Err(f'unknown field(s) {{sorted(set({arg}) - {names})}}')")
+        c = src.const("CLS", cls)
+        obj = f"{pfx}m"
         mode = _init_mode(cls)
         if mode == "set":
-            src("m = _new(CLS)")
+            src(f"{obj} = _new({c})")
             for name, f in outs:
-                src(f"m.{name} = {f}")
+                src(f"{obj}.{name} = {f}")
         elif mode == "pos":
-            src(f"m = CLS({', '.join(f for _, f in outs)})")
+            src(f"{obj} = {c}({', '.join(f for _, f in outs)})")
         else:
-            src(f"m = CLS(**{{{', '.join(f'{name!r}: {f}' for name, f in outs)}}})")
-        obj = "m"
+            src(f"{obj} = {c}(**{{{', '.join(f'{name!r}: {f}' for name, f in outs)}}})")
     else:
-        obj = "msg"
+        obj = arg
     if hasattr(cls, "__validate__"):
         src(f"err = {obj}.__validate__()")
         src("if err:")
         src("    raise _Err(err)")
-    body = "{" + ", ".join(f"{name!r}: {f}" for name, f in outs) + (", '_t': NAME}" if top else "}")
+    return obj if dec else "{" + ", ".join(f"{name!r}: {f}" for name, f in outs) + "}"
+
+
+def _gen_fn(cls, dec, top):
+    """The generated function of ``_gen`` (top: True or "data", see there)."""
+    src = _Src()
+    ns = src.ns
+    ns.update(_Err=_Err, _ndarray=np.ndarray, _frombuffer=np.frombuffer, _isfinite=np.isfinite,
+              _raise=_raise, _new=object.__new__, NAME=type_name(cls), CLS=cls)
+    arg = "body" if dec else "msg"
+    head = [f"def _f({arg}):"]
+    if top == "data":  # unpack here; anything but a map tagged as this class takes decode's path
+        ns.update(_unpackb=_unpackb, _decode=lambda data, cls=cls: decode(data, cls))
+        head = ["def _f(data):",
+                "    try:",
+                "        body = _unpackb(data, raw=False, strict_map_key=True)",
+                "    except Exception:",
+                "        return _decode(data)",
+                "    if type(body) is not dict or body.get('_t') != NAME:",
+                "        return _decode(data)"]
+    if top:
+        src.ind = 2
+    res = _emit_msg(src, cls, dec, arg, "", 0, tagged=bool(top))
     if top:
         src.ind = 1
         src("except _Err as e:")
         src("    _raise(NAME, e)")
         if dec:
-            src("return m")
+            src(f"return {res}")
         else:
             ns.update(_pool=_PACKERS, _Packer=msgpack.Packer)
-            src(f"out = {body}")
+            src(f"out = {res[:-1]}, '_t': NAME}}" if res != "{}" else "out = {'_t': NAME}")
             src("try:")
             src("    p = _pool.pop()")
             src("except IndexError:")
@@ -670,12 +715,13 @@ def _gen_fn(cls, codecs, dec, top):
             src("b = p.pack(out)")
             src("_pool.append(p)")
             src("return b")
-        lines = [f"def _f({arg}):", "    try:"] + src.lines
+        lines = head + ["    try:"] + src.lines
     else:
-        src(f"return {obj}" if dec else f"return {body}")
-        lines = [f"def _f({arg}):"] + src.lines
+        src(f"return {res}")
+        lines = head + src.lines
     text = "\n".join(lines) + "\n"
-    code = compile(text, f"<pbd codec {'dec' if dec else 'enc'}{' top' if top else ''} {type_name(cls)}>", "exec")
+    kind = {False: "", True: " top", "data": " data"}[top]
+    code = compile(text, f"<pbd codec {'dec' if dec else 'enc'}{kind} {type_name(cls)}>", "exec")
     exec(code, ns)
     fn = ns["_f"]
     fn.__pbd_source__ = text
@@ -775,18 +821,7 @@ def decoder(cls):
     errors read the same."""
     if not hasattr(cls, "__msg_fields__"):
         raise SchemaError(f"not a message class: {getattr(cls, '__name__', cls)!r}")
-    tag, fn, unpackb = type_name(cls), _gen(cls, True, True), _unpackb
-
-    def dec(data):
-        try:
-            body = unpackb(data, raw=False, strict_map_key=True)
-        except Exception:
-            return decode(data, cls)  # reports the msgpack error
-        if type(body) is dict and body.get("_t") == tag:
-            return fn(body)
-        return decode(data, cls)
-
-    return dec
+    return _gen(cls, True, "data")
 
 
 def peek_type(data) -> str | None:

@@ -440,10 +440,22 @@ class _XKw:
     b: float = dataclasses.field(default=0.0, kw_only=True)
 
 
+class _XMid:
+    inner: _XInner
+    maybe: _XInner | None
+
+
+class _XDeep:
+    """Nested deeper than the generated code inlines; a shape letter of its own next to the inner ones'."""
+    mid: _XMid
+    mids: list[_XMid]
+    pts: F64("n", 3)
+
+
 def test_unusual_specs_match_reference():
-    names = ["test.XInner", "test.XOuter", "test.XPost", "test.XKw"]
+    names = ["test.XInner", "test.XOuter", "test.XPost", "test.XKw", "test.XMid", "test.XDeep"]
     try:
-        classes = [message(n, 1)(c) for n, c in zip(names, [_XInner, _XOuter, _XPost, _XKw])]
+        classes = [message(n, 1)(c) for n, c in zip(names, [_XInner, _XOuter, _XPost, _XKw, _XMid, _XDeep])]
         rng = random.Random(7)
         bad = _bad_values(rng) + [[[1]], {"a": [1, 2]}, {"a": 1.5, "b": float("nan")}, {1: 2.0}]
         wbad = _wire_bad(rng)
