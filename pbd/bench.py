@@ -160,7 +160,8 @@ def bench_bus(seconds: float = 3.0) -> dict:
     router = bus.Router()
     env = dict(os.environ, PBD_ROUTER=router.endpoint, PYTHONPATH=repo_root())
     procs = []
-    res = {"router": "in-process, 127.0.0.1 loopback"}
+    res = {"router": "in-process, 127.0.0.1 loopback",
+           "codec": "compiled" if schemas.core.ccodec_in_use() else "python"}  # schemas/_ccodec.c or Python alone
     try:
         # --- pbd: the runtime's publish path here, a pbd node process as the sink
         env_node = dict(env, PBD_NODE_CONFIG=json.dumps({"type": "pbd.bench:SINK", "name": "bench_sink",

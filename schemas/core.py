@@ -33,6 +33,11 @@ from typing import Annotated, Any, get_args, get_origin, get_type_hints
 import msgpack
 import numpy as np
 
+try:  # the compiled fast path (schemas/_ccodec.c); without it, the same codec runs in Python only
+    from . import _ccodec
+except ImportError:  # not built on this machine
+    _ccodec = None
+
 __all__ = [
     "Arr", "F64", "F32", "U16", "U8", "I32", "SchemaError", "message", "encode", "decode",
     "json_schema", "registry", "type_name", "peek_type",
@@ -625,6 +630,72 @@ def _gen(cls, dec: bool, top: bool):
 
 _INLINE_DEPTH = 2  # nested messages are inlined into the generated code of the enclosing one up to this depth
 
+# ---------------------------------------------------------------- compiled fast path
+# The top-level encode and the per-class decoder first offer the message to schemas/_ccodec.c, which walks a
+# "plan" of the class (below) and handles the common exact cases in one pass, unpacking and validating
+# without building the intermediate maps. It returns None for anything it does not handle exactly as the
+# Python path would (casts, bad values, unusual wire bytes), and the Python path then runs as before; so it
+# never changes what is accepted, produced or reported, only how fast (tests/test_codec_speed_parity.py).
+# PBD_CCODEC=0 in the environment, or set_ccodec(False), runs the Python path alone.
+
+_CCODEC_ON = _ccodec is not None and __import__("os").environ.get("PBD_CCODEC", "1") != "0"
+_K = {"int": 0, "float": 1, "bool": 2, "str": 3, "bytes": 4, "opt": 5, "list": 6, "dict": 7, "msg": 8, "arr": 9}
+
+
+class _NoPlan(Exception):
+    """A class the compiled path does not cover (it keeps the Python path)."""
+
+
+def _ckind(spec, lets):
+    kind, extra = spec
+    if kind in ("opt", "list", "dict"):
+        return (_K[kind], _ckind(extra, lets))
+    if kind == "msg":
+        return (_K[kind], _cplan(extra, False))
+    if kind == "arr":
+        dt = np.dtype(extra.dtype)
+        fk = 0
+        if extra.finite and dt.kind == "f":
+            if dt.itemsize not in (4, 8):
+                raise _NoPlan(f"finite check of {dt}")
+            fk = dt.itemsize
+        shape = tuple(-1 if d is None else d if type(d) is int else -2 - lets.index(d) for d in extra.shape)
+        if len(shape) > 8 or len(lets) > 16:
+            raise _NoPlan("array of more than 8 dimensions or message of more than 16 shape letters")
+        return (_K[kind], extra.dtype, dt, dt.itemsize, fk, shape)
+    return (_K[kind],)
+
+
+def _cplan(cls, top: bool) -> tuple:
+    """The compiled path's description of a message class (layout: schemas/_ccodec.c)."""
+    lets: list = []
+    for _, spec in cls.__msg_fields__:
+        _letters(spec, lets)
+    if len(cls.__msg_fields__) > 64:
+        raise _NoPlan("more than 64 fields")
+    mode = {"set": 0, "pos": 1, "kw": 2}[_init_mode(cls)]
+    return (cls, mode, tuple(n for n, _ in cls.__msg_fields__),
+            tuple(_ckind(spec, lets) for _, spec in cls.__msg_fields__),
+            hasattr(cls, "__validate__"), type_name(cls) if top else None, len(lets))
+
+
+def set_ccodec(enabled: bool) -> bool:
+    """Use the compiled fast path (where it is built) or the Python path alone; returns whether it is in
+    use. Codecs generated before the call keep the path they were generated with: callers that hold one
+    (``encoder``, ``decoder``, a running node) get the new path only from a new call."""
+    global _CCODEC_ON
+    with _GEN_LOCK:
+        _CCODEC_ON = bool(enabled) and _ccodec is not None
+        _GEN.clear()
+        _TOP_ENC.clear()
+        _TOP_DEC.clear()
+    return _CCODEC_ON
+
+
+def ccodec_in_use() -> bool:
+    return _CCODEC_ON
+
+
 
 def _emit_msg(src, cls, dec, arg, pfx, depth, tagged):
     """Emit the unrolled code of one message class on local ``arg`` (a body map to decode, or an instance
@@ -686,16 +757,24 @@ def _gen_fn(cls, dec, top):
     ns.update(_Err=_Err, _ndarray=np.ndarray, _frombuffer=np.frombuffer, _isfinite=np.isfinite,
               _raise=_raise, _new=object.__new__, NAME=type_name(cls), CLS=cls)
     arg = "body" if dec else "msg"
-    head = [f"def _f({arg}):"]
+    head = [f"def _f({'data' if top == 'data' else arg}):"]
+    plan = None
+    if top and _CCODEC_ON and (top == "data" or not dec):
+        try:
+            plan = _cplan(cls, True)
+        except _NoPlan:
+            pass
+    if plan is not None:
+        ns.update(_c=_ccodec.decode if dec else _ccodec.encode, PLAN=plan)
+        head += [f"    r = _c(PLAN, {'data' if dec else 'msg'})", "    if r is not None:", "        return r"]
     if top == "data":  # unpack here; anything but a map tagged as this class takes decode's path
         ns.update(_unpackb=_unpackb, _decode=lambda data, cls=cls: decode(data, cls))
-        head = ["def _f(data):",
-                "    try:",
-                "        body = _unpackb(data, raw=False, strict_map_key=True)",
-                "    except Exception:",
-                "        return _decode(data)",
-                "    if type(body) is not dict or body.get('_t') != NAME:",
-                "        return _decode(data)"]
+        head += ["    try:",
+                 "        body = _unpackb(data, raw=False, strict_map_key=True)",
+                 "    except Exception:",
+                 "        return _decode(data)",
+                 "    if type(body) is not dict or body.get('_t') != NAME:",
+                 "        return _decode(data)"]
     if top:
         src.ind = 2
     res = _emit_msg(src, cls, dec, arg, "", 0, tagged=bool(top))

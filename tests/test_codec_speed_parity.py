@@ -1,7 +1,9 @@
 """The generated per-class codecs of schemas.core against a plain walk over the
 per-field closures (the reference below): for random valid and broken messages
 and wire bodies, both must give the same bytes, the same decoded objects and the
-same exceptions with the same text."""
+same exceptions with the same text. Every test runs twice: with the compiled fast
+path (schemas/_ccodec.c, where it is built) in front of the generated code, and
+with the generated Python code alone."""
 
 from __future__ import annotations
 
@@ -18,7 +20,18 @@ import pytest
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 import schemas  # noqa: F401  (registers the message types)
+from schemas import core
 from schemas.core import _REGISTRY, _TOP_DEC, F32, F64, I32, U8, Arr, SchemaError, decode, encode, message, type_name
+
+
+@pytest.fixture(autouse=True, scope="module", params=["ccodec", "python"])
+def codec_path(request):
+    if request.param == "ccodec" and core._ccodec is None:
+        pytest.skip("the compiled codec is not built on this machine (tests/test_schemas.py says if it should be)")
+    before = core.ccodec_in_use()
+    core.set_ccodec(request.param == "ccodec")
+    yield request.param
+    core.set_ccodec(before)
 
 # ---------------------------------------------------------------- reference
 # The straightforward walk over schemas.core's per-field closures (which define
@@ -335,17 +348,22 @@ def _wire_bad(rng):
     return out
 
 
+def _encodable(rng, cls, n):
+    """(message, its bytes) for those of ``n`` random messages of ``cls`` that encode."""
+    for _ in range(n):
+        msg = rand_msg(rng, cls)
+        try:
+            yield msg, ref_encode(msg)
+        except SchemaError:
+            continue
+
+
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__msg_name__)
 def test_decode_matches_reference(cls):
     rng = random.Random(zlib.crc32(cls.__msg_name__.encode()))
     bad = _wire_bad(rng)
     n_ok = 0
-    for i in range(200):
-        msg = rand_msg(rng, cls)
-        try:
-            data = ref_encode(msg)
-        except SchemaError:
-            continue
+    for i, (msg, data) in enumerate(_encodable(rng, cls, 200)):
         n_ok += 1
         if i % 4:
             body = msgpack.unpackb(data, raw=False)
@@ -475,7 +493,85 @@ def test_unusual_specs_match_reference():
                     data = msgpack.packb(body, use_bin_type=True)
                 ref = _outcome(ref_decode, data)
                 _check_same(_outcome(decode, data), ref, f"decode {msgpack.unpackb(data, raw=False)!r}"[:400])
+                _check_same(_outcome(schemas.decoder(cls), data), _outcome(ref_decode, data, cls), "decoder(cls)")
     finally:
         for n in names:
             _REGISTRY.pop(n, None)
             _TOP_DEC.pop(f"{n}/1", None)
+
+
+# ---------------------------------------------------------------- wire encodings and format boundaries
+# msgpack has several encodings of one value (an int in 1 to 9 bytes, a float as float32 or float64, a
+# string, a map or an array with a wider length field). Decoding must not depend on which one a peer used,
+# and encoding must give msgpack-python's own (the shortest) at every boundary.
+
+def _wide(rng, o) -> bytes:
+    """``o`` packed in randomly chosen wider msgpack encodings (still valid msgpack)."""
+    import struct
+
+    wide = rng.random() < 0.5
+    if o is None or isinstance(o, bool) or not wide:
+        if isinstance(o, (list, dict)):
+            pass  # containers: recurse with a random header below
+        else:
+            return msgpack.packb(o, use_bin_type=True)
+    if isinstance(o, int):
+        return b"\xd3" + struct.pack(">q", o) if -2**63 <= o < 2**63 else b"\xcf" + struct.pack(">Q", o)
+    if isinstance(o, float):
+        if rng.random() < 0.5 and np.float32(o) == o:
+            try:
+                return b"\xca" + struct.pack(">f", o)
+            except OverflowError:  # float32's largest values
+                pass
+        return b"\xcb" + struct.pack(">d", o)
+    if isinstance(o, str):
+        u = o.encode()
+        return rng.choice([b"\xd9" + struct.pack(">B", len(u)) if len(u) < 256 else b"\xda" + struct.pack(">H", len(u)),
+                           b"\xdb" + struct.pack(">I", len(u))]) + u
+    if isinstance(o, bytes):
+        return b"\xc6" + struct.pack(">I", len(o)) + o
+    if isinstance(o, list):
+        head = rng.choice([msgpack.packb([None] * len(o))[:1] if len(o) < 16 else None, b"\xdc" + struct.pack(">H", len(o)),
+                           b"\xdd" + struct.pack(">I", len(o))]) or b"\xdd" + struct.pack(">I", len(o))
+        return head + b"".join(_wide(rng, x) for x in o)
+    if isinstance(o, dict):
+        head = rng.choice([bytes([0x80 | len(o)]) if len(o) < 16 else None, b"\xde" + struct.pack(">H", len(o)),
+                           b"\xdf" + struct.pack(">I", len(o))]) or b"\xdf" + struct.pack(">I", len(o))
+        return head + b"".join(_wide(rng, k) + _wide(rng, v) for k, v in o.items())
+    raise TypeError(type(o))
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__msg_name__)
+def test_wide_wire_encodings_decode_as_msgpack_does(cls, codec_path):
+    rng = random.Random(zlib.crc32(cls.__msg_name__.encode()) + 1)
+    n = 0
+    plan = core._cplan(cls, True) if codec_path == "ccodec" else None
+    for msg, data in _encodable(rng, cls, 60):
+        wide = _wide(rng, msgpack.unpackb(data, raw=False))
+        if plan is not None:  # the compiled path takes every valid message itself, not hand it all back
+            assert core._ccodec.encode(plan, msg) is not None
+            assert core._ccodec.decode(plan, data) is not None and core._ccodec.decode(plan, wide) is not None
+        _check_same(_outcome(schemas.decoder(cls), wide), _outcome(ref_decode, wide, cls), f"wide {wide!r}"[:300])
+        _check_same(_outcome(decode, wide), _outcome(ref_decode, wide), "decode wide")
+        n += 1
+    assert n > 10
+
+
+def test_format_boundaries_match_reference():
+    from schemas.messages import Bytes, Header, JointState
+
+    ints = [0, 1, 31, 32, 127, 128, 255, 256, 65535, 65536, 2**31 - 1, 2**31, 2**32 - 1, 2**32, 2**63 - 1, 2**63,
+            2**64 - 1, 2**64, -1, -31, -32, -33, -127, -128, -129, -32767, -32768, -32769, -2**31, -2**31 - 1,
+            -2**63, -2**63 - 1, 10**30]
+    msgs = [Header(stamp_ns=i, seq=-i) for i in ints]
+    msgs += [Header(frame_id="x" * n) for n in (0, 31, 32, 255, 256, 65535, 65536)]
+    msgs += [Header(frame_id="é" * n) for n in (15, 16, 127, 128)]  # 2 bytes each in UTF-8
+    msgs += [Bytes(data=b"\x01" * n) for n in (0, 255, 256, 65535, 65536)]
+    msgs += [JointState(name=[f"j{i}" for i in range(n)], position=np.zeros(n), velocity=np.ones(n),
+                        effort=np.full(n, -0.5)) for n in (0, 15, 16, 70000)]
+    for m in msgs:
+        ref = _outcome(ref_encode, m)
+        _check_same(_outcome(encode, m), ref, repr(m)[:120])
+        _check_same(_outcome(schemas.encoder(type(m)), m), ref, "encoder(cls)")
+        if ref[0] == "ok":
+            _check_same(_outcome(schemas.decoder(type(m)), ref[1]), _outcome(ref_decode, ref[1], type(m)), "decoder")

@@ -1,6 +1,7 @@
 """Codec round trips and every rejection path of the message set."""
 
 import dataclasses
+import os
 
 import jsonschema
 import msgpack
@@ -221,3 +222,18 @@ def test_quaternion_helpers_round_trip():
     T[:3, :3] = quat_to_mat([np.cos(0.3), 0, np.sin(0.3), 0])
     T[:3, 3] = [1, 2, 3]
     assert np.allclose(schemas.Pose.from_matrix(T).matrix(), T)
+
+
+def test_compiled_codec_is_built_where_it_can_be():
+    """pip install builds schemas/_ccodec.c where a C compiler and the Python headers exist; it is optional
+    only for machines without them (the Python codec then runs alone, slower)."""
+    import shutil
+    import sysconfig
+
+    from schemas import core
+
+    has_cc = shutil.which(os.environ.get("CC", "cc")) is not None
+    has_headers = os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h"))
+    if not (has_cc and has_headers):
+        pytest.skip("no C compiler or Python headers here: the Python codec alone is the fallback")
+    assert core._ccodec is not None, "schemas/_ccodec.c was not built: run scripts/setup.sh (pip install -e .)"
