@@ -575,3 +575,32 @@ def test_format_boundaries_match_reference():
         _check_same(_outcome(schemas.encoder(type(m)), m), ref, "encoder(cls)")
         if ref[0] == "ok":
             _check_same(_outcome(schemas.decoder(type(m)), ref[1]), _outcome(ref_decode, ref[1], type(m)), "decoder")
+
+
+def test_mutated_bytes_decode_as_reference():
+    """Byte-level damage (flipped, cut, inserted bytes) anywhere in valid messages: the per-input decoder gives
+    the reference's message or error. The compiled path parses raw bytes, so this is its memory-safety test."""
+    rng = random.Random(11)
+    n = 0
+    while n < 3000:
+        cls = rng.choice(CLASSES)
+        try:
+            data = bytearray(ref_encode(rand_msg(rng, cls)))
+        except SchemaError:
+            continue
+        for _ in range(rng.choice([1, 1, 2, 4])):
+            i = rng.randrange(len(data))
+            op = rng.random()
+            if op < 0.5:
+                data[i] = rng.randrange(256)
+            elif op < 0.7:
+                del data[i:i + rng.randrange(1, 9)]
+            elif op < 0.9:
+                data[i:i] = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 5)))
+            else:
+                del data[i:]
+            if not data:
+                break
+        data = bytes(data)
+        _check_same(_outcome(schemas.decoder(cls), data), _outcome(ref_decode, data, cls), f"{cls.__name__} {data!r}"[:300])
+        n += 1
