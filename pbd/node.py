@@ -19,8 +19,9 @@ The logic imports no Zenoh and never reads the wall clock. The runtime
 order it was published, and queued messages of different inputs in the order
 they reached the router (its arrival stamp). Each input has a queue size and
 policy (``latest`` drops the oldest queued message of that input, for sensor
-streams; ``all`` never drops, for commands: a node whose one input is ``all``
-holds zenoh back rather than buffer without bound) and an optional staleness
+streams; ``all`` never drops, for commands: once a batch from zenoh, or
+``NodeRunner.ALL_QUEUE`` messages, wait on it, the input holds zenoh back
+rather than buffer without bound) and an optional staleness
 timeout (s) after which ``on_stale`` is called once until the input recovers.
 Every published sample carries a per-stream sequence number (in its header
 and attachment) so any receiver can count gaps. Each node holds
@@ -332,6 +333,7 @@ class NodeRunner:
     DRAIN_S = 0.8  # on stop, at most this long handing queued never-drop messages to the logic
     RX_CHANNEL = 256  # samples zenoh may hold per input before the worker or receiver takes them (then it waits)
     RX_BATCH = 256  # samples a receiver thread takes per wake-up
+    ALL_QUEUE = 1024  # messages a never-drop input queues (beyond one batch) before its receiver holds zenoh back
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
                  inputs: dict[str, str] | None = None, endpoint: str | None = None):
@@ -346,6 +348,8 @@ class NodeRunner:
         self._lock = threading.Lock()  # guards the input queues and counters; `with self._lock` is cheaper
         self._cv = threading.Condition(self._lock)  # than `with self._cv` on the per-message paths
         self._waiting = False
+        self._room = threading.Condition(self._lock)  # a full never-drop queue's receiver waits here
+        self._room_waiters = 0
         self._latencies: list[float] = []
         self._queue_delays: list[float] = []
         self._ticks_skipped = 0
@@ -384,7 +388,7 @@ class NodeRunner:
             sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))
             self._subs.append(sub)
             # the Handler, not the Subscriber: undeclaring a Subscriber that a thread is blocked on fails
-            admit, enqueue = self._make_ingest(st)
+            admit, enqueue = self._make_ingest(st, hold=not lone)
             if lone:
                 self._direct = (st, self._make_pull(sub.handler, admit, enqueue), enqueue)
                 self._bell = _Bell(self.session, _concrete_key(st.key))
@@ -417,11 +421,13 @@ class NodeRunner:
     #   drop the oldest rather than hold zenoh back.
     # The worker decodes.
 
-    def _make_ingest(self, st: _InputState) -> tuple[Callable, Callable]:
+    def _make_ingest(self, st: _InputState, hold: bool) -> tuple[Callable, Callable]:
         """``(admit, enqueue)`` for one input. ``admit(samples) -> items``: the messages among the samples
         (sequence gaps counted), as queue items ``(order, key, payload, meta, t_recv, wall_ns)``.
         ``enqueue(items) -> n``: count them, queue them (with the input's drop policy) and wake a waiting
-        worker. Called by one thread per input (its receiver, or the worker in direct mode)."""
+        worker; with ``hold`` (a receiver thread), a never-drop input's enqueue then waits while ALL_QUEUE
+        or more of its messages are queued, which holds zenoh back. Called by one thread per input (its
+        receiver, or the worker in direct mode)."""
         own_prefix = f"pbd/{self.cell}/{self.name}/"
         wildcard = st.key.endswith("**")
         fixed_key = st.key
@@ -432,8 +438,9 @@ class NodeRunner:
         # Across inputs the worker goes by router arrival time (the router's HLC stamp), so that messages that
         # wait in different queues are handled in the order they reached the router; one input needs no key.
         ordered = len(self.spec.inputs) > 1
-        lock, cv = self._lock, self._cv
+        lock, cv, room, stop_set = self._lock, self._cv, self._room, self._stop.is_set
         queue, maxlen, last_seq = st.queue, st.queue.maxlen, st.last_seq
+        cap = self.ALL_QUEUE if hold and maxlen is None else None
         monotonic, time_ns = time.monotonic, time.time_ns
 
         def admit(batch) -> list:
@@ -483,6 +490,10 @@ class NodeRunner:
                 if self._waiting:
                     self._waiting = False  # one wake-up is enough
                     cv.notify()
+                while cap is not None and len(queue) >= cap and not stop_set():
+                    self._room_waiters += 1
+                    room.wait(0.2)  # the worker notifies as it takes from a never-drop queue
+                    self._room_waiters -= 1
             return len(items)
 
         return admit, enqueue
@@ -538,6 +549,8 @@ class NodeRunner:
                 best, head = st, q[0][0]
         if best is None:
             return None
+        if self._room_waiters and best.spec.policy == "all":
+            self._room.notify_all()
         return best, best.queue.popleft()
 
     def run(self):

@@ -330,6 +330,65 @@ def test_queued_messages_on_different_inputs_are_handled_in_router_arrival_order
         th.join(3)
 
 
+class Millisecond(Logic):
+    """1 ms per message; records (input, value)."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        self.seen = []
+
+    def on_message(self, input, msg):
+        time.sleep(0.001)
+        self.seen.append((input, msg.value))
+
+
+def test_flooded_never_drop_input_of_a_multi_input_node_is_bounded_and_loses_nothing(router, monkeypatch):
+    """A receiver thread stops taking from zenoh once ALL_QUEUE messages (plus the batch in hand) wait on a
+    never-drop input, so a flood holds the (reliable) publisher back instead of growing the node's memory;
+    every message still arrives, in order, and the other input keeps being served."""
+    import zenoh
+
+    monkeypatch.setattr(NodeRunner, "ALL_QUEUE", 40)
+    monkeypatch.setattr(NodeRunner, "RX_BATCH", 16)
+    spec = NodeSpec(name="two", logic=Millisecond, inputs={"a": Input(Scalar, source="src/a", policy="all"),
+                                                    "b": Input(Scalar, source="src/b", policy="all")})
+    runner = NodeRunner(spec, "two", "t", endpoint=router.endpoint)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    pubs = {k: s.declare_publisher(f"pbd/t/src/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
+            for k in ("a", "b")}
+    n = 1500
+    longest = [0]
+    watching = threading.Event()
+
+    def watch():
+        while not watching.is_set():
+            longest[0] = max(longest[0], len(runner.inputs["a"].queue))
+            time.sleep(0.0005)
+
+    w = threading.Thread(target=watch, daemon=True)
+    try:
+        time.sleep(0.3)
+        w.start()
+        for i in range(1, n + 1):
+            m = Scalar(header=Header(seq=i), value=float(i))
+            pubs["a"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", i, 0))
+        m = Scalar(header=Header(seq=1), value=-1.0)
+        pubs["b"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", 1, 0))
+        assert _wait(lambda: len(runner.logic.seen) == n + 1, timeout=30)
+    finally:
+        watching.set()
+        s.close()
+        runner.stop()
+        th.join(3)
+    assert [v for k, v in runner.logic.seen if k == "a"] == [float(i) for i in range(1, n + 1)]
+    assert ("b", -1.0) in runner.logic.seen
+    st = runner.inputs["a"]
+    assert st.received == n and st.dropped == 0 and st.gaps == 0
+    assert longest[0] <= 40 + 16, longest[0]  # bounded: without the hold it grows past a thousand
+
+
 def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
     """Sessions opened through pbd.bus keep MiB-sized buffers on the heap (glibc); PBD_MALLOC_TUNE=0 opts out."""
     import os
