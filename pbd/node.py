@@ -18,8 +18,8 @@ The logic imports no Zenoh and never reads the wall clock. The runtime
 (:class:`NodeRunner`) handles every input on one thread: each input in the
 order it was published, and queued messages of different inputs in the order
 they reached the router (its arrival stamp). Each input has a queue size and
-policy (``latest`` drops the oldest queued message of that input, for sensor
-streams; ``all`` never drops, for commands: once a batch from zenoh, or
+policy (``latest`` keeps the newest ``queue`` messages of each stream the input
+matches and drops older ones, for sensor streams; ``all`` never drops, for commands: once a batch from zenoh, or
 ``NodeRunner.ALL_QUEUE`` messages, wait on it, the input holds zenoh back
 rather than buffer without bound) and an optional staleness
 timeout (s) after which ``on_stale`` is called once until the input recovers.
@@ -95,7 +95,8 @@ class Input:
     ``schema``: the message class, or None for raw samples (:class:`RawSample`).
     ``source``: default ``node/stream`` it reads (the pipeline may rewire it);
     "**" means every stream of the cell. ``policy``: "latest" (keep the newest
-    ``queue`` messages, drop older ones) or "all" (never drop). ``timeout_s``:
+    ``queue`` messages of each stream it matches, drop older ones) or "all"
+    (never drop). ``timeout_s``:
     staleness timeout in seconds (0 = none).
     """
 
@@ -302,7 +303,10 @@ class _Bell:
 class _InputState:
     def __init__(self, name: str, spec: Input, key: str):
         self.name, self.spec, self.key = name, spec, key
-        maxlen = spec.queue if spec.policy == "latest" else None
+        # latest: the newest `queue` messages of each stream; an input of one stream is a bounded deque, a
+        # wildcard input keeps a count per stream (so a busy stream never pushes out a quiet one's messages)
+        self.per_key: dict[str, int] | None = {} if spec.policy == "latest" and "*" in key else None
+        maxlen = spec.queue if spec.policy == "latest" and self.per_key is None else None
         self.queue: collections.deque = collections.deque(maxlen=maxlen)
         self.received = self.dropped = self.rejected = self.gaps = 0
         self.last_seq: dict[str, int] = {}
@@ -439,7 +443,7 @@ class NodeRunner:
         # wait in different queues are handled in the order they reached the router; one input needs no key.
         ordered = len(self.spec.inputs) > 1
         lock, cv, room, stop_set = self._lock, self._cv, self._room, self._stop.is_set
-        queue, maxlen, last_seq = st.queue, st.queue.maxlen, st.last_seq
+        queue, maxlen, last_seq, per_key, keep = st.queue, st.queue.maxlen, st.last_seq, st.per_key, st.spec.queue
         cap = self.ALL_QUEUE if hold and maxlen is None else None
         monotonic, time_ns = time.monotonic, time.time_ns
 
@@ -486,7 +490,21 @@ class NodeRunner:
                 if maxlen is not None:
                     st.dropped += max(0, len(queue) + len(items) - maxlen)
                 st.last_arrival = items[-1][4]
-                queue.extend(items)
+                if per_key is None:
+                    queue.extend(items)
+                else:  # latest per stream
+                    for it in items:
+                        k = it[1]
+                        n = per_key.get(k, 0)
+                        if n >= keep:  # drop that stream's oldest: near the front when it is the busy one
+                            for i, q in enumerate(queue):
+                                if q[1] == k:
+                                    del queue[i]
+                                    break
+                            st.dropped += 1
+                        else:
+                            per_key[k] = n + 1
+                        queue.append(it)
                 if self._waiting:
                     self._waiting = False  # one wake-up is enough
                     cv.notify()
@@ -539,7 +557,7 @@ class NodeRunner:
         if len(self._input_list) == 1:  # the common single-input node: no scan
             st = self._input_list[0]
             if st.queue and (policy is None or st.spec.policy == policy):
-                return st, st.queue.popleft()
+                return st, self._pop(st)
             return None
         best = None
         head = 0
@@ -551,7 +569,19 @@ class NodeRunner:
             return None
         if self._room_waiters and best.spec.policy == "all":
             self._room.notify_all()
-        return best, best.queue.popleft()
+        return best, self._pop(best)
+
+    @staticmethod
+    def _pop(st):
+        it = st.queue.popleft()
+        if st.per_key is not None:
+            k = it[1]
+            n = st.per_key[k] - 1
+            if n:
+                st.per_key[k] = n
+            else:
+                del st.per_key[k]
+        return it
 
     def run(self):
         mono = time.monotonic
@@ -665,6 +695,8 @@ class NodeRunner:
                         log.error("stopping: %d queued messages on never-drop input %s not handled within %.1f s",
                                   len(st.queue), st.name, self.DRAIN_S)
                     st.queue.clear()
+                    if st.per_key is not None:
+                        st.per_key.clear()
 
     def _make_handle(self, st: _InputState) -> Callable:
         """``handle(items, due) -> (n, t)``: decode queue items of input ``st`` (a list) and hand them to the

@@ -636,8 +636,9 @@ class RerunMirror(Logic):
 NODE = NodeSpec(
     name="rerun_mirror", logic=RerunMirror,
     doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer).",
-    inputs={"streams": Input(None, source="**", policy="latest", queue=64,
-                             doc="every stream, raw; a slow viewer drops the oldest rather than stall the cell")},
+    inputs={"streams": Input(None, source="**", policy="latest", queue=8,
+                             doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
+                                 "the cell (and a busy stream never pushes out a quiet one's messages)")},
     params={
         "mode": Param("save", "", "save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
                       choices=("save", "serve", "none")),

@@ -389,6 +389,32 @@ def test_flooded_never_drop_input_of_a_multi_input_node_is_bounded_and_loses_not
     assert longest[0] <= 40 + 16, longest[0]  # bounded: without the hold it grows past a thousand
 
 
+def test_latest_on_a_wildcard_input_keeps_the_newest_of_each_stream(router):
+    """A busy stream behind a slow handler drops its own oldest messages, never a quiet stream's."""
+    spec = NodeSpec(name="mirror", logic=FirstSlow,
+                    inputs={"any": Input(Scalar, source="src/**", policy="latest", queue=2)})
+    runner = NodeRunner(spec, "mirror", "t", endpoint=router.endpoint)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        _pub(s, "pbd/t/src/busy", 0, 1)
+        time.sleep(0.1)  # the worker is now asleep in the first handler
+        _pub(s, "pbd/t/src/quiet", 100, 1)  # queued first, then buried under the busy stream
+        for i in range(1, 41):
+            _pub(s, "pbd/t/src/busy", i, i + 1)
+        assert _wait(lambda: len(runner.logic.seen) == 4)
+        time.sleep(0.2)
+        assert [v for _, v in runner.logic.seen] == [0.0, 100.0, 39.0, 40.0]
+        st = runner.inputs["any"]
+        assert st.received == 42 and st.dropped == 38 and not st.queue and not st.per_key
+    finally:
+        s.close()
+        runner.stop()
+        th.join(3)
+
+
 def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
     """Sessions opened through pbd.bus keep MiB-sized buffers on the heap (glibc); PBD_MALLOC_TUNE=0 opts out."""
     import os
