@@ -1,6 +1,7 @@
 """The node shell against a real in-process Zenoh router: queues, policies,
 staleness, sequence numbers and gaps, rejection of malformed input, diagnostics."""
 
+import contextlib
 import threading
 import time
 
@@ -61,6 +62,21 @@ def node(router):
 def _pub(session, key, value, seq, stamp=0):
     m = Scalar(header=Header(stamp_ns=stamp, seq=seq), value=float(value))
     session.put(key, schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", seq, stamp))
+
+
+@contextlib.contextmanager
+def _running(router, spec, name):
+    """(runner, client session): ``spec`` running as node ``name`` of cell "t" on its own worker thread."""
+    runner = NodeRunner(spec, name, "t", endpoint=router.endpoint)
+    th = threading.Thread(target=runner.run, daemon=True)
+    th.start()
+    s = bus.open_client(router.endpoint)
+    try:
+        yield runner, s
+    finally:
+        s.close()
+        runner.stop()
+        th.join(3)
 
 
 def _wait(cond, timeout=5.0):
@@ -180,8 +196,12 @@ def test_diagnostics_and_liveliness(router, node):
     diags = []
     sub = s.declare_subscriber("pbd/t/slow/diagnostics", lambda smp: diags.append(schemas.decode(smp.payload.to_bytes())))
     try:
-        tokens = [str(r.ok.key_expr) for r in s.liveliness().get("pbd/t/*/alive", timeout=2.0) if r.ok]
-        assert tokens == ["pbd/t/slow/alive"]
+        def tokens():
+            return [str(r.ok.key_expr) for r in s.liveliness().get("pbd/t/*/alive", timeout=2.0) if r.ok]
+
+        # the node declared its token before this session existed, but the router may learn of it a moment
+        # after this session's first query reaches it (seen once in a loaded full run)
+        assert _wait(lambda: tokens() == ["pbd/t/slow/alive"]), tokens()
         s.put("pbd/t/src/command", b"junk")
         assert _wait(lambda: any(any(x.rejected for x in d.streams) and d.level == 1 for d in diags), 5)
         d = [d for d in diags if any(x.rejected for x in d.streams) and d.level == 1][-1]
@@ -310,12 +330,8 @@ TWO = NodeSpec(name="two", logic=FirstSlow, inputs={"a": Input(Scalar, source="s
 def test_queued_messages_on_different_inputs_are_handled_in_router_arrival_order(router):
     """Each input's receiver thread queues its own batch; the worker merges them by the router's arrival stamp,
     so a backlog on two inputs comes out in the order it was published."""
-    runner = NodeRunner(TWO, "two", "t", endpoint=router.endpoint)
-    assert runner._direct is None and len(runner._rx) == 2
-    th = threading.Thread(target=runner.run, daemon=True)
-    th.start()
-    s = bus.open_client(router.endpoint)
-    try:
+    with _running(router, TWO, "two") as (runner, s):
+        assert runner._direct is None and len(runner._rx) == 2
         time.sleep(0.3)
         _pub(s, "pbd/t/src/a", 0, 1)
         time.sleep(0.1)  # the worker is now asleep in the first handler
@@ -324,10 +340,6 @@ def test_queued_messages_on_different_inputs_are_handled_in_router_arrival_order
         assert _wait(lambda: len(runner.logic.seen) == 61)
         assert [v for _, v in runner.logic.seen] == [float(i) for i in range(61)]
         assert [k for k, _ in runner.logic.seen[1:5]] == ["a", "b", "a", "b"]
-    finally:
-        s.close()
-        runner.stop()
-        th.join(3)
 
 
 class Millisecond(Logic):
@@ -352,36 +364,29 @@ def test_flooded_never_drop_input_of_a_multi_input_node_is_bounded_and_loses_not
     monkeypatch.setattr(NodeRunner, "RX_BATCH", 16)
     spec = NodeSpec(name="two", logic=Millisecond, inputs={"a": Input(Scalar, source="src/a", policy="all"),
                                                     "b": Input(Scalar, source="src/b", policy="all")})
-    runner = NodeRunner(spec, "two", "t", endpoint=router.endpoint)
-    th = threading.Thread(target=runner.run, daemon=True)
-    th.start()
-    s = bus.open_client(router.endpoint)
-    pubs = {k: s.declare_publisher(f"pbd/t/src/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
-            for k in ("a", "b")}
     n = 1500
     longest = [0]
     watching = threading.Event()
+    with _running(router, spec, "two") as (runner, s):
+        pubs = {k: s.declare_publisher(f"pbd/t/src/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in ("a", "b")}
 
-    def watch():
-        while not watching.is_set():
-            longest[0] = max(longest[0], len(runner.inputs["a"].queue))
-            time.sleep(0.0005)
+        def watch():
+            while not watching.is_set():
+                longest[0] = max(longest[0], len(runner.inputs["a"].queue))
+                time.sleep(0.0005)
 
-    w = threading.Thread(target=watch, daemon=True)
-    try:
-        time.sleep(0.3)
-        w.start()
-        for i in range(1, n + 1):
-            m = Scalar(header=Header(seq=i), value=float(i))
-            pubs["a"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", i, 0))
-        m = Scalar(header=Header(seq=1), value=-1.0)
-        pubs["b"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", 1, 0))
-        assert _wait(lambda: len(runner.logic.seen) == n + 1, timeout=30)
-    finally:
-        watching.set()
-        s.close()
-        runner.stop()
-        th.join(3)
+        threading.Thread(target=watch, daemon=True).start()
+        try:
+            time.sleep(0.3)
+            for i in range(1, n + 1):
+                m = Scalar(header=Header(seq=i), value=float(i))
+                pubs["a"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", i, 0))
+            m = Scalar(header=Header(seq=1), value=-1.0)
+            pubs["b"].put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Scalar/1", 1, 0))
+            assert _wait(lambda: len(runner.logic.seen) == n + 1, timeout=30)
+        finally:
+            watching.set()
     assert [v for k, v in runner.logic.seen if k == "a"] == [float(i) for i in range(1, n + 1)]
     assert ("b", -1.0) in runner.logic.seen
     st = runner.inputs["a"]
@@ -393,11 +398,7 @@ def test_latest_on_a_wildcard_input_keeps_the_newest_of_each_stream(router):
     """A busy stream behind a slow handler drops its own oldest messages, never a quiet stream's."""
     spec = NodeSpec(name="mirror", logic=FirstSlow,
                     inputs={"any": Input(Scalar, source="src/**", policy="latest", queue=2)})
-    runner = NodeRunner(spec, "mirror", "t", endpoint=router.endpoint)
-    th = threading.Thread(target=runner.run, daemon=True)
-    th.start()
-    s = bus.open_client(router.endpoint)
-    try:
+    with _running(router, spec, "mirror") as (runner, s):
         time.sleep(0.3)
         _pub(s, "pbd/t/src/busy", 0, 1)
         time.sleep(0.1)  # the worker is now asleep in the first handler
@@ -409,10 +410,6 @@ def test_latest_on_a_wildcard_input_keeps_the_newest_of_each_stream(router):
         assert [v for _, v in runner.logic.seen] == [0.0, 100.0, 39.0, 40.0]
         st = runner.inputs["any"]
         assert st.received == 42 and st.dropped == 38 and not st.queue and not st.per_key
-    finally:
-        s.close()
-        runner.stop()
-        th.join(3)
 
 
 def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
