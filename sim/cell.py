@@ -29,6 +29,16 @@ import mujoco
 import numpy as np
 
 from sim.kinematics import inv_T, make_T, rot_z
+
+
+def mjcf_digest(xml: str) -> str:
+    """Digest of an MJCF text, without the mesh folder: that is where this machine's installation keeps
+    the (pinned) robot meshes, so a recording made in one checkout or on one machine still matches the
+    description built in another."""
+    import hashlib
+    import re
+
+    return hashlib.sha1(re.sub(r'meshdir="[^"]*"', 'meshdir=""', xml).encode()).hexdigest()[:12]
 from sim.mjcf import build_mjcf, camera_mount_frames, find_ur5_urdf, gripper_geometry, parse_ur5_urdf
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -343,9 +353,7 @@ class Cell:
     def id(self) -> str:
         """Identity of this description: seed and a digest of the MJCF text (which holds every parameter).
         Published with the scene state so a renderer built from another description refuses it."""
-        import hashlib
-
-        return f"seed={self.seed};mjcf={hashlib.sha1(self.xml.encode()).hexdigest()[:12]}"
+        return f"seed={self.seed};mjcf={mjcf_digest(self.xml)}"
 
     @cached_property
     def _compiled(self) -> mujoco.MjModel:

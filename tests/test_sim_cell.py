@@ -157,3 +157,16 @@ def test_params_are_plain_frozen_dataclasses():
     ang = np.arctan2(T[:, 1, 3] - c.params.machine.center_xy[1], T[:, 0, 3] - c.params.machine.center_xy[0])
     np.testing.assert_allclose(np.mod(np.diff(ang), 2 * np.pi), 2 * np.pi / 5, atol=1e-12)
     assert rotation_angle(T[1, :3, :3], T[0, :3, :3]) == pytest.approx(2 * np.pi / 5)
+
+
+def test_cell_id_does_not_depend_on_where_the_meshes_are_installed():
+    """A recording made in another checkout (another venv path) must still match this description."""
+    import re
+
+    from sim.cell import mjcf_digest
+
+    cell = build_cell(seed=0)
+    here = re.search(r'meshdir="([^"]*)"', cell.xml).group(1)
+    assert here and mjcf_digest(cell.xml) == mjcf_digest(cell.xml.replace(here, "/elsewhere/robot_meshes"))
+    assert mjcf_digest(cell.xml) != mjcf_digest(cell.xml.replace('timestep="0.002"', 'timestep="0.001"'))
+    assert cell.id == f"seed=0;mjcf={mjcf_digest(cell.xml)}" and build_cell(seed=0).id == cell.id
