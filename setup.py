@@ -6,4 +6,4 @@ codec in Python (schemas/core.py), only slower."""
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("schemas._ccodec", ["schemas/_ccodec.c"], optional=True,
-                             extra_compile_args=["-O2", "-Wall", "-Wno-missing-braces"])])
+                             extra_compile_args=["-O3", "-Wall", "-Wno-missing-braces"])])

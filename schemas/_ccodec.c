@@ -38,27 +38,44 @@ static PyObject *g_str_validate, *g_str_dtype, *g_str_reshape, *g_empty_tuple;
 
 /* ------------------------------------------------------------------ writer */
 
+/* Small messages are written on the stack and copied into a bytes object at the end; beyond that, the
+   output is written straight into the bytes object that is returned (grown, then shrunk to size), so a MiB
+   array is copied once, as in msgpack-python. */
 typedef struct {
     char *p;
     Py_ssize_t len, cap;
+    PyObject *big;  /* the bytes object written into, once the stack buffer is outgrown */
     char small[512];
 } wbuf;
 
 static int w_reserve(wbuf *w, Py_ssize_t extra) {
     if (w->len + extra <= w->cap) return 0;
-    Py_ssize_t cap = w->cap * 2;
-    while (cap < w->len + extra) cap *= 2;
-    char *p;
-    if (w->p == w->small) {
-        p = PyMem_Malloc(cap);
-        if (p) memcpy(p, w->small, w->len);
-    } else {
-        p = PyMem_Realloc(w->p, cap);
+    if (extra > PY_SSIZE_T_MAX / 2 - w->len) return -1;
+    Py_ssize_t need = w->len + extra, cap = need + need / 4;
+    if (cap < 2 * w->cap) cap = 2 * w->cap;
+    if (w->big == NULL) {
+        w->big = PyBytes_FromStringAndSize(NULL, cap);
+        if (!w->big) return -1;
+        memcpy(PyBytes_AS_STRING(w->big), w->small, w->len);
+    } else if (_PyBytes_Resize(&w->big, cap) < 0) {
+        return -1;  /* w->big is NULL now */
     }
-    if (!p) return -1;
-    w->p = p;
+    w->p = PyBytes_AS_STRING(w->big);
     w->cap = cap;
     return 0;
+}
+
+/* the bytes written (a new reference), or NULL; frees the buffer either way */
+static PyObject *w_finish(wbuf *w, int ok) {
+    if (!ok) {
+        Py_CLEAR(w->big);
+        return NULL;
+    }
+    if (w->big == NULL) return PyBytes_FromStringAndSize(w->small, w->len);
+    PyObject *out = w->big;
+    w->big = NULL;
+    if (_PyBytes_Resize(&out, w->len) < 0) return NULL;
+    return out;
 }
 
 static int w_put(wbuf *w, const void *src, Py_ssize_t n) {
@@ -172,18 +189,36 @@ static int shape_ok(PyObject *plan_shape, const Py_ssize_t *shape, int ndim, Py_
     return 1;
 }
 
+/* All n floats (fkind 4 or 8 bytes) finite: no element has an all-ones exponent (inf, NaN). Branch-free
+   over blocks so the compiler vectorizes it (numpy's isfinite speed), stopping at the first bad block. */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("avx2", "default")))  /* AVX2 where the CPU has it, chosen at load time */
+#endif
 static int all_finite(const char *p, Py_ssize_t n, int fkind) {
+    const Py_ssize_t block = 4096;
     if (fkind == 8) {
-        for (Py_ssize_t i = 0; i < n; i++) {
-            double x;
-            memcpy(&x, p + 8 * i, 8);
-            if (!isfinite(x)) return 0;
+        const uint64_t e = 0x7ff0000000000000ULL;
+        for (Py_ssize_t i0 = 0; i0 < n; i0 += block) {
+            Py_ssize_t i1 = i0 + block < n ? i0 + block : n;
+            uint64_t bad = 0;
+            for (Py_ssize_t i = i0; i < i1; i++) {
+                uint64_t u;
+                memcpy(&u, p + 8 * i, 8);
+                bad |= (u & e) == e;
+            }
+            if (bad) return 0;
         }
     } else if (fkind == 4) {
-        for (Py_ssize_t i = 0; i < n; i++) {
-            float x;
-            memcpy(&x, p + 4 * i, 4);
-            if (!isfinite(x)) return 0;
+        const uint32_t e = 0x7f800000U;
+        for (Py_ssize_t i0 = 0; i0 < n; i0 += block) {
+            Py_ssize_t i1 = i0 + block < n ? i0 + block : n;
+            uint32_t bad = 0;
+            for (Py_ssize_t i = i0; i < i1; i++) {
+                uint32_t u;
+                memcpy(&u, p + 4 * i, 4);
+                bad |= (u & e) == e;
+            }
+            if (bad) return 0;
         }
     }
     return 1;
@@ -340,10 +375,9 @@ static PyObject *c_encode(PyObject *self, PyObject *const *args, Py_ssize_t narg
     w.p = w.small;
     w.len = 0;
     w.cap = sizeof(w.small);
+    w.big = NULL;
     int r = enc_msg(&w, plan, msg, 0);
-    PyObject *out = NULL;
-    if (r == 0) out = PyBytes_FromStringAndSize(w.p, w.len);
-    if (w.p != w.small) PyMem_Free(w.p);
+    PyObject *out = w_finish(&w, r == 0);
     if (out) return out;
     PyErr_Clear();
     Py_RETURN_NONE;
@@ -560,9 +594,12 @@ static PyObject *dec_value(rbuf *r, PyObject *kind, Py_ssize_t *dims, int depth)
         }
         if (count > PY_SSIZE_T_MAX / itemsize || count * itemsize != nbytes) return NOT_HANDLED;
         if (!shape_ok(plan_shape, shape, ndim, dims)) return NOT_HANDLED;
-        if (!all_finite(data, count, (int)fkind)) return NOT_HANDLED;
-        PyObject *b = PyBytes_FromStringAndSize(data, nbytes);
+        PyObject *b = PyBytes_FromStringAndSize(data, nbytes);  /* copy first: the check then reads it in cache */
         if (!b) return NULL;
+        if (!all_finite(PyBytes_AS_STRING(b), count, (int)fkind)) {
+            Py_DECREF(b);
+            return NOT_HANDLED;
+        }
         PyObject *a = PyObject_CallFunctionObjArgs(g_frombuffer, b, PyTuple_GET_ITEM(kind, 2), NULL);
         Py_DECREF(b);
         if (!a || ndim == 1) return a;
