@@ -196,31 +196,23 @@ __attribute__((target_clones("avx2", "default")))  /* AVX2 where the CPU has it,
 #endif
 static int all_finite(const char *p, Py_ssize_t n, int fkind) {
     const Py_ssize_t block = 4096;
-    if (fkind == 8) {
-        const uint64_t e = 0x7ff0000000000000ULL;
-        for (Py_ssize_t i0 = 0; i0 < n; i0 += block) {
-            Py_ssize_t i1 = i0 + block < n ? i0 + block : n;
-            uint64_t bad = 0;
-            for (Py_ssize_t i = i0; i < i1; i++) {
-                uint64_t u;
-                memcpy(&u, p + 8 * i, 8);
-                bad |= (u & e) == e;
-            }
-            if (bad) return 0;
-        }
-    } else if (fkind == 4) {
-        const uint32_t e = 0x7f800000U;
-        for (Py_ssize_t i0 = 0; i0 < n; i0 += block) {
-            Py_ssize_t i1 = i0 + block < n ? i0 + block : n;
-            uint32_t bad = 0;
-            for (Py_ssize_t i = i0; i < i1; i++) {
-                uint32_t u;
-                memcpy(&u, p + 4 * i, 4);
-                bad |= (u & e) == e;
-            }
-            if (bad) return 0;
-        }
+#define FINITE_BLOCKS(T, EXP)                                   \
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += block) {              \
+        Py_ssize_t i1 = i0 + block < n ? i0 + block : n;        \
+        T bad = 0;                                              \
+        for (Py_ssize_t i = i0; i < i1; i++) {                  \
+            T u;                                                \
+            memcpy(&u, p + sizeof(T) * i, sizeof(T));           \
+            bad |= (u & (EXP)) == (EXP);                        \
+        }                                                       \
+        if (bad) return 0;                                      \
     }
+    if (fkind == 8) {
+        FINITE_BLOCKS(uint64_t, 0x7ff0000000000000ULL)
+    } else if (fkind == 4) {
+        FINITE_BLOCKS(uint32_t, 0x7f800000U)
+    }
+#undef FINITE_BLOCKS
     return 1;
 }
 

@@ -569,12 +569,27 @@ def test_format_boundaries_match_reference():
     msgs += [Bytes(data=b"\x01" * n) for n in (0, 255, 256, 65535, 65536)]
     msgs += [JointState(name=[f"j{i}" for i in range(n)], position=np.zeros(n), velocity=np.ones(n),
                         effort=np.full(n, -0.5)) for n in (0, 15, 16, 70000)]
+    from schemas.messages import PointCloud
+
+    for at in (0, 4095, 4096, 4097, 3 * 5000 - 1):  # the finite check goes by blocks of 4096 values
+        for bad in (np.nan, np.inf, -np.inf):
+            pts = np.ones((5000, 3), np.float32)
+            pts.reshape(-1)[at] = bad
+            msgs.append(PointCloud(points=pts))
+            js = np.ones(5000)
+            js[min(at, 4999)] = bad
+            msgs.append(JointState(name=["j"] * 5000, position=js, velocity=np.ones(5000), effort=np.ones(5000)))
     for m in msgs:
         ref = _outcome(ref_encode, m)
         _check_same(_outcome(encode, m), ref, repr(m)[:120])
         _check_same(_outcome(schemas.encoder(type(m)), m), ref, "encoder(cls)")
         if ref[0] == "ok":
             _check_same(_outcome(schemas.decoder(type(m)), ref[1]), _outcome(ref_decode, ref[1], type(m)), "decoder")
+        elif isinstance(m, PointCloud):  # the same values on the wire (as a careless peer would send them)
+            raw = msgpack.packb({"header": {"stamp_ns": 0, "seq": 0, "frame_id": ""},
+                                 "points": {"d": "<f4", "s": list(m.points.shape), "b": m.points.tobytes()},
+                                 "_t": type_name(PointCloud)}, use_bin_type=True)
+            _check_same(_outcome(schemas.decoder(PointCloud), raw), _outcome(ref_decode, raw, PointCloud), "decoder")
 
 
 def test_mutated_bytes_decode_as_reference():
