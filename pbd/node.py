@@ -361,17 +361,6 @@ class NodeRunner:
         self._reject_log_t = 0.0
         self._error_log_t = 0.0
         self.session = bus.open_client(endpoint)
-        self.outputs: dict[str, _OutputState] = {}
-        for oname, ospec in spec.outputs.items():
-            k = bus.key(cell, name, oname)
-            pub = self.session.declare_publisher(
-                k,
-                congestion_control=zenoh.CongestionControl.BLOCK if ospec.reliable else zenoh.CongestionControl.DROP,
-                express=ospec.express,
-            )
-            self.outputs[oname] = _OutputState(oname, ospec, k, pub)
-        self._diag_pub = self.session.declare_publisher(bus.key(cell, name, "diagnostics"))
-        self._log_pub = self.session.declare_publisher(bus.key(cell, name, "log"))
         self._diag_seq = 0
         self._log_seq = 0
         self._last_stamp = 0
@@ -387,6 +376,26 @@ class NodeRunner:
                 self.inputs[iname] = _InputState(iname, ispec, bus.resolve_source(cell, source))
         if wiring:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
+        # A wildcard input drops the node's own samples (see admit), so they are never delivered to it: a
+        # worker reading its own full channel would otherwise wait on itself whenever it publishes.
+        wild = [zenoh.KeyExpr(st.key) for st in self.inputs.values() if "*" in st.key]
+
+        def dest(k):
+            return zenoh.Locality.REMOTE if any(w.intersects(k) for w in wild) else None
+
+        self.outputs: dict[str, _OutputState] = {}
+        for oname, ospec in spec.outputs.items():
+            k = bus.key(cell, name, oname)
+            pub = self.session.declare_publisher(
+                k,
+                congestion_control=zenoh.CongestionControl.BLOCK if ospec.reliable else zenoh.CongestionControl.DROP,
+                express=ospec.express, allowed_destination=dest(k),
+            )
+            self.outputs[oname] = _OutputState(oname, ospec, k, pub)
+        k = bus.key(cell, name, "diagnostics")
+        self._diag_pub = self.session.declare_publisher(k, allowed_destination=dest(k))
+        k = bus.key(cell, name, "log")
+        self._log_pub = self.session.declare_publisher(k, allowed_destination=dest(k))
         lone = len(self.inputs) == 1 and next(iter(self.inputs.values())).spec.policy == "all"
         for st in self.inputs.values():
             sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))

@@ -412,6 +412,42 @@ def test_latest_on_a_wildcard_input_keeps_the_newest_of_each_stream(router):
         assert st.received == 42 and st.dropped == 38 and not st.queue and not st.per_key
 
 
+class SlowCount(Logic):
+    """1 ms per message, counts them."""
+
+    n = 0
+
+    def on_message(self, input, msg):
+        time.sleep(0.001)
+        self.n += 1
+
+
+def test_wildcard_sink_behind_a_flood_keeps_publishing_its_own_diagnostics(router, monkeypatch):
+    """A recorder-like node (one never-drop `**` input, read by the worker itself) whose channel is full must
+    not wait on its own channel when it publishes diagnostics or logs: its own samples are not delivered to
+    it (they used to be, and it hung)."""
+    import zenoh
+
+    monkeypatch.setattr(NodeRunner, "DIAG_PERIOD_S", 0.05)
+    monkeypatch.setattr(NodeRunner, "RX_CHANNEL", 8)
+    monkeypatch.setattr(NodeRunner, "RX_BATCH", 4)
+    spec = NodeSpec(name="rec", logic=SlowCount, inputs={"all": Input(None, source="**", policy="all")})
+    n = 1500
+    with _running(router, spec, "rec") as (runner, s):
+        assert runner._direct is not None
+        diags = []
+        sub = s.declare_subscriber("pbd/t/rec/diagnostics", lambda smp: diags.append(smp))
+        pub = s.declare_publisher("pbd/t/src/x", congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.3)
+        flood = threading.Thread(target=lambda: [pub.put(b"x", attachment=bus.pack_attachment("raw", i, 0))
+                                                 for i in range(1, n + 1)], daemon=True)
+        flood.start()
+        assert _wait(lambda: runner.logic.n == n, timeout=20), runner.logic.n
+        assert len(diags) > 5  # published all along, to others
+        sub.undeclare()
+    assert runner.inputs["all"].received == n and runner.inputs["all"].gaps == 0
+
+
 def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
     """Sessions opened through pbd.bus keep MiB-sized buffers on the heap (glibc); PBD_MALLOC_TUNE=0 opts out."""
     import os
