@@ -392,10 +392,13 @@ class NodeRunner:
                 express=ospec.express, allowed_destination=dest(k),
             )
             self.outputs[oname] = _OutputState(oname, ospec, k, pub)
+        # diagnostics and log are reliable too: dropped under congestion (zenoh's default), they showed up as
+        # gaps in the recorder when it fell behind for a moment
+        block = zenoh.CongestionControl.BLOCK
         k = bus.key(cell, name, "diagnostics")
-        self._diag_pub = self.session.declare_publisher(k, allowed_destination=dest(k))
+        self._diag_pub = self.session.declare_publisher(k, congestion_control=block, allowed_destination=dest(k))
         k = bus.key(cell, name, "log")
-        self._log_pub = self.session.declare_publisher(k, allowed_destination=dest(k))
+        self._log_pub = self.session.declare_publisher(k, congestion_control=block, allowed_destination=dest(k))
         lone = len(self.inputs) == 1 and next(iter(self.inputs.values())).spec.policy == "all"
         for st in self.inputs.values():
             sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))

@@ -210,6 +210,11 @@ def test_diagnostics_and_liveliness(router, node):
         assert {"sensor", "command", "out"} <= names
         assert d.level == 1 and "sensor stale" in d.message  # the sensor never spoke: a warning, said why
         assert d.latency_p99_s >= d.latency_p50_s >= 0 and d.queue_delay_max_s >= 0
+        import zenoh
+
+        # reliable like the data outputs: a recorder that falls behind for a moment must not see gaps here
+        assert node._diag_pub.congestion_control == zenoh.CongestionControl.BLOCK
+        assert node._log_pub.congestion_control == zenoh.CongestionControl.BLOCK
     finally:
         sub.undeclare()
         s.close()
