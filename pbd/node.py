@@ -19,9 +19,9 @@ The logic imports no Zenoh and never reads the wall clock. The runtime
 order it was published, and queued messages of different inputs in the order
 they reached the router (its arrival stamp). Each input has a queue size and
 policy (``latest`` keeps the newest ``queue`` messages of each stream the input
-matches and drops older ones, for sensor streams; ``all`` never drops, for commands: once a batch from zenoh, or
-``NodeRunner.ALL_QUEUE`` messages, wait on it, the input holds zenoh back
-rather than buffer without bound) and an optional staleness
+matches and drops older ones, for sensor streams; ``all`` never drops, for
+commands: once a batch from zenoh, or ``NodeRunner.ALL_QUEUE`` messages, wait
+on it, the input holds zenoh back rather than buffer without bound) and an optional staleness
 timeout (s) after which ``on_stale`` is called once until the input recovers.
 Every published sample carries a per-stream sequence number (in its header
 and attachment) so any receiver can count gaps. Each node holds
@@ -303,9 +303,10 @@ class _Bell:
 class _InputState:
     def __init__(self, name: str, spec: Input, key: str):
         self.name, self.spec, self.key = name, spec, key
+        self.wildcard = "*" in key  # may match several streams, the node's own among them
         # latest: the newest `queue` messages of each stream; an input of one stream is a bounded deque, a
         # wildcard input keeps a count per stream (so a busy stream never pushes out a quiet one's messages)
-        self.per_key: dict[str, int] | None = {} if spec.policy == "latest" and "*" in key else None
+        self.per_key: dict[str, int] | None = {} if spec.policy == "latest" and self.wildcard else None
         maxlen = spec.queue if spec.policy == "latest" and self.per_key is None else None
         self.queue: collections.deque = collections.deque(maxlen=maxlen)
         self.received = self.dropped = self.rejected = self.gaps = 0
@@ -378,7 +379,7 @@ class NodeRunner:
             raise KeyError(f"node {name}: unknown input(s) {sorted(wiring)}")
         # A wildcard input drops the node's own samples (see admit), so they are never delivered to it: a
         # worker reading its own full channel would otherwise wait on itself whenever it publishes.
-        wild = [zenoh.KeyExpr(st.key) for st in self.inputs.values() if "*" in st.key]
+        wild = [zenoh.KeyExpr(st.key) for st in self.inputs.values() if st.wildcard]
 
         def dest(k):
             return zenoh.Locality.REMOTE if any(w.intersects(k) for w in wild) else None
@@ -445,7 +446,7 @@ class NodeRunner:
         or more of its messages are queued, which holds zenoh back. Called by one thread per input (its
         receiver, or the worker in direct mode)."""
         own_prefix = f"pbd/{self.cell}/{self.name}/"
-        wildcard = st.key.endswith("**")
+        wildcard = st.wildcard  # then each sample's own key (several streams), never the node's own
         fixed_key = st.key
         unpack = bus.unpack_attachment
         unpack_head, head_len, att_v1 = bus.ATT_HEAD.unpack_from, bus.ATT_HEAD.size, bus.ATT_V1

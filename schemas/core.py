@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import threading
 import typing
@@ -638,7 +639,7 @@ _INLINE_DEPTH = 2  # nested messages are inlined into the generated code of the 
 # never changes what is accepted, produced or reported, only how fast (tests/test_codec_speed_parity.py).
 # PBD_CCODEC=0 in the environment, or set_ccodec(False), runs the Python path alone.
 
-_CCODEC_ON = _ccodec is not None and __import__("os").environ.get("PBD_CCODEC", "1") != "0"
+_CCODEC_ON = _ccodec is not None and os.environ.get("PBD_CCODEC", "1") != "0"
 _K = {"int": 0, "float": 1, "bool": 2, "str": 3, "bytes": 4, "opt": 5, "list": 6, "dict": 7, "msg": 8, "arr": 9}
 
 

@@ -453,6 +453,29 @@ def test_wildcard_sink_behind_a_flood_keeps_publishing_its_own_diagnostics(route
     assert runner.inputs["all"].received == n and runner.inputs["all"].gaps == 0
 
 
+class Keys(Logic):
+    def __init__(self, params):
+        super().__init__(params)
+        self.seen = []
+
+    def on_message(self, input, msg):
+        self.seen.append((msg.key, msg.seq))
+
+
+def test_single_chunk_wildcard_input_tells_streams_apart(router):
+    """`*/x` matches several streams: each sample keeps its own key, and gaps are counted per stream."""
+    spec = NodeSpec(name="keys", logic=Keys, inputs={"x": Input(None, source="*/x", policy="all")})
+    with _running(router, spec, "keys") as (runner, s):
+        time.sleep(0.3)
+        for i in range(1, 4):
+            _pub(s, "pbd/t/a/x", i, i)
+            _pub(s, "pbd/t/b/x", i, 100 + i)
+        assert _wait(lambda: len(runner.logic.seen) == 6)
+        assert sorted(runner.logic.seen) == [("pbd/t/a/x", 1), ("pbd/t/a/x", 2), ("pbd/t/a/x", 3),
+                                             ("pbd/t/b/x", 101), ("pbd/t/b/x", 102), ("pbd/t/b/x", 103)]
+        assert runner.inputs["x"].gaps == 0
+
+
 def test_malloc_tuning_applies_once_per_process_and_can_be_turned_off():
     """Sessions opened through pbd.bus keep MiB-sized buffers on the heap (glibc); PBD_MALLOC_TUNE=0 opts out."""
     import os
