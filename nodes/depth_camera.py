@@ -1,45 +1,48 @@
-"""depth_camera: the eye-in-hand RealSense D435, rendered from this node's own copy of the cell.
+"""depth_camera: the eye-in-hand RealSense D435, rendered from the pipeline's cell.
 
-Consumes ``state`` (pbd.SceneState from sim_robot, latest wins): the scene is posed from its qpos and a frame
-is rendered whenever ``1 / fps`` seconds of *sim* time have passed since the last one, so frames follow the
-sim clock whatever the real-time factor.
-Produces, each stamped with the sim time of the rendered state:
-  ``depth``       pbd.DepthImage  uint16 mm along the optical axis, 0 = invalid (D435 error model: RMS growing
-                                  with z^2, edges, stereo shadows, min range, dropouts)
-  ``camera_info`` pbd.CameraInfo  pinhole intrinsics of the mode
-  ``points``      pbd.PointCloud  float32 XYZ (m) in the optical frame ``d435_optical`` (z forward, x right,
-                                  y down), every ``points_stride``-th pixel of each row and column
-  ``pose``        pbd.PoseStamped T_base_d435_optical
+The scene is posed from each scene state's qpos and a frame is rendered whenever ``1 / fps`` seconds of *sim*
+time have passed since the last one (a :class:`pbd.contract.RateGate`), so frames follow the sim clock whatever
+the real-time factor, and a restarted sim (time going backwards) is rendered again at once. Depth is uint16 mm
+along the optical axis (0 = invalid) with the D435 error model (RMS growing with z^2, edges, stereo shadows,
+min range, dropouts); points are float32 XYZ in the optical frame ``d435_optical`` (z forward, x right, y down).
 Noise is seeded from ``seed`` and the rendered state's stamp: same inputs and seed give the same frames.
+``pbd describe depth_camera`` lists the streams and parameters.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 
-from pbd.node import Input, Logic, NodeSpec, Output, Param
-from schemas import CameraInfo, DepthImage, Header, PointCloud, Pose, PoseStamped, SceneState
+from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, header, param
+from schemas import CameraInfo, DepthImage, PointCloud, Pose, PoseStamped, SceneState
 
 log = logging.getLogger("depth_camera")
 
 OPTICAL_FRAME = "d435_optical"
 
 
+@dataclasses.dataclass(frozen=True)
+class DepthCameraParams:
+    mode: str = param("848x480", unit="px", doc="depth stream resolution", choices=("848x480", "424x240"))
+    fps: float = param(30.0, unit="Hz", doc="frame rate in sim time", gt=0)
+    points_stride: int = param(2, unit="px", doc="point cloud decimation (every n-th pixel per row and column)",
+                               ge=1)
+    seed: int = param(0, unit="1", doc="noise seed", ge=0)
+
+
 class DepthCameraLogic(Logic):
-    def __init__(self, params):
+    def __init__(self, params: DepthCameraParams):
         super().__init__(params)
         from sim.camera import D435Params
-        from sim.cell import CellParams, build_cell
 
-        self.cell = build_cell(CellParams(), seed=params.cell_seed)
         self.cam = D435Params()
         self.intr = self.cam.intrinsics(params.mode)
-        self.period_ns = int(round(1e9 / params.fps))
+        self.gate = RateGate(params.fps)
         self.renderer = None  # made on first use, on the thread that renders (OpenGL contexts are per thread)
         self.frame = 0
-        self.next_due: int | None = None
         self._warned_cell = False
 
     def _renderer(self):
@@ -50,18 +53,15 @@ class DepthCameraLogic(Logic):
                                           params=self.cam)
         return self.renderer
 
-    def on_message(self, input, msg: SceneState):
+    def on_state(self, msg: SceneState):
         if msg.cell != self.cell.id:
             if not self._warned_cell:
                 self._warned_cell = True
-                log.error("scene state is of cell %r but this camera renders cell %r: set the same cell_seed on "
-                          "sim_robot and depth_camera; frames are not rendered", msg.cell, self.cell.id)
+                log.error("scene state is of cell %r but this camera renders cell %r (not built from the same "
+                          "cell: section); frames are not rendered", msg.cell, self.cell.id)
             return None
-        stamp = msg.header.stamp_ns
-        if self.next_due is not None and stamp < self.next_due:
+        if not self.gate.due(msg.header.stamp_ns):
             return None
-        self.next_due = (stamp if self.next_due is None or stamp - self.next_due > self.period_ns
-                         else self.next_due) + self.period_ns
         return self.render(msg)
 
     def render(self, msg: SceneState):
@@ -77,14 +77,14 @@ class DepthCameraLogic(Logic):
         depth = r.render(rng)
         T = r.camera_pose()
         fx, fy, cx, cy, w, h = self.intr
-        hdr = lambda frame: Header(stamp_ns=msg.header.stamp_ns, frame_id=frame)  # noqa: E731
+        optical = header(msg, OPTICAL_FRAME)
         pts = depth_to_points(depth, self.intr, stride=self.params.points_stride, depth_unit=self.cam.depth_unit_m)
         return [
-            ("depth", DepthImage(header=hdr(OPTICAL_FRAME), depth_unit=self.cam.depth_unit_m, data=depth)),
-            ("camera_info", CameraInfo(header=hdr(OPTICAL_FRAME), width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy,
-                                       distortion_model="none", distortion=np.zeros(0))),
-            ("points", PointCloud(header=hdr(OPTICAL_FRAME), points=pts)),
-            ("pose", PoseStamped(header=hdr("base"), child_frame_id=OPTICAL_FRAME, pose=Pose.from_matrix(T))),
+            ("depth", DepthImage(header=optical, depth_unit=self.cam.depth_unit_m, data=depth)),
+            ("camera_info", CameraInfo(header=header(msg, OPTICAL_FRAME), width=w, height=h, fx=fx, fy=fy, cx=cx,
+                                       cy=cy, distortion_model="none", distortion=np.zeros(0))),
+            ("points", PointCloud(header=header(msg, OPTICAL_FRAME), points=pts)),
+            ("pose", PoseStamped(header=header(msg, "base"), child_frame_id=OPTICAL_FRAME, pose=Pose.from_matrix(T))),
         ]
 
     def close(self):
@@ -94,19 +94,14 @@ class DepthCameraLogic(Logic):
 
 
 NODE = NodeSpec(
-    name="depth_camera", logic=DepthCameraLogic, role="renderer",
-    inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0)},
+    name="depth_camera", logic=DepthCameraLogic, params=DepthCameraParams, role="renderer", needs_cell=True,
+    inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0,
+                           doc="the sim's scene state (qpos + body poses), latest wins")},
     outputs={
-        "depth": Output(DepthImage, express=False),
-        "camera_info": Output(CameraInfo),
-        "points": Output(PointCloud, express=False, tolerance=1e-6),
-        "pose": Output(PoseStamped, tolerance=1e-9),
-    },
-    params={
-        "mode": Param("848x480", "px", "depth stream resolution", choices=("848x480", "424x240")),
-        "fps": Param(30.0, "Hz", "frame rate in sim time"),
-        "points_stride": Param(2, "px", "point cloud decimation (every n-th pixel per row and column)"),
-        "cell_seed": Param(0, "1", "seed of the cell description; must match sim_robot's"),
-        "seed": Param(0, "1", "noise seed"),
+        "depth": Output(DepthImage, express=False, doc="uint16 depth, D435 noise model"),
+        "camera_info": Output(CameraInfo, doc="pinhole intrinsics of the mode"),
+        "points": Output(PointCloud, express=False, tolerance=1e-6,
+                         doc="float32 XYZ (m) in d435_optical, every points_stride-th pixel"),
+        "pose": Output(PoseStamped, tolerance=1e-9, doc="T_base_d435_optical"),
     },
 )

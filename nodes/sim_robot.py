@@ -1,44 +1,43 @@
 """sim_robot: the simulated cell (UR5 + adaptive gripper + D435 mount + polishing machine) in MuJoCo.
 
-Consumes (commands; never-drop):
-  ``trajectory`` pbd.JointTrajectory  time-parameterized joint path; ``start_ns`` inside the running one replaces its tail
-  ``servo``      pbd.JointServo       streamed joint targets (teleoperation), rate limited
-  ``jog``        pbd.Jog              Cartesian jog step (pendant)
-  ``freedrive``  pbd.FreeDrive        gravity-compensated free drive moved by an external wrench (kinesthetic teaching)
-  ``gripper``    pbd.GripperCommand   open / close / position
-  ``stop``       pbd.Stop             hold in place
-  ``cycle``      pbd.Scalar           start a new polishing cycle: the disk stops at ``value`` rad (unit "rad"),
-                                      or at a seeded random angle (unit "random")
-Produces (frames: ``base`` = MuJoCo world = UR5 base_link; quaternions w, x, y, z):
-  ``joint_states`` pbd.JointState (every tick, 125 Hz by default), ``ee_pose`` pbd.PoseStamped (TCP in base),
-  ``flange_pose`` pbd.PoseStamped, ``gripper_state`` pbd.GripperState, ``clock`` pbd.Scalar (sim time, s),
-  ``state`` pbd.SceneState (qpos + movable body poses, for renderers), ``status`` pbd.RobotStatus (on change
-  and at 10 Hz), and ground truth for evaluation and recording only: ``truth/samples``, ``truth/holes``
-  (pbd.PoseArray), ``truth/disk_angle`` (pbd.Scalar, rad), ``truth/contacts`` (pbd.Contacts).
-
 The sim advances ``rtf / tick_hz`` seconds of sim time per tick (real time by default). With ``rtf: 0`` it
-advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible. A refused command
-(NaN, outside joint limits, over velocity/acceleration limits, bad timing) leaves the robot as it was, is
-logged and is reported in ``status``. The robot stops on unexpected contact above the cell's force limit.
+advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible. Commands are never
+dropped; a refused command (NaN, outside joint limits, over velocity/acceleration limits, bad timing) leaves the
+robot as it was, is logged and is reported in ``status``. The robot stops on unexpected contact above the cell's
+force limit. Frames: ``base`` = MuJoCo world = UR5 base_link; quaternions (w, x, y, z). The scene state (true
+poses of every body, for renderers) is privileged and the ``truth/**`` streams are ground truth: the spec says
+so, and ``pbd check`` keeps them from perception, planning and the master. ``pbd describe sim_robot`` lists
+the streams and parameters.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 
-from pbd.node import Input, Logic, NodeSpec, Output, Param
-from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Header, Jog, JointServo, JointState,
+from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, header, param, to_ns
+from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Jog, JointServo, JointState,
                      JointTrajectory, Pose, PoseArray, PoseStamped, RobotStatus, Scalar, SceneState, Stop)
-from sim.cell import CellParams, build_cell
 from sim.robot import CommandRejected, SimRobot
 
 log = logging.getLogger("sim_robot")
 
 
-def _ns(t: float) -> int:
-    return int(round(t * 1e9))
+@dataclasses.dataclass(frozen=True)
+class SimRobotParams:
+    tick_hz: float = param(125.0, unit="Hz", doc="publication rate of joint_states and friends; -1: as fast as "
+                                                 "possible")
+    rtf: float = param(1.0, unit="1", doc="real-time factor (sim s per wall s); 0: afap_step_s per tick", ge=0)
+    afap_step_s: float = param(0.008, unit="s", doc="sim time per tick when rtf is 0", gt=0)
+    seed: int = param(0, unit="1", doc="seed of the next cycles' disk angles", ge=0)
+    state_hz: float = param(60.0, unit="Hz", doc="rate of the scene state for renderers (sim time)", gt=0)
+    truth_hz: float = param(10.0, unit="Hz", doc="rate of the ground-truth streams (sim time); 0: off", ge=0)
+
+    def __post_init__(self):
+        if self.tick_hz == 0 or (self.tick_hz < 0 and self.tick_hz != -1):
+            raise ValueError(f"tick_hz must be > 0, or -1 (as fast as possible), got {self.tick_hz}")
 
 
 def _pose(p) -> Pose:
@@ -46,15 +45,14 @@ def _pose(p) -> Pose:
 
 
 class SimRobotLogic(Logic):
-    def __init__(self, params):
+    def __init__(self, params: SimRobotParams):
         super().__init__(params)
-        self.cell = build_cell(CellParams(), seed=params.cell_seed)
         self.robot = SimRobot(self.cell, seed=params.seed)
         self.dt = self.robot.dt
         self.sim_per_tick = params.rtf / params.tick_hz if params.rtf > 0 and params.tick_hz > 0 else params.afap_step_s
         self._carry = 0.0
-        self._next_state = 0.0
-        self._next_truth = 0.0
+        self._state_gate = RateGate(params.state_hz)
+        self._truth_gate = RateGate(params.truth_hz) if params.truth_hz > 0 else None
         self._next_status = 0.0
         self._status_key = None
         self.accepted = 0
@@ -62,44 +60,10 @@ class SimRobotLogic(Logic):
         self.last = ("", True, "")
 
     # ------------------------------------------------------------ commands
-    def on_message(self, input, msg):
-        r = self.robot
+    def _command(self, input: str, do) -> list:
+        """Run command ``do() -> description``; a refusal leaves the robot as it was. Either way: the status."""
         try:
-            if input == "trajectory":
-                pos, vel = self._reorder(msg.joint_names, msg.positions, msg.velocities)
-                start = msg.start_ns * 1e-9 if msg.start_ns > 0 else None
-                r.set_trajectory(np.asarray(msg.times), pos, vel, start_time=start)
-                what = f"trajectory of {len(msg.times)} points over {msg.times[-1] if len(msg.times) else 0:.3f} s"
-            elif input == "servo":
-                pos, _ = self._reorder(msg.joint_names, msg.position[None, :], None)
-                r.servo(pos[0])
-                what = "servo"
-            elif input == "jog":
-                r.jog(np.asarray(msg.twist), frame=msg.frame, dt=msg.duration_s)
-                what = f"jog ({msg.frame})"
-            elif input == "freedrive":
-                frame = msg.header.frame_id or "base"
-                if frame not in ("base", "tool"):
-                    raise CommandRejected(f"freedrive: wrench frame must be 'base' or 'tool', got {frame!r}")
-                if msg.enabled:
-                    r.apply_wrench(np.asarray(msg.wrench), frame=frame)
-                    r.freedrive(True)
-                else:
-                    r.apply_wrench(np.zeros(6))
-                    r.freedrive(False)
-                what = f"freedrive {'on' if msg.enabled else 'off'}"
-            elif input == "gripper":
-                cmd = msg.position if msg.action == "position" else msg.action
-                r.gripper(cmd, force=msg.force)
-                what = f"gripper {msg.action}"
-            elif input == "stop":
-                r.stop(msg.reason or "stop requested")
-                what = "stop"
-            elif input == "cycle":
-                angle = r.next_cycle(None if msg.unit == "random" else msg.value)
-                what = f"cycle: disk stops at {angle:.4f} rad"
-            else:
-                return None
+            what = do()
         except CommandRejected as e:
             self.rejected += 1
             self.last = (input, False, e.reason)
@@ -108,6 +72,60 @@ class SimRobotLogic(Logic):
         self.accepted += 1
         self.last = (input, True, what)
         return [self._status()]
+
+    def on_trajectory(self, msg: JointTrajectory):
+        def do():
+            pos, vel = self._reorder(msg.joint_names, msg.positions, msg.velocities)
+            start = msg.start_ns * 1e-9 if msg.start_ns > 0 else None
+            self.robot.set_trajectory(np.asarray(msg.times), pos, vel, start_time=start)
+            return f"trajectory of {len(msg.times)} points over {msg.times[-1] if len(msg.times) else 0:.3f} s"
+        return self._command("trajectory", do)
+
+    def on_servo(self, msg: JointServo):
+        def do():
+            pos, _ = self._reorder(msg.joint_names, msg.position[None, :], None)
+            self.robot.servo(pos[0])
+            return "servo"
+        return self._command("servo", do)
+
+    def on_jog(self, msg: Jog):
+        def do():
+            self.robot.jog(np.asarray(msg.twist), frame=msg.frame, dt=msg.duration_s)
+            return f"jog ({msg.frame})"
+        return self._command("jog", do)
+
+    def on_freedrive(self, msg: FreeDrive):
+        def do():
+            r = self.robot
+            frame = msg.header.frame_id or "base"
+            if frame not in ("base", "tool"):
+                raise CommandRejected(f"freedrive: wrench frame must be 'base' or 'tool', got {frame!r}")
+            if msg.enabled:
+                r.apply_wrench(np.asarray(msg.wrench), frame=frame)
+                r.freedrive(True)
+            else:
+                r.apply_wrench(np.zeros(6))
+                r.freedrive(False)
+            return f"freedrive {'on' if msg.enabled else 'off'}"
+        return self._command("freedrive", do)
+
+    def on_gripper(self, msg: GripperCommand):
+        def do():
+            self.robot.gripper(msg.position if msg.action == "position" else msg.action, force=msg.force)
+            return f"gripper {msg.action}"
+        return self._command("gripper", do)
+
+    def on_stop(self, msg: Stop):
+        def do():
+            self.robot.stop(msg.reason or "stop requested")
+            return "stop"
+        return self._command("stop", do)
+
+    def on_cycle(self, msg: Scalar):
+        def do():
+            angle = self.robot.next_cycle(None if msg.unit == "random" else msg.value)
+            return f"cycle: disk stops at {angle:.4f} rad"
+        return self._command("cycle", do)
 
     def _reorder(self, names, positions, velocities):
         want = list(self.cell.arm_joint_names)
@@ -129,30 +147,28 @@ class SimRobotLogic(Logic):
         return self.outputs()
 
     def outputs(self) -> list:
-        r, p = self.robot, self.params
+        r = self.robot
         t = r.time
-        h = lambda frame="base": Header(stamp_ns=_ns(t), frame_id=frame)  # noqa: E731
+        ns = to_ns(t)
         js = r.joint_state()
         ee = r.ee_pose()
         gs = r.gripper_state()
         out = [
-            ("joint_states", JointState(header=h(), name=list(js.name), position=js.position, velocity=js.velocity,
-                                        effort=js.effort)),
-            ("ee_pose", PoseStamped(header=h(), child_frame_id="tcp", pose=_pose(ee.tcp))),
-            ("flange_pose", PoseStamped(header=h(), child_frame_id="flange", pose=_pose(ee.flange))),
-            ("gripper_state", GripperState(header=h(), opening=gs.opening, force=gs.force, grasped=gs.grasped,
-                                           object=gs.object_name)),
-            ("clock", Scalar(header=h(""), value=t, unit="s")),
+            ("joint_states", JointState(header=header(ns, "base"), name=list(js.name), position=js.position,
+                                        velocity=js.velocity, effort=js.effort)),
+            ("ee_pose", PoseStamped(header=header(ns, "base"), child_frame_id="tcp", pose=_pose(ee.tcp))),
+            ("flange_pose", PoseStamped(header=header(ns, "base"), child_frame_id="flange", pose=_pose(ee.flange))),
+            ("gripper_state", GripperState(header=header(ns, "base"), opening=gs.opening, force=gs.force,
+                                           grasped=gs.grasped, object=gs.object_name)),
+            ("clock", Scalar(header=header(ns), value=t, unit="s")),
         ]
-        if t + 1e-12 >= self._next_state:
-            self._next_state = max(self._next_state + 1.0 / p.state_hz, t)
+        if self._state_gate.due(ns):
             st = r.state()
-            out.append(("state", SceneState(header=h("base"), cell=self.cell.id, qpos=st.qpos,
+            out.append(("state", SceneState(header=header(ns, "base"), cell=self.cell.id, qpos=st.qpos,
                                             body_names=list(st.body_names), positions=st.body_poses[:, :3],
                                             orientations=st.body_poses[:, 3:])))
-        if p.truth_hz > 0 and t + 1e-12 >= self._next_truth:
-            self._next_truth = max(self._next_truth + 1.0 / p.truth_hz, t)
-            out += self._truth(h)
+        if self._truth_gate is not None and self._truth_gate.due(ns):
+            out += self._truth(ns)
         status = r.status()
         key = (status.mode, status.reason)
         if key != self._status_key or t >= self._next_status:
@@ -161,16 +177,16 @@ class SimRobotLogic(Logic):
             out.append(self._status())
         return out
 
-    def _truth(self, h):
+    def _truth(self, ns: int):
         tr = self.robot.truth()
         c = tr.contacts
         return [
-            ("truth/samples", PoseArray(header=h(), names=list(tr.sample_names), positions=tr.sample_poses[:, :3],
-                                        orientations=tr.sample_poses[:, 3:])),
-            ("truth/holes", PoseArray(header=h(), names=list(tr.hole_names), positions=tr.hole_poses[:, :3],
-                                      orientations=tr.hole_poses[:, 3:])),
-            ("truth/disk_angle", Scalar(header=h(), value=tr.disk_angle, unit="rad")),
-            ("truth/contacts", Contacts(header=h(), pairs=[f"{x.body1}|{x.body2}" for x in c],
+            ("truth/samples", PoseArray(header=header(ns, "base"), names=list(tr.sample_names),
+                                        positions=tr.sample_poses[:, :3], orientations=tr.sample_poses[:, 3:])),
+            ("truth/holes", PoseArray(header=header(ns, "base"), names=list(tr.hole_names),
+                                      positions=tr.hole_poses[:, :3], orientations=tr.hole_poses[:, 3:])),
+            ("truth/disk_angle", Scalar(header=header(ns, "base"), value=tr.disk_angle, unit="rad")),
+            ("truth/contacts", Contacts(header=header(ns, "base"), pairs=[f"{x.body1}|{x.body2}" for x in c],
                                         forces=np.array([x.normal_force for x in c], float),
                                         positions=np.array([x.position for x in c], float).reshape(-1, 3))),
         ]
@@ -178,36 +194,40 @@ class SimRobotLogic(Logic):
     def _status(self):
         s = self.robot.status()
         inp, ok, detail = self.last
-        return ("status", RobotStatus(header=Header(stamp_ns=_ns(s.time), frame_id=""), mode=s.mode,
-                                      stopped=s.stopped, reason=s.reason, last_command=inp, accepted=ok, detail=detail,
+        return ("status", RobotStatus(header=header(to_ns(s.time)), mode=s.mode, stopped=s.stopped, reason=s.reason,
+                                      last_command=inp, accepted=ok, detail=detail,
                                       commands_accepted=self.accepted, commands_rejected=self.rejected))
 
 
+_TRUTH = dict(truth=True, doc="ground truth, for evaluation and recording only")
+
 NODE = NodeSpec(
-    name="sim_robot", logic=SimRobotLogic, tick_catch_up_s=0.25,
+    name="sim_robot", logic=SimRobotLogic, params=SimRobotParams, needs_cell=True, tick_catch_up_s=0.25,
     inputs={
-        "trajectory": Input(JointTrajectory, policy="all", required=False, doc="joint trajectory (preempts the tail)"),
-        "servo": Input(JointServo, policy="latest", queue=1, required=False, doc="streamed joint target"),
-        "jog": Input(Jog, policy="all", required=False, doc="Cartesian jog step"),
-        "freedrive": Input(FreeDrive, policy="latest", queue=1, required=False, doc="free drive + external wrench"),
-        "gripper": Input(GripperCommand, policy="all", required=False),
-        "stop": Input(Stop, policy="all", required=False),
-        "cycle": Input(Scalar, policy="all", required=False, doc="new polishing cycle (disk angle)"),
+        "trajectory": Input(JointTrajectory, policy="all", required=False,
+                            doc="time-parameterized joint path; start_ns inside the running one replaces its tail"),
+        "servo": Input(JointServo, policy="latest", queue=1, required=False,
+                       doc="streamed joint target (teleoperation), rate limited"),
+        "jog": Input(Jog, policy="all", required=False, doc="Cartesian jog step (pendant)"),
+        "freedrive": Input(FreeDrive, policy="latest", queue=1, required=False,
+                           doc="gravity-compensated free drive moved by an external wrench (kinesthetic teaching)"),
+        "gripper": Input(GripperCommand, policy="all", required=False, doc="open / close / position"),
+        "stop": Input(Stop, policy="all", required=False, doc="hold in place"),
+        "cycle": Input(Scalar, policy="all", required=False,
+                       doc="new polishing cycle: the disk stops at value rad (unit 'rad') or a seeded random angle "
+                           "(unit 'random')"),
     },
     outputs={
-        "joint_states": Output(JointState), "ee_pose": Output(PoseStamped), "flange_pose": Output(PoseStamped),
-        "gripper_state": Output(GripperState), "clock": Output(Scalar), "state": Output(SceneState),
-        "status": Output(RobotStatus),
-        "truth/samples": Output(PoseArray), "truth/holes": Output(PoseArray), "truth/disk_angle": Output(Scalar),
-        "truth/contacts": Output(Contacts),
-    },
-    params={
-        "tick_hz": Param(125.0, "Hz", "publication rate of joint_states and friends; -1: as fast as possible"),
-        "rtf": Param(1.0, "1", "real-time factor (sim s per wall s); 0: afap_step_s per tick"),
-        "afap_step_s": Param(0.008, "s", "sim time per tick when rtf is 0"),
-        "cell_seed": Param(0, "1", "seed of the cell description (disk angle, sample heights); renderers must match"),
-        "seed": Param(0, "1", "seed of the next cycles' disk angles"),
-        "state_hz": Param(60.0, "Hz", "rate of the scene state for renderers (sim time)"),
-        "truth_hz": Param(10.0, "Hz", "rate of the ground-truth streams (sim time); 0: off"),
+        "joint_states": Output(JointState, doc="every tick"),
+        "ee_pose": Output(PoseStamped, doc="TCP in base"),
+        "flange_pose": Output(PoseStamped, doc="flange in base"),
+        "gripper_state": Output(GripperState),
+        "clock": Output(Scalar, doc="sim time, s"),
+        "state": Output(SceneState, privileged=True, doc="qpos + movable body poses, for renderers (state_hz)"),
+        "status": Output(RobotStatus, doc="on change and at 10 Hz"),
+        "truth/samples": Output(PoseArray, **_TRUTH),
+        "truth/holes": Output(PoseArray, **_TRUTH),
+        "truth/disk_angle": Output(Scalar, **_TRUTH),
+        "truth/contacts": Output(Contacts, **_TRUTH),
     },
 )

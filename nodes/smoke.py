@@ -10,17 +10,26 @@ and ``yaw`` (rad) about z.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from pbd.node import Input, Logic, NodeSpec, Output, Param
+from pbd.contract import Input, Logic, NodeSpec, Output, param
 from schemas import Header, Pose, PoseStamped
 from schemas.geometry import mat_to_quat, quat_to_mat
 
 
+@dataclasses.dataclass(frozen=True)
+class SourceParams:
+    tick_hz: float = param(50.0, unit="Hz", doc="publication rate", gt=0)
+    radius: float = param(0.2, unit="m", doc="circle radius", ge=0)
+    omega: float = param(1.0, unit="rad/s", doc="angular speed")
+    height: float = param(0.5, unit="m", doc="z of the circle")
+
+
 class CircleSource(Logic):
-    def __init__(self, params):
+    def __init__(self, params: SourceParams):
         super().__init__(params)
         self.n = 0
 
@@ -46,30 +55,22 @@ def transform_pose(msg: PoseStamped, offset, yaw: float, frame: str) -> PoseStam
                        pose=Pose(position=out[:3, 3], orientation=mat_to_quat(out[:3, :3])))
 
 
+@dataclasses.dataclass(frozen=True)
+class TransformParams:
+    offset: tuple[float, float, float] = param((0.5, 0.0, 0.1), unit="m", doc="translation of T_frame_input")
+    yaw: float = param(0.0, unit="rad", doc="rotation about z of T_frame_input")
+    frame: str = param("base", doc="name of the output frame")
+
+
 class Transform(Logic):
-    def on_message(self, input, msg):
+    def on_pose(self, msg):
         p = self.params
         return [("pose", transform_pose(msg, p.offset, p.yaw, p.frame))]
 
 
-SOURCE = NodeSpec(
-    name="source", logic=CircleSource,
-    outputs={"pose": Output(PoseStamped, doc="a pose on a circle")},
-    params={
-        "tick_hz": Param(50.0, "Hz", "publication rate"),
-        "radius": Param(0.2, "m", "circle radius"),
-        "omega": Param(1.0, "rad/s", "angular speed"),
-        "height": Param(0.5, "m", "z of the circle"),
-    },
-)
+SOURCE = NodeSpec(name="source", logic=CircleSource, params=SourceParams,
+                  outputs={"pose": Output(PoseStamped, doc="a pose on a circle")})
 
-TRANSFORM = NodeSpec(
-    name="transform", logic=Transform,
-    inputs={"pose": Input(PoseStamped, source="source/pose", policy="all", timeout_s=2.0)},
-    outputs={"pose": Output(PoseStamped, tolerance=1e-9)},
-    params={
-        "offset": Param([0.5, 0.0, 0.1], "m", "translation of T_frame_input"),
-        "yaw": Param(0.0, "rad", "rotation about z of T_frame_input"),
-        "frame": Param("base", "", "name of the output frame"),
-    },
-)
+TRANSFORM = NodeSpec(name="transform", logic=Transform, params=TransformParams,
+                     inputs={"pose": Input(PoseStamped, source="source/pose", policy="all", timeout_s=2.0)},
+                     outputs={"pose": Output(PoseStamped, tolerance=1e-9)})

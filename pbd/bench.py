@@ -27,7 +27,8 @@ import schemas
 from schemas import Bytes, Header, Log
 
 from . import bus
-from .node import Input, Logic, NodeRunner, NodeSpec, Output, Param
+from .contract import Input, Logic, NodeSpec, Output
+from .engine import NodeRunner
 
 
 # ---------------------------------------------------------------- pbd sink node
@@ -43,7 +44,7 @@ class _Sink(Logic):
     def reset(self):
         self.lat, self.t_first, self.t_last, self.n, self.nbytes = [], None, None, 0, 0
 
-    def on_message(self, input, msg):
+    def on_data(self, msg):
         now = time.time_ns()  # benchmark only: wall clock is the measurement
         kind = msg.header.frame_id
         if kind == "lat":
@@ -63,7 +64,6 @@ SINK = NodeSpec(
     name="bench_sink", logic=_Sink,
     inputs={"data": Input(Bytes, source="bench_source/data", policy="all")},
     outputs={"result": Output(Log)},
-    params={"tick_hz": Param(0.0, "Hz", "unused")},
 )
 SOURCE = NodeSpec(name="bench_source", logic=Logic, outputs={"data": Output(Bytes, express=False)})
 
@@ -166,7 +166,7 @@ def bench_bus(seconds: float = 3.0) -> dict:
         # --- pbd: the runtime's publish path here, a pbd node process as the sink
         env_node = dict(env, PBD_NODE_CONFIG=json.dumps({"type": "pbd.bench:SINK", "name": "bench_sink",
                                                          "cell": "bench", "params": {}, "inputs": {}}))
-        procs.append(subprocess.Popen([sys.executable, "-m", "pbd.node"], env=env_node, stdout=subprocess.DEVNULL,
+        procs.append(subprocess.Popen([sys.executable, "-m", "pbd.engine"], env=env_node, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL))
         procs.append(subprocess.Popen([sys.executable, "-c", _RAW_SINK, router.endpoint, repo_root()], env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))

@@ -12,6 +12,7 @@ then SIGKILL after the node's stop timeout. Children die with the launcher
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ import sys
 import threading
 import time
 
-from . import bus, node as node_mod
+from . import bus, engine
 from .pipeline import NodeConfig, Pipeline
 
 try:  # resolved here, at import: after fork() in a threaded parent the child must not dlopen
@@ -80,19 +81,19 @@ class Launcher:
         for n in nodes.values():
             if n.spec.sink:
                 n.params["run_dir"] = self.run_dir
-                if "pipeline" in n.spec.params:
+                if "pipeline" in n.spec.param_fields:
                     n.params["pipeline"] = pipeline.name
-            if "pipeline_yaml" in n.spec.params:
+            if "pipeline_yaml" in n.spec.param_fields:
                 n.params["pipeline_yaml"] = pipeline.text
                 n.params["git_rev"] = rev
                 # every node's parameters as the run used them: defaults resolved, --set applied
-                n.params["params_json"] = json.dumps({k: dict(v.spec.make_params(v.params))
+                n.params["params_json"] = json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
                                                      for k, v in pipeline.nodes.items()}, default=str)
             if n.type == "rerun_mirror" and rerun:
                 n.params["mode"] = rerun
         for n in nodes.values():  # params the launcher injected must exist in the node's spec
             for k in list(n.params):
-                if k not in n.spec.params:
+                if k not in n.spec.param_fields:
                     del n.params[k]
         self.children = {k: _Child(v) for k, v in nodes.items()}
         self.router: bus.Router | None = None
@@ -119,13 +120,14 @@ class Launcher:
         env[bus.CELL_ENV] = self.p.cell
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("MUJOCO_GL", "egl")
-        env[node_mod.CONFIG_ENV] = json.dumps({"type": cfg.type, "name": cfg.name, "cell": self.p.cell,
+        env[engine.CONFIG_ENV] = json.dumps({"type": cfg.type, "name": cfg.name, "cell": self.p.cell,
+                                               "cell_section": self.p.cell_section,
                                                "params": cfg.params, "inputs": cfg.inputs})
         from .pipeline import repo_root
 
         root = repo_root()
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        child.proc = subprocess.Popen([sys.executable, "-m", "pbd.node"], env=env, stdout=subprocess.PIPE,
+        child.proc = subprocess.Popen([sys.executable, "-m", "pbd.engine"], env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
                                       preexec_fn=_set_pdeathsig)
         child.started_at = time.monotonic()

@@ -25,12 +25,47 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
 import os
 import re
 
 import yaml
 
-from . import node as node_mod
+from .contract import NodeSpec, ParamError, cell_section
+
+BUILTIN = {
+    "recorder": "pbd.recorder:NODE",
+    "rerun_mirror": "pbd.rerun_mirror:NODE",
+}
+NODE_PACKAGES_ENV = "PBD_NODE_PACKAGES"  # colon-separated packages searched for a bare node type name
+DEFAULT_NODE_PACKAGES = ("nodes",)
+
+
+def node_packages() -> tuple[str, ...]:
+    env = os.environ.get(NODE_PACKAGES_ENV)
+    return tuple(p for p in env.split(":") if p) if env else DEFAULT_NODE_PACKAGES
+
+
+def load_spec(type_name: str) -> NodeSpec:
+    """Node type -> NodeSpec: a builtin name, ``name`` (``<package>.name``'s NODE, for each package of
+    :func:`node_packages`), ``name:ATTR``, or an absolute ``module[:ATTR]``."""
+    target = BUILTIN.get(type_name, type_name)
+    mod, _, attr = target.partition(":")
+    m = None
+    tried = [f"{pkg}.{mod}" for pkg in node_packages()] + [mod] if "." not in mod else [mod]
+    for cand in tried:
+        try:
+            m = importlib.import_module(cand)
+            break
+        except ModuleNotFoundError as e:
+            if not (e.name and (cand == e.name or cand.startswith(e.name + "."))):
+                raise  # the module exists but one of its imports is missing
+    if m is None:
+        raise LookupError(f"unknown node type {type_name!r} (no module {' or '.join(tried)})")
+    spec = getattr(m, attr or "NODE", None)
+    if not isinstance(spec, NodeSpec):
+        raise LookupError(f"unknown node type {type_name!r} ({m.__name__} has no NodeSpec {attr or 'NODE'})")
+    return spec
 
 NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
@@ -42,7 +77,22 @@ PIPELINE_SCHEMA = {
     "required": ["name", "nodes"],
     "properties": {
         "name": {"type": "string", "pattern": NAME_RE, "description": "pipeline name; recordings/<name>/"},
-        "cell": {"type": "string", "pattern": NAME_RE, "description": "key prefix pbd/<cell>/; default: name"},
+        "cell": {
+            "description": "the cell: its name (key prefix pbd/<name>/; default: the pipeline's name), or the "
+                           "cell's description, handed to every node that needs the cell",
+            "oneOf": [
+                {"type": "string", "pattern": NAME_RE},
+                {"type": "object", "additionalProperties": False,
+                 "properties": {
+                     "name": {"type": "string", "pattern": NAME_RE, "description": "key prefix pbd/<name>/"},
+                     "seed": {"type": "integer", "minimum": 0,
+                              "description": "seed of the cell's random quantities (see the cell builder)"},
+                     "overrides": {"type": "object",
+                                   "description": "parameters of the cell description that differ from its "
+                                                  "defaults, nested as the builder's parameters are"},
+                 }},
+            ],
+        },
         "description": {"type": "string"},
         "router": {
             "type": "object", "additionalProperties": False,
@@ -88,7 +138,7 @@ class PipelineError(ValueError):
 class NodeConfig:
     name: str
     type: str
-    spec: node_mod.NodeSpec
+    spec: NodeSpec
     params: dict
     inputs: dict[str, str]  # input -> resolved source (node/stream or pbd/... or **)
     restart: str = "never"
@@ -108,6 +158,7 @@ class Pipeline:
     text: str
     raw: dict
     nodes: dict[str, NodeConfig]
+    cell_section: dict | None = None  # the cell's description (name, seed, overrides); None: only a name
     port: int = 0
     extra_listen: list = dataclasses.field(default_factory=list)
 
@@ -205,7 +256,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
     nodes: dict[str, NodeConfig] = {}
     for nname, ncfg in raw["nodes"].items():
         try:
-            spec = node_mod.load_spec(ncfg["type"])
+            spec = load_spec(ncfg["type"])
         except LookupError as e:
             errors.append(f"{path}: node '{nname}': key 'type': {e}")
             continue
@@ -213,17 +264,14 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
             errors.append(f"{path}: node '{nname}': key 'type': cannot load {ncfg['type']!r}: {type(e).__name__}: {e}")
             continue
         params = dict(ncfg.get("params") or {})
-        for pname, val in params.items():
-            p = spec.params.get(pname)
-            if p is None:
-                errors.append(f"{path}: node '{nname}': key 'params.{pname}': unknown parameter of {ncfg['type']} "
-                              f"(known: {', '.join(sorted(spec.params)) or 'none'})")
-                continue
-            try:
-                params[pname] = p.coerce(val, "x")
-            except TypeError as e:
-                msg = str(e).split(": ", 1)[1]
-                errors.append(f"{path}: node '{nname}': key 'params.{pname}': {msg} [unit: {p.unit or '-'}]")
+        try:  # typed and bounded by the spec's params dataclass; params keep only what the file set
+            typed = spec.make_params(params)
+            params = {k: getattr(typed, k) for k in params}
+        except ParamError as e:
+            for key, msg in e.errors:
+                f = spec.param_fields.get(key.removeprefix("params.").split("[")[0])
+                unit = f" [unit: {f.unit or '-'}]" if f is not None else ""
+                errors.append(f"{path}: node '{nname}': key '{key}': {msg}{unit}")
         inputs = {}
         for iname, src in (ncfg.get("inputs") or {}).items():
             if iname not in spec.inputs:
@@ -268,10 +316,14 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                                   f"{have.__msg_name__} but the input wants {want.__msg_name__}")
     if not errors:
         errors += quarantine_errors(path, nodes)
-        errors += cell_seed_errors(path, nodes)
     if errors:
         raise PipelineError(errors)
-    return Pipeline(path=path, name=raw["name"], cell=raw.get("cell", raw["name"]), text=text, raw=raw, nodes=nodes,
+    cell = raw.get("cell", raw["name"])
+    section = cell_section(cell) if isinstance(cell, dict) else None
+    if section is not None:
+        section["name"] = cell.get("name", raw["name"])
+    return Pipeline(path=path, name=raw["name"], cell=section["name"] if section else cell, text=text, raw=raw,
+                    nodes=nodes, cell_section=section,
                     port=(raw.get("router") or {}).get("port", 0),
                     extra_listen=(raw.get("router") or {}).get("extra_listen", []))
 
@@ -301,35 +353,6 @@ def quarantine_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
                 errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads the sim's scene state (true "
                             f"poses of every body); only renderers, sinks and evaluators may (DESIGN rule 6)")
     return errs
-
-
-def _scene_seed(n: NodeConfig):
-    import json
-
-    args = n.params.get("scene_args")
-    if isinstance(args, str):
-        try:
-            return json.loads(args).get("cell_seed")
-        except (ValueError, AttributeError):
-            return None
-    return None
-
-
-def cell_seed_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
-    """Every node that builds the cell (a ``cell_seed`` parameter, or a rerun scene's ``cell_seed``) must build
-    the same one (DESIGN rule 5: one cell description)."""
-    seeds = {}
-    for n in nodes.values():
-        if "cell_seed" in n.spec.params:
-            seeds[(n.name, "params.cell_seed")] = n.params.get("cell_seed", n.spec.params["cell_seed"].default)
-        s = _scene_seed(n)
-        if s is not None:
-            seeds[(n.name, "params.scene_args")] = s
-    if len(set(seeds.values())) <= 1:
-        return []
-    listing = ", ".join(f"{k[0]}: {v}" for k, v in seeds.items())
-    return [f"{path}: node '{name}': key '{key}': cell_seed differs across the pipeline ({listing}); every node "
-            f"must build the same cell" for (name, key) in seeds]
 
 
 def write_schema(path: str):

@@ -26,6 +26,7 @@ like load; it chose the defaults below (see its docstring).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -40,7 +41,7 @@ import schemas
 from schemas import Diagnostics, Header, StreamStats
 
 from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_files
-from .node import FatalError, Input, Logic, NodeSpec, Output, Param
+from .contract import FatalError, Input, Logic, NodeSpec, Output, param
 
 log = logging.getLogger("pbd.recorder")
 
@@ -112,12 +113,30 @@ def git_revision(where: str | os.PathLike | None = None) -> str:
         return "unknown"
 
 
+@dataclasses.dataclass(frozen=True)
+class RecorderParams:
+    run_dir: str = param("", doc=f"run folder; '' = ${RUN_DIR_ENV} or recordings/<pipeline>/<UTC timestamp>/")
+    pipeline: str = param("default", doc="pipeline name (folder name and metadata)")
+    pipeline_yaml: str = param("", doc="the pipeline YAML text, stored in the 'pbd' metadata record")
+    params_json: str = param("", doc="resolved parameters of every node as JSON, stored as metadata 'params'")
+    git_rev: str = param("", doc="git revision to store; '' = detect from the repository (or 'unknown')")
+    include: list[str] = param(["**"], doc="key globs to record (* one chunk, ** any); relative ones are under "
+                                           "pbd/<cell>/")
+    exclude: list[str] = param([], doc="key globs not to record, e.g. ['sim_robot/truth/**'] (the sim's ground "
+                                       "truth)")
+    compression: str = param(DEFAULT_COMPRESSION, doc="chunk compression", choices=tuple(COMPRESSIONS))
+    chunk_bytes: int = param(DEFAULT_CHUNK_BYTES, unit="B", doc="uncompressed chunk size", gt=0)
+    split_bytes: int = param(0, unit="B", doc="start run_001.mcap, ... once a file holds this many bytes (0 = never)",
+                             ge=0)
+    split_s: float = param(0.0, unit="s", doc="start a new file after this much log time (0 = never)", ge=0)
+    flush_s: float = param(0.5, unit="s", doc="flush the open chunk at least this often (<= 1 s: what a kill -9 "
+                                              "may lose)", gt=0, le=1.0)
+
+
 class Recorder(Logic):
-    def __init__(self, params):
+    def __init__(self, params: RecorderParams):
         super().__init__(params)
         p = params
-        if not 0 < p.flush_s <= 1.0:
-            raise ValueError(f"recorder: flush_s must be in (0, 1] s, got {p.flush_s}")
         self.run_dir = resolve_run_dir(p.run_dir, p.pipeline)
         meta = {
             "pipeline": p.pipeline,
@@ -125,7 +144,7 @@ class Recorder(Logic):
             "params": p.params_json or "{}",
             "git_rev": p.git_rev or git_revision(),
             "run_id": self.run_dir.name,
-            "recorder_params": json.dumps({k: v for k, v in p.items() if k not in ("pipeline_yaml", "params_json")}),
+            "recorder_params": json.dumps({k: v for k, v in dataclasses.asdict(p).items() if k not in ("pipeline_yaml", "params_json")}),
             "started_utc": utc_stamp(time.time_ns()),
         }
         self.writer = McapRunWriter(self.run_dir / "run.mcap", meta, compression=p.compression,
@@ -150,7 +169,7 @@ class Recorder(Logic):
     def _fatal(self, what: str, e: Exception) -> FatalError:
         return FatalError(f"recorder: {what} {self.writer.path}: {e}")
 
-    def on_message(self, input, s):
+    def on_streams(self, s):
         w = self.writer
         try:
             written = w.write(s.key, s.type, s.payload, s.seq, s.stamp_ns, s.recv_wall_ns)
@@ -252,21 +271,7 @@ NODE = NodeSpec(
     doc="Records every stream of the cell to <run_dir>/run.mcap (MCAP, msgpack messages, JSON schemas).",
     inputs={"streams": Input(None, source="**", policy="all", doc="every stream of the cell, raw")},
     outputs={"stats": Output(Diagnostics, doc="per recorded key: messages written (received) and gaps")},
-    tick_hz=TICK_HZ,
-    params={
-        "run_dir": Param("", "", f"run folder; '' = ${RUN_DIR_ENV} or recordings/<pipeline>/<UTC timestamp>/"),
-        "pipeline": Param("default", "", "pipeline name (folder name and metadata)"),
-        "pipeline_yaml": Param("", "", "the pipeline YAML text, stored in the 'pbd' metadata record"),
-        "params_json": Param("", "", "resolved parameters of every node as JSON, stored as metadata 'params'"),
-        "git_rev": Param("", "", "git revision to store; '' = detect from the repository (or 'unknown')"),
-        "include": Param(["**"], "", "key globs to record (* one chunk, ** any); relative ones are under pbd/<cell>/"),
-        "exclude": Param([], "", "key globs not to record, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
-        "compression": Param(DEFAULT_COMPRESSION, "", "chunk compression", choices=tuple(COMPRESSIONS)),
-        "chunk_bytes": Param(DEFAULT_CHUNK_BYTES, "B", "uncompressed chunk size"),
-        "split_bytes": Param(0, "B", "start run_001.mcap, ... once a file holds this many bytes (0 = never)"),
-        "split_s": Param(0.0, "s", "start a new file after this much log time (0 = never)"),
-        "flush_s": Param(0.5, "s", "flush the open chunk at least this often (<= 1 s: what a kill -9 may lose)"),
-    },
+    tick_hz=TICK_HZ, params=RecorderParams,
 )
 
 

@@ -159,8 +159,8 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
     except (ValueError, AttributeError):
         pass
     vals.update(params or {})
-    logic = spec.make_logic({k: v for k, v in vals.items() if k in spec.params})
-    logic.node_name, logic.cell_name = node, p.cell
+    logic = spec.make_logic({k: v for k, v in vals.items() if k in spec.param_fields}, cell=p.cell_section,
+                            node_name=node, cell_name=p.cell)
     in_keys = {}
     for iname, src in cfg.inputs.items():
         if src and spec.inputs[iname].schema is not None:
@@ -185,12 +185,12 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
                 except schemas.SchemaError:
                     continue  # the live node rejected it too
                 report.inputs_fed += 1
-                collect(logic.on_message(iname, msg))
+                collect(logic.handle(iname, msg))
     if not in_keys:
         first = next(iter(spec.outputs), None)
         for _ in range(len(recorded.get(first, []))):
-            collect(logic.on_tick())
-    collect(logic.close())
+            collect(logic.handle_tick())
+    collect(logic.handle_close())
 
     stamp_of = lambda m: getattr(getattr(m, "header", None), "stamp_ns", 0)  # noqa: E731
     for oname, recs in recorded.items():

@@ -56,6 +56,7 @@ are never dropped.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import logging
 import os
 import re
@@ -77,7 +78,7 @@ from schemas import (
 )
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
-from .node import Input, Logic, NodeSpec, Param
+from .contract import Input, Logic, NodeSpec, param
 from .recorder import resolve_run_dir
 
 log = logging.getLogger("pbd.rerun_mirror")
@@ -553,12 +554,34 @@ def rate_capped(type_name: str | None) -> bool:
     return cls in MAPPERS and cls not in TEXT_TYPES
 
 
+@dataclasses.dataclass(frozen=True)
+class RerunMirrorParams:
+    mode: str = param("save", doc="save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
+                      choices=("save", "serve", "none"))
+    run_dir: str = param("", doc="run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/")
+    pipeline: str = param("default", doc="pipeline name (run folder)")
+    path: str = param("", doc="explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)")
+    grpc_port: int = param(9876, unit="1", doc="serve: gRPC port on 127.0.0.1", ge=0, le=65535)
+    web_port: int = param(9090, unit="1", doc="serve: web viewer port on 127.0.0.1 (0 = no web viewer)", ge=0,
+                          le=65535)
+    memory_limit: str = param("25%", doc="serve: memory the gRPC server buffers for late viewers ('25%', '1GB')")
+    include: list[str] = param(["**"], doc="key globs to mirror; relative ones are under pbd/<cell>/")
+    exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground "
+                                       "truth)")
+    max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time (0 = every message; never on text types "
+                                              "or unstamped samples); the MCAP keeps everything", ge=0)
+    scene: str = param("", doc="'module:function(rec, root, **scene_args)' logging the static scene (meshes) once")
+    scene_args: str = param("{}", doc="JSON object of keyword arguments for the scene function")
+
+    def __post_init__(self):
+        if not _MEMORY.match(self.memory_limit):
+            raise ValueError(f"memory_limit must look like '25%' or '1GB', got {self.memory_limit!r}")
+
+
 class RerunMirror(Logic):
-    def __init__(self, params):
+    def __init__(self, params: RerunMirrorParams):
         super().__init__(params)
         p = params
-        if not _MEMORY.match(p.memory_limit):
-            raise ValueError(f"rerun_mirror: memory_limit must look like '25%' or '1GB', got {p.memory_limit!r}")
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
         self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
         self._last_stamp: dict[str, int] = {}
@@ -601,7 +624,7 @@ class RerunMirror(Logic):
         except Exception as e:  # a broken hook must not take the mirror down
             log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
 
-    def on_message(self, input, s):
+    def on_streams(self, s):
         if self.mirror is None or not self.filter(s.key):
             return None
         if not self._scene_done:
@@ -639,20 +662,5 @@ NODE = NodeSpec(
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
                                  "the cell (and a busy stream never pushes out a quiet one's messages)")},
-    params={
-        "mode": Param("save", "", "save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
-                      choices=("save", "serve", "none")),
-        "run_dir": Param("", "", "run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/"),
-        "pipeline": Param("default", "", "pipeline name (run folder)"),
-        "path": Param("", "", "explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)"),
-        "grpc_port": Param(9876, "1", "serve: gRPC port on 127.0.0.1"),
-        "web_port": Param(9090, "1", "serve: web viewer port on 127.0.0.1 (0 = no web viewer)"),
-        "memory_limit": Param("25%", "", "serve: memory the gRPC server buffers for late viewers ('25%', '1GB')"),
-        "include": Param(["**"], "", "key globs to mirror; relative ones are under pbd/<cell>/"),
-        "exclude": Param([], "", "key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
-        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time (0 = every message; never on text types or "
-                                   "unstamped samples); the MCAP keeps everything"),
-        "scene": Param("", "", "'module:function(rec, root, **scene_args)' logging the static scene (meshes) once"),
-        "scene_args": Param("{}", "", "JSON object of keyword arguments for the scene function"),
-    },
+    params=RerunMirrorParams,
 )

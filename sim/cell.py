@@ -451,6 +451,33 @@ def build_cell(params: CellParams = CellParams(), seed: int = 0) -> Cell:
     )
 
 
+def with_overrides(params, overrides: dict, where: str = "cell.overrides"):
+    """``params`` (a frozen dataclass, nested) with the values of ``overrides`` (nested mappings) replaced;
+    an unknown key raises ValueError naming it."""
+    import dataclasses
+
+    kw = {}
+    fields = {f.name: f for f in dataclasses.fields(params)}
+    for k, v in (overrides or {}).items():
+        if k not in fields:
+            raise ValueError(f"{where}.{k}: {type(params).__name__} has no field {k!r} (fields: {', '.join(fields)})")
+        cur = getattr(params, k)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(v, dict):
+                raise ValueError(f"{where}.{k}: expected a mapping of {type(cur).__name__} fields, got {v!r}")
+            kw[k] = with_overrides(cur, v, f"{where}.{k}")
+        else:
+            kw[k] = tuple(v) if isinstance(cur, tuple) and isinstance(v, list) else v
+    return dataclasses.replace(params, **kw)
+
+
+def cell_from_section(section: dict) -> Cell:
+    """THE way a node builds the cell: from a pipeline's ``cell:`` section (``seed``, ``overrides`` of
+    :class:`CellParams`, nested). Registered with :func:`pbd.contract.set_cell_builder` by ``nodes``."""
+    section = section or {}
+    return build_cell(with_overrides(CellParams(), section.get("overrides") or {}), seed=int(section.get("seed", 0)))
+
+
 def disk_angle_of(model: mujoco.MjModel, data: mujoco.MjData, cell: Cell) -> float:
     """Current carrier disk angle [rad] in ``data``."""
     j = model.joint(cell.disk_joint)

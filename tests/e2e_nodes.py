@@ -1,6 +1,8 @@
 """Nodes used only by the end-to-end tests."""
 
-from pbd.node import FatalError, Input, Logic, NodeSpec, Output, Param
+import dataclasses
+
+from pbd.contract import FatalError, Input, Logic, NodeSpec, Output, param
 from schemas import Header, PoseArray, Scalar, SceneState
 
 
@@ -18,10 +20,13 @@ class Crasher(Logic):
         return [("count", Scalar(header=Header(stamp_ns=self.n), value=float(self.n)))]
 
 
-CRASHER = NodeSpec(
-    name="crasher", logic=Crasher, outputs={"count": Output(Scalar)},
-    params={"tick_hz": Param(20.0, "Hz", "tick rate"), "fail_after": Param(5, "1", "ticks before failing")},
-)
+@dataclasses.dataclass(frozen=True)
+class CrasherParams:
+    tick_hz: float = param(20.0, unit="Hz", doc="tick rate", gt=0)
+    fail_after: int = param(5, unit="1", doc="ticks before failing", ge=0)
+
+
+CRASHER = NodeSpec(name="crasher", logic=Crasher, params=CrasherParams, outputs={"count": Output(Scalar)})
 
 
 class _Sink(Logic):
@@ -43,4 +48,9 @@ class _Stubborn(Logic):
         time.sleep(self.params.close_s)
 
 
-STUBBORN = NodeSpec(name="stubborn", logic=_Stubborn, params={"close_s": Param(30.0, "s", "time to close")})
+@dataclasses.dataclass(frozen=True)
+class StubbornParams:
+    close_s: float = param(30.0, unit="s", doc="time to close", ge=0)
+
+
+STUBBORN = NodeSpec(name="stubborn", logic=_Stubborn, params=StubbornParams)

@@ -2,6 +2,7 @@
 staleness, sequence numbers and gaps, rejection of malformed input, diagnostics."""
 
 import contextlib
+import dataclasses
 import threading
 import time
 
@@ -9,8 +10,14 @@ import pytest
 
 import schemas
 from pbd import bus
-from pbd.node import Input, Logic, NodeRunner, NodeSpec, Output, Param
+from pbd.contract import Input, Logic, NodeSpec, Output, param
+from pbd.engine import NodeRunner
 from schemas import Header, Scalar
+
+
+@dataclasses.dataclass(frozen=True)
+class SlowParams:
+    delay_s: float = param(0.02, unit="s", doc="work per message", ge=0)
 
 
 class Slow(Logic):
@@ -36,8 +43,7 @@ SPEC = NodeSpec(
         "sensor": Input(Scalar, source="src/sensor", policy="latest", queue=1, timeout_s=0.3),
         "command": Input(Scalar, source="src/command", policy="all"),
     },
-    outputs={"out": Output(Scalar)},
-    params={"delay_s": Param(0.02, "s", "work per message")},
+    outputs={"out": Output(Scalar)}, params=SlowParams,
 )
 
 
@@ -112,7 +118,7 @@ def test_arrival_order_across_inputs(router, node):
     s = bus.open_client(router.endpoint)
     try:
         time.sleep(0.3)
-        node.logic.params["delay_s"] = 0.0
+        node.logic.params = SlowParams(delay_s=0.0)
         for i in range(1, 21):
             _pub(s, "pbd/t/src/command", i, i)
         assert _wait(lambda: len(node.logic.seen) == 20)
@@ -140,7 +146,7 @@ def test_outputs_carry_per_stream_sequence_numbers(router, node):
         (bus.unpack_attachment(smp.attachment.to_bytes()), schemas.decode(smp.payload.to_bytes()))))
     try:
         time.sleep(0.3)
-        node.logic.params["delay_s"] = 0.0
+        node.logic.params = SlowParams(delay_s=0.0)
         for i in range(1, 6):
             _pub(s, "pbd/t/src/command", i, i, stamp=i * 1000)
         assert _wait(lambda: len(got) == 5)
@@ -158,7 +164,7 @@ def test_malformed_messages_rejected_counted_and_node_keeps_running(router, node
     s = bus.open_client(router.endpoint)
     try:
         time.sleep(0.3)
-        node.logic.params["delay_s"] = 0.0
+        node.logic.params = SlowParams(delay_s=0.0)
         bad = [b"", b"\xff\xfe garbage", schemas.encode(schemas.Log(text="wrong type")),
                schemas.encode(Scalar(value=1.0))[:-3]]
         for b in bad:
@@ -234,7 +240,7 @@ class Spinner(Logic):
 
 
 SPIN = NodeSpec(name="spin", logic=Spinner, inputs={"command": Input(Scalar, source="src/command", policy="all")},
-                params={"tick_hz": Param(-1.0, "Hz", "as fast as possible")})
+                tick_hz=-1.0)  # as fast as possible
 
 
 def test_ticking_as_fast_as_possible_still_handles_inputs(router):
@@ -266,7 +272,7 @@ def test_node_process_stops_within_2s_on_sigterm_and_sigint(router):
     for sig in (signal.SIGTERM, signal.SIGINT):
         cfg = {"type": "smoke:TRANSFORM", "name": "transform", "cell": "t", "params": {}, "inputs": {}}
         env = dict(os.environ, PBD_NODE_CONFIG=json.dumps(cfg), PBD_ROUTER=router.endpoint, PYTHONPATH=str(ROOT))
-        p = subprocess.Popen([sys.executable, "-m", "pbd.node"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+        p = subprocess.Popen([sys.executable, "-m", "pbd.engine"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
         s = bus.open_client(router.endpoint)
         try:
@@ -282,7 +288,7 @@ def test_node_process_stops_within_2s_on_sigterm_and_sigint(router):
 
 
 TICKER = NodeSpec(name="ticker", logic=Spinner, inputs={"command": Input(Scalar, source="src/command", policy="all")},
-                  params={"tick_hz": Param(50.0, "Hz", "tick rate")})
+                  tick_hz=50.0)
 
 
 @pytest.mark.parametrize("source", ["src/command", "pbd/t/src/**", "pbd/t/*/command"])

@@ -26,7 +26,7 @@ import schemas
 from pbd import bus
 from pbd import mcap_io as mi
 from pbd.mcap_io import McapRunWriter, info, key_matches, read_messages, read_metadata
-from pbd.node import RawSample
+from pbd.contract import RawSample
 from pbd.recorder import NODE, bench_writer, write_summary
 from schemas import DepthImage, Header, JointState, Log, PoseStamped
 
@@ -498,16 +498,16 @@ def test_recorder_logic_flushes_by_receive_time_and_summarizes(tmp_path):
 def test_recorder_rejects_bad_params(tmp_path):
     with pytest.raises(ValueError, match="flush_s"):
         NODE.make_logic({"run_dir": str(tmp_path), "flush_s": 2.0})
-    with pytest.raises(TypeError, match="compression"):
+    with pytest.raises(ValueError, match="compression"):
         NODE.make_logic({"run_dir": str(tmp_path), "compression": "gzip"})
 
 
 def test_recorder_params_are_documented():
-    for name, p in NODE.params.items():
+    for name, p in NODE.param_fields.items():
         assert p.doc, name
     assert NODE.inputs["streams"].schema is None and NODE.inputs["streams"].source == "**"
     assert NODE.inputs["streams"].policy == "all"
-    assert NODE.tick_hz >= 1.0 / NODE.params["flush_s"].default
+    assert NODE.tick_hz >= 1.0 / NODE.param_fields["flush_s"].default
 
 
 def test_recorder_restarted_on_its_run_dir_continues_the_run(tmp_path):
@@ -536,7 +536,7 @@ def test_recorder_write_failure_is_fatal(tmp_path, monkeypatch, where):
     """Disk full while writing a message, flushing or finishing the file (or any failure to
     finish it): FatalError, so the process exits non-zero and the restart policy applies; never
     a handler error that the runtime logs and goes on from. (The e2e test below makes a real one.)"""
-    from pbd.node import FatalError
+    from pbd.contract import FatalError
 
     rec = NODE.make_logic({"run_dir": str(tmp_path)})
     rec.on_message("streams", raw("pbd/c/r/js", joint_state(1), T0))
@@ -564,7 +564,7 @@ def test_truth_exclusion_matches_the_cell_pipeline(tmp_path):
     keys = {o["key"] for n in g["nodes"].values() for o in n["outputs"].values()}
     truth = {o["key"] for name, o in g["nodes"]["sim_robot"]["outputs"].items() if name.startswith("truth/")}
     assert truth and truth < keys
-    example = NODE.params["exclude"].doc.split("e.g. ")[1].split(" ")[0]
+    example = NODE.param_fields["exclude"].doc.split("e.g. ")[1].split(" ")[0]
     assert example == "['sim_robot/truth/**']"
     rec = NODE.make_logic({"run_dir": str(tmp_path), "exclude": ["sim_robot/truth/**"]})
     try:
@@ -632,7 +632,7 @@ def spawn_recorder(router, tmp_path, cell, preexec_fn=None, **params):
            "params": {"run_dir": str(tmp_path), "pipeline": "e2e", "git_rev": "e2e", **params}}
     env = dict(os.environ, PBD_NODE_CONFIG=json.dumps(cfg), PBD_ROUTER=router.endpoint,
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "pbd.node"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+    return subprocess.Popen([sys.executable, "-m", "pbd.engine"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, preexec_fn=preexec_fn)
 
 

@@ -18,7 +18,7 @@ import schemas
 from pbd import bus
 from pbd import rerun_mirror as rm
 from pbd.mcap_io import McapRunWriter
-from pbd.node import RawSample
+from pbd.contract import RawSample
 from schemas import (
     Bytes, CameraInfo, Contacts, DepthImage, Diagnostics, EndEffectorTarget, FreeDrive, GloveImu, GripperCommand,
     GripperState, HandJoints, Header, HoleEstimate, Jog, JointServo, JointState, JointTrajectory, Log, ObjectPose,
@@ -410,8 +410,8 @@ def test_mcap_to_rrd_follows_the_parts_of_a_run(tmp_path):
 def test_node_params():
     from pbd.rerun_mirror import NODE
 
-    assert NODE.params["mode"].choices == ("save", "serve", "none")
-    assert all(p.doc for p in NODE.params.values())
+    assert NODE.param_fields["mode"].choices == ("save", "serve", "none")
+    assert all(p.doc for p in NODE.param_fields.values())
     assert NODE.inputs["streams"].schema is None and NODE.inputs["streams"].source == "**"
     with pytest.raises(ValueError, match="memory_limit"):
         NODE.make_logic({"mode": "serve", "memory_limit": "lots"})

@@ -114,7 +114,7 @@ def test_camera_renders_at_its_rate_in_sim_time(sim):
 
 
 def test_camera_refuses_a_state_of_another_cell(sim):
-    cam = CAMERA.make_logic({"mode": "424x240", "cell_seed": 7})
+    cam = CAMERA.make_logic({"mode": "424x240"}, cell={"seed": 7})
     st = [m for n, m in sim.outputs() if n == "state"] or [m for n, m in _run(sim, 0.05) if n == "state"]
     assert cam.on_message("state", st[0]) is None
     cam.close()

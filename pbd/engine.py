@@ -1,39 +1,22 @@
-"""The node runtime: a node is pure logic plus a shell that binds it to Zenoh.
+"""The engine: binds a :class:`pbd.contract.NodeSpec` to Zenoh and runs its logic (``python -m pbd.engine``).
 
-A node module exports a :class:`NodeSpec` (usually as ``NODE``) that declares
-its inputs, outputs and parameters and names its logic class::
-
-    class Scale(Logic):
-        def on_message(self, input, msg):
-            return [("pose", scaled(msg, self.params.gain))]
-
-    NODE = NodeSpec(
-        name="scale", logic=Scale,
-        inputs={"pose": Input(PoseStamped, source="source/pose")},
-        outputs={"pose": Output(PoseStamped)},
-        params={"gain": Param(1.0, "1", "scale factor")},
-    )
-
-The logic imports no Zenoh and never reads the wall clock. The runtime
-(:class:`NodeRunner`) handles every input on one thread: each input in the
-order it was published, and queued messages of different inputs in the order
-they reached the router (its arrival stamp). Each input has a queue size and
-policy (``latest`` keeps the newest ``queue`` messages of each stream the input
-matches and drops older ones, for sensor streams; ``all`` never drops, for
-commands: once a batch from zenoh, or ``NodeRunner.ALL_QUEUE`` messages, wait
-on it, the input holds zenoh back rather than buffer without bound) and an optional staleness
-timeout (s) after which ``on_stale`` is called once until the input recovers.
-Every published sample carries a per-stream sequence number (in its header
-and attachment) so any receiver can count gaps. Each node holds
-a liveliness token and publishes ``diagnostics`` once a second; malformed
-messages are dropped, counted and logged, and the node keeps running.
+The contract a node author writes against is :mod:`pbd.contract`; this module is the runtime behind it.
+:class:`NodeRunner` handles every input on one thread: each input in the order it was published, and queued
+messages of different inputs in the order they reached the router (its arrival stamp). Each input has a queue
+size and policy (``latest`` keeps the newest ``queue`` messages of each stream the input matches and drops older
+ones, for sensor streams; ``all`` never drops, for commands: once a batch from zenoh, or ``NodeRunner.ALL_QUEUE``
+messages, wait on it, the input holds zenoh back rather than buffer without bound) and an optional staleness
+timeout (s) after which ``on_stale`` is called once until the input recovers. Every published sample carries a
+per-stream sequence number (in its header and attachment) so any receiver can count gaps. Each node holds a
+liveliness token and publishes ``diagnostics`` once a second; malformed messages are dropped, counted and
+logged, and the node keeps running. A handler that returns an output the node does not have (or a message of
+the wrong type) is a defect: logged as such with the node, the output and the outputs it has, and counted
+apart from ordinary handler errors.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
-import importlib
 import json
 import logging
 import os
@@ -43,7 +26,7 @@ import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable, Iterable
+from typing import Callable
 
 import numpy as np
 
@@ -51,188 +34,12 @@ import schemas
 from schemas import Diagnostics, Header, Log, SchemaError, StreamStats
 
 from . import bus
+from .contract import FatalError, NodeSpec, OutputError, RawSample, output_error
 
-log = logging.getLogger("pbd.node")
+log = logging.getLogger("pbd.engine")
 
 _encode = schemas.encode
 _ATT_V1 = bus.ATT_V1
-
-
-# ---------------------------------------------------------------- declarations
-
-@dataclasses.dataclass(frozen=True)
-class Param:
-    """A parameter with a default, a unit ("1" for dimensionless, "" for text) and a doc line."""
-
-    default: Any
-    unit: str = ""
-    doc: str = ""
-    choices: tuple | None = None
-
-    @property
-    def type(self) -> type:
-        return type(self.default)
-
-    def coerce(self, value, where: str):
-        t = self.type
-        if t is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if t is tuple:
-            t = list
-        if t is list and isinstance(value, tuple):
-            value = list(value)
-        if not isinstance(value, t) or (t is int and isinstance(value, bool)):
-            raise TypeError(f"{where}: expected {t.__name__}, got {type(value).__name__} ({value!r})")
-        if self.choices is not None and value not in self.choices:
-            raise TypeError(f"{where}: must be one of {list(self.choices)}, got {value!r}")
-        return value
-
-
-@dataclasses.dataclass(frozen=True)
-class Input:
-    """An input stream.
-
-    ``schema``: the message class, or None for raw samples (:class:`RawSample`).
-    ``source``: default ``node/stream`` it reads (the pipeline may rewire it);
-    "**" means every stream of the cell. ``policy``: "latest" (keep the newest
-    ``queue`` messages of each stream it matches, drop older ones) or "all"
-    (never drop). ``timeout_s``:
-    staleness timeout in seconds (0 = none).
-    """
-
-    schema: type | None
-    source: str = ""
-    policy: str = "latest"
-    queue: int = 1
-    timeout_s: float = 0.0
-    required: bool = True
-    doc: str = ""
-
-
-@dataclasses.dataclass(frozen=True)
-class Output:
-    """An output stream: message class, ``reliable`` (block rather than drop
-    under congestion), ``express`` (send at once, no batching), and the
-    absolute tolerance used when replay compares recorded and fresh outputs."""
-
-    schema: type
-    reliable: bool = True
-    express: bool = True
-    tolerance: float = 1e-9
-    doc: str = ""
-
-
-class Params(dict):
-    """Parameter values, readable as attributes."""
-
-    def __getattr__(self, k):
-        try:
-            return self[k]
-        except KeyError:
-            raise AttributeError(k) from None
-
-
-@dataclasses.dataclass
-class RawSample:
-    """A raw input sample (for inputs declared with ``schema=None``)."""
-
-    key: str
-    payload: bytes
-    type: str | None
-    seq: int | None
-    stamp_ns: int | None
-    recv_wall_ns: int
-
-
-class Logic:
-    """Base class of a node's logic. Subclasses override what they need.
-
-    Handlers return an iterable of ``(output_name, message)`` (or None).
-    """
-
-    node_name = ""  # the instance name and cell name, set by the shell once the logic is made
-    cell_name = ""
-
-    def __init__(self, params: Params):
-        self.params = params
-
-    def on_message(self, input: str, msg) -> Iterable[tuple[str, Any]] | None:
-        return None
-
-    def on_tick(self) -> Iterable[tuple[str, Any]] | None:
-        return None
-
-    def on_stale(self, input: str) -> Iterable[tuple[str, Any]] | None:
-        return None
-
-    def close(self) -> Iterable[tuple[str, Any]] | None:
-        return None
-
-
-class FatalError(RuntimeError):
-    """Raised by logic when it cannot go on; the process exits non-zero."""
-
-
-@dataclasses.dataclass(frozen=True)
-class NodeSpec:
-    name: str
-    logic: type
-    inputs: dict[str, Input] = dataclasses.field(default_factory=dict)
-    outputs: dict[str, Output] = dataclasses.field(default_factory=dict)
-    params: dict[str, Param] = dataclasses.field(default_factory=dict)
-    tick_hz: float = 0.0  # 0: no on_tick; a param named "tick_hz" overrides
-    # Late ticks: within this lag (s) the runtime catches up by calling on_tick for each missed period (a
-    # simulator keeps sim time in step with wall time); beyond it, or when 0, it skips them instead.
-    tick_catch_up_s: float = 0.0
-    # Ground-truth quarantine (DESIGN rule 6): "" for ordinary nodes; "renderer" may read the sim's full scene
-    # state (pbd.SceneState, true poses of every body) to draw sensor data; "evaluator" may also read truth/**.
-    role: str = ""
-    doc: str = ""
-
-    @property
-    def sink(self) -> bool:
-        """A sink (recorder, mirror) subscribes to every stream of the cell: it starts first and stops last."""
-        return any(i.source == "**" for i in self.inputs.values())
-
-    def make_params(self, values: dict | None = None, where: str = "") -> Params:
-        values = dict(values or {})
-        out = Params()
-        for k, p in self.params.items():
-            out[k] = p.coerce(values.pop(k), f"{where}params.{k}") if k in values else p.default
-        if values:
-            raise KeyError(f"{where}params: unknown parameter(s) {sorted(values)}; known: {sorted(self.params)}")
-        return out
-
-    def make_logic(self, values: dict | None = None):
-        return self.logic(self.make_params(values))
-
-
-BUILTIN = {
-    "recorder": "pbd.recorder:NODE",
-    "rerun_mirror": "pbd.rerun_mirror:NODE",
-}
-
-
-def load_spec(type_name: str) -> NodeSpec:
-    """Node type -> NodeSpec: a builtin name, ``name`` (``nodes.name``'s NODE), or
-    ``name:ATTR`` (module ``nodes.name``, else the absolute module ``name``)."""
-    target = BUILTIN.get(type_name, type_name)
-    mod, _, attr = target.partition(":")
-    m = None
-    tried = [f"nodes.{mod}", mod] if "." not in mod else [mod]
-    for cand in tried:
-        try:
-            m = importlib.import_module(cand)
-            break
-        except ModuleNotFoundError as e:
-            if not (e.name and (cand == e.name or cand.startswith(e.name + "."))):
-                raise  # the module exists but one of its imports is missing
-    if m is None:
-        raise LookupError(f"unknown node type {type_name!r} (no module {' or '.join(tried)})")
-    spec = getattr(m, attr or "NODE", None)
-    if not isinstance(spec, NodeSpec):
-        raise LookupError(f"unknown node type {type_name!r} ({m.__name__} has no NodeSpec {attr or 'NODE'})")
-    return spec
 
 
 # ---------------------------------------------------------------- the shell
@@ -341,12 +148,14 @@ class NodeRunner:
     ALL_QUEUE = 1024  # messages a never-drop input queues (beyond one batch) before its receiver holds zenoh back
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
-                 inputs: dict[str, str] | None = None, endpoint: str | None = None):
+                 inputs: dict[str, str] | None = None, endpoint: str | None = None, cell_section=None):
+        """``cell``: the cell's name (keys ``pbd/<cell>/...``); ``cell_section``: the pipeline's ``cell:``
+        section, from which the logic's cell is built when the spec needs it."""
         import zenoh
 
         self.spec, self.name, self.cell = spec, name, cell
-        self.params = spec.make_params(params)
-        tick = self.params.get("tick_hz", spec.tick_hz)
+        self.params = spec.make_params(params, f"node '{name}': ")
+        tick = getattr(self.params, "tick_hz", spec.tick_hz)
         # tick_hz > 0: that rate; < 0: as fast as possible (inputs still interleave); 0: no ticks
         self.tick_period = 1.0 / tick if tick and tick > 0 else (0.0 if tick and tick < 0 else None)
         self._stop = threading.Event()
@@ -359,6 +168,7 @@ class NodeRunner:
         self._queue_delays: list[float] = []
         self._ticks_skipped = 0
         self._handler_errors = 0
+        self._defects = 0
         self._reject_log_t = 0.0
         self._error_log_t = 0.0
         self.session = bus.open_client(endpoint)
@@ -413,8 +223,8 @@ class NodeRunner:
                 self._rx.append(threading.Thread(target=self._make_receiver(sub.handler, admit, enqueue),
                                                  daemon=True, name=f"rx:{st.name}"))
         self._input_list = list(self.inputs.values())
-        self.logic = spec.logic(self.params)
-        self.logic.node_name, self.logic.cell_name = name, cell
+        self.logic = spec.make_logic(self.params, cell=cell_section if cell_section is not None else cell,
+                                     node_name=name, cell_name=cell)
         for st in self._input_list:
             st.handle = self._make_handle(st)
         for t in self._rx:
@@ -718,7 +528,7 @@ class NodeRunner:
         and the time it waited since it was taken from zenoh go to the diagnostics; a message that fails to
         decode is counted, logged (rate-limited) and dropped; a handler that raises is counted and logged."""
         name, dec, mono, stop_set = st.name, st.decode, time.monotonic, self._stop.is_set
-        on_message, publish = self.logic.on_message, self.publish
+        on_message, publish = self.logic.handler(name), self.publish  # on_<input>(msg), else on_message
 
         def handle(items, due):
             lat, waited = self._latencies.append, self._queue_delays.append  # lists renewed by diagnostics
@@ -743,12 +553,14 @@ class NodeRunner:
                             break
                         continue
                 try:
-                    out = on_message(name, msg)
+                    out = on_message(msg)
                     if out:
                         for oname, m in out:
                             publish(oname, m)
                 except FatalError:
                     raise
+                except OutputError as e:
+                    self._defect(e)
                 except Exception:
                     self._handler_failed(on_message)
                 t1 = mono()
@@ -791,6 +603,8 @@ class NodeRunner:
                     self.publish(oname, msg)
         except FatalError:
             raise
+        except OutputError as e:
+            self._defect(e)
         except Exception:
             self._handler_failed(fn)
         self._latencies.append(time.monotonic() - t)
@@ -803,16 +617,21 @@ class NodeRunner:
             log.error("handler %s failed (%d errors so far):\n%s", getattr(fn, "__name__", fn),
                       self._handler_errors, traceback.format_exc())
 
+    def _defect(self, err: OutputError):
+        """A handler returned what the spec does not allow: a bug in the node, not a bad message."""
+        self._defects += 1
+        log.error("DEFECT (%d so far): %s", self._defects, err)
+
     def publish(self, output: str, msg):
-        o = self.outputs.get(output)
+        o = self.outputs.get(output) if isinstance(output, str) else None
         if o is None:
-            raise KeyError(f"node {self.name} has no output {output!r}; declared: {sorted(self.outputs)}")
+            raise output_error(self.spec, output, msg, node_name=self.name)
         if type(msg) is o.schema:
             enc = o.encode
         elif isinstance(msg, o.schema):
             enc = _encode
         else:
-            raise TypeError(f"output {output}: expected {o.type}, got {type(msg).__name__}")
+            raise output_error(self.spec, output, msg, node_name=self.name)
         o.seq = seq = o.seq + 1
         stamp = 0
         if o.has_header:
@@ -841,6 +660,8 @@ class NodeRunner:
             streams.append(StreamStats(name=o.name, direction="out", key=o.key, published=o.seq))
         if self._handler_errors:
             level, notes = 2, notes + [f"{self._handler_errors} handler errors"]
+        if self._defects:
+            level, notes = 2, notes + [f"{self._defects} output defects"]
         self._diag_seq += 1
         d = Diagnostics(header=Header(stamp_ns=self._last_stamp, seq=self._diag_seq, frame_id=""),
                         node=self.name, level=level, message="; ".join(notes), uptime_s=now - self.t0,
@@ -907,8 +728,10 @@ CONFIG_ENV = "PBD_NODE_CONFIG"
 
 
 def main(argv=None):
-    """Entry point of a node process: ``python -m pbd.node`` with $PBD_NODE_CONFIG
-    (JSON: type, name, cell, params, inputs) set by the launcher."""
+    """Entry point of a node process: ``python -m pbd.engine`` with $PBD_NODE_CONFIG
+    (JSON: type, name, cell, cell_section, params, inputs) set by the launcher."""
+    from .pipeline import load_spec
+
     cfg = json.loads(os.environ[CONFIG_ENV])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
@@ -923,7 +746,8 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     spec = load_spec(cfg["type"])
-    runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"))
+    runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"),
+                        cell_section=cfg.get("cell_section"))
     if stop_requested.is_set():
         runner.stop()
     try:
@@ -936,8 +760,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    # run the imported module's main, not this __main__ copy, so that NodeSpec
-    # and friends are the same classes the node modules import
-    from pbd.node import main as _main
+    # run the imported module's main, not this __main__ copy, so that its classes are the ones others import
+    from pbd.engine import main as _main
 
     _main()
