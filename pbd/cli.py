@@ -1,4 +1,4 @@
-"""The ``pbd`` command line: launch, check, graph, info, rerun, replay, bench, schema."""
+"""The ``pbd`` command line: launch, check, graph, describe, info, rerun, replay, bench, schema."""
 
 from __future__ import annotations
 
@@ -41,6 +41,18 @@ def cmd_launch(args):
 def cmd_check(args):
     p = _load(args, args.pipeline, overrides=args.set)
     print(f"{args.pipeline}: ok ({len(p.nodes)} nodes, cell '{p.cell}')")
+    return 0
+
+
+def cmd_describe(args):
+    from .pipeline import load_spec
+
+    try:
+        spec = load_spec(args.type)
+    except LookupError as e:
+        print(f"pbd describe: {e}", file=sys.stderr)
+        return 2
+    print(spec.describe())
     return 0
 
 
@@ -151,6 +163,10 @@ def main(argv=None):
     a.add_argument("pipeline")
     a.add_argument("--json", action="store_true")
     a.set_defaults(fn=cmd_graph)
+
+    a = sub.add_parser("describe", help="a node type's inputs, outputs and parameters, from its spec")
+    a.add_argument("type", help="node type as a pipeline names it (sim_robot, smoke:SOURCE, recorder, ...)")
+    a.set_defaults(fn=cmd_describe)
 
     a = sub.add_parser("info", help="streams, counts, rates and duration of a recording")
     a.add_argument("run")

@@ -431,16 +431,16 @@ class NodeSpec:
             raise ValueError(f"{where}: role must be one of {self.ROLES}, got {self.role!r}")
         if self.needs_cell not in (False, True, "optional"):
             raise ValueError(f"{where}: needs_cell must be False, True or 'optional', got {self.needs_cell!r}")
+        known = {handler_name(i) for i in self.inputs} | {"on_message", "on_tick", "on_stale"}
+        for attr in dir(self.logic):  # a misspelt handler would never be called
+            if attr.startswith("on_") and attr not in known and callable(getattr(self.logic, attr)):
+                raise TypeError(f"{where}: {self.logic.__name__}.{attr} handles no input of the node (inputs: "
+                                f"{', '.join(self.inputs) or 'none'})")
         overrides_on_message = self.logic.on_message is not Logic.on_message
         for iname in self.inputs:
             if not overrides_on_message and not hasattr(self.logic, handler_name(iname)):
                 raise TypeError(f"{where}: input {iname!r} has no handler: define {self.logic.__name__}."
                                 f"{handler_name(iname)}(msg) (or on_message(input, msg))")
-        known = {handler_name(i) for i in self.inputs} | {"on_message", "on_tick", "on_stale"}
-        for attr in dir(self.logic):
-            if attr.startswith("on_") and attr not in known and callable(getattr(self.logic, attr)):
-                raise TypeError(f"{where}: {self.logic.__name__}.{attr} handles no input of the node (inputs: "
-                                f"{', '.join(self.inputs) or 'none'})")
         if self.tick_hz and self.logic.on_tick is Logic.on_tick and "tick_hz" not in self.param_fields:
             raise TypeError(f"{where}: tick_hz is set but {self.logic.__name__} has no on_tick")
 

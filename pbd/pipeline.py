@@ -211,6 +211,14 @@ def _schema_errors(path, raw) -> list[str]:
     return errs
 
 
+def raw_cell_name(raw: dict) -> str:
+    """The cell's name in a pipeline's raw YAML: ``cell`` (a name), ``cell.name``, or the pipeline's name."""
+    cell = raw.get("cell")
+    if isinstance(cell, dict):
+        return cell.get("name", raw["name"])
+    return cell or raw["name"]
+
+
 def load(path: str, overrides: list[str] | None = None, only: list[str] | None = None,
          text: str | None = None) -> Pipeline:
     """Load and validate a pipeline; raise PipelineError listing every problem.
@@ -293,6 +301,8 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                     if not src and n.spec.inputs[iname].required:
                         errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': required input is not wired")
                     continue
+                if "*" in src:
+                    continue  # a wildcard may match several streams, or none yet: the quarantine checks it
                 parts = src.split("/", 1)
                 if len(parts) != 2:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not node/stream")
@@ -314,44 +324,55 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                 if want is not None and have is not None and want is not have:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
                                   f"{have.__msg_name__} but the input wants {want.__msg_name__}")
-    if not errors:
-        errors += quarantine_errors(path, nodes)
+    errors += quarantine_errors(path, nodes, raw_cell_name(raw))
     if errors:
         raise PipelineError(errors)
     cell = raw.get("cell", raw["name"])
     section = cell_section(cell) if isinstance(cell, dict) else None
     if section is not None:
-        section["name"] = cell.get("name", raw["name"])
-    return Pipeline(path=path, name=raw["name"], cell=section["name"] if section else cell, text=text, raw=raw,
+        section["name"] = raw_cell_name(raw)
+    return Pipeline(path=path, name=raw["name"], cell=raw_cell_name(raw), text=text, raw=raw,
                     nodes=nodes, cell_section=section,
                     port=(raw.get("router") or {}).get("port", 0),
                     extra_listen=(raw.get("router") or {}).get("extra_listen", []))
 
 
-def _is_truth(src: str) -> bool:
-    parts = src.split("/")
-    return "truth" in parts or "**" in parts
+def quarantine_errors(path: str, nodes: dict[str, NodeConfig], cell: str = "") -> list[str]:
+    """DESIGN rule 6, from the specs alone: an output declared ``truth`` reaches only sinks and evaluators; one
+    declared ``privileged`` only renderers, evaluators and sinks. An input reaches an output when their key
+    expressions intersect (zenoh's own test, so wildcards such as ``sim/*/x`` are caught too)."""
+    import zenoh
 
+    from . import bus
 
-def quarantine_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
-    """DESIGN rule 6: sim ground truth (``<node>/truth/**``) reaches only sinks and evaluators; the sim's full
-    scene state (pbd.SceneState: true poses of every body) only renderers, evaluators and sinks."""
-    import schemas
-
+    guarded = []  # (key expression, "truth" | "privileged", node, output)
+    for m in nodes.values():
+        for oname, o in m.spec.outputs.items():
+            if o.truth or o.privileged:
+                guarded.append((zenoh.KeyExpr(bus.key(cell, m.name, oname)), "truth" if o.truth else "privileged",
+                                m.name, oname))
     errs = []
     for n in nodes.values():
-        if n.spec.sink or n.spec.role == "evaluator":
+        if n.spec.sink or n.spec.role == "evaluator" or not guarded:
             continue
         for iname, src in n.inputs.items():
             if not src:
                 continue
-            ispec = n.spec.inputs[iname]
-            if _is_truth(src.removeprefix("pbd/")):
-                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads sim ground truth {src!r}; only "
-                            f"the sim, sinks and evaluators may (DESIGN rule 6)")
-            elif ispec.schema is schemas.SceneState and n.spec.role != "renderer":
-                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads the sim's scene state (true "
-                            f"poses of every body); only renderers, sinks and evaluators may (DESIGN rule 6)")
+            try:
+                ke = zenoh.KeyExpr(bus.resolve_source(cell, src))
+            except Exception as e:  # zenoh refuses it: so would the subscriber
+                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not a valid key "
+                            f"expression: {e}")
+                continue
+            for gke, kind, m, oname in guarded:
+                if m == n.name or not ke.intersects(gke):
+                    continue
+                if kind == "truth":
+                    errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} reaches ground truth "
+                                f"'{m}/{oname}'; only sinks and evaluators may read it (DESIGN rule 6)")
+                elif n.spec.role != "renderer":
+                    errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} reaches privileged "
+                                f"'{m}/{oname}'; only renderers, sinks and evaluators may read it (DESIGN rule 6)")
     return errs
 
 

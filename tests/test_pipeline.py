@@ -124,9 +124,10 @@ def test_quarantine_check_catches_truth_and_scene_state_readers(tmp_path):
     with pytest.raises(PipelineError) as ei:
         load(str(p))
     errs = ei.value.errors
-    assert f"{p}: node 'spy': key 'inputs.poses': reads sim ground truth 'sim_robot/truth/samples'; only the sim, " \
-           "sinks and evaluators may (DESIGN rule 6)" in errs
-    assert any(e.startswith(f"{p}: node 'spy': key 'inputs.scene': reads the sim's scene state") for e in errs)
+    assert f"{p}: node 'spy': key 'inputs.poses': 'sim_robot/truth/samples' reaches ground truth " \
+           "'sim_robot/truth/samples'; only sinks and evaluators may read it (DESIGN rule 6)" in errs
+    assert f"{p}: node 'spy': key 'inputs.scene': 'sim_robot/state' reaches privileged 'sim_robot/state'; only " \
+           "renderers, sinks and evaluators may read it (DESIGN rule 6)" in errs
     # the same wiring is fine for an evaluator
     p.write_text(p.read_text().replace("tests.e2e_nodes:SPY", "tests.e2e_nodes:EVALUATOR"))
     load(str(p))
@@ -139,11 +140,15 @@ def test_shipped_pipelines_keep_truth_quarantined(path):
     assert readers <= {n for n, v in g["nodes"].items() if v["type"] in ("recorder", "rerun_mirror")}
 
 
-def _removed_test_cell_seed_must_agree(tmp_path):
-    p = tmp_path / "seeds.yaml"
-    p.write_text("name: s\nnodes:\n  sim_robot: {type: sim_robot, params: {cell_seed: 1}}\n"
-                 "  cam: {type: depth_camera, inputs: {state: sim_robot/state}, params: {cell_seed: 2}}\n")
-    with pytest.raises(PipelineError) as ei:
-        load(str(p))
-    assert any(e.startswith(f"{p}: node 'cam': key 'params.cell_seed': cell_seed differs across the pipeline")
-               for e in ei.value.errors)
+def test_the_cell_section_is_the_one_cell_description(tmp_path):
+    """cell: {name, seed, overrides} reaches every node that needs the cell; a bad override names its key."""
+    from pbd.contract import build_cell
+
+    p = load(str(ROOT / "pipelines" / "cell.yaml"))
+    assert p.cell == "cell" and p.cell_section == {"name": "cell", "seed": 0, "overrides": {}}
+    assert not any("seed" in n.spec.param_fields and n.spec.needs_cell and "cell" in k
+                   for n in p.nodes.values() for k in n.spec.param_fields)
+    a = build_cell({"seed": 3, "overrides": {"timestep": 0.001, "machine": {}}})
+    assert a.seed == 3 and a.params.timestep == 0.001
+    with pytest.raises(ValueError, match="cell.overrides.machine.no_such: MachineParams has no field"):
+        build_cell({"overrides": {"machine": {"no_such": 1}}})

@@ -89,7 +89,7 @@ def test_wrong_joint_names_and_gripper_and_stop(sim):
 
 def test_cycle_moves_the_disk(sim):
     sim.on_message("cycle", Scalar(value=1.0, unit="rad"))
-    sim._next_truth = 0.0
+    sim._truth_gate.reset()  # truth on the next tick
     after = [m for n, m in sim.on_tick() if n == "truth/disk_angle"][0]
     assert abs(after.value - 1.0) < 1e-6
 
@@ -110,6 +110,19 @@ def test_camera_renders_at_its_rate_in_sim_time(sim):
     assert pts.dtype == np.float32 and pts.shape[1] == 3 and np.all(pts[:, 2] > 0)
     pose = [m for n, m in frames if n == "pose"][-1]
     assert pose.header.frame_id == "base" and pose.child_frame_id == "d435_optical"
+    cam.close()
+
+
+def test_camera_renders_again_at_once_after_the_sim_restarts(sim):
+    """A restarted sim starts its clock again: the camera's sim-time gate must not wait for the old time."""
+    cam = CAMERA.make_logic({"mode": "424x240", "fps": 30.0})
+    st = [m for n, m in _run(sim, 0.1) if n == "state"][-1]
+    late, early = schemas.decode(schemas.encode(st)), schemas.decode(schemas.encode(st))
+    late.header.stamp_ns, early.header.stamp_ns = 600_000_000_000, 10_000_000  # 600 s up, then restarted
+    assert any(n == "depth" for n, _ in cam.handle("state", late))
+    assert any(n == "depth" for n, _ in cam.handle("state", early))
+    early.header.stamp_ns += 1_000_000  # 1 ms later: not due at 30 Hz
+    assert cam.handle("state", early) == []
     cam.close()
 
 
