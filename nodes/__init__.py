@@ -1,8 +1,13 @@
 """pbd's nodes: one module per node (or a package ``nodes/<name>/`` when its algorithm spans several modules),
 the algorithm as plain code and a thin NodeSpec shell; algorithms shared by several nodes live in a package named
-for their domain. A node that declares ``needs_cell`` gets the cell built from the pipeline's ``cell:`` section
-by :func:`sim.cell.cell_from_section` (imported on first use)."""
+for their domain.
 
-from pbd.contract import set_cell_builder
+This package registers, lazily (nothing heavy is imported here): the one function that builds the cell from a
+pipeline's ``cell:`` section (:func:`sim.cell.cell_from_section`, for specs with ``needs_cell``) and the rerun
+mappings of the cell's messages (:mod:`nodes.viz`, imported by the rerun mirror only).
+"""
+
+from pbd.contract import add_rerun_mappings, set_cell_builder
 
 set_cell_builder("sim.cell:cell_from_section")
+add_rerun_mappings("nodes.viz")

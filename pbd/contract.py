@@ -35,6 +35,7 @@ import dataclasses
 import difflib
 import importlib
 import math
+import os
 import re
 import typing
 from typing import Any, Callable, Iterable
@@ -43,8 +44,8 @@ from schemas import Header
 
 __all__ = [
     "FatalError", "Input", "Logic", "NodeSpec", "NoParams", "Output", "OutputError", "ParamError", "ParamField",
-    "RateGate", "RawSample", "build_cell", "cell_section", "header", "param", "param_fields", "set_cell_builder",
-    "to_ns",
+    "RateGate", "RawSample", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
+    "set_cell_builder", "to_ns",
 ]
 
 Out = Iterable[tuple[str, Any]] | None
@@ -359,7 +360,26 @@ def check_outputs(spec: NodeSpec, out, where: str = "", node_name: str = "") -> 
     return items
 
 
-# ---------------------------------------------------------------- the cell
+# ---------------------------------------------------------------- node packages and what they register
+
+NODE_PACKAGES_ENV = "PBD_NODE_PACKAGES"  # colon-separated packages searched for a bare node type name
+DEFAULT_NODE_PACKAGES = ("nodes",)
+
+
+def node_packages() -> tuple[str, ...]:
+    env = os.environ.get(NODE_PACKAGES_ENV)
+    return tuple(p for p in env.split(":") if p) if env else DEFAULT_NODE_PACKAGES
+
+
+def import_node_packages() -> None:
+    """Import each node package (what it registers: the cell builder, its rerun mappings), once."""
+    for pkg in node_packages():
+        try:
+            importlib.import_module(pkg)
+        except ModuleNotFoundError as e:
+            if e.name != pkg:
+                raise
+
 
 _cell_builder: Callable[[dict], Any] | str | None = None
 
@@ -384,12 +404,28 @@ def build_cell(section: dict | str | None = None):
     """The cell described by ``section`` (see :func:`cell_section`), built by the registered builder."""
     global _cell_builder
     if _cell_builder is None:
+        import_node_packages()  # where builders are registered
+    if _cell_builder is None:
         raise RuntimeError("no cell builder registered (pbd.contract.set_cell_builder): a node that needs the "
                            "cell must live in a package that registers one")
     if isinstance(_cell_builder, str):
         mod, _, attr = _cell_builder.partition(":")
         _cell_builder = getattr(importlib.import_module(mod), attr)
     return _cell_builder(cell_section(section))
+
+
+_rerun_modules: list[str] = []
+
+
+def add_rerun_mappings(module: str) -> None:
+    """Name a module whose import registers rerun mappings (``pbd.rerun_mirror.mapper``) for the messages a
+    node package owns; only the mirror imports it, so node processes never load rerun."""
+    if module not in _rerun_modules:
+        _rerun_modules.append(module)
+
+
+def rerun_mappings() -> tuple[str, ...]:
+    return tuple(_rerun_modules)
 
 
 # ---------------------------------------------------------------- the spec

@@ -31,24 +31,17 @@ import re
 
 import yaml
 
-from .contract import NodeSpec, ParamError, cell_section
+from .contract import NodeSpec, ParamError, cell_section, import_node_packages, node_packages
 
 BUILTIN = {
     "recorder": "pbd.recorder:NODE",
     "rerun_mirror": "pbd.rerun_mirror:NODE",
 }
-NODE_PACKAGES_ENV = "PBD_NODE_PACKAGES"  # colon-separated packages searched for a bare node type name
-DEFAULT_NODE_PACKAGES = ("nodes",)
-
-
-def node_packages() -> tuple[str, ...]:
-    env = os.environ.get(NODE_PACKAGES_ENV)
-    return tuple(p for p in env.split(":") if p) if env else DEFAULT_NODE_PACKAGES
-
-
 def load_spec(type_name: str) -> NodeSpec:
     """Node type -> NodeSpec: a builtin name, ``name`` (``<package>.name``'s NODE, for each package of
-    :func:`node_packages`), ``name:ATTR``, or an absolute ``module[:ATTR]``."""
+    :func:`node_packages`), ``name:ATTR``, or an absolute ``module[:ATTR]``. The node packages are imported
+    first, so that what they register holds for builtins and absolute modules too."""
+    import_node_packages()
     target = BUILTIN.get(type_name, type_name)
     mod, _, attr = target.partition(":")
     m = None

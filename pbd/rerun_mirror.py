@@ -9,40 +9,23 @@ injected ``log_time``/``log_tick`` are switched off on recordings made by :func:
 ``/<cell>`` is declared right-handed z-up (the sim's world frame). Quaternions arrive (w, x, y, z)
 and are handed to rerun as (x, y, z, w).
 
-Mapping (see ``MAPPERS``; add a type with ``@mapper(Cls)``):
+Mappings are registered by the message families and nodes that own them, never here: a module calls
+``@mapper(Cls)`` for its types (``text=True`` for text-like ones that ``max_hz`` must never thin) and
+``@scene_logger`` for a function logging a cell's static scene; a node package names its mapping modules with
+:func:`pbd.contract.add_rerun_mappings`, and :func:`load_mappings` imports them (the live mirror and the offline
+conversion alike). This module maps only the runtime's own messages:
 
 ===================================  ==========================================================
-PoseStamped, Pose, EndEffectorTarget  Transform3D + TransformAxes3D (children live in the pose); a
-                                     node's stream ``pose`` goes on the node's entity ``/<cell>/<node>``
-                                     so that its other streams (clouds in its frame) sit in that frame
-PoseArray, TrackerFrame              Points3D (labels = names) + per-pose axes as Arrows3D at ``.../axes``
-JointState, HandJoints, JointServo   Scalars per joint at ``.../position/<name>``
-DepthImage                           DepthImage, meter = 1 / depth_unit
-CameraInfo                           Pinhole (RDF optical frame); a node's stream ``camera_info`` goes on
-                                     the entity of the node's ``depth`` stream, ``/<cell>/<node>/depth``,
-                                     so the depth image sits under its pinhole (see below)
-PointCloud                           Points3D
-Path                                 LineStrips3D of the waypoints if its first joints are x, y, z
-                                     (Cartesian); always Scalars length, tcp_length, planning_time_s,
-                                     waypoints (joint-space paths have nothing to draw in 3D yet)
-HoleEstimate                         Transform3D + axes at ``.../pose``, Points3D ``.../candidates``
-ObjectPose                           Transform3D + axes, Scalars ``.../fitness``, ``.../rmse``
-TaskState, Log                       TextLog (+ Scalars ``.../progress`` for TaskState)
+Log                                  TextLog
 Diagnostics                          Scalars ``.../latency_{p50,p99,max}_s``, ``.../level``
 Scalar                               Scalars
-SceneState                           Transform3D + axes per body at ``/<cell>/scene/<body>``
-GripperState                         Scalars ``.../opening``, ``.../force``, ``.../grasped``
-Contacts                             Points3D at the contact positions (labels = pairs)
 anything else                        TextLog: type name + top-level text/number fields (summary_line)
 undecodable payload                  TextLog: the type name and the decode error (never raises)
 ===================================  ==========================================================
 
-A depth camera node (``depth_camera``: ``pose``, ``camera_info``, ``depth``, ``points``) thus lands as
-
-* ``/<cell>/<node>``          Transform3D of ``pose`` (T_base_<optical>: where the optical frame is)
-* ``/<cell>/<node>/depth``    Pinhole of ``camera_info`` + DepthImage of ``depth``: the image is
-                              projected into 3D from the optical frame
-* ``/<cell>/<node>/points``   Points3D of ``points``, in the optical frame: in place in 3D
+When the pipeline describes a cell (a ``cell:`` mapping), the mirror gets it (``needs_cell="optional"``) and
+the registered scene loggers draw its static scene once under ``/<cell>``; offline, the cell comes from the
+recorded pipeline's ``cell:`` section.
 
 Live (:data:`NODE`, ``mode`` save | serve | none) each sample is logged as it arrives; offline
 (:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls.
@@ -71,14 +54,11 @@ import numpy as np
 import rerun as rr
 
 import schemas
-from schemas import (
-    CameraInfo, Contacts, DepthImage, Diagnostics, EndEffectorTarget, GripperState, HandJoints, HoleEstimate,
-    JointServo, JointState, Log, ObjectPose, Path as PathMsg, PointCloud, Pose, PoseArray, PoseStamped, Scalar,
-    SceneState, SchemaError, TaskState, TrackerFrame,
-)
+from schemas import Diagnostics, Log, Pose, Scalar, SchemaError
+from schemas.geometry import quat_to_mat
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
-from .contract import Input, Logic, NodeSpec, param
+from .contract import Input, Logic, NodeSpec, build_cell, param, rerun_mappings
 from .recorder import resolve_run_dir
 
 log = logging.getLogger("pbd.rerun_mirror")
@@ -116,21 +96,10 @@ def xyzw(q_wxyz) -> np.ndarray:
     return np.asarray(q_wxyz, np.float64)[..., [1, 2, 3, 0]]
 
 
-def quat_matrices(q_wxyz) -> np.ndarray:
-    """Rotation matrices (k, 3, 3) of unit quaternions (k, 4) in (w, x, y, z)."""
-    q = np.asarray(q_wxyz, np.float64).reshape(-1, 4)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def axes_arrows(positions, orientations_wxyz, length: float = AXIS_M) -> rr.Arrows3D:
     """x, y, z axes (red, green, blue) of k poses as one batch of 3k arrows."""
     p = np.asarray(positions, np.float64).reshape(-1, 3)
-    R = quat_matrices(orientations_wxyz)
+    R = quat_to_mat(np.asarray(orientations_wxyz, np.float64).reshape(-1, 4))
     vectors = np.swapaxes(R, 1, 2).reshape(-1, 3) * length  # rows: R[i,:,0], R[i,:,1], R[i,:,2]
     return rr.Arrows3D(origins=np.repeat(p, 3, axis=0), vectors=vectors, colors=np.tile(_AXIS_RGB, (len(p), 1)))
 
@@ -173,6 +142,7 @@ class Mirror:
     BATCH_ROWS = 4096
 
     def __init__(self, rec: rr.RecordingStream, batch_scalars: bool = False):
+        load_mappings()
         self.rec = rec
         self.batch = batch_scalars
         self.errors = 0
@@ -279,122 +249,66 @@ def log_sample(rec: rr.RecordingStream, key: str, msg: Any, stamp_ns: int | None
 # ---------------------------------------------------------------- the mapping
 
 MAPPERS: dict[type, Callable[[Mirror, str, Any], None]] = {}
+TEXT_TYPES: set[type] = set()  # mapped as text: max_hz never thins them
+SCENE_LOGGERS: list[Callable[[rr.RecordingStream, str, Any], None]] = []
 
 
-def mapper(*classes):
-    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes."""
+def mapper(*classes, text: bool = False):
+    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes (``text``: a text-like type,
+    never thinned by ``max_hz``)."""
 
     def reg(fn):
         for c in classes:
             MAPPERS[c] = fn
+            if text:
+                TEXT_TYPES.add(c)
         return fn
 
     return reg
 
 
-@mapper(Pose)
-def _pose(m: Mirror, ent, msg: Pose):
-    m.log(ent, transform(msg), rr.TransformAxes3D(AXIS_M))
+def scene_logger(fn):
+    """Register ``fn(rec, root, cell)`` logging a cell's static scene under ``root`` (``/<cell name>``)."""
+    SCENE_LOGGERS.append(fn)
+    return fn
 
 
-@mapper(PoseStamped)
-def _pose_stamped(m: Mirror, ent, msg: PoseStamped):
-    # Convention: a node's stream named ``pose`` is the pose of the node's own frame (a sensor's
-    # T_base_<sensor>), so it is logged on the node's entity and every other stream of that node
-    # (a point cloud in the sensor frame, say) is drawn in place.
-    if ent.rsplit("/", 1)[-1] == "pose" and ent.count("/") == 3:
-        ent = ent.rsplit("/", 1)[0]
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+_loaded: set[str] = set()
 
 
-@mapper(EndEffectorTarget)
-def _ee_target(m: Mirror, ent, msg: EndEffectorTarget):
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.scalar(child(ent, "gripper_opening"), msg.gripper_opening)
+def load_mappings() -> None:
+    """Import the mapping modules the node packages registered (pbd.contract.add_rerun_mappings)."""
+    import importlib
+
+    from .contract import import_node_packages
+
+    import_node_packages()
+    for mod in rerun_mappings():
+        if mod not in _loaded:
+            importlib.import_module(mod)
+            _loaded.add(mod)
 
 
-@mapper(PoseArray)
-def _pose_array(m: Mirror, ent, msg: PoseArray):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.names, radii=MARKER_RADIUS_M))
-    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
+def log_scene(rec: rr.RecordingStream, cell_name: str, cell) -> int:
+    """Log ``cell``'s static scene under ``/<cell_name>`` with every registered scene logger; a failing logger
+    is logged, never raised. Returns how many loggers ran."""
+    n = 0
+    for fn in SCENE_LOGGERS:
+        try:
+            fn(rec, entity_path(f"pbd/{cell_name}"), cell)
+            n += 1
+        except Exception as e:  # a broken scene must not take the mirror down
+            log.error("rerun_mirror: scene logger %s failed: %s", getattr(fn, "__name__", fn), e)
+    return n
 
 
-@mapper(TrackerFrame)
-def _tracker(m: Mirror, ent, msg: TrackerFrame):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.sensor_names, radii=MARKER_RADIUS_M))
-    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
-
-
-@mapper(JointState, HandJoints)
-def _joints(m: Mirror, ent, msg):
-    m.scalars(child(ent, "position"), msg.name, msg.position)
-
-
-@mapper(JointServo)
-def _servo(m: Mirror, ent, msg: JointServo):
-    m.scalars(child(ent, "position"), msg.joint_names, msg.position)
-
-
-@mapper(DepthImage)
-def _depth(m: Mirror, ent, msg: DepthImage):
-    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit))
-
-
-@mapper(CameraInfo)
-def _camera_info(m: Mirror, ent, msg: CameraInfo):
-    # Convention: a node's ``camera_info`` describes its ``depth`` stream, so the pinhole goes on
-    # that entity (the depth image then sits under it) and, like the image, below the node's entity
-    # that its ``pose`` places: the camera frame of the pinhole is the node's (optical) frame.
-    if ent.rsplit("/", 1)[-1] == "camera_info" and ent.count("/") == 3:
-        ent = child(ent.rsplit("/", 1)[0], "depth")
-    m.log(ent, rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy], width=msg.width,
-                          height=msg.height, camera_xyz=rr.ViewCoordinates.RDF))
-
-
-@mapper(PointCloud)
-def _cloud(m: Mirror, ent, msg: PointCloud):
-    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M))
-
-
-@mapper(PathMsg)
-def _path(m: Mirror, ent, msg: PathMsg):
-    if [n.lower() for n in msg.joint_names[:3]] == ["x", "y", "z"] and len(msg.waypoints):
-        m.log(ent, rr.LineStrips3D([msg.waypoints[:, :3]]))
-    m.scalar(child(ent, "length"), msg.length)
-    m.scalar(child(ent, "tcp_length"), msg.tcp_length)
-    m.scalar(child(ent, "planning_time_s"), msg.planning_time_s)
-    m.scalar(child(ent, "waypoints"), len(msg.waypoints))
-
-
-@mapper(HoleEstimate)
-def _hole(m: Mirror, ent, msg: HoleEstimate):
-    m.log(child(ent, "pose"), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.log(child(ent, "candidates"), rr.Points3D(msg.candidates, radii=MARKER_RADIUS_M,
-                                                labels=[f"{r:.2f}" for r in msg.area_ratios.tolist()]))
-    m.scalar(child(ent, "found"), float(msg.found))
-    m.scalar(child(ent, "inliers"), msg.inliers)
-
-
-@mapper(ObjectPose)
-def _object_pose(m: Mirror, ent, msg: ObjectPose):
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.scalar(child(ent, "fitness"), msg.fitness)
-    m.scalar(child(ent, "rmse"), msg.rmse)
-
-
-@mapper(TaskState)
-def _task(m: Mirror, ent, msg: TaskState):
-    m.log(ent, rr.TextLog(f"{msg.state}: {msg.detail}" if msg.detail else msg.state, level=rr.TextLogLevel.INFO))
-    m.scalar(child(ent, "progress"), msg.progress)
-
-
-@mapper(Log)
+@mapper(Log, text=True)
 def _log(m: Mirror, ent, msg: Log):
     level = next((lv for n, lv in _LEVELS if msg.level >= n), rr.TextLogLevel.DEBUG)
     m.log(ent, rr.TextLog(f"[{msg.node}] {msg.text}" if msg.node else msg.text, level=level))
 
 
-@mapper(Diagnostics)
+@mapper(Diagnostics, text=True)
 def _diag(m: Mirror, ent, msg: Diagnostics):
     m.scalar(child(ent, "latency_p50_s"), msg.latency_p50_s)
     m.scalar(child(ent, "latency_p99_s"), msg.latency_p99_s)
@@ -410,53 +324,22 @@ def _scalar(m: Mirror, ent, msg: Scalar):
     m.scalar(ent, msg.value)
 
 
-@mapper(SceneState)
-def _scene(m: Mirror, ent, msg: SceneState):
-    root = "/" + ent.split("/")[1] + "/scene"
-    pos, quats = msg.positions, xyzw(msg.orientations)
-    for i, body in enumerate(msg.body_names):
-        m.log(child(root, body), rr.Transform3D(translation=pos[i], quaternion=rr.Quaternion(xyzw=quats[i])),
-              rr.TransformAxes3D(AXIS_M))
-
-
-@mapper(GripperState)
-def _gripper(m: Mirror, ent, msg: GripperState):
-    m.scalar(child(ent, "opening"), msg.opening)
-    m.scalar(child(ent, "force"), msg.force)
-    m.scalar(child(ent, "grasped"), float(msg.grasped))
-
-
-@mapper(Contacts)
-def _contacts(m: Mirror, ent, msg: Contacts):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.pairs, radii=MARKER_RADIUS_M))
-
-
 # ---------------------------------------------------------------- static scene
 
-def log_scene_hook(rec, cell: str, target: str, args_json: str = "{}") -> None:
-    """Call ``module:function(rec, "/<cell>", **json.loads(args_json))`` to log static geometry."""
-    import importlib
-    import json
-
-    if not target:
-        return
-    mod, _, fn = target.partition(":")
-    kwargs = json.loads(args_json or "{}")
-    getattr(importlib.import_module(mod), fn)(rec, f"/{cell}", **kwargs)
-
-
-def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
-    """(cell, scene, scene_args) of the recorded pipeline's rerun mirror, if it had a scene hook."""
+def _recorded_cell(meta: dict) -> tuple[str, dict] | None:
+    """(cell name, cell section) of the recorded pipeline, if it described a cell (a ``cell:`` mapping)."""
     import yaml
+
+    from .contract import cell_section
+    from .pipeline import raw_cell_name
 
     text = meta.get("pbd", {}).get("pipeline_yaml")
     if not text:
         return None
     try:
         raw = yaml.safe_load(text)
-        for n in (raw.get("nodes") or {}).values():
-            if n.get("type") == "rerun_mirror" and (n.get("params") or {}).get("scene"):
-                return raw.get("cell", raw.get("name", "cell")), n["params"]["scene"], n["params"].get("scene_args", "{}")
+        if isinstance(raw.get("cell"), dict):
+            return raw_cell_name(raw), cell_section(raw["cell"])
     except Exception:
         return None
     return None
@@ -479,10 +362,13 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
     rec.save(rrd_path)
     m = Mirror(rec, batch_scalars=True)
     n = bad = 0
-    scene = _recorded_scene(read_metadata(paths[0]))
+    recorded = _recorded_cell(read_metadata(paths[0]))
     try:
-        if scene is not None:
-            log_scene_hook(rec, *scene)
+        if recorded is not None and SCENE_LOGGERS:
+            try:
+                log_scene(rec, recorded[0], build_cell(recorded[1]))
+            except Exception as e:  # the recording is still worth converting
+                log.error("rerun: cannot build the recorded cell for its scene: %s", e)
         for msg in read_messages(paths):
             n += 1
             if not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns):
@@ -538,9 +424,6 @@ def new_rrd_path(path: str | os.PathLike) -> Path:
 
 
 # Types drawn as text: a rate cap would drop lines, not thin a signal, so they are never capped.
-TEXT_TYPES = (Log, TaskState, Diagnostics)
-
-
 @lru_cache(maxsize=1024)
 def rate_capped(type_name: str | None) -> bool:
     """Whether ``max_hz`` may thin samples of ``type_name``: only types with a mapping that draws
@@ -570,8 +453,7 @@ class RerunMirrorParams:
                                        "truth)")
     max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time (0 = every message; never on text types "
                                               "or unstamped samples); the MCAP keeps everything", ge=0)
-    scene: str = param("", doc="'module:function(rec, root, **scene_args)' logging the static scene (meshes) once")
-    scene_args: str = param("{}", doc="JSON object of keyword arguments for the scene function")
+    scene: bool = param(True, doc="log the cell's static scene once, when the pipeline describes a cell")
 
     def __post_init__(self):
         if not _MEMORY.match(self.memory_limit):
@@ -612,23 +494,18 @@ class RerunMirror(Logic):
                     preexec_fn=_die_with_parent)
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
-        self._scene_done = not p.scene
+        self._scene_done = not p.scene or self.cell is None
         log.info("rerun mirror: %s %s", p.mode, self.target)
 
-    def _log_scene(self, key: str):
-        """Log the static scene once, under ``/<cell>`` (the cell's name from the first key)."""
+    def _log_scene(self):
         self._scene_done = True
-        cell = key.split("/")[1] if key.startswith("pbd/") else "cell"
-        try:
-            log_scene_hook(self.rec, cell, self.params.scene, self.params.scene_args)
-        except Exception as e:  # a broken hook must not take the mirror down
-            log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
+        log_scene(self.rec, self.cell_name or "cell", self.cell)
 
     def on_streams(self, s):
         if self.mirror is None or not self.filter(s.key):
             return None
         if not self._scene_done:
-            self._log_scene(s.key)
+            self._log_scene()
         if self._min_dt_ns and s.stamp_ns and rate_capped(s.type):  # stamp 0 / None: no time to thin by
             last = self._last_stamp.get(s.key)
             if last is not None and 0 <= s.stamp_ns - last < self._min_dt_ns:
@@ -657,7 +534,7 @@ class RerunMirror(Logic):
 
 
 NODE = NodeSpec(
-    name="rerun_mirror", logic=RerunMirror,
+    name="rerun_mirror", logic=RerunMirror, needs_cell="optional",
     doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer).",
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "

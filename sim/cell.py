@@ -28,7 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim.kinematics import inv_T, make_T, rot_z
+from schemas.geometry import inv_T, make_T, rot_z
 
 
 def mjcf_digest(xml: str) -> str:

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from sim.cell import Cell, set_disk_angle
-from sim.kinematics import T_from_pose, pose_from_T
+from schemas.geometry import T_from_pose, pose_from_T
 
 
 @dataclass(frozen=True)

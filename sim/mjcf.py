@@ -23,14 +23,9 @@ import sysconfig
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from sim.kinematics import make_T, quat_wxyz_from_R, rot_y, rot_z, rpy_to_R
-
-if TYPE_CHECKING:  # pragma: no cover
-    from sim.cell import CellParams
+from schemas.geometry import make_T, quat_wxyz_from_R, rot_y, rot_z, rpy_to_R
 
 UR5_URDF_RELATIVE = Path("example-robot-data/robots/ur_description/urdf/ur5_robot.urdf")
 ARM_LINKS = ("base_link", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
@@ -298,10 +293,11 @@ def camera_mount_frames(c) -> tuple[np.ndarray, np.ndarray]:
     return T_h, make_T(R_cam, p_cam)
 
 
-def build_mjcf(params: "CellParams", urdf: UrdfRobot, sample_heights: np.ndarray, sample_xy: np.ndarray,
+def build_mjcf(params, urdf: UrdfRobot, sample_heights: np.ndarray, sample_xy: np.ndarray,
                disk_angle: float) -> str:
-    """The cell's MJCF text. ``sample_heights`` [m] (n,), ``sample_xy`` [m] (n, 2) sample centres in the base frame,
-    ``disk_angle`` [rad] initial carrier disk angle (also the disk drive's initial set point)."""
+    """The cell's MJCF text from ``params`` (a sim.cell.CellParams). ``sample_heights`` [m] (n,), ``sample_xy``
+    [m] (n, 2) sample centres in the base frame, ``disk_angle`` [rad] initial carrier disk angle (also the disk
+    drive's initial set point)."""
     P = params
     rp, gp, cp, tp, trp, mp, ct = P.robot, P.gripper, P.camera, P.table, P.tray, P.machine, P.contact
     mesh_dir = urdf.links["base_link"].mesh.parent

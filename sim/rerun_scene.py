@@ -1,6 +1,6 @@
 """The cell's geometry for rerun, from the same description the sim uses.
 
-``log_scene(rec, root, cell_seed=0)`` logs every visible geom of the cell, statically, under
+``log_scene(rec, root, cell)`` logs every visible geom of a built cell (:func:`sim.cell.cell_from_section`), statically, under
 ``<root>/scene/<body>/<geom>`` with its pose in the body frame; fixed bodies also get their (static) world
 pose. Movable bodies are posed over time by the scene-state mapping of the rerun mirror, which logs
 ``Transform3D`` at ``<root>/scene/<body>`` from ``pbd.SceneState`` (world poses, flat hierarchy).
@@ -21,13 +21,10 @@ def _color(rgba) -> list[int]:
     return [int(round(255 * float(c))) for c in rgba]
 
 
-def log_scene(rec, root: str, cell_seed: int = 0) -> int:
-    """Log the cell's static geometry to ``rec``; returns the number of geoms logged."""
+def log_scene(rec, root: str, cell) -> int:
+    """Log the static geometry of ``cell`` (a :class:`sim.cell.Cell`) to ``rec``; returns the number of geoms."""
     import rerun as rr
 
-    from sim.cell import CellParams, build_cell
-
-    cell = build_cell(CellParams(), seed=cell_seed)
     m = cell.model()
     d = mujoco.MjData(m)
     cell.reset_data(m, d)

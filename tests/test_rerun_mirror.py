@@ -176,7 +176,7 @@ def test_quaternion_conventions():
     rng = np.random.default_rng(3)
     q = rng.standard_normal((5, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R = rm.quat_matrices(q)
+    R = quat_to_mat(q)
     for i in range(5):
         assert np.allclose(R[i], quat_to_mat(q[i]))
     assert np.allclose(rm.xyzw(q[0]), [q[0, 1], q[0, 2], q[0, 3], q[0, 0]])
@@ -455,3 +455,28 @@ def test_node_serve_mode_listens_on_loopback_only():
         web = logic._web
         logic.close()
     assert web.poll() is not None  # the viewer process it started is gone
+
+
+def test_the_scene_comes_from_the_pipelines_cell_live_and_offline(tmp_path):
+    """The mirror draws the static scene of the cell the pipeline describes (its cell: section), live once at the
+    first sample and offline from the recorded pipeline; a pipeline with only a cell name has no scene."""
+    from pbd.rerun_mirror import NODE
+
+    logic = NODE.make_logic({"mode": "save", "path": str(tmp_path / "live.rrd")}, cell={"name": "cell", "seed": 2},
+                            cell_name="cell")
+    assert logic.cell is not None and logic.cell.seed == 2
+    s = Scalar(header=Header(stamp_ns=1, seq=1), value=1.0)
+    logic.handle("streams", RawSample("pbd/cell/a/x", schemas.encode(s), "pbd.Scalar/1", 1, 1, T0))
+    logic.close()
+    comps, _ = rrd_contents(tmp_path / "live.rrd")
+    live = {e for e in comps if e.startswith("/cell/scene/")}
+    assert len(live) > 10 and any("Mesh3D" in c or "Boxes3D" in c or "Asset3D" in c for e in live for c in comps[e])
+    assert NODE.make_logic({"mode": "none"}, cell="smoke").cell is None  # a name only: nothing to draw
+
+    mp = tmp_path / "run.mcap"
+    with McapRunWriter(mp, {"pipeline": "t", "run_id": "scene",
+                            "pipeline_yaml": "name: t\ncell: {name: cell, seed: 2}\nnodes: {}\n"}) as w:
+        w.write("pbd/cell/a/x", "pbd.Scalar/1", schemas.encode(s), 1, 1, T0)
+    rm.mcap_to_rrd(mp, tmp_path / "off.rrd")
+    comps, _ = rrd_contents(tmp_path / "off.rrd")
+    assert {e for e in comps if e.startswith("/cell/scene/")} == live
