@@ -4,10 +4,14 @@ for their domain.
 
 This package registers, lazily (nothing heavy is imported here): the one function that builds the cell from a
 pipeline's ``cell:`` section (:func:`sim.cell.cell_from_section`, for specs with ``needs_cell``) and the rerun
-mappings of the cell's messages (:mod:`nodes.viz`, imported by the rerun mirror only).
+mappings of the cell's messages (:mod:`nodes.viz`, imported by the rerun mirror only) and the benchmarks
+``pbd bench`` runs.
 """
 
-from pbd.contract import add_rerun_mappings, set_cell_builder
+from pbd.contract import add_bench, add_rerun_mappings, set_cell_builder
 
 set_cell_builder("sim.cell:cell_from_section")
 add_rerun_mappings("nodes.viz")
+add_bench("sim", "sim.bench:bench_sim")
+add_bench("camera", "sim.bench:bench_camera_all")
+add_bench("recorder", "bench.recording:bench_recorder")

@@ -3,8 +3,8 @@
 ``bus``: one-way latency (p50/p99, us) and throughput (msgs/s, MB/s) for 256 B
 and 1 MiB payloads through the launcher's router on loopback, for pbd nodes
 (the publish path of the node runtime in this process -> a pbd node process)
-and for raw zenoh-python publishers/subscribers in the same run; plus the
-recorder's sustained MCAP write rate. Latency is measured with the system-wide
+and for raw zenoh-python publishers/subscribers in the same run (the raw sink is
+:func:`raw_sink`, run as ``python -m pbd.bench raw-sink``). Latency is measured with the system-wide
 CLOCK_REALTIME, shared by processes on one host. Throughput rounds alternate
 pbd and raw and are compared pairwise; ``pbd_vs_raw_throughput`` is the median
 of the pairs. Every process here, raw ones included, opens its sessions through
@@ -84,33 +84,39 @@ def _figures(lat, n, nbytes, t_first, t_last):
 
 # ---------------------------------------------------------------- raw zenoh sink process
 
-_RAW_SINK = r"""
-import sys, time, json, threading, zenoh
-sys.path.insert(0, sys.argv[2])
-from pbd import bus
-s = bus.open_client(sys.argv[1])
-lat, st = [], {"n": 0, "b": 0, "t0": None, "t1": None}
-done = threading.Event()
-pub = s.declare_publisher("bench/raw/result")
-def cb(sample):
-    now = time.time_ns()
-    p = sample.payload.to_bytes()
-    kind, sent = p[0], int.from_bytes(p[1:9], "little")
-    if kind == 1:
-        lat.append((now - sent) / 1e3)
-    elif kind == 2:
-        st["t0"] = st["t0"] or now; st["t1"] = now; st["n"] += 1; st["b"] += len(p)
-    elif kind == 3:
-        from pbd.bench import _figures
-        pub.put(json.dumps(_figures(lat, st["n"], st["b"], st["t0"], st["t1"])))
-        lat.clear(); st.update(n=0, b=0, t0=None, t1=None)
-    elif kind == 4:
-        done.set()
-sub = s.declare_subscriber("bench/raw/data", cb)
-tok = s.liveliness().declare_token("bench/raw/alive")
-done.wait(120)
-tok.undeclare(); sub.undeclare(); pub.undeclare(); s.close()
-"""
+def raw_sink(endpoint: str) -> None:
+    """The raw zenoh-python sink of the bus benchmark (``python -m pbd.bench raw-sink ENDPOINT``): counts and
+    timestamps what arrives on ``bench/raw/data``; kind byte 1 latency, 2 throughput, 3 report, 4 quit."""
+    s = bus.open_client(endpoint)
+    lat, st = [], {"n": 0, "b": 0, "t0": None, "t1": None}
+    done = threading.Event()
+    pub = s.declare_publisher("bench/raw/result")
+
+    def cb(sample):
+        now = time.time_ns()
+        p = sample.payload.to_bytes()
+        kind, sent = p[0], int.from_bytes(p[1:9], "little")
+        if kind == 1:
+            lat.append((now - sent) / 1e3)
+        elif kind == 2:
+            st["t0"] = st["t0"] or now
+            st["t1"] = now
+            st["n"] += 1
+            st["b"] += len(p)
+        elif kind == 3:
+            pub.put(json.dumps(_figures(lat, st["n"], st["b"], st["t0"], st["t1"])))
+            lat.clear()
+            st.update(n=0, b=0, t0=None, t1=None)
+        elif kind == 4:
+            done.set()
+
+    sub = s.declare_subscriber("bench/raw/data", cb)
+    tok = s.liveliness().declare_token("bench/raw/alive")
+    done.wait(120)
+    tok.undeclare()
+    sub.undeclare()
+    pub.undeclare()
+    s.close()
 
 
 class _Waiter:
@@ -168,7 +174,7 @@ def bench_bus(seconds: float = 3.0) -> dict:
                                                          "cell": "bench", "params": {}, "inputs": {}}))
         procs.append(subprocess.Popen([sys.executable, "-m", "pbd.engine"], env=env_node, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL))
-        procs.append(subprocess.Popen([sys.executable, "-c", _RAW_SINK, router.endpoint, repo_root()], env=env,
+        procs.append(subprocess.Popen([sys.executable, "-m", "pbd.bench", "raw-sink", router.endpoint], env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         src = NodeRunner(SOURCE, "bench_source", "bench", endpoint=router.endpoint)
         results = _Waiter()
@@ -244,69 +250,28 @@ def bench_bus(seconds: float = 3.0) -> dict:
             except subprocess.TimeoutExpired:
                 p.kill()
         router.close()
-    from .recorder import bench_writer
-
-    w = bench_writer(seconds=seconds)
-    res["recorder_mb_per_s"] = w.get("recorder_mb_per_s")
-    res["recorder"] = w
     return res
 
 
-def bench_recorder_live(pipeline: str = "pipelines/cell.yaml", seconds: float = 10.0) -> dict:
-    """Run a real pipeline (default: the simulated cell with its 30 Hz 848x480 depth camera) with the recorder
-    and the rerun mirror, then read what the recorder wrote: per-stream counts and gaps, MB/s."""
-    import tempfile
-
-    from . import pipeline as pl
-    from .launcher import Launcher
-    from .mcap_io import info
-
-    p = pl.load(pipeline)
-    with tempfile.TemporaryDirectory() as tmp:
-        la = Launcher(p, record_dir=tmp, quiet=True)
-        try:
-            la.start()
-            la.wait_alive()
-            la.run(duration=seconds)
-        finally:
-            if la.router is not None:
-                la.stop()
-        with open(os.path.join(tmp, "summary.json")) as f:
-            summary = json.load(f)
-        d = info(os.path.join(tmp, "run.mcap"))  # every part of the run
-        size = d["size_bytes"]
-    rec = summary.get("recorder", {})
-    streams = rec.get("streams", {})
-    depth = {k: v for k, v in streams.items() if k.endswith("/depth")}
-    return {
-        "pipeline": pipeline, "seconds": seconds,
-        "messages": d.get("message_count"),
-        "gaps_total": sum(int(v.get("gaps", 0)) for v in streams.values()),
-        "depth_frames": sum(int(v.get("count", 0)) for v in depth.values()),
-        "depth_hz": round(sum(int(v.get("count", 0)) for v in depth.values()) / max(d.get("duration_s") or seconds, 1e-9), 1),
-        "file_mb": round(size / 1e6, 1),
-        "recorded_mb_per_s": round(size / 1e6 / max(d.get("duration_s") or seconds, 1e-9), 1),
-    }
+RUNTIME = {"bus": bench_bus}  # the runtime's own; node packages register the rest (pbd.contract.add_bench)
 
 
 def run(what: str, seconds: float = 3.0) -> dict:
-    if what == "bus":
-        return bench_bus(seconds)
-    if what == "recorder":
-        from .recorder import bench_writer
+    """``pbd bench WHAT``: a benchmark of the runtime, or one a node package registered."""
+    import importlib
 
-        out = bench_writer(seconds=seconds)
-        out["live"] = bench_recorder_live(seconds=max(seconds, 5.0))
-        return out
-    if what == "sim":
-        from sim.bench import bench_sim
+    from .contract import benches, import_node_packages
 
-        return bench_sim(seconds)
-    if what == "camera":
-        from sim.bench import bench_cell_camera
-        from sim.camera import bench_camera
+    if what in RUNTIME:
+        return RUNTIME[what](seconds)
+    import_node_packages()
+    target = benches().get(what)
+    if target is None:
+        raise ValueError(f"no benchmark {what!r} (known: {', '.join(sorted({*RUNTIME, *benches()}))})")
+    mod, _, fn = target.partition(":")
+    return getattr(importlib.import_module(mod), fn)(seconds)
 
-        out = bench_camera(seconds)
-        out.update(bench_cell_camera(min(seconds, 2.0)))
-        return out
-    raise ValueError(what)
+
+if __name__ == "__main__":  # python -m pbd.bench raw-sink ENDPOINT: the bus benchmark's raw zenoh sink
+    if sys.argv[1:2] == ["raw-sink"]:
+        raw_sink(sys.argv[2])

@@ -120,7 +120,11 @@ def cmd_replay(args):
 def cmd_bench(args):
     from . import bench
 
-    res = bench.run(args.what, seconds=args.seconds)
+    try:
+        res = bench.run(args.what, seconds=args.seconds)
+    except ValueError as e:
+        print(f"pbd bench: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(res, indent=None if args.json else 2))
     return 0
 
@@ -193,7 +197,7 @@ def main(argv=None):
     a.set_defaults(fn=cmd_replay)
 
     a = sub.add_parser("bench", help="benchmarks; print JSON figures")
-    a.add_argument("what", choices=["bus", "sim", "camera", "recorder"])
+    a.add_argument("what", help="bus (the runtime's), or one a node package registers: sim, camera, recorder, ...")
     a.add_argument("--json", action="store_true")
     a.add_argument("--seconds", type=float, default=3.0)
     a.set_defaults(fn=cmd_bench)

@@ -44,7 +44,7 @@ from schemas import Header
 
 __all__ = [
     "FatalError", "Input", "Logic", "NodeSpec", "NoParams", "Output", "OutputError", "ParamError", "ParamField",
-    "RateGate", "RawSample", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
+    "RateGate", "RawSample", "add_bench", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
     "set_cell_builder", "to_ns",
 ]
 
@@ -426,6 +426,18 @@ def add_rerun_mappings(module: str) -> None:
 
 def rerun_mappings() -> tuple[str, ...]:
     return tuple(_rerun_modules)
+
+
+_benches: dict[str, str] = {}
+
+
+def add_bench(name: str, target: str) -> None:
+    """Name a benchmark ``"module:function"`` (``fn(seconds) -> dict`` of JSON figures) for ``pbd bench NAME``."""
+    _benches[name] = target
+
+
+def benches() -> dict[str, str]:
+    return dict(_benches)
 
 
 # ---------------------------------------------------------------- the spec

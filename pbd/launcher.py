@@ -2,7 +2,7 @@
 
 The launcher opens an in-process Zenoh router listening on 127.0.0.1 only
 (multicast scouting off; a free port unless the pipeline names one), starts
-each node with ``python -m pbd.node``, prefixes its log lines with its name,
+each node with ``python -m pbd.engine``, prefixes its log lines with its name,
 waits for its liveliness token, applies its restart policy, and on Ctrl-C or
 SIGTERM stops producers first and sinks (recorder, rerun mirror) last: SIGTERM,
 then SIGKILL after the node's stop timeout. Children die with the launcher
@@ -61,10 +61,12 @@ class Launcher:
         self.exit_code = 0
         self.reason = ""
         nodes = dict(pipeline.nodes)
+        # the runtime's own sinks, by their spec's name (whatever type string the pipeline used)
+        recorder_name, mirror_name = "recorder", "rerun_mirror"
         if not record:
-            nodes = {k: v for k, v in nodes.items() if v.type != "recorder"}
+            nodes = {k: v for k, v in nodes.items() if v.spec.name != recorder_name}
         if rerun == "none":
-            nodes = {k: v for k, v in nodes.items() if v.type != "rerun_mirror"}
+            nodes = {k: v for k, v in nodes.items() if v.spec.name != mirror_name}
         self.replace = list(replace or [])
         for r in self.replace:
             if r not in nodes:
@@ -77,24 +79,17 @@ class Launcher:
         has_sinks = any(n.spec.sink for n in nodes.values())
         # one run folder for all sinks; a new one (never an existing run) unless --record names it
         self.run_dir = str(resolve_run_dir(record_dir or "", pipeline.name, create=has_sinks))
-        rev = git_revision(repo_root())
+        run = {  # a node that declares a parameter of one of these names gets the run's value
+            "run_dir": self.run_dir, "pipeline": pipeline.name, "pipeline_yaml": pipeline.text,
+            "git_rev": git_revision(repo_root()),
+            # every node's parameters as the run used them: defaults resolved, --set applied
+            "params_json": json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
+                                       for k, v in pipeline.nodes.items()}, default=str),
+        }
         for n in nodes.values():
-            if n.spec.sink:
-                n.params["run_dir"] = self.run_dir
-                if "pipeline" in n.spec.param_fields:
-                    n.params["pipeline"] = pipeline.name
-            if "pipeline_yaml" in n.spec.param_fields:
-                n.params["pipeline_yaml"] = pipeline.text
-                n.params["git_rev"] = rev
-                # every node's parameters as the run used them: defaults resolved, --set applied
-                n.params["params_json"] = json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
-                                                     for k, v in pipeline.nodes.items()}, default=str)
-            if n.type == "rerun_mirror" and rerun:
+            n.params.update({k: v for k, v in run.items() if k in n.spec.param_fields})
+            if n.spec.name == mirror_name and rerun:
                 n.params["mode"] = rerun
-        for n in nodes.values():  # params the launcher injected must exist in the node's spec
-            for k in list(n.params):
-                if k not in n.spec.param_fields:
-                    del n.params[k]
         self.children = {k: _Child(v) for k, v in nodes.items()}
         self.router: bus.Router | None = None
         self._replayer = None

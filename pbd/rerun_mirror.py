@@ -2,7 +2,7 @@
 
 Entity paths mirror the key expressions: ``pbd/<cell>/<node>/<stream>`` -> ``/<cell>/<node>/<stream>``
 (chunks escaped with ``rr.escape_entity_path_part``); a mapping may add children below it
-(``.../position/<joint>``). Exception: :class:`schemas.SceneState` goes to ``/<cell>/scene/<body>``.
+(``.../position/<joint>``) or, for a scene, log under ``/<cell>/scene``.
 Every sample is logged on the ``sim_time`` timeline (duration, the header stamp in ns) and, when
 known, on ``log_time`` (timestamp, the receive wall time the recorder also stores; rerun's own
 injected ``log_time``/``log_tick`` are switched off on recordings made by :func:`new_recording`).

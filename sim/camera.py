@@ -55,7 +55,6 @@ __all__ = [
     "DepthRenderer",
     "depth_to_points",
     "calibration_scene_xml",
-    "bench_camera",
     "T_CAMERA_MUJOCO_CAMERA_OPTICAL",
 ]
 
@@ -661,7 +660,7 @@ class DepthRenderer:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Calibration scene and benchmark
+# Calibration scene (the camera tests and sim.bench use it)
 # ----------------------------------------------------------------------------------------------------------------
 
 
@@ -700,66 +699,3 @@ def calibration_scene_xml(
     </body>
   </worldbody>
 </mujoco>"""
-
-
-def _plane_rmse_mm(r: DepthRenderer, distance_m: float, rng: np.random.Generator, frames: int) -> float:
-    """RMSE [mm] of D435 depth vs true depth over the valid pixels of a fronto-parallel wall at distance_m."""
-    r.set_qpos(np.array([distance_m, distance_m + 1.0]))
-    true = r.render_true_depth()
-    sq, n = 0.0, 0
-    for _ in range(frames):
-        d = r.render(rng)
-        valid = d != 0
-        err = d[valid] * r.params.depth_unit_m - true[valid].astype(np.float64)
-        sq += float(np.dot(err, err))
-        n += err.size
-    return 1e3 * math.sqrt(sq / n)
-
-
-def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435Params()) -> dict:
-    """Throughput and noise of the camera model on one thread (wall time is only measured here, never used).
-
-    fps_<mode>: full frames per second (render + D435 model + point cloud at stride 1) of the calibration scene
-    with a box 0.5 m in front of a wall at 1.0 m, each mode timed for about seconds/2. depth_rmse_mm_at_<z>m:
-    measured RMSE [mm] of the 848x480 depth against the true depth of a wall at z; model_sigma_mm_at_<z>m: the
-    datasheet formula's sigma at z. Also the per-stage mean times [ms] of the 848x480 frame.
-    """
-    rng = np.random.default_rng(seed)
-    model = mujoco.MjModel.from_xml_string(calibration_scene_xml(params))
-    out: dict = {}
-    for mode in ("848x480", "424x240"):
-        with DepthRenderer(model, "d435", mode, params) as r:
-            r.set_qpos(np.array([1.0, 0.5]))
-            for _ in range(3):  # warm-up
-                depth_to_points(r.render(rng), r.intrinsics)
-            n, t_render, t_model, t_points = 0, 0.0, 0.0, 0.0
-            t_end = time.perf_counter() + 0.5 * seconds
-            while True:
-                t0 = time.perf_counter()
-                true = r._render_into(r._depth)
-                t1 = time.perf_counter()
-                d = r._noise(true, rng, out=r._out)
-                t2 = time.perf_counter()
-                depth_to_points(d, r.intrinsics)
-                t3 = time.perf_counter()
-                n += 1
-                t_render += t1 - t0
-                t_model += t2 - t1
-                t_points += t3 - t2
-                if t3 >= t_end:
-                    break
-            out[f"fps_{mode}"] = n / (t_render + t_model + t_points)
-            out[f"ms_render_{mode}"] = 1e3 * t_render / n
-            out[f"ms_noise_model_{mode}"] = 1e3 * t_model / n
-            out[f"ms_points_{mode}"] = 1e3 * t_points / n
-    with DepthRenderer(model, "d435", "848x480", params) as r:
-        for z in (0.3, 1.0):
-            out[f"depth_rmse_mm_at_{z}m"] = _plane_rmse_mm(r, z, rng, frames=3)
-            out[f"model_sigma_mm_at_{z}m"] = 1e3 * float(params.sigma_z_m(z, "848x480"))
-    return out
-
-
-if __name__ == "__main__":
-    import json
-
-    print(json.dumps(bench_camera(), indent=2))

@@ -10,10 +10,10 @@ from sim.camera import (
     D435Params,
     DepthRenderer,
     apply_d435_model,
-    bench_camera,
     calibration_scene_xml,
     depth_to_points,
 )
+from sim.bench import bench_camera
 
 import mujoco
 

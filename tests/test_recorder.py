@@ -27,7 +27,8 @@ from pbd import bus
 from pbd import mcap_io as mi
 from pbd.mcap_io import McapRunWriter, info, key_matches, read_messages, read_metadata
 from pbd.contract import RawSample
-from pbd.recorder import NODE, bench_writer, write_summary
+from bench.recording import bench_writer
+from pbd.recorder import NODE, write_summary
 from schemas import DepthImage, Header, JointState, Log, PoseStamped
 
 REPO = Path(__file__).resolve().parents[1]
