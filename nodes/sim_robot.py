@@ -40,10 +40,6 @@ class SimRobotParams:
             raise ValueError(f"tick_hz must be > 0, or -1 (as fast as possible), got {self.tick_hz}")
 
 
-def _pose(p) -> Pose:
-    return Pose(position=np.asarray(p.position, float), orientation=np.asarray(p.quaternion_wxyz, float))
-
-
 class SimRobotLogic(Logic):
     def __init__(self, params: SimRobotParams):
         super().__init__(params)
@@ -150,23 +146,16 @@ class SimRobotLogic(Logic):
         r = self.robot
         t = r.time
         ns = to_ns(t)
-        js = r.joint_state()
         ee = r.ee_pose()
-        gs = r.gripper_state()
         out = [
-            ("joint_states", JointState(header=header(ns, "base"), name=list(js.name), position=js.position,
-                                        velocity=js.velocity, effort=js.effort)),
-            ("ee_pose", PoseStamped(header=header(ns, "base"), child_frame_id="tcp", pose=_pose(ee.tcp))),
-            ("flange_pose", PoseStamped(header=header(ns, "base"), child_frame_id="flange", pose=_pose(ee.flange))),
-            ("gripper_state", GripperState(header=header(ns, "base"), opening=gs.opening, force=gs.force,
-                                           grasped=gs.grasped, object=gs.object_name)),
+            ("joint_states", r.joint_state()),
+            ("ee_pose", PoseStamped(header=header(ns, "base"), child_frame_id="tcp", pose=ee.tcp)),
+            ("flange_pose", PoseStamped(header=header(ns, "base"), child_frame_id="flange", pose=ee.flange)),
+            ("gripper_state", r.gripper_state()),
             ("clock", Scalar(header=header(ns), value=t, unit="s")),
         ]
         if self._state_gate.due(ns):
-            st = r.state()
-            out.append(("state", SceneState(header=header(ns, "base"), cell=self.cell.id, qpos=st.qpos,
-                                            body_names=list(st.body_names), positions=st.body_poses[:, :3],
-                                            orientations=st.body_poses[:, 3:])))
+            out.append(("state", r.state()))
         if self._truth_gate is not None and self._truth_gate.due(ns):
             out += self._truth(ns)
         status = r.status()
@@ -192,11 +181,9 @@ class SimRobotLogic(Logic):
         ]
 
     def _status(self):
-        s = self.robot.status()
         inp, ok, detail = self.last
-        return ("status", RobotStatus(header=header(to_ns(s.time)), mode=s.mode, stopped=s.stopped, reason=s.reason,
-                                      last_command=inp, accepted=ok, detail=detail,
-                                      commands_accepted=self.accepted, commands_rejected=self.rejected))
+        return ("status", dataclasses.replace(self.robot.status(), last_command=inp, accepted=ok, detail=detail,
+                                              commands_accepted=self.accepted, commands_rejected=self.rejected))
 
 
 _TRUTH = dict(truth=True, doc="ground truth, for evaluation and recording only")

@@ -3,8 +3,8 @@
 `SimRobot(cell, seed)` steps MuJoCo with the cell's UR5 under joint position servos, the adaptive gripper and the
 scene, at the cell's time step (``CellParams.timestep``, the one source: the cell description, its ``Cell.id`` and
 the sim cannot disagree); commands are validated and either take effect or raise `CommandRejected` naming the
-joint, value and limit, leaving the robot untouched. Outputs are plain dataclasses of numpy arrays; the node shell
-wraps them into messages. Time is sim time [s] (``SimRobot.time``), advanced only by `step`.
+joint, value and limit, leaving the robot untouched. Outputs are the schemas' messages (stamped with sim time,
+frame ``base``; ``truth`` and ``ee_pose`` are bundles of them); trajectories are `sim.motion`'s. Time is sim time [s] (``SimRobot.time``), advanced only by `step`.
 
 Units and frames: m, rad, s, N, N m; poses in the robot base frame (= MuJoCo world, see `sim.kinematics`) as
 position (x, y, z) [m] + quaternion (w, x, y, z).
@@ -32,9 +32,12 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from schemas import GripperState, Header, JointState, Pose, RobotStatus, SceneState
+from schemas.geometry import pose_from_T
 from sim.cell import Cell, disk_angle_of, set_disk_angle
 from sim.collision import geom_sets, unexpected_contacts
-from sim.kinematics import Kinematics, R_from_quat_wxyz, pose_from_T
+from sim.kinematics import Kinematics
+from sim.motion import HermiteTrajectory, limit_violation, pchip_velocities
 
 
 _GRASP_NORMAL_COS = 0.5  # a finger/pad contact holds a sample if its normal is within 60 deg of the closing axis
@@ -55,30 +58,8 @@ class CommandRejected(ValueError):
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class JointState:
-    """Arm joint state: names, position [rad], velocity [rad/s], effort [N m] (servo torque + gravity comp.)."""
-
-    time: float
-    name: tuple[str, ...]
-    position: np.ndarray
-    velocity: np.ndarray
-    effort: np.ndarray
-
-
-@dataclass(frozen=True)
-class Pose:
-    """A pose in the base frame: position (3,) [m], quaternion_wxyz (4,) (w, x, y, z)."""
-
-    position: np.ndarray
-    quaternion_wxyz: np.ndarray
-
-    def T(self) -> np.ndarray:
-        """The pose as a 4x4 transform."""
-        T = np.eye(4)
-        T[:3, :3] = R_from_quat_wxyz(self.quaternion_wxyz)
-        T[:3, 3] = self.position
-        return T
+def _header(t: float, frame: str = "base") -> Header:
+    return Header(stamp_ns=int(round(t * 1e9)), frame_id=frame)
 
 
 @dataclass(frozen=True)
@@ -88,32 +69,6 @@ class EEPose:
     time: float
     flange: Pose
     tcp: Pose
-
-
-@dataclass(frozen=True)
-class GripperState:
-    """opening [m] (pad apex to apex), force [N] (finger servo force), grasped, object_name ("" if none)."""
-
-    time: float
-    opening: float
-    force: float
-    grasped: bool
-    object_name: str
-
-
-@dataclass(frozen=True)
-class SceneState:
-    """Enough for a renderer's copy of the model to reproduce the scene: set ``qpos`` and run ``mj_kinematics``
-    followed by ``mj_camlight`` (camera poses are computed there, not in ``mj_kinematics``), or ``mj_forward``.
-
-    time [s]; qpos: full MuJoCo qpos (nq,); body_names: every movable body; body_poses (n, 7): their poses
-    (x, y, z [m], qw, qx, qy, qz) in the base frame.
-    """
-
-    time: float
-    qpos: np.ndarray
-    body_names: tuple[str, ...]
-    body_poses: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -142,108 +97,6 @@ class GroundTruth:
     hole_poses: np.ndarray
     disk_angle: float
     contacts: tuple[ContactInfo, ...]
-
-
-@dataclass(frozen=True)
-class Status:
-    """mode (see module docstring), stopped (mode == "stopped"), reason: why it last stopped ("" if never)."""
-
-    time: float
-    mode: str
-    stopped: bool
-    reason: str
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# trajectory math (cubic Hermite, vectorized)
-# ---------------------------------------------------------------------------------------------------------------
-
-
-def pchip_velocities(t: np.ndarray, p: np.ndarray, v0: np.ndarray, vN: np.ndarray) -> np.ndarray:
-    """Monotone (Fritsch-Butland) knot velocities for knots ``t`` (K,) and positions ``p`` (K, n) with given end
-    velocities; the interpolant does not overshoot the waypoints."""
-    h = np.diff(t)[:, None]
-    d = np.diff(p, axis=0) / h
-    v = np.zeros_like(p)
-    v[0], v[-1] = v0, vN
-    if len(t) > 2:
-        d0, d1 = d[:-1], d[1:]
-        h0, h1 = h[:-1], h[1:]
-        same = (d0 * d1) > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            hm = 3 * (h0 + h1) / ((2 * h1 + h0) / d0 + (h1 + 2 * h0) / d1)
-        v[1:-1] = np.where(same, hm, 0.0)
-    return v
-
-
-@dataclass
-class HermiteTrajectory:
-    """Piecewise cubic Hermite joint trajectory: absolute knot times ``t`` (K,) [s], positions ``p`` (K, 6) [rad],
-    velocities ``v`` (K, 6) [rad/s]."""
-
-    t: np.ndarray
-    p: np.ndarray
-    v: np.ndarray
-
-    def coefficients(self) -> tuple[np.ndarray, ...]:
-        """(h (S,1), a0, a1, a2, a3 (S, 6)): p(s) = a0 + a1 s + a2 s^2 + a3 s^3 on each segment, s in [0, h]."""
-        h = np.diff(self.t)[:, None]
-        p0, p1, v0, v1 = self.p[:-1], self.p[1:], self.v[:-1], self.v[1:]
-        a2 = (3 * (p1 - p0) / h - 2 * v0 - v1) / h
-        a3 = (2 * (p0 - p1) / h + v0 + v1) / h**2
-        return h, p0, v0, a2, a3
-
-    def evaluate(self, time: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at absolute ``time``, clamped to the trajectory's span."""
-        if time <= self.t[0]:
-            return self.p[0].copy(), self.v[0].copy(), np.zeros(6)
-        if time >= self.t[-1]:
-            return self.p[-1].copy(), self.v[-1].copy(), np.zeros(6)
-        k = int(np.searchsorted(self.t, time, side="right") - 1)
-        h = self.t[k + 1] - self.t[k]
-        s = time - self.t[k]
-        p0, p1, v0, v1 = self.p[k], self.p[k + 1], self.v[k], self.v[k + 1]
-        a2 = (3 * (p1 - p0) / h - 2 * v0 - v1) / h
-        a3 = (2 * (p0 - p1) / h + v0 + v1) / h**2
-        return (p0 + v0 * s + a2 * s**2 + a3 * s**3, v0 + 2 * a2 * s + 3 * a3 * s**2, 2 * a2 + 6 * a3 * s)
-
-    def extremes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Exact per-segment extremes: 'pmin', 'pmax', 'vabs', 'aabs' as (value (S, 6), time (S, 6)) arrays."""
-        h, a0, a1, a2, a3 = self.coefficients()
-        t0 = self.t[:-1, None]
-        # acceleration is linear on a segment: extremes at the ends
-        acc0, acc1 = 2 * a2, 2 * a2 + 6 * a3 * h
-        aabs = np.maximum(np.abs(acc0), np.abs(acc1))
-        a_t = np.where(np.abs(acc0) >= np.abs(acc1), t0, t0 + h)
-        # velocity is quadratic: ends and the vertex s* = -a2 / (3 a3)
-        vel = lambda s: a1 + 2 * a2 * s + 3 * a3 * s**2  # noqa: E731
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sv = np.where(np.abs(a3) > 1e-15, -a2 / (3 * a3), 0.0)
-        sv = np.where((sv > 0) & (sv < h), sv, 0.0)
-        cand_v = np.stack([np.abs(vel(np.zeros_like(h))), np.abs(vel(h + 0 * a1)), np.abs(vel(sv))])
-        cand_vs = np.stack([np.zeros_like(a1), h + 0 * a1, sv])
-        iv = np.argmax(cand_v, axis=0)
-        vabs = np.take_along_axis(cand_v, iv[None], 0)[0]
-        v_t = t0 + np.take_along_axis(cand_vs, iv[None], 0)[0]
-        # position: ends and roots of the velocity quadratic
-        pos = lambda s: a0 + a1 * s + a2 * s**2 + a3 * s**3  # noqa: E731
-        disc = (2 * a2) ** 2 - 4 * (3 * a3) * a1
-        sq = np.sqrt(np.clip(disc, 0, None))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r1 = np.where(np.abs(a3) > 1e-15, (-2 * a2 + sq) / (6 * a3),
-                          np.where(np.abs(a2) > 1e-15, -a1 / (2 * a2), 0.0))
-            r2 = np.where(np.abs(a3) > 1e-15, (-2 * a2 - sq) / (6 * a3), r1)
-        cands = [np.zeros_like(a1), h + 0 * a1]
-        for r in (r1, r2):
-            cands.append(np.where((disc >= 0) & (r > 0) & (r < h), r, 0.0))
-        S = np.stack(cands)
-        P = pos(S)
-        imin, imax = np.argmin(P, axis=0), np.argmax(P, axis=0)
-        pmin = np.take_along_axis(P, imin[None], 0)[0]
-        pmax = np.take_along_axis(P, imax[None], 0)[0]
-        return {"pmin": (pmin, t0 + np.take_along_axis(S, imin[None], 0)[0]),
-                "pmax": (pmax, t0 + np.take_along_axis(S, imax[None], 0)[0]),
-                "vabs": (vabs, v_t), "aabs": (aabs, a_t)}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -648,17 +501,9 @@ class SimRobot:
             raise CommandRejected(f"trajectory: first point velocity {self.names[j]} = {V[0, j]:.4f} rad/s differs "
                                   f"from the reference {v_ref[j]:.4f} rad/s at t={t0:.4f} s")
         new = HermiteTrajectory(T, P, V)
-        ex = new.extremes()
-        for key, lim, unit, word in (("vabs", self.vmax, "rad/s", "velocity"),
-                                     ("aabs", self.amax, "rad/s^2", "acceleration")):
-            val, tt = ex[key]
-            bad = val > lim * (1 + 1e-9) + 1e-12
-            if np.any(bad):
-                k, j = np.argwhere(bad)[0]
-                raise CommandRejected(f"trajectory: {self.names[j]} {word} {val[k, j]:.4f} {unit} exceeds limit "
-                                      f"{lim[j]:.4f} {unit} at t={tt[k, j] - t0:.4f} s (relative)")
-        self._check_q_limits("trajectory (interpolated)", ex["pmin"][0], ex["pmin"][1][:, 0] - t0)
-        self._check_q_limits("trajectory (interpolated)", ex["pmax"][0], ex["pmax"][1][:, 0] - t0)
+        bad = limit_violation(new, self.names, self.lower, self.upper, self.vmax, self.amax, t_ref=t0)
+        if bad is not None:
+            raise CommandRejected(f"trajectory{' (interpolated)' if bad[0] == 'position' else ''}: {bad[1]}")
         # splice: keep the running trajectory up to t0 (or hold until t0), then the new one
         if running:
             old = self._cmd.traj
@@ -821,7 +666,8 @@ class SimRobot:
         """Arm joint state; effort = servo torque + gravity compensation torque [N m]."""
         d = self.data
         eff = d.actuator_force[self._act] + d.qfrc_gravcomp[self._dadr]
-        return JointState(self.time, self.names, self.q(), self.qd(), eff.copy())
+        return JointState(header=_header(self.time), name=list(self.names), position=self.q(), velocity=self.qd(),
+                          effort=eff.copy())
 
     def _site_pose(self, sid: int) -> Pose:
         self._sync()
@@ -829,7 +675,7 @@ class SimRobot:
         T[:3, :3] = self.data.site_xmat[sid].reshape(3, 3)
         T[:3, 3] = self.data.site_xpos[sid]
         p = pose_from_T(T)
-        return Pose(p[:3], p[3:])
+        return Pose(position=p[:3], orientation=p[3:])
 
     def ee_pose(self) -> EEPose:
         """Flange and TCP poses in the base frame."""
@@ -869,16 +715,19 @@ class SimRobot:
     def gripper_state(self) -> GripperState:
         """Gripper opening [m], finger force [N], whether (and which) sample is held between both pads."""
         gi = self._grasped_index()
-        return GripperState(self.time, float(2.0 * self.data.qpos[self._finger_qadr]),
-                            float(abs(self.data.actuator_force[self._grip_act])), gi >= 0,
-                            self.cell.sample_body_names[gi] if gi >= 0 else "")
+        return GripperState(header=_header(self.time), opening=float(2.0 * self.data.qpos[self._finger_qadr]),
+                            force=float(abs(self.data.actuator_force[self._grip_act])), grasped=gi >= 0,
+                            object=self.cell.sample_body_names[gi] if gi >= 0 else "")
 
     def state(self) -> SceneState:
-        """Scene state for renderers: time, full qpos, and names + poses of all movable bodies."""
+        """Scene state for renderers: the cell's id, full qpos, and names + poses of all movable bodies (base frame).
+        A renderer's copy of the model reproduces the scene from it: set ``qpos`` and run ``mj_kinematics``
+        followed by ``mj_camlight`` (camera poses are computed there), or ``mj_forward``."""
         self._sync()
         d = self.data
-        poses = np.concatenate([d.xpos[self._movable], d.xquat[self._movable]], axis=1)
-        return SceneState(self.time, d.qpos.copy(), self._movable_names, poses)
+        return SceneState(header=_header(self.time), cell=self.cell.id, qpos=d.qpos.copy(),
+                          body_names=list(self._movable_names), positions=d.xpos[self._movable].copy(),
+                          orientations=d.xquat[self._movable].copy())
 
     def truth(self) -> GroundTruth:
         """Ground truth (evaluation only): sample and hole poses, disk angle, all active contacts with forces."""
@@ -904,9 +753,10 @@ class SimRobot:
         return GroundTruth(self.time, self.cell.sample_body_names, sp, self.cell.hole_site_names, hp,
                            disk_angle_of(m, d, self.cell), tuple(contacts))
 
-    def status(self) -> Status:
-        """Mode, whether stopped, and the last stop reason."""
-        return Status(self.time, self._cmd.mode, self._cmd.mode == "stopped", self._reason)
+    def status(self) -> RobotStatus:
+        """Mode, whether stopped, and the last stop reason (the node adds what it knows of commands)."""
+        return RobotStatus(header=_header(self.time, ""), mode=self._cmd.mode, stopped=self._cmd.mode == "stopped",
+                           reason=self._reason)
 
     def warnings(self) -> dict[str, int]:
         """MuJoCo warning counters that are non-zero (empty dict: no warnings)."""

@@ -68,7 +68,7 @@ class Grasp:
 
 
 def _T_tcp_sample(robot: SimRobot) -> np.ndarray:
-    return inv_T(robot.ee_pose().tcp.T()) @ T_from_pose(robot.truth().sample_poses[SAMPLE])
+    return inv_T(robot.ee_pose().tcp.matrix()) @ T_from_pose(robot.truth().sample_poses[SAMPLE])
 
 
 def _tilt_deg(T_tcp_sample: np.ndarray) -> float:
@@ -138,8 +138,8 @@ def _grasp(cell, approach, hold: bool) -> Grasp:
     if hold:
         robot.step(HOLD_STEPS)
         T_held = _T_tcp_sample(robot)
-    return Grasp(approach, stopped_before, grasped_before, gs.object_name if gs.grasped else "", gs.opening,
-                 gs_lift.object_name if gs_lift.grasped else "", robot.status().reason if robot.status().stopped
+    return Grasp(approach, stopped_before, grasped_before, gs.object if gs.grasped else "", gs.opening,
+                 gs_lift.object if gs_lift.grasped else "", robot.status().reason if robot.status().stopped
                  else "", float(sample_rise), float(tcp_rise), p_before, T_ts, T_held, robot.warnings())
 
 

@@ -157,12 +157,12 @@ def test_servo_is_rate_limited(robot, cell):
 
 
 def test_jog_moves_the_tcp_along_the_commanded_axis(robot):
-    T0 = robot.ee_pose().tcp.T()
+    T0 = robot.ee_pose().tcp.matrix()
     for _ in range(10):
         robot.jog([0.0, 0.0, 0.05, 0.0, 0.0, 0.0], frame="tool", dt=0.02)
         robot.step(10)
     robot.step(300)
-    T1 = robot.ee_pose().tcp.T()
+    T1 = robot.ee_pose().tcp.matrix()
     d = T1[:3, 3] - T0[:3, 3]
     assert np.dot(d, T0[:3, 2]) == pytest.approx(0.01, abs=1e-3)
     assert np.linalg.norm(d - np.dot(d, T0[:3, 2]) * T0[:3, 2]) < 5e-4
@@ -203,18 +203,18 @@ def test_jog_runs_at_the_commanded_speed_along_the_axis(robot):
     assert _lateral(P, axis) < 1e-3
     assert (P[-1] - P[0]) @ axis == pytest.approx(0.05, abs=2e-3)
     # tool frame: along the tool's y axis (which does not turn: no angular part) ...
-    T0 = robot.ee_pose().tcp.T()
+    T0 = robot.ee_pose().tcp.matrix()
     robot.jog([0.0, 0.05, 0.0, 0.0, 0.0, 0.0], frame="tool", dt=0.6)
     P, v = _record_tcp(robot, 1000, until=lambda: robot.status().mode != "jog")
     assert np.max(v) < 0.05 * 1.1
     assert _lateral(P, T0[:3, 1]) < 1e-3
     assert (P[-1] - P[0]) @ T0[:3, 1] == pytest.approx(0.03, abs=2e-3)
     # ... and a turn about the tool axis keeps the TCP in place
-    T0 = robot.ee_pose().tcp.T()
+    T0 = robot.ee_pose().tcp.matrix()
     robot.jog([0.0, 0.0, 0.0, 0.0, 0.0, 0.5], frame="tool", dt=1.0)
     P, _ = _record_tcp(robot, 1000, until=lambda: robot.status().mode != "jog")
     robot.step(100)
-    T1 = robot.ee_pose().tcp.T()
+    T1 = robot.ee_pose().tcp.matrix()
     assert np.max(np.linalg.norm(P - P[0], axis=1)) < 1e-3
     np.testing.assert_allclose(log_SO3(T0[:3, :3].T @ T1[:3, :3]), [0, 0, 0.5], atol=5e-3)
 
@@ -302,7 +302,7 @@ def test_gripper_closes_on_a_sample_and_holds_it_when_lifted(robot, cell):
     robot.gripper("close", force=25.0)
     robot.step(500)
     gs = robot.gripper_state()
-    assert gs.grasped and gs.object_name == name
+    assert gs.grasped and gs.object == name
     assert gs.force == pytest.approx(25.0, rel=0.05)
     assert 0.030 < gs.opening < 0.035
     b = robot.model.body(name).id
@@ -377,7 +377,7 @@ def test_sim_and_collision_model_agree_on_free_and_colliding_paths(robot, cell):
 
 
 def test_unexpected_contact_stops_the_robot(robot, cell):
-    T = robot.ee_pose().tcp.T()
+    T = robot.ee_pose().tcp.matrix()
     T_low = T.copy()
     T_low[2, 3] = -0.05  # TCP 5 cm into the table
     res = robot.kinematics.ik(T_low, robot.reference()[0])
@@ -412,16 +412,17 @@ def test_outputs_reproduce_the_scene_in_a_renderer_copy(robot, cell):
     d = mujoco.MjData(m)
     d.qpos[:] = st.qpos
     mujoco.mj_kinematics(m, d)
-    for name, pose in zip(st.body_names, st.body_poses):
+    assert st.cell == cell.id
+    for name, pos, quat in zip(st.body_names, st.positions, st.orientations):
         b = m.body(name).id
-        np.testing.assert_allclose(d.xpos[b], pose[:3], atol=1e-12)
-        np.testing.assert_allclose(d.xquat[b], pose[3:], atol=1e-12)
+        np.testing.assert_allclose(d.xpos[b], pos, atol=1e-12)
+        np.testing.assert_allclose(d.xquat[b], quat, atol=1e-12)
     assert set(cell.sample_body_names) <= set(st.body_names) and cell.disk_body in st.body_names
     js = robot.joint_state()
-    assert js.name == cell.arm_joint_names and js.position.shape == (6,) and np.all(np.isfinite(js.effort))
+    assert tuple(js.name) == cell.arm_joint_names and js.position.shape == (6,) and np.all(np.isfinite(js.effort))
     ee = robot.ee_pose()
-    np.testing.assert_allclose(ee.flange.T(), robot.kinematics.fk(js.position), atol=1e-9)
-    np.testing.assert_allclose(ee.tcp.T(), robot.kinematics.T_base_tcp(js.position), atol=1e-9)
+    np.testing.assert_allclose(ee.flange.matrix(), robot.kinematics.fk(js.position), atol=1e-9)
+    np.testing.assert_allclose(ee.tcp.matrix(), robot.kinematics.T_base_tcp(js.position), atol=1e-9)
     gt = robot.truth()
     assert gt.disk_angle == pytest.approx(cell.disk_angle, abs=1e-6)
     np.testing.assert_allclose(gt.hole_poses[:, :3], cell.hole_poses()[:, :3, 3], atol=1e-6)
@@ -492,26 +493,3 @@ def test_same_commands_same_result(cell):
         r.step(10)
         runs.append(r.state().qpos)
     np.testing.assert_array_equal(runs[0], runs[1])
-
-
-def test_hermite_extremes_match_dense_sampling():
-    from sim.robot import HermiteTrajectory
-
-    rng = np.random.default_rng(4)
-    t = np.cumsum(np.r_[0.0, rng.uniform(0.1, 0.5, size=7)])
-    tr = HermiteTrajectory(t, rng.normal(size=(8, 6)), rng.normal(size=(8, 6)) * 3)
-    ex = tr.extremes()
-    ts = np.linspace(t[0], t[-1], 20001)
-    samples = np.array([tr.evaluate(x) for x in ts[1:-1]], dtype=object)
-    P = np.stack(samples[:, 0]).astype(float)
-    V = np.stack(samples[:, 1]).astype(float)
-    A = np.stack(samples[:, 2]).astype(float)
-    np.testing.assert_allclose(ex["pmax"][0].max(0), P.max(0), atol=1e-5)
-    np.testing.assert_allclose(ex["pmin"][0].min(0), P.min(0), atol=1e-5)
-    np.testing.assert_allclose(ex["vabs"][0].max(0), np.abs(V).max(0), atol=1e-3)
-    np.testing.assert_allclose(ex["aabs"][0].max(0), np.abs(A).max(0), rtol=1e-2)
-    # knots are interpolated exactly
-    for k in range(len(t) - 1):
-        p, v, _ = tr.evaluate(t[k])
-        np.testing.assert_allclose(p, tr.p[k], atol=1e-12)
-        np.testing.assert_allclose(v, tr.v[k], atol=1e-9)
