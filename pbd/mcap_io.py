@@ -76,33 +76,16 @@ SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (
 # ---------------------------------------------------------------- key expressions
 
 @lru_cache(maxsize=4096)
-def _split(s: str) -> tuple[str, ...]:
-    return tuple(s.split("/"))
+def _key_expr(s: str):
+    import zenoh  # here, not at import: the recorder (a node module) imports this module
+
+    return zenoh.KeyExpr(s)
 
 
 def key_matches(pattern: str, key: str) -> bool:
-    """Zenoh-style glob match of a key expression: ``*`` matches exactly one chunk, ``**`` any
-    number of chunks (including none); other chunks match literally. ``pbd/**`` matches ``pbd``."""
-    p, k = _split(pattern), _split(key)
-    # dp over (pattern index, key index); patterns are a few chunks, so this is tiny
-    memo: dict[tuple[int, int], bool] = {}
-
-    def m(i: int, j: int) -> bool:
-        r = memo.get((i, j))
-        if r is not None:
-            return r
-        if i == len(p):
-            r = j == len(k)
-        elif p[i] == "**":
-            r = m(i + 1, j) or (j < len(k) and m(i, j + 1))
-        elif j == len(k):
-            r = False
-        else:
-            r = (p[i] == "*" or p[i] == k[j]) and m(i + 1, j + 1)
-        memo[(i, j)] = r
-        return r
-
-    return m(0, 0)
+    """Whether key expression ``pattern`` matches ``key``, by zenoh's own rules (``KeyExpr.intersects``):
+    ``*`` one chunk, ``**`` any number of chunks (none included), ``$*`` part of a chunk."""
+    return _key_expr(pattern).intersects(_key_expr(key))
 
 
 def cell_pattern(pattern: str) -> str:

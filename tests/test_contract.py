@@ -294,3 +294,37 @@ def test_importing_a_node_module_imports_no_zenoh(type_name):
                        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False", f"{type_name} imports zenoh"
+
+
+# ---------------------------------------------------------------- the house: imports go downwards only
+
+def _imports(path: Path) -> set[str]:
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.ImportFrom) and node.level and path.parent.name:
+            out.add(path.parent.name + "." + (node.module or ""))
+    return out
+
+
+@pytest.mark.parametrize("package,forbidden", [
+    ("schemas", ("pbd", "sim", "nodes", "bench")),
+    ("pbd", ("sim", "nodes", "bench")),
+    ("sim", ("pbd", "nodes", "bench")),
+])
+def test_imports_go_downwards_only(package, forbidden):
+    """schemas at the ground, the runtime and the cell beside each other on it, nodes on top (any import,
+    lazy ones in functions included)."""
+    bad = {f"{p.relative_to(ROOT)}: {m}" for p in (ROOT / package).rglob("*.py") for m in _imports(p)
+           if m.split(".")[0] in forbidden}
+    assert not bad, sorted(bad)
+
+
+def test_the_cell_kinematics_and_mjcf_import_no_circle():
+    for mod in ("kinematics", "mjcf", "motion"):
+        assert not {m for m in _imports(ROOT / "sim" / f"{mod}.py") if m.startswith("sim.cell")}, mod
