@@ -559,10 +559,8 @@ class NodeRunner:
                             publish(oname, m)
                 except FatalError:
                     raise
-                except OutputError as e:
-                    self._defect(e)
-                except Exception:
-                    self._handler_failed(on_message)
+                except Exception as e:
+                    self._handler_failed(on_message, e)
                 t1 = mono()
                 lat(t1 - t)
                 t = t1
@@ -603,13 +601,14 @@ class NodeRunner:
                     self.publish(oname, msg)
         except FatalError:
             raise
-        except OutputError as e:
-            self._defect(e)
-        except Exception:
-            self._handler_failed(fn)
+        except Exception as e:
+            self._handler_failed(fn, e)
         self._latencies.append(time.monotonic() - t)
 
-    def _handler_failed(self, fn):
+    def _handler_failed(self, fn, err: Exception):
+        if isinstance(err, OutputError):  # not a bad message: a bug in the node
+            self._defect(err)
+            return
         self._handler_errors += 1
         now = time.monotonic()
         if now - self._error_log_t > 1.0:  # rate-limited; diagnostics carry the count
