@@ -14,7 +14,7 @@ read up to the last flushed chunk. On close (SIGTERM/SIGINT) the file gets its s
 
 A recorder restarted on the same run folder (the launcher's restart policy) never truncates: it
 continues the run as the next part (``run_001.mcap``, ...), and counts what it missed while down as
-gaps. Failing to write (disk full, ...) raises :class:`pbd.node.FatalError`: the process exits
+gaps. Failing to write (disk full, ...) raises :class:`pbd.contract.FatalError`: the process exits
 non-zero and the pipeline's restart policy or failure applies.
 
 :func:`resolve_run_dir` and :func:`git_revision` are the runtime's one way to name a run folder
