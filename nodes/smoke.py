@@ -1,11 +1,9 @@
-"""Smoke-test nodes: a pose source and a rigid-transform node.
+"""Smoke-test nodes: a pose source and a rigid-transform node, the smallest pipeline that exercises the runtime.
 
-``source`` consumes nothing and produces ``pose`` (pbd.PoseStamped/1): a point
-moving on a circle of ``radius`` m at ``omega`` rad/s in frame ``world``, stamped
-with its own simulated clock (tick count / tick_hz), so its output depends only
-on its parameters. ``transform`` consumes ``pose`` and produces ``pose``: the
-input pose premultiplied by T_<frame>_<input frame> built from ``offset`` (m)
-and ``yaw`` (rad) about z.
+The source's poses move on a circle and are stamped with its own simulated clock (tick count / tick_hz), so what
+it publishes depends only on its parameters and a recorded run replays bit for bit through ``transform``
+(``pbd replay tests/fixtures/smoke.mcap --through transform``). ``pbd describe smoke:SOURCE`` and
+``pbd describe smoke:TRANSFORM`` list the streams and parameters.
 """
 
 from __future__ import annotations

@@ -35,6 +35,7 @@ import dataclasses
 import difflib
 import importlib
 import math
+import numbers
 import os
 import re
 import typing
@@ -573,7 +574,7 @@ def header(stamp, frame_id: str = "") -> Header:
         ns = stamp.stamp_ns
     elif hasattr(stamp, "header"):
         ns = stamp.header.stamp_ns
-    elif isinstance(stamp, int) or type(stamp).__name__.startswith(("int", "uint")):
+    elif isinstance(stamp, numbers.Integral) and not isinstance(stamp, bool):  # int, numpy integers
         ns = int(stamp)
     else:
         raise TypeError(f"header(): stamp must be int ns, a Header or a message with a header, got "
