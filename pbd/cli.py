@@ -30,9 +30,13 @@ def cmd_launch(args):
               "stand in for them (replaying everything would put two publishers on every live stream)",
               file=sys.stderr)
         return 2
+    # the switches sinks may answer to (NodeSpec.switch): None leaves them out, a value is theirs to read
+    switches = {"record": None} if args.no_record else {}
+    if args.rerun:
+        switches["rerun"] = None if args.rerun == "none" else args.rerun
     try:
-        return launch(p, duration=args.duration, record_dir=args.record, record=not args.no_record,
-                      rerun=args.rerun, replay=args.replay, replace=replace)
+        return launch(p, duration=args.duration, record_dir=args.record, switches=switches, replay=args.replay,
+                      replace=replace)
     except ValueError as e:
         print(f"pbd launch: {e}", file=sys.stderr)
         return 2
@@ -151,8 +155,9 @@ def main(argv=None):
     a.add_argument("--only", metavar="N1,N2")
     g = a.add_mutually_exclusive_group()
     g.add_argument("--record", metavar="DIR", help="run directory (default recordings/<pipeline>/<timestamp>)")
-    g.add_argument("--no-record", action="store_true")
-    a.add_argument("--rerun", choices=["save", "serve", "none"])
+    g.add_argument("--no-record", action="store_true", help="leave out the nodes whose spec's switch is 'record'")
+    a.add_argument("--rerun", choices=["save", "serve", "none"],
+                   help="the mode of the nodes whose spec's switch is 'rerun' (none: leave them out)")
     a.add_argument("--replay", metavar="RUN.mcap")
     a.add_argument("--replace", metavar="N1,N2", help="with --replay: recorded outputs stand in for these nodes")
     a.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -169,7 +174,7 @@ def main(argv=None):
     a.set_defaults(fn=cmd_graph)
 
     a = sub.add_parser("describe", help="a node type's inputs, outputs and parameters, from its spec")
-    a.add_argument("type", help="node type as a pipeline names it (sim_robot, smoke:SOURCE, recorder, ...)")
+    a.add_argument("type", help="node type as a pipeline names it (smoke:SOURCE, recorder, module:ATTR, ...)")
     a.set_defaults(fn=cmd_describe)
 
     a = sub.add_parser("info", help="streams, counts, rates and duration of a recording")

@@ -26,6 +26,12 @@ choices, bounds). The pipeline's values are checked against it by ``pbd check``:
 
 A node that declares ``needs_cell=True`` gets ``self.cell`` (before its ``__init__`` runs), built from the
 pipeline's ``cell:`` section by the one function registered with :func:`set_cell_builder`.
+
+A node that needs to know about the run (its folder, the pipeline's text, the code's revision: sinks do) lists the
+items of :class:`RunContext` it needs, ``NodeSpec(run_context=("run_dir", "pipeline"))``, and gets them as
+``self.run``; a node that lists none gets ``self.run = None``. Nothing reaches a node by the name of a parameter.
+A sink (it reads every stream, ``**``, or says ``sink=True``) starts first and stops last; ``switch`` names the
+``pbd launch`` option that can leave it out of a run or hand it a value (``self.run.switch``).
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from schemas import Header
 
 __all__ = [
     "FatalError", "Input", "Logic", "NodeSpec", "NoParams", "Output", "OutputError", "ParamError", "ParamField",
-    "RateGate", "RawSample", "add_bench", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
+    "RateGate", "RawSample", "RunContext", "add_bench", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
     "set_cell_builder", "to_ns",
 ]
 
@@ -254,6 +260,29 @@ class RawSample:
     recv_wall_ns: int
 
 
+# ---------------------------------------------------------------- the run
+
+@dataclasses.dataclass(frozen=True)
+class RunContext:
+    """What ``pbd launch`` knows of the run. A node gets the items its spec lists in ``run_context`` (those it
+    does not list keep these empty defaults, as they do outside a launch: tests, replay)."""
+
+    run_dir: str = ""  # the run folder (absolute) that every sink of the run writes to
+    pipeline: str = ""  # the pipeline's name
+    pipeline_yaml: str = ""  # the text of the pipeline file
+    git_rev: str = ""  # revision of the code that runs ('' = not known)
+    params_json: str = ""  # every node's parameters as the run uses them (defaults resolved, --set applied), JSON
+    switch: str = ""  # the value ``pbd launch`` gave the option named by the spec's ``switch`` ('' = none given)
+
+    @classmethod
+    def items(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def only(self, items: Iterable[str]) -> RunContext:
+        """This context with the items not in ``items`` left empty."""
+        return RunContext(**{k: getattr(self, k) for k in items})
+
+
 # ---------------------------------------------------------------- logic
 
 class FatalError(RuntimeError):
@@ -275,14 +304,16 @@ class Logic:
 
     ``on_<input>(msg)`` per input (else ``on_message(input, msg)``), ``on_tick()`` (at the spec's ``tick_hz``),
     ``on_stale(input)``, ``close()``; each returns an iterable of ``(output, message)`` or None.
-    ``self.params`` (the params dataclass), ``self.cell`` (when the spec ``needs_cell``), ``self.node_name``
-    and ``self.cell_name`` are set before ``__init__`` runs.
+    ``self.params`` (the params dataclass), ``self.cell`` (when the spec ``needs_cell``), ``self.run`` (a
+    :class:`RunContext`, when the spec lists ``run_context`` items), ``self.node_name`` and ``self.cell_name``
+    are set before ``__init__`` runs.
     """
 
     spec: NodeSpec | None = None
     node_name = ""  # the instance name and cell name
     cell_name = ""
     cell: Any = None
+    run: RunContext | None = None
 
     def __init__(self, params):
         self.params = params
@@ -452,6 +483,10 @@ class NodeSpec:
     ``role`` (DESIGN rule 6): "" ordinary, "renderer" may read privileged outputs, "evaluator" also truth
     (a sink, an input on "**", may read everything). ``needs_cell``: True gives the logic ``self.cell``;
     "optional" gives it only when the pipeline describes a cell (a ``cell:`` mapping), else None.
+    ``sink``: the node subscribes to every stream of the cell (an input on "**" makes it one anyway): it starts
+    first and stops last, and may read everything. ``switch``: the ``pbd launch`` option that governs the node
+    ("record": ``--no-record`` leaves it out; "rerun": ``--rerun none`` leaves it out, ``--rerun MODE`` hands it
+    MODE as ``self.run.switch``). ``run_context``: the :class:`RunContext` items the node gets as ``self.run``.
     """
 
     name: str
@@ -463,6 +498,9 @@ class NodeSpec:
     tick_catch_up_s: float = 0.0
     role: str = ""
     needs_cell: bool | str = False
+    sink: bool = False
+    switch: str = ""
+    run_context: tuple[str, ...] = ()
     doc: str = ""
 
     ROLES = ("", "renderer", "evaluator")
@@ -480,6 +518,14 @@ class NodeSpec:
             raise ValueError(f"{where}: role must be one of {self.ROLES}, got {self.role!r}")
         if self.needs_cell not in (False, True, "optional"):
             raise ValueError(f"{where}: needs_cell must be False, True or 'optional', got {self.needs_cell!r}")
+        object.__setattr__(self, "sink", bool(self.sink) or any(i.source == "**" for i in self.inputs.values()))
+        object.__setattr__(self, "run_context", tuple(self.run_context))
+        unknown = [k for k in self.run_context if k not in RunContext.items()]
+        if unknown:
+            raise ValueError(f"{where}: run_context {unknown} are not items of the run; they are: "
+                             f"{', '.join(RunContext.items())}")
+        if "switch" in self.run_context and not self.switch:
+            raise ValueError(f"{where}: run_context lists 'switch' but the spec names no switch")
         known = {handler_name(i) for i in self.inputs} | {"on_message", "on_tick", "on_stale"}
         for attr in dir(self.logic):  # a misspelt handler would never be called
             if attr.startswith("on_") and attr not in known and callable(getattr(self.logic, attr)):
@@ -495,22 +541,22 @@ class NodeSpec:
 
     param_fields: dict[str, ParamField] = dataclasses.field(init=False, repr=False, compare=False, default=None)
 
-    @property
-    def sink(self) -> bool:
-        """A sink (recorder, mirror) subscribes to every stream of the cell: it starts first and stops last."""
-        return any(i.source == "**" for i in self.inputs.values())
-
     def make_params(self, values: dict | None = None, where: str = ""):
         """The params dataclass from ``values``; ParamError names each bad key."""
         return make_params(self.params, values, where)
 
-    def make_logic(self, values: dict | None = None, cell=None, *, node_name: str = "", cell_name: str = ""):
+    def make_logic(self, values: dict | None = None, cell=None, *, node_name: str = "", cell_name: str = "",
+                   run: RunContext | dict | None = None):
         """The logic, without a bus. ``values``: parameter values (or an instance of the params dataclass);
         ``cell``: a built cell, or a ``cell:`` section (dict/str) to build it from, or None (the default
-        cell when ``needs_cell`` is True; none when "optional")."""
+        cell when ``needs_cell`` is True; none when "optional"); ``run``: the run's context (a RunContext or
+        a dict of its items), of which the logic gets the items its spec lists (none listed: ``run`` None)."""
         params = values if isinstance(values, self.params) else self.make_params(values)
         logic = self.logic.__new__(self.logic)
         logic.spec, logic.node_name, logic.cell_name = self, node_name or self.name, cell_name
+        if self.run_context:
+            run = run if isinstance(run, RunContext) else RunContext(**(run or {}))
+            logic.run = run.only(self.run_context)
         if self.needs_cell:
             if cell is None or isinstance(cell, (dict, str)):  # a section (or just a name): build it
                 cell = build_cell(cell) if self.needs_cell is True or isinstance(cell, dict) else None
@@ -527,6 +573,8 @@ class NodeSpec:
         if first:
             lines.append("  " + first.splitlines()[0])
         flags = [f"role: {self.role}" if self.role else "", "sink" if self.sink else "",
+                 f"switch: {self.switch}" if self.switch else "",
+                 f"run context: {', '.join(self.run_context)}" if self.run_context else "",
                  f"needs the cell{' (optional)' if self.needs_cell == 'optional' else ''}" if self.needs_cell else "",
                  f"tick {self.tick_hz:g} Hz" if self.tick_hz else ""]
         if any(flags):

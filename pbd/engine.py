@@ -148,9 +148,11 @@ class NodeRunner:
     ALL_QUEUE = 1024  # messages a never-drop input queues (beyond one batch) before its receiver holds zenoh back
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
-                 inputs: dict[str, str] | None = None, endpoint: str | None = None, cell_section=None):
+                 inputs: dict[str, str] | None = None, endpoint: str | None = None, cell_section=None,
+                 run: dict | None = None):
         """``cell``: the cell's name (keys ``pbd/<cell>/...``); ``cell_section``: the pipeline's ``cell:``
-        section, from which the logic's cell is built when the spec needs it."""
+        section, from which the logic's cell is built when the spec needs it; ``run``: the run context items
+        the spec lists (:class:`pbd.contract.RunContext`)."""
         import zenoh
 
         self.spec, self.name, self.cell = spec, name, cell
@@ -224,7 +226,7 @@ class NodeRunner:
                                                  daemon=True, name=f"rx:{st.name}"))
         self._input_list = list(self.inputs.values())
         self.logic = spec.make_logic(self.params, cell=cell_section if cell_section is not None else cell,
-                                     node_name=name, cell_name=cell)
+                                     node_name=name, cell_name=cell, run=run)
         for st in self._input_list:
             st.handle = self._make_handle(st)
         for t in self._rx:
@@ -728,7 +730,7 @@ CONFIG_ENV = "PBD_NODE_CONFIG"
 
 def main(argv=None):
     """Entry point of a node process: ``python -m pbd.engine`` with $PBD_NODE_CONFIG
-    (JSON: type, name, cell, cell_section, params, inputs) set by the launcher."""
+    (JSON: type, name, cell, cell_section, params, inputs, run) set by the launcher."""
     from .pipeline import load_spec
 
     cfg = json.loads(os.environ[CONFIG_ENV])
@@ -746,7 +748,7 @@ def main(argv=None):
     signal.signal(signal.SIGINT, on_signal)
     spec = load_spec(cfg["type"])
     runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"),
-                        cell_section=cfg.get("cell_section"))
+                        cell_section=cfg.get("cell_section"), run=cfg.get("run"))
     if stop_requested.is_set():
         runner.stop()
     try:

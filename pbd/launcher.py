@@ -4,9 +4,12 @@ The launcher opens an in-process Zenoh router listening on 127.0.0.1 only
 (multicast scouting off; a free port unless the pipeline names one), starts
 each node with ``python -m pbd.engine``, prefixes its log lines with its name,
 waits for its liveliness token, applies its restart policy, and on Ctrl-C or
-SIGTERM stops producers first and sinks (recorder, rerun mirror) last: SIGTERM,
+SIGTERM stops producers first and sinks (``NodeSpec.sink``) last: SIGTERM,
 then SIGKILL after the node's stop timeout. Children die with the launcher
 (PR_SET_PDEATHSIG), so nothing is orphaned even by ``kill -9`` of the launcher.
+
+The launcher knows no node type: a node gets the run context items its spec lists (``NodeSpec.run_context``),
+and ``switches`` (``pbd launch --no-record``, ``--rerun MODE``) reach the nodes whose spec names the switch.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import threading
 import time
 
 from . import bus, engine
+from .contract import RunContext
 from .pipeline import NodeConfig, Pipeline
 
 try:  # resolved here, at import: after fork() in a threaded parent the child must not dlopen
@@ -49,9 +53,11 @@ class _Child:
 
 
 class Launcher:
-    def __init__(self, pipeline: Pipeline, record_dir: str | None = None, record: bool = True,
-                 rerun: str | None = None, replay: str | None = None, replace: list[str] | None = None,
-                 out=None, quiet: bool = False):
+    def __init__(self, pipeline: Pipeline, record_dir: str | None = None, switches: dict | None = None,
+                 replay: str | None = None, replace: list[str] | None = None, out=None, quiet: bool = False):
+        """``record_dir``: the run folder (default: a new one under recordings/<pipeline>/). ``switches``:
+        switch -> value; a node whose spec's ``switch`` is set to None is left out of the run, a string
+        value reaches it as ``self.run.switch``."""
         self.p = pipeline
         self.out = out or sys.stdout
         self.quiet = quiet
@@ -60,13 +66,9 @@ class Launcher:
         self.alive: set[str] = set()
         self.exit_code = 0
         self.reason = ""
-        nodes = dict(pipeline.nodes)
-        # the runtime's own sinks, by their spec's name (whatever type string the pipeline used)
-        recorder_name, mirror_name = "recorder", "rerun_mirror"
-        if not record:
-            nodes = {k: v for k, v in nodes.items() if v.spec.name != recorder_name}
-        if rerun == "none":
-            nodes = {k: v for k, v in nodes.items() if v.spec.name != mirror_name}
+        switches = dict(switches or {})
+        nodes = {k: v for k, v in pipeline.nodes.items()
+                 if not (v.spec.switch in switches and switches[v.spec.switch] is None)}
         self.replace = list(replace or [])
         for r in self.replace:
             if r not in nodes:
@@ -74,22 +76,21 @@ class Launcher:
             del nodes[r]
         self.replay_path = replay
         from .pipeline import repo_root
-        from .recorder import git_revision, resolve_run_dir
+        from .runs import git_revision, resolve_run_dir
 
         has_sinks = any(n.spec.sink for n in nodes.values())
         # one run folder for all sinks; a new one (never an existing run) unless --record names it
         self.run_dir = str(resolve_run_dir(record_dir or "", pipeline.name, create=has_sinks))
-        run = {  # a node that declares a parameter of one of these names gets the run's value
-            "run_dir": self.run_dir, "pipeline": pipeline.name, "pipeline_yaml": pipeline.text,
-            "git_rev": git_revision(repo_root()),
+        run = RunContext(
+            run_dir=self.run_dir, pipeline=pipeline.name, pipeline_yaml=pipeline.text,
+            git_rev=git_revision(repo_root()),
             # every node's parameters as the run used them: defaults resolved, --set applied
-            "params_json": json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
-                                       for k, v in pipeline.nodes.items()}, default=str),
-        }
-        for n in nodes.values():
-            n.params.update({k: v for k, v in run.items() if k in n.spec.param_fields})
-            if n.spec.name == mirror_name and rerun:
-                n.params["mode"] = rerun
+            params_json=json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
+                                    for k, v in pipeline.nodes.items()}, default=str))
+        self.runs = {}  # each node: the items its spec lists, and nothing else
+        for k, v in nodes.items():
+            mine = dataclasses.replace(run, switch=switches.get(v.spec.switch) or "")
+            self.runs[k] = {i: getattr(mine, i) for i in v.spec.run_context}
         self.children = {k: _Child(v) for k, v in nodes.items()}
         self.router: bus.Router | None = None
         self._replayer = None
@@ -108,6 +109,12 @@ class Launcher:
         stream.close()
 
     # ---------------------------------------------------------------- processes
+    def node_config(self, name: str) -> dict:
+        """What node ``name``'s process is told (``$PBD_NODE_CONFIG``, read by :func:`pbd.engine.main`)."""
+        cfg = self.children[name].cfg
+        return {"type": cfg.type, "name": cfg.name, "cell": self.p.cell, "cell_section": self.p.cell_section,
+                "params": cfg.params, "inputs": cfg.inputs, "run": self.runs[name]}
+
     def _spawn(self, child: _Child):
         cfg = child.cfg
         env = dict(os.environ)
@@ -115,9 +122,7 @@ class Launcher:
         env[bus.CELL_ENV] = self.p.cell
         env["PYTHONUNBUFFERED"] = "1"
         env.setdefault("MUJOCO_GL", "egl")
-        env[engine.CONFIG_ENV] = json.dumps({"type": cfg.type, "name": cfg.name, "cell": self.p.cell,
-                                               "cell_section": self.p.cell_section,
-                                               "params": cfg.params, "inputs": cfg.inputs})
+        env[engine.CONFIG_ENV] = json.dumps(self.node_config(cfg.name))
         from .pipeline import repo_root
 
         root = repo_root()

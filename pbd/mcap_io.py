@@ -4,9 +4,9 @@ Pure file code: no Zenoh, no wall clock (the caller supplies every time stamp).
 
 Layout of a file written by :class:`McapRunWriter`:
 
-* one channel per key expression (topic = the key, e.g. ``pbd/cell/sim_robot/joint_states``),
-  message encoding ``msgpack``, channel metadata ``{"pbd_type": "pbd.JointState/1"}``;
-* the schema of each message type embedded once per file: name ``pbd.JointState/1``, encoding
+* one channel per key expression (topic = the key, e.g. ``pbd/smoke/source/pose``),
+  message encoding ``msgpack``, channel metadata ``{"pbd_type": "pbd.PoseStamped/1"}``;
+* the schema of each message type embedded once per file: name ``pbd.PoseStamped/1``, encoding
   ``jsonschema``, data ``json.dumps(schemas.json_schema(cls))``. A payload whose type this build
   does not know (or that has no type) gets no schema (schema id 0);
 * per message: ``log_time`` = receive wall time (ns since the Unix epoch), ``publish_time`` = the
@@ -90,7 +90,7 @@ def key_matches(pattern: str, key: str) -> bool:
 
 def cell_pattern(pattern: str) -> str:
     """A pattern not starting with ``pbd/`` is relative to the cell:
-    ``sim_robot/truth/**`` -> ``pbd/*/sim_robot/truth/**``; ``**`` stays ``**``."""
+    ``source/truth/**`` -> ``pbd/*/source/truth/**``; ``**`` stays ``**``."""
     return pattern if pattern.startswith("pbd/") or pattern == "**" else "pbd/*/" + pattern
 
 
@@ -493,7 +493,7 @@ class McapRunWriter:
 
 class McapMessage(NamedTuple):
     key: str
-    schema_name: str  # "pbd.JointState/1", or the channel's pbd_type, or ""
+    schema_name: str  # "pbd.PoseStamped/1", or the channel's pbd_type, or ""
     payload: bytes
     log_time_ns: int
     publish_time_ns: int

@@ -7,7 +7,7 @@ A pipeline YAML::
     router: {port: 0}           # 0: a free port on 127.0.0.1
     nodes:
       source:                   # node instance name (the <node> of its keys)
-        type: smoke:SOURCE      # builtin, nodes.<type>, or module:ATTR
+        type: smoke:SOURCE      # <type> of a node package (nodes.<type>) or of pbd, or module:ATTR
         params: {tick_hz: 50}
         restart: on-failure     # never | on-failure
         max_restarts: 3
@@ -33,19 +33,17 @@ import yaml
 
 from .contract import NodeSpec, ParamError, cell_section, import_node_packages, node_packages
 
-BUILTIN = {
-    "recorder": "pbd.recorder:NODE",
-    "rerun_mirror": "pbd.rerun_mirror:NODE",
-}
+RUNTIME_NODES = __package__  # the runtime's own node modules (its sinks), searched after the node packages
+
+
 def load_spec(type_name: str) -> NodeSpec:
-    """Node type -> NodeSpec: a builtin name, ``name`` (``<package>.name``'s NODE, for each package of
-    :func:`node_packages`), ``name:ATTR``, or an absolute ``module[:ATTR]``. The node packages are imported
-    first, so that what they register holds for builtins and absolute modules too."""
+    """Node type -> NodeSpec: ``name`` (``<package>.name``'s NODE, for each package of :func:`node_packages`,
+    then the runtime's own), ``name:ATTR``, or an absolute ``module[:ATTR]``. The node packages are imported
+    first, so that what they register holds for the runtime's nodes and absolute modules too."""
     import_node_packages()
-    target = BUILTIN.get(type_name, type_name)
-    mod, _, attr = target.partition(":")
+    mod, _, attr = type_name.partition(":")
     m = None
-    tried = [f"{pkg}.{mod}" for pkg in node_packages()] + [mod] if "." not in mod else [mod]
+    tried = [f"{pkg}.{mod}" for pkg in (*node_packages(), RUNTIME_NODES)] + [mod] if "." not in mod else [mod]
     for cand in tried:
         try:
             m = importlib.import_module(cand)

@@ -17,8 +17,8 @@ continues the run as the next part (``run_001.mcap``, ...), and counts what it m
 gaps. Failing to write (disk full, ...) raises :class:`pbd.contract.FatalError`: the process exits
 non-zero and the pipeline's restart policy or failure applies.
 
-:func:`resolve_run_dir` and :func:`git_revision` are the runtime's one way to name a run folder
-and to read the revision; the launcher uses them too.
+The run folder, the pipeline, its text, the resolved parameters of every node and the code's revision come
+from the run's context (``self.run``, see :class:`pbd.contract.RunContext`); :mod:`pbd.runs` names run folders.
 
 :func:`bench.recording.bench_writer` measures the sustained write rate of the MCAP layer alone on a
 depth-camera like load; it chose the defaults below.
@@ -30,7 +30,6 @@ import dataclasses
 import json
 import logging
 import os
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -42,10 +41,10 @@ from schemas import Diagnostics, Header, StreamStats
 
 from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_files
 from .contract import FatalError, Input, Logic, NodeSpec, Output, param
+from .runs import RUN_DIR_ENV, git_revision, resolve_run_dir, utc_stamp  # noqa: F401 (RUN_DIR_ENV: re-exported)
 
 log = logging.getLogger("pbd.recorder")
 
-RUN_DIR_ENV = "PBD_RUN_DIR"  # the launcher may set it so that recorder and rerun_mirror share a run dir
 TICK_HZ = 10.0
 STATS_PERIOD_S = 1.0
 # Chosen with bench_writer() on the 2-core target (30 Hz depth + cloud + small streams = 61 MB/s):
@@ -58,72 +57,12 @@ DEFAULT_COMPRESSION = "lz4"
 DEFAULT_CHUNK_BYTES = 4 * MiB
 
 
-RUN_STAMP_FORMAT = "%Y%m%dT%H%M%SZ"
-
-
-def utc_stamp(wall_ns: int) -> str:
-    """``YYYYmmddTHHMMSSZ`` of a wall time in ns (UTC): the name of a run folder."""
-    return time.strftime(RUN_STAMP_FORMAT, time.gmtime(wall_ns * 1e-9))
-
-
-def resolve_run_dir(run_dir: str | os.PathLike = "", pipeline: str = "default",
-                    root: str | os.PathLike = "recordings", create: bool = True,
-                    wall_ns: int | None = None) -> Path:
-    """The run folder, as an absolute path: ``run_dir`` if given, else $PBD_RUN_DIR if set (both
-    used as they are: a restarted sink must find its run), else a new folder
-    ``<root>/<pipeline>/<UTC timestamp>`` (:func:`utc_stamp` of ``wall_ns``, default now), with
-    ``-1``, ``-2`` ... appended while that name is taken, so an existing folder is never returned.
-    ``create``: make the folder (a new one is claimed atomically with ``mkdir``, so two runs
-    started in the same second get two folders); with ``create=False`` the new name is only
-    checked against what exists now. Reading the wall clock here is the runtime's job (it names the run)."""
-    given = run_dir or os.environ.get(RUN_DIR_ENV, "")
-    if given:
-        p = Path(given).absolute()
-        if create:
-            p.mkdir(parents=True, exist_ok=True)
-        return p
-    base = (Path(root) / (pipeline or "default") / utc_stamp(time.time_ns() if wall_ns is None else wall_ns)).absolute()
-    p, i = base, 0
-    while True:
-        if create:
-            base.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                p.mkdir()
-                return p
-            except FileExistsError:
-                pass
-        elif not p.exists():
-            return p
-        i += 1
-        p = base.with_name(f"{base.name}-{i}")
-
-
-def git_revision(where: str | os.PathLike | None = None) -> str:
-    """``<sha>`` of HEAD (``<sha>-dirty`` with uncommitted changes to tracked files) of the git
-    repository holding ``where`` (default: this package), or "unknown" (no git, not a repository)."""
-    where = str(where or Path(__file__).resolve().parent)
-    try:
-        rev = subprocess.run(["git", "-C", where, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        if rev.returncode != 0 or not rev.stdout.strip():
-            return "unknown"
-        dirty = subprocess.run(["git", "-C", where, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return rev.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 @dataclasses.dataclass(frozen=True)
 class RecorderParams:
-    run_dir: str = param("", doc=f"run folder; '' = ${RUN_DIR_ENV} or recordings/<pipeline>/<UTC timestamp>/")
-    pipeline: str = param("default", doc="pipeline name (folder name and metadata)")
-    pipeline_yaml: str = param("", doc="the pipeline YAML text, stored in the 'pbd' metadata record")
-    params_json: str = param("", doc="resolved parameters of every node as JSON, stored as metadata 'params'")
-    git_rev: str = param("", doc="git revision to store; '' = detect from the repository (or 'unknown')")
     include: list[str] = param(["**"], doc="key globs to record (* one chunk, ** any); relative ones are under "
                                            "pbd/<cell>/")
-    exclude: list[str] = param([], doc="key globs not to record, e.g. ['sim_robot/truth/**'] (the sim's ground "
-                                       "truth)")
+    exclude: list[str] = param([], doc="key globs not to record, e.g. ['<node>/truth/**'] (a "
+                                       "simulator's ground truth)")
     compression: str = param(DEFAULT_COMPRESSION, doc="chunk compression", choices=tuple(COMPRESSIONS))
     chunk_bytes: int = param(DEFAULT_CHUNK_BYTES, unit="B", doc="uncompressed chunk size", gt=0)
     split_bytes: int = param(0, unit="B", doc="start run_001.mcap, ... once a file holds this many bytes (0 = never)",
@@ -136,15 +75,15 @@ class RecorderParams:
 class Recorder(Logic):
     def __init__(self, params: RecorderParams):
         super().__init__(params)
-        p = params
-        self.run_dir = resolve_run_dir(p.run_dir, p.pipeline)
-        meta = {
-            "pipeline": p.pipeline,
-            "pipeline_yaml": p.pipeline_yaml,
-            "params": p.params_json or "{}",
-            "git_rev": p.git_rev or git_revision(),
+        p, run = params, self.run
+        self.run_dir = resolve_run_dir(run.run_dir, run.pipeline or "default")
+        meta = {  # '' run items: the run folder as resolve_run_dir names it, the revision detected here
+            "pipeline": run.pipeline or "default",
+            "pipeline_yaml": run.pipeline_yaml,
+            "params": run.params_json or "{}",
+            "git_rev": run.git_rev or git_revision(),
             "run_id": self.run_dir.name,
-            "recorder_params": json.dumps({k: v for k, v in dataclasses.asdict(p).items() if k not in ("pipeline_yaml", "params_json")}),
+            "recorder_params": json.dumps(dataclasses.asdict(p)),
             "started_utc": utc_stamp(time.time_ns()),
         }
         self.writer = McapRunWriter(self.run_dir / "run.mcap", meta, compression=p.compression,
@@ -271,5 +210,6 @@ NODE = NodeSpec(
     doc="Records every stream of the cell to <run_dir>/run.mcap (MCAP, msgpack messages, JSON schemas).",
     inputs={"streams": Input(None, source="**", policy="all", doc="every stream of the cell, raw")},
     outputs={"stats": Output(Diagnostics, doc="per recorded key: messages written (received) and gaps")},
-    tick_hz=TICK_HZ, params=RecorderParams,
+    tick_hz=TICK_HZ, params=RecorderParams, switch="record",
+    run_context=("run_dir", "pipeline", "pipeline_yaml", "params_json", "git_rev"),
 )

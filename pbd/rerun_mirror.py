@@ -59,7 +59,7 @@ from schemas.geometry import quat_to_mat
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
 from .contract import Input, Logic, NodeSpec, build_cell, param, rerun_mappings
-from .recorder import resolve_run_dir
+from .runs import resolve_run_dir
 
 log = logging.getLogger("pbd.rerun_mirror")
 
@@ -437,20 +437,22 @@ def rate_capped(type_name: str | None) -> bool:
     return cls in MAPPERS and cls not in TEXT_TYPES
 
 
+MODES = ("save", "serve", "none")
+
+
 @dataclasses.dataclass(frozen=True)
 class RerunMirrorParams:
-    mode: str = param("save", doc="save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
-                      choices=("save", "serve", "none"))
-    run_dir: str = param("", doc="run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/")
-    pipeline: str = param("default", doc="pipeline name (run folder)")
-    path: str = param("", doc="explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)")
+    mode: str = param("save", doc="save: write run.rrd in the run folder; serve: loopback gRPC + web viewer; "
+                                  "none: off (pbd launch --rerun MODE overrides it)", choices=MODES)
+    path: str = param("", doc="explicit .rrd path for save (instead of the run folder's; if it exists, "
+                              "<stem>_001.rrd ...)")
     grpc_port: int = param(9876, unit="1", doc="serve: gRPC port on 127.0.0.1", ge=0, le=65535)
     web_port: int = param(9090, unit="1", doc="serve: web viewer port on 127.0.0.1 (0 = no web viewer)", ge=0,
                           le=65535)
     memory_limit: str = param("25%", doc="serve: memory the gRPC server buffers for late viewers ('25%', '1GB')")
     include: list[str] = param(["**"], doc="key globs to mirror; relative ones are under pbd/<cell>/")
-    exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground "
-                                       "truth)")
+    exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['<node>/truth/**'] (a "
+                                       "simulator's ground truth)")
     max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time (0 = every message; never on text types "
                                               "or unstamped samples); the MCAP keeps everything", ge=0)
     scene: bool = param(True, doc="log the cell's static scene once, when the pipeline describes a cell")
@@ -463,7 +465,10 @@ class RerunMirrorParams:
 class RerunMirror(Logic):
     def __init__(self, params: RerunMirrorParams):
         super().__init__(params)
-        p = params
+        p, run = params, self.run
+        self.mode = run.switch or p.mode  # pbd launch --rerun MODE, else the pipeline's
+        if self.mode not in MODES:
+            raise ValueError(f"rerun mirror: mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
         self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
         self._last_stamp: dict[str, int] = {}
@@ -471,10 +476,10 @@ class RerunMirror(Logic):
         self.rec = None
         self.mirror = None
         self.target = ""
-        if p.mode == "none":
+        if self.mode == "none":
             return
-        if p.mode == "save":
-            wanted = Path(p.path) if p.path else resolve_run_dir(p.run_dir, p.pipeline) / "run.rrd"
+        if self.mode == "save":
+            wanted = Path(p.path) if p.path else resolve_run_dir(run.run_dir, run.pipeline or "default") / "run.rrd"
             path = new_rrd_path(wanted)
             if path != wanted:
                 log.warning("rerun mirror: %s exists (a restart?); writing %s", wanted, path.name)
@@ -495,7 +500,7 @@ class RerunMirror(Logic):
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
         self._scene_done = not p.scene or self.cell is None
-        log.info("rerun mirror: %s %s", p.mode, self.target)
+        log.info("rerun mirror: %s %s", self.mode, self.target)
 
     def _log_scene(self):
         self._scene_done = True
@@ -539,5 +544,5 @@ NODE = NodeSpec(
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
                                  "the cell (and a busy stream never pushes out a quiet one's messages)")},
-    params=RerunMirrorParams,
+    params=RerunMirrorParams, switch="rerun", run_context=("run_dir", "pipeline", "switch"),
 )

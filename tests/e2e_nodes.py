@@ -3,7 +3,7 @@
 import dataclasses
 
 from pbd.contract import FatalError, Input, Logic, NodeSpec, Output, param
-from schemas import Header, PoseArray, Scalar, SceneState
+from schemas import Header, PoseArray, PoseStamped, Scalar, SceneState
 
 
 class Crasher(Logic):
@@ -54,3 +54,21 @@ class StubbornParams:
 
 
 STUBBORN = NodeSpec(name="stubborn", logic=_Stubborn, params=StubbornParams)
+
+
+class _Tap(Logic):
+    """Logs the run context it was given (the launcher's output shows it)."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        import logging
+
+        logging.getLogger("tap").info("run context: %s", dataclasses.asdict(self.run))
+
+    def on_pose(self, msg):
+        return None
+
+
+# a sink by declaration (it reads one stream, not "**"), whatever its name; governed by the switch "tap"
+TAP = NodeSpec(name="tap", logic=_Tap, inputs={"pose": Input(PoseStamped, source="source/pose")}, sink=True,
+               switch="tap", run_context=("run_dir", "pipeline", "switch"))

@@ -16,7 +16,7 @@ import nodes
 from pbd import bus
 from pbd.contract import (Input, Logic, NodeSpec, Output, OutputError, ParamError, RateGate, header, param,
                           to_ns)
-from pbd.pipeline import BUILTIN, PipelineError, load, load_spec
+from pbd.pipeline import PipelineError, load, load_spec
 from schemas import Header, Log, PoseStamped, Scalar
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,18 +220,46 @@ def test_header_stamps_from_ns_a_header_or_a_message():
         header(0.5)
 
 
+# ---------------------------------------------------------------- the run context
+
+class _Quiet(Logic):
+    pass
+
+
+def test_a_node_gets_the_run_context_items_it_declares_and_one_that_declares_none_gets_nothing():
+    from pbd.contract import RunContext
+
+    run = RunContext(run_dir="/runs/a", pipeline="p", pipeline_yaml="name: p", git_rev="abc", params_json="{}")
+    asks = NodeSpec(name="asks", logic=_Quiet, run_context=("run_dir", "git_rev"))
+    got = asks.make_logic({}, run=run).run
+    assert got == RunContext(run_dir="/runs/a", git_rev="abc")  # the rest stays empty
+    assert asks.make_logic({}, run={"run_dir": "/runs/b"}).run.run_dir == "/runs/b"
+    assert asks.make_logic({}).run == RunContext()  # outside a launch: empty items
+    assert NodeSpec(name="quiet", logic=_Quiet).make_logic({}, run=run).run is None
+    with pytest.raises(ValueError, match="run_context \\['run_folder'\\] are not items of the run"):
+        NodeSpec(name="typo", logic=_Quiet, run_context=("run_folder",))
+    with pytest.raises(ValueError, match="names no switch"):
+        NodeSpec(name="noswitch", logic=_Quiet, run_context=("switch",))
+    # a sink: by reading every stream, or by saying so
+    assert NodeSpec(name="all", logic=Gain, inputs={"value": Input(Scalar, source="**")}).sink
+    assert NodeSpec(name="says", logic=_Quiet, sink=True).sink and not NodeSpec(name="q", logic=_Quiet).sink
+
+
 # ---------------------------------------------------------------- describe, every node type
 
 def node_types() -> list[str]:
-    """Every node type there is: the builtins and each NodeSpec of each module of the nodes package."""
+    """Every node type there is: each NodeSpec of each module of the nodes package and of the runtime's."""
     import importlib
 
-    types = sorted(BUILTIN)
-    for mod in pkgutil.walk_packages(nodes.__path__, "nodes."):
-        m = importlib.import_module(mod.name)
-        for attr, v in vars(m).items():
-            if isinstance(v, NodeSpec) and v.logic.__module__ == m.__name__:
-                types.append(mod.name.removeprefix("nodes.") + ("" if attr == "NODE" else f":{attr}"))
+    import pbd
+
+    types = []
+    for pkg in (nodes, pbd):
+        for mod in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            m = importlib.import_module(mod.name)
+            for attr, v in vars(m).items():
+                if isinstance(v, NodeSpec) and v.logic.__module__ == m.__name__:
+                    types.append(mod.name.removeprefix(pkg.__name__ + ".") + ("" if attr == "NODE" else f":{attr}"))
     return types
 
 

@@ -204,3 +204,50 @@ def test_a_restarted_recorder_continues_the_run(tmp_path):
     d = info(out / "run.mcap")
     pose = d["streams"]["pbd/smoke/transform/pose"]
     assert pose["count"] > 50 * 2.5  # the first part survived: ~2 s + ~1.5 s at 50 Hz, minus the outage
+
+
+def test_a_sink_of_any_name_starts_first_stops_last_and_gets_only_its_run_context(tmp_path, monkeypatch):
+    """The launcher knows no node type: a spec that declares itself a sink (here named "tap", reading one stream)
+    starts, and is alive, before any producer, and is stopped after every producer has exited; it gets the run
+    context items its spec lists (and the value of its switch), a node that lists none gets none."""
+    import io
+
+    from pbd.launcher import Launcher
+    from pbd.pipeline import load
+
+    p = _write(tmp_path, """
+        name: e2e
+        cell: e2e_tap
+        nodes:
+          source: {type: "smoke:SOURCE", params: {tick_hz: 50.0}}
+          listener: {type: "tests.e2e_nodes:TAP"}
+    """)
+    out = io.StringIO()
+    la = Launcher(load(str(p)), record_dir=str(tmp_path / "run"), switches={"tap": "loud"}, out=out)
+    assert la.node_config("listener")["run"] == {"run_dir": str(tmp_path / "run"), "pipeline": "e2e",
+                                                 "switch": "loud"}
+    assert la.node_config("source")["run"] == {}
+    events = []
+    spawn, kill = la._spawn, la._kill
+    monkeypatch.setattr(la, "_spawn", lambda c: (events.append(("spawn", c.cfg.name, set(la.alive))), spawn(c)))
+
+    def on_kill(c, sig=signal.SIGKILL):
+        if sig == signal.SIGTERM:
+            others = [o for o in la.children.values() if o is not c and o.proc is not None]
+            events.append(("term", c.cfg.name, {o.cfg.name for o in others if o.proc.poll() is None}))
+        kill(c, sig)
+
+    monkeypatch.setattr(la, "_kill", on_kill)
+    try:
+        la.start()
+        assert la.wait_alive(60.0)
+    finally:
+        la.stop()
+    assert events[:2] == [("spawn", "listener", set()), ("spawn", "source", {"listener"})], events
+    assert events[2:] == [("term", "source", {"listener"}), ("term", "listener", set())], events
+    log = out.getvalue()
+    assert f"'run_dir': '{tmp_path / 'run'}', 'pipeline': 'e2e', 'pipeline_yaml': '', 'git_rev': ''" in log, log
+    assert "'switch': 'loud'" in log
+    # switched off: left out of the run
+    off = Launcher(load(str(p)), record_dir=str(tmp_path / "run"), switches={"tap": None}, quiet=True)
+    assert list(off.children) == ["source"]

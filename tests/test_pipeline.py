@@ -45,7 +45,7 @@ def test_unknown_node_type(tmp_path):
           a: {type: no_such_node}
     """)
     assert errs == [f"{path}: node 'a': key 'type': unknown node type 'no_such_node' "
-                    "(no module nodes.no_such_node or no_such_node)"]
+                    "(no module nodes.no_such_node or pbd.no_such_node or no_such_node)"]
 
 
 def test_unknown_and_mistyped_parameters(tmp_path):

@@ -465,8 +465,8 @@ def raw(key, msg, recv_ns, seq=None):
 
 
 def test_recorder_logic_flushes_by_receive_time_and_summarizes(tmp_path):
-    rec = NODE.make_logic({"run_dir": str(tmp_path), "pipeline": "t", "pipeline_yaml": "x: 1", "git_rev": "feed",
-                           "flush_s": 0.5, "exclude": ["sim_robot/truth/**"], "compression": "zstd"})
+    rec = NODE.make_logic({"flush_s": 0.5, "exclude": ["sim_robot/truth/**"], "compression": "zstd"},
+                          run={"run_dir": str(tmp_path), "pipeline": "t", "pipeline_yaml": "x: 1", "git_rev": "feed"})
     p = tmp_path / "run.mcap"
     for i in range(1, 11):  # 10 messages over 0.45 s of receive time: no flush yet
         rec.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 50_000_000))
@@ -498,9 +498,9 @@ def test_recorder_logic_flushes_by_receive_time_and_summarizes(tmp_path):
 
 def test_recorder_rejects_bad_params(tmp_path):
     with pytest.raises(ValueError, match="flush_s"):
-        NODE.make_logic({"run_dir": str(tmp_path), "flush_s": 2.0})
+        NODE.make_logic({"flush_s": 2.0}, run={"run_dir": str(tmp_path)})
     with pytest.raises(ValueError, match="compression"):
-        NODE.make_logic({"run_dir": str(tmp_path), "compression": "gzip"})
+        NODE.make_logic({"compression": "gzip"}, run={"run_dir": str(tmp_path)})
 
 
 def test_recorder_params_are_documented():
@@ -512,12 +512,12 @@ def test_recorder_params_are_documented():
 
 
 def test_recorder_restarted_on_its_run_dir_continues_the_run(tmp_path):
-    params = {"run_dir": str(tmp_path), "pipeline": "t", "git_rev": "feed"}
-    a = NODE.make_logic(params)
+    run = {"run_dir": str(tmp_path), "pipeline": "t", "git_rev": "feed"}
+    a = NODE.make_logic({}, run=run)
     for i in range(1, 21):
         a.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 1_000_000))
     a.close()
-    b = NODE.make_logic(params)  # what the launcher's restart policy does: same run_dir
+    b = NODE.make_logic({}, run=run)  # what the launcher's restart policy does: same run_dir
     for i in range(24, 31):  # 21 .. 23 went by while it was down
         b.on_message("streams", raw("pbd/c/r/js", joint_state(i), T0 + i * 1_000_000))
     b.close()
@@ -539,7 +539,7 @@ def test_recorder_write_failure_is_fatal(tmp_path, monkeypatch, where):
     a handler error that the runtime logs and goes on from. (The e2e test below makes a real one.)"""
     from pbd.contract import FatalError
 
-    rec = NODE.make_logic({"run_dir": str(tmp_path)})
+    rec = NODE.make_logic({}, run={"run_dir": str(tmp_path)})
     rec.on_message("streams", raw("pbd/c/r/js", joint_state(1), T0))
     if where == "close-bug":
         monkeypatch.setattr(rec.writer, "close", lambda: 1 / 0)
@@ -556,7 +556,7 @@ def test_recorder_write_failure_is_fatal(tmp_path, monkeypatch, where):
 
 
 def test_truth_exclusion_matches_the_cell_pipeline(tmp_path):
-    """``exclude: ['sim_robot/truth/**']`` (the documented example) drops exactly the sim's
+    """``exclude: ['sim_robot/truth/**']`` (the documented example, for the cell's sim) drops exactly the sim's
     ground-truth streams of the shipped cell pipeline, in the recorder and the rerun mirror alike."""
     from pbd.pipeline import load
     from pbd.rerun_mirror import NODE as MIRROR
@@ -566,8 +566,8 @@ def test_truth_exclusion_matches_the_cell_pipeline(tmp_path):
     truth = {o["key"] for name, o in g["nodes"]["sim_robot"]["outputs"].items() if name.startswith("truth/")}
     assert truth and truth < keys
     example = NODE.param_fields["exclude"].doc.split("e.g. ")[1].split(" ")[0]
-    assert example == "['sim_robot/truth/**']"
-    rec = NODE.make_logic({"run_dir": str(tmp_path), "exclude": ["sim_robot/truth/**"]})
+    assert example == "['<node>/truth/**']"  # here the node is the cell's sim_robot
+    rec = NODE.make_logic({"exclude": ["sim_robot/truth/**"]}, run={"run_dir": str(tmp_path)})
     try:
         assert {k for k in keys if not rec.writer.wants(k)} == truth
     finally:
@@ -630,7 +630,7 @@ def test_bench_writer_reports_its_figures():
 
 def spawn_recorder(router, tmp_path, cell, preexec_fn=None, **params):
     cfg = {"type": "recorder", "name": "recorder", "cell": cell,
-           "params": {"run_dir": str(tmp_path), "pipeline": "e2e", "git_rev": "e2e", **params}}
+           "params": params, "run": {"run_dir": str(tmp_path), "pipeline": "e2e", "git_rev": "e2e"}}
     env = dict(os.environ, PBD_NODE_CONFIG=json.dumps(cfg), PBD_ROUTER=router.endpoint,
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return subprocess.Popen([sys.executable, "-m", "pbd.engine"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,

@@ -256,7 +256,8 @@ def raw(key, msg, recv):
 def test_node_save_mode_writes_run_rrd_with_filters_and_rate_cap(tmp_path):
     from pbd.rerun_mirror import NODE
 
-    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path), "exclude": ["sim_robot/truth/**"], "max_hz": 100.0})
+    logic = NODE.make_logic({"mode": "save", "exclude": ["sim_robot/truth/**"], "max_hz": 100.0},
+                            run={"run_dir": str(tmp_path)})
     for i in range(100):  # 1 kHz of sim time for 0.1 s: a 100 Hz cap keeps every 10th
         s = Scalar(header=Header(stamp_ns=(i + 1) * 1_000_000, seq=i + 1), value=float(i))
         logic.on_message("streams", raw("pbd/cell/a/x", s, T0 + i))
@@ -277,7 +278,7 @@ def texts(batches):
 def test_rate_cap_never_drops_text_or_unstamped_samples(tmp_path):
     from pbd.rerun_mirror import NODE
 
-    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path), "max_hz": 100.0})
+    logic = NODE.make_logic({"mode": "save", "max_hz": 100.0}, run={"run_dir": str(tmp_path)})
     stamp = 5_000_000
     for i in range(3):  # a node's log lines share the stamp of its last output
         logic.on_message("streams", raw("pbd/cell/a/log", Log(header=Header(stamp_ns=stamp, seq=i + 1), level=20,
@@ -307,7 +308,7 @@ def test_restarted_mirror_never_overwrites_run_rrd(tmp_path):
     from pbd.rerun_mirror import NODE
 
     def run(values):
-        logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path)})
+        logic = NODE.make_logic({"mode": "save"}, run={"run_dir": str(tmp_path)})
         for i, v in enumerate(values):
             logic.on_message("streams", raw("pbd/cell/a/x", Scalar(header=Header(stamp_ns=v, seq=i + 1), value=v), T0 + v))
         logic.close()
@@ -354,7 +355,7 @@ class _FlushSpy:
 def test_close_waits_at_most_one_second_for_rerun(tmp_path, fail):
     from pbd.rerun_mirror import NODE
 
-    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path)})
+    logic = NODE.make_logic({"mode": "save"}, run={"run_dir": str(tmp_path)})
     logic.on_message("streams", raw("pbd/cell/a/x", Scalar(header=Header(stamp_ns=1, seq=1), value=1.0), T0))
     spy = logic.rec = _FlushSpy(logic.rec, fail)
     logic.close()  # a timed-out flush is a warning, and the file is still closed
