@@ -313,11 +313,16 @@ class Path:
     planning_time_s: float = 0.0
 
 
-@message("pbd.HoleEstimate", 1)
+@message("pbd.HoleEstimate", 2)
 class HoleEstimate:
-    """Estimated hole pose in ``header.frame_id`` (z along the hole axis);
-    ``found`` false means the demonstrated target was kept; ``candidates`` the
-    centroids (k,3) m of the polygons considered and their area ratios."""
+    """Estimated hole pose in ``header.frame_id`` (z along the hole axis, the
+    fitted plane's normal); ``found`` false means the demonstrated target was
+    kept, ``reason`` then says why ("empty_crop", "no_plane", "no_contour");
+    ``candidates`` the centroids (k,3) m of the polygons considered and their
+    area ratios; ``inliers`` plane inliers. Version 2 adds ``reason``,
+    ``covariance`` (3x3 position covariance, m^2, of the published estimate),
+    ``views`` (views fused into it; 1 for a single view, 0 when not found)
+    and ``fused`` (the pose is the fusion of successive views)."""
 
     header: Header = _h()
     found: bool = False
@@ -326,12 +331,25 @@ class HoleEstimate:
     area_ratios: F64("k") = _arr(0)
     inliers: int = 0
     message: str = ""
+    reason: str = ""
+    covariance: F64(3, 3) = _dc.field(default_factory=lambda: np.eye(3))
+    views: int = 0
+    fused: bool = False
+
+    def __validate__(self):
+        if self.reason not in ("", "empty_crop", "no_plane", "no_contour"):
+            return f"reason must be '', empty_crop, no_plane or no_contour, got {self.reason!r}"
+        if self.views < 0:
+            return "views must be >= 0"
 
 
-@message("pbd.ObjectPose", 1)
+@message("pbd.ObjectPose", 2)
 class ObjectPose:
-    """Pose of ``object`` in ``header.frame_id`` (the gripper frame), with ICP
-    fitness (0..1) and inlier RMSE (m)."""
+    """Pose of ``object`` in ``header.frame_id`` (the gripper frame, ``tcp``),
+    with ICP fitness (0..1) and inlier RMSE (m); ``tracking`` false: no pose
+    this frame (``pose`` is then the last good one, or identity). Version 2
+    adds ``mode`` ("icp", "global", "lost", "no_points") and ``points`` (the
+    observed object points used)."""
 
     header: Header = _h()
     object: str = ""
@@ -339,6 +357,25 @@ class ObjectPose:
     fitness: float = 0.0
     rmse: float = 0.0
     tracking: bool = False
+    mode: str = ""
+    points: int = 0
+
+
+@message("pbd.OccupancyGrid", 1)
+class OccupancyGrid:
+    """Occupied voxels of the obstacle map in ``header.frame_id`` (base):
+    ``centers`` (n, 3) float32 m of cubes of side ``voxel_size`` m, ``hits``
+    (n,) how many views saw each, ``views`` views merged."""
+
+    header: Header = _h()
+    voxel_size: float = 0.01
+    centers: F32("n", 3) = _dc.field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    hits: U16("n") = _dc.field(default_factory=lambda: np.zeros(0, np.uint16))
+    views: int = 0
+
+    def __validate__(self):
+        if not self.voxel_size > 0:
+            return "voxel_size must be > 0"
 
 
 @message("pbd.TaskState", 1)

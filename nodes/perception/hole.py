@@ -1,0 +1,584 @@
+"""Hole (assembly target) estimation: Algorithm 1 of the paper, step by step, plus a circle refinement and a
+fusion of successive views.
+
+Algorithm 1 (HoleEstimate(P_base, T_base_target, l, alpha, P_obj, rho)), one function per step:
+
+1. the demonstrated target stands as the estimate until a candidate replaces it;
+2. `transform_cloud`: the cloud into the demonstrated target frame;
+3. `crop_cube`: the points inside the cube of side l centred on the target;
+4. (empty crop: the target stands, reason "empty_crop");
+5. `segment_plane`: RANSAC plane (Open3D ``segment_plane``), inliers and model (a, b, c, d);
+6. `project_inliers`: inliers onto the plane, with 2-D coordinates in a plane basis;
+7. `concave_hull`: an alpha shape of the projected points, every closed contour it bounds, the outer boundary
+   and the inner contours the holes make;
+8-14. `area_ratio` of each contour against `object_projected_area` (the grasped object's model projected along
+   the plane normal); of the contours with ratio > rho the one whose centroid is nearest the target (and nearer
+   than l) is the hole (`select_candidate`).
+
+Beyond the paper: `fit_circle` refines the chosen contour's centre by a robust (soft-L1) circle fit of its edge
+points, and `HoleFusion` fuses the per-view estimates (a running mean with its covariance; a view whose estimate
+is farther than a chi-square gate from the running one is rejected as an outlier).
+
+Frames: ``base`` (robot base), ``target`` (the demonstrated target: origin at the hole centre on the hole's top
+face as demonstrated, +z out of the surface along the hole axis). Units: m, rad. No wall clock, no ground truth:
+the inputs are the cloud, the camera-independent target and the object model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.kinematics import inv_T
+
+# reasons a view gives no candidate (the demonstrated target then stands)
+EMPTY_CROP = "empty_crop"
+NO_PLANE = "no_plane"
+NO_CONTOUR = "no_contour"
+
+
+@dataclass(frozen=True)
+class HoleParams:
+    """Parameters of the hole estimator (units in brackets).
+
+    crop_side: l, side of the search cube centred on the demonstrated target [m].
+    alpha: alpha-shape radius: Delaunay triangles whose circumradius exceeds it are cut away [m]; the value used
+        is max(alpha, alpha_spacing_factor x the median Delaunay edge length), so that a sparse (far or decimated)
+        cloud does not break into islands.
+    alpha_spacing_factor: see alpha [1].
+    area_ratio_min: rho, a contour is a candidate when min(A, A_obj) / max(A, A_obj) > rho [1].
+    plane_distance: RANSAC plane inlier distance [m].
+    ransac_n: points per RANSAC plane hypothesis [1]. ransac_iterations: hypotheses [1].
+    min_crop_points: fewer points in the crop count as an empty crop [1].
+    min_plane_inliers: fewer inliers count as no plane [1].
+    max_plane_tilt: a plane whose normal is farther than this from the target's z axis is no plane [rad].
+    min_contour_vertices: contours with fewer vertices are ignored [1].
+    refine_circle: refine the chosen contour's centre by a robust circle fit.
+    circle_loss_scale: soft-L1 scale of the circle fit residuals [m].
+    circle_radius_tolerance: the fitted radius must be within this fraction of the object's radius [1], else the
+        contour centroid stands.
+    near_side_deg: with the camera position known, rim points whose outward direction is within this angle of the
+        in-plane direction to the camera are left out of the circle fit [deg] (see `HoleEstimator.refine_centre`).
+    seed: seed of Open3D's RANSAC (open3d.utility.random.seed) [1].
+    """
+
+    crop_side: float = 0.08
+    alpha: float = 0.003
+    alpha_spacing_factor: float = 2.5
+    area_ratio_min: float = 0.7
+    plane_distance: float = 0.0015
+    ransac_n: int = 3
+    ransac_iterations: int = 200
+    min_crop_points: int = 30
+    min_plane_inliers: int = 100
+    max_plane_tilt: float = math.radians(30.0)
+    min_contour_vertices: int = 8
+    refine_circle: bool = True
+    circle_loss_scale: float = 0.0005
+    circle_radius_tolerance: float = 0.3
+    near_side_deg: float = 100.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("crop_side", "alpha", "plane_distance", "circle_loss_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"HoleParams.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.area_ratio_min < 1.0:
+            raise ValueError("HoleParams.area_ratio_min (rho) must be in (0, 1)")
+        if self.ransac_n < 3 or self.ransac_iterations < 1:
+            raise ValueError("HoleParams.ransac_n must be >= 3 and ransac_iterations >= 1")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the steps
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """T (4x4) applied to points (N, 3), float64 out."""
+    P = np.asarray(points, dtype=np.float64)
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def transform_cloud(points_base: np.ndarray, T_base_target: np.ndarray) -> np.ndarray:
+    """Step 2, TransformCloud: points (N, 3) in base to the target frame (p_target = T_target_base p_base)."""
+    return transform_points(inv_T(np.asarray(T_base_target, float)), points_base)
+
+
+def crop_cube(points_target: np.ndarray, side: float) -> np.ndarray:
+    """Step 3, CropCloud: boolean mask of the points inside the axis-aligned cube of ``side`` [m] centred on the
+    target origin."""
+    return np.all(np.abs(points_target) <= side / 2.0, axis=1)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A plane n . p + d = 0 with unit normal n (oriented towards the target's +z); inlier indices."""
+
+    normal: np.ndarray
+    d: float
+    inliers: np.ndarray
+
+    @property
+    def model(self) -> np.ndarray:
+        return np.array([*self.normal, self.d])
+
+
+def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterations: int = 200,
+                  seed: int = 0, up=(0.0, 0.0, 1.0)) -> Plane:
+    """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded). The normal is turned to the side
+    of ``up``. Raises ValueError for fewer than ransac_n points."""
+    import open3d as o3d
+
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) < ransac_n:
+        raise ValueError(f"plane segmentation needs >= {ransac_n} points, got {len(P)}")
+    o3d.utility.random.seed(int(seed))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    model, inl = pc.segment_plane(distance_threshold=float(distance), ransac_n=int(ransac_n),
+                                  num_iterations=int(iterations))
+    m = np.asarray(model, float)
+    s = np.linalg.norm(m[:3])
+    n, d = m[:3] / s, m[3] / s
+    if np.dot(n, up) < 0:
+        n, d = -n, -d
+    return Plane(n, float(d), np.asarray(inl, dtype=np.int64))
+
+
+def plane_basis(normal: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """3x3 rotation whose columns are (e1, e2, n): e1 the projection of x_hint on the plane (or any in-plane
+    direction when x_hint is along n)."""
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    e1 = np.asarray(x_hint, float) - np.dot(x_hint, n) * n
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.cross(n, [0.0, 1.0, 0.0] if abs(n[0]) > 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(n, e1), n])
+
+
+def project_inliers(points: np.ndarray, plane: Plane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 6, ProjectInliers: (projected points (M, 3) on the plane, their 2-D coordinates (M, 2), R_frame_plane)
+    where the plane frame has its origin at the foot of the frame origin on the plane, axes `plane_basis`."""
+    P = np.asarray(points, float)[plane.inliers]
+    n = plane.normal
+    proj = P - np.outer(P @ n + plane.d, n)
+    R = plane_basis(n)
+    origin = -plane.d * n
+    uv = (proj - origin) @ R[:, :2]
+    return proj, uv, R
+
+
+@dataclass(frozen=True)
+class Contour:
+    """A closed contour of the concave hull, in plane coordinates: vertices (k, 2) [m] (closed ring without the
+    repeated last vertex), area [m^2], centroid (2,) [m], inner: True when it bounds a hole of the point region
+    (an inner ring of the alpha shape)."""
+
+    vertices: np.ndarray
+    area: float
+    centroid: np.ndarray
+    inner: bool
+
+
+def alpha_radius(uv: np.ndarray, alpha: float, spacing_factor: float, tri: np.ndarray | None = None) -> float:
+    """The alpha used: max(alpha, spacing_factor x median Delaunay edge length) [m]."""
+    if tri is None:
+        from scipy.spatial import Delaunay
+
+        tri = Delaunay(uv).simplices
+    e = uv[tri[:, [1, 2, 0]]] - uv[tri]
+    return max(float(alpha), spacing_factor * float(np.median(np.linalg.norm(e, axis=2))))
+
+
+def concave_hull(uv: np.ndarray, alpha: float, spacing_factor: float = 0.0) -> list[Contour]:
+    """Step 7, ConcaveHull: the alpha shape of 2-D points (Delaunay triangles with circumradius <= alpha, the
+    effective alpha of `alpha_radius`) and every closed contour of its boundary: each outer boundary of a region
+    and each inner contour around a hole in it (``Contour.inner``). Empty list for < 3 points or a degenerate set.
+    """
+    import shapely
+    from scipy.spatial import Delaunay, QhullError
+
+    uv = np.asarray(uv, float)
+    if len(uv) < 3:
+        return []
+    try:
+        dl = Delaunay(uv)
+    except QhullError:
+        return []
+    tri = dl.simplices
+    a = alpha_radius(uv, alpha, spacing_factor, tri)
+    A, B, C = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+    la = np.linalg.norm(B - C, axis=1)
+    lb = np.linalg.norm(C - A, axis=1)
+    lc = np.linalg.norm(A - B, axis=1)
+    area2 = np.abs((B[:, 0] - A[:, 0]) * (C[:, 1] - A[:, 1]) - (B[:, 1] - A[:, 1]) * (C[:, 0] - A[:, 0]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        circum = la * lb * lc / (2.0 * area2)  # R = abc / (4 K), K = area2 / 2
+    kept = np.isfinite(circum) & (circum <= a)
+    if not kept.any():
+        return []
+    # boundary edges: edges of a kept triangle whose neighbour across them (Delaunay.neighbors[:, k] is opposite
+    # vertex k) is missing or cut away
+    nb = dl.neighbors
+    across_cut = np.where(nb >= 0, ~kept[np.maximum(nb, 0)], True) & kept[:, None]
+    ti, k = np.nonzero(across_cut)
+    bnd = np.column_stack([tri[ti, (k + 1) % 3], tri[ti, (k + 2) % 3]])
+    keep = tri[kept]
+    if len(bnd) < 3:
+        return []
+    lines = shapely.linestrings(uv[bnd])  # (k, 2, 2) -> k segments
+    faces = shapely.get_parts(shapely.polygonize(lines))
+    # A face is either a region of the alpha shape or the inside of one of its holes; the faces bounded by the
+    # boundary edges are exactly the closed contours. A face is "inner" when its inside lies outside the kept
+    # triangles: test a point inside it against the triangle set.
+    out = []
+    if len(faces) == 0:
+        return out
+    probe = shapely.point_on_surface(faces)
+    pts = shapely.get_coordinates(probe)
+    inside_kept = _points_in_triangles(pts, uv, keep)
+    for f, ink in zip(faces, inside_kept):
+        ring = np.asarray(f.exterior.coords)[:-1]
+        c = f.centroid
+        out.append(Contour(vertices=ring, area=float(f.area), centroid=np.array([c.x, c.y]), inner=not ink))
+    return out
+
+
+def _points_in_triangles(p: np.ndarray, uv: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """For each point (k, 2), whether it lies in any of the triangles tri (m, 3) of vertices uv (vectorized)."""
+    A, B, C = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+
+    def cross(o, a, b):
+        return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+    P = p[:, None, :]
+    d1, d2, d3 = cross(P, A, B), cross(P, B, C), cross(P, C, A)
+    neg = (d1 < 0) | (d2 < 0) | (d3 < 0)
+    pos = (d1 > 0) | (d2 > 0) | (d3 > 0)
+    return np.any(~(neg & pos), axis=1)
+
+
+def object_projected_area(object_points: np.ndarray, axis) -> float:
+    """Area [m^2] of the grasped object's model points (N, 3) projected onto the plane normal to ``axis``
+    (2-D convex hull; the samples are convex)."""
+    from scipy.spatial import ConvexHull
+
+    P = np.asarray(object_points, float)
+    R = plane_basis(np.asarray(axis, float))
+    uv = P @ R[:, :2]
+    return float(ConvexHull(uv).volume)  # in 2-D, "volume" is the area
+
+
+def area_ratio(contour_area: float, object_area: float) -> float:
+    """AreaRatio: min(A, A_obj) / max(A, A_obj) in (0, 1], 1 for equal areas."""
+    if contour_area <= 0 or object_area <= 0:
+        return 0.0
+    return float(min(contour_area, object_area) / max(contour_area, object_area))
+
+
+def fit_circle(points: np.ndarray, loss_scale: float = 0.0005) -> tuple[np.ndarray, float, float]:
+    """Robust circle fit of 2-D points (k, 2): algebraic (Kasa) start, then soft-L1 least squares on the radial
+    residuals (scipy). Returns (centre (2,), radius, RMS of the inlying residuals) [m]."""
+    from scipy.optimize import least_squares
+
+    P = np.asarray(points, float)
+    if len(P) < 3:
+        raise ValueError("a circle fit needs >= 3 points")
+    A = np.column_stack([2 * P, np.ones(len(P))])
+    b = (P**2).sum(1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c0 = sol[:2]
+    r0 = math.sqrt(max(sol[2] + c0 @ c0, 1e-12))
+
+    def res(x):
+        return np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2]
+
+    def jac(x):
+        d = np.hypot(P[:, 0] - x[0], P[:, 1] - x[1])
+        d = np.maximum(d, 1e-12)
+        return np.column_stack([-(P[:, 0] - x[0]) / d, -(P[:, 1] - x[1]) / d, -np.ones(len(P))])
+
+    r = least_squares(res, np.array([*c0, r0]), jac=jac, loss="soft_l1", f_scale=loss_scale, method="trf")
+    e = res(r.x)
+    inl = np.abs(e) < 3 * loss_scale
+    rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
+    return r.x[:2].copy(), float(r.x[2]), rms
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A contour considered: centroid in base [m], area [m^2], area ratio, whether it passed rho, inner ring."""
+
+    centroid_base: np.ndarray
+    area: float
+    ratio: float
+    accepted: bool
+    inner: bool
+
+
+@dataclass
+class HoleResult:
+    """One view's estimate.
+
+    found: a candidate replaced the demonstrated target. T_base_hole: the estimate (the demonstrated target when
+    not found): origin at the hole centre on the plane, +z the plane normal, +x the target's x projected.
+    reason: "" when found, else EMPTY_CROP | NO_PLANE | NO_CONTOUR. candidates: every contour considered.
+    n_crop, n_inliers: point counts. plane: the plane in the target frame (or None). chosen: index into
+    candidates or -1. centre_source: "circle" or "centroid". circle_radius, circle_rms [m] (nan if not fitted).
+    n_edge: edge points of the chosen contour. covariance: 3x3 position covariance [m^2] in base (a view model:
+    see `view_covariance`), identity x 1 m^2 when not found.
+    """
+
+    found: bool
+    T_base_hole: np.ndarray
+    reason: str
+    candidates: list[Candidate] = field(default_factory=list)
+    n_crop: int = 0
+    n_inliers: int = 0
+    plane: Plane | None = None
+    chosen: int = -1
+    centre_source: str = ""
+    circle_radius: float = float("nan")
+    circle_rms: float = float("nan")
+    n_edge: int = 0
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.T_base_hole[:3, 3].copy()
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.T_base_hole[:3, 2].copy()
+
+
+def select_candidate(contours: list[Contour], object_area: float, rho: float, max_distance: float,
+                     target_uv=(0.0, 0.0)) -> tuple[int, np.ndarray]:
+    """Steps 8-14: (index of the contour with area ratio > rho whose centroid is nearest target_uv and nearer
+    than max_distance, or -1; the ratios)."""
+    ratios = np.array([area_ratio(c.area, object_area) for c in contours])
+    best, dmin = -1, float(max_distance)
+    for i, c in enumerate(contours):
+        if ratios[i] > rho and len(c.vertices) >= 3:
+            d = float(np.linalg.norm(c.centroid - np.asarray(target_uv)))
+            if d < dmin:
+                best, dmin = i, d
+    return best, ratios
+
+
+def view_covariance(rms: float, n_edge: int, distance_sigma: float, R_base_plane: np.ndarray,
+                    floor: float = 2e-4) -> np.ndarray:
+    """Position covariance [m^2] of one view's estimate in base: in-plane sigma = max(floor, 2 rms / sqrt(n)),
+    along the normal the plane's depth sigma (max(floor, distance_sigma)); rotated from the plane frame."""
+    s_xy = max(floor, 2.0 * rms / math.sqrt(max(n_edge, 1)))
+    s_z = max(floor, distance_sigma)
+    return R_base_plane @ np.diag([s_xy**2, s_xy**2, s_z**2]) @ R_base_plane.T
+
+
+class HoleEstimator:
+    """Algorithm 1 with the circle refinement, on one cloud at a time.
+
+    object_points: the grasped object's model (M, 3) in its own frame [m]; object_axis: its insertion axis in
+    that frame (the model is projected along it for the area ratio, once, here).
+    """
+
+    def __init__(self, object_points: np.ndarray, params: HoleParams = HoleParams(), object_axis=(0.0, 0.0, 1.0)):
+        P = np.asarray(object_points, float)
+        if P.ndim != 2 or P.shape[1] != 3 or len(P) < 3 or not np.all(np.isfinite(P)):
+            raise ValueError("object_points must be a finite (M >= 3, 3) array")
+        self.params = params
+        self.object_area = object_projected_area(P, object_axis)
+        self.object_radius = math.sqrt(self.object_area / math.pi)
+
+    def estimate(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None,
+                 camera_position: np.ndarray | None = None) -> HoleResult:
+        """One view. points: (N, 3) [m] in base, or in the frame T_base_points (e.g. the optical frame, with the
+        camera pose), gripper points already filtered. T_base_target: the demonstrated target (4x4).
+        camera_position: the camera's optical centre in base [m]; given, the circle fit leaves out the rim's near
+        side (as seen from the camera), where the D435 drops the disk-top pixels next to the depth jump into the
+        hole (see `refine_centre`)."""
+        p = self.params
+        T_bt = np.asarray(T_base_target, float)
+        if T_bt.shape != (4, 4) or not np.all(np.isfinite(T_bt)):
+            raise ValueError("T_base_target must be a finite 4x4 transform")
+        P = np.asarray(points)
+        if P.ndim != 2 or P.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {P.shape}")
+        res = HoleResult(found=False, T_base_hole=T_bt.copy(), reason=EMPTY_CROP)
+        T_tp = inv_T(T_bt) if T_base_points is None else inv_T(T_bt) @ np.asarray(T_base_points, float)
+        Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
+        Pt = Pt[crop_cube(Pt, p.crop_side)]  # step 3
+        Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
+        res.n_crop = len(Pt)
+        if len(Pt) < max(p.min_crop_points, p.ransac_n):  # step 4
+            return res
+        plane = segment_plane(Pt, p.plane_distance, p.ransac_n, p.ransac_iterations, p.seed)  # step 5
+        res.n_inliers = len(plane.inliers)
+        tilt = math.acos(min(1.0, abs(float(plane.normal[2]))))
+        if len(plane.inliers) < p.min_plane_inliers or tilt > p.max_plane_tilt:
+            res.reason = NO_PLANE
+            return res
+        res.plane = plane
+        _, uv, R_tp = project_inliers(Pt, plane)  # step 6
+        origin = -plane.d * plane.normal  # the target origin's foot on the plane = (0, 0) in uv
+        contours = [c for c in concave_hull(uv, p.alpha, p.alpha_spacing_factor)  # step 7
+                    if len(c.vertices) >= p.min_contour_vertices]
+        best, ratios = select_candidate(contours, self.object_area, p.area_ratio_min, p.crop_side)  # steps 8-14
+
+        def to_base(uv2):
+            return transform_points(T_bt, (origin + R_tp[:, :2] @ uv2)[None])[0]
+
+        res.candidates = [Candidate(to_base(c.centroid), c.area, float(r), bool(r > p.area_ratio_min), c.inner)
+                          for c, r in zip(contours, ratios)]
+        if best < 0:
+            res.reason = NO_CONTOUR
+            return res
+        c = contours[best]
+        cam_uv = None
+        if camera_position is not None:
+            q = transform_points(inv_T(T_bt), np.asarray(camera_position, float)[None])[0]
+            cam_uv = (q - origin) @ R_tp[:, :2]
+        centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uv)
+        res.centre_source, res.n_edge = src, n_edge
+        if src == "circle":
+            res.circle_radius, res.circle_rms = radius, rms
+        R_base_plane = T_bt[:3, :3] @ R_tp
+        T = np.eye(4)
+        T[:3, :3] = R_base_plane
+        T[:3, 3] = to_base(centre)
+        res.T_base_hole = T
+        res.found, res.reason, res.chosen = True, "", best
+        res.covariance = view_covariance(rms, n_edge, p.plane_distance / 2.0, R_base_plane)
+        return res
+
+    def refine_centre(self, c: Contour, cam_uv: np.ndarray | None = None):
+        """(centre (2,), source "circle" | "centroid", residual RMS [m], edge points used, radius [m]).
+
+        The robust circle fit of the contour's vertices replaces the polygon centroid when its radius is within
+        circle_radius_tolerance of the object's. With the camera's in-plane position cam_uv, the vertices on the
+        rim's near side (outward direction within near_side_deg of the direction to the camera) are left out and
+        the circle refitted: there the rim borders the deep view into the hole, the D435 invalidates the disk-top
+        pixels next to that jump (edge filter) and the contour lies about a pixel outside the rim, which would pull
+        the centre towards the camera; on the far side the rim borders the hole's own wall and stays put.
+        """
+        p = self.params
+        r_obj = self.object_radius
+        coarse = (c.centroid, "centroid", r_obj * 0.05, len(c.vertices), float("nan"))
+        if not p.refine_circle or len(c.vertices) < 5:
+            return coarse
+        V = c.vertices
+        cc, rr, rms = fit_circle(V, p.circle_loss_scale)
+        if cam_uv is not None:
+            to_cam = np.asarray(cam_uv, float) - cc
+            nrm = np.linalg.norm(to_cam)
+            if nrm > 1e-6:
+                out = V - cc
+                cosang = (out @ (to_cam / nrm)) / np.maximum(np.linalg.norm(out, axis=1), 1e-12)
+                far = cosang <= math.cos(math.radians(p.near_side_deg))
+                if far.sum() >= max(5, len(V) // 4):
+                    V = V[far]
+                    cc, rr, rms = fit_circle(V, p.circle_loss_scale)
+        if abs(rr - r_obj) > p.circle_radius_tolerance * r_obj or np.linalg.norm(cc - c.centroid) > r_obj:
+            return coarse
+        return cc, "circle", rms, len(V), rr
+
+
+def estimate_hole(points_base: np.ndarray, T_base_target: np.ndarray, object_points: np.ndarray,
+                  params: HoleParams = HoleParams(), object_axis=(0.0, 0.0, 1.0),
+                  camera_position: np.ndarray | None = None) -> HoleResult:
+    """Algorithm 1 (with the circle refinement) on one cloud in base: `HoleEstimator` made and run once."""
+    return HoleEstimator(object_points, params, object_axis).estimate(points_base, T_base_target,
+                                                                      camera_position=camera_position)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# fusion of successive views
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Fusion of per-view hole estimates.
+
+    gate_chi2: a view is an outlier when its Mahalanobis distance^2 to the running estimate (with both
+        covariances) exceeds this [1] (16.27 = chi-square 3 dof at 0.999).
+    gate_floor: minimum position sigma used in the gate [m], so that a tight running estimate does not reject
+        views for sub-millimetre disagreements the view model does not capture.
+    reset_after: this many consecutive outliers replace the running estimate (the target moved) [1].
+    """
+
+    gate_chi2: float = 16.27
+    gate_floor: float = 0.0015
+    reset_after: int = 3
+
+
+class HoleFusion:
+    """Running estimate of the hole position (inverse-covariance weighted) and normal, with outlier gating.
+
+    `update(result)` takes a `HoleResult`; views without a candidate are ignored. `T_base_hole`,
+    `covariance` [m^2], `views` (accepted), `rejected` (total outliers).
+    """
+
+    def __init__(self, params: FusionParams = FusionParams()):
+        self.params = params
+        self.reset()
+
+    def reset(self) -> None:
+        self.info = np.zeros((3, 3))  # information matrix
+        self.info_vec = np.zeros(3)
+        self.normal_sum = np.zeros(3)
+        self.x_hint = np.array([1.0, 0.0, 0.0])
+        self.views = 0
+        self.rejected = 0
+        self._consecutive = 0
+
+    @property
+    def position(self) -> np.ndarray | None:
+        return None if self.views == 0 else np.linalg.solve(self.info, self.info_vec)
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        return None if self.views == 0 else np.linalg.inv(self.info)
+
+    @property
+    def normal(self) -> np.ndarray | None:
+        return None if self.views == 0 else self.normal_sum / np.linalg.norm(self.normal_sum)
+
+    @property
+    def T_base_hole(self) -> np.ndarray | None:
+        if self.views == 0:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = plane_basis(self.normal, self.x_hint)
+        T[:3, 3] = self.position
+        return T
+
+    def update(self, result: HoleResult) -> bool:
+        """Fuse one view; True if it was accepted."""
+        if not result.found:
+            return False
+        p, C = result.position, result.covariance
+        if self.views > 0:
+            S = self.covariance + C + np.eye(3) * self.params.gate_floor**2
+            e = p - self.position
+            if float(e @ np.linalg.solve(S, e)) > self.params.gate_chi2:
+                self.rejected += 1
+                self._consecutive += 1
+                if self._consecutive < self.params.reset_after:
+                    return False
+                self.reset_keep_counts()
+        W = np.linalg.inv(C)
+        self.info += W
+        self.info_vec += W @ p
+        self.normal_sum += result.normal / max(float(np.sqrt(np.trace(C))), 1e-6)
+        self.x_hint = result.T_base_hole[:3, 0]
+        self.views += 1
+        self._consecutive = 0
+        return True
+
+    def reset_keep_counts(self) -> None:
+        rejected = self.rejected
+        self.reset()
+        self.rejected = rejected

@@ -1,0 +1,263 @@
+"""In-hand tracking of the grasped sample (paper, section IV.B): a global pose estimate by FPFH features and
+RANSAC with pre-rejecting correspondence checkers (Open3D ``registration_ransac_based_on_feature_matching``), then
+point-to-plane ICP (Open3D ``registration_icp``) on every frame from the last pose, re-initialised globally when
+the ICP fitness drops or the RMSE grows.
+
+The registration aligns the *observed* points (source, in the tcp frame) to the object model (target, in the
+object frame, with its normals), so the fitness is the fraction of observed points that lie on the model and the
+result is T_object_tcp; the tracker returns its inverse, T_tcp_object.
+
+The samples are cylinders: rotation about their axis is unobservable, and ICP on the side of a cylinder cannot fix
+the translation along the axis either (this camera sees only the part below the fingertips, the bottom face
+never): `InHandTracker.axial_from_edge` sets it from the visible bottom rim instead.
+
+Frames: ``d435_optical`` (input points), ``tcp`` (output), ``object`` (model: origin at the cylinder's centre, z
+along its axis). Units: m, rad. Deterministic for a seed: Open3D's RANSAC is seeded with
+``open3d.utility.random.seed`` before every global registration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nodes.perception.gripper_filter import FilterParams, gripper_primitives, inside_primitives
+from nodes.perception.hole import transform_points
+from sim.cell import Cell
+from sim.kinematics import inv_T
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Parameters of the in-hand tracker (units in brackets).
+
+    voxel: voxel size of the down-sampled clouds for features [m]. normal_radius, feature_radius: search radii
+        of the normals and of FPFH [m]. ransac_distance: RANSAC inlier distance [m]; ransac_iterations,
+        ransac_confidence: its convergence criteria [1]; edge_length_check: similarity of correspondence edge
+        lengths for the pre-rejection [1]. global_attempts: global registrations tried per initialisation, each
+        with the next seed, until one passes the acceptance tests [1].
+    icp_distance: ICP correspondence distance [m]; icp_iterations [1].
+    fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
+        for the inlier RMSE [m].
+    roi_radius: observed points farther than this from the tool axis are not the held object [m];
+        roi_z: (min, max) of the region along the tool axis in the tcp frame [m].
+    max_offset: a pose whose object centre is farther than this from the TCP is rejected [m]; max_tilt: one
+        whose axis is farther than this from the tool axis [rad].
+    min_points: fewer observed points: nothing to track [1]. seed: Open3D RANSAC seed [1].
+    object_height: the cylinder's height [m]; > 0 turns on the axial fix (`axial_from_edge`): the position along
+        the axis, which ICP on the cylinder's side cannot fix, is set from the visible bottom edge, the
+        edge_percentile-th percentile [1] of the observed points' axial coordinates, pushed out by the
+        edge_erosion_px [px] the D435's edge filter takes off a silhouette (its footprint along the axis at the
+        edge's depth and viewing angle, with the focal length focal_px [px]: 216.5 at 424x240, 433 at 848x480).
+    """
+
+    voxel: float = 0.0015
+    normal_radius: float = 0.004
+    feature_radius: float = 0.008
+    ransac_distance: float = 0.002
+    ransac_iterations: int = 20000
+    ransac_confidence: float = 0.999
+    edge_length_check: float = 0.9
+    global_attempts: int = 5
+    icp_distance: float = 0.003
+    icp_iterations: int = 30
+    fitness_min: float = 0.6
+    rmse_max: float = 0.0015
+    roi_radius: float = 0.030
+    roi_z: tuple[float, float] = (-0.020, 0.060)
+    max_offset: float = 0.030
+    max_tilt: float = math.radians(30.0)
+    min_points: int = 20
+    object_height: float = 0.0
+    edge_percentile: float = 99.0
+    edge_erosion_px: float = 1.0
+    focal_px: float = 216.5
+    seed: int = 0
+
+
+def cylinder_model(radius: float, height: float, spacing: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points and outward normals (M, 3) of a cylinder (origin at its centre, z along the axis) on a
+    regular grid of about ``spacing`` [m]: the side and both caps."""
+    na = max(8, int(round(2 * math.pi * radius / spacing)))
+    nz = max(2, int(round(height / spacing)) + 1)
+    a = 2 * math.pi * np.arange(na) / na
+    z = np.linspace(-height / 2, height / 2, nz)
+    A, Z = np.meshgrid(a, z)
+    side = np.column_stack([radius * np.cos(A.ravel()), radius * np.sin(A.ravel()), Z.ravel()])
+    n_side = np.column_stack([np.cos(A.ravel()), np.sin(A.ravel()), np.zeros(A.size)])
+    g = np.arange(-radius, radius + spacing / 2, spacing)
+    X, Y = np.meshgrid(g, g)
+    disk = np.column_stack([X.ravel(), Y.ravel()])
+    disk = disk[np.hypot(disk[:, 0], disk[:, 1]) < radius - spacing / 4]
+    caps, n_caps = [], []
+    for s in (1.0, -1.0):
+        caps.append(np.column_stack([disk, np.full(len(disk), s * height / 2)]))
+        n_caps.append(np.tile([0.0, 0.0, s], (len(disk), 1)))
+    return np.vstack([side, *caps]), np.vstack([n_side, *n_caps])
+
+
+@dataclass
+class TrackResult:
+    """One frame: ok (a pose was estimated and passed the tests), T_tcp_object (4x4, the last good pose when not
+    ok, None before the first), fitness [1], rmse [m], mode "icp" | "global" | "lost" | "no_points",
+    n_points (observed points used), reinitialised (a global registration ran this frame)."""
+
+    ok: bool
+    T_tcp_object: np.ndarray | None
+    fitness: float
+    rmse: float
+    mode: str
+    n_points: int
+    reinitialised: bool = False
+
+
+class InHandTracker:
+    """Tracks the held object's pose in the tcp frame from clouds of the gripper's camera.
+
+    cell: the cell description (hand-eye transform, TCP, gripper geometry for the finger filter).
+    model_points, model_normals: the object model (M, 3) in its own frame [m], e.g. from `cylinder_model`.
+    """
+
+    def __init__(self, cell: Cell, model_points: np.ndarray, model_normals: np.ndarray,
+                 params: TrackerParams = TrackerParams()):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.params = params
+        self.cell = cell
+        self.T_tcp_optical = inv_T(cell.T_flange_tcp) @ cell.T_flange_optical
+        self.T_flange_tcp = np.asarray(cell.T_flange_tcp, float)
+        P = np.asarray(model_points, float)
+        N = np.asarray(model_normals, float)
+        if P.shape != N.shape or P.ndim != 2 or P.shape[1] != 3 or len(P) < 10:
+            raise ValueError("model points and normals must be matching (M >= 10, 3) arrays")
+        self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
+        self.model_down = self.model.voxel_down_sample(params.voxel)
+        self.model_fpfh = self._fpfh(self.model_down)
+        self.T_tcp_object: np.ndarray | None = None
+        self._seed = int(params.seed)
+
+    # -- pieces ----------------------------------------------------------------------------------------------
+    def _fpfh(self, pc):
+        o3d = self._o3d
+        return o3d.pipelines.registration.compute_fpfh_feature(
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=self.params.feature_radius, max_nn=100))
+
+    def observed(self, points_optical: np.ndarray, opening: float) -> np.ndarray:
+        """The observed points (K, 3) of the held object in the tcp frame: the cloud in tcp, cropped to the region
+        around the tool axis, finger and pad points removed."""
+        p = self.params
+        P = transform_points(self.T_tcp_optical.astype(np.float32), np.asarray(points_optical, np.float32))
+        roi = (np.hypot(P[:, 0], P[:, 1]) <= p.roi_radius) & (P[:, 2] >= p.roi_z[0]) & (P[:, 2] <= p.roi_z[1])
+        P = P[roi]
+        if len(P):
+            prims = gripper_primitives(self.cell, opening, params=FilterParams(held=False))
+            Pf = transform_points(self.T_flange_tcp.astype(np.float32), P)
+            P = P[~inside_primitives(Pf, prims, FilterParams().margin / 2)]
+        return P.astype(np.float64)
+
+    def _scene(self, P: np.ndarray):
+        o3d = self._o3d
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.params.normal_radius, max_nn=30))
+        pc.orient_normals_towards_camera_location(self.T_tcp_optical[:3, 3])
+        return pc
+
+    def axial_from_edge(self, P: np.ndarray, T_tcp_object: np.ndarray) -> np.ndarray:
+        """T_tcp_object moved along its axis so that its bottom cap (the end away from the flange) lies at the
+        lowest observed points (the silhouette of the bottom rim); unchanged without object_height."""
+        h = self.params.object_height
+        if h <= 0 or len(P) == 0:
+            return T_tcp_object
+        T = T_tcp_object.copy()
+        a = T[:3, 2] if T[2, 2] >= 0 else -T[:3, 2]  # axis pointing away from the flange
+        t = (P - T[:3, 3]) @ a
+        t_edge = float(np.percentile(t, self.params.edge_percentile))
+        edge = P[t >= t_edge]
+        ray = edge - self.T_tcp_optical[:3, 3]
+        depth = np.linalg.norm(ray, axis=1)
+        sin_view = np.linalg.norm(np.cross(ray / depth[:, None], a), axis=1)
+        pushed = self.params.edge_erosion_px * depth / self.params.focal_px / np.maximum(sin_view, 0.2)
+        T[:3, 3] += (t_edge + float(np.median(pushed)) - h / 2) * a
+        return T
+
+    def _acceptable(self, T_tcp_object: np.ndarray) -> bool:
+        p = self.params
+        tilt = math.acos(min(1.0, abs(float(T_tcp_object[2, 2]))))
+        return float(np.linalg.norm(T_tcp_object[:3, 3])) <= p.max_offset and tilt <= p.max_tilt
+
+    def icp(self, scene, T_object_tcp_init: np.ndarray):
+        """Point-to-plane ICP of the observed cloud to the model from an initial T_object_tcp; Open3D's result."""
+        o3d = self._o3d
+        reg = o3d.pipelines.registration
+        return reg.registration_icp(
+            scene, self.model, self.params.icp_distance, T_object_tcp_init,
+            reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=self.params.icp_iterations))
+
+    def global_registration(self, scene):
+        """FPFH + RANSAC with edge-length and distance checkers, refined by ICP; tries global_attempts seeds.
+        Returns (T_tcp_object or None, the ICP result)."""
+        o3d = self._o3d
+        reg = o3d.pipelines.registration
+        p = self.params
+        down = scene.voxel_down_sample(p.voxel)
+        if len(down.points) < 5:
+            return None, None
+        fpfh = self._fpfh(down)
+        best = (None, None)
+        for _ in range(p.global_attempts):
+            o3d.utility.random.seed(self._seed)
+            self._seed += 1
+            r = reg.registration_ransac_based_on_feature_matching(
+                down, self.model_down, fpfh, self.model_fpfh, False, p.ransac_distance,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length_check),
+                 reg.CorrespondenceCheckerBasedOnDistance(p.ransac_distance)],
+                reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
+            fine = self.icp(scene, r.transformation)
+            T = inv_T(np.asarray(fine.transformation))
+            if self._acceptable(T) and (best[1] is None or fine.fitness > best[1].fitness):
+                best = (T, fine)
+                if fine.fitness >= p.fitness_min and fine.inlier_rmse <= p.rmse_max:
+                    break
+        return best
+
+    # -- API -------------------------------------------------------------------------------------------------
+    def reset(self, T_tcp_object: np.ndarray | None = None) -> None:
+        """Forget the track (next frame registers globally), or start it from a given pose."""
+        self.T_tcp_object = None if T_tcp_object is None else np.asarray(T_tcp_object, float).copy()
+
+    def update(self, points_optical: np.ndarray, opening: float) -> TrackResult:
+        """One frame of the gripper camera (points in d435_optical, gripper opening [m])."""
+        p = self.params
+        P = self.observed(points_optical, opening)
+        if len(P) < p.min_points:
+            return TrackResult(False, self.T_tcp_object, 0.0, float("nan"), "no_points", len(P))
+        scene = self._scene(P)
+        if self.T_tcp_object is not None:
+            r = self.icp(scene, inv_T(self.T_tcp_object))
+            T = self.axial_from_edge(P, inv_T(np.asarray(r.transformation)))
+            if r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
+                self.T_tcp_object = T
+                return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "icp", len(P))
+        T, r = self.global_registration(scene)
+        if T is None or r.fitness < p.fitness_min or r.inlier_rmse > p.rmse_max:
+            fit = 0.0 if r is None else float(r.fitness)
+            rmse = float("nan") if r is None else float(r.inlier_rmse)
+            self.T_tcp_object = None
+            return TrackResult(False, None, fit, rmse, "lost", len(P), True)
+        T = self.axial_from_edge(P, T)
+        self.T_tcp_object = T
+        return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "global", len(P), True)
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(position error [m], axis angle error [rad]) of a cylinder pose, blind to the symmetries of a cylinder
+    (rotation about its axis, and the flip)."""
+    e = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
+    c = abs(float(T_est[:3, 2] @ T_true[:3, 2]))
+    return e, math.acos(min(1.0, c))
