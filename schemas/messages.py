@@ -337,8 +337,6 @@ class HoleEstimate:
     fused: bool = False
 
     def __validate__(self):
-        if self.reason not in ("", "empty_crop", "no_plane", "no_contour"):
-            return f"reason must be '', empty_crop, no_plane or no_contour, got {self.reason!r}"
         if self.views < 0:
             return "views must be >= 0"
 

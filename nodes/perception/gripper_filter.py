@@ -108,6 +108,22 @@ def gripper_primitives(cell: Cell, opening: float, T_tcp_object: np.ndarray | No
     return prims
 
 
+def primitive_corners(prims: list) -> np.ndarray:
+    """(8 k, 3) corners of the primitives' bounding boxes in the flange frame (cylinders boxed along their axis)."""
+    out = []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    for pr in prims:
+        if isinstance(pr, Box):
+            out.append(pr.center + (signs * pr.half) @ pr.R.T)
+        else:
+            a = pr.axis / np.linalg.norm(pr.axis)
+            u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            R = np.column_stack([u, np.cross(a, u), a])
+            out.append(pr.center + (signs * [pr.radius, pr.radius, pr.half_length]) @ R.T)
+    return np.vstack(out)
+
+
 def inside_primitives(points_flange: np.ndarray, prims: list, margin: float) -> np.ndarray:
     """Boolean mask of the points (N, 3) in the flange frame within ``margin`` [m] of any primitive."""
     P = np.asarray(points_flange, dtype=np.float32)
@@ -146,9 +162,16 @@ class GripperFilter:
             raise ValueError(f"points must be (N, 3), got {P.shape}")
         if not np.isfinite(opening) or opening < 0:
             raise ValueError(f"gripper opening must be finite and >= 0, got {opening}")
-        Pf = P @ self._R.T + self._t
         prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)
-        return inside_primitives(Pf, prims, self.params.margin)
+        # every primitive lies nearer than z_max along the optical axis: only nearer points need the tests
+        corners_opt = (primitive_corners(prims) - self.T_flange_optical[:3, 3]) @ self.T_flange_optical[:3, :3]
+        z_max = float(corners_opt[:, 2].max()) + self.params.margin
+        near = np.nonzero(P[:, 2] <= z_max)[0]
+        out = np.zeros(len(P), dtype=bool)
+        if len(near):
+            Pf = P[near] @ self._R.T + self._t
+            out[near] = inside_primitives(Pf, prims, self.params.margin)
+        return out
 
     def mask(self, points_optical: np.ndarray, opening: float, T_tcp_object: np.ndarray | None = None,
              object_height: float | None = None) -> np.ndarray:

@@ -239,10 +239,12 @@ def concave_hull(uv: np.ndarray, alpha: float, spacing_factor: float = 0.0) -> l
     probe = shapely.point_on_surface(faces)
     pts = shapely.get_coordinates(probe)
     inside_kept = _points_in_triangles(pts, uv, keep)
-    for f, ink in zip(faces, inside_kept):
+    shells = shapely.polygons(shapely.get_exterior_ring(faces))  # the area a contour encloses, holes and all
+    areas = shapely.area(shells)
+    cents = shapely.get_coordinates(shapely.centroid(shells))
+    for f, ink, a_, c in zip(faces, inside_kept, areas, cents):
         ring = np.asarray(f.exterior.coords)[:-1]
-        c = f.centroid
-        out.append(Contour(vertices=ring, area=float(f.area), centroid=np.array([c.x, c.y]), inner=not ink))
+        out.append(Contour(vertices=ring, area=float(a_), centroid=c.copy(), inner=not bool(ink)))
     return out
 
 

@@ -1,0 +1,198 @@
+"""Hole estimation (Algorithm 1, nodes.perception.hole) against the simulator's truth, on frames rendered with the
+depth camera's renderer and D435 noise model (848x480, points every 2nd pixel, as the depth_camera node)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from nodes.perception import hole as H
+from nodes.perception.bench import sample_model
+from nodes.perception.gripper_filter import GripperFilter
+from nodes.perception.scenes import SimViews, draw_approach, held_pose
+from sim.cell import build_cell
+from sim.kinematics import inv_T, make_T, rot_x
+
+R_HOLE = 0.0302 / 2
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cell = build_cell(seed=3)
+    sv = SimViews(cell, mode="848x480", stride=2)
+    rng = np.random.default_rng(7)
+    T_ts = held_pose(rng)
+    held = (cell.sample_body_names[0], T_ts)
+    ap = draw_approach(sv, rng, hole=1, n_views=4, held=held)
+    assert ap is not None
+    gf = GripperFilter(cell)
+    frames = []
+    for T_bo, q in ap.views:
+        f = sv.render(sv.scene_qpos(q, 0.0341, held=held), rng)
+        frames.append((gf(f.points, 0.0341), f.T_base_optical))
+    sv.close()
+    return cell, ap, frames
+
+
+@pytest.fixture(scope="module")
+def near(scene):
+    """The nearest view's cloud in the target frame, cropped, its plane and projection."""
+    cell, ap, frames = scene
+    pts, T_bo = frames[-1]
+    P_base = H.transform_points(T_bo, pts)
+    Pt = H.transform_cloud(P_base, ap.T_base_target)
+    Pc = Pt[H.crop_cube(Pt, H.HoleParams().crop_side)]
+    plane = H.segment_plane(Pc, 0.0015, 3, 200, seed=0)
+    return P_base, Pt, Pc, plane
+
+
+def test_transform_cloud_maps_base_to_target_frame(scene, near):
+    _, ap, _ = scene
+    P_base, Pt, _, _ = near
+    T = ap.T_base_target
+    assert np.allclose(H.transform_points(T, Pt), P_base, atol=1e-9)
+    assert np.allclose(H.transform_cloud(T[:3, 3][None], T), 0.0, atol=1e-12)
+
+
+def test_crop_keeps_exactly_the_cube(near):
+    _, Pt, Pc, _ = near
+    l = H.HoleParams().crop_side
+    m = H.crop_cube(Pt, l)
+    assert np.all(np.abs(Pt[m]) <= l / 2) and np.all(np.any(np.abs(Pt[~m]) > l / 2, axis=1))
+    assert len(Pc) > 500
+
+
+def test_plane_is_the_disk_top(scene, near):
+    _, ap, _ = scene
+    _, _, Pc, plane = near
+    T_th = inv_T(ap.T_base_target) @ ap.T_base_hole_true  # the true hole in the target frame
+    assert math.degrees(math.acos(abs(plane.normal @ T_th[:3, 2]))) < 1.0
+    assert abs(plane.normal @ T_th[:3, 3] + plane.d) < 1e-3  # the true hole centre lies on it
+    assert len(plane.inliers) > 0.5 * len(Pc)
+
+
+def test_projected_inliers_lie_on_the_plane(near):
+    _, _, Pc, plane = near
+    proj, uv, R = H.project_inliers(Pc, plane)
+    assert np.max(np.abs(proj @ plane.normal + plane.d)) < 1e-9
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-12) and np.allclose(R[:, 2], plane.normal)
+    origin = -plane.d * plane.normal
+    assert np.allclose(origin + uv @ R[:, :2].T, proj, atol=1e-9)
+
+
+def test_concave_hull_has_the_hole_as_an_inner_contour(scene, near):
+    _, ap, _ = scene
+    _, _, Pc, plane = near
+    _, uv, R = H.project_inliers(Pc, plane)
+    contours = H.concave_hull(uv, 0.003, 2.5)
+    T_th = inv_T(ap.T_base_target) @ ap.T_base_hole_true
+    hole_uv = (T_th[:3, 3] + plane.d * plane.normal) @ R[:, :2]
+    inner = [c for c in contours if c.inner]
+    d = [np.linalg.norm(c.centroid - hole_uv) for c in inner]
+    c = inner[int(np.argmin(d))]
+    assert min(d) < 2e-3
+    assert abs(c.area / (math.pi * R_HOLE**2) - 1.0) < 0.3
+    assert any(not c.inner and c.area > 3 * math.pi * R_HOLE**2 for c in contours)  # the disk top around it
+
+
+def test_concave_hull_of_a_plate_with_a_hole():
+    g = np.arange(-0.03, 0.0301, 0.001)
+    X, Y = np.meshgrid(g, g)
+    uv = np.column_stack([X.ravel(), Y.ravel()])
+    uv = uv[np.hypot(uv[:, 0] - 0.005, uv[:, 1]) > 0.01]
+    cs = H.concave_hull(uv, 0.002)
+    inner = [c for c in cs if c.inner]
+    outer = [c for c in cs if not c.inner]
+    assert len(inner) == 1 and len(outer) == 1
+    assert np.allclose(inner[0].centroid, [0.005, 0.0], atol=2e-4)
+    assert abs(inner[0].area - math.pi * 0.01**2) < 0.08 * math.pi * 0.01**2
+    assert abs(outer[0].area - 0.06**2) < 0.02 * 0.06**2
+    assert H.concave_hull(uv[:2], 0.002) == []
+
+
+def test_area_ratio_against_the_projected_model():
+    r, h = 0.01475, 0.03
+    a = H.object_projected_area(sample_model(r, h, n=4000), (0, 0, 1))
+    assert abs(a / (math.pi * r * r) - 1) < 0.01
+    side = H.object_projected_area(sample_model(r, h, n=4000), (1, 0, 0))  # seen from the side: a rectangle
+    assert abs(side / (2 * r * h) - 1) < 0.02
+    assert H.area_ratio(2.0, 1.0) == H.area_ratio(1.0, 2.0) == 0.5 and H.area_ratio(0.0, 1.0) == 0.0
+
+
+def test_robust_circle_fit_ignores_outliers():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 2 * np.pi, 80)
+    P = np.column_stack([0.002 + 0.015 * np.cos(a), -0.001 + 0.015 * np.sin(a)]) + rng.normal(0, 1e-4, (80, 2))
+    P[:8] += 0.004  # outliers
+    c, r, rms = H.fit_circle(P, 0.0005)
+    assert np.linalg.norm(c - [0.002, -0.001]) < 1e-4 and abs(r - 0.015) < 1e-4 and rms < 3e-4
+
+
+def test_estimate_finds_the_true_hole(scene):
+    cell, ap, frames = scene
+    est = H.HoleEstimator(sample_model(0.01475, 0.03))
+    holes = cell.hole_poses()
+    for pts, T_bo in frames:
+        r = est.estimate(pts, ap.T_base_target, T_bo, T_bo[:3, 3])
+        assert r.found and r.reason == "" and r.centre_source == "circle"
+        d = np.linalg.norm(holes[:, :3, 3] - r.position, axis=1)
+        assert int(np.argmin(d)) == ap.hole
+        assert d[ap.hole] < 1.5e-3
+        assert math.degrees(math.acos(abs(r.normal @ holes[ap.hole][:3, 2]))) < 1.0
+        assert r.candidates[r.chosen].inner and r.candidates[r.chosen].accepted
+        assert np.allclose(r.T_base_hole[:3, :3].T @ r.T_base_hole[:3, :3], np.eye(3), atol=1e-9)
+
+
+def test_fusion_tightens_and_gates_outliers(scene):
+    _, ap, frames = scene
+    est = H.HoleEstimator(sample_model(0.01475, 0.03))
+    fus = H.HoleFusion()
+    results = [est.estimate(p, ap.T_base_target, T, T[:3, 3]) for p, T in frames]
+    traces = []
+    for r in results:
+        assert fus.update(r)
+        traces.append(np.trace(fus.covariance))
+    assert all(b < a for a, b in zip(traces, traces[1:]))
+    assert np.linalg.norm(fus.position - ap.T_base_hole_true[:3, 3]) < 1.0e-3
+    before = fus.position.copy()
+    bad = H.HoleResult(found=True, T_base_hole=results[-1].T_base_hole.copy(), reason="",
+                       covariance=results[-1].covariance)
+    bad.T_base_hole[:3, 3] += [0.01, 0.0, 0.0]
+    assert not fus.update(bad) and fus.rejected == 1 and np.allclose(fus.position, before)
+    assert not fus.update(H.HoleResult(found=False, T_base_hole=np.eye(4), reason=H.NO_PLANE))
+    for _ in range(H.FusionParams().reset_after - 2):
+        assert not fus.update(bad)
+    assert fus.update(bad)  # the target moved: the running estimate restarts from the new views
+    assert np.allclose(fus.position, bad.position) and fus.views == 1
+
+
+def test_no_candidate_paths_keep_the_demonstrated_target(scene):
+    _, ap, frames = scene
+    pts, T_bo = frames[-1]
+    est = H.HoleEstimator(sample_model(0.01475, 0.03))
+    T_air = ap.T_base_target.copy()
+    T_air[2, 3] += 0.15  # in the air above the disk: nothing in the cube
+    r = est.estimate(pts, T_air, T_bo)
+    assert (r.found, r.reason, r.n_crop) == (False, H.EMPTY_CROP, 0) and np.array_equal(r.T_base_hole, T_air)
+    T_side = ap.T_base_target @ make_T(rot_x(math.pi / 2))  # the disk top is a wall in this frame
+    r = est.estimate(pts, T_side, T_bo)
+    assert (r.found, r.reason) == (False, H.NO_PLANE) and r.n_crop > 0 and np.array_equal(r.T_base_hole, T_side)
+    small = H.HoleEstimator(sample_model(0.005, 0.03))  # a 10 mm peg: no contour has its area
+    r = small.estimate(pts, ap.T_base_target, T_bo)
+    assert (r.found, r.reason) == (False, H.NO_CONTOUR) and len(r.candidates) > 0
+    assert not any(c.accepted for c in r.candidates) and np.array_equal(r.T_base_hole, ap.T_base_target)
+
+
+def test_deterministic_and_rejects_bad_input(scene):
+    _, ap, frames = scene
+    pts, T_bo = frames[0]
+    est = H.HoleEstimator(sample_model(0.01475, 0.03))
+    a = est.estimate(pts, ap.T_base_target, T_bo, T_bo[:3, 3])
+    b = est.estimate(pts, ap.T_base_target, T_bo, T_bo[:3, 3])
+    assert np.array_equal(a.T_base_hole, b.T_base_hole)
+    with pytest.raises(ValueError):
+        est.estimate(pts[:, :2], ap.T_base_target, T_bo)
+    with pytest.raises(ValueError):
+        est.estimate(pts, np.full((4, 4), np.nan), T_bo)
+    with pytest.raises(ValueError):
+        H.HoleParams(area_ratio_min=1.5)
