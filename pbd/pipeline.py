@@ -25,12 +25,40 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
 import os
 import re
 
 import yaml
 
-from . import node as node_mod
+from .contract import NodeSpec, ParamError, cell_section, import_node_packages, node_packages
+
+BUILTIN = {
+    "recorder": "pbd.recorder:NODE",
+    "rerun_mirror": "pbd.rerun_mirror:NODE",
+}
+def load_spec(type_name: str) -> NodeSpec:
+    """Node type -> NodeSpec: a builtin name, ``name`` (``<package>.name``'s NODE, for each package of
+    :func:`node_packages`), ``name:ATTR``, or an absolute ``module[:ATTR]``. The node packages are imported
+    first, so that what they register holds for builtins and absolute modules too."""
+    import_node_packages()
+    target = BUILTIN.get(type_name, type_name)
+    mod, _, attr = target.partition(":")
+    m = None
+    tried = [f"{pkg}.{mod}" for pkg in node_packages()] + [mod] if "." not in mod else [mod]
+    for cand in tried:
+        try:
+            m = importlib.import_module(cand)
+            break
+        except ModuleNotFoundError as e:
+            if not (e.name and (cand == e.name or cand.startswith(e.name + "."))):
+                raise  # the module exists but one of its imports is missing
+    if m is None:
+        raise LookupError(f"unknown node type {type_name!r} (no module {' or '.join(tried)})")
+    spec = getattr(m, attr or "NODE", None)
+    if not isinstance(spec, NodeSpec):
+        raise LookupError(f"unknown node type {type_name!r} ({m.__name__} has no NodeSpec {attr or 'NODE'})")
+    return spec
 
 NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
@@ -42,7 +70,22 @@ PIPELINE_SCHEMA = {
     "required": ["name", "nodes"],
     "properties": {
         "name": {"type": "string", "pattern": NAME_RE, "description": "pipeline name; recordings/<name>/"},
-        "cell": {"type": "string", "pattern": NAME_RE, "description": "key prefix pbd/<cell>/; default: name"},
+        "cell": {
+            "description": "the cell: its name (key prefix pbd/<name>/; default: the pipeline's name), or the "
+                           "cell's description, handed to every node that needs the cell",
+            "oneOf": [
+                {"type": "string", "pattern": NAME_RE},
+                {"type": "object", "additionalProperties": False,
+                 "properties": {
+                     "name": {"type": "string", "pattern": NAME_RE, "description": "key prefix pbd/<name>/"},
+                     "seed": {"type": "integer", "minimum": 0,
+                              "description": "seed of the cell's random quantities (see the cell builder)"},
+                     "overrides": {"type": "object",
+                                   "description": "parameters of the cell description that differ from its "
+                                                  "defaults, nested as the builder's parameters are"},
+                 }},
+            ],
+        },
         "description": {"type": "string"},
         "router": {
             "type": "object", "additionalProperties": False,
@@ -88,7 +131,7 @@ class PipelineError(ValueError):
 class NodeConfig:
     name: str
     type: str
-    spec: node_mod.NodeSpec
+    spec: NodeSpec
     params: dict
     inputs: dict[str, str]  # input -> resolved source (node/stream or pbd/... or **)
     restart: str = "never"
@@ -108,6 +151,7 @@ class Pipeline:
     text: str
     raw: dict
     nodes: dict[str, NodeConfig]
+    cell_section: dict | None = None  # the cell's description (name, seed, overrides); None: only a name
     port: int = 0
     extra_listen: list = dataclasses.field(default_factory=list)
 
@@ -160,6 +204,14 @@ def _schema_errors(path, raw) -> list[str]:
     return errs
 
 
+def raw_cell_name(raw: dict) -> str:
+    """The cell's name in a pipeline's raw YAML: ``cell`` (a name), ``cell.name``, or the pipeline's name."""
+    cell = raw.get("cell")
+    if isinstance(cell, dict):
+        return cell.get("name", raw["name"])
+    return cell or raw["name"]
+
+
 def load(path: str, overrides: list[str] | None = None, only: list[str] | None = None,
          text: str | None = None) -> Pipeline:
     """Load and validate a pipeline; raise PipelineError listing every problem.
@@ -205,7 +257,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
     nodes: dict[str, NodeConfig] = {}
     for nname, ncfg in raw["nodes"].items():
         try:
-            spec = node_mod.load_spec(ncfg["type"])
+            spec = load_spec(ncfg["type"])
         except LookupError as e:
             errors.append(f"{path}: node '{nname}': key 'type': {e}")
             continue
@@ -213,17 +265,14 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
             errors.append(f"{path}: node '{nname}': key 'type': cannot load {ncfg['type']!r}: {type(e).__name__}: {e}")
             continue
         params = dict(ncfg.get("params") or {})
-        for pname, val in params.items():
-            p = spec.params.get(pname)
-            if p is None:
-                errors.append(f"{path}: node '{nname}': key 'params.{pname}': unknown parameter of {ncfg['type']} "
-                              f"(known: {', '.join(sorted(spec.params)) or 'none'})")
-                continue
-            try:
-                params[pname] = p.coerce(val, "x")
-            except TypeError as e:
-                msg = str(e).split(": ", 1)[1]
-                errors.append(f"{path}: node '{nname}': key 'params.{pname}': {msg} [unit: {p.unit or '-'}]")
+        try:  # typed and bounded by the spec's params dataclass; params keep only what the file set
+            typed = spec.make_params(params)
+            params = {k: getattr(typed, k) for k in params}
+        except ParamError as e:
+            for key, msg in e.errors:
+                f = spec.param_fields.get(key.removeprefix("params.").split("[")[0])
+                unit = f" [unit: {f.unit or '-'}]" if f is not None else ""
+                errors.append(f"{path}: node '{nname}': key '{key}': {msg}{unit}")
         inputs = {}
         for iname, src in (ncfg.get("inputs") or {}).items():
             if iname not in spec.inputs:
@@ -245,6 +294,8 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                     if not src and n.spec.inputs[iname].required:
                         errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': required input is not wired")
                     continue
+                if "*" in src:
+                    continue  # a wildcard may match several streams, or none yet: the quarantine checks it
                 parts = src.split("/", 1)
                 if len(parts) != 2:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not node/stream")
@@ -266,70 +317,56 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                 if want is not None and have is not None and want is not have:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
                                   f"{have.__msg_name__} but the input wants {want.__msg_name__}")
-    if not errors:
-        errors += quarantine_errors(path, nodes)
-        errors += cell_seed_errors(path, nodes)
+    errors += quarantine_errors(path, nodes, raw_cell_name(raw))
     if errors:
         raise PipelineError(errors)
-    return Pipeline(path=path, name=raw["name"], cell=raw.get("cell", raw["name"]), text=text, raw=raw, nodes=nodes,
+    cell = raw.get("cell", raw["name"])
+    section = cell_section(cell) if isinstance(cell, dict) else None
+    if section is not None:
+        section["name"] = raw_cell_name(raw)
+    return Pipeline(path=path, name=raw["name"], cell=raw_cell_name(raw), text=text, raw=raw,
+                    nodes=nodes, cell_section=section,
                     port=(raw.get("router") or {}).get("port", 0),
                     extra_listen=(raw.get("router") or {}).get("extra_listen", []))
 
 
-def _is_truth(src: str) -> bool:
-    parts = src.split("/")
-    return "truth" in parts or "**" in parts
+def quarantine_errors(path: str, nodes: dict[str, NodeConfig], cell: str = "") -> list[str]:
+    """DESIGN rule 6, from the specs alone: an output declared ``truth`` reaches only sinks and evaluators; one
+    declared ``privileged`` only renderers, evaluators and sinks. An input reaches an output when their key
+    expressions intersect (zenoh's own test, so wildcards such as ``sim/*/x`` are caught too)."""
+    import zenoh
 
+    from . import bus
 
-def quarantine_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
-    """DESIGN rule 6: sim ground truth (``<node>/truth/**``) reaches only sinks and evaluators; the sim's full
-    scene state (pbd.SceneState: true poses of every body) only renderers, evaluators and sinks."""
-    import schemas
-
+    guarded = []  # (key expression, "truth" | "privileged", node, output)
+    for m in nodes.values():
+        for oname, o in m.spec.outputs.items():
+            if o.truth or o.privileged:
+                guarded.append((zenoh.KeyExpr(bus.key(cell, m.name, oname)), "truth" if o.truth else "privileged",
+                                m.name, oname))
     errs = []
     for n in nodes.values():
-        if n.spec.sink or n.spec.role == "evaluator":
+        if n.spec.sink or n.spec.role == "evaluator" or not guarded:
             continue
         for iname, src in n.inputs.items():
             if not src:
                 continue
-            ispec = n.spec.inputs[iname]
-            if _is_truth(src.removeprefix("pbd/")):
-                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads sim ground truth {src!r}; only "
-                            f"the sim, sinks and evaluators may (DESIGN rule 6)")
-            elif ispec.schema is schemas.SceneState and n.spec.role != "renderer":
-                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': reads the sim's scene state (true "
-                            f"poses of every body); only renderers, sinks and evaluators may (DESIGN rule 6)")
+            try:
+                ke = zenoh.KeyExpr(bus.resolve_source(cell, src))
+            except Exception as e:  # zenoh refuses it: so would the subscriber
+                errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} is not a valid key "
+                            f"expression: {e}")
+                continue
+            for gke, kind, m, oname in guarded:
+                if m == n.name or not ke.intersects(gke):
+                    continue
+                if kind == "truth":
+                    errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} reaches ground truth "
+                                f"'{m}/{oname}'; only sinks and evaluators may read it (DESIGN rule 6)")
+                elif n.spec.role != "renderer":
+                    errs.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} reaches privileged "
+                                f"'{m}/{oname}'; only renderers, sinks and evaluators may read it (DESIGN rule 6)")
     return errs
-
-
-def _scene_seed(n: NodeConfig):
-    import json
-
-    args = n.params.get("scene_args")
-    if isinstance(args, str):
-        try:
-            return json.loads(args).get("cell_seed")
-        except (ValueError, AttributeError):
-            return None
-    return None
-
-
-def cell_seed_errors(path: str, nodes: dict[str, NodeConfig]) -> list[str]:
-    """Every node that builds the cell (a ``cell_seed`` parameter, or a rerun scene's ``cell_seed``) must build
-    the same one (DESIGN rule 5: one cell description)."""
-    seeds = {}
-    for n in nodes.values():
-        if "cell_seed" in n.spec.params:
-            seeds[(n.name, "params.cell_seed")] = n.params.get("cell_seed", n.spec.params["cell_seed"].default)
-        s = _scene_seed(n)
-        if s is not None:
-            seeds[(n.name, "params.scene_args")] = s
-    if len(set(seeds.values())) <= 1:
-        return []
-    listing = ", ".join(f"{k[0]}: {v}" for k, v in seeds.items())
-    return [f"{path}: node '{name}': key '{key}': cell_seed differs across the pipeline ({listing}); every node "
-            f"must build the same cell" for (name, key) in seeds]
 
 
 def write_schema(path: str):
