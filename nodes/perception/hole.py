@@ -127,9 +127,10 @@ class Plane:
 
 
 def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterations: int = 200,
-                  seed: int = 0, up=(0.0, 0.0, 1.0)) -> Plane:
-    """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded). The normal is turned to the side
-    of ``up``. Raises ValueError for fewer than ransac_n points."""
+                  seed: int = 0, up=(0.0, 0.0, 1.0), refine: int = 5) -> Plane:
+    """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded), then up to ``refine``
+    least-squares refits of the plane to its inliers (inliers recomputed each time). The normal is turned to the
+    side of ``up``. Raises ValueError for fewer than ransac_n points."""
     import open3d as o3d
 
     P = np.asarray(points, dtype=np.float64)
@@ -142,9 +143,23 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     m = np.asarray(model, float)
     s = np.linalg.norm(m[:3])
     n, d = m[:3] / s, m[3] / s
+    inl = np.asarray(inl, dtype=np.int64)
+    # Open3D runs its RANSAC on several threads, so the hypothesis it keeps can vary from run to run; a few
+    # least-squares refits on the inliers settle on the same plane (and a better one than any sample of 3)
+    for _ in range(refine):
+        if len(inl) < 3:
+            break
+        Q = P[inl]
+        c = Q.mean(axis=0)
+        n = np.linalg.svd(Q - c, full_matrices=False)[2][2]
+        d = -float(n @ c)
+        new = np.nonzero(np.abs(P @ n + d) <= distance)[0]
+        if np.array_equal(new, inl):
+            break
+        inl = new
     if np.dot(n, up) < 0:
         n, d = -n, -d
-    return Plane(n, float(d), np.asarray(inl, dtype=np.int64))
+    return Plane(n, float(d), inl)
 
 
 def plane_basis(normal: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:

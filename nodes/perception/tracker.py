@@ -9,7 +9,8 @@ result is T_object_tcp; the tracker returns its inverse, T_tcp_object.
 
 The samples are cylinders: rotation about their axis is unobservable, and ICP on the side of a cylinder cannot fix
 the translation along the axis either (this camera sees only the part below the fingertips, the bottom face
-never): `InHandTracker.axial_from_edge` sets it from the visible bottom rim instead.
+never): `InHandTracker.axial_from_edge` sets it from the visible bottom rim instead, and the published pose is
+the canonical representative of the symmetric ones (`canonical_cylinder_pose`).
 
 Frames: ``d435_optical`` (input points), ``tcp`` (output), ``object`` (model: origin at the cylinder's centre, z
 along its axis). Units: m, rad. Deterministic for a seed: Open3D's RANSAC is seeded with
@@ -46,6 +47,8 @@ class TrackerParams:
     max_offset: a pose whose object centre is farther than this from the TCP is rejected [m]; max_tilt: one
         whose axis is farther than this from the tool axis [rad].
     min_points: fewer observed points: nothing to track [1]. seed: Open3D RANSAC seed [1].
+    deterministic: run the global registration on one thread (Open3D's parallel RANSAC does not reproduce its
+        result for a seed otherwise).
     object_height: the cylinder's height [m]; > 0 turns on the axial fix (`axial_from_edge`): the position along
         the axis, which ICP on the cylinder's side cannot fix, is set from the visible bottom edge, the
         edge_percentile-th percentile [1] of the observed points' axial coordinates, pushed out by the
@@ -74,6 +77,7 @@ class TrackerParams:
     edge_percentile: float = 99.0
     edge_erosion_px: float = 1.0
     focal_px: float = 216.5
+    deterministic: bool = True
     seed: int = 0
 
 
@@ -209,6 +213,20 @@ class InHandTracker:
             return None, None
         fpfh = self._fpfh(down)
         best = (None, None)
+        threads = o3d.utility.get_max_threads()
+        if p.deterministic:
+            o3d.utility.set_max_threads(1)  # Open3D's RANSAC is only reproducible for a seed on one thread
+        try:
+            best = self._ransac_attempts(scene, down, fpfh)
+        finally:
+            o3d.utility.set_max_threads(threads)
+        return best
+
+    def _ransac_attempts(self, scene, down, fpfh):
+        o3d = self._o3d
+        reg = o3d.pipelines.registration
+        p = self.params
+        best = (None, None)
         for _ in range(p.global_attempts):
             o3d.utility.random.seed(self._seed)
             self._seed += 1
@@ -219,7 +237,7 @@ class InHandTracker:
                  reg.CorrespondenceCheckerBasedOnDistance(p.ransac_distance)],
                 reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
             fine = self.icp(scene, r.transformation)
-            T = inv_T(np.asarray(fine.transformation))
+            T = canonical_cylinder_pose(inv_T(np.asarray(fine.transformation)))
             if self._acceptable(T) and (best[1] is None or fine.fitness > best[1].fitness):
                 best = (T, fine)
                 if fine.fitness >= p.fitness_min and fine.inlier_rmse <= p.rmse_max:
@@ -240,7 +258,7 @@ class InHandTracker:
         scene = self._scene(P)
         if self.T_tcp_object is not None:
             r = self.icp(scene, inv_T(self.T_tcp_object))
-            T = self.axial_from_edge(P, inv_T(np.asarray(r.transformation)))
+            T = self.axial_from_edge(P, canonical_cylinder_pose(inv_T(np.asarray(r.transformation))))
             if r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
                 self.T_tcp_object = T
                 return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "icp", len(P))
@@ -253,6 +271,19 @@ class InHandTracker:
         T = self.axial_from_edge(P, T)
         self.T_tcp_object = T
         return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "global", len(P), True)
+
+
+def canonical_cylinder_pose(T_tcp_object: np.ndarray) -> np.ndarray:
+    """The one representative of a cylinder's pose among its symmetric equivalents: axis (z) pointing away
+    from the flange (+z of tcp), x the tcp x axis projected normal to the axis."""
+    T = np.asarray(T_tcp_object, float).copy()
+    z = T[:3, 2] if T[2, 2] >= 0 else -T[:3, 2]
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - z[1] * z
+    x /= np.linalg.norm(x)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    return T
 
 
 def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:

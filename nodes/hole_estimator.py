@@ -1,0 +1,119 @@
+"""hole_estimator: the assembly target (the hole) from the gripper camera, Algorithm 1 of the paper.
+
+Consumes the depth camera's ``points`` (pbd.PointCloud, d435_optical) and ``pose`` (T_base_d435_optical), paired
+by stamp; the demonstrated ``target`` (pbd.PoseStamped, T_base_target, from the master); the ``gripper`` state
+(opening, for the gripper filter; the held sample, for the object model's height).
+Produces ``hole`` (pbd.HoleEstimate/2, base): per camera frame, the fusion of the views since the target was set
+(`nodes.perception.hole.HoleFusion`), or, while no view has found a candidate, the demonstrated target with the
+reason (empty crop, no plane, no contour within rho). A new target (moved by more than ``retarget_m``) restarts
+the fusion. The algorithm is `nodes.perception.hole.HoleEstimator`; this module is its shell.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from pbd.contract import Input, Logic, NodeSpec, Output, param
+from schemas import GripperState, HoleEstimate, PointCloud, PoseStamped
+
+
+@dataclasses.dataclass(frozen=True)
+class HoleEstimatorParams:
+    crop_side: float = param(0.08, unit="m", doc="side l of the crop cube around the target (Algorithm 1)", gt=0)
+    alpha: float = param(0.003, unit="m", doc="alpha-shape radius (at least 2.5 x the point spacing)", gt=0)
+    area_ratio_min: float = param(0.7, unit="1", doc="rho: min(A, A_obj) / max(A, A_obj) of a candidate",
+                                  gt=0, lt=1)
+    plane_distance: float = param(0.0015, unit="m", doc="RANSAC plane inlier distance", gt=0)
+    ransac_iterations: int = param(200, unit="1", doc="RANSAC plane hypotheses", ge=1)
+    max_plane_tilt_deg: float = param(30.0, unit="deg", doc="max angle of the plane normal from the target's z",
+                                      gt=0, le=90)
+    refine_circle: bool = param(True, unit="", doc="refine the centre by a robust circle fit")
+    fuse: bool = param(True, unit="", doc="publish the fusion of the views since the target was set")
+    gate_chi2: float = param(16.27, unit="1", doc="fusion outlier gate (Mahalanobis^2)", gt=0)
+    retarget_m: float = param(0.001, unit="m", doc="a target moved by more than this restarts the fusion", gt=0)
+    object_radius: float = param(0.0, unit="m", doc="grasped object's radius (0: the cell's sample radius)", ge=0)
+    seed: int = param(0, unit="1", doc="RANSAC seed", ge=0)
+
+
+class HoleEstimatorLogic(Logic):
+    def __init__(self, params: HoleEstimatorParams):
+        super().__init__(params)
+        from nodes.perception.camera_frames import FramePairer
+        from nodes.perception.gripper_filter import GripperFilter
+        from nodes.perception.hole import FusionParams, HoleFusion, HoleParams
+
+        p = params
+        self.hole_params = HoleParams(crop_side=p.crop_side, alpha=p.alpha, area_ratio_min=p.area_ratio_min,
+                                      plane_distance=p.plane_distance, ransac_iterations=p.ransac_iterations,
+                                      max_plane_tilt=math.radians(p.max_plane_tilt_deg),
+                                      refine_circle=p.refine_circle, seed=p.seed)
+        self.fusion = HoleFusion(FusionParams(gate_chi2=p.gate_chi2))
+        self.frames = FramePairer()
+        self.filter = GripperFilter(self.cell)
+        self.T_base_target: np.ndarray | None = None
+        self.opening = self.cell.params.gripper.opening_range[1]
+        self.object = ""
+        self._estimators: dict[tuple[float, float], object] = {}
+
+    def _estimator(self):
+        from nodes.perception.hole import HoleEstimator
+        from nodes.perception.tracker import cylinder_model
+
+        c = self.cell
+        r = self.params.object_radius or c.params.tray.sample_diameter / 2
+        names = c.sample_body_names
+        h = float(c.sample_heights[names.index(self.object)]) if self.object in names else float(
+            np.mean(c.params.tray.sample_height_range))
+        key = (r, h)
+        if key not in self._estimators:  # the projection along the axis only needs the radius; keep it per model
+            self._estimators[key] = HoleEstimator(cylinder_model(r, h, 0.002)[0], self.hole_params)
+        return self._estimators[key]
+
+    def on_target(self, msg: PoseStamped):
+        T = msg.pose.matrix()
+        if self.T_base_target is None or np.linalg.norm(T[:3, 3] - self.T_base_target[:3, 3]) > self.params.retarget_m:
+            self.fusion.reset()
+        self.T_base_target = T
+        return None
+
+    def on_gripper(self, msg: GripperState):
+        self.opening = float(msg.opening)
+        self.object = msg.object if msg.grasped else ""
+        return None
+
+    def on_points(self, msg: PointCloud):
+        return self._frame(self.frames.add_points(msg))
+
+    def on_pose(self, msg: PoseStamped):
+        return self._frame(self.frames.add_pose(msg))
+
+    def _frame(self, frame):
+        from nodes.perception.convert import hole_estimate_msg
+
+        if frame is None or self.T_base_target is None:
+            return None
+        pts, T_bo, stamp = frame
+        kept = self.filter(pts, self.opening)
+        res = self._estimator().estimate(kept, self.T_base_target, T_bo, T_bo[:3, 3])
+        if self.params.fuse:
+            self.fusion.update(res)
+            return [("hole", hole_estimate_msg(res, stamp, self.fusion))]
+        return [("hole", hole_estimate_msg(res, stamp))]
+
+
+NODE = NodeSpec(
+    name="hole_estimator", logic=HoleEstimatorLogic, params=HoleEstimatorParams, needs_cell=True,
+    inputs={
+        "points": Input(PointCloud, source="depth_camera/points", policy="latest", queue=2,
+                        doc="camera cloud, d435_optical"),
+        "pose": Input(PoseStamped, source="depth_camera/pose", policy="latest", queue=2, doc="T_base_d435_optical"),
+        "target": Input(PoseStamped, source="master/hole_target", policy="latest", required=False,
+                        doc="the demonstrated target T_base_target"),
+        "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
+                         doc="opening and held object"),
+    },
+    outputs={"hole": Output(HoleEstimate, tolerance=1e-6, doc="fused hole pose in base, candidates, reason")},
+)

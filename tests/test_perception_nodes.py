@@ -1,0 +1,121 @@
+"""The perception node shells (hole_estimator, tracker, obstacle_map) fed the depth camera node's own messages,
+encoded and decoded as on the bus, of scenes posed in the simulator; outputs compared with the sim's truth."""
+
+import math
+
+import numpy as np
+import pytest
+
+import schemas
+from nodes.depth_camera import NODE as CAMERA
+from nodes.hole_estimator import NODE as HOLE
+from nodes.obstacle_map import NODE as OBSTACLE_MAP
+from nodes.perception.scenes import SimViews, draw_approach, held_pose, optical_pose_looking_at, tool_down_R
+from nodes.perception.tracker import pose_errors
+from nodes.tracker import NODE as TRACKER
+from schemas import GripperState, Header, Pose, PoseStamped, SceneState
+from sim.cell import cell_from_section
+
+SECTION = {"seed": 3}
+OPENING = 0.0341
+
+
+def _wire(m):
+    return schemas.decode(schemas.encode(m))
+
+
+def _camera_frames(cell, qposes, mode):
+    """The depth camera node's outputs for each scene qpos (one frame per 0.1 s of sim time), via the codec."""
+    cam = CAMERA.make_logic({"mode": mode, "points_stride": 2 if mode == "848x480" else 1}, cell=cell)
+    out = []
+    for i, qpos in enumerate(qposes):
+        st = SceneState(header=Header(stamp_ns=(i + 1) * 100_000_000), cell=cell.id, qpos=qpos)
+        out.append([(n, _wire(m)) for n, m in cam.handle("state", _wire(st))])
+    cam.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return cell_from_section(SECTION)
+
+
+def test_hole_estimator_node_publishes_the_fused_hole(cell):
+    sv = SimViews(cell)
+    rng = np.random.default_rng(11)
+    name = cell.sample_body_names[0]
+    T_ts = held_pose(rng)
+    ap = draw_approach(sv, rng, hole=4, n_views=3, held=(name, T_ts))
+    qposes = [sv.scene_qpos(q, OPENING, held=(name, T_ts)) for _, q in ap.views]
+    sv.close()
+    frames = _camera_frames(cell, qposes, "848x480")
+    node = HOLE.make_logic({}, cell=cell)
+    assert node.handle("target", _wire(PoseStamped(header=Header(frame_id="base"),
+                                                   pose=Pose.from_matrix(ap.T_base_target)))) == []
+    node.handle("gripper", _wire(GripperState(opening=OPENING, grasped=True, object=name)))
+    holes = []
+    for fr in frames:
+        for stream, msg in fr:  # depth, camera_info, points, pose: in publish order
+            if stream in ("points", "pose"):
+                holes += node.handle(stream, msg)
+    assert [n for n, _ in holes] == ["hole"] * 3
+    last = _wire(holes[-1][1])
+    assert last.found and last.fused and last.views == 3 and last.reason == ""
+    assert last.header.stamp_ns == frames[-1][0][1].header.stamp_ns and last.header.frame_id == "base"
+    assert np.linalg.norm(last.pose.position - ap.T_base_hole_true[:3, 3]) < 1.0e-3
+    z = last.pose.matrix()[:3, 2]
+    assert math.degrees(math.acos(abs(z @ ap.T_base_hole_true[:3, 2]))) < 1.0
+    assert np.all(np.diff([np.trace(m.covariance) for _, m in holes]) < 0)
+    # a target in the air: the demonstrated target stands, and says why
+    far = ap.T_base_target.copy()
+    far[2, 3] += 0.2
+    node.handle("target", PoseStamped(header=Header(frame_id="base"), pose=Pose.from_matrix(far)))
+    out = node.handle("points", frames[0][2][1]) + node.handle("pose", frames[0][3][1])
+    m = out[-1][1]
+    assert (m.found, m.reason, m.views) == (False, "empty_crop", 0)
+    assert np.allclose(m.pose.position, far[:3, 3])
+
+
+def test_tracker_node_tracks_the_held_sample(cell):
+    sv = SimViews(cell, mode="424x240", stride=1)
+    rng = np.random.default_rng(5)
+    k = int(np.argmax(cell.sample_heights))
+    name, h = cell.sample_body_names[k], float(cell.sample_heights[k])
+    T_ts = held_pose(rng, z_range=(0.030 - h / 2, 0.032 - h / 2))
+    q = sv.ik_optical(optical_pose_looking_at(cell, np.array([0.3, 0.15, 0.0]), 0.4, tool_down_R(0.4)))
+    qposes = [sv.scene_qpos(q, OPENING, held=(name, T_ts))] * 2
+    sv.close()
+    frames = _camera_frames(cell, qposes, "424x240")
+    node = TRACKER.make_logic({}, cell=cell)
+    assert node.handle("points", frames[0][2][1]) == []  # nothing held yet: nothing to track
+    node.handle("camera_info", frames[0][1][1])
+    node.handle("gripper", GripperState(opening=OPENING, grasped=True, object=name))
+    poses = [m for fr in frames for _, m in node.handle("points", fr[2][1])]
+    assert [p.mode for p in poses] == ["global", "icp"]
+    for p in poses:
+        p = _wire(p)
+        assert p.tracking and p.object == name and p.header.frame_id == "tcp" and p.fitness > 0.6
+        e, a = pose_errors(p.pose.matrix(), T_ts)
+        assert e < 1.0e-3 and a < math.radians(2.0)
+    node.handle("gripper", GripperState(opening=0.09, grasped=False))
+    assert node.handle("points", frames[0][2][1]) == []
+
+
+def test_obstacle_map_node_publishes_occupancy(cell):
+    sv = SimViews(cell, mode="424x240", stride=2)
+    qposes = []
+    for yaw in (0.3, 0.5):
+        q = sv.ik_optical(optical_pose_looking_at(cell, np.array([0.3, 0.1, 0.0]), 0.5, tool_down_R(yaw)))
+        qposes.append(sv.scene_qpos(q, OPENING))
+    sv.close()
+    frames = _camera_frames(cell, qposes, "424x240")
+    node = OBSTACLE_MAP.make_logic({"min_hits": 1, "publish_hz": 10.0}, cell=cell)
+    out = []
+    for fr in frames:
+        for stream, msg in fr:
+            if stream in ("points", "pose"):
+                out += node.handle(stream, msg)
+    assert [n for n, _ in out] == ["occupancy"] * 2  # 10 Hz in sim time, frames 0.1 s apart
+    grid = _wire(out[-1][1])
+    assert grid.views == 2 and len(grid.centers) > 100 and grid.header.frame_id == "base"
+    assert np.all(grid.centers[:, 2] > -0.05)
