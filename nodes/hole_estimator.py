@@ -46,7 +46,9 @@ class HoleEstimatorLogic(Logic):
         from nodes.perception.hole import FusionParams, HoleFusion, HoleParams
 
         p = params
+        m, tr = self.cell.params.machine, self.cell.params.tray
         self.hole_params = HoleParams(crop_side=p.crop_side, alpha=p.alpha, area_ratio_min=p.area_ratio_min,
+                                      hole_clearance=max(0.0, (m.hole_diameter - tr.sample_diameter) / 2),
                                       plane_distance=p.plane_distance, ransac_iterations=p.ransac_iterations,
                                       max_plane_tilt=math.radians(p.max_plane_tilt_deg),
                                       refine_circle=p.refine_circle, seed=p.seed)

@@ -20,6 +20,14 @@ from sim.cell import build_cell
 from sim.kinematics import make_T, rot_x
 
 
+def _warm_up() -> None:
+    """Import the libraries the algorithms load lazily, so the first timed frame does not pay for it."""
+    import open3d  # noqa: F401
+    import scipy.optimize  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import shapely  # noqa: F401
+
+
 def _pct(x, q) -> float:
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
@@ -43,6 +51,7 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
     filter); fused_*: the same errors of the fused estimate after the approach's last view. approaches_redrawn:
     approaches drawn again because the truth said the hole was occluded or IK failed (not counted as frames).
     """
+    _warm_up()
     rng = np.random.default_rng(seed)
     errs, nerrs, ms, fms, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], {}
     redrawn, skipped = 0, 0
@@ -112,6 +121,7 @@ def bench_track(scenes: int = 10, seed: int = 0, frames: int = 8, mode: str = "4
     without a pose); recovered_rate: started from a deliberately wrong pose (8 mm off, 20 deg tilted), the share
     of scenes tracked again within 1 mm and 2 deg after at most 2 frames.
     """
+    _warm_up()
     rng = np.random.default_rng(seed)
     pe, ae, gms, ims, lost, rec, npts = [], [], [], [], [], [], []
     for i in range(scenes):

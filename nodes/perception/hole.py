@@ -61,6 +61,10 @@ class HoleParams:
         contour centroid stands.
     near_side_deg: with the camera position known, rim points whose outward direction is within this angle of the
         in-plane direction to the camera are left out of the circle fit [deg] (see `HoleEstimator.refine_centre`).
+    steep_view_deg: views nearer the plane normal than this [deg] keep the full-contour fit.
+    hole_clearance: > 0: the far-side refit takes the hole's radius as the object's plus this radial clearance
+        [m] and fits only the centre (0: radius fitted too); the default is the cell's design clearance,
+        (30.2 - 29.5) / 2 mm.
     seed: seed of Open3D's RANSAC (open3d.utility.random.seed) [1].
     """
 
@@ -79,6 +83,8 @@ class HoleParams:
     circle_loss_scale: float = 0.0005
     circle_radius_tolerance: float = 0.3
     near_side_deg: float = 100.0
+    steep_view_deg: float = 8.0
+    hole_clearance: float = 0.00035
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -295,9 +301,11 @@ def area_ratio(contour_area: float, object_area: float) -> float:
     return float(min(contour_area, object_area) / max(contour_area, object_area))
 
 
-def fit_circle(points: np.ndarray, loss_scale: float = 0.0005) -> tuple[np.ndarray, float, float]:
+def fit_circle(points: np.ndarray, loss_scale: float = 0.0005,
+               radius: float | None = None) -> tuple[np.ndarray, float, float]:
     """Robust circle fit of 2-D points (k, 2): algebraic (Kasa) start, then soft-L1 least squares on the radial
-    residuals (scipy). Returns (centre (2,), radius, RMS of the inlying residuals) [m]."""
+    residuals (scipy); with ``radius`` given, only the centre is fitted. Returns (centre (2,), radius, RMS of the
+    inlying residuals) [m]."""
     from scipy.optimize import least_squares
 
     P = np.asarray(points, float)
@@ -317,7 +325,12 @@ def fit_circle(points: np.ndarray, loss_scale: float = 0.0005) -> tuple[np.ndarr
         d = np.maximum(d, 1e-12)
         return np.column_stack([-(P[:, 0] - x[0]) / d, -(P[:, 1] - x[1]) / d, -np.ones(len(P))])
 
-    r = least_squares(res, np.array([*c0, r0]), jac=jac, loss="soft_l1", f_scale=loss_scale, method="trf")
+    if radius is not None:
+        r = least_squares(lambda x: res([x[0], x[1], radius]), c0, jac=lambda x: jac([x[0], x[1], radius])[:, :2],
+                          loss="soft_l1", f_scale=loss_scale, method="trf")
+        r.x = np.array([r.x[0], r.x[1], radius])
+    else:
+        r = least_squares(res, np.array([*c0, r0]), jac=jac, loss="soft_l1", f_scale=loss_scale, method="trf")
     e = res(r.x)
     inl = np.abs(e) < 3 * loss_scale
     rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
@@ -453,11 +466,11 @@ class HoleEstimator:
             res.reason = NO_CONTOUR
             return res
         c = contours[best]
-        cam_uv = None
+        cam_uvh = None
         if camera_position is not None:
             q = transform_points(inv_T(T_bt), np.asarray(camera_position, float)[None])[0]
-            cam_uv = (q - origin) @ R_tp[:, :2]
-        centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uv)
+            cam_uvh = (q - origin) @ R_tp  # in-plane coordinates and height above the plane
+        centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uvh)
         res.centre_source, res.n_edge = src, n_edge
         if src == "circle":
             res.circle_radius, res.circle_rms = radius, rms
@@ -470,15 +483,19 @@ class HoleEstimator:
         res.covariance = view_covariance(rms, n_edge, p.plane_distance / 2.0, R_base_plane)
         return res
 
-    def refine_centre(self, c: Contour, cam_uv: np.ndarray | None = None):
+    def refine_centre(self, c: Contour, cam_uvh: np.ndarray | None = None):
         """(centre (2,), source "circle" | "centroid", residual RMS [m], edge points used, radius [m]).
 
         The robust circle fit of the contour's vertices replaces the polygon centroid when its radius is within
-        circle_radius_tolerance of the object's. With the camera's in-plane position cam_uv, the vertices on the
-        rim's near side (outward direction within near_side_deg of the direction to the camera) are left out and
-        the circle refitted: there the rim borders the deep view into the hole, the D435 invalidates the disk-top
-        pixels next to that jump (edge filter) and the contour lies about a pixel outside the rim, which would pull
-        the centre towards the camera; on the far side the rim borders the hole's own wall and stays put.
+        circle_radius_tolerance of the object's. Knowing the camera's position in the plane frame (cam_uvh: in-plane
+        coordinates and height), an oblique view (more than steep_view_deg from the normal) is refitted on the
+        rim's far side only (vertices whose outward direction is more than near_side_deg from the direction to the
+        camera), with the radius fixed to the object's plus hole_clearance when that is > 0: on the near side the
+        rim borders the deep view into the hole, the D435 invalidates the disk-top pixels next to that jump (edge
+        filter) and the contour lies about a pixel outside the rim, which would pull the centre towards the
+        camera; on the far side the rim borders the hole's own wall, seen at a slant, and stays put. Seen from
+        nearly straight above, the wall is a depth jump all around, the erosion is symmetric and the full fit
+        stands.
         """
         p = self.params
         r_obj = self.object_radius
@@ -487,16 +504,18 @@ class HoleEstimator:
             return coarse
         V = c.vertices
         cc, rr, rms = fit_circle(V, p.circle_loss_scale)
-        if cam_uv is not None:
-            to_cam = np.asarray(cam_uv, float) - cc
+        if cam_uvh is not None:
+            to_cam = np.asarray(cam_uvh[:2], float) - cc
             nrm = np.linalg.norm(to_cam)
-            if nrm > 1e-6:
+            oblique = math.degrees(math.atan2(nrm, max(float(cam_uvh[2]), 1e-9))) > p.steep_view_deg
+            if oblique and nrm > 1e-6:
                 out = V - cc
                 cosang = (out @ (to_cam / nrm)) / np.maximum(np.linalg.norm(out, axis=1), 1e-12)
                 far = cosang <= math.cos(math.radians(p.near_side_deg))
                 if far.sum() >= max(5, len(V) // 4):
                     V = V[far]
-                    cc, rr, rms = fit_circle(V, p.circle_loss_scale)
+                    fixed = r_obj + p.hole_clearance if p.hole_clearance > 0 else None
+                    cc, rr, rms = fit_circle(V, p.circle_loss_scale, fixed)
         if abs(rr - r_obj) > p.circle_radius_tolerance * r_obj or np.linalg.norm(cc - c.centroid) > r_obj:
             return coarse
         return cc, "circle", rms, len(V), rr

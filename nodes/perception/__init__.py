@@ -1,0 +1,16 @@
+"""Perception for pbd (paper, section IV.B): pure, importable algorithms; the node shells are
+``nodes/hole_estimator.py``, ``nodes/tracker.py`` and ``nodes/obstacle_map.py``.
+
+* `gripper_filter`: the distance-limit filter that removes the gripper, fingers and held sample from a camera
+  cloud (`GripperFilter(cell).mask(points_optical, opening, T_tcp_object=None)`).
+* `hole`: Algorithm 1 step by step (`transform_cloud`, `crop_cube`, `segment_plane`, `project_inliers`,
+  `concave_hull`, `object_projected_area`, `area_ratio`, `select_candidate`), the circle refinement
+  (`fit_circle`, `HoleEstimator.refine_centre`), `HoleEstimator(object_points).estimate(...) -> HoleResult`,
+  and `HoleFusion` over successive views.
+* `tracker`: `InHandTracker(cell, model_points, model_normals).update(points_optical, opening) -> TrackResult`
+  (FPFH + RANSAC, then point-to-plane ICP; pose in tcp), `cylinder_model`.
+* `occupancy`: `OccupancyMap` (sparse voxels merged over views; centres for the planners).
+* `convert`: results as `pbd.HoleEstimate/2`, `pbd.ObjectPose/2`, `pbd.OccupancyGrid/1`.
+* `camera_frames`: pairs the camera's ``points`` and ``pose`` by stamp.
+* `scenes` (sim side, reads truth: benchmarks and tests only) and `bench` (`bench_hole`, `bench_track`).
+"""
