@@ -163,11 +163,14 @@ class InHandTracker:
             P = P[~inside_primitives(Pf, prims, FilterParams().margin / 2)]
         return P.astype(np.float64)
 
-    def _scene(self, P: np.ndarray):
+    def _scene(self, P: np.ndarray, normals: bool):
+        """The observed points as an Open3D cloud; with normals (oriented to the camera) for the features only:
+        point-to-plane ICP takes the model's."""
         o3d = self._o3d
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.params.normal_radius, max_nn=30))
-        pc.orient_normals_towards_camera_location(self.T_tcp_optical[:3, 3])
+        if normals:
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.params.normal_radius, max_nn=30))
+            pc.orient_normals_towards_camera_location(self.T_tcp_optical[:3, 3])
         return pc
 
     def axial_from_edge(self, P: np.ndarray, T_tcp_object: np.ndarray) -> np.ndarray:
@@ -255,14 +258,13 @@ class InHandTracker:
         P = self.observed(points_optical, opening)
         if len(P) < p.min_points:
             return TrackResult(False, self.T_tcp_object, 0.0, float("nan"), "no_points", len(P))
-        scene = self._scene(P)
         if self.T_tcp_object is not None:
-            r = self.icp(scene, inv_T(self.T_tcp_object))
+            r = self.icp(self._scene(P, normals=False), inv_T(self.T_tcp_object))
             T = self.axial_from_edge(P, canonical_cylinder_pose(inv_T(np.asarray(r.transformation))))
             if r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
                 self.T_tcp_object = T
                 return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "icp", len(P))
-        T, r = self.global_registration(scene)
+        T, r = self.global_registration(self._scene(P, normals=True))
         if T is None or r.fitness < p.fitness_min or r.inlier_rmse > p.rmse_max:
             fit = 0.0 if r is None else float(r.fitness)
             rmse = float("nan") if r is None else float(r.inlier_rmse)
