@@ -68,8 +68,8 @@ class TrackerParams:
     icp_iterations: int = 30
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
-    roi_radius: float = 0.030
-    roi_z: tuple[float, float] = (-0.020, 0.060)
+    roi_radius: float = 0.022
+    roi_z: tuple[float, float] = (-0.020, 0.045)
     max_offset: float = 0.030
     max_tilt: float = math.radians(30.0)
     min_points: int = 20
