@@ -119,3 +119,20 @@ def test_obstacle_map_node_publishes_occupancy(cell):
     grid = _wire(out[-1][1])
     assert grid.views == 2 and len(grid.centers) > 100 and grid.header.frame_id == "base"
     assert np.all(grid.centers[:, 2] > -0.05)
+
+
+def test_perception_pipeline_reads_no_truth(tmp_path):
+    """The graph check (pbd check): no perception node's input reaches the sim's truth or privileged state; a
+    tracker rewired to the truth is refused."""
+    from pathlib import Path
+
+    from pbd.pipeline import PipelineError, load
+
+    path = Path(__file__).resolve().parents[1] / "pipelines" / "perception.yaml"
+    pl = load(str(path))
+    assert {"hole_estimator", "tracker", "obstacle_map"} <= set(pl.nodes)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(path.read_text().replace("inputs: {points: depth_camera/points, camera_info",
+                                            "inputs: {points: 'sim_robot/truth/*', camera_info"))
+    with pytest.raises(PipelineError, match="node 'tracker': key 'inputs.points'.*reaches ground truth"):
+        load(str(bad))
