@@ -24,7 +24,7 @@ from schemas import GripperState, HoleEstimate, PointCloud, PoseStamped
 class HoleEstimatorParams:
     crop_side: float = param(0.08, unit="m", doc="side l of the crop cube around the target (Algorithm 1)", gt=0)
     alpha: float = param(0.003, unit="m", doc="alpha-shape radius (at least 2.5 x the point spacing)", gt=0)
-    area_ratio_min: float = param(0.7, unit="1", doc="rho: min(A, A_obj) / max(A, A_obj) of a candidate",
+    area_ratio_min: float = param(0.6, unit="1", doc="rho: min(A, A_obj) / max(A, A_obj) of a candidate",
                                   gt=0, lt=1)
     plane_distance: float = param(0.0015, unit="m", doc="RANSAC plane inlier distance", gt=0)
     ransac_iterations: int = param(200, unit="1", doc="RANSAC plane hypotheses", ge=1)

@@ -48,7 +48,9 @@ class HoleParams:
         is max(alpha, alpha_spacing_factor x the median Delaunay edge length), so that a sparse (far or decimated)
         cloud does not break into islands.
     alpha_spacing_factor: see alpha [1].
-    area_ratio_min: rho, a contour is a candidate when min(A, A_obj) / max(A, A_obj) > rho [1].
+    area_ratio_min: rho, a contour is a candidate when min(A, A_obj) / max(A, A_obj) > rho [1]. 0.6: seen from
+        0.45 m at 424x240 the hole's contour is up to 1.5 x the sample's section (the D435's edge filter takes
+        a pixel, 2 mm there, off the rim all round).
     plane_distance: RANSAC plane inlier distance [m].
     ransac_n: points per RANSAC plane hypothesis [1]. ransac_iterations: hypotheses [1].
     min_crop_points: fewer points in the crop count as an empty crop [1].
@@ -71,7 +73,7 @@ class HoleParams:
     crop_side: float = 0.08
     alpha: float = 0.003
     alpha_spacing_factor: float = 2.5
-    area_ratio_min: float = 0.7
+    area_ratio_min: float = 0.6
     plane_distance: float = 0.0015
     ransac_n: int = 3
     ransac_iterations: int = 200
