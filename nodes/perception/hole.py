@@ -136,7 +136,7 @@ class Plane:
 
 def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterations: int = 200,
                   seed: int = 0, up=(0.0, 0.0, 1.0), refine: int = 5) -> Plane:
-    """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded), then up to ``refine``
+    """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded, on one thread), then up to ``refine``
     least-squares refits of the plane to its inliers (inliers recomputed each time). The normal is turned to the
     side of ``up``. Raises ValueError for fewer than ransac_n points."""
     import open3d as o3d
@@ -146,14 +146,18 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
         raise ValueError(f"plane segmentation needs >= {ransac_n} points, got {len(P)}")
     o3d.utility.random.seed(int(seed))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    model, inl = pc.segment_plane(distance_threshold=float(distance), ransac_n=int(ransac_n),
-                                  num_iterations=int(iterations))
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)  # Open3D's RANSAC reproduces its result for a seed only on one thread
+    try:
+        model, inl = pc.segment_plane(distance_threshold=float(distance), ransac_n=int(ransac_n),
+                                      num_iterations=int(iterations))
+    finally:
+        o3d.utility.set_max_threads(threads)
     m = np.asarray(model, float)
     s = np.linalg.norm(m[:3])
     n, d = m[:3] / s, m[3] / s
     inl = np.asarray(inl, dtype=np.int64)
-    # Open3D runs its RANSAC on several threads, so the hypothesis it keeps can vary from run to run; a few
-    # least-squares refits on the inliers settle on the same plane (and a better one than any sample of 3)
+    # a few least-squares refits on the inliers: a better plane than any sample of 3
     for _ in range(refine):
         if len(inl) < 3:
             break
