@@ -14,6 +14,7 @@ of the pairs. Every process here, raw ones included, opens its sessions through
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import subprocess
@@ -256,20 +257,52 @@ def bench_bus(seconds: float = 3.0) -> dict:
 RUNTIME = {"bus": bench_bus}  # the runtime's own; node packages register the rest (pbd.contract.add_bench)
 
 
-def run(what: str, seconds: float = 3.0) -> dict:
-    """``pbd bench WHAT``: a benchmark of the runtime, or one a node package registered."""
+def _coerce(fn, name: str, text: str, default):
+    """One ``--name value`` option of ``pbd bench`` as the type of the benchmark's default for it."""
+    t = type(default) if default is not None and default is not inspect.Parameter.empty else str
+    try:
+        if t is bool:
+            if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                raise ValueError(text)
+            return text.lower() in ("1", "true", "yes")
+        return t(text)
+    except ValueError:
+        raise ValueError(f"--{name.replace('_', '-')}: expected {t.__name__}, got {text!r}") from None
+
+
+def _options(fn, options: dict[str, str]) -> dict:
+    sig = inspect.signature(fn)
+    known = {k: p for k, p in sig.parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    out = {}
+    for k, v in options.items():
+        if k not in known:
+            opts = " ".join(f"--{n.replace('_', '-')}" for n in known) or "none"
+            raise ValueError(f"unknown option --{k.replace('_', '-')} (this benchmark takes: {opts})")
+        out[k] = _coerce(fn, k, v, known[k].default)
+    return out
+
+
+def resolve(what: str):
+    """The benchmark function ``pbd bench WHAT`` runs: one of the runtime's, or one a node package registered."""
     import importlib
 
     from .contract import benches, import_node_packages
 
     if what in RUNTIME:
-        return RUNTIME[what](seconds)
+        return RUNTIME[what]
     import_node_packages()
     target = benches().get(what)
     if target is None:
         raise ValueError(f"no benchmark {what!r} (known: {', '.join(sorted({*RUNTIME, *benches()}))})")
     mod, _, fn = target.partition(":")
-    return getattr(importlib.import_module(mod), fn)(seconds)
+    return getattr(importlib.import_module(mod), fn)
+
+
+def run(what: str, **options: str) -> dict:
+    """``pbd bench WHAT [--seconds S] [--OPTION VALUE ...]``: each option is a keyword of the benchmark
+    function, given as text and converted to the type of that keyword's default (``--scenes 30 --seed 1``)."""
+    fn = resolve(what)
+    return fn(**_options(fn, {k: str(v) for k, v in options.items()}))
 
 
 if __name__ == "__main__":  # python -m pbd.bench raw-sink ENDPOINT: the bus benchmark's raw zenoh sink

@@ -124,8 +124,24 @@ def cmd_replay(args):
 def cmd_bench(args):
     from . import bench
 
+    extra, rest = {}, list(args.options)
+    while rest:
+        k = rest.pop(0)
+        if k == "--json":  # after the first option, argparse hands the rest over as it is
+            args.json = True
+            continue
+        if not k.startswith("--") or len(k) < 3:
+            print(f"pbd bench: expected --OPTION VALUE, got {k!r}", file=sys.stderr)
+            return 2
+        k, eq, v = k[2:].partition("=")
+        if not eq:
+            if not rest:
+                print(f"pbd bench: --{k} needs a value", file=sys.stderr)
+                return 2
+            v = rest.pop(0)
+        extra[k.replace("-", "_")] = v
     try:
-        res = bench.run(args.what, seconds=args.seconds)
+        res = bench.run(args.what, **extra)
     except ValueError as e:
         print(f"pbd bench: {e}", file=sys.stderr)
         return 2
@@ -204,7 +220,8 @@ def main(argv=None):
     a = sub.add_parser("bench", help="benchmarks; print JSON figures")
     a.add_argument("what", help="bus (the runtime's), or one a node package registers: sim, camera, recorder, ...")
     a.add_argument("--json", action="store_true")
-    a.add_argument("--seconds", type=float, default=3.0)
+    a.add_argument("options", nargs=argparse.REMAINDER,
+                   help="--OPTION VALUE pairs, keywords of the benchmark (e.g. --seconds 3, --scenes 30 --seed 1)")
     a.set_defaults(fn=cmd_bench)
 
     a = sub.add_parser("schema", help="print the pipeline file JSON schema (for editors)")

@@ -29,8 +29,8 @@ def _bench_trajectory(robot: SimRobot, duration_s: float) -> tuple[np.ndarray, n
     return ts, P
 
 
-def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 500) -> dict:
-    """Step the full cell (no camera) for ``duration_s`` [s] of sim time while the robot executes a trajectory.
+def bench_sim(seconds: float = 5.0, seed: int = 0, n_collision_checks: int = 500) -> dict:
+    """Step the full cell (no camera) for ``seconds`` [s] of sim time while the robot executes a trajectory.
 
     Returns ``rtf`` (sim time / wall time of `SimRobot.step`), ``step_us`` (mean wall time per MuJoCo step incl.
     the robot logic), ``mj_step_us`` (bare ``mj_step`` of the same scene), ``collision_check_us`` (mean wall time
@@ -39,9 +39,9 @@ def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 
     """
     cell = build_cell(CellParams(), seed=seed)
     robot = SimRobot(cell, seed=seed)
-    ts, P = _bench_trajectory(robot, duration_s)
+    ts, P = _bench_trajectory(robot, seconds)
     robot.set_trajectory(ts, P)
-    n = int(round(duration_s / robot.dt))
+    n = int(round(seconds / robot.dt))
     t0 = time.perf_counter()
     robot.step(n)
     wall = time.perf_counter() - t0
@@ -62,7 +62,7 @@ def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 
     cm.in_collision_batch(Q)
     batch = (time.perf_counter() - t0) / len(Q)
     return {
-        "rtf": float(duration_s / wall),
+        "rtf": float(seconds / wall),
         "step_us": float(wall / n * 1e6),
         "mj_step_us": float(bare * 1e6),
         "collision_check_us": float(single * 1e6),
