@@ -56,6 +56,7 @@ from mcap.writer import __version__ as _mcap_version
 import schemas
 
 from . import __version__
+from .seqacct import SeqTracker
 
 __all__ = [
     "McapRunWriter", "McapMessage", "KeyFilter", "key_matches", "cell_pattern", "read_messages", "read_metadata",
@@ -255,19 +256,19 @@ def resolve_files(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list
 # ---------------------------------------------------------------- writer
 
 class _Stream:
-    __slots__ = ("type", "count", "bytes", "gaps", "resets", "last_seq", "first_log_ns", "last_log_ns",
+    __slots__ = ("type", "count", "bytes", "gaps", "resets", "anomalies", "last_seq", "first_log_ns", "last_log_ns",
                  "first_stamp_ns", "last_stamp_ns")
 
     def __init__(self, type_name: str | None, log_ns: int, stamp_ns: int):
         self.type = type_name
-        self.count = self.bytes = self.gaps = self.resets = 0
+        self.count = self.bytes = self.gaps = self.resets = self.anomalies = 0
         self.last_seq: int | None = None
         self.first_log_ns = self.last_log_ns = log_ns
         self.first_stamp_ns = self.last_stamp_ns = stamp_ns
 
     def as_dict(self) -> dict:
         return {"type": self.type, "count": self.count, "bytes": self.bytes, "gaps": self.gaps,
-                "resets": self.resets, "first_log_ns": self.first_log_ns, "last_log_ns": self.last_log_ns,
+                "resets": self.resets, "anomalies": self.anomalies, "first_log_ns": self.first_log_ns, "last_log_ns": self.last_log_ns,
                 "first_stamp_ns": self.first_stamp_ns, "last_stamp_ns": self.last_stamp_ns}
 
 
@@ -299,11 +300,13 @@ class McapRunWriter:
     last existing one (:attr:`first_index` > 0) and takes the last ``pbd.seq`` record of the run
     as the previous sequence number of each key.
 
-    Gap accounting (sequence numbers start at 1 per stream): per key, a sequence number more than
-    one above the previous one counts the missing numbers as gaps (see :meth:`gaps`); the first
-    number of a key counts ``seq - 1`` (a recorder that started late, or restarted, says what it
-    missed); a number at or below the previous one counts as a reset (the publisher restarted).
-    Both are in :meth:`stats` and in the ``pbd.stats`` record.
+    Gap accounting (sequence numbers start at 1 per stream, :class:`pbd.seqacct.SeqTracker`): per
+    key, a sequence number more than one above the previous one counts the missing numbers as gaps
+    (see :meth:`gaps`); the first number of a key counts ``seq - 1`` (a recorder that started late,
+    or restarted, says what it missed); a number at or below the previous one counts as a reset
+    (the publisher restarted, or a second one), a jump of more than ``seqacct.MAX_GAP`` as an
+    anomaly (a forged number: no gaps), and a publisher that goes on after either continues its
+    own count. All three are in :meth:`stats` and in the ``pbd.stats`` record.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str], compression: str = "zstd",
@@ -331,6 +334,7 @@ class McapRunWriter:
         self.skipped = 0  # messages excluded by the filters
         self._streams: dict[str, _Stream] = {}
         self._total_gaps = 0
+        self._seqs = SeqTracker(self.baseline_seq)
         self._seq_dirty = False  # sequence numbers written since the last pbd.seq record
         self._f = None
         self._w: Writer | None = None
@@ -410,16 +414,13 @@ class McapRunWriter:
         st = self._streams.get(key)
         if st is None:
             st = self._streams[key] = _Stream(type_name, log_time_ns, stamp)
-        if seq is not None:
-            last = st.last_seq
-            if last is None:
-                last = self.baseline_seq.get(key, 0)  # streams start at 1: a late start misses seq - 1
-            if seq > last + 1:
-                st.gaps += seq - last - 1
-                self._total_gaps += seq - last - 1
-            elif seq <= last:  # the publisher restarted
-                st.resets += 1
-            st.last_seq = seq
+        if seq is not None:  # streams start at 1: a late start misses seq - 1 (SeqTracker's baseline 0)
+            g = self._seqs.step(key, seq)
+            if g:
+                st.gaps += g
+                self._total_gaps += g
+            st.resets, st.anomalies = self._seqs.of(key)[1:]
+            st.last_seq = self._seqs.last(key)
             self._seq_dirty = True
         if self._w is None:
             self._open(self._part + 1)

@@ -51,6 +51,7 @@ import schemas
 from schemas import Diagnostics, Header, Log, SchemaError, StreamStats
 
 from . import bus
+from .seqacct import SeqTracker
 
 log = logging.getLogger("pbd.node")
 
@@ -310,7 +311,7 @@ class _InputState:
         maxlen = spec.queue if spec.policy == "latest" and self.per_key is None else None
         self.queue: collections.deque = collections.deque(maxlen=maxlen)
         self.received = self.dropped = self.rejected = self.gaps = 0
-        self.last_seq: dict[str, int] = {}
+        self.seqs = SeqTracker(count_first=False)  # gaps per stream, robust to forged numbers
         self.last_arrival = time.monotonic()
         self.stale = False
         self.decode = schemas.decoder(spec.schema) if spec.schema is not None else None  # None: raw samples
@@ -456,7 +457,7 @@ class NodeRunner:
         # wait in different queues are handled in the order they reached the router; one input needs no key.
         ordered = len(self.spec.inputs) > 1
         lock, cv, room, stop_set = self._lock, self._cv, self._room, self._stop.is_set
-        queue, maxlen, last_seq, per_key, keep = st.queue, st.queue.maxlen, st.last_seq, st.per_key, st.spec.queue
+        queue, maxlen, seq_step, per_key, keep = st.queue, st.queue.maxlen, st.seqs.step, st.per_key, st.spec.queue
         cap = self.ALL_QUEUE if hold and maxlen is None else None
         monotonic, time_ns = time.monotonic, time.time_ns
 
@@ -482,11 +483,8 @@ class NodeRunner:
                         seq = unpack_head(ab)[1]
                 elif sample.kind == delete:
                     continue
-                if seq is not None:  # only this thread touches last_seq and gaps
-                    last = last_seq.get(k)
-                    if last is not None and seq > last + 1:
-                        st.gaps += seq - last - 1
-                    last_seq[k] = seq
+                if seq is not None:  # only this thread touches the tracker and gaps
+                    st.gaps += seq_step(k, seq)
                 if ordered:
                     ts = sample.timestamp
                     order = ts.get_time_as_ntp64().as_nanos() if ts is not None else time_ns()
@@ -848,7 +846,7 @@ class NodeRunner:
                         latency_p99_s=float(np.percentile(lat, 99)), latency_max_s=float(lat.max()),
                         queue_delay_p99_s=float(np.percentile(qd, 99)), queue_delay_max_s=float(qd.max()),
                         ticks_skipped=self._ticks_skipped)
-        self._diag_pub.put(schemas.encode(d), attachment=bus.pack_attachment("pbd.Diagnostics/1", self._diag_seq,
+        self._diag_pub.put(schemas.encode(d), attachment=bus.pack_attachment(schemas.type_name(Diagnostics), self._diag_seq,
                                                                               self._last_stamp))
 
     def publish_log(self, level: int, text: str):

@@ -127,7 +127,8 @@ class Pipeline:
                                   "policy": ispec.policy, "queue": ispec.queue, "timeout_s": ispec.timeout_s}
             outs = {o: {"key": bus.key(self.cell, n.name, o), "schema": schemas.type_name(ospec.schema)}
                     for o, ospec in n.spec.outputs.items()}
-            outs["diagnostics"] = {"key": bus.key(self.cell, n.name, "diagnostics"), "schema": "pbd.Diagnostics/1"}
+            outs["diagnostics"] = {"key": bus.key(self.cell, n.name, "diagnostics"),
+                                   "schema": schemas.type_name(schemas.Diagnostics)}
             outs["log"] = {"key": bus.key(self.cell, n.name, "log"), "schema": "pbd.Log/1"}
             out["nodes"][n.name] = {"type": n.type, "inputs": ins, "outputs": outs, "params": n.params}
         return out

@@ -2,7 +2,7 @@
 
 Consumes ``streams``: every sample on ``pbd/<cell>/**`` (raw, undecoded; its own outputs are
 excluded by the runtime), in arrival order, never dropped. Produces ``stats``
-(pbd.Diagnostics/1, once a second): per recorded key the messages written (``received``) and the
+(pbd.Diagnostics, once a second): per recorded key the messages written (``received``) and the
 missing sequence numbers (``gaps``); level 1 once any gap was seen.
 
 Each sample is written as it arrives (:class:`pbd.mcap_io.McapRunWriter`): log time = the receive

@@ -41,7 +41,8 @@ except ImportError:  # not built on this machine
 
 __all__ = [
     "Arr", "F64", "F32", "U16", "U8", "I32", "SchemaError", "message", "encode", "decode",
-    "json_schema", "registry", "type_name", "peek_type",
+    "json_schema", "registry", "type_name", "peek_type", "Rule", "same_len", "max_len", "legacy",
+    "legacy_versions",
 ]
 
 
@@ -135,24 +136,136 @@ def _compile(tp) -> tuple:
     raise TypeError(f"unsupported field type {tp!r}")
 
 
-def message(name: str, version: int):
-    """Class decorator: make a dataclass a registered, versioned message type."""
+# ---------------------------------------------------------------- shape rules
+# What a field annotation cannot say (a list of names as long as an array's rows) a message states
+# as rules, declared with the type: ``@message("pbd.JointServo", 1, rules=(same_len("joint_names",
+# "position"),))``. The rules run in decode and encode on both codec paths (they become part of the
+# class's ``__validate__``, which the generated and the compiled codecs both call) and are listed in
+# the JSON schema (``x-pbd-rules``), so a message that breaks one is a SchemaError at decoding.
+
+class Rule:
+    """A shape rule of a message type: ``check(msg) -> error text | None``; ``text`` states it."""
+
+    text = ""
+
+    def check(self, msg) -> str | None:
+        raise NotImplementedError
+
+
+def _size(msg, ref: str) -> tuple[int, str]:
+    """(size, description) of ``ref``: ``"field"`` (length of a list or axis 0 of an array) or
+    ``"field[axis]"`` (that axis of an array field)."""
+    name, _, ax = ref.partition("[")
+    v = getattr(msg, name)
+    if ax:
+        axis = int(ax.rstrip("]"))
+        return int(np.shape(v)[axis]), f"{name} axis {axis}"
+    return len(v), name
+
+
+class same_len(Rule):
+    """The fields named have equal length (``"field"``: a list's length or an array's rows;
+    ``"field[1]"``: an array's axis 1); a None optional field is skipped."""
+
+    def __init__(self, *refs: str):
+        if len(refs) < 2:
+            raise TypeError("same_len needs two or more fields")
+        self.refs = refs
+        self.text = "equal length: " + ", ".join(refs)
+
+    def check(self, msg):
+        sizes = []
+        for ref in self.refs:
+            if getattr(msg, ref.partition("[")[0]) is None:
+                continue
+            sizes.append(_size(msg, ref))
+        for n, what in sizes[1:]:
+            if n != sizes[0][0]:
+                return f"{sizes[0][1]} has {sizes[0][0]} entries but {what} has {n} (rule: {self.text})"
+        return None
+
+
+class max_len(Rule):
+    """The field named (as for :class:`same_len`) holds at most ``n`` entries: a documented bound
+    on what one message may carry."""
+
+    def __init__(self, ref: str, n: int):
+        self.ref, self.n = ref, int(n)
+        self.text = f"at most {self.n} entries: {ref}"
+
+    def check(self, msg):
+        if getattr(msg, self.ref.partition("[")[0]) is None:
+            return None
+        k, what = _size(msg, self.ref)
+        return f"{what} has {k} entries, more than the {self.n} allowed" if k > self.n else None
+
+
+def _with_rules(cls, rules):
+    own = cls.__dict__.get("__validate__")
+    checks = tuple(r.check for r in rules)
+
+    def __validate__(self):
+        for c in checks:
+            err = c(self)
+            if err:
+                return err
+        return own(self) if own is not None else None
+
+    __validate__.__doc__ = "Shape rules (" + "; ".join(r.text for r in rules) + ") then the type's own checks."
+    cls.__validate__ = __validate__
+
+
+_LEGACY: dict[tuple[str, int], tuple[type, Any]] = {}  # (name, old version) -> (class, upgrade to current)
+
+
+def message(name: str, version: int, rules: tuple = (), supersedes: tuple = ()):
+    """Class decorator: make a dataclass a registered, versioned message type.
+
+    ``rules``: shape rules (:class:`same_len`, :class:`max_len`) checked at encode and decode.
+    ``supersedes``: ``(old_class, upgrade)`` pairs for earlier versions of this type (classes made with
+    :func:`legacy`): a payload tagged with an old version decodes as the old class and is handed on
+    upgraded to this one (``upgrade(old) -> new``), so old recordings still read.
+    A published ``name/version`` never changes (tests/fixtures/schemas.json holds every one): a new
+    or changed field is a new version."""
 
     def wrap(cls):
-        cls = dataclasses.dataclass(cls)
-        hints = get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]), include_extras=True)
-        fields = []
-        for f in dataclasses.fields(cls):
-            fields.append((f.name, _compile(hints[f.name])))
-        cls.__msg_name__ = name
-        cls.__msg_version__ = version
-        cls.__msg_fields__ = tuple(fields)
+        cls = _declare(cls, name, version, rules)
         if name in _REGISTRY and _REGISTRY[name] is not cls:
             raise TypeError(f"message type {name} registered twice")
         _REGISTRY[name] = cls
+        for old, upgrade in supersedes:
+            if old.__msg_name__ != name or old.__msg_version__ >= version:
+                raise TypeError(f"{type_name(old)} cannot be an earlier version of {name}/{version}")
+            _LEGACY[(name, old.__msg_version__)] = (old, upgrade)
         return cls
 
     return wrap
+
+
+def legacy(name: str, version: int, rules: tuple = ()):
+    """Class decorator for an earlier version of a message type, kept to read old recordings: a
+    message class that is not registered (its current version names it in ``supersedes``)."""
+    return lambda cls: _declare(cls, name, version, rules)
+
+
+def _declare(cls, name, version, rules):
+    cls = dataclasses.dataclass(cls)
+    hints = get_type_hints(cls, globalns=vars(sys.modules[cls.__module__]), include_extras=True)
+    fields = []
+    for f in dataclasses.fields(cls):
+        fields.append((f.name, _compile(hints[f.name])))
+    cls.__msg_name__ = name
+    cls.__msg_version__ = version
+    cls.__msg_fields__ = tuple(fields)
+    cls.__msg_rules__ = tuple(rules)
+    if rules:
+        _with_rules(cls, rules)
+    return cls
+
+
+def legacy_versions() -> dict[str, type]:
+    """``pbd.Name/old_version`` -> class, for every earlier version this build still reads."""
+    return {f"{n}/{v}": c for (n, v), (c, _) in _LEGACY.items()}
 
 
 # ---------------------------------------------------------------- codecs
@@ -876,7 +989,15 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None):
     if cls is None:
         raise SchemaError(f"unknown message type {name!r}")
     if ver != cls.__msg_version__:
-        raise SchemaError(f"unknown schema version {name}/{ver} (this build knows {type_name(cls)})")
+        old = _LEGACY.get((name, ver))
+        if old is None:
+            known = ", ".join([type_name(cls)] + sorted(f"{name}/{v}" for (n, v) in _LEGACY if n == name))
+            newer = " (written by a newer pbd)" if ver > cls.__msg_version__ else ""
+            raise SchemaError(f"unknown schema version {name}/{ver}{newer}: this build reads {known}")
+        if expected is not None and cls is not expected and old[0] is not expected:
+            raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
+        msg = _gen(old[0], True, True)(body)
+        return msg if expected is old[0] else old[1](msg)
     if expected is not None and cls is not expected:
         raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
     fn = _gen(cls, True, True)  # reports errors as type_name(cls), which is f"{name}/{ver}"
@@ -926,7 +1047,7 @@ def _js(spec) -> dict:
     if kind == "str":
         return {"type": "string"}
     if kind == "bytes":
-        return {"type": "string", "contentEncoding": "base64"}
+        return dict(_BIN, description="raw bytes (a msgpack bin)")
     if kind == "opt":
         return {"anyOf": [_js(extra), {"type": "null"}]}
     if kind == "list":
@@ -942,28 +1063,62 @@ def _js(spec) -> dict:
             "properties": {
                 "d": {"const": extra.dtype},
                 "s": {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems": len(extra.shape), "maxItems": len(extra.shape)},
-                "b": {"type": "string", "contentEncoding": "base64"},
+                "b": dict(_BIN, description=f"the elements, C order, {extra.dtype} (a msgpack bin)"),
             },
             "required": ["d", "s", "b"],
+            "additionalProperties": False,
         }
     raise AssertionError(kind)
 
 
+# The payload is msgpack, not JSON: a schema describes the value msgpack decodes to. Maps, arrays,
+# strings, integers, floats, booleans and nil map onto JSON's types one to one; a msgpack bin (raw
+# bytes: every array's data, every ``bytes`` field) has no JSON type, so it is marked with the
+# keyword ``x-msgpack: "bin"`` and no ``type`` (a plain JSON-schema validator accepts any value
+# there; :func:`payload_validator` checks it is bytes).
+_BIN = {"x-msgpack": "bin"}
+MAPPING = ("payload: msgpack (pbd.schemas). msgpack map/array/str/int/float/bool/nil = JSON object/array/"
+           "string/integer/number/boolean/null; a msgpack bin (raw bytes) is marked \"x-msgpack\": \"bin\" "
+           "(no JSON type). An ndarray is {d: dtype string, s: shape, b: bin of the elements, little-endian, "
+           "C order}. x-pbd-rules: shape rules the decoder also enforces.")
+
+
 def _js_obj(cls) -> dict:
     props = {name: _js(spec) for name, spec in cls.__msg_fields__}
-    out = {"type": "object", "title": type_name(cls), "properties": props, "required": list(props)}
+    out = {"type": "object", "title": type_name(cls), "properties": props, "required": list(props),
+           "additionalProperties": False}
     if cls.__doc__:
         out["description"] = cls.__doc__.strip()
+    rules = getattr(cls, "__msg_rules__", ())
+    if rules:
+        out["x-pbd-rules"] = [r.text for r in rules]
     return out
 
 
 def json_schema(cls) -> dict:
-    """The JSON schema of a message type (used as the MCAP channel schema)."""
+    """The JSON schema of a message type (used as the MCAP channel schema), describing the payload
+    as msgpack decodes it (see ``MAPPING``, stored in the schema's ``$comment``)."""
     s = _js_obj(cls)
     s["properties"]["_t"] = {"const": type_name(cls)}
     s["required"].append("_t")
     s["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    s["$comment"] = MAPPING
     return s
+
+
+def payload_validator(schema: dict):
+    """A ``jsonschema`` validator of decoded payloads for ``schema`` (one from :func:`json_schema`,
+    e.g. read from an MCAP file), which also checks ``x-msgpack: "bin"`` values are bytes.
+    ``validator.iter_errors(msgpack.unpackb(payload))`` lists what breaks the schema."""
+    import jsonschema
+
+    def bin_(validator, value, instance, schema):
+        if value == "bin" and not isinstance(instance, (bytes, bytearray)):
+            yield jsonschema.ValidationError(f"expected a msgpack bin, got {type(instance).__name__}")
+
+    base = jsonschema.validators.validator_for(schema, default=jsonschema.Draft202012Validator)
+    cls = jsonschema.validators.extend(base, {"x-msgpack": bin_})
+    return cls(schema)
 
 
 def fields_equal(a: Any, b: Any, atol: float = 0.0, skip: tuple = ("seq",)) -> list[str]:

@@ -14,7 +14,7 @@ import dataclasses as _dc
 
 import numpy as np
 
-from .core import F32, F64, U16, message
+from .core import F32, F64, U16, legacy, message, same_len
 
 _QTOL = 1e-3
 
@@ -90,7 +90,7 @@ class PoseStamped:
     pose: Pose = _dc.field(default_factory=Pose)
 
 
-@message("pbd.PoseArray", 1)
+@message("pbd.PoseArray", 1, rules=(same_len("names", "positions"),))
 class PoseArray:
     """Named poses in ``header.frame_id``: positions (k,3) m, orientations (k,4) wxyz."""
 
@@ -100,12 +100,10 @@ class PoseArray:
     orientations: F64("k", 4) = _arr(0, 4)
 
     def __validate__(self):
-        if len(self.names) != len(self.positions):
-            return f"names has {len(self.names)} entries but positions has {len(self.positions)}"
         return _unit_quats(self.orientations)
 
 
-@message("pbd.JointState", 1)
+@message("pbd.JointState", 1, rules=(same_len("name", "position"),))
 class JointState:
     """Joint positions (rad or m), velocities (rad/s or m/s), efforts (N*m or N)."""
 
@@ -115,12 +113,8 @@ class JointState:
     velocity: F64("n") = _arr(0)
     effort: F64("n") = _arr(0)
 
-    def __validate__(self):
-        if len(self.name) != len(self.position):
-            return f"name has {len(self.name)} entries but position has {len(self.position)}"
 
-
-@message("pbd.JointTrajectory", 1)
+@message("pbd.JointTrajectory", 1, rules=(same_len("joint_names", "positions[1]"),))
 class JointTrajectory:
     """A time-parameterized joint trajectory.
 
@@ -138,13 +132,11 @@ class JointTrajectory:
     velocities: F64("m", "n") | None = None
 
     def __validate__(self):
-        if self.positions.shape[1] != len(self.joint_names):
-            return f"positions has {self.positions.shape[1]} columns but {len(self.joint_names)} joint_names"
         if len(self.times) > 1 and not np.all(np.diff(self.times) > 0):
             return "times must be strictly increasing"
 
 
-@message("pbd.JointServo", 1)
+@message("pbd.JointServo", 1, rules=(same_len("joint_names", "position"),))
 class JointServo:
     """A streamed joint position target (rad) for teleoperation."""
 
@@ -254,7 +246,7 @@ class PointCloud:
     points: F32(None, 3) = _dc.field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
-@message("pbd.GloveImu", 1)
+@message("pbd.GloveImu", 1, rules=(same_len("sensor_names", "orientations"),))
 class GloveImu:
     """Orientation of each glove IMU (Cobra: 16 hand IMUs + forearm + upper arm)
     as quaternions (k, 4) wxyz in the glove's inertial frame, with names."""
@@ -264,12 +256,10 @@ class GloveImu:
     orientations: F64("k", 4) = _arr(0, 4)
 
     def __validate__(self):
-        if len(self.sensor_names) != len(self.orientations):
-            return "sensor_names and orientations differ in length"
         return _unit_quats(self.orientations)
 
 
-@message("pbd.TrackerFrame", 1)
+@message("pbd.TrackerFrame", 1, rules=(same_len("sensor_names", "positions"),))
 class TrackerFrame:
     """One frame of the magnetic tracker (Liberty): pose of each sensor in the
     transmitter frame ``header.frame_id``; positions (k,3) m, orientations wxyz."""
@@ -280,12 +270,10 @@ class TrackerFrame:
     orientations: F64("k", 4) = _arr(0, 4)
 
     def __validate__(self):
-        if len(self.sensor_names) != len(self.positions):
-            return "sensor_names and positions differ in length"
         return _unit_quats(self.orientations)
 
 
-@message("pbd.HandJoints", 1)
+@message("pbd.HandJoints", 1, rules=(same_len("name", "position"),))
 class HandJoints:
     """Human arm-hand joint angles (rad) after fusion."""
 
@@ -293,12 +281,8 @@ class HandJoints:
     name: list[str] = _dc.field(default_factory=list)
     position: F64("n") = _arr(0)
 
-    def __validate__(self):
-        if len(self.name) != len(self.position):
-            return "name and position differ in length"
 
-
-@message("pbd.Path", 1)
+@message("pbd.Path", 1, rules=(same_len("joint_names", "waypoints[1]"),))
 class Path:
     """A geometric path: waypoints (m, n) in joint space (rad) for ``joint_names``;
     ``length`` its length (rad, joint space), ``tcp_length`` the TCP's path
@@ -360,7 +344,7 @@ class Scalar:
     unit: str = ""
 
 
-@message("pbd.SceneState", 1)
+@message("pbd.SceneState", 1, rules=(same_len("body_names", "positions"),))
 class SceneState:
     """Compact full-scene state for renderers: the sim's generalized positions
     ``qpos`` and the world poses of all movable bodies. ``cell`` identifies the
@@ -375,7 +359,7 @@ class SceneState:
     orientations: F64("k", 4) = _arr(0, 4)
 
 
-@message("pbd.Contacts", 1)
+@message("pbd.Contacts", 1, rules=(same_len("pairs", "forces"),))
 class Contacts:
     """Active contacts: body pairs "a|b", normal force (N), world position (m)."""
 
@@ -409,9 +393,50 @@ class RobotStatus:
     commands_rejected: int = 0
 
 
-@message("pbd.StreamStats", 1)
+@legacy("pbd.StreamStats", 1)
+class StreamStatsV1:
+    """Counters of one stream of a node (version 1, before ``queued``)."""
+
+    name: str = ""
+    direction: str = "in"
+    key: str = ""
+    received: int = 0
+    published: int = 0
+    dropped: int = 0
+    rejected: int = 0
+    gaps: int = 0
+    stale: bool = False
+
+
+@legacy("pbd.Diagnostics", 1)
+class DiagnosticsV1:
+    """A node's health (version 1: before the queue delays and skipped ticks)."""
+
+    header: Header = _h()
+    node: str = ""
+    level: int = 0
+    message: str = ""
+    uptime_s: float = 0.0
+    streams: list[StreamStatsV1] = _dc.field(default_factory=list)
+    latency_p50_s: float = 0.0
+    latency_p99_s: float = 0.0
+    latency_max_s: float = 0.0
+
+
+def _stats_from_v1(s: StreamStatsV1) -> "StreamStats":
+    return StreamStats(**{f.name: getattr(s, f.name) for f in _dc.fields(StreamStatsV1)})
+
+
+def _diagnostics_from_v1(d: DiagnosticsV1) -> "Diagnostics":
+    kw = {f.name: getattr(d, f.name) for f in _dc.fields(DiagnosticsV1)}
+    kw["streams"] = [_stats_from_v1(s) for s in d.streams]
+    return Diagnostics(**kw)
+
+
+@message("pbd.StreamStats", 2, supersedes=((StreamStatsV1, _stats_from_v1),))
 class StreamStats:
-    """Counters of one stream of a node; ``direction`` is "in" or "out"."""
+    """Counters of one stream of a node; ``direction`` is "in" or "out"; ``queued``: messages waiting
+    in the input's queue (version 2 added it)."""
 
     name: str = ""
     direction: str = "in"
@@ -425,11 +450,12 @@ class StreamStats:
     queued: int = 0
 
 
-@message("pbd.Diagnostics", 1)
+@message("pbd.Diagnostics", 2, supersedes=((DiagnosticsV1, _diagnostics_from_v1),))
 class Diagnostics:
     """A node's health: level 0 ok, 1 warn, 2 error; per-stream counters;
     over the last reporting period: handler latency percentiles (s) and the
-    time inputs waited in the node's queues (s); late ticks skipped in total."""
+    time inputs waited in the node's queues (s); late ticks skipped in total (version 2 added the
+    queue delays, ``ticks_skipped`` and ``streams[].queued``; version 1 payloads decode with them 0)."""
 
     header: Header = _h()
     node: str = ""

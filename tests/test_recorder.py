@@ -246,7 +246,10 @@ def test_seq_beyond_32_bits_is_stored_mod_2_32_but_counted_in_full(tmp_path):
     for s in (2**32 - 1, 2**32, 2**32 + 2):
         write_js(w, "pbd/c/a/js", 1, seq=s)
     w.close()
-    assert w.gaps()["pbd/c/a/js"] == (2**32 - 2) + 1  # 1 .. 2**32 - 2 before the first, then 2**32 + 1
+    # a first number 4e9 ahead is no proof of 4e9 lost samples (seqacct.MAX_GAP): an anomaly, not gaps;
+    # then 2**32 + 1 is missing
+    assert w.gaps()["pbd/c/a/js"] == 1
+    assert w.stats()["pbd/c/a/js"]["anomalies"] == 1
     assert [m.seq for m in read_messages(tmp_path / "run.mcap")] == [2**32 - 1, 0, 2]
 
 

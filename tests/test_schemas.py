@@ -171,7 +171,7 @@ def test_nan_rejected_on_decode_and_encode():
 def test_unknown_schema_version_and_type_rejected():
     b = _body()
     b["_t"] = "pbd.JointState/2"
-    with pytest.raises(SchemaError, match=r"unknown schema version pbd.JointState/2 \(this build knows pbd.JointState/1\)"):
+    with pytest.raises(SchemaError, match=r"unknown schema version pbd.JointState/2 \(written by a newer pbd\): this build reads pbd.JointState/1"):
         decode(_pack(b))
     b["_t"] = "pbd.NoSuchThing/1"
     with pytest.raises(SchemaError, match="unknown message type"):

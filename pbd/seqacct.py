@@ -1,0 +1,98 @@
+"""Loss accounting from sequence numbers, robust to forged or foreign ones.
+
+Each stream numbers its samples 1, 2, 3 ... (the attachment's ``seq``). A receiver that sees
+``last`` and then ``seq`` counts ``seq - last - 1`` missing samples (gaps). Taken literally, one
+forged sample poisons that: seq 2**62 would count 4.6e18 gaps, a stray seq 1 in a stream at 242
+would count 241 false gaps when the real publisher goes on at 243, and numbers near 2**64 overflow
+the counters' fixed-width fields downstream.
+
+:class:`SeqTracker` keeps, per stream, up to :data:`LINES` recent "lines" (the last number of each
+publisher it has seen on the key). A new number continues the line it is the
+smallest forward step from; a step of 1 is in order, a step up to :data:`MAX_GAP` counts the
+missing numbers as gaps. A number that continues no line (it goes back, repeats, or jumps more
+than :data:`MAX_GAP` ahead) starts a new line: counted as a ``reset`` when it goes back (a
+restarted publisher starts at 1 again, or a second publisher) and as an ``anomaly`` when it jumps
+ahead; neither counts gaps. So the real publisher that goes on after a forged sample continues its
+own line without a gap, and every counter grows by at most :data:`MAX_GAP` per sample.
+Numbers outside [0, 2**64) are anomalies and never become a line.
+
+Pure logic: no Zenoh, no clock; shared by the node runtime's input counters and the recorder.
+"""
+
+from __future__ import annotations
+
+__all__ = ["SeqTracker", "MAX_GAP", "LINES", "SEQ_MAX"]
+
+MAX_GAP = 1 << 20  # the most samples one step may count as lost (over 17 min of a 1 kHz stream)
+LINES = 4  # publishers remembered per key (the real one, a restarted one, intruders)
+SEQ_MAX = (1 << 64) - 1  # the attachment's seq is an unsigned 64-bit field
+
+
+class SeqTracker:
+    """Per-key sequence accounting (see the module text). ``step(key, seq)`` returns the gaps that
+    sample reveals (0 .. MAX_GAP); ``gaps``, ``resets`` and ``anomalies`` are totals over all keys,
+    and :meth:`of` gives one key's. ``baseline``: key -> the last number seen before (a recorder
+    continuing a run), as a line of its own; a key without one starts from 0 (a late start counts
+    what it missed, up to MAX_GAP) or, with ``count_first=False``, from its first number (a node's
+    input that joins a running stream). When a new line has no room, the line continued least
+    often goes (forged numbers, which nothing continues, before the real publisher's)."""
+
+    __slots__ = ("_lines", "_per", "gaps", "resets", "anomalies", "_baseline", "_count_first")
+
+    def __init__(self, baseline: dict[str, int] | None = None, count_first: bool = True):
+        self._count_first = count_first
+        self._lines: dict[str, list[list[int]]] = {}  # key -> [[last, times continued], ...]
+        self._per: dict[str, list[int]] = {}  # key -> [gaps, resets, anomalies]
+        self._baseline = dict(baseline or {})
+        self.gaps = self.resets = self.anomalies = 0
+
+    def last(self, key: str) -> int | None:
+        """The last number of ``key``'s most continued line (what a continuing writer takes as baseline)."""
+        lines = self._lines.get(key)
+        return max(lines, key=lambda ln: ln[1])[0] if lines else None
+
+    def of(self, key: str) -> tuple[int, int, int]:
+        """(gaps, resets, anomalies) of one key."""
+        c = self._per.get(key)
+        return (c[0], c[1], c[2]) if c else (0, 0, 0)
+
+    def step(self, key: str, seq: int) -> int:
+        lines = self._lines.get(key)
+        if lines is None:
+            self._per[key] = [0, 0, 0]
+            if key not in self._baseline and not self._count_first and type(seq) is int and 0 <= seq <= SEQ_MAX:
+                self._lines[key] = [[seq, 1]]
+                return 0
+            lines = self._lines[key] = [[self._baseline.get(key, 0), 1]]
+        c = self._per[key]
+        if type(seq) is not int or seq < 0 or seq > SEQ_MAX:
+            c[2] += 1
+            self.anomalies += 1
+            return 0
+        best, d = None, 0
+        for ln in lines:
+            di = seq - ln[0]
+            if di == 1:  # the common case: in order
+                best, d = ln, 1
+                break
+            if 0 < di <= MAX_GAP and (best is None or di < d):
+                best, d = ln, di
+        if best is not None:
+            best[0] = seq
+            best[1] += 1
+            if d > 1:
+                c[0] += d - 1
+                self.gaps += d - 1
+                return d - 1
+            return 0
+        # continues no line: back (a restart or another publisher) or far ahead (forged)
+        if any(seq <= ln[0] for ln in lines):
+            c[1] += 1
+            self.resets += 1
+        else:
+            c[2] += 1
+            self.anomalies += 1
+        if len(lines) >= LINES:
+            lines.remove(min(lines, key=lambda ln: ln[1]))
+        lines.append([seq, 0])
+        return 0

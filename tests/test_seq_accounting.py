@@ -1,0 +1,70 @@
+"""Forged sequence numbers never count as millions of gaps and never overflow (issue 10, item 4)."""
+
+import schemas
+from pbd.mcap_io import McapRunWriter, read_metadata
+from pbd.recorder import write_summary  # noqa: F401  (the recorder module imports cleanly)
+from pbd.seqacct import MAX_GAP, SeqTracker
+
+
+def feed(tr, key, seqs):
+    return sum(tr.step(key, s) for s in seqs)
+
+
+def test_in_order_and_real_gaps():
+    tr = SeqTracker()
+    assert feed(tr, "k", [1, 2, 3, 5, 6, 10]) == 1 + 3
+    assert (tr.gaps, tr.resets, tr.anomalies) == (4, 0, 0)
+
+
+def test_late_start_counts_what_was_missed_unless_told_not_to():
+    assert feed(SeqTracker(), "k", [5, 6]) == 4
+    assert feed(SeqTracker(count_first=False), "k", [5, 6]) == 0
+
+
+def test_one_huge_seq_is_an_anomaly_and_the_stream_goes_on_without_gaps():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 243))
+    assert feed(tr, "k", [2 ** 62]) == 0
+    assert feed(tr, "k", range(243, 300)) == 0
+    assert (tr.gaps, tr.resets, tr.anomalies) == (0, 0, 1)
+
+
+def test_an_injected_seq_1_is_a_reset_not_241_gaps():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 243))
+    feed(tr, "k", [1])
+    assert feed(tr, "k", range(243, 260)) == 0
+    assert (tr.gaps, tr.resets) == (0, 1)
+
+
+def test_a_restarted_publisher_counts_one_reset_then_its_own_gaps():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 100))
+    assert feed(tr, "k", [1, 2, 4]) == 1
+    assert tr.resets == 1
+
+
+def test_alternating_extremes_stay_bounded():
+    tr = SeqTracker()
+    for _ in range(1000):
+        feed(tr, "k", [2 ** 63 - 1, 1, 2 ** 64 - 1, 2 ** 64, -5])
+    assert tr.gaps <= MAX_GAP
+    assert tr.resets + tr.anomalies >= 4000
+
+
+def test_writer_and_recorder_stats_survive_forged_numbers(tmp_path):
+    w = McapRunWriter(tmp_path / "run.mcap", {"pipeline": "t"}, compression="none")
+    tn = "pbd.Scalar/1"
+    payload = schemas.encode(schemas.Scalar(value=1.0))
+    t = 1_700_000_000_000_000_000
+    for i, s in enumerate(list(range(1, 243)) + [2 ** 62, 1] + [2 ** 63 - 1, 1] * 3 + list(range(243, 250))):
+        w.write("pbd/c/x/s", tn, payload, s, i, t + i)
+    st = w.stats()["pbd/c/x/s"]
+    assert st["gaps"] == 0
+    assert st["resets"] >= 1 and st["anomalies"] >= 1
+    # the figures encode into Diagnostics (the recorder's stats message): no OverflowError
+    d = schemas.Diagnostics(streams=[schemas.StreamStats(name=k, key=k, received=v["count"], gaps=v["gaps"])
+                                     for k, v in w.stats().items()])
+    schemas.decode(schemas.encode(d))
+    w.close()
+    assert "pbd.stats" in read_metadata(tmp_path / "run.mcap")
