@@ -56,12 +56,13 @@ from mcap.writer import __version__ as _mcap_version
 import schemas
 
 from . import __version__
+from .mcap_check import McapDamaged, check_or_raise, verify
 from .seqacct import SeqTracker
 
 __all__ = [
     "McapRunWriter", "McapMessage", "KeyFilter", "key_matches", "cell_pattern", "read_messages", "read_metadata",
     "last_sequences", "info", "format_info", "run_files", "resolve_files", "part_path", "part_index", "RUN_FILE",
-    "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING",
+    "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING", "McapDamaged",
 ]
 
 MiB = 1 << 20
@@ -351,7 +352,8 @@ class McapRunWriter:
             except FileExistsError:
                 index += 1
         previous = self.files[-1].name if self.files else self._previous_name
-        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=COMPRESSIONS[self.compression])
+        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=COMPRESSIONS[self.compression],
+                         enable_data_crcs=True)  # readers check it (pbd.mcap_check.verify)
         self._w.start(profile="", library=LIBRARY)
         self._w.add_metadata("pbd", self.metadata)
         self._w.add_metadata("pbd.part", {"index": str(index), "first_file": self.first_path.name,
@@ -529,7 +531,7 @@ def _complete_reader(f) -> SeekingReader | None:
         if f.read(len(MAGIC)) != MAGIC:
             return None
         f.seek(0)
-        r = SeekingReader(f)
+        r = SeekingReader(f, validate_crcs=True)  # chunk CRCs checked as chunks are read
         s = r.get_summary()
         if s is None or not s.chunk_indexes:
             return None
@@ -629,8 +631,8 @@ def _scan(f, topics=None, start_ns=None, end_ns=None, metadata_only=False):
             chunk = Chunk.read(_stream(body))
             try:
                 recs = breakup_chunk(chunk, validate_crc=True)
-            except Exception:
-                return  # a damaged chunk: everything before it has been yielded
+            except Exception as e:  # a damaged chunk: everything before it has been yielded; say where
+                raise _damaged(f, e) from None
             batch = []
             for r in recs:
                 if isinstance(r, Schema):
@@ -646,7 +648,27 @@ def _scan(f, topics=None, start_ns=None, end_ns=None, metadata_only=False):
                 yield "msg", out
 
 
+def _damaged(f, e: Exception) -> McapDamaged:
+    """The damage of file ``f`` (read failed with ``e``), located by :func:`pbd.mcap_check.verify`."""
+    name = getattr(f, "name", "recording")
+    try:
+        probs = [p for p in verify(name)["problems"] if not p.startswith("cut at byte")]
+    except OSError:
+        probs = []
+    return McapDamaged(f"{name}: damaged: " + ("; ".join(probs) if probs else f"{type(e).__name__}: {e}"))
+
+
 def _iter_file(path, topics, start_ns, end_ns) -> Iterator[McapMessage]:
+    try:
+        yield from _iter_file_unchecked(path, topics, start_ns, end_ns)
+    except (McapDamaged, OSError):
+        raise
+    except Exception as e:  # CRC mismatch, a chunk that does not decompress (lz4/zstd errors), a bad record
+        with open(path, "rb") as f:
+            raise _damaged(f, e) from None
+
+
+def _iter_file_unchecked(path, topics, start_ns, end_ns) -> Iterator[McapMessage]:
     with open(path, "rb") as f:
         r = _complete_reader(f)
         if r is not None:
@@ -798,7 +820,10 @@ def _add_stream(streams, topic, schema, n, t0, t1):
 
 
 def _file_info(path: Path) -> dict:
-    """Figures of one file (see :func:`info`), ``rate_hz`` not yet filled in."""
+    """Figures of one file (see :func:`info`), ``rate_hz`` not yet filled in. Raises
+    :class:`McapDamaged` naming where the file is damaged (a cut tail is not damage: the file is
+    read up to it and reported incomplete)."""
+    check_or_raise(path)
     streams = None
     with open(path, "rb") as f:
         r = _complete_reader(f)

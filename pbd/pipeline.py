@@ -31,6 +31,8 @@ import re
 import yaml
 
 from . import node as node_mod
+from .checks import wiring_errors
+from .yamlutil import safe_load_unique
 
 NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
@@ -175,7 +177,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
         except OSError as e:
             raise PipelineError([f"{path}: cannot read: {e.strerror}"]) from None
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_load_unique(text)  # a duplicate key (two nodes of one name) is an error, not the last one
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1} column {mark.column + 1}" if mark else ""
@@ -196,7 +198,11 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
         if nname not in raw["nodes"]:
             errors.append(f"{path}: node '{nname}': --set {ov!r}: no such node")
             continue
-        raw["nodes"][nname].setdefault("params", {})[pname] = yaml.safe_load(val)
+        try:
+            raw["nodes"][nname].setdefault("params", {})[pname] = yaml.safe_load(val)
+        except yaml.YAMLError as e:
+            errors.append(f"{path}: node '{nname}': --set {ov!r}: the value is not valid YAML "
+                          f"({getattr(e, 'problem', None) or e}); quote a string, e.g. --set '{k}=\"{val}\"'")
     if only:
         missing = [n for n in only if n not in raw["nodes"]]
         for n in missing:
@@ -261,12 +267,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                 if ss not in outs:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': dangling input {src!r}: "
                                   f"node '{sn}' has no output '{ss}' (outputs: {', '.join(sorted(outs))})")
-                    continue
-                want = n.spec.inputs[iname].schema
-                have = nodes[sn].spec.outputs[ss].schema if ss in nodes[sn].spec.outputs else None
-                if want is not None and have is not None and want is not have:
-                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
-                                  f"{have.__msg_name__} but the input wants {want.__msg_name__}")
+        errors += wiring_errors(path, nodes, raw.get("cell", raw["name"]))  # schemas of the wired streams
     if not errors:
         errors += quarantine_errors(path, nodes)
         errors += cell_seed_errors(path, nodes)
