@@ -7,8 +7,8 @@ Consumes (commands; never-drop):
   ``freedrive``  pbd.FreeDrive        gravity-compensated free drive moved by an external wrench (kinesthetic teaching)
   ``gripper``    pbd.GripperCommand   open / close / position
   ``stop``       pbd.Stop             hold in place
-  ``cycle``      pbd.Scalar           start a new polishing cycle: the disk stops at ``value`` rad (unit "rad"),
-                                      or at a seeded random angle (unit "random")
+  ``cycle``      pbd.Scalar           start a new polishing cycle: the disk stops at ``value`` rad (unit "rad",
+                                      |value| <= sim.robot.MAX_DISK_ANGLE), or at a seeded random angle (unit "random")
 Produces (frames: ``base`` = MuJoCo world = UR5 base_link; quaternions w, x, y, z):
   ``joint_states`` pbd.JointState (every tick, 125 Hz by default), ``ee_pose`` pbd.PoseStamped (TCP in base),
   ``flange_pose`` pbd.PoseStamped, ``gripper_state`` pbd.GripperState, ``clock`` pbd.Scalar (sim time, s),
@@ -18,8 +18,10 @@ Produces (frames: ``base`` = MuJoCo world = UR5 base_link; quaternions w, x, y, 
 
 The sim advances ``rtf / tick_hz`` seconds of sim time per tick (real time by default). With ``rtf: 0`` it
 advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible. A refused command
-(NaN, outside joint limits, over velocity/acceleration limits, bad timing) leaves the robot as it was, is
-logged and is reported in ``status``. The robot stops on unexpected contact above the cell's force limit.
+(NaN, outside joint limits, over velocity/acceleration limits, bad timing, more than
+``sim.robot.MAX_TRAJECTORY_POINTS`` knots, a disk angle beyond ``MAX_DISK_ANGLE``) leaves the robot as it was, is
+logged and is reported in ``status``. If MuJoCo ever finds the state unstable (and resets it), the node exits
+with the reason instead of going on from the reset (the pipeline's restart policy applies). The robot stops on unexpected contact above the cell's force limit.
 """
 
 from __future__ import annotations
@@ -28,11 +30,11 @@ import logging
 
 import numpy as np
 
-from pbd.node import Input, Logic, NodeSpec, Output, Param
+from pbd.node import FatalError, Input, Logic, NodeSpec, Output, Param
 from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Header, Jog, JointServo, JointState,
                      JointTrajectory, Pose, PoseArray, PoseStamped, RobotStatus, Scalar, SceneState, Stop)
 from sim.cell import CellParams, build_cell
-from sim.robot import CommandRejected, SimRobot
+from sim.robot import MAX_TRAJECTORY_POINTS, CommandRejected, SimRobot, SimUnstable
 
 log = logging.getLogger("sim_robot")
 
@@ -66,6 +68,9 @@ class SimRobotLogic(Logic):
         r = self.robot
         try:
             if input == "trajectory":
+                if len(msg.times) > MAX_TRAJECTORY_POINTS:  # before any work on it: the handler stays short
+                    raise CommandRejected(f"trajectory: {len(msg.times)} points, more than the "
+                                          f"{MAX_TRAJECTORY_POINTS} one command may hold (send it in pieces)")
                 pos, vel = self._reorder(msg.joint_names, msg.positions, msg.velocities)
                 start = msg.start_ns * 1e-9 if msg.start_ns > 0 else None
                 r.set_trajectory(np.asarray(msg.times), pos, vel, start_time=start)
@@ -125,7 +130,10 @@ class SimRobotLogic(Logic):
         n = int(want)
         self._carry = want - n
         if n:
-            self.robot.step(n)
+            try:
+                self.robot.step(n)
+            except SimUnstable as e:  # never go on from a state MuJoCo reset behind everyone's back
+                raise FatalError(str(e)) from e
         return self.outputs()
 
     def outputs(self) -> list:

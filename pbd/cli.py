@@ -22,6 +22,10 @@ def _load(args, path, **kw):
 def cmd_launch(args):
     from .launcher import launch
 
+    if args.duration is not None and not args.duration >= 0:
+        print(f"pbd launch: --duration must be >= 0 s, got {args.duration}", file=sys.stderr)
+        return 2
+
     only = args.only.split(",") if args.only else None
     p = _load(args, args.pipeline, overrides=args.set, only=only)
     replace = args.replace.split(",") if args.replace else None
@@ -33,8 +37,8 @@ def cmd_launch(args):
     try:
         return launch(p, duration=args.duration, record_dir=args.record, record=not args.no_record,
                       rerun=args.rerun, replay=args.replay, replace=replace)
-    except ValueError as e:
-        print(f"pbd launch: {e}", file=sys.stderr)
+    except (ValueError, RuntimeError) as e:  # bad arguments, a router that cannot start
+        print(f"pbd launch: {_one_line(e)}", file=sys.stderr)
         return 2
 
 
@@ -60,10 +64,36 @@ def cmd_graph(args):
 
 
 def cmd_info(args):
-    from .mcap_io import format_info, info
+    from .mcap_io import format_info, info, resolve_files
 
     d = info(args.run)
+    if args.validate:
+        from .mcap_check import validate_payloads
+
+        d["validation"] = [validate_payloads(p) for p in resolve_files(args.run)]
     print(json.dumps(d, indent=2, default=str) if args.json else format_info(d))
+    if args.validate:
+        bad = sum(v["invalid"] for v in d["validation"])
+        if not args.json:
+            for v in d["validation"]:
+                print(f"validate: {v['path']}: {v['checked']} payloads checked against their schemas, "
+                      f"{v['invalid']} invalid, {v['no_schema']} without a schema")
+                for e in v["errors"]:
+                    print(f"  {e}")
+                if v.get("legacy_schemas"):
+                    print("  note: this file's schemas predate the stated msgpack mapping (they describe bin data "
+                          "as base64 text), so its array payloads fail them; pbd decodes them regardless")
+        return 1 if bad else 0
+    return 0
+
+
+def cmd_recover(args):
+    from .mcap_check import recover
+
+    r = recover(args.file, args.output)
+    lost = f"; {r['dropped_chunks']} damaged chunks dropped" if r["dropped_chunks"] else ""
+    cut = f"; the original was cut at byte {r['cut_at']}" if r["cut_at"] is not None else ""
+    print(f"{r['path']}: {r['messages']} messages in {r['chunks']} chunks, summary and indexes written{cut}{lost}")
     return 0
 
 
@@ -72,6 +102,11 @@ def cmd_rerun(args):
 
     # default next to the recording, never over the live mirror's run.rrd
     out = args.output or os.path.join(os.path.dirname(os.path.abspath(args.run)), "run.offline.rrd")
+    from .mcap_check import check_or_raise
+    from .mcap_io import resolve_files
+
+    for f in resolve_files(args.run):
+        check_or_raise(f)  # a damaged file: say where, before converting half of it
     mcap_to_rrd(args.run, out)
     print(out)
     return 0
@@ -126,6 +161,14 @@ def cmd_schema(args):
 
 
 def main(argv=None):
+    try:
+        _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C while Python imports the command's modules
+        print("pbd: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+def _main(argv=None):
     ap = argparse.ArgumentParser(prog="pbd", description="pbd: programming by demonstration on a Zenoh dataflow")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -155,7 +198,13 @@ def main(argv=None):
     a = sub.add_parser("info", help="streams, counts, rates and duration of a recording")
     a.add_argument("run")
     a.add_argument("--json", action="store_true")
+    a.add_argument("--validate", action="store_true", help="check every payload against its embedded JSON schema")
     a.set_defaults(fn=cmd_info)
+
+    a = sub.add_parser("recover", help="rewrite a cut or damaged MCAP file as a complete one (summary, indexes)")
+    a.add_argument("file")
+    a.add_argument("-o", "--output", help="write here instead of in place")
+    a.set_defaults(fn=cmd_recover)
 
     a = sub.add_parser("rerun", help="convert a recording to a rerun .rrd")
     a.add_argument("run")
@@ -187,7 +236,44 @@ def main(argv=None):
     a.set_defaults(fn=cmd_schema)
 
     args = ap.parse_args(argv)
-    sys.exit(args.fn(args) or 0)
+    sys.exit(run_command(args))
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if len(text) <= 600 else text[:600] + " ..."
+
+
+def run_command(args) -> int:
+    """Run a parsed command; every error a user can cause ends as one line on stderr and a non-zero
+    exit (PBD_TRACEBACK=1 shows the traceback instead): 130 on Ctrl-C, 1 for a damaged or unreadable
+    file, 2 for bad input."""
+    from .mcap_check import McapDamaged
+
+    if os.environ.get("PBD_TRACEBACK") == "1":
+        return args.fn(args) or 0
+    name = f"pbd {args.cmd}"
+    try:
+        return args.fn(args) or 0
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+    except McapDamaged as e:
+        print(f"{name}: {_one_line(e)}", file=sys.stderr)
+        return 1
+    except FileNotFoundError as e:
+        print(f"{name}: {e.filename or e}: no such file", file=sys.stderr)
+        return 1
+    except OSError as e:
+        print(f"{name}: {getattr(e, 'filename', None) or ''}: {e.strerror or _one_line(e)}", file=sys.stderr)
+        return 1
+    except (ValueError, RuntimeError) as e:
+        print(f"{name}: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 -- a bug: still one line, with how to see more
+        print(f"{name}: internal error: {type(e).__name__}: {_one_line(e)} (PBD_TRACEBACK=1 shows where)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

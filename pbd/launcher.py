@@ -73,9 +73,19 @@ class Launcher:
         from .pipeline import repo_root
         from .recorder import git_revision, resolve_run_dir
 
-        has_sinks = any(n.spec.sink for n in nodes.values())
+        if not record and rerun is None:  # --no-record: nothing on disk, so no rerun file either
+            dropped = [k for k, v in nodes.items()
+                       if v.type == "rerun_mirror" and v.params.get("mode", "save") == "save"]
+            for k in dropped:
+                del nodes[k]
+            if dropped and not quiet:
+                print(f"--no-record: not starting {', '.join(dropped)} (it would save run.rrd; --rerun save/serve "
+                      "keeps it)", file=self.out, flush=True)
+        # the sinks that write into the run folder: only they need it created
+        self._writes_files = any(n.spec.sink and (n.type != "rerun_mirror" or n.params.get("mode", "save") == "save"
+                                                  or rerun == "save") for n in nodes.values())
         # one run folder for all sinks; a new one (never an existing run) unless --record names it
-        self.run_dir = str(resolve_run_dir(record_dir or "", pipeline.name, create=has_sinks))
+        self.run_dir = str(resolve_run_dir(record_dir or "", pipeline.name, create=self._writes_files))
         rev = git_revision(repo_root())
         for n in nodes.values():
             if n.spec.sink:
@@ -159,6 +169,9 @@ class Launcher:
             self._spawn(c)
         if sinks:
             self.wait_alive(names=[c.cfg.name for c in sinks])
+        if self._stop.is_set():  # Ctrl-C / SIGTERM while the sinks started: never start the producers
+            self.say("stop requested while the sinks started: not starting the other nodes")
+            return
         for c in self.children.values():
             if not c.cfg.spec.sink:
                 self._spawn(c)
@@ -243,7 +256,7 @@ class Launcher:
 
     def run(self, duration: float | None = None) -> int:
         """Supervise until stopped (signal, duration, or a required node failing)."""
-        end = time.monotonic() + duration if duration else None
+        end = time.monotonic() + duration if duration is not None else None  # 0 s: stop at once
         if self.replay_path:
             self._start_replay()
         while not self._stop.is_set():
@@ -300,10 +313,28 @@ class Launcher:
         if self.router is not None:
             self.router.close()
             self.router = None
+        self._finalize_recording()
         if self.exit_code:
             self.say(f"pipeline failed: {self.reason}")
         else:
             self.say(f"stopped: {self.reason or 'requested'}")
+
+
+    def _finalize_recording(self):
+        """Every part of the run readable by the standard mcap reader, summary.json over all parts
+        (a recorder that was killed and not restarted left a part without summary)."""
+        if not self._writes_files or not os.path.isdir(self.run_dir):
+            return
+        from .recorder import finalize_run
+
+        try:
+            r = finalize_run(self.run_dir)
+        except Exception as e:  # noqa: BLE001 -- say it, fail the run: the recording is not whole
+            self._fail(f"cannot finalise the recording in {self.run_dir}: {type(e).__name__}: {e}")
+            return
+        for x in (r or {}).get("recovered", []):
+            self.say(f"finalised {x.get('path')}: " + (x["error"] if "error" in x else
+                     f"{x['messages']} messages kept, summary and indexes written (its recorder was killed)"))
 
 
 def launch(pipeline: Pipeline, duration: float | None = None, **kw) -> int:

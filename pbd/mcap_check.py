@@ -317,6 +317,8 @@ def validate_payloads(path: str | os.PathLike, max_errors: int = 20) -> dict:
         v = validators.get(sc.id)
         if v is None:
             v = validators[sc.id] = payload_validator(json.loads(sc.data))
+            if b'"contentEncoding": "base64"' in sc.data and b"x-msgpack" not in sc.data:
+                out["legacy_schemas"] = True
         try:
             body = msgpack.unpackb(m.data, raw=False, strict_map_key=True)
             errs = [f"{'/'.join(map(str, e.absolute_path)) or '(top)'}: {e.message}" for e in v.iter_errors(body)]

@@ -15,7 +15,8 @@ Layout of a file written by :class:`McapRunWriter`:
 * a metadata record ``pbd`` (pipeline YAML, parameters, git revision ... as given by the caller),
   ``pbd.part`` (index of this file in a split run, the run's first file, the previous file), at
   every flush ``pbd.seq`` (key -> last sequence number written so far, cumulative over the run), and
-  at close ``pbd.stats`` (per-stream counts, bytes and gaps as JSON).
+  at close ``pbd.stats`` (per-stream counts, bytes and gaps as JSON; the same figures so far as
+  ``pbd.progress`` at every flush, so a killed writer's accounting survives: :func:`run_accounting`).
 
 A run is one or more files in one folder: ``run.mcap``, ``run_001.mcap``, ``run_002.mcap`` ...
 (:func:`part_path`). A writer rolls over to the next part when a file is full (``split_bytes`` /
@@ -28,8 +29,14 @@ read the whole run.
 Crash safety: :meth:`McapRunWriter.flush` closes the open chunk and hands the bytes to the OS, so
 after a ``kill -9`` the file holds every flushed chunk. Such a file has no summary or footer;
 :func:`read_messages`, :func:`read_metadata` and :func:`info` then read it as a stream and stop
-cleanly at the truncated tail (mcap's own ``NonSeekingReader`` reads it too, up to the tail, where it
-raises).
+cleanly at the truncated tail. A writer opened on the run (the restarted recorder) finalises such
+parts in the background (:func:`pbd.mcap_check.recover`: summary, indexes, CRCs), and so does the
+launcher when a run stops (:func:`pbd.recorder.finalize_run`), so every part then reads with the
+standard mcap reader in its default mode.
+
+Integrity: complete files are read with CRC checks (chunks), files are checked by
+:func:`pbd.mcap_check.verify` where :func:`info` and the CLI read them; damage raises
+:class:`McapDamaged` naming the byte offset.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ import json
 import os
 import re
 import struct
+import threading
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple, Sequence
@@ -56,7 +64,7 @@ from mcap.writer import __version__ as _mcap_version
 import schemas
 
 from . import __version__
-from .mcap_check import McapDamaged, check_or_raise, verify
+from .mcap_check import RECOVERED_RECORD, McapDamaged, check_or_raise, is_complete, recover, verify
 from .seqacct import SeqTracker
 
 __all__ = [
@@ -73,6 +81,7 @@ COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 LIBRARY = f"pbd/{__version__} mcap-python/{_mcap_version}"
 RUN_FILE = "run.mcap"  # the first file of a run in its folder
 SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (cumulative)
+PROGRESS_RECORD = "pbd.progress"  # metadata record at every flush: this writer's pbd.stats so far
 
 
 # ---------------------------------------------------------------- key expressions
@@ -340,7 +349,29 @@ class McapRunWriter:
         self._f = None
         self._w: Writer | None = None
         self._closed = False
+        # parts a killed recorder left without summary: finalised in the background (pbd.mcap_check.recover)
+        # while this writer goes on with the next part, so the pipeline is not held back
+        self.recovered: list[dict] = []
+        self._recovery = None
+        broken = [p for p in existing if not is_complete(p)]
+        if broken:
+            self._recovery = threading.Thread(target=self._recover, args=(broken,), name="mcap-recover", daemon=True)
+            self._recovery.start()
         self._open(self.first_index)
+
+    def _recover(self, paths):
+        for p in paths:
+            try:
+                self.recovered.append(recover(p))
+            except (OSError, ValueError) as e:  # left as it is: readers still stream it up to the cut
+                self.recovered.append({"path": str(p), "error": f"{type(e).__name__}: {e}"})
+
+    def wait_recovery(self, timeout: float | None = None) -> bool:
+        """Wait for the background finalisation of a previous recorder's broken parts; True when done."""
+        if self._recovery is not None:
+            self._recovery.join(timeout)
+            return not self._recovery.is_alive()
+        return True
 
     # -- files
     def _open(self, index: int):
@@ -373,11 +404,14 @@ class McapRunWriter:
         self._w = self._f = None
         try:
             self._add_seq_record(w)
-            w.add_metadata("pbd.stats", {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
-                                         "files": json.dumps([p.name for p in self.files])})
+            w.add_metadata("pbd.stats", self._stats_record())
             w.finish()
         finally:
             f.close()
+
+    def _stats_record(self) -> dict[str, str]:
+        return {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
+                "files": json.dumps([p.name for p in self.files])}
 
     def last_seq(self) -> dict[str, int]:
         """Key -> last sequence number of the run so far (the baseline plus what this writer wrote)."""
@@ -470,6 +504,7 @@ class McapRunWriter:
             self._w.flush()
             if self._seq_dirty:
                 self._add_seq_record(self._w)
+                self._w.add_metadata(PROGRESS_RECORD, self._stats_record())
                 self._f.flush()
             self._disk, self._pending = self._f.tell(), 0
 
@@ -480,6 +515,7 @@ class McapRunWriter:
         if self._w is not None:
             self._finish_file()
         self._closed = True
+        self.wait_recovery()
 
     def __enter__(self):
         return self
@@ -919,3 +955,63 @@ def format_info(d: dict) -> str:
     for r in [head] + rows:
         lines.append("  " + "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- accounting of a whole run
+
+def run_accounting(path: str | os.PathLike) -> dict:
+    """Figures of every part of a run (``path``: its folder or first file), over every recorder that
+    wrote to it (a restarted recorder continues the run as the next part): per key count, bytes,
+    gaps, resets and anomalies summed over the recorders, each recorder's figures from its last
+    ``pbd.stats`` record (written when it closed a file) or, for one that was killed, its last
+    ``pbd.progress`` record (at its last flush). What a killed recorder had not flushed is counted
+    as gaps by the recorder that restarted after it; ``unfinished`` lists recorders that were
+    killed (for the last one, what it lost after its last flush cannot be counted). ``recovered``:
+    the ``pbd.recovered`` records of parts finalised after a kill."""
+    files = run_files(path)
+    recorders: dict[str, dict] = {}
+    recovered = []
+    for f in files:
+        meta = read_metadata(f)
+        part = meta.get("pbd.part", {})
+        who = part.get("writer_first_index") or part.get("index") or "0"
+        rec = meta.get("pbd.stats")
+        final = rec is not None
+        rec = rec or meta.get(PROGRESS_RECORD)
+        r = recorders.setdefault(who, {"first_part": f.name, "files": [], "finished": False, "streams": {}})
+        r["files"].append(f.name)
+        if rec is not None:
+            r["streams"] = json.loads(rec.get("streams") or "{}")
+            r["finished"] = final
+        if RECOVERED_RECORD in meta:
+            recovered.append({"file": f.name, **meta[RECOVERED_RECORD]})
+    streams: dict[str, dict] = {}
+    for r in recorders.values():
+        for k, st in r["streams"].items():
+            e = streams.get(k)
+            if e is None:
+                streams[k] = dict(st)
+                continue
+            for c in ("count", "bytes", "gaps", "resets", "anomalies"):
+                e[c] = e.get(c, 0) + st.get(c, 0)
+            for c, fn in (("first_log_ns", min), ("first_stamp_ns", min), ("last_log_ns", max),
+                          ("last_stamp_ns", max)):
+                if c in st:
+                    e[c] = fn(e.get(c, st[c]), st[c])
+            e["type"] = st.get("type", e.get("type"))
+    total = lambda c, ss: sum(e.get(c, 0) for e in ss.values())  # noqa: E731
+    return {
+        "files": [f.name for f in files],
+        "message_count": total("count", streams),
+        "payload_bytes": total("bytes", streams),
+        "file_bytes": sum(f.stat().st_size for f in files if f.exists()),
+        "gaps": total("gaps", streams),
+        "resets": total("resets", streams),
+        "anomalies": total("anomalies", streams),
+        "recorders": [{"first_part": r["first_part"], "files": r["files"], "finished": r["finished"],
+                       "message_count": total("count", r["streams"]), "gaps": total("gaps", r["streams"])}
+                      for r in recorders.values()],
+        "unfinished": [r["first_part"] for r in recorders.values() if not r["finished"]],
+        "recovered": recovered,
+        "streams": streams,
+    }

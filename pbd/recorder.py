@@ -10,11 +10,13 @@ wall time the runtime stamped, publish time = the header stamp (sim time), seque
 seq. The open chunk is flushed at least every ``flush_s`` (<= 1 s), so a ``kill -9`` loses at most
 that much and leaves a file that :func:`pbd.mcap_io.read_messages` and mcap's streaming reader
 read up to the last flushed chunk. On close (SIGTERM/SIGINT) the file gets its summary and
-``summary.json`` is written next to it (key ``recorder``: files, per-stream counts, bytes, gaps).
+``summary.json`` is written next to it (key ``recorder``: over every part of the run and every
+recorder that wrote one, files, per-stream counts, bytes, gaps, resets; this recorder's own figures
+under ``this_recorder``).
 
 A recorder restarted on the same run folder (the launcher's restart policy) never truncates: it
-continues the run as the next part (``run_001.mcap``, ...), and counts what it missed while down as
-gaps. Failing to write (disk full, ...) raises :class:`pbd.node.FatalError`: the process exits
+continues the run as the next part (``run_001.mcap``, ...), counts what it missed while down as
+gaps, and finalises the part its killed predecessor left (summary, indexes: in the background). Failing to write (disk full, ...) raises :class:`pbd.node.FatalError`: the process exits
 non-zero and the pipeline's restart policy or failure applies.
 
 :func:`resolve_run_dir` and :func:`git_revision` are the runtime's one way to name a run folder
@@ -39,7 +41,7 @@ import numpy as np
 import schemas
 from schemas import Diagnostics, Header, StreamStats
 
-from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_files
+from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_accounting, run_files
 from .node import FatalError, Input, Logic, NodeSpec, Output, Param
 
 log = logging.getLogger("pbd.recorder")
@@ -218,10 +220,11 @@ class Recorder(Logic):
         return [("stats", self.stats_message())]
 
     def summary(self) -> dict:
+        """The run's figures over all its parts and every recorder that wrote them (:func:`run_summary`),
+        with this recorder's own under ``this_recorder``."""
         w = self.writer
-        return {
+        mine = {
             "files": [p.name for p in w.files],  # what this recorder wrote; the figures below are for these
-            "run_files": [p.name for p in run_files(w.first_path)],  # every part of the run (a restart adds parts)
             "message_count": w.message_count,
             "payload_bytes": w.payload_bytes,
             "file_bytes": sum(p.stat().st_size for p in w.files if p.exists()),
@@ -229,6 +232,51 @@ class Recorder(Logic):
             "skipped": w.skipped,
             "streams": w.stats(),
         }
+        return run_summary(w.first_path, mine)
+
+
+def run_summary(first: str | os.PathLike, this_recorder: dict | None = None) -> dict:
+    """The ``recorder`` section of summary.json: :func:`pbd.mcap_io.run_accounting` of the whole run
+    (every part, every recorder: ``files``, ``message_count``, ``gaps``, ``streams`` ...), plus
+    ``run_files`` (the same list, kept for readers of the old layout) and ``this_recorder``."""
+    out = run_accounting(first)
+    out["run_files"] = list(out["files"])
+    if this_recorder is not None:
+        out["this_recorder"] = this_recorder
+        out["skipped"] = this_recorder.get("skipped", 0)
+    return out
+
+
+def finalize_run(run_dir: str | os.PathLike) -> dict | None:
+    """After a run stopped: finalise every part left without summary (a recorder killed and not
+    restarted: :func:`pbd.mcap_check.recover`), and if any was, or summary.json lacks the recorder's
+    section, write that section from the files (:func:`run_summary`). Returns what was recovered
+    ({"recovered": [...], "summary": section}) or None when there is no recording."""
+    from .mcap_check import is_complete, recover
+
+    first = Path(run_dir) / "run.mcap"
+    parts = run_files(first)
+    if not parts:
+        return None
+    done = []
+    for p in parts:
+        if not is_complete(p):
+            try:
+                done.append(recover(p))
+            except (OSError, ValueError) as e:
+                done.append({"path": str(p), "error": f"{type(e).__name__}: {e}"})
+    path = Path(run_dir) / "summary.json"
+    has = False
+    if path.exists():
+        try:
+            has = "recorder" in json.loads(path.read_text())
+        except ValueError:
+            has = False
+    section = None
+    if done or not has:
+        section = run_summary(first)
+        write_summary(path, "recorder", section)
+    return {"recovered": done, "summary": section}
 
 
 def write_summary(path: Path, section: str, figures: dict):

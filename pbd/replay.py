@@ -20,7 +20,8 @@ import time
 import schemas
 
 from . import bus
-from .mcap_io import key_matches, read_messages, read_metadata
+from .mcap_io import key_matches, read_messages, read_metadata, resolve_files
+from .seqacct import SeqTracker
 
 
 def _remap(key: str, cell: str | None) -> str:
@@ -111,13 +112,18 @@ class ThroughReport:
     inputs_fed: int = 0
     compared: int = 0
     diffs: list = dataclasses.field(default_factory=list)
+    problems: list = dataclasses.field(default_factory=list)  # the recording itself: cut, outputs missing
 
     @property
     def ok(self) -> bool:
-        return not self.diffs and self.compared > 0
+        return not self.diffs and not self.problems and self.compared > 0
 
     def text(self) -> str:
         head = f"{self.node}: fed {self.inputs_fed} inputs, compared {self.compared} outputs"
+        if self.problems:
+            return "\n".join([head + f": FAILED, the recording is incomplete ({len(self.problems)} problems)"]
+                             + [f"  {p}" for p in self.problems]
+                             + [f"  {d}" for d in self.diffs[:20]])
         if self.ok:
             return head + ": match"
         if not self.compared and not self.diffs:
@@ -127,6 +133,29 @@ class ThroughReport:
         if len(self.diffs) > 50:
             lines.append(f"  ... and {len(self.diffs) - 50} more")
         return "\n".join(lines)
+
+
+def recording_problems(path) -> list[str]:
+    """Why a recording cannot stand for its whole run: a file without summary (cut: ``pbd recover``
+    makes it readable, not whole), a file recovered after a cut, a run whose recorder never wrote
+    its closing ``pbd.stats`` record."""
+    from .mcap_check import RECOVERED_RECORD
+    from .mcap_io import info
+
+    out = []
+    d = info(path)
+    for f in d["files"]:
+        if not f["complete"]:
+            out.append(f"{f['name']}: ends early (no summary: cut, or its recorder was killed)")
+    files = resolve_files(path)
+    metas = [read_metadata(f) for f in files]
+    for f, m in zip(files, metas):
+        if RECOVERED_RECORD in m:
+            out.append(f"{f.name}: was recovered after a cut at byte {m[RECOVERED_RECORD].get('cut_at') or '?'}: "
+                       "the recording ends early there")
+    if metas and "pbd.stats" not in metas[-1] and "pbd" in metas[-1]:
+        out.append(f"{files[-1].name}: no closing pbd.stats record: the recorder did not finish the run")
+    return out
 
 
 def run_through(path: str, node: str, params: dict | None = None) -> ThroughReport:
@@ -144,6 +173,10 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
 
     import json
 
+    from .mcap_check import check_or_raise
+
+    for f in resolve_files(path):
+        check_or_raise(f)  # damage: McapDamaged names where
     meta = read_metadata(path).get("pbd", {})
     text = meta.get("pipeline_yaml")
     if not text:
@@ -153,6 +186,9 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
         raise ValueError(f"{path}: node {node!r} is not in the recorded pipeline (nodes: {', '.join(p.nodes)})")
     cfg = p.nodes[node]
     spec = cfg.spec
+    if spec.sink:
+        raise ValueError(f"{node} is a sink ({cfg.type}: it writes files and has no outputs to compare); "
+                         "--through takes a node whose outputs were recorded")
     vals = dict(cfg.params)
     try:  # the parameters the run actually used (the pipeline's, with --set overrides)
         vals.update(json.loads(meta.get("params") or "{}").get(node, {}))
@@ -167,6 +203,7 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
             in_keys[iname] = bus.resolve_source(p.cell, src)
     out_keys = {bus.key(p.cell, node, o): o for o in spec.outputs}
     report = ThroughReport(node)
+    report.problems += recording_problems(path)
     fresh: dict[str, list] = {o: [] for o in spec.outputs}
     recorded: dict[str, list] = {o: [] for o in spec.outputs}
 
@@ -174,9 +211,11 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
         for oname, msg in res or []:
             fresh[oname].append(msg)
 
+    out_seqs: dict[str, list[int]] = {}
     for key, _schema, payload, _log, _pub, _seq in read_messages(path):
         if key in out_keys:
             recorded[out_keys[key]].append(schemas.decode(payload))
+            out_seqs.setdefault(key, []).append(_seq)
             continue
         for iname, pattern in in_keys.items():
             if key_matches(pattern, key):
@@ -192,6 +231,12 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
             collect(logic.on_tick())
     collect(logic.close())
 
+    for key, seqs in sorted(out_seqs.items()):  # the recorder missed some of the node's outputs
+        tr = SeqTracker(count_first=False)
+        missing = sum(tr.step(key, s_) for s_ in sorted(seqs))
+        if missing:
+            report.problems.append(f"{key}: {missing} of the node's outputs are missing from the recording "
+                                   "(sequence gaps): the comparison would pass over them")
     stamp_of = lambda m: getattr(getattr(m, "header", None), "stamp_ns", 0)  # noqa: E731
     for oname, recs in recorded.items():
         tol = spec.outputs[oname].tolerance

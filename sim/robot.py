@@ -42,6 +42,20 @@ _JOG_DAMPING = 1e-2  # damping of the jog's pseudo-inverse (m or rad): bounded j
 _JOG_LIMIT_MARGIN = 2e-3  # [rad] a jog brakes to a stop this far inside the joint position limits
 
 
+# Bounds on what one command may ask (refused up front, with the reason, before any work):
+MAX_TRAJECTORY_POINTS = 10_000  # knots of one trajectory: each is checked against the limits at receipt (~10 us
+#                                 a knot here), so this bounds the handler at ~0.1 s; plan longer motions in pieces
+MAX_DISK_ANGLE = 1000.0  # [rad] |angle| of a cycle command; MuJoCo calls |qpos| > 1e10 unstable and resets itself
+_UNSTABLE = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                   mujoco.mjtWarning.mjWARN_BADQACC))
+
+
+class SimUnstable(RuntimeError):
+    """MuJoCo found NaN, inf or a huge value in the state and reset the simulation (its own recovery): the sim is
+    no longer the one the nodes saw. Raised by :meth:`SimRobot.step` right after the step where it happened, so
+    the failure is loud (the node exits and the pipeline's restart policy applies) rather than a silent jump."""
+
+
 class CommandRejected(ValueError):
     """A command failed validation; ``reason`` says which joint/value/limit. The robot state is unchanged."""
 
@@ -415,9 +429,11 @@ class SimRobot:
 
     # ---------------------------------------------------------------- stepping
     def step(self, n: int = 1) -> None:
-        """Advance the sim by ``n`` time steps."""
+        """Advance the sim by ``n`` time steps. Raises :class:`SimUnstable` if MuJoCo reset the state."""
         d, m = self.data, self.model
         dt = self.dt
+        warn = d.warning
+        bad0 = sum(warn[i].number for i in _UNSTABLE)
         for _ in range(int(n)):
             # the servo force over [t, t + dt] is computed from the state at t, so set points are those of time t
             t_now = d.time
@@ -462,8 +478,17 @@ class SimRobot:
                     R = d.site_xmat[self._tcp_site].reshape(3, 3)
                     f, tq = R @ f, R @ tq
                 mujoco.mj_applyFT(m, d, f, tq, d.site_xpos[self._tcp_site], self._tcp_body, d.qfrc_applied)
+            t_before = d.time
             mujoco.mj_step(m, d)
+            if d.time < t_before or sum(warn[i].number for i in _UNSTABLE) != bad0:
+                self._unstable(t_before)
             self._monitor_contacts()
+
+    def _unstable(self, t: float) -> None:
+        names = [mujoco.mjtWarning(i).name for i in _UNSTABLE if self.data.warning[i].number]
+        self._halt(f"simulation unstable at t={t:.4f} s ({', '.join(names) or 'time went back'}): MuJoCo reset it")
+        raise SimUnstable(f"sim: MuJoCo found NaN/inf/huge values in the state at t={t:.4f} s "
+                          f"({', '.join(names) or 'time went back'}) and reset the simulation; stopping")
 
     def _jog_rates(self, q: np.ndarray, twist: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """(J (6, 6), qdot (6,) [rad/s]): the TCP Jacobian at ``q`` in ``frame`` and the joint rates of ``twist``
@@ -589,6 +614,13 @@ class SimRobot:
         """
         rp = self.cell.params.robot
         now = self.time
+        try:
+            k = len(times)
+        except TypeError:
+            k = 0
+        if k > MAX_TRAJECTORY_POINTS:
+            raise CommandRejected(f"trajectory: {k} points, more than the {MAX_TRAJECTORY_POINTS} one command may hold "
+                                  "(send it in pieces: a start_ns inside the running one continues it)")
         try:
             t = np.asarray(times, dtype=float).reshape(-1)
             P = np.asarray(positions, dtype=float)
@@ -803,8 +835,17 @@ class SimRobot:
 
     def next_cycle(self, angle: float | None = None) -> float:
         """Start a new polishing cycle: the carrier disk stops at ``angle`` [rad] (default: drawn uniformly in
-        [0, 2 pi) from this robot's seeded generator), carrying samples that sit in its holes. Returns the angle."""
-        a = float(self.rng.uniform(0.0, 2 * np.pi)) if angle is None else float(angle)
+        [0, 2 pi) from this robot's seeded generator), carrying samples that sit in its holes. Returns the angle.
+        Raises `CommandRejected` for a non-finite angle or one beyond ``MAX_DISK_ANGLE``."""
+        if angle is not None:
+            try:
+                angle = float(angle)
+            except (TypeError, ValueError) as exc:
+                raise CommandRejected(f"cycle: cannot read angle {angle!r}") from exc
+            if not np.isfinite(angle) or abs(angle) > MAX_DISK_ANGLE:
+                raise CommandRejected(f"cycle: disk angle {angle} rad outside [-{MAX_DISK_ANGLE:g}, {MAX_DISK_ANGLE:g}] "
+                                      "rad (the sim cannot take it safely)")
+        a = float(self.rng.uniform(0.0, 2 * np.pi)) if angle is None else angle
         set_disk_angle(self.model, self.data, self.cell, a)
         return a
 

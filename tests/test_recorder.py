@@ -365,7 +365,14 @@ def test_restarted_writer_appends_a_part_and_never_truncates(tmp_path, crashed):
         write_js(b, "pbd/c/r/js", i)
     write_js(b, "pbd/c/new/js", 3)  # a stream first seen now: 1 and 2 were missed
     b.close()
-    assert first.read_bytes() == before  # the first part is untouched
+    if crashed:  # the killed part was finalised (summary, indexes): the standard reader reads it by default
+        from mcap.reader import make_reader
+
+        with open(first, "rb") as f:
+            assert [m.sequence for _, _, m in make_reader(f).iter_messages()] == list(range(1, 51))
+        assert info(first)["files"][0]["complete"]
+    else:
+        assert first.read_bytes() == before  # the first part is untouched
     # lost in the crash / while down: 51 .. 60 if killed; a clean restart lost nothing
     assert b.gaps() == {"pbd/c/r/js": 10 if crashed else 0, "pbd/c/new/js": 2}
     assert b.stats()["pbd/c/r/js"]["resets"] == 0
@@ -374,9 +381,10 @@ def test_restarted_writer_appends_a_part_and_never_truncates(tmp_path, crashed):
     kept = list(range(1, 51 if crashed else 61)) + list(range(61, 101))
     assert [m.seq for m in read_messages(first, topics=["pbd/c/r/js"])] == kept  # the whole run, in order
     d = info(first)
-    assert d["parts"] == ["run.mcap", "run_001.mcap"] and d["complete"] is not crashed
+    # the restarted writer finalised the killed part: every part is complete
+    assert d["parts"] == ["run.mcap", "run_001.mcap"] and d["complete"]
     assert d["message_count"] == len(kept) + 1 and d["streams"]["pbd/c/r/js"]["count"] == len(kept)
-    assert [f["complete"] for f in d["files"]] == [not crashed, True]
+    assert [f["complete"] for f in d["files"]] == [True, True]
     assert read_metadata(first)["pbd"]["git_rev"] == "0123abc"  # the first part's
     part = read_metadata(tmp_path / "run_001.mcap")["pbd.part"]
     assert (part["index"], part["first_file"], part["previous_file"]) == ("1", "run.mcap", "run.mcap")
@@ -525,8 +533,11 @@ def test_recorder_restarted_on_its_run_dir_continues_the_run(tmp_path):
     b.close()
     assert [m.seq for m in read_messages(tmp_path / "run.mcap")] == list(range(1, 21)) + list(range(24, 31))
     r = json.loads((tmp_path / "summary.json").read_text())["recorder"]
-    assert r["files"] == ["run_001.mcap"] and r["run_files"] == ["run.mcap", "run_001.mcap"]
-    assert r["message_count"] == 7 and r["gaps"] == 3
+    # summary.json covers the whole run (both recorders); this recorder's own figures apart
+    assert r["files"] == r["run_files"] == ["run.mcap", "run_001.mcap"]
+    assert r["message_count"] == 27 and r["gaps"] == 3
+    assert r["this_recorder"]["files"] == ["run_001.mcap"] and r["this_recorder"]["message_count"] == 7
+    assert [x["finished"] for x in r["recorders"]] == [True, True]
     assert b.stats_message().level == 1
 
 
