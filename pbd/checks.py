@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import schemas
 
-__all__ = ["wiring_errors"]
+__all__ = ["wiring_errors", "router_errors"]
+
+# the link protocols of zenoh's locators (<protocol>/<address>); anything else fails when the router starts
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 
 BUILTIN_STREAMS = {"diagnostics": schemas.Diagnostics, "log": schemas.Log}  # every node publishes these
 
@@ -56,4 +59,16 @@ def wiring_errors(path: str, nodes: dict, cell: str) -> list[str]:
             if want is not None and have is not None and want is not have:
                 errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
                               f"{schemas.type_name(have)} but the input wants {schemas.type_name(want)}")
+    return errors
+
+
+def router_errors(path: str, raw: dict) -> list[str]:
+    """Errors of the ``router:`` section zenoh would raise only at launch: an ``extra_listen`` entry that
+    is not ``<protocol>/<address>`` of a zenoh link protocol."""
+    errors = []
+    for i, ep in enumerate((raw.get("router") or {}).get("extra_listen") or []):
+        proto, slash, addr = str(ep).partition("/")
+        if not slash or not addr or proto not in ZENOH_PROTOCOLS:
+            errors.append(f"{path}: key 'router.extra_listen[{i}]': {ep!r} is not a zenoh endpoint "
+                          f"<protocol>/<address> (protocols: {', '.join(ZENOH_PROTOCOLS)}), e.g. 'tcp/0.0.0.0:7447'")
     return errors

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 
 
@@ -241,6 +242,7 @@ def _main(argv=None):
 
 def _one_line(e: BaseException) -> str:
     text = " ".join(str(e).split()) or type(e).__name__
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)  # zenoh appends the Rust source location of its errors
     return text if len(text) <= 600 else text[:600] + " ..."
 
 

@@ -31,7 +31,7 @@ import re
 import yaml
 
 from . import node as node_mod
-from .checks import wiring_errors
+from .checks import router_errors, wiring_errors
 from .yamlutil import safe_load_unique
 
 NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]*$"
@@ -268,6 +268,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': dangling input {src!r}: "
                                   f"node '{sn}' has no output '{ss}' (outputs: {', '.join(sorted(outs))})")
         errors += wiring_errors(path, nodes, raw.get("cell", raw["name"]))  # schemas of the wired streams
+    errors += router_errors(path, raw)
     if not errors:
         errors += quarantine_errors(path, nodes)
         errors += cell_seed_errors(path, nodes)

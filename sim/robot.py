@@ -486,6 +486,8 @@ class SimRobot:
 
     def _unstable(self, t: float) -> None:
         names = [mujoco.mjtWarning(i).name for i in _UNSTABLE if self.data.warning[i].number]
+        for i in _UNSTABLE:  # MuJoCo sets, not adds, the count at its reset: clear it so the next one shows
+            self.data.warning[i].number = 0
         self._halt(f"simulation unstable at t={t:.4f} s ({', '.join(names) or 'time went back'}): MuJoCo reset it")
         raise SimUnstable(f"sim: MuJoCo found NaN/inf/huge values in the state at t={t:.4f} s "
                           f"({', '.join(names) or 'time went back'}) and reset the simulation; stopping")
