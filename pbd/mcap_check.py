@@ -20,8 +20,10 @@ reads with the standard library in its default mode (``mcap.reader.make_reader(f
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import sys
 import tempfile
 import zlib
 from pathlib import Path
@@ -186,12 +188,25 @@ def is_complete(path: str | os.PathLike) -> bool:
         return False
 
 
-def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> dict:
+def recover(path: str | os.PathLike, out: str | os.PathLike | None = None, if_needed: bool = False) -> dict:
     """Rewrite ``path`` as a complete MCAP (see the module text): into ``out``, or in place when
-    ``out`` is None. Returns ``{"path", "messages", "chunks", "dropped_chunks", "cut_at",
-    "problems", "per_topic": {topic: count}}``. Raises McapDamaged if nothing of the file is
-    readable (no MCAP header), OSError if it cannot be written."""
+    ``out`` is None (the file's mode is kept). Returns ``{"path", "messages", "chunks",
+    "dropped_chunks", "cut_at", "problems", "per_topic": {topic: count}, "after_flush"}``.
+    ``if_needed``: in place, leave a file that is complete by then alone (``{"path", "skipped":
+    True}``); two recoveries of one file (a restarted recorder's and the launcher's) take an
+    exclusive lock on it in turn, so the second finds it done. Raises McapDamaged if nothing of
+    the file is readable (no MCAP header), OSError if it cannot be written."""
     path = Path(path)
+    if out is None:
+        with open(path, "rb") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when closed
+            if if_needed and is_complete(path):
+                return {"path": str(path), "skipped": True}
+            return _recover(path, None)
+    return _recover(path, out)
+
+
+def _recover(path: Path, out) -> dict:
     rep = verify(path)
     if rep["problems"] and rep["problems"][0].startswith("not an MCAP file"):
         raise McapDamaged(_damage_text(path, rep["problems"]))
@@ -207,6 +222,8 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
             chan_ids: dict[int, int] = {}
             channels: dict[int, Channel] = {}
             pending: list = []  # records before the first chunk tells the compression
+            flushed: dict[str, int] = {}  # the last pbd.seq record: key -> last sequence number at the last flush
+            last32: dict[str, int] = {}  # key -> sequence field (32 bits) of its last message in the file
 
             def writer():
                 nonlocal w
@@ -232,8 +249,12 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
                     result["messages"] += 1
                     t = channels[r.channel_id].topic
                     result["per_topic"][t] = result["per_topic"].get(t, 0) + 1
+                    last32[t] = r.sequence
                 elif isinstance(r, Metadata):
                     writer().add_metadata(r.name, dict(r.metadata))
+                    if r.name == "pbd.seq":
+                        flushed.clear()
+                        flushed.update({k: int(v) for k, v in r.metadata.items() if v.isdigit()})
 
             size = path.stat().st_size
             for off, rec in _records(f, size):
@@ -263,11 +284,25 @@ def recover(path: str | os.PathLike, out: str | os.PathLike | None = None) -> di
             for r in pending:
                 handle(r)
             wr = writer()
+            # what is on disk after the last flush: the last sequence number of each key (widened from the
+            # 32-bit field with the last pbd.seq record); run accounting counts these as written, not lost
+            after = {}
+            for k, s32 in last32.items():
+                b = flushed.get(k, 0)
+                full = (b - (b & 0xFFFFFFFF)) + s32
+                if full < b and b - full > (1 << 31):
+                    full += 1 << 32
+                if full > b:
+                    after[k] = full - b
+            result["after_flush"] = after
             wr.add_metadata(RECOVERED_RECORD, {
+                "after_flush": json.dumps(after),
                 "from_bytes": str(size), "cut_at": "" if rep["cut_at"] is None else str(rep["cut_at"]),
                 "messages": str(result["messages"]), "dropped_chunks": str(result["dropped_chunks"]),
                 "problems": json.dumps(rep["problems"])})
             wr.finish()
+        if out is None:
+            os.chmod(tmp, os.stat(path).st_mode & 0o7777)
         os.replace(tmp, dest)
     except BaseException:
         try:
@@ -348,3 +383,29 @@ def validate_payloads(path: str | os.PathLike, max_errors: int = 20) -> dict:
             else:
                 rec(r)
     return out
+
+
+def main(argv=None) -> int:
+    """``python -m pbd.mcap_check recover FILE...``: finalise each file in place if it still needs it
+    (a restarted recorder runs this in the background, niced, in a process of its own); one JSON
+    line per file on stdout."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] != "recover":
+        print("usage: python -m pbd.mcap_check recover FILE...", file=sys.stderr)
+        return 2
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    code = 0
+    for f in args[1:]:
+        try:
+            r = recover(f, if_needed=True)
+        except (OSError, ValueError) as e:
+            r, code = {"path": f, "error": f"{type(e).__name__}: {e}"}, 1
+        print(json.dumps(r), flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -47,7 +47,8 @@ import json
 import os
 import re
 import struct
-import threading
+import subprocess
+import sys
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple, Sequence
@@ -64,7 +65,7 @@ from mcap.writer import __version__ as _mcap_version
 import schemas
 
 from . import __version__
-from .mcap_check import RECOVERED_RECORD, McapDamaged, check_or_raise, is_complete, recover, verify
+from .mcap_check import RECOVERED_RECORD, McapDamaged, check_or_raise, is_complete, verify
 from .seqacct import SeqTracker
 
 __all__ = [
@@ -82,6 +83,7 @@ LIBRARY = f"pbd/{__version__} mcap-python/{_mcap_version}"
 RUN_FILE = "run.mcap"  # the first file of a run in its folder
 SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (cumulative)
 PROGRESS_RECORD = "pbd.progress"  # metadata record at every flush: this writer's pbd.stats so far
+RECOVERY_WAIT_S = 2.0  # close() waits this long for the background finalisation of a killed predecessor's part
 
 
 # ---------------------------------------------------------------- key expressions
@@ -349,28 +351,36 @@ class McapRunWriter:
         self._f = None
         self._w: Writer | None = None
         self._closed = False
-        # parts a killed recorder left without summary: finalised in the background (pbd.mcap_check.recover)
-        # while this writer goes on with the next part, so the pipeline is not held back
+        # parts a killed recorder left without summary: finalised in the background by a niced process of
+        # its own (pbd.mcap_check recover: it decompresses and recompresses the part), while this writer goes
+        # on with the next part, so neither the recorder nor the pipeline is held back
         self.recovered: list[dict] = []
         self._recovery = None
         broken = [p for p in existing if not is_complete(p)]
         if broken:
-            self._recovery = threading.Thread(target=self._recover, args=(broken,), name="mcap-recover", daemon=True)
-            self._recovery.start()
+            root = str(Path(__file__).resolve().parents[1])
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [x for x in [os.environ.get("PYTHONPATH")] if x]))
+            self._recovery = subprocess.Popen([sys.executable, "-m", "pbd.mcap_check", "recover", *map(str, broken)],
+                                              stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
+                                              start_new_session=True)  # a stop signal to the node's group spares it
         self._open(self.first_index)
 
-    def _recover(self, paths):
-        for p in paths:
-            try:
-                self.recovered.append(recover(p))
-            except (OSError, ValueError) as e:  # left as it is: readers still stream it up to the cut
-                self.recovered.append({"path": str(p), "error": f"{type(e).__name__}: {e}"})
-
     def wait_recovery(self, timeout: float | None = None) -> bool:
-        """Wait for the background finalisation of a previous recorder's broken parts; True when done."""
-        if self._recovery is not None:
-            self._recovery.join(timeout)
-            return not self._recovery.is_alive()
+        """Wait (up to ``timeout`` s) for the background finalisation of a previous recorder's broken parts;
+        True when it is done (its results are then in :attr:`recovered`). Not done: it goes on by itself
+        (the launcher's finalisation at the end of the run waits for it through the file's lock)."""
+        if self._recovery is None:
+            return True
+        try:
+            out, _ = self._recovery.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return False
+        for line in (out or b"").decode(errors="replace").splitlines():
+            try:
+                self.recovered.append(json.loads(line))
+            except ValueError:
+                pass
+        self._recovery = None
         return True
 
     # -- files
@@ -515,7 +525,7 @@ class McapRunWriter:
         if self._w is not None:
             self._finish_file()
         self._closed = True
-        self.wait_recovery()
+        self.wait_recovery(RECOVERY_WAIT_S)
 
     def __enter__(self):
         return self
@@ -985,6 +995,25 @@ def run_accounting(path: str | os.PathLike) -> dict:
             r["finished"] = final
         if RECOVERED_RECORD in meta:
             recovered.append({"file": f.name, **meta[RECOVERED_RECORD]})
+    # a killed recorder's last pbd.progress predates what reached the disk after its last flush; the part's
+    # recovery measured that (messages per key past the flushed sequence number): count them as written by it,
+    # and not as lost by the recorder that restarted from the flushed numbers
+    order = list(recorders.values())
+    rec_by_file = {x["file"]: x for x in recovered}
+    for i, r in enumerate(order):
+        x = rec_by_file.get(r["files"][-1])
+        if r["finished"] or x is None:
+            continue
+        try:
+            after = {k: int(v) for k, v in json.loads(x.get("after_flush") or "{}").items()}
+        except (ValueError, AttributeError):
+            continue
+        nxt = order[i + 1]["streams"] if i + 1 < len(order) else {}
+        for k, extra in after.items():
+            st = r["streams"].setdefault(k, {"count": 0, "gaps": 0})
+            st["count"] = st.get("count", 0) + extra
+            if k in nxt:
+                nxt[k]["gaps"] = max(0, nxt[k].get("gaps", 0) - extra)
     streams: dict[str, dict] = {}
     for r in recorders.values():
         for k, st in r["streams"].items():

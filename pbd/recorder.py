@@ -249,9 +249,9 @@ def run_summary(first: str | os.PathLike, this_recorder: dict | None = None) -> 
 
 def finalize_run(run_dir: str | os.PathLike) -> dict | None:
     """After a run stopped: finalise every part left without summary (a recorder killed and not
-    restarted: :func:`pbd.mcap_check.recover`), and if any was, or summary.json lacks the recorder's
-    section, write that section from the files (:func:`run_summary`). Returns what was recovered
-    ({"recovered": [...], "summary": section}) or None when there is no recording."""
+    restarted: :func:`pbd.mcap_check.recover`; a restarted recorder's own finalisation is waited
+    for), then write summary.json's recorder section from the files (:func:`run_summary`). Returns
+    ``{"recovered": [...], "summary": section}``, or None when there is no recording."""
     from .mcap_check import is_complete, recover
 
     first = Path(run_dir) / "run.mcap"
@@ -262,20 +262,22 @@ def finalize_run(run_dir: str | os.PathLike) -> dict | None:
     for p in parts:
         if not is_complete(p):
             try:
-                done.append(recover(p))
+                r = recover(p, if_needed=True)  # waits for a restarted recorder's own finalisation
+                if not r.get("skipped"):
+                    done.append(r)
             except (OSError, ValueError) as e:
                 done.append({"path": str(p), "error": f"{type(e).__name__}: {e}"})
+    # the run-wide figures from the files as they are now (a restarted recorder may have closed before its
+    # predecessor's part was finalised): recomputed, keeping the last recorder's own figures
     path = Path(run_dir) / "summary.json"
-    has = False
+    old = {}
     if path.exists():
         try:
-            has = "recorder" in json.loads(path.read_text())
+            old = json.loads(path.read_text()).get("recorder") or {}
         except ValueError:
-            has = False
-    section = None
-    if done or not has:
-        section = run_summary(first)
-        write_summary(path, "recorder", section)
+            old = {}
+    section = run_summary(first, old.get("this_recorder"))
+    write_summary(path, "recorder", section)
     return {"recovered": done, "summary": section}
 
 

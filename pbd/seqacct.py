@@ -37,19 +37,25 @@ class SeqTracker:
     input that joins a running stream). When a new line has no room, the line continued least
     often goes (forged numbers, which nothing continues, before the real publisher's)."""
 
-    __slots__ = ("_lines", "_per", "gaps", "resets", "anomalies", "_baseline", "_count_first")
+    __slots__ = ("_lines", "_per", "gaps", "resets", "anomalies", "_baseline", "_count_first", "_tick")
 
     def __init__(self, baseline: dict[str, int] | None = None, count_first: bool = True):
         self._count_first = count_first
-        self._lines: dict[str, list[list[int]]] = {}  # key -> [[last, times continued], ...]
+        self._lines: dict[str, list[list[int]]] = {}  # key -> [[last, times continued, tick of last use], ...]
+        self._tick = 0
         self._per: dict[str, list[int]] = {}  # key -> [gaps, resets, anomalies]
         self._baseline = dict(baseline or {})
         self.gaps = self.resets = self.anomalies = 0
 
     def last(self, key: str) -> int | None:
-        """The last number of ``key``'s most continued line (what a continuing writer takes as baseline)."""
+        """The last number of ``key``'s current publisher: the line used most recently (a restarted
+        publisher's, not its predecessor's), ignoring a jump ahead that nothing continued (a forged
+        number) while another line exists. What a continuing writer takes as its baseline."""
         lines = self._lines.get(key)
-        return max(lines, key=lambda ln: ln[1])[0] if lines else None
+        if not lines:
+            return None
+        used = [ln for ln in lines if ln[1] >= 0] or lines  # -1: a jump ahead nothing continued yet
+        return max(used, key=lambda ln: ln[2])[0]
 
     def of(self, key: str) -> tuple[int, int, int]:
         """(gaps, resets, anomalies) of one key."""
@@ -60,10 +66,11 @@ class SeqTracker:
         lines = self._lines.get(key)
         if lines is None:
             self._per[key] = [0, 0, 0]
+            self._tick += 1
             if key not in self._baseline and not self._count_first and type(seq) is int and 0 <= seq <= SEQ_MAX:
-                self._lines[key] = [[seq, 1]]
+                self._lines[key] = [[seq, 1, self._tick]]
                 return 0
-            lines = self._lines[key] = [[self._baseline.get(key, 0), 1]]
+            lines = self._lines[key] = [[self._baseline.get(key, 0), 1, 0]]
         c = self._per[key]
         if type(seq) is not int or seq < 0 or seq > SEQ_MAX:
             c[2] += 1
@@ -77,9 +84,11 @@ class SeqTracker:
                 break
             if 0 < di <= MAX_GAP and (best is None or di < d):
                 best, d = ln, di
+        self._tick += 1
         if best is not None:
             best[0] = seq
             best[1] += 1
+            best[2] = self._tick
             if d > 1:
                 c[0] += d - 1
                 self.gaps += d - 1
@@ -89,10 +98,12 @@ class SeqTracker:
         if any(seq <= ln[0] for ln in lines):
             c[1] += 1
             self.resets += 1
+            hits = 0  # a restarted publisher (or another one): the current one until proven otherwise
         else:
             c[2] += 1
             self.anomalies += 1
+            hits = -1  # far ahead: suspect until continued
         if len(lines) >= LINES:
             lines.remove(min(lines, key=lambda ln: ln[1]))
-        lines.append([seq, 0])
+        lines.append([seq, hits, self._tick])
         return 0

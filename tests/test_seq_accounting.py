@@ -68,3 +68,22 @@ def test_writer_and_recorder_stats_survive_forged_numbers(tmp_path):
     schemas.decode(schemas.encode(d))
     w.close()
     assert "pbd.stats" in read_metadata(tmp_path / "run.mcap")
+
+
+def test_the_baseline_is_the_current_publisher_not_its_predecessor():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 151))  # the first publisher
+    feed(tr, "k", range(1, 41))  # restarted: a new line, continued
+    assert tr.last("k") == 40
+    feed(tr, "k", [2 ** 62])  # a forged number is never the baseline
+    assert tr.last("k") == 40
+    # a writer continuing from that baseline counts what it missed of the current publisher
+    assert feed(SeqTracker({"k": tr.last("k")}), "k", [52]) == 11
+
+
+def test_a_restarted_publisher_seen_once_is_already_the_baseline():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 6))
+    feed(tr, "k", [1])  # restarted, one sample before the recorder's last flush
+    assert tr.last("k") == 1
+    assert feed(SeqTracker({"k": tr.last("k")}), "k", [4]) == 2
