@@ -168,3 +168,31 @@ def test_cli_errors_are_one_line(tmp_path):
     assert rc == 1 and err.strip().endswith("missing.mcap: no such file")
     rc, out, err = cli("check", ROOT / "pipelines/smoke.yaml", "--set", "source.tick_hz=[1")
     assert rc == 2 and "not valid YAML" in err and "Traceback" not in err
+
+
+def test_replay_through_fails_when_the_recording_ends_early(tmp_path):
+    from pbd.replay import run_through
+
+    b = (FIX / "smoke.mcap").read_bytes()
+    cut = tmp_path / "half.mcap"
+    cut.write_bytes(b[: len(b) // 2])
+    rep = run_through(str(cut), "transform")
+    assert rep.compared > 0 and not rep.diffs and not rep.ok  # what matched is no proof of the whole run
+    assert any("ends early" in p for p in rep.problems)
+    rc, out, err = cli("replay", cut, "--through", "transform")
+    assert rc == 1 and "FAILED, the recording is incomplete" in out
+
+
+def test_replay_through_fails_when_recorded_outputs_are_missing(tmp_path):
+    from pbd.mcap_io import read_metadata
+    from pbd.replay import run_through
+
+    meta = read_metadata(FIX / "smoke.mcap")["pbd"]
+    w = McapRunWriter(tmp_path / "run.mcap", meta, compression="none")
+    for m in read_messages(FIX / "smoke.mcap"):
+        if m.key.endswith("transform/pose") and m.seq in (10, 11, 12):
+            continue  # the recorder never got these
+        w.write(m.key, m.schema_name, m.payload, m.seq, m.publish_time_ns, m.log_time_ns)
+    w.close()
+    rep = run_through(str(tmp_path / "run.mcap"), "transform")
+    assert not rep.ok and any("3 of the node's outputs are missing" in p for p in rep.problems), rep.text()

@@ -133,6 +133,22 @@ def test_gaps_counted_from_sequence_numbers(router, node):
         s.close()
 
 
+def test_forged_sequence_numbers_count_no_false_gaps(router, node):
+    """One sample with seq 2**62, one with seq 1 in a stream at 20, and extremes alternating: the real stream
+    goes on without a gap, and the counters stay small (issue 10: 1.38e19 gaps, then an OverflowError)."""
+    s = bus.open_client(router.endpoint)
+    try:
+        time.sleep(0.3)
+        seqs = list(range(1, 21)) + [2 ** 62, 1] + [2 ** 63 - 1, 1] * 3 + list(range(21, 31))
+        for seq in seqs:
+            _pub(s, "pbd/t/src/command", seq, seq)
+        assert _wait(lambda: node.inputs["command"].received == len(seqs))
+        assert node.inputs["command"].gaps == 0
+        schemas.encode(schemas.StreamStats(gaps=node.inputs["command"].gaps))
+    finally:
+        s.close()
+
+
 def test_outputs_carry_per_stream_sequence_numbers(router, node):
     s = bus.open_client(router.endpoint)
     got = []
