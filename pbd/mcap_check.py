@@ -16,6 +16,9 @@ summary (statistics, chunk and metadata indexes), with CRCs; what it dropped is 
 stored in a ``pbd.recovered`` metadata record. In place, it writes a temporary file in the same
 folder and renames it over the original (atomic: a crash leaves one or the other). The result
 reads with the standard library in its default mode (``mcap.reader.make_reader(f).iter_messages()``).
+
+:func:`validate_payloads` checks every message payload against the JSON schema embedded for its
+channel (``pbd info --validate``).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import struct
 import sys
 import tempfile
 import zlib
@@ -35,7 +39,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex,
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["McapDamaged", "verify", "recover", "is_complete", "RECOVERED_RECORD"]
+__all__ = ["McapDamaged", "verify", "check_or_raise", "recover", "is_complete", "validate_payloads", "RECOVERED_RECORD"]
 
 RECOVERED_RECORD = "pbd.recovered"
 MAGIC = b"\x89MCAP0\r\n"
@@ -184,7 +188,7 @@ def is_complete(path: str | os.PathLike) -> bool:
         with open(path, "rb") as f:
             s = make_reader(f).get_summary()
             return s is not None
-    except (McapError, OSError, ValueError, EOFError, Exception):  # noqa: BLE001
+    except (McapError, OSError, ValueError, EOFError, struct.error, RuntimeError):  # a cut or damaged tail
         return False
 
 
