@@ -130,7 +130,9 @@ def verify(path: str | os.PathLike, deep: bool = False) -> dict:
         out["chunks"] = len(chunks)
         if footer is not None and out["cut_at"] is None:
             out["complete"] = True
-            if footer.summary_crc and footer.summary_start:
+            if footer.summary_start > footer_off or footer.summary_offset_start > footer_off:
+                probs.append(f"footer at byte {footer_off} is damaged: its summary offsets point past it")
+            elif footer.summary_crc and footer.summary_start:
                 end = footer_off + 1 + 8 + 8 + 8  # the CRC covers the summary and the footer up to itself
                 f.seek(footer.summary_start)
                 if zlib.crc32(f.read(end - footer.summary_start)) != footer.summary_crc:

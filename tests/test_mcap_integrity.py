@@ -196,3 +196,38 @@ def test_replay_through_fails_when_recorded_outputs_are_missing(tmp_path):
     w.close()
     rep = run_through(str(tmp_path / "run.mcap"), "transform")
     assert not rep.ok and any("3 of the node's outputs are missing" in p for p in rep.problems), rep.text()
+
+
+def test_every_flipped_byte_of_a_fresh_recording_is_found_and_no_reader_crashes(tmp_path):
+    """pbd writes a data-section CRC and the summary CRC: a flip anywhere past the magic is found. And
+    whatever the damage, readers answer McapDamaged (or read a cut file up to the cut), never crash."""
+    import random
+
+    write_run(tmp_path / "run.mcap", n=60)
+    b = (tmp_path / "run.mcap").read_bytes()
+    rng = random.Random(3)
+    f = tmp_path / "f.mcap"
+    missed, crashes = [], []
+    for i in list(range(8, len(b), max(1, len(b) // 300))) + [len(b) - 30, len(b) - 9]:
+        bb = bytearray(b)
+        bb[i] ^= 1 << rng.randrange(8)
+        f.write_bytes(bb)
+        if not verify(f)["problems"]:
+            missed.append(i)
+        for fn in (info, lambda p: list(read_messages(p))):
+            try:
+                fn(f)
+            except McapDamaged:
+                pass
+            except Exception as e:  # noqa: BLE001 -- a finding
+                crashes.append((i, type(e).__name__, str(e)[:80]))
+    for cut in range(0, len(b), max(1, len(b) // 60)):  # truncated anywhere: read up to the cut, or refused
+        f.write_bytes(b[:cut])
+        try:
+            list(read_messages(f))
+            info(f)
+        except McapDamaged:
+            pass
+        except Exception as e:  # noqa: BLE001
+            crashes.append((f"cut {cut}", type(e).__name__, str(e)[:80]))
+    assert not missed and not crashes, (missed[:10], crashes[:10])
