@@ -8,8 +8,9 @@ the counters' fixed-width fields downstream.
 
 :class:`SeqTracker` keeps, per stream, up to :data:`LINES` recent "lines" (the last number of each
 publisher it has seen on the key). A new number continues the line it is the
-smallest forward step from; a step of 1 is in order, a step up to :data:`MAX_GAP` counts the
-missing numbers as gaps. A number that continues no line (it goes back, repeats, or jumps more
+exact continuation of (one more than its last); else, of the lines it is a forward step from, the
+one continued most recently (the live publisher's, not a dead predecessor's nor a stray number's):
+a step up to :data:`MAX_GAP` counts the missing numbers as gaps. A number that continues no line (it goes back, repeats, or jumps more
 than :data:`MAX_GAP` ahead) starts a new line: counted as a ``reset`` when it goes back (a
 restarted publisher starts at 1 again, or a second publisher) and as an ``anomaly`` when it jumps
 ahead; neither counts gaps. So the real publisher that goes on after a forged sample continues its
@@ -79,10 +80,12 @@ class SeqTracker:
         best, d = None, 0
         for ln in lines:
             di = seq - ln[0]
-            if di == 1:  # the common case: in order
+            if di == 1:  # the common case: in order (any line it continues exactly)
                 best, d = ln, 1
                 break
-            if 0 < di <= MAX_GAP and (best is None or di < d):
+            # a step ahead: the line used most recently (the live publisher, not a dead one's line, not a
+            # jump ahead nothing continued) rather than the smallest step
+            if 0 < di <= MAX_GAP and (best is None or (ln[1] > 0, ln[1] >= 0, ln[2]) > (best[1] > 0, best[1] >= 0, best[2])):
                 best, d = ln, di
         self._tick += 1
         if best is not None:

@@ -119,7 +119,11 @@ def test_sigkill_each_node_of_the_cell_pipeline(tmp_path):
             w = max([i for i, t in enumerate(kill_wall_ns) if t <= m.log_time_ns], default=None)
             assert w is not None, f"{g} lost on {m.key} before any kill"
             lost[w] += g
-    assert tr.gaps == summary["gaps"], (tr.gaps, summary["gaps"])  # summary.json accounts for every loss
+    per_key = {k: (v.get("gaps", 0), tr.of(k)[0], v.get("resets", 0), tr.of(k)[1]) for k, v in streams.items()
+               if v.get("gaps", 0) != tr.of(k)[0]}
+    after = summary["recovered"][0].get("after_flush")
+    # summary.json accounts for every loss
+    assert tr.gaps == summary["gaps"], (tr.gaps, summary["gaps"], per_key, after)
     for i, fig in enumerate(figures):
         fig["messages_lost"] = lost[i]
         fig["publisher_resets_seen"] = sum(v.get("resets", 0) for k, v in streams.items() if f"/{fig['node']}/" in k)

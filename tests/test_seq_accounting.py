@@ -87,3 +87,17 @@ def test_a_restarted_publisher_seen_once_is_already_the_baseline():
     feed(tr, "k", [1])  # restarted, one sample before the recorder's last flush
     assert tr.last("k") == 1
     assert feed(SeqTracker({"k": tr.last("k")}), "k", [4]) == 2
+
+
+def test_a_gap_after_a_restart_is_counted_on_the_live_publisher_not_the_dead_one():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 27))  # the first publisher dies at 26
+    feed(tr, "k", range(1, 14))  # its restart reaches 13, then 14 .. 31 are lost
+    assert feed(tr, "k", [32]) == 18  # not 5 from the dead publisher's 26
+
+
+def test_a_real_gap_after_a_stray_seq_1_is_counted_on_the_real_stream():
+    tr = SeqTracker()
+    feed(tr, "k", range(1, 243))
+    feed(tr, "k", [1])  # a stray sample
+    assert feed(tr, "k", [245]) == 2  # 243 and 244 lost, not 243 from the stray line
