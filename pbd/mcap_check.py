@@ -230,6 +230,7 @@ def _recover(path: Path, out) -> dict:
             pending: list = []  # records before the first chunk tells the compression
             flushed: dict[str, int] = {}  # the last pbd.seq record: key -> last sequence number at the last flush
             last32: dict[str, int] = {}  # key -> sequence field (32 bits) of its last message in the file
+            count_after: dict[str, int] = {}  # key -> messages after the last pbd.seq record (the last flush)
 
             def writer():
                 nonlocal w
@@ -256,9 +257,11 @@ def _recover(path: Path, out) -> dict:
                     t = channels[r.channel_id].topic
                     result["per_topic"][t] = result["per_topic"].get(t, 0) + 1
                     last32[t] = r.sequence
+                    count_after[t] = count_after.get(t, 0) + 1
                 elif isinstance(r, Metadata):
                     writer().add_metadata(r.name, dict(r.metadata))
                     if r.name == "pbd.seq":
+                        count_after.clear()
                         flushed.clear()
                         flushed.update({k: int(v) for k, v in r.metadata.items() if v.isdigit()})
 
@@ -301,8 +304,9 @@ def _recover(path: Path, out) -> dict:
                 if full > b:
                     after[k] = full - b
             result["after_flush"] = after
+            result["count_after_flush"] = dict(count_after)
             wr.add_metadata(RECOVERED_RECORD, {
-                "after_flush": json.dumps(after),
+                "after_flush": json.dumps(after), "count_after_flush": json.dumps(count_after),
                 "from_bytes": str(size), "cut_at": "" if rep["cut_at"] is None else str(rep["cut_at"]),
                 "messages": str(result["messages"]), "dropped_chunks": str(result["dropped_chunks"]),
                 "problems": json.dumps(rep["problems"])})

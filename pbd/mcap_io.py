@@ -83,6 +83,7 @@ LIBRARY = f"pbd/{__version__} mcap-python/{_mcap_version}"
 RUN_FILE = "run.mcap"  # the first file of a run in its folder
 SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (cumulative)
 PROGRESS_RECORD = "pbd.progress"  # metadata record at every flush: this writer's pbd.stats so far
+LINES_RECORD = "pbd.lines"  # with every pbd.seq: keys with several publishers' numbers (pbd.seqacct)
 RECOVERY_WAIT_S = 2.0  # close() waits this long for the background finalisation of a killed predecessor's part
 
 
@@ -346,7 +347,7 @@ class McapRunWriter:
         self.skipped = 0  # messages excluded by the filters
         self._streams: dict[str, _Stream] = {}
         self._total_gaps = 0
-        self._seqs = SeqTracker(self.baseline_seq)
+        self._seqs = SeqTracker(self.baseline_seq, lines=last_lines(existing) if existing else None)
         self._seq_dirty = False  # sequence numbers written since the last pbd.seq record
         self._f = None
         self._w: Writer | None = None
@@ -431,6 +432,7 @@ class McapRunWriter:
 
     def _add_seq_record(self, w: Writer):
         w.add_metadata(SEQ_RECORD, {k: str(v) for k, v in sorted(self.last_seq().items())})
+        w.add_metadata(LINES_RECORD, {k: json.dumps(v) for k, v in sorted(self._seqs.lines_state().items())})
         self._seq_dirty = False
 
     @property
@@ -776,20 +778,20 @@ def read_metadata(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict
     return out
 
 
-def _last_seq_record(path: Path) -> dict[str, str] | None:
-    """The last ``pbd.seq`` record of one file, None if it has none. A complete file is read
-    through its metadata index; a truncated one by walking its record headers (no chunk is read)."""
+def _last_seq_record(path: Path, record: str = SEQ_RECORD) -> dict[str, str] | None:
+    """The last ``pbd.seq`` record (or ``record``) of one file, None if it has none. A complete file is
+    read through its metadata index; a truncated one by walking its record headers (no chunk is read)."""
     with open(path, "rb") as f:
         r = _complete_reader(f)
         if r is not None:
             summary = r.get_summary()
-            idx = [m for m in summary.metadata_indexes if m.name == SEQ_RECORD] if summary is not None else []
+            idx = [m for m in summary.metadata_indexes if m.name == record] if summary is not None else []
             if idx:
                 f.seek(idx[-1].offset + 9)
                 return dict(Metadata.read(_stream(f.read(idx[-1].length - 9))).metadata)
             return None
         last = None
-        name = SEQ_RECORD.encode()
+        name = record.encode()
         try:
             for op, off, length in _record_heads(f):
                 if op == Opcode.METADATA and length >= 4 + len(name):
@@ -803,6 +805,26 @@ def _last_seq_record(path: Path) -> dict[str, str] | None:
             return None
         f.seek(last[0])
         return dict(Metadata.read(_stream(f.read(last[1]))).metadata)
+
+
+def last_lines(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, list]:
+    """Key -> the sequence tracker's lines (:meth:`pbd.seqacct.SeqTracker.lines_state`) written with the
+    newest ``pbd.seq`` record of a run (record ``pbd.lines``, same file); {} if none."""
+    for p in reversed(resolve_files(path)):
+        try:
+            if _last_seq_record(p) is None:
+                continue
+            rec = _last_seq_record(p, LINES_RECORD) or {}
+        except OSError:
+            continue
+        out = {}
+        for k, v in rec.items():
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                pass
+        return out
+    return {}
 
 
 def last_sequences(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, int]:
@@ -1006,12 +1028,14 @@ def run_accounting(path: str | os.PathLike) -> dict:
             continue
         try:
             after = {k: int(v) for k, v in json.loads(x.get("after_flush") or "{}").items()}
+            counts = {k: int(v) for k, v in json.loads(x.get("count_after_flush") or "{}").items()}
         except (ValueError, AttributeError):
             continue
         nxt = order[i + 1]["streams"] if i + 1 < len(order) else {}
-        for k, extra in after.items():
+        for k, n in counts.items():  # on disk after the last flush: written, not lost
             st = r["streams"].setdefault(k, {"count": 0, "gaps": 0})
-            st["count"] = st.get("count", 0) + extra
+            st["count"] = st.get("count", 0) + n
+        for k, extra in after.items():  # ... though the next recorder, starting from the flushed numbers, lost them
             if k in nxt:
                 nxt[k]["gaps"] = max(0, nxt[k].get("gaps", 0) - extra)
     streams: dict[str, dict] = {}

@@ -9,13 +9,21 @@ the counters' fixed-width fields downstream.
 :class:`SeqTracker` keeps, per stream, up to :data:`LINES` recent "lines" (the last number of each
 publisher it has seen on the key). A new number continues the line it is the
 exact continuation of (one more than its last); else, of the lines it is a forward step from, the
-one continued most recently (the live publisher's, not a dead predecessor's nor a stray number's):
-a step up to :data:`MAX_GAP` counts the missing numbers as gaps. A number that continues no line (it goes back, repeats, or jumps more
+one used most recently (the live publisher's, not a dead predecessor's; a jump ahead nothing
+continued comes last): a step up to :data:`MAX_GAP` counts the missing numbers as gaps. A number that continues no line (it goes back, repeats, or jumps more
 than :data:`MAX_GAP` ahead) starts a new line: counted as a ``reset`` when it goes back (a
 restarted publisher starts at 1 again, or a second publisher) and as an ``anomaly`` when it jumps
 ahead; neither counts gaps. So the real publisher that goes on after a forged sample continues its
 own line without a gap, and every counter grows by at most :data:`MAX_GAP` per sample.
 Numbers outside [0, 2**64) are anomalies and never become a line.
+
+Numbers alone cannot tell a restarted publisher from a stray low number: after ``1..11, 1``, a ``19``
+is the restarted publisher's (17 lost) or the first one's with a stray ``1`` between (7 lost). The
+tracker takes the restart (the most recent line), which is what pbd's restart policy produces; a
+stray number is then mistaken only if the real stream's very next sample also skips, and even then
+counts at most MAX_GAP. :meth:`SeqTracker.last` (a continuing writer's baseline) follows the same rule,
+so a recorder restarted from its predecessor's baseline counts what one tracker over the whole run
+counts.
 
 Pure logic: no Zenoh, no clock; shared by the node runtime's input counters and the recorder.
 """
@@ -40,10 +48,21 @@ class SeqTracker:
 
     __slots__ = ("_lines", "_per", "gaps", "resets", "anomalies", "_baseline", "_count_first", "_tick")
 
-    def __init__(self, baseline: dict[str, int] | None = None, count_first: bool = True):
+    def __init__(self, baseline: dict[str, int] | None = None, count_first: bool = True,
+                 lines: dict[str, list] | None = None):
         self._count_first = count_first
         self._lines: dict[str, list[list[int]]] = {}  # key -> [[last, times continued, tick of last use], ...]
         self._tick = 0
+        for key, state in (lines or {}).items():  # a predecessor's lines (:meth:`lines_state`), oldest first
+            try:
+                seeded = [[int(last), int(hits), 0] for last, hits in state][-LINES:]
+            except (TypeError, ValueError):
+                continue
+            if seeded:
+                for ln in seeded:
+                    self._tick += 1
+                    ln[2] = self._tick
+                self._lines[key] = seeded
         self._per: dict[str, list[int]] = {}  # key -> [gaps, resets, anomalies]
         self._baseline = dict(baseline or {})
         self.gaps = self.resets = self.anomalies = 0
@@ -58,6 +77,13 @@ class SeqTracker:
         used = [ln for ln in lines if ln[1] >= 0] or lines  # -1: a jump ahead nothing continued yet
         return max(used, key=lambda ln: ln[2])[0]
 
+    def lines_state(self) -> dict[str, list[list[int]]]:
+        """Key -> [[last, times continued], ...] oldest first, for the keys with more than one line: with
+        :meth:`last` as the baseline, what a writer continuing this count needs to resolve the next
+        numbers exactly as this tracker would (``SeqTracker(baseline, lines=...)``)."""
+        return {k: [[ln[0], ln[1]] for ln in sorted(v, key=lambda ln: ln[2])]
+                for k, v in self._lines.items() if len(v) > 1}
+
     def of(self, key: str) -> tuple[int, int, int]:
         """(gaps, resets, anomalies) of one key."""
         c = self._per.get(key)
@@ -66,13 +92,13 @@ class SeqTracker:
     def step(self, key: str, seq: int) -> int:
         lines = self._lines.get(key)
         if lines is None:
-            self._per[key] = [0, 0, 0]
+            self._per.setdefault(key, [0, 0, 0])
             self._tick += 1
             if key not in self._baseline and not self._count_first and type(seq) is int and 0 <= seq <= SEQ_MAX:
                 self._lines[key] = [[seq, 1, self._tick]]
                 return 0
             lines = self._lines[key] = [[self._baseline.get(key, 0), 1, 0]]
-        c = self._per[key]
+        c = self._per.setdefault(key, [0, 0, 0])
         if type(seq) is not int or seq < 0 or seq > SEQ_MAX:
             c[2] += 1
             self.anomalies += 1
@@ -85,7 +111,7 @@ class SeqTracker:
                 break
             # a step ahead: the line used most recently (the live publisher, not a dead one's line, not a
             # jump ahead nothing continued) rather than the smallest step
-            if 0 < di <= MAX_GAP and (best is None or (ln[1] > 0, ln[1] >= 0, ln[2]) > (best[1] > 0, best[1] >= 0, best[2])):
+            if 0 < di <= MAX_GAP and (best is None or (ln[1] >= 0, ln[2]) > (best[1] >= 0, best[2])):
                 best, d = ln, di
         self._tick += 1
         if best is not None:

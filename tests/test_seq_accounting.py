@@ -96,8 +96,36 @@ def test_a_gap_after_a_restart_is_counted_on_the_live_publisher_not_the_dead_one
     assert feed(tr, "k", [32]) == 18  # not 5 from the dead publisher's 26
 
 
-def test_a_real_gap_after_a_stray_seq_1_is_counted_on_the_real_stream():
+
+def test_a_restart_seen_once_before_a_loss_counts_on_the_restarted_line():
+    """The case the fault-injection recount found: the restarted publisher's line wins, and a writer that
+    continues from the baseline counts the same."""
     tr = SeqTracker()
-    feed(tr, "k", range(1, 243))
-    feed(tr, "k", [1])  # a stray sample
-    assert feed(tr, "k", [245]) == 2  # 243 and 244 lost, not 243 from the stray line
+    feed(tr, "k", list(range(1, 12)) + [1])
+    assert tr.last("k") == 1
+    whole = SeqTracker()
+    feed(whole, "k", list(range(1, 12)) + [1])
+    assert feed(whole, "k", [19]) == 17 == feed(SeqTracker({"k": tr.last("k")}), "k", [19])
+
+
+def test_a_continuing_tracker_resolves_like_one_tracker_over_the_whole_stream():
+    stream = list(range(1, 5)) + [1, 2]  # a publisher, then its restart
+    later = [5, 6, 9]
+    whole = SeqTracker()
+    feed(whole, "k", stream)
+    first = SeqTracker()
+    feed(first, "k", stream)
+    cont = SeqTracker({"k": first.last("k")}, lines=first.lines_state())
+    assert [whole.step("k", s) for s in later] == [cont.step("k", s) for s in later]
+
+
+def test_writer_restarted_on_a_run_resumes_the_lines(tmp_path):
+    from pbd.mcap_io import last_lines
+
+    w = McapRunWriter(tmp_path / "run.mcap", {"pipeline": "t"}, compression="none")
+    payload = schemas.encode(schemas.Scalar(value=1.0))
+    for i, s in enumerate([1, 2, 3, 4, 1, 2]):
+        w.write("pbd/c/x/s", "pbd.Scalar/1", payload, s, i, 1_700_000_000_000_000_000 + i)
+    w.flush()
+    assert last_lines(tmp_path / "run.mcap") == {"pbd/c/x/s": [[4, 5], [2, 1]]}  # the first line started from 0
+    w.close()
