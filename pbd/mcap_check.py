@@ -101,6 +101,8 @@ def verify(path: str | os.PathLike, deep: bool = False) -> dict:
             else:
                 probs.append("not an MCAP file (bad magic at byte 0)")
             return out
+        f.seek(max(0, size - len(MAGIC)))
+        ends_whole = size >= 2 * len(MAGIC) and f.read(len(MAGIC)) == MAGIC  # a cut file does not end in the magic
         chunks: list[tuple[int, Chunk]] = []
         indexes: dict[int, list[MessageIndex]] = {}  # chunk offset -> the message indexes after it
         data_end = footer = None
@@ -111,7 +113,11 @@ def verify(path: str | os.PathLike, deep: bool = False) -> dict:
                 f.seek(off)
                 hdr = f.read(9)
                 length = int.from_bytes(hdr[1:9], "little") if len(hdr) == 9 else None
-                if len(hdr) < 9 or length is None or off + 9 + length > size:
+                if (len(hdr) < 9 or length is None or off + 9 + length > size) and ends_whole:
+                    out["cut_at"] = off
+                    probs.append(f"record at byte {off} claims {length} bytes, past the end of the file, which "
+                                 "yet ends whole: a damaged length field")
+                elif len(hdr) < 9 or length is None or off + 9 + length > size:
                     out["cut_at"] = off
                     probs.append(f"cut at byte {off} of {size}: the file ends inside a record "
                                  "(no summary: its writer was killed or the file was truncated)")

@@ -709,9 +709,9 @@ def _damaged(f, e: Exception) -> McapDamaged:
 def _iter_file(path, topics, start_ns, end_ns) -> Iterator[McapMessage]:
     try:
         yield from _iter_file_unchecked(path, topics, start_ns, end_ns)
-    except (McapDamaged, OSError):
+    except (McapDamaged, FileNotFoundError, PermissionError, IsADirectoryError):
         raise
-    except Exception as e:  # CRC mismatch, a chunk that does not decompress (lz4/zstd errors), a bad record
+    except Exception as e:  # CRC mismatch, a chunk that does not decompress, a bad record, a seek a bad index asks
         with open(path, "rb") as f:
             raise _damaged(f, e) from None
 
@@ -892,6 +892,16 @@ def _file_info(path: Path) -> dict:
     :class:`McapDamaged` naming where the file is damaged (a cut tail is not damage: the file is
     read up to it and reported incomplete)."""
     check_or_raise(path)
+    try:
+        return _file_info_checked(path)
+    except (McapDamaged, FileNotFoundError, PermissionError, IsADirectoryError):
+        raise
+    except Exception as e:  # damage the checks could not see (a file without data CRC): still one clear error
+        with open(path, "rb") as f:
+            raise _damaged(f, e) from None
+
+
+def _file_info_checked(path: Path) -> dict:
     streams = None
     with open(path, "rb") as f:
         r = _complete_reader(f)
