@@ -480,9 +480,11 @@ class SimRobot:
                 mujoco.mj_applyFT(m, d, f, tq, d.site_xpos[self._tcp_site], self._tcp_body, d.qfrc_applied)
             t_before = d.time
             mujoco.mj_step(m, d)
-            if d.time < t_before or sum(warn[i].number for i in _UNSTABLE) != bad0:
+            if d.time < t_before:  # MuJoCo reset the state (its counters are checked once per call, below)
                 self._unstable(t_before)
             self._monitor_contacts()
+        if sum(warn[i].number for i in _UNSTABLE) != bad0:
+            self._unstable(d.time)
 
     def _unstable(self, t: float) -> None:
         names = [mujoco.mjtWarning(i).name for i in _UNSTABLE if self.data.warning[i].number]
