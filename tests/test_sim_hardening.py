@@ -60,7 +60,8 @@ def test_servo_with_6_names_and_3_positions_is_rejected_at_decoding(sim):
         schemas.decode(schemas.core.msgpack.packb(body, use_bin_type=True), JointServo)
 
 
-def test_mujoco_reset_is_loud_not_silent():
+def test_mujoco_reset_is_loud_not_silent(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to MUJOCO_LOG.TXT in the working directory
     logic = SIM.make_logic({})
     logic.on_tick()
     r = logic.robot
