@@ -2,12 +2,14 @@
 
 The sim advances ``rtf / tick_hz`` seconds of sim time per tick (real time by default). With ``rtf: 0`` it
 advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible. Commands are never
-dropped; a refused command (NaN, outside joint limits, over velocity/acceleration limits, bad timing) leaves the
-robot as it was, is logged and is reported in ``status``. The robot stops on unexpected contact above the cell's
-force limit. Frames: ``base`` = MuJoCo world = UR5 base_link; quaternions (w, x, y, z). The scene state (true
-poses of every body, for renderers) is privileged and the ``truth/**`` streams are ground truth: the spec says
-so, and ``pbd check`` keeps them from perception, planning and the master. ``pbd describe sim_robot`` lists
-the streams and parameters.
+dropped; a refused command (NaN, outside joint limits, over velocity/acceleration limits, bad timing, more than
+``sim.robot.MAX_TRAJECTORY_POINTS`` knots, a disk angle beyond ``sim.robot.MAX_DISK_ANGLE``) leaves the robot as
+it was, is logged and is reported in ``status``. If MuJoCo ever finds the state unstable (and resets it), the
+node exits with the reason instead of going on from the reset (the pipeline's restart policy applies). The robot
+stops on unexpected contact above the cell's force limit. Frames: ``base`` = MuJoCo world = UR5 base_link;
+quaternions (w, x, y, z). The scene state (true poses of every body, for renderers) is privileged and the
+``truth/**`` streams are ground truth: the spec says so, and ``pbd check`` keeps them from perception, planning
+and the master. ``pbd describe sim_robot`` lists the streams and parameters.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ import logging
 
 import numpy as np
 
-from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, header, param, to_ns
+from pbd.contract import FatalError, Input, Logic, NodeSpec, Output, RateGate, header, param, to_ns
 from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Jog, JointServo, JointState,
                      JointTrajectory, Pose, PoseArray, PoseStamped, RobotStatus, Scalar, SceneState, Stop)
-from sim.robot import CommandRejected, SimRobot
+from sim.robot import MAX_TRAJECTORY_POINTS, CommandRejected, SimRobot, SimUnstable
 
 log = logging.getLogger("sim_robot")
 
@@ -71,6 +73,9 @@ class SimRobotLogic(Logic):
 
     def on_trajectory(self, msg: JointTrajectory):
         def do():
+            if len(msg.times) > MAX_TRAJECTORY_POINTS:  # before any work on it: the handler stays short
+                raise CommandRejected(f"trajectory: {len(msg.times)} points, more than the "
+                                      f"{MAX_TRAJECTORY_POINTS} one command may hold (send it in pieces)")
             pos, vel = self._reorder(msg.joint_names, msg.positions, msg.velocities)
             start = msg.start_ns * 1e-9 if msg.start_ns > 0 else None
             self.robot.set_trajectory(np.asarray(msg.times), pos, vel, start_time=start)
@@ -139,7 +144,10 @@ class SimRobotLogic(Logic):
         n = int(want)
         self._carry = want - n
         if n:
-            self.robot.step(n)
+            try:
+                self.robot.step(n)
+            except SimUnstable as e:  # never go on from a state MuJoCo reset behind everyone's back
+                raise FatalError(str(e)) from e
         return self.outputs()
 
     def outputs(self) -> list:

@@ -15,7 +15,8 @@ Layout of a file written by :class:`McapRunWriter`:
 * a metadata record ``pbd`` (pipeline YAML, parameters, git revision ... as given by the caller),
   ``pbd.part`` (index of this file in a split run, the run's first file, the previous file), at
   every flush ``pbd.seq`` (key -> last sequence number written so far, cumulative over the run), and
-  at close ``pbd.stats`` (per-stream counts, bytes and gaps as JSON).
+  at close ``pbd.stats`` (per-stream counts, bytes and gaps as JSON; the same figures so far as
+  ``pbd.progress`` at every flush, so a killed writer's accounting survives: :func:`run_accounting`).
 
 A run is one or more files in one folder: ``run.mcap``, ``run_001.mcap``, ``run_002.mcap`` ...
 (:func:`part_path`). A writer rolls over to the next part when a file is full (``split_bytes`` /
@@ -28,8 +29,14 @@ read the whole run.
 Crash safety: :meth:`McapRunWriter.flush` closes the open chunk and hands the bytes to the OS, so
 after a ``kill -9`` the file holds every flushed chunk. Such a file has no summary or footer;
 :func:`read_messages`, :func:`read_metadata` and :func:`info` then read it as a stream and stop
-cleanly at the truncated tail (mcap's own ``NonSeekingReader`` reads it too, up to the tail, where it
-raises).
+cleanly at the truncated tail. A writer opened on the run (the restarted recorder) finalises such
+parts in the background (:func:`pbd.mcap_check.recover`: summary, indexes, CRCs), and so does the
+launcher when a run stops (:func:`pbd.recorder.finalize_run`), so every part then reads with the
+standard mcap reader in its default mode.
+
+Integrity: complete files are read with CRC checks (chunks), files are checked by
+:func:`pbd.mcap_check.verify` where :func:`info` and the CLI read them; damage raises
+:class:`McapDamaged` naming the byte offset.
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ import json
 import os
 import re
 import struct
+import subprocess
+import sys
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Iterator, NamedTuple, Sequence
@@ -56,11 +65,13 @@ from mcap.writer import __version__ as _mcap_version
 import schemas
 
 from . import __version__
+from .mcap_check import RECOVERED_RECORD, McapDamaged, check_or_raise, is_complete, verify
+from .seqacct import SeqTracker
 
 __all__ = [
     "McapRunWriter", "McapMessage", "KeyFilter", "key_matches", "cell_pattern", "read_messages", "read_metadata",
     "last_sequences", "info", "format_info", "run_files", "resolve_files", "part_path", "part_index", "RUN_FILE",
-    "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING",
+    "COMPRESSIONS", "MESSAGE_ENCODING", "SCHEMA_ENCODING", "McapDamaged",
 ]
 
 MiB = 1 << 20
@@ -71,6 +82,9 @@ COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 LIBRARY = f"pbd/{__version__} mcap-python/{_mcap_version}"
 RUN_FILE = "run.mcap"  # the first file of a run in its folder
 SEQ_RECORD = "pbd.seq"  # metadata record: key -> last sequence number written (cumulative)
+PROGRESS_RECORD = "pbd.progress"  # metadata record at every flush: this writer's pbd.stats so far
+LINES_RECORD = "pbd.lines"  # with every pbd.seq: keys with several publishers' numbers (pbd.seqacct)
+RECOVERY_WAIT_S = 2.0  # close() waits this long for the background finalisation of a killed predecessor's part
 
 
 # ---------------------------------------------------------------- key expressions
@@ -238,19 +252,19 @@ def resolve_files(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list
 # ---------------------------------------------------------------- writer
 
 class _Stream:
-    __slots__ = ("type", "count", "bytes", "gaps", "resets", "last_seq", "first_log_ns", "last_log_ns",
+    __slots__ = ("type", "count", "bytes", "gaps", "resets", "anomalies", "last_seq", "first_log_ns", "last_log_ns",
                  "first_stamp_ns", "last_stamp_ns")
 
     def __init__(self, type_name: str | None, log_ns: int, stamp_ns: int):
         self.type = type_name
-        self.count = self.bytes = self.gaps = self.resets = 0
+        self.count = self.bytes = self.gaps = self.resets = self.anomalies = 0
         self.last_seq: int | None = None
         self.first_log_ns = self.last_log_ns = log_ns
         self.first_stamp_ns = self.last_stamp_ns = stamp_ns
 
     def as_dict(self) -> dict:
         return {"type": self.type, "count": self.count, "bytes": self.bytes, "gaps": self.gaps,
-                "resets": self.resets, "first_log_ns": self.first_log_ns, "last_log_ns": self.last_log_ns,
+                "resets": self.resets, "anomalies": self.anomalies, "first_log_ns": self.first_log_ns, "last_log_ns": self.last_log_ns,
                 "first_stamp_ns": self.first_stamp_ns, "last_stamp_ns": self.last_stamp_ns}
 
 
@@ -282,11 +296,13 @@ class McapRunWriter:
     last existing one (:attr:`first_index` > 0) and takes the last ``pbd.seq`` record of the run
     as the previous sequence number of each key.
 
-    Gap accounting (sequence numbers start at 1 per stream): per key, a sequence number more than
-    one above the previous one counts the missing numbers as gaps (see :meth:`gaps`); the first
-    number of a key counts ``seq - 1`` (a recorder that started late, or restarted, says what it
-    missed); a number at or below the previous one counts as a reset (the publisher restarted).
-    Both are in :meth:`stats` and in the ``pbd.stats`` record.
+    Gap accounting (sequence numbers start at 1 per stream, :class:`pbd.seqacct.SeqTracker`): per
+    key, a sequence number more than one above the previous one counts the missing numbers as gaps
+    (see :meth:`gaps`); the first number of a key counts ``seq - 1`` (a recorder that started late,
+    or restarted, says what it missed); a number at or below the previous one counts as a reset
+    (the publisher restarted, or a second one), a jump of more than ``seqacct.MAX_GAP`` as an
+    anomaly (a forged number: no gaps), and a publisher that goes on after either continues its
+    own count. All three are in :meth:`stats` and in the ``pbd.stats`` record.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str], compression: str = "zstd",
@@ -314,11 +330,42 @@ class McapRunWriter:
         self.skipped = 0  # messages excluded by the filters
         self._streams: dict[str, _Stream] = {}
         self._total_gaps = 0
+        self._seqs = SeqTracker(self.baseline_seq, lines=last_lines(existing) if existing else None)
         self._seq_dirty = False  # sequence numbers written since the last pbd.seq record
         self._f = None
         self._w: Writer | None = None
         self._closed = False
+        # parts a killed recorder left without summary: finalised in the background by a niced process of
+        # its own (pbd.mcap_check recover: it decompresses and recompresses the part), while this writer goes
+        # on with the next part, so neither the recorder nor the pipeline is held back
+        self.recovered: list[dict] = []
+        self._recovery = None
+        broken = [p for p in existing if not is_complete(p)]
+        if broken:
+            root = str(Path(__file__).resolve().parents[1])
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [x for x in [os.environ.get("PYTHONPATH")] if x]))
+            self._recovery = subprocess.Popen([sys.executable, "-m", "pbd.mcap_check", "recover", *map(str, broken)],
+                                              stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
+                                              start_new_session=True)  # a stop signal to the node's group spares it
         self._open(self.first_index)
+
+    def wait_recovery(self, timeout: float | None = None) -> bool:
+        """Wait (up to ``timeout`` s) for the background finalisation of a previous recorder's broken parts;
+        True when it is done (its results are then in :attr:`recovered`). Not done: it goes on by itself
+        (the launcher's finalisation at the end of the run waits for it through the file's lock)."""
+        if self._recovery is None:
+            return True
+        try:
+            out, _ = self._recovery.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return False
+        for line in (out or b"").decode(errors="replace").splitlines():
+            try:
+                self.recovered.append(json.loads(line))
+            except ValueError:
+                pass
+        self._recovery = None
+        return True
 
     # -- files
     def _open(self, index: int):
@@ -330,7 +377,8 @@ class McapRunWriter:
             except FileExistsError:
                 index += 1
         previous = self.files[-1].name if self.files else self._previous_name
-        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=COMPRESSIONS[self.compression])
+        self._w = Writer(self._f, chunk_size=self.chunk_size, compression=COMPRESSIONS[self.compression],
+                         enable_data_crcs=True)  # readers check it (pbd.mcap_check.verify)
         self._w.start(profile="", library=LIBRARY)
         self._w.add_metadata("pbd", self.metadata)
         self._w.add_metadata("pbd.part", {"index": str(index), "first_file": self.first_path.name,
@@ -350,11 +398,14 @@ class McapRunWriter:
         self._w = self._f = None
         try:
             self._add_seq_record(w)
-            w.add_metadata("pbd.stats", {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
-                                         "files": json.dumps([p.name for p in self.files])})
+            w.add_metadata("pbd.stats", self._stats_record())
             w.finish()
         finally:
             f.close()
+
+    def _stats_record(self) -> dict[str, str]:
+        return {"streams": json.dumps(self.stats()), "skipped": str(self.skipped),
+                "files": json.dumps([p.name for p in self.files])}
 
     def last_seq(self) -> dict[str, int]:
         """Key -> last sequence number of the run so far (the baseline plus what this writer wrote)."""
@@ -364,6 +415,7 @@ class McapRunWriter:
 
     def _add_seq_record(self, w: Writer):
         w.add_metadata(SEQ_RECORD, {k: str(v) for k, v in sorted(self.last_seq().items())})
+        w.add_metadata(LINES_RECORD, {k: json.dumps(v) for k, v in sorted(self._seqs.lines_state().items())})
         self._seq_dirty = False
 
     @property
@@ -393,16 +445,13 @@ class McapRunWriter:
         st = self._streams.get(key)
         if st is None:
             st = self._streams[key] = _Stream(type_name, log_time_ns, stamp)
-        if seq is not None:
-            last = st.last_seq
-            if last is None:
-                last = self.baseline_seq.get(key, 0)  # streams start at 1: a late start misses seq - 1
-            if seq > last + 1:
-                st.gaps += seq - last - 1
-                self._total_gaps += seq - last - 1
-            elif seq <= last:  # the publisher restarted
-                st.resets += 1
-            st.last_seq = seq
+        if seq is not None:  # streams start at 1: a late start misses seq - 1 (SeqTracker's baseline 0)
+            g = self._seqs.step(key, seq)
+            if g:
+                st.gaps += g
+                self._total_gaps += g
+            st.resets, st.anomalies = self._seqs.of(key)[1:]
+            st.last_seq = self._seqs.last(key)
             self._seq_dirty = True
         if self._w is None:
             self._open(self._part + 1)
@@ -450,6 +499,7 @@ class McapRunWriter:
             self._w.flush()
             if self._seq_dirty:
                 self._add_seq_record(self._w)
+                self._w.add_metadata(PROGRESS_RECORD, self._stats_record())
                 self._f.flush()
             self._disk, self._pending = self._f.tell(), 0
 
@@ -460,6 +510,7 @@ class McapRunWriter:
         if self._w is not None:
             self._finish_file()
         self._closed = True
+        self.wait_recovery(RECOVERY_WAIT_S)
 
     def __enter__(self):
         return self
@@ -511,7 +562,7 @@ def _complete_reader(f) -> SeekingReader | None:
         if f.read(len(MAGIC)) != MAGIC:
             return None
         f.seek(0)
-        r = SeekingReader(f)
+        r = SeekingReader(f, validate_crcs=True)  # chunk CRCs checked as chunks are read
         s = r.get_summary()
         if s is None or not s.chunk_indexes:
             return None
@@ -611,8 +662,8 @@ def _scan(f, topics=None, start_ns=None, end_ns=None, metadata_only=False):
             chunk = Chunk.read(_stream(body))
             try:
                 recs = breakup_chunk(chunk, validate_crc=True)
-            except Exception:
-                return  # a damaged chunk: everything before it has been yielded
+            except Exception as e:  # a damaged chunk: everything before it has been yielded; say where
+                raise _damaged(f, e) from None
             batch = []
             for r in recs:
                 if isinstance(r, Schema):
@@ -628,7 +679,27 @@ def _scan(f, topics=None, start_ns=None, end_ns=None, metadata_only=False):
                 yield "msg", out
 
 
+def _damaged(f, e: Exception) -> McapDamaged:
+    """The damage of file ``f`` (read failed with ``e``), located by :func:`pbd.mcap_check.verify`."""
+    name = getattr(f, "name", "recording")
+    try:
+        probs = [p for p in verify(name)["problems"] if not p.startswith("cut at byte")]
+    except OSError:
+        probs = []
+    return McapDamaged(f"{name}: damaged: " + ("; ".join(probs) if probs else f"{type(e).__name__}: {e}"))
+
+
 def _iter_file(path, topics, start_ns, end_ns) -> Iterator[McapMessage]:
+    try:
+        yield from _iter_file_unchecked(path, topics, start_ns, end_ns)
+    except (McapDamaged, FileNotFoundError, PermissionError, IsADirectoryError):
+        raise
+    except Exception as e:  # CRC mismatch, a chunk that does not decompress, a bad record, a seek a bad index asks
+        with open(path, "rb") as f:
+            raise _damaged(f, e) from None
+
+
+def _iter_file_unchecked(path, topics, start_ns, end_ns) -> Iterator[McapMessage]:
     with open(path, "rb") as f:
         r = _complete_reader(f)
         if r is not None:
@@ -690,20 +761,20 @@ def read_metadata(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict
     return out
 
 
-def _last_seq_record(path: Path) -> dict[str, str] | None:
-    """The last ``pbd.seq`` record of one file, None if it has none. A complete file is read
-    through its metadata index; a truncated one by walking its record headers (no chunk is read)."""
+def _last_seq_record(path: Path, record: str = SEQ_RECORD) -> dict[str, str] | None:
+    """The last ``pbd.seq`` record (or ``record``) of one file, None if it has none. A complete file is
+    read through its metadata index; a truncated one by walking its record headers (no chunk is read)."""
     with open(path, "rb") as f:
         r = _complete_reader(f)
         if r is not None:
             summary = r.get_summary()
-            idx = [m for m in summary.metadata_indexes if m.name == SEQ_RECORD] if summary is not None else []
+            idx = [m for m in summary.metadata_indexes if m.name == record] if summary is not None else []
             if idx:
                 f.seek(idx[-1].offset + 9)
                 return dict(Metadata.read(_stream(f.read(idx[-1].length - 9))).metadata)
             return None
         last = None
-        name = SEQ_RECORD.encode()
+        name = record.encode()
         try:
             for op, off, length in _record_heads(f):
                 if op == Opcode.METADATA and length >= 4 + len(name):
@@ -717,6 +788,26 @@ def _last_seq_record(path: Path) -> dict[str, str] | None:
             return None
         f.seek(last[0])
         return dict(Metadata.read(_stream(f.read(last[1]))).metadata)
+
+
+def last_lines(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, list]:
+    """Key -> the sequence tracker's lines (:meth:`pbd.seqacct.SeqTracker.lines_state`) written with the
+    newest ``pbd.seq`` record of a run (record ``pbd.lines``, same file); {} if none."""
+    for p in reversed(resolve_files(path)):
+        try:
+            if _last_seq_record(p) is None:
+                continue
+            rec = _last_seq_record(p, LINES_RECORD) or {}
+        except OSError:
+            continue
+        out = {}
+        for k, v in rec.items():
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                pass
+        return out
+    return {}
 
 
 def last_sequences(path: str | os.PathLike | Sequence[str | os.PathLike]) -> dict[str, int]:
@@ -780,7 +871,20 @@ def _add_stream(streams, topic, schema, n, t0, t1):
 
 
 def _file_info(path: Path) -> dict:
-    """Figures of one file (see :func:`info`), ``rate_hz`` not yet filled in."""
+    """Figures of one file (see :func:`info`), ``rate_hz`` not yet filled in. Raises
+    :class:`McapDamaged` naming where the file is damaged (a cut tail is not damage: the file is
+    read up to it and reported incomplete)."""
+    check_or_raise(path)
+    try:
+        return _file_info_checked(path)
+    except (McapDamaged, FileNotFoundError, PermissionError, IsADirectoryError):
+        raise
+    except Exception as e:  # damage the checks could not see (a file without data CRC): still one clear error
+        with open(path, "rb") as f:
+            raise _damaged(f, e) from None
+
+
+def _file_info_checked(path: Path) -> dict:
     streams = None
     with open(path, "rb") as f:
         r = _complete_reader(f)
@@ -876,3 +980,84 @@ def format_info(d: dict) -> str:
     for r in [head] + rows:
         lines.append("  " + "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- accounting of a whole run
+
+def run_accounting(path: str | os.PathLike) -> dict:
+    """Figures of every part of a run (``path``: its folder or first file), over every recorder that
+    wrote to it (a restarted recorder continues the run as the next part): per key count, bytes,
+    gaps, resets and anomalies summed over the recorders, each recorder's figures from its last
+    ``pbd.stats`` record (written when it closed a file) or, for one that was killed, its last
+    ``pbd.progress`` record (at its last flush). What a killed recorder had not flushed is counted
+    as gaps by the recorder that restarted after it; ``unfinished`` lists recorders that were
+    killed (for the last one, what it lost after its last flush cannot be counted). ``recovered``:
+    the ``pbd.recovered`` records of parts finalised after a kill."""
+    files = run_files(path)
+    recorders: dict[str, dict] = {}
+    recovered = []
+    for f in files:
+        meta = read_metadata(f)
+        part = meta.get("pbd.part", {})
+        who = part.get("writer_first_index") or part.get("index") or "0"
+        rec = meta.get("pbd.stats")
+        final = rec is not None
+        rec = rec or meta.get(PROGRESS_RECORD)
+        r = recorders.setdefault(who, {"first_part": f.name, "files": [], "finished": False, "streams": {}})
+        r["files"].append(f.name)
+        if rec is not None:
+            r["streams"] = json.loads(rec.get("streams") or "{}")
+            r["finished"] = final
+        if RECOVERED_RECORD in meta:
+            recovered.append({"file": f.name, **meta[RECOVERED_RECORD]})
+    # a killed recorder's last pbd.progress predates what reached the disk after its last flush; the part's
+    # recovery measured that (messages per key past the flushed sequence number): count them as written by it,
+    # and not as lost by the recorder that restarted from the flushed numbers
+    order = list(recorders.values())
+    rec_by_file = {x["file"]: x for x in recovered}
+    for i, r in enumerate(order):
+        x = rec_by_file.get(r["files"][-1])
+        if r["finished"] or x is None:
+            continue
+        try:
+            after = {k: int(v) for k, v in json.loads(x.get("after_flush") or "{}").items()}
+            counts = {k: int(v) for k, v in json.loads(x.get("count_after_flush") or "{}").items()}
+        except (ValueError, AttributeError):
+            continue
+        nxt = order[i + 1]["streams"] if i + 1 < len(order) else {}
+        for k, n in counts.items():  # on disk after the last flush: written, not lost
+            st = r["streams"].setdefault(k, {"count": 0, "gaps": 0})
+            st["count"] = st.get("count", 0) + n
+        for k, extra in after.items():  # ... though the next recorder, starting from the flushed numbers, lost them
+            if k in nxt:
+                nxt[k]["gaps"] = max(0, nxt[k].get("gaps", 0) - extra)
+    streams: dict[str, dict] = {}
+    for r in recorders.values():
+        for k, st in r["streams"].items():
+            e = streams.get(k)
+            if e is None:
+                streams[k] = dict(st)
+                continue
+            for c in ("count", "bytes", "gaps", "resets", "anomalies"):
+                e[c] = e.get(c, 0) + st.get(c, 0)
+            for c, fn in (("first_log_ns", min), ("first_stamp_ns", min), ("last_log_ns", max),
+                          ("last_stamp_ns", max)):
+                if c in st:
+                    e[c] = fn(e.get(c, st[c]), st[c])
+            e["type"] = st.get("type", e.get("type"))
+    total = lambda c, ss: sum(e.get(c, 0) for e in ss.values())  # noqa: E731
+    return {
+        "files": [f.name for f in files],
+        "message_count": total("count", streams),
+        "payload_bytes": total("bytes", streams),
+        "file_bytes": sum(f.stat().st_size for f in files if f.exists()),
+        "gaps": total("gaps", streams),
+        "resets": total("resets", streams),
+        "anomalies": total("anomalies", streams),
+        "recorders": [{"first_part": r["first_part"], "files": r["files"], "finished": r["finished"],
+                       "message_count": total("count", r["streams"]), "gaps": total("gaps", r["streams"])}
+                      for r in recorders.values()],
+        "unfinished": [r["first_part"] for r in recorders.values() if not r["finished"]],
+        "recovered": recovered,
+        "streams": streams,
+    }

@@ -31,7 +31,9 @@ import re
 
 import yaml
 
+from .checks import router_errors, wiring_errors
 from .contract import NodeSpec, ParamError, cell_section, import_node_packages, node_packages
+from .yamlutil import safe_load_unique
 
 RUNTIME_NODES = __package__  # the runtime's own node modules (its sinks), searched after the node packages
 
@@ -169,7 +171,8 @@ class Pipeline:
                                   "policy": ispec.policy, "queue": ispec.queue, "timeout_s": ispec.timeout_s}
             outs = {o: {"key": bus.key(self.cell, n.name, o), "schema": schemas.type_name(ospec.schema)}
                     for o, ospec in n.spec.outputs.items()}
-            outs["diagnostics"] = {"key": bus.key(self.cell, n.name, "diagnostics"), "schema": "pbd.Diagnostics/1"}
+            outs["diagnostics"] = {"key": bus.key(self.cell, n.name, "diagnostics"),
+                                   "schema": schemas.type_name(schemas.Diagnostics)}
             outs["log"] = {"key": bus.key(self.cell, n.name, "log"), "schema": "pbd.Log/1"}
             out["nodes"][n.name] = {"type": n.type, "inputs": ins, "outputs": outs, "params": n.params}
         return out
@@ -224,7 +227,7 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
         except OSError as e:
             raise PipelineError([f"{path}: cannot read: {e.strerror}"]) from None
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_load_unique(text)  # a duplicate key (two nodes of one name) is an error, not the last one
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1} column {mark.column + 1}" if mark else ""
@@ -245,7 +248,11 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
         if nname not in raw["nodes"]:
             errors.append(f"{path}: node '{nname}': --set {ov!r}: no such node")
             continue
-        raw["nodes"][nname].setdefault("params", {})[pname] = yaml.safe_load(val)
+        try:
+            raw["nodes"][nname].setdefault("params", {})[pname] = yaml.safe_load(val)
+        except yaml.YAMLError as e:
+            errors.append(f"{path}: node '{nname}': --set {ov!r}: the value is not valid YAML "
+                          f"({getattr(e, 'problem', None) or e}); quote a string, e.g. --set '{k}=\"{val}\"'")
     if only:
         missing = [n for n in only if n not in raw["nodes"]]
         for n in missing:
@@ -309,12 +316,8 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                 if ss not in outs:
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': dangling input {src!r}: "
                                   f"node '{sn}' has no output '{ss}' (outputs: {', '.join(sorted(outs))})")
-                    continue
-                want = n.spec.inputs[iname].schema
-                have = nodes[sn].spec.outputs[ss].schema if ss in nodes[sn].spec.outputs else None
-                if want is not None and have is not None and want is not have:
-                    errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
-                                  f"{have.__msg_name__} but the input wants {want.__msg_name__}")
+        errors += wiring_errors(path, nodes, raw_cell_name(raw))  # schemas of the wired streams
+    errors += router_errors(path, raw)
     errors += quarantine_errors(path, nodes, raw_cell_name(raw))
     if errors:
         raise PipelineError(errors)

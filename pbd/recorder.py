@@ -2,7 +2,7 @@
 
 Consumes ``streams``: every sample on ``pbd/<cell>/**`` (raw, undecoded; its own outputs are
 excluded by the runtime), in arrival order, never dropped. Produces ``stats``
-(pbd.Diagnostics/1, once a second): per recorded key the messages written (``received``) and the
+(pbd.Diagnostics, once a second): per recorded key the messages written (``received``) and the
 missing sequence numbers (``gaps``); level 1 once any gap was seen.
 
 Each sample is written as it arrives (:class:`pbd.mcap_io.McapRunWriter`): log time = the receive
@@ -10,11 +10,14 @@ wall time the runtime stamped, publish time = the header stamp (sim time), seque
 seq. The open chunk is flushed at least every ``flush_s`` (<= 1 s), so a ``kill -9`` loses at most
 that much and leaves a file that :func:`pbd.mcap_io.read_messages` and mcap's streaming reader
 read up to the last flushed chunk. On close (SIGTERM/SIGINT) the file gets its summary and
-``summary.json`` is written next to it (key ``recorder``: files, per-stream counts, bytes, gaps).
+``summary.json`` is written next to it (key ``recorder``: over every part of the run and every
+recorder that wrote one, files, per-stream counts, bytes, gaps, resets; this recorder's own figures
+under ``this_recorder``).
 
 A recorder restarted on the same run folder (the launcher's restart policy) never truncates: it
-continues the run as the next part (``run_001.mcap``, ...), and counts what it missed while down as
-gaps. Failing to write (disk full, ...) raises :class:`pbd.contract.FatalError`: the process exits
+continues the run as the next part (``run_001.mcap``, ...), counts what it missed while down as
+gaps, and finalises the part its killed predecessor left (summary, indexes: in the background). Failing to
+write (disk full, ...) raises :class:`pbd.contract.FatalError`: the process exits
 non-zero and the pipeline's restart policy or failure applies.
 
 The run folder, the pipeline, its text, the resolved parameters of every node and the code's revision come
@@ -39,7 +42,7 @@ import numpy as np
 import schemas
 from schemas import Diagnostics, Header, StreamStats
 
-from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_files
+from .mcap_io import COMPRESSIONS, MiB, McapRunWriter, cell_pattern, run_accounting, run_files
 from .contract import FatalError, Input, Logic, NodeSpec, Output, param
 from .runs import RUN_DIR_ENV, git_revision, resolve_run_dir, utc_stamp  # noqa: F401 (RUN_DIR_ENV: re-exported)
 
@@ -176,10 +179,11 @@ class Recorder(Logic):
         return [("stats", self.stats_message())]
 
     def summary(self) -> dict:
+        """The run's figures over all its parts and every recorder that wrote them (:func:`run_summary`),
+        with this recorder's own under ``this_recorder``."""
         w = self.writer
-        return {
+        mine = {
             "files": [p.name for p in w.files],  # what this recorder wrote; the figures below are for these
-            "run_files": [p.name for p in run_files(w.first_path)],  # every part of the run (a restart adds parts)
             "message_count": w.message_count,
             "payload_bytes": w.payload_bytes,
             "file_bytes": sum(p.stat().st_size for p in w.files if p.exists()),
@@ -187,6 +191,53 @@ class Recorder(Logic):
             "skipped": w.skipped,
             "streams": w.stats(),
         }
+        return run_summary(w.first_path, mine)
+
+
+def run_summary(first: str | os.PathLike, this_recorder: dict | None = None) -> dict:
+    """The ``recorder`` section of summary.json: :func:`pbd.mcap_io.run_accounting` of the whole run
+    (every part, every recorder: ``files``, ``message_count``, ``gaps``, ``streams`` ...), plus
+    ``run_files`` (the same list, kept for readers of the old layout) and ``this_recorder``."""
+    out = run_accounting(first)
+    out["run_files"] = list(out["files"])
+    if this_recorder is not None:
+        out["this_recorder"] = this_recorder
+        out["skipped"] = this_recorder.get("skipped", 0)
+    return out
+
+
+def finalize_run(run_dir: str | os.PathLike) -> dict | None:
+    """After a run stopped: finalise every part left without summary (a recorder killed and not
+    restarted: :func:`pbd.mcap_check.recover`; a restarted recorder's own finalisation is waited
+    for), then write summary.json's recorder section from the files (:func:`run_summary`). Returns
+    ``{"recovered": [...], "summary": section}``, or None when there is no recording."""
+    from .mcap_check import is_complete, recover
+
+    first = Path(run_dir) / "run.mcap"
+    parts = run_files(first)
+    if not parts:
+        return None
+    done = []
+    for p in parts:
+        if not is_complete(p):
+            try:
+                r = recover(p, if_needed=True)  # waits for a restarted recorder's own finalisation
+                if not r.get("skipped"):
+                    done.append(r)
+            except (OSError, ValueError) as e:
+                done.append({"path": str(p), "error": f"{type(e).__name__}: {e}"})
+    # the run-wide figures from the files as they are now (a restarted recorder may have closed before its
+    # predecessor's part was finalised): recomputed, keeping the last recorder's own figures
+    path = Path(run_dir) / "summary.json"
+    old = {}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text()).get("recorder") or {}
+        except ValueError:
+            old = {}
+    section = run_summary(first, old.get("this_recorder"))
+    write_summary(path, "recorder", section)
+    return {"recovered": done, "summary": section}
 
 
 def write_summary(path: Path, section: str, figures: dict):

@@ -285,7 +285,7 @@ name: leak
 cell: {name: leak}
 nodes:
   sim_robot: {type: sim_robot}
-  spy: {type: "tests.e2e_nodes:SPY", inputs: {poses: 'SRC', scene: "pbd/leak/elsewhere/scene"}}
+  spy: {type: "tests.e2e_nodes:SPY", inputs: {poses: 'SRC', scene: "pbd/othercell/elsewhere/scene"}}
 """
 
 
