@@ -1,0 +1,226 @@
+"""Local replanning of the running path's tail (paper IV.D, Fig. 5).
+
+When the hole estimate first arrives (the robot at x_observ, sim time t_observ), the new final goal (a TCP pose) is
+turned into a joint goal x_goal_final by IK seeded with the old goal. x_start_loc is the running trajectory's state
+``lookahead_s`` later (the robot keeps following the global path meanwhile, the dotted line of Fig. 5). The search
+is restricted to the ball of centre O = (x_start_loc + x_goal_final) / 2 and radius
+r = ||x_start_loc - x_goal_final|| (joint space, or the weighted joint metric if weights are given) minus the
+obstacles: the bounds are the ball's box and the validity test rejects every state outside the ball before any
+collision check. First a quick RRT-Connect inside the ball checks that start and goal connect there; if not, the
+ball is widened (``widen_factor``, ``widen_steps`` times) and then the global planner takes over (a fallback,
+counted). Then RRT* runs in the ball (skipped when the connection found is the straight segment: in the ball's
+Euclidean metric nothing is shorter). The tail is re-checked at fine resolution, time-parameterised from the
+running velocity at x_start_loc and spliced there: position and velocity continuous (the sim's preemption).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from ompl import util as ou
+
+from nodes.planning.plan import JointSpaceProblem, PlannerParams, plan_between
+from nodes.planning.scene import PlanningScene
+from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
+from sim.kinematics import inv_T
+from sim.robot import HermiteTrajectory
+
+
+@dataclass(frozen=True)
+class LocalParams:
+    """lookahead_s: x_start_loc is this far [s] ahead of x_observ on the running trajectory (longer than the
+    replanning takes). widen_factor / widen_steps: ball widening when start and goal do not connect in it.
+    connect_checks: collision-check budget of the connectivity test; rrtstar: the local RRT* settings (joint
+    space: unit weights). fallback: use the global planner when the (widened) ball does not connect.
+    replan_threshold: replan again when the goal TCP moves more than this [m]. ik_tolerance: accepted IK position
+    error [m]. verify_resolution: fine re-check step [m] of arm motion (see `PlanningScene.densify`).
+    splice_knot_spacing: spline knot spacing [rad] of the tail timed from the running velocity (coarse, so the
+    turn from the running direction is gentle; the result is re-checked)."""
+
+    lookahead_s: float = 0.1
+    widen_factor: float = 1.5
+    widen_steps: int = 2
+    connect_checks: int = 300
+    rrtstar: PlannerParams = PlannerParams(planner="rrtstar", check_budget=300, time_budget_s=0.05, range=0.0,
+                                           goal_bias=0.3, resolution=0.01, weights=(1.0,) * 6,
+                                           simplify=True, simplify_time_s=0.005, stop_ratio=0.001)
+    fallback: PlannerParams = PlannerParams(planner="rrtconnect", check_budget=3000, time_budget_s=0.5)
+    fallback_enabled: bool = True
+    replan_threshold: float = 0.002
+    ik_tolerance: float = 1e-4
+    verify_resolution: float = 0.005
+    splice_knot_spacing: float = 0.3
+
+
+@dataclass
+class LocalResult:
+    """success / reason; t_start [s] (sim time of x_start_loc), q_start_loc, q_goal (6,) [rad]; ball (centre,
+    radius) [rad]; path (K, 6) from x_start_loc to the goal; tail: its time parameterisation (times relative to
+    t_start); fallback: the global planner was used; plan_s: wall time of IK + connectivity + RRT* + re-check,
+    total_s: plus the time parameterisation [s] (figures only); info: counts (checks, widenings, samples outside
+    the ball, collision checks outside the ball)."""
+
+    success: bool
+    reason: str = ""
+    t_start: float = 0.0
+    q_start_loc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    v_start_loc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    q_goal: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    ball: tuple = (None, 0.0)
+    path: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    tail: TimedPath | None = None
+    fallback: bool = False
+    plan_s: float = 0.0
+    total_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def goal_from_hole(T_base_hole_old: np.ndarray, T_base_hole_new: np.ndarray, T_base_tcp_goal_old: np.ndarray):
+    """The new TCP goal: the old goal moved rigidly with the hole (``T_new @ inv(T_old) @ T_goal_old``)."""
+    return T_base_hole_new @ inv_T(T_base_hole_old) @ T_base_tcp_goal_old
+
+
+class LocalReplanner:
+    """Fig. 5 on a `PlanningScene` (its attachment: what the robot holds on the tail)."""
+
+    def __init__(self, scene: PlanningScene, params: LocalParams = LocalParams(),
+                 timing: TimingParams = TimingParams()):
+        self.scene, self.params, self.timing = scene, params, timing
+        self.last_goal_tcp: np.ndarray | None = None
+
+    def needs_replan(self, T_goal_tcp: np.ndarray) -> bool:
+        """True for the first goal and whenever the goal TCP moved more than ``replan_threshold`` since the last
+        successful replan."""
+        if self.last_goal_tcp is None:
+            return True
+        return float(np.linalg.norm(T_goal_tcp[:3, 3] - self.last_goal_tcp[:3, 3])) > self.params.replan_threshold
+
+    def replan(self, running: HermiteTrajectory, t_observ: float, T_goal_tcp: np.ndarray, q_goal_old: np.ndarray,
+               seed: int = 0) -> LocalResult:
+        """Replan the tail of ``running`` (absolute sim times [s]) towards ``T_goal_tcp`` (4x4, base frame)."""
+        w0 = time.perf_counter()
+        p, sc = self.params, self.scene
+        ou.RNG.setSeed(int(seed) + 1)
+        t_loc = min(float(t_observ) + p.lookahead_s, float(running.t[-1]))
+        q_loc, v_loc, _ = running.evaluate(t_loc)
+        res = LocalResult(False, t_start=t_loc, q_start_loc=q_loc, v_start_loc=v_loc)
+        ik = sc.kin.ik(T_goal_tcp, q_goal_old)
+        if not ik.success or ik.position_error > p.ik_tolerance:
+            res.reason = (f"goal pose unreachable: IK from the old goal ends {ik.position_error * 1e3:.2f} mm / "
+                          f"{np.degrees(ik.rotation_error):.2f} deg away")
+            return self._done(res, w0)
+        q_goal = ik.q
+        res.q_goal = q_goal
+        if not sc.valid(q_goal):
+            res.reason = sc.describe_invalid(q_goal, "goal state invalid")
+            return self._done(res, w0)
+        path, info = self._ball_plan(q_loc, q_goal, seed, res)
+        if path is None:
+            res.info = info
+            return self._done(res, w0)
+        res.path = path  # re-checked below as it will be executed (the time-parameterised tail)
+        res.plan_s = time.perf_counter() - w0
+        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
+        try:
+            # a coarse spline (few knots) turns gently from the running direction onto the new path
+            tail = time_parameterize(path, vmax, amax, dataclasses.replace(self.timing, knot_spacing=p.splice_knot_spacing),
+                                     v_start=v_loc)
+        except ValueError as exc:
+            # no speed profile from the running velocity along the new path (it cannot stop in time, or turns
+            # too sharply): follow the running trajectory to its end, then go to the new goal from rest
+            info["timing_fallback"] = str(exc)
+            q_old = running.p[-1]
+            keep = running.t > t_loc + 1e-9
+            old = TimedPath(np.concatenate([[0.0], running.t[keep] - t_loc]), np.vstack([q_loc, running.p[keep]]),
+                            np.vstack([v_loc, running.v[keep]]))
+            path2, info2 = self._ball_plan(q_old, q_goal, seed + 1, res)
+            info["checks"] += info2["checks"]
+            if path2 is None:
+                res.info = info
+                return self._done(res, w0)
+            try:
+                last = time_parameterize(path2, vmax, amax, self.timing)
+            except ValueError as exc2:
+                res.reason = f"tail time parameterisation: {exc2}"
+                res.info = info
+                return self._done(res, w0)
+            tail = concatenate([old, last])
+            res.path = np.vstack([old.positions, path2[1:]])
+        ok, why = sc.check_path(tail.positions, p.verify_resolution)
+        if not ok:
+            res.reason = f"time-parameterised tail failed the fine re-check: {why}"
+            res.info = info
+            return self._done(res, w0)
+        res.tail = tail
+        res.success = True
+        res.info = info
+        self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
+        return self._done(res, w0)
+
+    def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult):
+        """Fig. 5's search from q_loc to q_goal: (path or None, info); sets res.ball, res.fallback, res.reason."""
+        p, sc = self.params, self.scene
+        rp = p.rrtstar
+        w = np.asarray(rp.weights if rp.weights is not None else np.ones(6), dtype=float)
+        centre = (q_loc + q_goal) / 2
+        r = float(np.linalg.norm((q_loc - q_goal) * w))
+        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "run"}
+        if r < 1e-9:
+            return np.vstack([q_loc, q_goal]), info
+        path = None
+        for step in range(p.widen_steps + 1):
+            ball = (centre, r * p.widen_factor ** step)
+            if res.ball[0] is None:
+                res.ball = ball
+            prob = JointSpaceProblem(sc, q_loc, q_goal, dataclasses.replace(rp, planner="rrtconnect"), ball=ball)
+            c0 = sc.checks
+            straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))
+            info["checks"] += sc.checks - c0
+            if straight:  # start and goal connect by the straight segment: the optimum of the ball's metric
+                info["rrtstar"] = "skipped: straight segment free"
+                path = np.vstack([q_loc, q_goal])
+                break
+            con = prob.solve(check_budget=p.connect_checks, simplify=False)
+            info["checks"] += con.checks
+            info["outside_ball"] += prob.outside_ball
+            if not con.success:
+                info["widenings"] += 1
+                continue
+            star = JointSpaceProblem(sc, q_loc, q_goal, rp, ball=ball)
+            sres = star.solve()
+            info["checks"] += sres.checks
+            info["outside_ball"] += star.outside_ball
+            path = sres.path if sres.success else con.path
+            if not sres.success:
+                info["rrtstar"] = f"no path in budget ({sres.reason}); RRT-Connect path used"
+            break
+        if path is None:
+            if not p.fallback_enabled:
+                res.reason = f"start and goal do not connect in the ball (widened {p.widen_steps} times)"
+                return None, info
+            res.fallback = True
+            g = plan_between(sc, q_loc, q_goal, p.fallback, seed=seed, verify=False)
+            info["checks"] += g.checks
+            if not g.success:
+                res.reason = f"fallback global planner: {g.reason}"
+                return None, info
+            path = g.path
+        return path, info
+
+    def _done(self, res: LocalResult, w0: float) -> LocalResult:
+        res.total_s = time.perf_counter() - w0
+        if not res.plan_s:
+            res.plan_s = res.total_s
+        return res
+
+
+def splice(running: HermiteTrajectory, res: LocalResult) -> HermiteTrajectory:
+    """The running trajectory up to ``res.t_start`` followed by the new tail, as the sim's preemption builds it."""
+    keep = running.t < res.t_start - 1e-12
+    tail = res.tail
+    return HermiteTrajectory(np.concatenate([running.t[keep], tail.times + res.t_start]),
+                             np.vstack([running.p[keep], tail.positions]),
+                             np.vstack([running.v[keep], tail.velocities]))

@@ -1,0 +1,128 @@
+"""Global optimisation of a demonstration (paper IV.C): segment it, re-plan every non-functional part between its
+demonstrated end points, keep the functional parts bit for bit, time-parameterise everything, re-check every
+planned part at fine resolution (as it will be executed)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nodes.planning.plan import PlannerParams, plan_between
+from nodes.planning.scene import PlanningScene
+from nodes.planning.segment import Demonstration, Segment, SegmentParams, assemble, segment_demonstration
+from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
+
+
+@dataclass(frozen=True)
+class OptimizeParams:
+    """functional_speed: fraction of the joint limits for the functional parts (grasp, insertion) [0..1].
+    gripper_dwell_s: standing still at a gripper event [s]. keep_if_not_shorter: keep a demonstrated part whose
+    re-planned TCP path would not be shorter."""
+
+    functional_speed: float = 0.2
+    gripper_dwell_s: float = 0.5
+    keep_if_not_shorter: bool = True
+
+
+@dataclass
+class OptimizedDemonstration:
+    """success / reason; q (M, 6) [rad]: the joint path with the non-functional parts replaced; segments and, per
+    segment, the path used; trajectory: the time-parameterised whole (rest at every segment boundary);
+    demo_tcp_length / tcp_length [m] (Table I's measure); planning_time_s [s]; checks; per-segment info."""
+
+    success: bool
+    reason: str = ""
+    q: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    segments: list[Segment] = field(default_factory=list)
+    parts: list[np.ndarray] = field(default_factory=list)
+    trajectory: TimedPath | None = None
+    demo_tcp_length: float = 0.0
+    tcp_length: float = 0.0
+    planning_time_s: float = 0.0
+    checks: int = 0
+    info: list[dict] = field(default_factory=list)
+
+    @property
+    def exec_time_s(self) -> float:
+        return self.trajectory.duration if self.trajectory is not None else float("nan")
+
+
+def _attach(scene: PlanningScene, demo: Demonstration, seg: Segment) -> None:
+    if seg.holding:
+        scene.set_attachment(demo.opening_grasp, demo.held)
+    else:
+        scene.set_attachment(demo.opening_free, None)
+
+
+def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: PlannerParams = PlannerParams(),
+                           segmentation: SegmentParams = SegmentParams(), timing: TimingParams = TimingParams(),
+                           params: OptimizeParams = OptimizeParams(), seed: int = 0) -> OptimizedDemonstration:
+    """The demonstration with its non-functional parts re-planned by ``planner`` (seeded), or a failure with the
+    reason (nothing is returned that failed the fine re-check)."""
+    t0 = time.perf_counter()
+    out = OptimizedDemonstration(False)
+    X = scene.tcp_positions(demo.q)
+    segs = segment_demonstration(demo, X, segmentation)
+    out.segments = segs
+    out.demo_tcp_length = float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
+    repl: dict[int, np.ndarray] = {}
+    vmax, amax = scene.cell.joint_velocity_limit, scene.cell.joint_acceleration_limit
+    timed, parts = [], []
+    for k, s in enumerate(segs):
+        seg_q = demo.q[s.start:s.end + 1]
+        info = {"kind": s.kind, "functional": s.functional, "samples": len(seg_q)}
+        if s.functional:
+            path = seg_q
+            tp = time_parameterize(path, vmax * params.functional_speed, amax * params.functional_speed,
+                                   timing)
+        else:
+            _attach(scene, demo, s)
+            demo_len = scene.tcp_length(seg_q)
+            res = plan_between(scene, seg_q[0], seg_q[-1], planner, seed=seed * 1000 + k, extra_states=seg_q)
+            out.checks += res.checks
+            info.update(planner=res.planner, planning_time_s=res.planning_time_s, checks=res.checks,
+                        demo_tcp_length=demo_len)
+            if not res.success:
+                out.reason = f"segment {k} ({s.kind}): {res.reason}"
+                out.info.append(info)
+                out.planning_time_s = time.perf_counter() - t0
+                return out
+            path = res.path
+            if params.keep_if_not_shorter and res.tcp_length >= demo_len:
+                path = seg_q
+                info["kept_demonstration"] = True
+            info["tcp_length"] = min(res.tcp_length, demo_len) if params.keep_if_not_shorter else res.tcp_length
+            try:
+                tp = time_parameterize(path, vmax, amax, timing)
+            except ValueError as exc:
+                out.reason = f"segment {k} ({s.kind}): {exc}"
+                return out
+            ok, why = scene.check_path(tp.positions)  # as executed: the spline through the knots
+            if not ok:
+                out.reason = f"segment {k} ({s.kind}): the time-parameterised path failed the re-check: {why}"
+                out.info.append(info)
+                return out
+            if path is not seg_q:
+                repl[k] = path
+        parts.append(path)
+        timed.append(tp)
+        out.info.append(info)
+    dwell = [params.gripper_dwell_s if segs[k].end in _event_indices(demo) else 0.0 for k in range(len(segs) - 1)]
+    out.q = assemble(demo.q, segs, repl)
+    out.parts = parts
+    out.trajectory = concatenate(timed, dwell)
+    out.tcp_length = float(np.sum(np.linalg.norm(np.diff(scene.tcp_positions(out.q), axis=0), axis=1)))
+    if repl:  # the planned parts' TCP length at the fine sampling (straight joint segments curve in Cartesian space)
+        out.tcp_length = sum(scene.tcp_length(p) if k in repl else
+                             float(np.sum(np.linalg.norm(np.diff(scene.tcp_positions(p), axis=0), axis=1)))
+                             for k, p in enumerate(parts))
+    out.success = True
+    out.planning_time_s = time.perf_counter() - t0
+    return out
+
+
+def _event_indices(demo: Demonstration) -> set[int]:
+    t = np.asarray(demo.times)
+    return {int(np.searchsorted(t, demo.t_close)), min(int(np.searchsorted(t, demo.t_open)), len(t) - 1)}

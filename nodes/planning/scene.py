@@ -1,0 +1,246 @@
+"""What the planners check against: the cell (`sim.collision.CollisionModel`, which agrees with MuJoCo), an optional
+obstacle map from perception, the gripper opening and the held sample; plus the path metrics (TCP length).
+
+Frames and units: joint positions [rad]; the obstacle map is a set of occupied voxel centres (N, 3) [m] in the base
+frame with one voxel size [m]. The robot against the voxels: points sampled on the robot's collision geometry (the
+same convex hulls and boxes MuJoCo collides, spaced at most ``ScenePoints.spacing`` apart) and on the held sample;
+a voxel counts as hit when its centre is within ``voxel_size * sqrt(3) / 2 + spacing / 2 + obstacle_clearance`` of
+a point (conservative: a voxel touching the geometry between two points is still within that distance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sim.cell import Cell
+from sim.collision import CollisionModel, HeldObject
+from sim.kinematics import Kinematics
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Collision settings of a planning scene.
+
+    obstacle_clearance: extra distance [m] kept from occupied voxels (the cell itself is checked exactly).
+    surface_spacing: spacing [m] of the points sampled on the robot geometry for the voxel check.
+    fine_resolution: the re-check of every path handed out samples it so that no point of the arm moves more
+        than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
+    """
+
+    obstacle_clearance: float = 0.01
+    surface_spacing: float = 0.02
+    fine_resolution: float = 0.003
+
+
+def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
+    """Per joint, how far [m/rad] the TCP moves per radian of that joint at ``q`` (norm of the Jacobian's linear
+    column), floored at ``floor`` [m/rad] (the gripper, camera and held sample reach that far off the tool axis)."""
+    J = kin.jacobian(q, "tcp", "base")
+    return np.maximum(np.linalg.norm(J[:3], axis=0), floor)
+
+
+def conservative_lever_arms(kin: Kinematics, Q: np.ndarray, extra: float = 0.12) -> np.ndarray:
+    """Upper bound [m/rad] of how far any robot point moves per radian of each joint along the states ``Q``: the
+    largest TCP lever arm over ``Q`` plus ``extra`` [m] (the gripper, camera housing and held sample around the
+    TCP)."""
+    Q = np.atleast_2d(Q)
+    idx = np.linspace(0, len(Q) - 1, min(len(Q), 16)).round().astype(int)
+    return np.max([lever_arms(kin, Q[i], 0.0) for i in idx], axis=0) + extra
+
+
+def _robot_surface_points(model: mujoco.MjModel, geom_ids: np.ndarray, spacing: float) -> tuple[np.ndarray,
+                                                                                                   np.ndarray]:
+    """Points (P, 3) in their geom's frame and the geom id of each (P,), sampled on mesh triangles and box faces
+    (deterministic: a fixed seed)."""
+    rng = np.random.default_rng(0)
+    pts, gid = [], []
+    for g in geom_ids:
+        t = model.geom_type[g]
+        if t == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = model.geom_dataid[g]
+            v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+            f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
+            V = model.mesh_vert[v0:v0 + nv].astype(float)
+            F = model.mesh_face[f0:f0 + nf]
+            A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+            area = 0.5 * np.linalg.norm(np.cross(B - A, C - A), axis=1)
+            n = np.ceil(area / (spacing * spacing * 0.5)).astype(int)
+            k = np.repeat(np.arange(nf), n)
+            r1, r2 = rng.random(len(k)), rng.random(len(k))
+            s = np.sqrt(r1)
+            P = (1 - s)[:, None] * A[k] + (s * (1 - r2))[:, None] * B[k] + (s * r2)[:, None] * C[k]
+            P = np.vstack([V, P])
+        elif t == mujoco.mjtGeom.mjGEOM_BOX:
+            h = model.geom_size[g]
+            n = np.maximum(2, np.ceil(2 * h / spacing).astype(int) + 1)
+            axes = [np.linspace(-h[i], h[i], n[i]) for i in range(3)]
+            grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            on_face = np.any(np.isclose(np.abs(grid), h), axis=1)
+            P = grid[on_face]
+        elif t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+            P = _cylinder_points(model.geom_size[g][0], model.geom_size[g][1], spacing)
+        else:
+            continue
+        pts.append(P)
+        gid.append(np.full(len(P), g))
+    return np.vstack(pts), np.concatenate(gid)
+
+
+def _cylinder_points(radius: float, half_height: float, spacing: float) -> np.ndarray:
+    """Points on a z-axis cylinder's surface (mantle and caps) about its centre [m]."""
+    na = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
+    nz = max(2, int(np.ceil(2 * half_height / spacing)) + 1)
+    a = np.linspace(0, 2 * np.pi, na, endpoint=False)
+    z = np.linspace(-half_height, half_height, nz)
+    A, Z = np.meshgrid(a, z)
+    mantle = np.stack([radius * np.cos(A).ravel(), radius * np.sin(A).ravel(), Z.ravel()], -1)
+    caps = np.array([[r * np.cos(t), r * np.sin(t), zz] for zz in (-half_height, half_height)
+                     for r in np.linspace(0, radius, 3) for t in a])
+    return np.vstack([mantle, caps])
+
+
+class PlanningScene:
+    """The planners' view of the world: the cell (exact, through `CollisionModel`), an optional voxel obstacle
+    map, the gripper opening and the held sample. ``valid(q)`` is what the planners call; it counts its calls
+    (``checks``) so that budgets can be counted in collision checks."""
+
+    def __init__(self, cell: Cell, params: SceneParams = SceneParams(), collision: CollisionModel | None = None,
+                 kinematics: Kinematics | None = None):
+        self.cell = cell
+        self.params = params
+        self.cm = collision if collision is not None else CollisionModel(cell)
+        self.kin = kinematics if kinematics is not None else Kinematics(cell)
+        self.lower = np.array(cell.joint_position_lower, dtype=float)
+        self.upper = np.array(cell.joint_position_upper, dtype=float)
+        self.gripper_opening: float | None = None
+        self.held: HeldObject | None = None
+        self.checks = 0
+        m = self.cm.model
+        robot_geoms = np.nonzero(self.cm.sets["robot"] & (m.geom_contype + m.geom_conaffinity > 0))[0]
+        robot_geoms = robot_geoms[m.geom_bodyid[robot_geoms] != m.body("base_link").id]
+        self._pts_local, self._pts_geom = _robot_surface_points(m, robot_geoms, params.surface_spacing)
+        self._tree: cKDTree | None = None
+        self._voxel_thr = 0.0
+        self._held_pts: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ configuration
+    def set_obstacles(self, centres: np.ndarray | None, voxel_size: float = 0.0) -> None:
+        """Occupied voxel centres (N, 3) [m] in the base frame and their size [m]; None or empty clears the map."""
+        if centres is None or len(centres) == 0:
+            self._tree = None
+            return
+        c = np.asarray(centres, dtype=float)
+        if c.ndim != 2 or c.shape[1] != 3 or not np.all(np.isfinite(c)):
+            raise ValueError(f"obstacle centres must be a finite (N, 3) array, got shape {c.shape}")
+        if not (np.isfinite(voxel_size) and voxel_size > 0):
+            raise ValueError(f"voxel_size must be > 0 m, got {voxel_size}")
+        self._tree = cKDTree(c)
+        p = self.params
+        self._voxel_thr = voxel_size * np.sqrt(3) / 2 + p.surface_spacing / 2 + p.obstacle_clearance
+
+    def set_attachment(self, gripper_opening: float | None = None, held: HeldObject | None = None) -> None:
+        """The gripper opening [m] (None: as in the cell's scene) and the sample held at ``held.T_tcp_object``."""
+        self.gripper_opening = None if gripper_opening is None else float(gripper_opening)
+        self.held = held
+        self._held_pts = None
+        if held is not None:
+            i = self.cell.sample_body_names.index(held.name)
+            h = float(self.cell.sample_heights[i])
+            r = self.cell.params.tray.sample_diameter / 2
+            P = _cylinder_points(r, h / 2, self.params.surface_spacing)
+            self._held_pts = (held.T_tcp_object[:3, :3] @ P.T).T + held.T_tcp_object[:3, 3]
+
+    # ------------------------------------------------------------------ queries
+    def in_limits(self, q: np.ndarray) -> bool:
+        return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
+
+    def valid(self, q: np.ndarray) -> bool:
+        """True if ``q`` [rad] is within the joint limits, collision free in the cell and clear of the obstacle
+        map (with the current gripper opening and held sample)."""
+        self.checks += 1
+        if not self.in_limits(q):
+            return False
+        if self.cm.in_collision(q, self.gripper_opening, self.held):
+            return False
+        return self._tree is None or not self._hits_voxels()
+
+    def _hits_voxels(self) -> bool:
+        """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
+        d = self.cm.data
+        g = self._pts_geom
+        P = np.einsum("nij,nj->ni", d.geom_xmat[g].reshape(-1, 3, 3), self._pts_local) + d.geom_xpos[g]
+        if self._held_pts is not None:
+            s = self.cm._tcp_site
+            P = np.vstack([P, self._held_pts @ d.site_xmat[s].reshape(3, 3).T + d.site_xpos[s]])
+        dist, _ = self._tree.query(P, k=1, distance_upper_bound=self._voxel_thr)
+        return bool(np.any(np.isfinite(dist)))
+
+    def first_invalid(self, Q: np.ndarray) -> int:
+        """Index of the first invalid row of ``Q`` (N, 6), or -1 if all are valid."""
+        for i, q in enumerate(np.atleast_2d(Q)):
+            if not self.valid(q):
+                return i
+        return -1
+
+    def densify(self, path: np.ndarray, resolution: float | None = None) -> np.ndarray:
+        """The polyline ``path`` (K, 6) sampled so that no robot point moves more than ``resolution`` [m]
+        (default ``fine_resolution``) between consecutive states (joint steps weighted by
+        `conservative_lever_arms`). Keeps every original waypoint (bit for bit)."""
+        path = np.atleast_2d(np.asarray(path, dtype=float))
+        if len(path) < 2:
+            return path.copy()
+        res = self.params.fine_resolution if resolution is None else resolution
+        L = conservative_lever_arms(self.kin, path)
+        seg = np.abs(np.diff(path, axis=0)) @ L
+        n = np.maximum(1, np.ceil(seg / res).astype(int))
+        out = [path[:1]]
+        for k in range(len(path) - 1):
+            s = (np.arange(1, n[k] + 1) / n[k])[:, None]
+            pts = path[k] + s * (path[k + 1] - path[k])
+            pts[-1] = path[k + 1]
+            out.append(pts)
+        return np.vstack(out)
+
+    def check_path(self, path: np.ndarray, resolution: float | None = None) -> tuple[bool, str]:
+        """Re-check the polyline ``path`` (K, 6) at fine resolution (see `densify`). Returns (ok, reason)."""
+        D = self.densify(path, resolution)
+        i = self.first_invalid(D)
+        if i < 0:
+            return True, ""
+        return False, self.describe_invalid(D[i], f"state {i} of {len(D)} (fine re-check)")
+
+    def describe_invalid(self, q: np.ndarray, where: str) -> str:
+        """Why ``q`` is invalid, in words."""
+        if not self.in_limits(q):
+            return f"{where}: outside the joint limits at q={np.round(q, 4).tolist()}"
+        hits = self.cm.contacts(q, self.gripper_opening, self.held)
+        if hits:
+            c = hits[0]
+            return f"{where}: collision {c.body1}/{c.body2} ({c.distance * 1e3:.2f} mm) at q={np.round(q, 4).tolist()}"
+        return f"{where}: within {self._voxel_thr * 1e3:.0f} mm of an occupied voxel at q={np.round(q, 4).tolist()}"
+
+    def tcp_positions(self, Q: np.ndarray) -> np.ndarray:
+        """TCP positions (N, 3) [m] at the states ``Q`` (N, 6)."""
+        return np.array([self.kin.T_base_tcp(q)[:3, 3] for q in np.atleast_2d(Q)])
+
+    def tcp_length(self, path: np.ndarray, resolution: float = 0.005) -> float:
+        """Length [m] of the TCP's (= the grasped sample's) path along the polyline ``path`` (Table I's measure),
+        sampled at ``resolution`` [m] of arm motion."""
+        D = self.densify(path, resolution)
+        P = self.tcp_positions(D)
+        return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
+
+
+def joint_length(path: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """Length of the polyline ``path`` (K, 6) in joint space [rad] (weighted: sum of |w * dq|)."""
+    d = np.diff(np.atleast_2d(path), axis=0)
+    if weights is not None:
+        d = d * weights
+    return float(np.sum(np.linalg.norm(d, axis=1)))
+
+
+__all__ = ["SceneParams", "PlanningScene", "lever_arms", "conservative_lever_arms", "joint_length"]
