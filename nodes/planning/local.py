@@ -37,22 +37,24 @@ class LocalParams:
     space: unit weights). fallback: use the global planner when the (widened) ball does not connect.
     replan_threshold: replan again when the goal TCP moves more than this [m]. ik_tolerance: accepted IK position
     error [m]. verify_resolution: fine re-check step [m] of arm motion (see `PlanningScene.densify`).
-    splice_knot_spacing: spline knot spacing [rad] of the tail timed from the running velocity (coarse, so the
-    turn from the running direction is gentle; the result is re-checked)."""
+    splice_knot_spacings: spline knot spacings [rad] tried for the tail timed from the running velocity (coarse, so the
+    turn from the running direction is gentle; the result is re-checked). recheck_replans: when no tail passes the
+    re-check, search again this many times with 4x finer motion checks."""
 
     lookahead_s: float = 0.1
     widen_factor: float = 1.5
     widen_steps: int = 2
-    connect_checks: int = 300
-    rrtstar: PlannerParams = PlannerParams(planner="rrtstar", check_budget=300, time_budget_s=0.05, range=0.0,
-                                           goal_bias=0.3, resolution=0.01, weights=(1.0,) * 6,
+    connect_checks: int = 200
+    rrtstar: PlannerParams = PlannerParams(planner="rrtstar", check_budget=150, time_budget_s=0.05, range=0.0,
+                                           goal_bias=0.3, resolution=0.02, weights=(1.0,) * 6,
                                            simplify=True, simplify_time_s=0.005, stop_ratio=0.001)
     fallback: PlannerParams = PlannerParams(planner="rrtconnect", check_budget=3000, time_budget_s=0.5)
     fallback_enabled: bool = True
     replan_threshold: float = 0.002
     ik_tolerance: float = 1e-4
     verify_resolution: float = 0.005
-    splice_knot_spacing: float = 0.3
+    splice_knot_spacings: tuple[float, ...] = (0.3, 1.0, 0.1, 0.03)
+    recheck_replans: int = 1
 
 
 @dataclass
@@ -78,16 +80,24 @@ class LocalResult:
     info: dict = field(default_factory=dict)
 
 
-def goal_from_hole(T_base_hole_old: np.ndarray, T_base_hole_new: np.ndarray, T_base_tcp_goal_old: np.ndarray):
-    """The new TCP goal: the old goal moved rigidly with the hole (``T_new @ inv(T_old) @ T_goal_old``)."""
-    return T_base_hole_new @ inv_T(T_base_hole_old) @ T_base_tcp_goal_old
+def goal_from_hole(T_base_hole_old: np.ndarray, T_base_hole_new: np.ndarray, T_base_tcp_goal_old: np.ndarray,
+                   symmetric: bool = True) -> np.ndarray:
+    """The new TCP goal: the old goal moved rigidly with the hole (``T_new @ inv(T_old) @ T_goal_old``); with
+    ``symmetric`` (a round sample in a round hole: the turn about the hole axis does not matter) only translated
+    by the hole's displacement, keeping the old goal's orientation."""
+    if not symmetric:
+        return T_base_hole_new @ inv_T(T_base_hole_old) @ T_base_tcp_goal_old
+    T = np.array(T_base_tcp_goal_old, dtype=float)
+    T[:3, 3] += T_base_hole_new[:3, 3] - T_base_hole_old[:3, 3]
+    return T
 
 
 class LocalReplanner:
     """Fig. 5 on a `PlanningScene` (its attachment: what the robot holds on the tail)."""
 
     def __init__(self, scene: PlanningScene, params: LocalParams = LocalParams(),
-                 timing: TimingParams = TimingParams()):
+                 timing: TimingParams = TimingParams(velocity_scale=1.0, acceleration_scale=1.0,
+                                                     gridpoints_per_rad=30.0)):
         self.scene, self.params, self.timing = scene, params, timing
         self.last_goal_tcp: np.ndarray | None = None
 
@@ -103,7 +113,6 @@ class LocalReplanner:
         """Replan the tail of ``running`` (absolute sim times [s]) towards ``T_goal_tcp`` (4x4, base frame)."""
         w0 = time.perf_counter()
         p, sc = self.params, self.scene
-        ou.RNG.setSeed(int(seed) + 1)
         t_loc = min(float(t_observ) + p.lookahead_s, float(running.t[-1]))
         q_loc, v_loc, _ = running.evaluate(t_loc)
         res = LocalResult(False, t_start=t_loc, q_start_loc=q_loc, v_start_loc=v_loc)
@@ -117,59 +126,78 @@ class LocalReplanner:
         if not sc.valid(q_goal):
             res.reason = sc.describe_invalid(q_goal, "goal state invalid")
             return self._done(res, w0)
-        path, info = self._ball_plan(q_loc, q_goal, seed, res)
-        if path is None:
-            res.info = info
-            return self._done(res, w0)
-        res.path = path  # re-checked below as it will be executed (the time-parameterised tail)
-        res.plan_s = time.perf_counter() - w0
-        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
-        try:
-            # a coarse spline (few knots) turns gently from the running direction onto the new path
-            tail = time_parameterize(path, vmax, amax, dataclasses.replace(self.timing, knot_spacing=p.splice_knot_spacing),
-                                     v_start=v_loc)
-        except ValueError as exc:
-            # no speed profile from the running velocity along the new path (it cannot stop in time, or turns
-            # too sharply): follow the running trajectory to its end, then go to the new goal from rest
-            info["timing_fallback"] = str(exc)
-            q_old = running.p[-1]
+        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "", "replans": 0}
+        rp = p.rrtstar
+        why = ""
+        for attempt in range(p.recheck_replans + 1):
+            path = self._ball_plan(q_loc, q_goal, seed + attempt, res, info, rp)
+            if path is None:
+                res.info = info
+                return self._done(res, w0)
+            if attempt == 0:
+                res.plan_s = time.perf_counter() - w0
+            tail, why = self._time_and_check(path, v_loc)
+            if tail is not None:
+                res.path, res.tail = path, tail
+                break
+            info["replans"] += 1
+            rp = dataclasses.replace(rp, resolution=rp.resolution / 4)  # finer motion checks, then again
+        if res.tail is None:
+            # no checked speed profile from the running velocity along a new path (it cannot stop in time,
+            # turns too sharply at speed, or the spline leaves the checked corridor): follow the running
+            # trajectory to its end, then go to the new goal from rest
+            info["timing_fallback"] = why
             keep = running.t > t_loc + 1e-9
             old = TimedPath(np.concatenate([[0.0], running.t[keep] - t_loc]), np.vstack([q_loc, running.p[keep]]),
                             np.vstack([v_loc, running.v[keep]]))
-            path2, info2 = self._ball_plan(q_old, q_goal, seed + 1, res)
-            info["checks"] += info2["checks"]
-            if path2 is None:
+            path2 = self._ball_plan(running.p[-1], q_goal, seed + 99, res, info, dataclasses.replace(
+                p.rrtstar, resolution=p.rrtstar.resolution / 4))
+            last, why2 = (None, "no path from the old goal") if path2 is None else self._time_and_check(path2, None)
+            if last is None:
+                res.reason = f"no checked tail: {why}; from the old goal: {why2}"
                 res.info = info
                 return self._done(res, w0)
-            try:
-                last = time_parameterize(path2, vmax, amax, self.timing)
-            except ValueError as exc2:
-                res.reason = f"tail time parameterisation: {exc2}"
-                res.info = info
-                return self._done(res, w0)
-            tail = concatenate([old, last])
+            res.tail = concatenate([old, last])
             res.path = np.vstack([old.positions, path2[1:]])
-        ok, why = sc.check_path(tail.positions, p.verify_resolution)
-        if not ok:
-            res.reason = f"time-parameterised tail failed the fine re-check: {why}"
-            res.info = info
-            return self._done(res, w0)
-        res.tail = tail
         res.success = True
         res.info = info
         self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
         return self._done(res, w0)
 
-    def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult):
-        """Fig. 5's search from q_loc to q_goal: (path or None, info); sets res.ball, res.fallback, res.reason."""
+    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None) -> tuple[TimedPath | None, str]:
+        """The first of the spline spacings whose time parameterisation (from ``v_start``) passes the fine
+        re-check, or (None, why not)."""
         p, sc = self.params, self.scene
-        rp = p.rrtstar
+        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
+        why = ""
+        spacings = p.splice_knot_spacings if v_start is not None else (self.timing.knot_spacing,)
+        for spacing in spacings:
+            # a coarse spline (few knots) turns gently from the running direction onto the new path; a fine one
+            # stays closer to the checked polyline
+            try:
+                tail = time_parameterize(path, vmax, amax, dataclasses.replace(self.timing, knot_spacing=spacing),
+                                         v_start=v_start)
+            except ValueError as exc:
+                why = f"time parameterisation: {exc}"
+                continue
+            ok, why_c = sc.check_path(tail.positions, p.verify_resolution)
+            if ok:
+                return tail, ""
+            why = f"time-parameterised tail failed the fine re-check: {why_c}"
+        return None, why
+
+    def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult, info: dict,
+                   rp: PlannerParams) -> np.ndarray | None:
+        """Fig. 5's search from q_loc to q_goal with the RRT* settings ``rp``: the path or None (then
+        res.reason says why); sets res.ball and res.fallback, counts into ``info``."""
+        p, sc = self.params, self.scene
+        ou.RNG.setSeed(int(seed) + 1)
         w = np.asarray(rp.weights if rp.weights is not None else np.ones(6), dtype=float)
         centre = (q_loc + q_goal) / 2
         r = float(np.linalg.norm((q_loc - q_goal) * w))
-        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "run"}
+        info["rrtstar"] = "run"
         if r < 1e-9:
-            return np.vstack([q_loc, q_goal]), info
+            return np.vstack([q_loc, q_goal])
         path = None
         for step in range(p.widen_steps + 1):
             ball = (centre, r * p.widen_factor ** step)
@@ -183,7 +211,7 @@ class LocalReplanner:
                 info["rrtstar"] = "skipped: straight segment free"
                 path = np.vstack([q_loc, q_goal])
                 break
-            con = prob.solve(check_budget=p.connect_checks, simplify=False)
+            con = prob.solve(check_budget=p.connect_checks, simplify=True)
             info["checks"] += con.checks
             info["outside_ball"] += prob.outside_ball
             if not con.success:
@@ -193,22 +221,26 @@ class LocalReplanner:
             sres = star.solve()
             info["checks"] += sres.checks
             info["outside_ball"] += star.outside_ball
-            path = sres.path if sres.success else con.path
+            path = con.path
             if not sres.success:
                 info["rrtstar"] = f"no path in budget ({sres.reason}); RRT-Connect path used"
+            elif sres.joint_length <= con.joint_length:
+                path = sres.path
+            else:
+                info["rrtstar"] = "the shortcut RRT-Connect path is shorter; used"
             break
         if path is None:
             if not p.fallback_enabled:
                 res.reason = f"start and goal do not connect in the ball (widened {p.widen_steps} times)"
-                return None, info
+                return None
             res.fallback = True
             g = plan_between(sc, q_loc, q_goal, p.fallback, seed=seed, verify=False)
             info["checks"] += g.checks
             if not g.success:
                 res.reason = f"fallback global planner: {g.reason}"
-                return None, info
+                return None
             path = g.path
-        return path, info
+        return path
 
     def _done(self, res: LocalResult, w0: float) -> LocalResult:
         res.total_s = time.perf_counter() - w0

@@ -18,10 +18,14 @@ from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_par
 @dataclass(frozen=True)
 class OptimizeParams:
     """functional_speed: fraction of the joint limits for the functional parts (grasp, insertion) [0..1].
+    transport_velocity_headroom / transport_acceleration_headroom: fractions of the velocity / acceleration
+    limits the transport is timed with, leaving the local replanner room to bend its tail at speed [0..1].
     gripper_dwell_s: standing still at a gripper event [s]. keep_if_not_shorter: keep a demonstrated part whose
     re-planned TCP path would not be shorter."""
 
     functional_speed: float = 0.2
+    transport_velocity_headroom: float = 0.85
+    transport_acceleration_headroom: float = 0.7
     gripper_dwell_s: float = 0.5
     keep_if_not_shorter: bool = True
 
@@ -37,6 +41,7 @@ class OptimizedDemonstration:
     q: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
     segments: list[Segment] = field(default_factory=list)
     parts: list[np.ndarray] = field(default_factory=list)
+    timed: list[TimedPath] = field(default_factory=list)
     trajectory: TimedPath | None = None
     demo_tcp_length: float = 0.0
     tcp_length: float = 0.0
@@ -94,8 +99,11 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
                 path = seg_q
                 info["kept_demonstration"] = True
             info["tcp_length"] = min(res.tcp_length, demo_len) if params.keep_if_not_shorter else res.tcp_length
+            tr = s.kind == "transport"
+            vel = vmax * (params.transport_velocity_headroom if tr else 1.0)
+            acc = amax * (params.transport_acceleration_headroom if tr else 1.0)
             try:
-                tp = time_parameterize(path, vmax, amax, timing)
+                tp = time_parameterize(path, vel, acc, timing)
             except ValueError as exc:
                 out.reason = f"segment {k} ({s.kind}): {exc}"
                 return out
@@ -112,6 +120,7 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
     dwell = [params.gripper_dwell_s if segs[k].end in _event_indices(demo) else 0.0 for k in range(len(segs) - 1)]
     out.q = assemble(demo.q, segs, repl)
     out.parts = parts
+    out.timed = timed
     out.trajectory = concatenate(timed, dwell)
     out.tcp_length = float(np.sum(np.linalg.norm(np.diff(scene.tcp_positions(out.q), axis=0), axis=1)))
     if repl:  # the planned parts' TCP length at the fine sampling (straight joint segments curve in Cartesian space)

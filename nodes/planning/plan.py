@@ -193,7 +193,7 @@ class JointSpaceProblem:
         if self.ball_y is not None and not self.in_ball(q):
             self.outside_ball += 1
             return False
-        return self.scene.valid(q)
+        return self.scene.valid(q, check_limits=False)  # the space's bounds lie within the joint limits
 
     # ------------------------------------------------------------------ solving
     def solve(self, planner: str | None = None, check_budget: int | None = None,

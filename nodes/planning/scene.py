@@ -17,8 +17,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.cell import Cell
-from sim.collision import CollisionModel, HeldObject
-from sim.kinematics import Kinematics
+from sim.collision import CollisionModel, HeldObject, contact_counts
+from sim.kinematics import Kinematics, pose_from_T
 
 
 @dataclass(frozen=True)
@@ -126,6 +126,7 @@ class PlanningScene:
         self._tree: cKDTree | None = None
         self._voxel_thr = 0.0
         self._held_pts: np.ndarray | None = None
+        self.set_attachment(None, None)
 
     # ------------------------------------------------------------------ configuration
     def set_obstacles(self, centres: np.ndarray | None, voxel_size: float = 0.0) -> None:
@@ -147,7 +148,11 @@ class PlanningScene:
         self.gripper_opening = None if gripper_opening is None else float(gripper_opening)
         self.held = held
         self._held_pts = None
+        self.cm._enable_held(held)  # the held sample's geoms collide (conaffinity), as CollisionModel does per query
+        self._held_index = -1
         if held is not None:
+            self._held_index = self.cell.sample_body_names.index(held.name)
+            self._held_qadr = self.cm._free_qadr[held.name]
             i = self.cell.sample_body_names.index(held.name)
             h = float(self.cell.sample_heights[i])
             r = self.cell.params.tray.sample_diameter / 2
@@ -158,15 +163,39 @@ class PlanningScene:
     def in_limits(self, q: np.ndarray) -> bool:
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
-    def valid(self, q: np.ndarray) -> bool:
-        """True if ``q`` [rad] is within the joint limits, collision free in the cell and clear of the obstacle
-        map (with the current gripper opening and held sample)."""
+    def valid(self, q: np.ndarray, check_limits: bool = True) -> bool:
+        """True if ``q`` [rad] is within the joint limits (unless ``check_limits`` is False: the caller's states
+        are within them by construction), collision free in the cell and clear of the obstacle map (with the
+        current gripper opening and held sample)."""
         self.checks += 1
-        if not self.in_limits(q):
+        if check_limits and not self.in_limits(q):
             return False
-        if self.cm.in_collision(q, self.gripper_opening, self.held):
+        if self._collides(q):
             return False
         return self._tree is None or not self._hits_voxels()
+
+    def _collides(self, q: np.ndarray) -> bool:
+        """`CollisionModel.in_collision` for the current attachment, without its per-call set-up: the same model,
+        scene and contact rule (`sim.collision.contact_counts`); the held sample placed with pinocchio's TCP pose
+        (the same URDF; tests/test_planning_scene.py holds the two to agree)."""
+        cm = self.cm
+        m, d = cm.model, cm.data
+        d.qpos[:] = cm._scene_qpos
+        d.qpos[cm._arm_qadr] = q
+        if self.gripper_opening is not None:
+            d.qpos[cm._finger_qadr] = self.gripper_opening / 2.0
+        d.qpos[cm._pad_qadr] = 0.0
+        if self.held is not None:
+            a = self._held_qadr
+            d.qpos[a:a + 7] = pose_from_T(self.kin.T_base_tcp(q) @ self.held.T_tcp_object)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        n = d.ncon
+        if n == 0:
+            return False
+        c = d.contact
+        return bool(np.any(contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], cm.sets, self._held_index,
+                                          cm.penetration_tolerance)))
 
     def _hits_voxels(self) -> bool:
         """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""

@@ -1,0 +1,154 @@
+"""Benchmarks of the planners (`pbd bench plan`, `pbd bench replan`): plain functions returning JSON-able dicts.
+
+bench_plan: N synthetic sub-optimal demonstrations (`nodes.planning.demos`) optimised by every planner; per planner
+the means of demo_len_m / opt_len_m / reduction_pct (Table I's TCP path length), gap_to_best_pct (to the shortest
+path any planner found with ``best_factor`` x the budget), plan_s_p50, exec_time_s (toppra) and collision_free
+(fraction of results whose planned parts pass an independent fine re-check through `CollisionModel`).
+
+bench_replan: Fig. 5 replans of the transport's tail of one optimised demonstration, towards random final goals:
+the demonstrated hole turned about the carrier disk axis by up to ``max_turn`` (the hole circle), observed when the
+TCP comes within ``observe_distance`` of the goal. ms_p50 / ms_p99 of the whole replan (IK, ball search, fine
+re-check, toppra), plan_ms_p50 / p99 without the time parameterisation, success_rate over the goals whose pose is
+collision free, fallbacks, splice_vel_jump (largest |v_new - v_running| at the seam, rad/s).
+
+Wall-clock times are figures only; the machine's load at the time is the caller's to report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from nodes.planning.demos import DemoGenerator, DemoParams
+from nodes.planning.local import LocalParams, LocalReplanner, goal_from_hole
+from nodes.planning.optimize import optimize_demonstration
+from nodes.planning.plan import PLANNERS, PlannerParams
+from nodes.planning.scene import PlanningScene
+from nodes.planning.timing import time_parameterize
+from sim.cell import build_cell
+from sim.kinematics import make_T, rot_z
+
+
+def _pct(x, q):
+    return float(np.percentile(x, q)) if len(x) else float("nan")
+
+
+def independent_recheck(scene: PlanningScene, demo, result, resolution: float = 0.003) -> bool:
+    """Every planned (non-functional) part of ``result`` as executed (its time-parameterised knots, densified to
+    ``resolution`` [m] of arm motion) is collision free by `CollisionModel.in_collision_batch` itself."""
+    for seg, part in zip(result.segments, result.parts):
+        if seg.functional:
+            continue
+        opening, held = (demo.opening_grasp, demo.held) if seg.holding else (demo.opening_free, None)
+        tp = time_parameterize(part, scene.cell.joint_velocity_limit, scene.cell.joint_acceleration_limit)
+        D = scene.densify(tp.positions, resolution)
+        if np.any(scene.cm.in_collision_batch(D, opening, held)):
+            return False
+    return True
+
+
+def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNERS, check_budget: int = 1500,
+               best_factor: int = 20, cell_seed: int = 0) -> dict:
+    """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
+    non-functional part) and compare (module docstring)."""
+    cell = build_cell(seed=cell_seed)
+    scene = PlanningScene(cell)
+    gen = DemoGenerator(scene, DemoParams())
+    rng = np.random.default_rng(seed)
+    ds = [gen.generate(rng) for _ in range(demos)]
+    per = {p: {"demo": [], "opt": [], "plan_s": [], "exec": [], "free": [], "fail": []} for p in planners}
+    best = np.full(demos, np.inf)
+    for i, d in enumerate(ds):
+        for p in planners:
+            pp = PlannerParams(planner=p, check_budget=check_budget)
+            r = optimize_demonstration(scene, d, pp, seed=seed * 100 + i)
+            if not r.success:
+                per[p]["fail"].append(r.reason)
+                continue
+            per[p]["demo"].append(r.demo_tcp_length)
+            per[p]["opt"].append(r.tcp_length)
+            per[p]["plan_s"].append(r.planning_time_s)
+            per[p]["exec"].append(r.exec_time_s)
+            per[p]["free"].append(independent_recheck(scene, d, r))
+            per[p].setdefault("idx", []).append(i)
+            best[i] = min(best[i], r.tcp_length)
+            if best_factor > 1:
+                big = dataclasses.replace(pp, check_budget=check_budget * best_factor,
+                                          time_budget_s=pp.time_budget_s * best_factor,
+                                          simplify_time_s=pp.simplify_time_s * best_factor)
+                rb = optimize_demonstration(scene, d, big, seed=seed * 100 + i + 50)
+                if rb.success:
+                    best[i] = min(best[i], rb.tcp_length)
+    out = {"demos": demos, "seed": seed, "check_budget": check_budget, "best_factor": best_factor, "planners": {}}
+    for p in planners:
+        v = per[p]
+        idx = np.array(v.get("idx", []), dtype=int)
+        demo_l, opt_l = np.array(v["demo"]), np.array(v["opt"])
+        out["planners"][p] = {
+            "demo_len_m": float(demo_l.mean()) if len(demo_l) else float("nan"),
+            "opt_len_m": float(opt_l.mean()) if len(opt_l) else float("nan"),
+            "reduction_pct": float(np.mean(100 * (1 - opt_l / demo_l))) if len(opt_l) else float("nan"),
+            "gap_to_best_pct": float(np.mean(100 * (opt_l / best[idx] - 1))) if len(opt_l) else float("nan"),
+            "plan_s_p50": _pct(v["plan_s"], 50),
+            "exec_time_s": float(np.mean(v["exec"])) if v["exec"] else float("nan"),
+            "collision_free": float(np.mean(v["free"])) if v["free"] else 0.0,
+            "success_rate": len(opt_l) / demos,
+            "failures": v["fail"][:3],
+        }
+    return out
+
+
+def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.3, observe_distance: float = 0.25,
+                 cell_seed: int = 0, params: LocalParams = LocalParams()) -> dict:
+    """Fig. 5 local replans towards ``trials`` random final goals (module docstring)."""
+    cell = build_cell(seed=cell_seed)
+    scene = PlanningScene(cell)
+    rng = np.random.default_rng(seed)
+    d = DemoGenerator(scene).generate(rng)
+    opt = optimize_demonstration(scene, d, PlannerParams(planner="rrtconnect"), seed=seed)
+    if not opt.success:
+        return {"error": f"no global plan: {opt.reason}"}
+    k = [i for i, s in enumerate(opt.segments) if s.kind == "transport"][0]
+    path = opt.parts[k]
+    running = opt.timed[k].hermite(0.0)
+    scene.set_attachment(d.opening_grasp, d.held)
+    T_goal_old = scene.kin.T_base_tcp(path[-1])
+    X = scene.tcp_positions(running.p)
+    i_obs = int(np.argmax(np.linalg.norm(X - T_goal_old[:3, 3], axis=1) < observe_distance))
+    t_obs0 = float(running.t[i_obs])
+    # the demonstrated hole: the one under the target
+    holes = cell.hole_poses()
+    T_hole = holes[int(np.argmin(np.linalg.norm(holes[:, :2, 3] - T_goal_old[:2, 3], axis=1)))]
+    cx, cy = cell.params.machine.center_xy
+    lr = LocalReplanner(scene, params)
+    total, plan, jumps = [], [], []
+    ok = fallbacks = infeasible = 0
+    reasons = []
+    for n in range(trials):
+        turn = rng.uniform(-max_turn, max_turn)
+        c = np.array([cx, cy, 0.0])
+        T_turn = make_T(rot_z(turn), c) @ make_T(None, -c)
+        T_goal = goal_from_hole(T_hole, T_turn @ T_hole, T_goal_old)
+        ik = scene.kin.ik(T_goal, path[-1])
+        if not ik.success or not scene.valid(ik.q):
+            infeasible += 1
+            continue
+        t_obs = t_obs0 + rng.uniform(-0.05, 0.05)
+        r = lr.replan(running, t_obs, T_goal, path[-1], seed=seed * 1000 + n)
+        total.append(r.total_s * 1e3)
+        plan.append(r.plan_s * 1e3)
+        fallbacks += int(r.fallback) + int("timing_fallback" in r.info)
+        if r.success:
+            ok += 1
+            _, v_run, _ = running.evaluate(r.t_start)
+            jumps.append(float(np.max(np.abs(r.tail.velocities[0] - v_run))))
+        else:
+            reasons.append(r.reason)
+    feasible = trials - infeasible
+    return {"trials": trials, "seed": seed, "feasible_goals": feasible,
+            "ms_p50": _pct(total, 50), "ms_p99": _pct(total, 99), "plan_ms_p50": _pct(plan, 50),
+            "plan_ms_p99": _pct(plan, 99), "success_rate": ok / feasible if feasible else float("nan"),
+            "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
+            "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
