@@ -39,7 +39,9 @@ class LocalParams:
     error [m]. verify_resolution: fine re-check step [m] of arm motion (see `PlanningScene.densify`).
     splice_knot_spacings: spline knot spacings [rad] tried for the tail timed from the running velocity (coarse, so the
     turn from the running direction is gentle; the result is re-checked). recheck_replans: when no tail passes the
-    re-check, search again this many times with 4x finer motion checks."""
+    re-check, search again this many times with 4x finer motion checks. deformed_tail: when the searched path
+    cannot be executed from the running velocity, try the running tail bent smoothly onto the new goal (tangent at
+    x_start_loc, inside the ball, re-checked) before searching again."""
 
     lookahead_s: float = 0.1
     widen_factor: float = 1.5
@@ -47,7 +49,7 @@ class LocalParams:
     connect_checks: int = 200
     rrtstar: PlannerParams = PlannerParams(planner="rrtstar", check_budget=150, time_budget_s=0.05, range=0.0,
                                            goal_bias=0.3, resolution=0.02, weights=(1.0,) * 6,
-                                           simplify=True, simplify_time_s=0.005, stop_ratio=0.001)
+                                           simplify=True, simplify_steps=10, stop_ratio=0.001)
     fallback: PlannerParams = PlannerParams(planner="rrtconnect", check_budget=3000, time_budget_s=0.5)
     fallback_enabled: bool = True
     replan_threshold: float = 0.002
@@ -55,6 +57,7 @@ class LocalParams:
     verify_resolution: float = 0.005
     splice_knot_spacings: tuple[float, ...] = (0.3, 1.0, 0.1, 0.03)
     recheck_replans: int = 1
+    deformed_tail: bool = True
 
 
 @dataclass
@@ -97,9 +100,10 @@ class LocalReplanner:
 
     def __init__(self, scene: PlanningScene, params: LocalParams = LocalParams(),
                  timing: TimingParams = TimingParams(velocity_scale=1.0, acceleration_scale=1.0,
-                                                     gridpoints_per_rad=30.0)):
+                                                     gridpoints_per_rad=30.0, min_gridpoints=20)):
         self.scene, self.params, self.timing = scene, params, timing
         self.last_goal_tcp: np.ndarray | None = None
+        self.verify_checks = 0  # collision checks of the fine re-checks (all calls)
 
     def needs_replan(self, T_goal_tcp: np.ndarray) -> bool:
         """True for the first goal and whenever the goal TCP moved more than ``replan_threshold`` since the last
@@ -140,6 +144,16 @@ class LocalReplanner:
             if tail is not None:
                 res.path, res.tail = path, tail
                 break
+            if attempt == 0 and p.deformed_tail:
+                bent = deformed_tail(running, t_loc, q_goal)
+                c, r = res.ball
+                if np.all(np.linalg.norm(bent - c, axis=1) <= r * (1 + 1e-9)):
+                    tail, why_b = self._time_and_check(bent, v_loc, (0.1, 0.3))
+                    if tail is not None:
+                        res.path, res.tail = bent, tail
+                        info["rrtstar"] += "; its path not executable at speed: the deformed running tail used"
+                        break
+                    why += f"; deformed tail: {why_b}"
             info["replans"] += 1
             rp = dataclasses.replace(rp, resolution=rp.resolution / 4)  # finer motion checks, then again
         if res.tail is None:
@@ -164,13 +178,15 @@ class LocalReplanner:
         self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
         return self._done(res, w0)
 
-    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None) -> tuple[TimedPath | None, str]:
+    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None,
+                        spacings: tuple[float, ...] | None = None) -> tuple[TimedPath | None, str]:
         """The first of the spline spacings whose time parameterisation (from ``v_start``) passes the fine
         re-check, or (None, why not)."""
         p, sc = self.params, self.scene
         vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
         why = ""
-        spacings = p.splice_knot_spacings if v_start is not None else (self.timing.knot_spacing,)
+        if spacings is None:
+            spacings = p.splice_knot_spacings if v_start is not None else (self.timing.knot_spacing,)
         for spacing in spacings:
             # a coarse spline (few knots) turns gently from the running direction onto the new path; a fine one
             # stays closer to the checked polyline
@@ -180,7 +196,9 @@ class LocalReplanner:
             except ValueError as exc:
                 why = f"time parameterisation: {exc}"
                 continue
+            c0 = sc.checks
             ok, why_c = sc.check_path(tail.positions, p.verify_resolution)
+            self.verify_checks += sc.checks - c0
             if ok:
                 return tail, ""
             why = f"time-parameterised tail failed the fine re-check: {why_c}"
@@ -205,7 +223,7 @@ class LocalReplanner:
                 res.ball = ball
             prob = JointSpaceProblem(sc, q_loc, q_goal, dataclasses.replace(rp, planner="rrtconnect"), ball=ball)
             c0 = sc.checks
-            straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))
+            straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))  # exact (no clearance)
             info["checks"] += sc.checks - c0
             if straight:  # start and goal connect by the straight segment: the optimum of the ball's metric
                 info["rrtstar"] = "skipped: straight segment free"
@@ -247,6 +265,20 @@ class LocalReplanner:
         if not res.plan_s:
             res.plan_s = res.total_s
         return res
+
+
+def deformed_tail(running: HermiteTrajectory, t_start: float, q_goal: np.ndarray) -> np.ndarray:
+    """The running trajectory's knots after ``t_start`` (from its state there), shifted by
+    ``a(u) * (q_goal - old goal)`` with the smoothstep ``a(u) = 3u^2 - 2u^3`` of the normalised arc length ``u``:
+    the same start and start direction, ending at ``q_goal``."""
+    q0, _, _ = running.evaluate(t_start)
+    P = np.vstack([q0, running.p[running.t > t_start + 1e-9]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    u = s / s[-1] if s[-1] > 0 else np.ones(len(s))
+    a = 3 * u**2 - 2 * u**3
+    out = P + a[:, None] * (np.asarray(q_goal) - P[-1])
+    out[0], out[-1] = q0, q_goal
+    return out
 
 
 def splice(running: HermiteTrajectory, res: LocalResult) -> HermiteTrajectory:

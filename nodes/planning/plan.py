@@ -50,6 +50,7 @@ class PlannerParams:
     resolution: motion check step [m] in the scaled metric while planning.
     simplify: shortcut the solution (OMPL's PathSimplifier: vertex reduction, shortcuts, collapse).
     simplify_time_s: wall-clock cap of the simplification [s].
+    simplify_steps: if > 0, a quick simplification instead: this many vertex-reduction and shortcut attempts.
     bounds_margin: margin [rad] around the start/goal/demonstration box of the search space.
     weight_floor: smallest joint weight [m/rad]. weights: fixed joint weights [m/rad] (None: lever arms).
     stop_ratio: optimising planners stop once cost <= (1 + stop_ratio) * straight-line distance.
@@ -64,6 +65,7 @@ class PlannerParams:
     resolution: float = 0.015
     simplify: bool = True
     simplify_time_s: float = 0.5
+    simplify_steps: int = 0
     bounds_margin: float = 0.6
     weight_floor: float = 0.08
     weights: tuple[float, ...] | None = None
@@ -206,10 +208,22 @@ class JointSpaceProblem:
         t0 = time.perf_counter()
         c0 = self.scene.checks
         res = PlanResult(False, np.zeros((0, 6)), planner=name)
-        for what, q in (("start", self.q_start), ("goal", self.q_goal)):
-            if not self._valid(self.state(q)):
-                res.reason = self.scene.describe_invalid(q, f"{what} state invalid")
-                return self._finish(res, t0, c0)
+        self.scene.planning_clearance(True)
+        try:
+            for what, q in (("start", self.q_start), ("goal", self.q_goal)):
+                if not self._valid(self.state(q)):
+                    self.scene.planning_clearance(False)  # an end point within the clearance: search without it
+                    res.info["clearance"] = f"off ({what} within the planning clearance)"
+                    if not self._valid(self.state(q)):
+                        res.reason = self.scene.describe_invalid(q, f"{what} state invalid")
+                        return self._finish(res, t0, c0)
+            return self._search(res, name, simplify, t0, c0, check_budget, time_budget_s)
+        finally:
+            self.scene.planning_clearance(False)
+
+    def _search(self, res: PlanResult, name: str, simplify: bool, t0: float, c0: int, check_budget: int | None,
+                time_budget_s: float | None) -> PlanResult:
+        p = self.params
         pdef = ob.ProblemDefinition(self.si)
         pdef.setStartAndGoalStates(self.state(self.q_start), self.state(self.q_goal))
         obj = ob.PathLengthOptimizationObjective(self.si)
@@ -231,7 +245,12 @@ class JointSpaceProblem:
         res.info["raw_states"] = path.getStateCount()
         if simplify:
             ps = og.PathSimplifier(self.si, pdef.getGoal(), obj)
-            ps.simplify(path, ob.timedPlannerTerminationCondition(p.simplify_time_s), True)
+            if p.simplify_steps > 0:
+                ps.reduceVertices(path, p.simplify_steps)
+                ps.partialShortcutPath(path, p.simplify_steps)
+                ps.reduceVertices(path, p.simplify_steps)
+            else:
+                ps.simplify(path, ob.timedPlannerTerminationCondition(p.simplify_time_s), True)
         Q = np.array([self.to_q(s) for s in path.getStates()])
         Q[0], Q[-1] = self.q_start, self.q_goal
         res.success, res.path = True, Q

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.cell import Cell
-from sim.collision import CollisionModel, HeldObject, contact_counts
+from sim.collision import CollisionModel, HeldObject, contact_counts, unexpected_contacts
 from sim.kinematics import Kinematics, pose_from_T
 
 
@@ -29,11 +29,16 @@ class SceneParams:
     surface_spacing: spacing [m] of the points sampled on the robot geometry for the voxel check.
     fine_resolution: the re-check of every path handed out samples it so that no point of the arm moves more
         than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
+    planning_clearance: while searching, states closer than this [m] to the cell count as invalid (MuJoCo
+        contact margins on the robot and held sample), so that paths keep room for the re-check's finer sampling,
+        for the spline of the time parameterisation and for local deformations; the re-check itself is exact
+        (penetration only, as `CollisionModel`).
     """
 
     obstacle_clearance: float = 0.01
     surface_spacing: float = 0.02
     fine_resolution: float = 0.003
+    planning_clearance: float = 0.01
 
 
 def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
@@ -126,6 +131,7 @@ class PlanningScene:
         self._tree: cKDTree | None = None
         self._voxel_thr = 0.0
         self._held_pts: np.ndarray | None = None
+        self._clearance_on = False
         self.set_attachment(None, None)
 
     # ------------------------------------------------------------------ configuration
@@ -163,6 +169,18 @@ class PlanningScene:
     def in_limits(self, q: np.ndarray) -> bool:
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
+    def planning_clearance(self, on: bool) -> None:
+        """Switch the search clearance (``SceneParams.planning_clearance``) on or off: MuJoCo contact margins on
+        the robot's and samples' geoms of this scene's (private) collision model copy; the contact rule then counts
+        contacts closer than the clearance. Off: exact, as `CollisionModel.in_collision`."""
+        on = bool(on) and self.params.planning_clearance > 0
+        if on == self._clearance_on:
+            return
+        m = self.cm.model
+        movable = self.cm.sets["robot"] | self.cm.sets["sample"]
+        m.geom_margin[movable] = self.params.planning_clearance if on else 0.0
+        self._clearance_on = on
+
     def valid(self, q: np.ndarray, check_limits: bool = True) -> bool:
         """True if ``q`` [rad] is within the joint limits (unless ``check_limits`` is False: the caller's states
         are within them by construction), collision free in the cell and clear of the obstacle map (with the
@@ -194,8 +212,15 @@ class PlanningScene:
         if n == 0:
             return False
         c = d.contact
-        return bool(np.any(contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], cm.sets, self._held_index,
-                                          cm.penetration_tolerance)))
+        g1, g2, dist = c.geom1[:n], c.geom2[:n], c.dist[:n]
+        if not self._clearance_on:
+            return bool(np.any(contact_counts(g1, g2, dist, cm.sets, self._held_index, cm.penetration_tolerance)))
+        # clearance: only against the world (not robot self-contacts, which sit within it by design)
+        u = unexpected_contacts(g1, g2, cm.sets, self._held_index)
+        mine = cm.sets["robot"] | (cm.sets["sample_index"] == self._held_index)
+        world = ~mine[g1] | ~mine[g2]
+        return bool(np.any(u & ((dist < -cm.penetration_tolerance)
+                                | (world & (dist < self.params.planning_clearance)))))
 
     def _hits_voxels(self) -> bool:
         """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
@@ -237,7 +262,10 @@ class PlanningScene:
     def check_path(self, path: np.ndarray, resolution: float | None = None) -> tuple[bool, str]:
         """Re-check the polyline ``path`` (K, 6) at fine resolution (see `densify`). Returns (ok, reason)."""
         D = self.densify(path, resolution)
+        on = self._clearance_on
+        self.planning_clearance(False)
         i = self.first_invalid(D)
+        self.planning_clearance(on)
         if i < 0:
             return True, ""
         return False, self.describe_invalid(D[i], f"state {i} of {len(D)} (fine re-check)")

@@ -29,7 +29,7 @@ logging.getLogger("toppra").setLevel(logging.ERROR)
 class TimingParams:
     """velocity_scale / acceleration_scale: fraction of the joint limits used (0..1].
     knot_spacing: joint-space spacing [rad] of the spline's samples along the path.
-    knot_dt: time between output knots [s]. gridpoints_per_rad: toppra grid density [1/rad] (at least 50 points).
+    knot_dt: time between output knots [s]. gridpoints_per_rad: toppra grid density [1/rad] (at least min_gridpoints).
     shrink: factor applied to the limits when the sampled Hermite knots exceed them, tries: how often."""
 
     velocity_scale: float = 0.95
@@ -37,6 +37,7 @@ class TimingParams:
     knot_spacing: float = 0.02
     knot_dt: float = 0.01
     gridpoints_per_rad: float = 60.0
+    min_gridpoints: int = 50
     shrink: float = 0.85
     tries: int = 4
 
@@ -97,7 +98,7 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
     elif len(D) < 4:
         bc = "natural"
     spline = ta.SplineInterpolator(s, D, bc_type=bc)
-    n_grid = max(50, int(s[-1] * params.gridpoints_per_rad))
+    n_grid = max(params.min_gridpoints, int(s[-1] * params.gridpoints_per_rad))
     vs, as_ = params.velocity_scale, params.acceleration_scale
     why = ""
     for _ in range(params.tries):
