@@ -12,6 +12,7 @@ import numpy as np
 from nodes.planning.plan import PlannerParams, plan_between
 from nodes.planning.scene import PlanningScene
 from nodes.planning.segment import Demonstration, Segment, SegmentParams, assemble, segment_demonstration
+from nodes.planning.tcp_shortcut import TcpShortcutParams, tcp_shortcut
 from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
 
 
@@ -21,13 +22,15 @@ class OptimizeParams:
     transport_velocity_headroom / transport_acceleration_headroom: fractions of the velocity / acceleration
     limits the transport is timed with, leaving the local replanner room to bend its tail at speed [0..1].
     gripper_dwell_s: standing still at a gripper event [s]. keep_if_not_shorter: keep a demonstrated part whose
-    re-planned TCP path would not be shorter."""
+    re-planned TCP path would not be shorter. tcp_shortcut: straighten the planned parts in the TCP's space
+    (`nodes.planning.tcp_shortcut`; None: off)."""
 
     functional_speed: float = 0.2
     transport_velocity_headroom: float = 0.85
     transport_acceleration_headroom: float = 0.7
     gripper_dwell_s: float = 0.5
     keep_if_not_shorter: bool = True
+    tcp_shortcut: TcpShortcutParams | None = TcpShortcutParams()
 
 
 @dataclass
@@ -95,6 +98,10 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
                 out.planning_time_s = time.perf_counter() - t0
                 return out
             path = res.path
+            if params.tcp_shortcut is not None:
+                path, sc_info = tcp_shortcut(scene, path, np.random.default_rng(seed * 1000 + k), params.tcp_shortcut)
+                res.tcp_length = scene.tcp_length(path)
+                info["tcp_shortcuts"] = sc_info["accepted"]
             if params.keep_if_not_shorter and res.tcp_length >= demo_len:
                 path = seg_q
                 info["kept_demonstration"] = True

@@ -208,6 +208,13 @@ class JointSpaceProblem:
         t0 = time.perf_counter()
         c0 = self.scene.checks
         res = PlanResult(False, np.zeros((0, 6)), planner=name)
+        for what, q in (("start", self.q_start), ("goal", self.q_goal)):
+            if q.shape != (6,) or not np.all(np.isfinite(q)) or not self.scene.in_limits(q):
+                res.reason = self.scene.describe_invalid(q, f"{what} state invalid")
+                return self._finish(res, t0, c0)
+            if not self.in_ball(q):
+                res.reason = f"{what} state outside the search ball"
+                return self._finish(res, t0, c0)
         self.scene.planning_clearance(True)
         try:
             for what, q in (("start", self.q_start), ("goal", self.q_goal)):

@@ -4,8 +4,9 @@ obstacle map from perception, the gripper opening and the held sample; plus the 
 Frames and units: joint positions [rad]; the obstacle map is a set of occupied voxel centres (N, 3) [m] in the base
 frame with one voxel size [m]. The robot against the voxels: points sampled on the robot's collision geometry (the
 same convex hulls and boxes MuJoCo collides, spaced at most ``ScenePoints.spacing`` apart) and on the held sample;
-a voxel counts as hit when its centre is within ``voxel_size * sqrt(3) / 2 + spacing / 2 + obstacle_clearance`` of
-a point (conservative: a voxel touching the geometry between two points is still within that distance).
+the points are thinned to one per cell of side ``spacing / 2``, so every point of the geometry lies within
+``spacing`` of a kept one, and a voxel counts as hit when its centre is within
+``voxel_size * sqrt(3) / 2 + spacing + obstacle_clearance`` of a kept point (conservative).
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ def _robot_surface_points(model: mujoco.MjModel, geom_ids: np.ndarray, spacing: 
             P = _cylinder_points(model.geom_size[g][0], model.geom_size[g][1], spacing)
         else:
             continue
+        # thin to about one point per (spacing / 2) cell
+        _, keep = np.unique(np.floor(P / (spacing / 2)).astype(np.int64), axis=0, return_index=True)
+        P = P[np.sort(keep)]
         pts.append(P)
         gid.append(np.full(len(P), g))
     return np.vstack(pts), np.concatenate(gid)
@@ -147,7 +151,7 @@ class PlanningScene:
             raise ValueError(f"voxel_size must be > 0 m, got {voxel_size}")
         self._tree = cKDTree(c)
         p = self.params
-        self._voxel_thr = voxel_size * np.sqrt(3) / 2 + p.surface_spacing / 2 + p.obstacle_clearance
+        self._voxel_thr = voxel_size * np.sqrt(3) / 2 + p.surface_spacing + p.obstacle_clearance
 
     def set_attachment(self, gripper_opening: float | None = None, held: HeldObject | None = None) -> None:
         """The gripper opening [m] (None: as in the cell's scene) and the sample held at ``held.T_tcp_object``."""
@@ -222,15 +226,24 @@ class PlanningScene:
         return bool(np.any(u & ((dist < -cm.penetration_tolerance)
                                 | (world & (dist < self.params.planning_clearance)))))
 
-    def _hits_voxels(self) -> bool:
-        """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
+    def _points_now(self) -> np.ndarray:
+        """The robot's (and held sample's) surface points [m] for the pose the collision model just computed."""
         d = self.cm.data
         g = self._pts_geom
         P = np.einsum("nij,nj->ni", d.geom_xmat[g].reshape(-1, 3, 3), self._pts_local) + d.geom_xpos[g]
         if self._held_pts is not None:
             s = self.cm._tcp_site
             P = np.vstack([P, self._held_pts @ d.site_xmat[s].reshape(3, 3).T + d.site_xpos[s]])
-        dist, _ = self._tree.query(P, k=1, distance_upper_bound=self._voxel_thr)
+        return P
+
+    def robot_points(self, q: np.ndarray) -> np.ndarray:
+        """Surface points (P, 3) [m] of the robot and the held sample at ``q``, as the voxel test uses them."""
+        self._collides(np.asarray(q, dtype=float))
+        return self._points_now()
+
+    def _hits_voxels(self) -> bool:
+        """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
+        dist, _ = self._tree.query(self._points_now(), k=1, distance_upper_bound=self._voxel_thr)
         return bool(np.any(np.isfinite(dist)))
 
     def first_invalid(self, Q: np.ndarray) -> int:

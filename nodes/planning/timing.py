@@ -121,6 +121,15 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
         why = check_limits(tp, vmax, amax)
         if not why:
             return tp
+        if v_start is None:
+            # rest to rest: stretching time by k divides velocities by k and accelerations by k^2
+            ex = tp.hermite().extremes()
+            k = max(1.0, float(np.max(ex["vabs"][0] / vmax)), float(np.sqrt(np.max(ex["aabs"][0] / amax))))
+            k *= 1.0 + 1e-6
+            tp = TimedPath(t * k, P, V / k)
+            why = check_limits(tp, vmax, amax)
+            if not why:
+                return tp
         vs, as_ = vs * params.shrink, as_ * params.shrink
     raise ValueError(f"time parameterisation exceeds the limits after {params.tries} tries: {why}")
 
