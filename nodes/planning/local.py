@@ -130,7 +130,8 @@ class LocalReplanner:
         if not sc.valid(q_goal):
             res.reason = sc.describe_invalid(q_goal, "goal state invalid")
             return self._done(res, w0)
-        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "", "replans": 0}
+        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "", "replans": 0, "searches": [],
+                "balls": []}
         rp = p.rrtstar
         why = ""
         for attempt in range(p.recheck_replans + 1):
@@ -221,12 +222,14 @@ class LocalReplanner:
             ball = (centre, r * p.widen_factor ** step)
             if res.ball[0] is None:
                 res.ball = ball
+            info["balls"].append((ball[0].copy(), float(ball[1])))
             prob = JointSpaceProblem(sc, q_loc, q_goal, dataclasses.replace(rp, planner="rrtconnect"), ball=ball)
             c0 = sc.checks
             straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))  # exact (no clearance)
             info["checks"] += sc.checks - c0
             if straight:  # start and goal connect by the straight segment: the optimum of the ball's metric
                 info["rrtstar"] = "skipped: straight segment free"
+                info["searches"].append(info["rrtstar"])
                 path = np.vstack([q_loc, q_goal])
                 break
             con = prob.solve(check_budget=p.connect_checks, simplify=True)
@@ -234,6 +237,7 @@ class LocalReplanner:
             info["outside_ball"] += prob.outside_ball
             if not con.success:
                 info["widenings"] += 1
+                info["searches"].append("no connection in the ball")
                 continue
             star = JointSpaceProblem(sc, q_loc, q_goal, rp, ball=ball)
             sres = star.solve()
@@ -246,12 +250,14 @@ class LocalReplanner:
                 path = sres.path
             else:
                 info["rrtstar"] = "the shortcut RRT-Connect path is shorter; used"
+            info["searches"].append(info["rrtstar"])
             break
         if path is None:
             if not p.fallback_enabled:
                 res.reason = f"start and goal do not connect in the ball (widened {p.widen_steps} times)"
                 return None
             res.fallback = True
+            info["searches"].append("global fallback")
             g = plan_between(sc, q_loc, q_goal, p.fallback, seed=seed, verify=False)
             info["checks"] += g.checks
             if not g.success:

@@ -3,7 +3,7 @@ obstacle map from perception, the gripper opening and the held sample; plus the 
 
 Frames and units: joint positions [rad]; the obstacle map is a set of occupied voxel centres (N, 3) [m] in the base
 frame with one voxel size [m]. The robot against the voxels: points sampled on the robot's collision geometry (the
-same convex hulls and boxes MuJoCo collides, spaced at most ``ScenePoints.spacing`` apart) and on the held sample;
+same convex hulls and boxes MuJoCo collides, sampled about ``SceneParams.surface_spacing`` apart) and on the held sample;
 the points are thinned to one per cell of side ``spacing / 2``, so every point of the geometry lies within
 ``spacing`` of a kept one, and a voxel counts as hit when its centre is within
 ``voxel_size * sqrt(3) / 2 + spacing + obstacle_clearance`` of a kept point (conservative).

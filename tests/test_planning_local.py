@@ -1,0 +1,179 @@
+"""Fig. 5 local replanning: the ball, the splice (continuous position and velocity, accepted by the sim's
+trajectory preemption), failures, the replan threshold; toppra timing under the limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.planning.demos import DemoGenerator
+from nodes.planning.local import LocalParams, LocalReplanner, deformed_tail, goal_from_hole, splice
+from nodes.planning.optimize import optimize_demonstration
+from nodes.planning.plan import PlannerParams
+from nodes.planning.scene import PlanningScene
+from nodes.planning.timing import check_limits, time_parameterize, to_joint_trajectory
+from sim.cell import build_cell
+from sim.kinematics import make_T
+from sim.robot import SimRobot
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cell = build_cell(seed=0)
+    scene = PlanningScene(cell)
+    demo = DemoGenerator(scene).generate(np.random.default_rng(0))
+    opt = optimize_demonstration(scene, demo, PlannerParams(planner="rrtconnect"), seed=0)
+    assert opt.success, opt.reason
+    k = [i for i, s in enumerate(opt.segments) if s.kind == "transport"][0]
+    scene.set_attachment(demo.opening_grasp, demo.held)
+    running = opt.timed[k].hermite(0.0)
+    q_goal_old = opt.parts[k][-1]
+    T_goal_old = scene.kin.T_base_tcp(q_goal_old)
+    X = scene.kin.T_base_tcp
+    t_obs = float(running.t[int(np.argmax([np.linalg.norm(X(q)[:3, 3] - T_goal_old[:3, 3]) < 0.25
+                                           for q in running.p]))])
+    return cell, scene, demo, running, q_goal_old, T_goal_old, t_obs
+
+
+def _goal(T_old, dx, dy):
+    return make_T(T_old[:3, :3], T_old[:3, 3] + [dx, dy, 0.0])
+
+
+def test_splice_is_continuous_and_the_sim_accepts_it(setup):
+    cell, scene, demo, running, q_goal_old, T_goal_old, t_obs = setup
+    lr = LocalReplanner(scene)
+    res = lr.replan(running, t_obs, _goal(T_goal_old, 0.012, -0.008), q_goal_old, seed=0)
+    assert res.success, res.reason
+    assert res.t_start == pytest.approx(t_obs + LocalParams().lookahead_s)
+    p_run, v_run, _ = running.evaluate(res.t_start)
+    np.testing.assert_array_equal(res.tail.positions[0], p_run)
+    np.testing.assert_allclose(res.tail.velocities[0], v_run, atol=1e-9)
+    assert np.linalg.norm(v_run) > 0.5  # spliced at speed, not at rest
+    assert check_limits(res.tail, cell.joint_velocity_limit, cell.joint_acceleration_limit) == ""
+    # it ends at the IK goal for the new TCP pose, at rest
+    np.testing.assert_allclose(scene.kin.T_base_tcp(res.tail.positions[-1])[:3, 3], T_goal_old[:3, 3]
+                               + [0.012, -0.008, 0], atol=1e-4)
+    assert np.all(res.tail.velocities[-1] == 0)
+    whole = splice(running, res)
+    for dt in (-1e-4, 1e-4):  # position and velocity continuous across the seam
+        a, va, _ = whole.evaluate(res.t_start + dt)
+        b, vb, _ = running.evaluate(res.t_start + dt) if dt < 0 else whole.evaluate(res.t_start)[:3]
+        assert np.max(np.abs(a - b)) < 5e-4 and np.max(np.abs(va - vb)) < 0.05
+    # the sim's preemption: the running trajectory, then the tail at start_ns, through the sim's own checks
+    robot = SimRobot(cell, seed=0)
+    q0 = running.p[0]
+    robot.set_trajectory([0.0, 3.0], [robot.q(), q0])  # to the start, at rest
+    robot.step(int(3.2 / robot.dt))
+    msg = to_joint_trajectory(type(res.tail)(running.t - running.t[0], running.p, running.v), cell.arm_joint_names)
+    robot.set_trajectory(msg.times, msg.positions, msg.velocities)
+    t0 = robot.time
+    robot.step(int(round(t_obs / robot.dt)))
+    tail = to_joint_trajectory(res.tail, cell.arm_joint_names, start_ns=int((t0 + res.t_start) * 1e9))
+    robot.set_trajectory(tail.times, tail.positions, tail.velocities, start_time=tail.start_ns * 1e-9)
+    ref, _ = robot.reference(t0 + res.t_start + res.tail.duration + 0.01)
+    np.testing.assert_allclose(ref, res.tail.positions[-1], atol=1e-9)
+
+
+def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
+    _, scene, _, running, q_goal_old, T_goal_old, t_obs = setup
+    lr = LocalReplanner(scene, LocalParams(deformed_tail=False))
+    T_new = _goal(T_goal_old, 0.01, 0.01)
+    res0 = lr.replan(running, t_obs, T_new, q_goal_old, seed=1)
+    assert res0.success, res0.reason
+    # block the straight segment with an obstacle voxel next to its middle, clear of both ends
+    q_loc, q_goal = res0.q_start_loc, res0.q_goal
+    from scipy.spatial import cKDTree
+    cand = scene.robot_points((q_loc + q_goal) / 2)
+    ends = np.vstack([scene.robot_points(q_loc), scene.robot_points(q_goal)])
+    scene.set_obstacles(cand[:1], 0.01)
+    d, _ = cKDTree(ends).query(cand)
+    vox = cand[d > scene._voxel_thr + 0.01]
+    assert len(vox)
+    scene.set_obstacles(vox[:: max(1, len(vox) // 3)], 0.01)
+    seen, searching = [], [False]
+    orig_valid, orig_ball = scene.valid, lr._ball_plan
+
+    def spy(q, check_limits=True):
+        if searching[0]:
+            seen.append(np.array(q))
+        return orig_valid(q, check_limits)
+
+    def ball_plan(*a, **k):
+        searching[0] = True
+        try:
+            return orig_ball(*a, **k)
+        finally:
+            searching[0] = False
+
+    scene.valid, lr._ball_plan = spy, ball_plan
+    try:
+        res = lr.replan(running, t_obs, T_new, q_goal_old, seed=1)
+    finally:
+        del scene.valid
+        scene.set_obstacles(None)
+    c, r = res.ball
+    np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)  # O = (x_start_loc + x_goal_final) / 2
+    assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))  # r = ||x_start_loc - x_goal_final||
+    assert res.info["searches"][0] != "skipped: straight segment free"  # the ball search ran
+    assert "global fallback" not in res.info["searches"]
+    S = np.array(seen)
+    assert len(S) > 20
+    big = max(rb for _, rb in res.info["balls"])  # Fig. 5's ball, or a widening of it (same centre)
+    assert all(np.array_equal(cb, c) for cb, _ in res.info["balls"][:1])
+    assert np.all(np.linalg.norm(S - c, axis=1) <= big * (1 + 1e-9))  # no state outside the ball was checked
+    assert res.success, res.reason
+
+
+def test_unreachable_and_colliding_goals_fail_clearly(setup):
+    _, scene, _, running, q_goal_old, T_goal_old, t_obs = setup
+    lr = LocalReplanner(scene)
+    far = make_T(T_goal_old[:3, :3], [2.0, 0.0, 0.3])  # beyond the UR5's reach
+    res = lr.replan(running, t_obs, far, q_goal_old)
+    assert not res.success and "unreachable" in res.reason and res.tail is None
+    low = make_T(T_goal_old[:3, :3], T_goal_old[:3, 3] - [0.0, 0.0, 0.2])  # the sample into the machine
+    res = lr.replan(running, t_obs, low, q_goal_old)
+    assert not res.success and ("invalid" in res.reason or "unreachable" in res.reason)
+
+
+def test_replan_threshold(setup):
+    _, scene, _, running, q_goal_old, T_goal_old, t_obs = setup
+    lr = LocalReplanner(scene, LocalParams(replan_threshold=0.003))
+    assert lr.needs_replan(T_goal_old)
+    assert lr.replan(running, t_obs, _goal(T_goal_old, 0.005, 0.0), q_goal_old).success
+    assert not lr.needs_replan(_goal(T_goal_old, 0.007, 0.0))
+    assert lr.needs_replan(_goal(T_goal_old, 0.0085, 0.0))
+
+
+def test_goal_from_hole_and_deformed_tail(setup):
+    _, _, _, running, q_goal_old, T_goal_old, _ = setup
+    T_h0 = make_T(np.eye(3), [0.5, -0.2, 0.2])
+    T_h1 = make_T(np.eye(3), [0.51, -0.19, 0.2])
+    T = goal_from_hole(T_h0, T_h1, T_goal_old)
+    np.testing.assert_allclose(T[:3, 3] - T_goal_old[:3, 3], [0.01, 0.01, 0.0])
+    np.testing.assert_array_equal(T[:3, :3], T_goal_old[:3, :3])
+    t = float(running.t[len(running.t) // 2])
+    q_new = q_goal_old + 0.01
+    P = deformed_tail(running, t, q_new)
+    np.testing.assert_array_equal(P[0], running.evaluate(t)[0])
+    np.testing.assert_array_equal(P[-1], q_new)
+    d0 = P[1] - P[0]
+    v = running.evaluate(t)[1]
+    assert np.dot(d0, v) / np.linalg.norm(d0) / np.linalg.norm(v) > 0.999  # leaves along the running direction
+
+
+def test_toppra_respects_the_limits_and_the_start_velocity():
+    cell = build_cell(seed=0)
+    rng = np.random.default_rng(0)
+    path = np.vstack([np.zeros(6), np.full(6, 0.6), np.full(6, 0.6) + rng.normal(0, 0.3, 6)])
+    vmax, amax = cell.joint_velocity_limit, cell.joint_acceleration_limit
+    tp = time_parameterize(path, vmax, amax)
+    assert check_limits(tp, vmax, amax) == ""
+    np.testing.assert_array_equal(tp.positions[0], path[0])
+    np.testing.assert_array_equal(tp.positions[-1], path[-1])
+    d = path[1] - path[0]
+    v0 = 0.5 * d / np.linalg.norm(d)
+    tp2 = time_parameterize(path, vmax, amax, v_start=v0)
+    np.testing.assert_allclose(tp2.velocities[0], v0)
+    assert check_limits(tp2, vmax, amax) == ""
+    msg = to_joint_trajectory(tp2, cell.arm_joint_names, start_ns=5)
+    assert msg.start_ns == 5 and msg.positions.shape == (len(tp2.times), 6)
