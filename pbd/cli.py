@@ -1,4 +1,4 @@
-"""The ``pbd`` command line: launch, check, graph, info, rerun, replay, bench, schema."""
+"""The ``pbd`` command line: launch, check, graph, describe, info, rerun, replay, bench, schema."""
 
 from __future__ import annotations
 
@@ -41,6 +41,18 @@ def cmd_launch(args):
 def cmd_check(args):
     p = _load(args, args.pipeline, overrides=args.set)
     print(f"{args.pipeline}: ok ({len(p.nodes)} nodes, cell '{p.cell}')")
+    return 0
+
+
+def cmd_describe(args):
+    from .pipeline import load_spec
+
+    try:
+        spec = load_spec(args.type)
+    except LookupError as e:
+        print(f"pbd describe: {e}", file=sys.stderr)
+        return 2
+    print(spec.describe())
     return 0
 
 
@@ -108,7 +120,11 @@ def cmd_replay(args):
 def cmd_bench(args):
     from . import bench
 
-    res = bench.run(args.what, seconds=args.seconds)
+    try:
+        res = bench.run(args.what, seconds=args.seconds)
+    except ValueError as e:
+        print(f"pbd bench: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(res, indent=None if args.json else 2))
     return 0
 
@@ -152,6 +168,10 @@ def main(argv=None):
     a.add_argument("--json", action="store_true")
     a.set_defaults(fn=cmd_graph)
 
+    a = sub.add_parser("describe", help="a node type's inputs, outputs and parameters, from its spec")
+    a.add_argument("type", help="node type as a pipeline names it (sim_robot, smoke:SOURCE, recorder, ...)")
+    a.set_defaults(fn=cmd_describe)
+
     a = sub.add_parser("info", help="streams, counts, rates and duration of a recording")
     a.add_argument("run")
     a.add_argument("--json", action="store_true")
@@ -177,7 +197,7 @@ def main(argv=None):
     a.set_defaults(fn=cmd_replay)
 
     a = sub.add_parser("bench", help="benchmarks; print JSON figures")
-    a.add_argument("what", choices=["bus", "sim", "camera", "recorder"])
+    a.add_argument("what", help="bus (the runtime's), or one a node package registers: sim, camera, recorder, ...")
     a.add_argument("--json", action="store_true")
     a.add_argument("--seconds", type=float, default=3.0)
     a.set_defaults(fn=cmd_bench)
