@@ -462,3 +462,99 @@ class Bytes:
     header: Header = _h()
     data: bytes = b""
     sent_wall_ns: int = 0
+
+
+@message("pbd.PlanRequest", 1)
+class PlanRequest:
+    """A global planning request, answered by a ``pbd.PlanResult`` with the same ``request_id``.
+
+    Either a demonstration (``times`` (m,) s from its start, ``positions`` (m, n) rad for ``joint_names``, the
+    gripper's close / open events ``t_close`` / ``t_open`` (s, same clock), the TCP at the grasp ``grasp_pose``
+    and at the target ``target_pose``, the demonstrated hole ``hole_pose``, the held sample ``held_object`` at
+    ``object_in_tcp`` (its pose in the TCP frame), the gripper opening before the grasp / on the sample (m)),
+    or, with ``times`` empty, a plain query from ``start`` to ``goal`` (rad) holding ``held_object`` if named.
+    ``planner``: "" for the node's default, else one of rrtstar, rrtconnect, informed_rrtstar, bitstar,
+    aorrtc. ``obstacles`` (k, 3) m: occupied voxel centres in ``header.frame_id`` (base) of size ``voxel_size``.
+    """
+
+    header: Header = _h()
+    request_id: str = ""
+    planner: str = ""
+    seed: int = 0
+    joint_names: list[str] = _dc.field(default_factory=list)
+    times: F64("m") = _arr(0)
+    positions: F64("m", "n") = _arr(0, 0)
+    t_close: float = 0.0
+    t_open: float = 0.0
+    grasp_pose: Pose = _dc.field(default_factory=Pose)
+    target_pose: Pose = _dc.field(default_factory=Pose)
+    hole_pose: Pose = _dc.field(default_factory=Pose)
+    held_object: str = ""
+    object_in_tcp: Pose = _dc.field(default_factory=Pose)
+    opening_free: float = 0.05
+    opening_grasp: float = 0.0341
+    start: F64(None) = _arr(0)
+    goal: F64(None) = _arr(0)
+    obstacles: F32(None, 3) = _dc.field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    voxel_size: float = 0.0
+
+    def __validate__(self):
+        if not self.request_id:
+            return "request_id must not be empty"
+        if len(self.times) == 0 and (len(self.start) != 6 or len(self.goal) != 6):
+            return "a request without a demonstration needs start and goal with 6 joint values"
+        if len(self.times) and self.positions.shape[1] != len(self.joint_names):
+            return f"positions has {self.positions.shape[1]} columns but {len(self.joint_names)} joint_names"
+        if len(self.obstacles) and not self.voxel_size > 0:
+            return "obstacles need a voxel_size > 0"
+
+
+@message("pbd.PlanResult", 1)
+class PlanResult:
+    """The answer to the ``pbd.PlanRequest`` with ``request_id``: ``success`` or the ``reason`` it failed (then
+    nothing is to be executed). ``path``: the whole joint path (the demonstration with its non-functional parts
+    re-planned); per segment (``segment_kinds``, ``segment_functional``) its time-parameterised trajectory in
+    ``trajectories`` (each from rest to rest, to be sent one after the other around the gripper events);
+    ``demo_tcp_length`` / ``path.tcp_length`` (m), ``exec_time_s`` (s). ``target_pose``, ``hole_pose``,
+    ``held_object``, ``object_in_tcp`` and ``opening_grasp`` are the request's, for the local replanner."""
+
+    header: Header = _h()
+    request_id: str = ""
+    success: bool = False
+    reason: str = ""
+    path: Path = _dc.field(default_factory=Path)
+    segment_kinds: list[str] = _dc.field(default_factory=list)
+    segment_functional: list[bool] = _dc.field(default_factory=list)
+    trajectories: list[JointTrajectory] = _dc.field(default_factory=list)
+    demo_tcp_length: float = 0.0
+    exec_time_s: float = 0.0
+    target_pose: Pose = _dc.field(default_factory=Pose)
+    hole_pose: Pose = _dc.field(default_factory=Pose)
+    held_object: str = ""
+    object_in_tcp: Pose = _dc.field(default_factory=Pose)
+    opening_grasp: float = 0.0
+
+    def __validate__(self):
+        if len(self.segment_kinds) != len(self.segment_functional) or (
+                self.trajectories and len(self.trajectories) != len(self.segment_kinds)):
+            return "segment_kinds, segment_functional and trajectories differ in length"
+
+
+@message("pbd.ReplanResult", 1)
+class ReplanResult:
+    """What the local replanner did for one hole estimate (``request_id``: the estimate's stamp): ``success``
+    or the ``reason``; the tail starts at sim time ``start_ns`` at ``q_start`` (rad) and ends at ``q_goal``;
+    ``ball_center`` (rad) / ``ball_radius`` (rad): Fig. 5's ball; ``fallback``: the global planner or the
+    stop-and-go tail was used; ``plan_time_s``: wall time of the search (s, a figure only)."""
+
+    header: Header = _h()
+    request_id: str = ""
+    success: bool = False
+    reason: str = ""
+    start_ns: int = 0
+    q_start: F64(None) = _arr(0)
+    q_goal: F64(None) = _arr(0)
+    ball_center: F64(None) = _arr(0)
+    ball_radius: float = 0.0
+    fallback: bool = False
+    plan_time_s: float = 0.0

@@ -26,7 +26,7 @@ from nodes.planning.plan import JointSpaceProblem, PlannerParams, plan_between
 from nodes.planning.scene import PlanningScene
 from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
 from sim.kinematics import inv_T
-from sim.robot import HermiteTrajectory
+from sim.motion import HermiteTrajectory
 
 
 @dataclass(frozen=True)

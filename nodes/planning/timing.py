@@ -5,7 +5,7 @@ The polyline is first sampled densely (``knot_spacing`` [rad]) and interpolated 
 samples (so the curve stays within a small fraction of that spacing of the checked polyline and rounds its
 corners); toppra finds the time-optimal speed profile under the (scaled) limits; the result is sampled every
 ``knot_dt`` [s] as knots with positions and velocities. The sim interpolates those knots by cubic Hermite
-segments and checks them exactly; so does `check_limits` here, with `sim.robot.HermiteTrajectory`, and the
+segments and checks them exactly; so does `check_limits` here, with `sim.motion` (the same code), and the
 limits are tightened until the knots pass.
 """
 
@@ -19,8 +19,8 @@ import toppra as ta
 import toppra.algorithm as talgo
 import toppra.constraint as tcon
 
-from schemas import Header, JointTrajectory
-from sim.robot import HermiteTrajectory
+from schemas import JointTrajectory
+from sim.motion import HermiteTrajectory, limit_violation, to_message
 
 logging.getLogger("toppra").setLevel(logging.ERROR)
 
@@ -66,15 +66,13 @@ def _dense(path: np.ndarray, spacing: float) -> np.ndarray:
     return np.vstack(out)
 
 
-def check_limits(tp: TimedPath, vmax: np.ndarray, amax: np.ndarray) -> str:
-    """"" if the Hermite interpolation of ``tp`` respects the limits (as the sim checks), else why not."""
-    ex = tp.hermite().extremes()
-    for key, lim, word in (("vabs", vmax, "velocity"), ("aabs", amax, "acceleration")):
-        val = ex[key][0]
-        if np.any(val > lim * (1 + 1e-9) + 1e-12):
-            k, j = np.argwhere(val > lim)[0]
-            return f"joint {j} {word} {val[k, j]:.3f} > {lim[j]:.3f}"
-    return ""
+def check_limits(tp: TimedPath, vmax: np.ndarray, amax: np.ndarray, lower=None, upper=None) -> str:
+    """"" if the Hermite interpolation of ``tp`` respects the limits exactly as the sim checks them
+    (`sim.motion.limit_violation`; position limits ``lower``/``upper`` [rad] if given), else why not."""
+    lo = np.full(6, -np.inf) if lower is None else lower
+    hi = np.full(6, np.inf) if upper is None else upper
+    bad = limit_violation(tp.hermite(), [f"joint {j}" for j in range(6)], lo, hi, vmax, amax)
+    return "" if bad is None else bad[1]
 
 
 def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
@@ -153,9 +151,6 @@ def concatenate(parts: list[TimedPath], dwell: list[float] | None = None) -> Tim
     return TimedPath(np.concatenate(t), np.vstack(P), np.vstack(V))
 
 
-def to_joint_trajectory(tp: TimedPath, joint_names, start_ns: int = 0, stamp_ns: int = 0,
-                        frame_id: str = "base") -> JointTrajectory:
+def to_joint_trajectory(tp: TimedPath, joint_names, start_ns: int = 0, stamp_ns: int = 0) -> JointTrajectory:
     """The ``pbd.JointTrajectory`` of ``tp`` starting at sim time ``start_ns`` [ns] (0 = on receipt)."""
-    return JointTrajectory(header=Header(stamp_ns=int(stamp_ns), frame_id=frame_id), joint_names=list(joint_names),
-                           start_ns=int(start_ns), times=tp.times.copy(), positions=tp.positions.copy(),
-                           velocities=tp.velocities.copy())
+    return to_message(tp.hermite(), joint_names, start_ns=int(start_ns), stamp_ns=int(stamp_ns))
