@@ -67,7 +67,10 @@ def test_planned_transport_is_collision_free_in_mujoco_and_continuous(cell, scen
     assert np.array_equal(res.path[0], seg[0]) and np.array_equal(res.path[-1], seg[-1])
     free, D = _mujoco_free(cell, res.path, demo.opening_grasp, demo.held)
     assert free
-    assert np.max(np.abs(np.diff(D, axis=0))) < 0.01  # continuous: fine steps only
+    # continuous: fine steps only (joints, and the arm's points by at most the resolution's 2 mm)
+    assert np.max(np.abs(np.diff(D, axis=0))) < 0.05
+    K = np.array([scene.key_points(q) for q in D])
+    assert np.max(np.linalg.norm(np.diff(K, axis=0), axis=2)) <= 0.002 + 1e-9
     assert res.tcp_length < scene.tcp_length(seg)
 
 

@@ -23,9 +23,10 @@ import numpy as np
 
 from nodes.planning.demos import DemoGenerator, DemoParams
 from nodes.planning.local import LocalParams, LocalReplanner, goal_from_hole
-from nodes.planning.optimize import optimize_demonstration
+from nodes.planning.optimize import OptimizeParams, optimize_demonstration
 from nodes.planning.plan import PLANNERS, PlannerParams
 from nodes.planning.scene import PlanningScene
+from nodes.planning.segment import segment_demonstration
 from nodes.planning.timing import time_parameterize
 from sim.cell import build_cell
 from sim.kinematics import make_T, rot_z
@@ -49,10 +50,24 @@ def independent_recheck(scene: PlanningScene, demo, result, resolution: float = 
     return True
 
 
+def _lower_bound(scene: PlanningScene, demo) -> float:
+    """TCP length [m] if every non-functional part were the straight TCP line between its end points (no path
+    can be shorter) and the functional parts as demonstrated."""
+    X = scene.tcp_positions(demo.q)
+    total = 0.0
+    for s in segment_demonstration(demo, X):
+        seg = X[s.start:s.end + 1]
+        total += (float(np.sum(np.linalg.norm(np.diff(seg, axis=0), axis=1))) if s.functional
+                  else float(np.linalg.norm(seg[-1] - seg[0])))
+    return total
+
+
 def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNERS, check_budget: int = 1500,
-               best_factor: int = 20, cell_seed: int = 0) -> dict:
+               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True) -> dict:
     """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
-    non-functional part) and compare (module docstring)."""
+    non-functional part) and compare (module docstring). ``tcp_shortcut``: the TCP-space shortcutting after each
+    planner (off: the planners' own paths, shortcut in joint space only)."""
+    op = OptimizeParams() if tcp_shortcut else OptimizeParams(tcp_shortcut=None)
     cell = build_cell(seed=cell_seed)
     scene = PlanningScene(cell)
     gen = DemoGenerator(scene, DemoParams())
@@ -60,10 +75,11 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
     ds = [gen.generate(rng) for _ in range(demos)]
     per = {p: {"demo": [], "opt": [], "plan_s": [], "exec": [], "free": [], "fail": []} for p in planners}
     best = np.full(demos, np.inf)
+    lower = [_lower_bound(scene, d) for d in ds]
     for i, d in enumerate(ds):
         for p in planners:
             pp = PlannerParams(planner=p, check_budget=check_budget)
-            r = optimize_demonstration(scene, d, pp, seed=seed * 100 + i)
+            r = optimize_demonstration(scene, d, pp, seed=seed * 100 + i, params=op)
             if not r.success:
                 per[p]["fail"].append(r.reason)
                 continue
@@ -78,10 +94,11 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
                 big = dataclasses.replace(pp, check_budget=check_budget * best_factor,
                                           time_budget_s=pp.time_budget_s * best_factor,
                                           simplify_time_s=pp.simplify_time_s * best_factor)
-                rb = optimize_demonstration(scene, d, big, seed=seed * 100 + i + 50)
+                rb = optimize_demonstration(scene, d, big, seed=seed * 100 + i + 50, params=op)
                 if rb.success:
                     best[i] = min(best[i], rb.tcp_length)
-    out = {"demos": demos, "seed": seed, "check_budget": check_budget, "best_factor": best_factor, "planners": {}}
+    out = {"demos": demos, "seed": seed, "check_budget": check_budget, "best_factor": best_factor,
+           "tcp_shortcut": tcp_shortcut, "lower_bound_len_m": float(np.mean(lower)), "planners": {}}
     for p in planners:
         v = per[p]
         idx = np.array(v.get("idx", []), dtype=int)

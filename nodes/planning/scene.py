@@ -30,6 +30,8 @@ class SceneParams:
     surface_spacing: spacing [m] of the points sampled on the robot geometry for the voxel check.
     fine_resolution: the re-check of every path handed out samples it so that no point of the arm moves more
         than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
+    densify_safety: factor on the measured point motion when sampling a path for the re-check (see
+        `PlanningScene.densify`).
     planning_clearance: while searching, states closer than this [m] to the cell count as invalid (MuJoCo
         contact margins on the robot and held sample), so that paths keep room for the re-check's finer sampling,
         for the spline of the time parameterisation and for local deformations; the re-check itself is exact
@@ -40,6 +42,7 @@ class SceneParams:
     surface_spacing: float = 0.02
     fine_resolution: float = 0.003
     planning_clearance: float = 0.01
+    densify_safety: float = 1.5
 
 
 def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
@@ -135,6 +138,11 @@ class PlanningScene:
         self._tree: cKDTree | None = None
         self._voxel_thr = 0.0
         self._held_pts: np.ndarray | None = None
+        self._held_box: np.ndarray | None = None
+        gp = cell.params.gripper
+        hx, hy = gp.housing_size[0] / 2, gp.opening_range[1] / 2 + gp.finger_thickness
+        corners = np.array([(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-0.12, 0.03)])
+        self._tcp_box = corners  # gripper housing down to the finger tips, in the TCP frame
         self._clearance_on = False
         self.set_attachment(None, None)
 
@@ -168,6 +176,10 @@ class PlanningScene:
             r = self.cell.params.tray.sample_diameter / 2
             P = _cylinder_points(r, h / 2, self.params.surface_spacing)
             self._held_pts = (held.T_tcp_object[:3, :3] @ P.T).T + held.T_tcp_object[:3, 3]
+            B = np.array([(x, y, z) for x in (-r, r) for y in (-r, r) for z in (-h / 2, h / 2)])
+            self._held_box = (held.T_tcp_object[:3, :3] @ B.T).T + held.T_tcp_object[:3, 3]
+        else:
+            self._held_box = None
 
     # ------------------------------------------------------------------ queries
     def in_limits(self, q: np.ndarray) -> bool:
@@ -253,17 +265,36 @@ class PlanningScene:
                 return i
         return -1
 
+    def key_points(self, q: np.ndarray) -> np.ndarray:
+        """Points (k, 3) [m] spanning the moving robot at ``q``: the joint origins, the camera, a box around the
+        TCP enclosing gripper and fingers, and the held sample's corners."""
+        kin = self.kin
+        pin = kin._pin
+        pin.forwardKinematics(kin.model, kin.data, np.asarray(q, dtype=float))
+        pts = [kin.data.oMi[j].translation.copy() for j in range(2, kin.model.njoints)]
+        T_cam = pin.updateFramePlacement(kin.model, kin.data, kin.camera_id).homogeneous
+        T_tcp = pin.updateFramePlacement(kin.model, kin.data, kin.tcp_id).homogeneous
+        pts.append(T_cam[:3, 3])
+        pts.extend((T_tcp[:3, :3] @ self._tcp_box.T).T + T_tcp[:3, 3])
+        if self._held_box is not None:
+            pts.extend((T_tcp[:3, :3] @ self._held_box.T).T + T_tcp[:3, 3])
+        return np.array(pts)
+
     def densify(self, path: np.ndarray, resolution: float | None = None) -> np.ndarray:
-        """The polyline ``path`` (K, 6) sampled so that no robot point moves more than ``resolution`` [m]
-        (default ``fine_resolution``) between consecutive states (joint steps weighted by
-        `conservative_lever_arms`). Keeps every original waypoint (bit for bit)."""
+        """The polyline ``path`` (K, 6) sampled so that no `key_points` point moves more than ``resolution`` [m]
+        (default ``fine_resolution``) divided by ``densify_safety`` between consecutive states (measured at each
+        waypoint pair: for the short joint steps of a fine sampling the points move almost linearly). Keeps every
+        original waypoint (bit for bit)."""
         path = np.atleast_2d(np.asarray(path, dtype=float))
         if len(path) < 2:
             return path.copy()
         res = self.params.fine_resolution if resolution is None else resolution
-        L = conservative_lever_arms(self.kin, path)
-        seg = np.abs(np.diff(path, axis=0)) @ L
-        n = np.maximum(1, np.ceil(seg / res).astype(int))
+        P = np.array([self.key_points(q) for q in path])
+        seg = np.max(np.linalg.norm(np.diff(P, axis=0), axis=2), axis=1)
+        # a joint step can swing a point along an arc whose chord is short: also bound by the lever arms
+        L = conservative_lever_arms(self.kin, path, extra=0.0)
+        seg = np.maximum(seg, np.max(np.abs(np.diff(path, axis=0)) * L, axis=1))
+        n = np.maximum(1, np.ceil(seg * self.params.densify_safety / res).astype(int))
         out = [path[:1]]
         for k in range(len(path) - 1):
             s = (np.arange(1, n[k] + 1) / n[k])[:, None]
