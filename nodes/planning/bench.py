@@ -28,8 +28,8 @@ from nodes.planning.plan import PLANNERS, PlannerParams
 from nodes.planning.scene import PlanningScene
 from nodes.planning.segment import segment_demonstration
 from nodes.planning.timing import time_parameterize
+from schemas.geometry import make_T, rot_z
 from sim.cell import build_cell
-from sim.kinematics import make_T, rot_z
 
 
 def _pct(x, q):

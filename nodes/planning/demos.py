@@ -16,8 +16,9 @@ import numpy as np
 
 from nodes.planning.scene import PlanningScene
 from nodes.planning.segment import Demonstration
+from nodes.planning.tcp_shortcut import exp_so3
+from schemas.geometry import inv_T, log_SO3, make_T, rot_y, rot_z
 from sim.collision import HeldObject
-from sim.kinematics import inv_T, log_SO3, make_T, rot_y, rot_z
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool pointing down
 
@@ -52,16 +53,6 @@ class DemoParams:
     yaws: int = 16
     opening_free: float = 0.05
     opening_grasp: float = 0.0341
-
-
-def _exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the rotation vector ``w`` [rad] (Rodrigues)."""
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    k = w / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
 
 
 class DemoGenerator:
@@ -134,7 +125,7 @@ class DemoGenerator:
             yaw = np.convolve(rng.normal(0, 1, len(X)), k, "same") * self.params.jitter_rot * np.sin(np.pi * u)
         Q = [q0]
         for n in range(1, len(X)):
-            R = T_from[:3, :3] @ _exp(w * u[n]) @ rot_z(yaw[n])
+            R = T_from[:3, :3] @ exp_so3(w * u[n]) @ rot_z(yaw[n])
             r = self.scene.kin.ik(make_T(R, X[n]), Q[-1])
             if not r.success or np.max(np.abs(r.q - Q[-1])) > 0.2:
                 return None

@@ -25,7 +25,7 @@ from ompl import util as ou
 from nodes.planning.plan import JointSpaceProblem, PlannerParams, plan_between
 from nodes.planning.scene import PlanningScene
 from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
-from sim.kinematics import inv_T
+from schemas.geometry import inv_T
 from sim.motion import HermiteTrajectory
 
 

@@ -19,7 +19,8 @@ from scipy.spatial import cKDTree
 
 from sim.cell import Cell
 from sim.collision import CollisionModel, HeldObject, contact_counts, unexpected_contacts
-from sim.kinematics import Kinematics, pose_from_T
+from schemas.geometry import pose_from_T
+from sim.kinematics import Kinematics
 
 
 @dataclass(frozen=True)

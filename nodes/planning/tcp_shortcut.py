@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nodes.planning.scene import PlanningScene
-from sim.kinematics import log_SO3, make_T
+from schemas.geometry import log_SO3, make_T
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,8 @@ class TcpShortcutParams:
     min_gain: float = 0.002
 
 
-def _exp_so3(w: np.ndarray) -> np.ndarray:
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``w`` [rad] (Rodrigues; the inverse of ``log_SO3``)."""
     a = float(np.linalg.norm(w))
     if a < 1e-12:
         return np.eye(3)
@@ -49,7 +50,7 @@ def straight_tcp_segment(scene: PlanningScene, q_a: np.ndarray, q_b: np.ndarray,
     n = max(2, int(np.ceil(max(d / params.step, np.linalg.norm(w) / (params.step * 10)))) + 1)
     out = [np.asarray(q_a, dtype=float)]
     for u in np.linspace(0, 1, n)[1:]:
-        T = make_T(Ta[:3, :3] @ _exp_so3(w * u), Ta[:3, 3] + u * (Tb[:3, 3] - Ta[:3, 3]))
+        T = make_T(Ta[:3, :3] @ exp_so3(w * u), Ta[:3, 3] + u * (Tb[:3, 3] - Ta[:3, 3]))
         r = kin.ik(T, out[-1], max_iterations=50)
         if not r.success or np.max(np.abs(r.q - out[-1])) > params.max_joint_step:
             return None
