@@ -3,7 +3,9 @@
 bench_plan: N synthetic sub-optimal demonstrations (`nodes.planning.demos`) optimised by every planner; per planner
 the means of demo_len_m / opt_len_m / reduction_pct (Table I's TCP path length), gap_to_best_pct (to the shortest
 path any planner found with ``best_factor`` x the budget), plan_s_p50, exec_time_s (toppra) and collision_free
-(fraction of results whose planned parts pass an independent fine re-check through `CollisionModel`).
+(fraction of results whose planned parts pass an independent fine re-check through `CollisionModel`),
+success_rate (optimisations that returned a result) and planner_failures (non-functional parts where the planner
+found no path in its budget, so the demonstrated part was kept and only TCP-shortcut).
 
 bench_replan: Fig. 5 replans of the transport's tail of one optimised demonstration, towards random final goals:
 the demonstrated hole turned about the carrier disk axis by up to ``max_turn`` (the hole circle), observed when the
@@ -73,7 +75,8 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
     gen = DemoGenerator(scene, DemoParams())
     rng = np.random.default_rng(seed)
     ds = [gen.generate(rng) for _ in range(demos)]
-    per = {p: {"demo": [], "opt": [], "plan_s": [], "exec": [], "free": [], "fail": []} for p in planners}
+    per = {p: {"demo": [], "opt": [], "plan_s": [], "exec": [], "free": [], "fail": [], "planner_failures": 0}
+           for p in planners}
     best = np.full(demos, np.inf)
     lower = [_lower_bound(scene, d) for d in ds]
     for i, d in enumerate(ds):
@@ -83,6 +86,7 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
             if not r.success:
                 per[p]["fail"].append(r.reason)
                 continue
+            per[p]["planner_failures"] += r.planner_failures
             per[p]["demo"].append(r.demo_tcp_length)
             per[p]["opt"].append(r.tcp_length)
             per[p]["plan_s"].append(r.planning_time_s)
@@ -112,6 +116,7 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
             "exec_time_s": float(np.mean(v["exec"])) if v["exec"] else float("nan"),
             "collision_free": float(np.mean(v["free"])) if v["free"] else 0.0,
             "success_rate": len(opt_l) / demos,
+            "planner_failures": v["planner_failures"],
             "failures": v["fail"][:3],
         }
     return out

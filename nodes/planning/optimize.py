@@ -23,7 +23,8 @@ class OptimizeParams:
     limits the transport is timed with, leaving the local replanner room to bend its tail at speed [0..1].
     gripper_dwell_s: standing still at a gripper event [s]. keep_if_not_shorter: keep a demonstrated part whose
     re-planned TCP path would not be shorter. tcp_shortcut: straighten the planned parts in the TCP's space
-    (`nodes.planning.tcp_shortcut`; None: off)."""
+    (`nodes.planning.tcp_shortcut`; None: off). keep_demonstration_on_failure: when the planner finds no path
+    in its budget, keep the demonstrated part (if it passes the re-check; counted in ``planner_failures``)."""
 
     functional_speed: float = 0.2
     transport_velocity_headroom: float = 0.85
@@ -31,13 +32,15 @@ class OptimizeParams:
     gripper_dwell_s: float = 0.5
     keep_if_not_shorter: bool = True
     tcp_shortcut: TcpShortcutParams | None = TcpShortcutParams()
+    keep_demonstration_on_failure: bool = True
 
 
 @dataclass
 class OptimizedDemonstration:
     """success / reason; q (M, 6) [rad]: the joint path with the non-functional parts replaced; segments and, per
     segment, the path used; trajectory: the time-parameterised whole (rest at every segment boundary);
-    demo_tcp_length / tcp_length [m] (Table I's measure); planning_time_s [s]; checks; per-segment info."""
+    demo_tcp_length / tcp_length [m] (Table I's measure); planning_time_s [s]; checks; planner_failures: parts
+    where the planner found nothing and the demonstration was kept; per-segment info."""
 
     success: bool
     reason: str = ""
@@ -50,6 +53,7 @@ class OptimizedDemonstration:
     tcp_length: float = 0.0
     planning_time_s: float = 0.0
     checks: int = 0
+    planner_failures: int = 0
     info: list[dict] = field(default_factory=list)
 
     @property
@@ -93,10 +97,18 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
             info.update(planner=res.planner, planning_time_s=res.planning_time_s, checks=res.checks,
                         demo_tcp_length=demo_len)
             if not res.success:
-                out.reason = f"segment {k} ({s.kind}): {res.reason}"
-                out.info.append(info)
-                out.planning_time_s = time.perf_counter() - t0
-                return out
+                # the planner found nothing in its budget: the demonstrated part, if it passes the re-check, is
+                # still a valid path (it was executed), shortened in the TCP's space where possible
+                ok, why = scene.check_path(seg_q) if params.keep_demonstration_on_failure else (False, "")
+                if not ok:
+                    out.reason = f"segment {k} ({s.kind}): {res.reason}" + (f"; the demonstrated part fails "
+                                                                            f"the re-check: {why}" if why else "")
+                    out.info.append(info)
+                    out.planning_time_s = time.perf_counter() - t0
+                    return out
+                info["planner_failed"] = res.reason
+                res.path = seg_q
+                out.planner_failures += 1
             path = res.path
             if params.tcp_shortcut is not None:
                 path, sc_info = tcp_shortcut(scene, path, np.random.default_rng(seed * 1000 + k), params.tcp_shortcut)
