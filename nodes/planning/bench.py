@@ -11,7 +11,9 @@ bench_replan: Fig. 5 replans of the transport's tail of one optimised demonstrat
 the demonstrated hole turned about the carrier disk axis by up to ``max_turn`` (the hole circle), observed when the
 TCP comes within ``observe_distance`` of the goal. ms_p50 / ms_p99 of the whole replan (IK, ball search, fine
 re-check, toppra), plan_ms_p50 / p99 without the time parameterisation, success_rate over the goals whose pose is
-collision free, fallbacks, splice_vel_jump (largest |v_new - v_running| at the seam, rad/s).
+collision free, fallbacks (global planner or stop-and-go tail), splice_vel_jump (largest |v_new - v_running| at
+the seam, rad/s), ball_searches (replans whose straight segment was blocked, so RRT-Connect / RRT* searched the
+ball), deformed_tails (the searched path was not executable from the running velocity; the bent running tail was).
 
 Wall-clock times are figures only; the machine's load at the time is the caller's to report.
 """
@@ -122,33 +124,37 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
     return out
 
 
-def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.3, observe_distance: float = 0.25,
-                 cell_seed: int = 0, params: LocalParams = LocalParams()) -> dict:
-    """Fig. 5 local replans towards ``trials`` random final goals (module docstring)."""
+def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe_distance: tuple = (0.15, 0.35),
+                 demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams()) -> dict:
+    """Fig. 5 local replans towards ``trials`` random final goals (module docstring), spread over ``demos``
+    optimised demonstrations; each trial observes the hole when the TCP is within a random distance in
+    ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad]."""
     cell = build_cell(seed=cell_seed)
     scene = PlanningScene(cell)
     rng = np.random.default_rng(seed)
-    d = DemoGenerator(scene).generate(rng)
-    opt = optimize_demonstration(scene, d, PlannerParams(planner="rrtconnect"), seed=seed)
-    if not opt.success:
-        return {"error": f"no global plan: {opt.reason}"}
-    k = [i for i, s in enumerate(opt.segments) if s.kind == "transport"][0]
-    path = opt.parts[k]
-    running = opt.timed[k].hermite(0.0)
-    scene.set_attachment(d.opening_grasp, d.held)
-    T_goal_old = scene.kin.T_base_tcp(path[-1])
-    X = scene.tcp_positions(running.p)
-    i_obs = int(np.argmax(np.linalg.norm(X - T_goal_old[:3, 3], axis=1) < observe_distance))
-    t_obs0 = float(running.t[i_obs])
-    # the demonstrated hole: the one under the target
+    gen = DemoGenerator(scene)
+    cases = []
+    for i in range(demos):
+        d = gen.generate(rng)
+        opt = optimize_demonstration(scene, d, PlannerParams(planner="rrtconnect"), seed=seed * 10 + i)
+        if not opt.success:
+            return {"error": f"no global plan: {opt.reason}"}
+        k = [j for j, s in enumerate(opt.segments) if s.kind == "transport"][0]
+        cases.append((d, opt.parts[k], opt.timed[k].hermite(0.0)))
     holes = cell.hole_poses()
-    T_hole = holes[int(np.argmin(np.linalg.norm(holes[:, :2, 3] - T_goal_old[:2, 3], axis=1)))]
     cx, cy = cell.params.machine.center_xy
     lr = LocalReplanner(scene, params)
     total, plan, jumps = [], [], []
-    ok = fallbacks = infeasible = 0
+    ok = fallbacks = infeasible = ball_searches = deformed = 0
     reasons = []
     for n in range(trials):
+        d, path, running = cases[n % len(cases)]
+        scene.set_attachment(d.opening_grasp, d.held)
+        T_goal_old = scene.kin.T_base_tcp(path[-1])
+        T_hole = holes[int(np.argmin(np.linalg.norm(holes[:, :2, 3] - T_goal_old[:2, 3], axis=1)))]
+        X = scene.tcp_positions(running.p)
+        dist = rng.uniform(*observe_distance)
+        t_obs = float(running.t[int(np.argmax(np.linalg.norm(X - T_goal_old[:3, 3], axis=1) < dist))])
         turn = rng.uniform(-max_turn, max_turn)
         c = np.array([cx, cy, 0.0])
         T_turn = make_T(rot_z(turn), c) @ make_T(None, -c)
@@ -157,11 +163,14 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.3, observe
         if not ik.success or not scene.valid(ik.q):
             infeasible += 1
             continue
-        t_obs = t_obs0 + rng.uniform(-0.05, 0.05)
+        lr.last_goal_tcp = None
         r = lr.replan(running, t_obs, T_goal, path[-1], seed=seed * 1000 + n)
         total.append(r.total_s * 1e3)
         plan.append(r.plan_s * 1e3)
         fallbacks += int(r.fallback) + int("timing_fallback" in r.info)
+        searches = r.info.get("searches", [])
+        ball_searches += int(bool(searches) and searches[0] != "skipped: straight segment free")
+        deformed += int("deformed running tail" in r.info.get("rrtstar", ""))
         if r.success:
             ok += 1
             _, v_run, _ = running.evaluate(r.t_start)
@@ -169,8 +178,9 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.3, observe
         else:
             reasons.append(r.reason)
     feasible = trials - infeasible
-    return {"trials": trials, "seed": seed, "feasible_goals": feasible,
+    return {"trials": trials, "seed": seed, "demos": demos, "feasible_goals": feasible,
             "ms_p50": _pct(total, 50), "ms_p99": _pct(total, 99), "plan_ms_p50": _pct(plan, 50),
             "plan_ms_p99": _pct(plan, 99), "success_rate": ok / feasible if feasible else float("nan"),
             "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
+            "ball_searches": ball_searches, "deformed_tails": deformed,
             "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
