@@ -1,0 +1,296 @@
+"""Local replanning of the running path's tail (paper IV.D, Fig. 5).
+
+When the hole estimate first arrives (the robot at x_observ, sim time t_observ), the new final goal (a TCP pose) is
+turned into a joint goal x_goal_final by IK seeded with the old goal. x_start_loc is the running trajectory's state
+``lookahead_s`` later (the robot keeps following the global path meanwhile, the dotted line of Fig. 5). The search
+is restricted to the ball of centre O = (x_start_loc + x_goal_final) / 2 and radius
+r = ||x_start_loc - x_goal_final|| (joint space, or the weighted joint metric if weights are given) minus the
+obstacles: the bounds are the ball's box and the validity test rejects every state outside the ball before any
+collision check. First a quick RRT-Connect inside the ball checks that start and goal connect there; if not, the
+ball is widened (``widen_factor``, ``widen_steps`` times) and then the global planner takes over (a fallback,
+counted). Then RRT* runs in the ball (skipped when the connection found is the straight segment: in the ball's
+Euclidean metric nothing is shorter). The tail is re-checked at fine resolution, time-parameterised from the
+running velocity at x_start_loc and spliced there: position and velocity continuous (the sim's preemption).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from ompl import util as ou
+
+from nodes.planning.plan import JointSpaceProblem, PlannerParams, plan_between
+from nodes.planning.scene import PlanningScene
+from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
+from schemas.geometry import inv_T
+from sim.motion import HermiteTrajectory
+
+
+@dataclass(frozen=True)
+class LocalParams:
+    """lookahead_s: x_start_loc is this far [s] ahead of x_observ on the running trajectory (longer than the
+    replanning takes). widen_factor / widen_steps: ball widening when start and goal do not connect in it.
+    connect_checks: collision-check budget of the connectivity test; rrtstar: the local RRT* settings (joint
+    space: unit weights). fallback: use the global planner when the (widened) ball does not connect.
+    replan_threshold: replan again when the goal TCP moves more than this [m]. ik_tolerance: accepted IK position
+    error [m]. verify_resolution: fine re-check step [m] of arm motion (see `PlanningScene.densify`).
+    splice_knot_spacings: spline knot spacings [rad] tried for the tail timed from the running velocity (coarse, so the
+    turn from the running direction is gentle; the result is re-checked). recheck_replans: when no tail passes the
+    re-check, search again this many times with 4x finer motion checks. deformed_tail: when the searched path
+    cannot be executed from the running velocity, try the running tail bent smoothly onto the new goal (tangent at
+    x_start_loc, inside the ball, re-checked) before searching again."""
+
+    lookahead_s: float = 0.1
+    widen_factor: float = 1.5
+    widen_steps: int = 2
+    connect_checks: int = 200
+    rrtstar: PlannerParams = PlannerParams(planner="rrtstar", check_budget=150, time_budget_s=0.05, range=0.0,
+                                           goal_bias=0.3, resolution=0.02, weights=(1.0,) * 6,
+                                           simplify=True, simplify_steps=10, stop_ratio=0.001)
+    fallback: PlannerParams = PlannerParams(planner="rrtconnect", check_budget=3000, time_budget_s=0.5)
+    fallback_enabled: bool = True
+    replan_threshold: float = 0.002
+    ik_tolerance: float = 1e-4
+    verify_resolution: float = 0.005
+    splice_knot_spacings: tuple[float, ...] = (0.3, 1.0, 0.1, 0.03)
+    recheck_replans: int = 1
+    deformed_tail: bool = True
+
+
+@dataclass
+class LocalResult:
+    """success / reason; t_start [s] (sim time of x_start_loc), q_start_loc, q_goal (6,) [rad]; ball (centre,
+    radius) [rad]; path (K, 6) from x_start_loc to the goal; tail: its time parameterisation (times relative to
+    t_start); fallback: the global planner was used; plan_s: wall time of IK + connectivity + RRT* + re-check,
+    total_s: plus the time parameterisation [s] (figures only); info: counts (checks, widenings, samples outside
+    the ball, collision checks outside the ball)."""
+
+    success: bool
+    reason: str = ""
+    t_start: float = 0.0
+    q_start_loc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    v_start_loc: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    q_goal: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    ball: tuple = (None, 0.0)
+    path: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    tail: TimedPath | None = None
+    fallback: bool = False
+    plan_s: float = 0.0
+    total_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def goal_from_hole(T_base_hole_old: np.ndarray, T_base_hole_new: np.ndarray, T_base_tcp_goal_old: np.ndarray,
+                   symmetric: bool = True) -> np.ndarray:
+    """The new TCP goal: the old goal moved rigidly with the hole (``T_new @ inv(T_old) @ T_goal_old``); with
+    ``symmetric`` (a round sample in a round hole: the turn about the hole axis does not matter) only translated
+    by the hole's displacement, keeping the old goal's orientation."""
+    if not symmetric:
+        return T_base_hole_new @ inv_T(T_base_hole_old) @ T_base_tcp_goal_old
+    T = np.array(T_base_tcp_goal_old, dtype=float)
+    T[:3, 3] += T_base_hole_new[:3, 3] - T_base_hole_old[:3, 3]
+    return T
+
+
+class LocalReplanner:
+    """Fig. 5 on a `PlanningScene` (its attachment: what the robot holds on the tail)."""
+
+    def __init__(self, scene: PlanningScene, params: LocalParams = LocalParams(),
+                 timing: TimingParams = TimingParams(velocity_scale=1.0, acceleration_scale=1.0,
+                                                     gridpoints_per_rad=30.0, min_gridpoints=20)):
+        self.scene, self.params, self.timing = scene, params, timing
+        self.last_goal_tcp: np.ndarray | None = None
+        self.verify_checks = 0  # collision checks of the fine re-checks (all calls)
+
+    def needs_replan(self, T_goal_tcp: np.ndarray) -> bool:
+        """True for the first goal and whenever the goal TCP moved more than ``replan_threshold`` since the last
+        successful replan."""
+        if self.last_goal_tcp is None:
+            return True
+        return float(np.linalg.norm(T_goal_tcp[:3, 3] - self.last_goal_tcp[:3, 3])) > self.params.replan_threshold
+
+    def replan(self, running: HermiteTrajectory, t_observ: float, T_goal_tcp: np.ndarray, q_goal_old: np.ndarray,
+               seed: int = 0) -> LocalResult:
+        """Replan the tail of ``running`` (absolute sim times [s]) towards ``T_goal_tcp`` (4x4, base frame)."""
+        w0 = time.perf_counter()
+        p, sc = self.params, self.scene
+        t_loc = min(float(t_observ) + p.lookahead_s, float(running.t[-1]))
+        q_loc, v_loc, _ = running.evaluate(t_loc)
+        res = LocalResult(False, t_start=t_loc, q_start_loc=q_loc, v_start_loc=v_loc)
+        ik = sc.kin.ik(T_goal_tcp, q_goal_old)
+        if not ik.success or ik.position_error > p.ik_tolerance:
+            res.reason = (f"goal pose unreachable: IK from the old goal ends {ik.position_error * 1e3:.2f} mm / "
+                          f"{np.degrees(ik.rotation_error):.2f} deg away")
+            return self._done(res, w0)
+        q_goal = ik.q
+        res.q_goal = q_goal
+        if not sc.valid(q_goal):
+            res.reason = sc.describe_invalid(q_goal, "goal state invalid")
+            return self._done(res, w0)
+        info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "", "replans": 0, "searches": [],
+                "balls": []}
+        rp = p.rrtstar
+        why = ""
+        for attempt in range(p.recheck_replans + 1):
+            path = self._ball_plan(q_loc, q_goal, seed + attempt, res, info, rp)
+            if path is None:
+                res.info = info
+                return self._done(res, w0)
+            if attempt == 0:
+                res.plan_s = time.perf_counter() - w0
+            tail, why = self._time_and_check(path, v_loc)
+            if tail is not None:
+                res.path, res.tail = path, tail
+                break
+            if attempt == 0 and p.deformed_tail:
+                bent = deformed_tail(running, t_loc, q_goal)
+                c, r = res.ball
+                if np.all(np.linalg.norm(bent - c, axis=1) <= r * (1 + 1e-9)):
+                    tail, why_b = self._time_and_check(bent, v_loc, (0.1, 0.3))
+                    if tail is not None:
+                        res.path, res.tail = bent, tail
+                        info["rrtstar"] += "; its path not executable at speed: the deformed running tail used"
+                        break
+                    why += f"; deformed tail: {why_b}"
+            info["replans"] += 1
+            rp = dataclasses.replace(rp, resolution=rp.resolution / 4)  # finer motion checks, then again
+        if res.tail is None:
+            # no checked speed profile from the running velocity along a new path (it cannot stop in time,
+            # turns too sharply at speed, or the spline leaves the checked corridor): follow the running
+            # trajectory to its end, then go to the new goal from rest
+            info["timing_fallback"] = why
+            keep = running.t > t_loc + 1e-9
+            old = TimedPath(np.concatenate([[0.0], running.t[keep] - t_loc]), np.vstack([q_loc, running.p[keep]]),
+                            np.vstack([v_loc, running.v[keep]]))
+            path2 = self._ball_plan(running.p[-1], q_goal, seed + 99, res, info, dataclasses.replace(
+                p.rrtstar, resolution=p.rrtstar.resolution / 4))
+            last, why2 = (None, "no path from the old goal") if path2 is None else self._time_and_check(path2, None)
+            if last is None:
+                res.reason = f"no checked tail: {why}; from the old goal: {why2}"
+                res.info = info
+                return self._done(res, w0)
+            res.tail = concatenate([old, last])
+            res.path = np.vstack([old.positions, path2[1:]])
+        res.success = True
+        res.info = info
+        self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
+        return self._done(res, w0)
+
+    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None,
+                        spacings: tuple[float, ...] | None = None) -> tuple[TimedPath | None, str]:
+        """The first of the spline spacings whose time parameterisation (from ``v_start``) passes the fine
+        re-check, or (None, why not)."""
+        p, sc = self.params, self.scene
+        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
+        why = ""
+        if spacings is None:
+            spacings = p.splice_knot_spacings if v_start is not None else (self.timing.knot_spacing,)
+        for spacing in spacings:
+            # a coarse spline (few knots) turns gently from the running direction onto the new path; a fine one
+            # stays closer to the checked polyline
+            try:
+                tail = time_parameterize(path, vmax, amax, dataclasses.replace(self.timing, knot_spacing=spacing),
+                                         v_start=v_start)
+            except ValueError as exc:
+                why = f"time parameterisation: {exc}"
+                continue
+            c0 = sc.checks
+            ok, why_c = sc.check_path(tail.positions, p.verify_resolution)
+            self.verify_checks += sc.checks - c0
+            if ok:
+                return tail, ""
+            why = f"time-parameterised tail failed the fine re-check: {why_c}"
+        return None, why
+
+    def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult, info: dict,
+                   rp: PlannerParams) -> np.ndarray | None:
+        """Fig. 5's search from q_loc to q_goal with the RRT* settings ``rp``: the path or None (then
+        res.reason says why); sets res.ball and res.fallback, counts into ``info``."""
+        p, sc = self.params, self.scene
+        ou.RNG.setSeed(int(seed) + 1)
+        w = np.asarray(rp.weights if rp.weights is not None else np.ones(6), dtype=float)
+        centre = (q_loc + q_goal) / 2
+        r = float(np.linalg.norm((q_loc - q_goal) * w))
+        info["rrtstar"] = "run"
+        if r < 1e-9:
+            return np.vstack([q_loc, q_goal])
+        path = None
+        for step in range(p.widen_steps + 1):
+            ball = (centre, r * p.widen_factor ** step)
+            if res.ball[0] is None:
+                res.ball = ball
+            info["balls"].append((ball[0].copy(), float(ball[1])))
+            prob = JointSpaceProblem(sc, q_loc, q_goal, dataclasses.replace(rp, planner="rrtconnect"), ball=ball)
+            c0 = sc.checks
+            straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))  # exact (no clearance)
+            info["checks"] += sc.checks - c0
+            if straight:  # start and goal connect by the straight segment: the optimum of the ball's metric
+                info["rrtstar"] = "skipped: straight segment free"
+                info["searches"].append(info["rrtstar"])
+                path = np.vstack([q_loc, q_goal])
+                break
+            con = prob.solve(check_budget=p.connect_checks, simplify=True)
+            info["checks"] += con.checks
+            info["outside_ball"] += prob.outside_ball
+            if not con.success:
+                info["widenings"] += 1
+                info["searches"].append("no connection in the ball")
+                continue
+            star = JointSpaceProblem(sc, q_loc, q_goal, rp, ball=ball)
+            sres = star.solve()
+            info["checks"] += sres.checks
+            info["outside_ball"] += star.outside_ball
+            path = con.path
+            if not sres.success:
+                info["rrtstar"] = f"no path in budget ({sres.reason}); RRT-Connect path used"
+            elif sres.joint_length <= con.joint_length:
+                path = sres.path
+            else:
+                info["rrtstar"] = "the shortcut RRT-Connect path is shorter; used"
+            info["searches"].append(info["rrtstar"])
+            break
+        if path is None:
+            if not p.fallback_enabled:
+                res.reason = f"start and goal do not connect in the ball (widened {p.widen_steps} times)"
+                return None
+            res.fallback = True
+            info["searches"].append("global fallback")
+            g = plan_between(sc, q_loc, q_goal, p.fallback, seed=seed, verify=False)
+            info["checks"] += g.checks
+            if not g.success:
+                res.reason = f"fallback global planner: {g.reason}"
+                return None
+            path = g.path
+        return path
+
+    def _done(self, res: LocalResult, w0: float) -> LocalResult:
+        res.total_s = time.perf_counter() - w0
+        if not res.plan_s:
+            res.plan_s = res.total_s
+        return res
+
+
+def deformed_tail(running: HermiteTrajectory, t_start: float, q_goal: np.ndarray) -> np.ndarray:
+    """The running trajectory's knots after ``t_start`` (from its state there), shifted by
+    ``a(u) * (q_goal - old goal)`` with the smoothstep ``a(u) = 3u^2 - 2u^3`` of the normalised arc length ``u``:
+    the same start and start direction, ending at ``q_goal``."""
+    q0, _, _ = running.evaluate(t_start)
+    P = np.vstack([q0, running.p[running.t > t_start + 1e-9]])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    u = s / s[-1] if s[-1] > 0 else np.ones(len(s))
+    a = 3 * u**2 - 2 * u**3
+    out = P + a[:, None] * (np.asarray(q_goal) - P[-1])
+    out[0], out[-1] = q0, q_goal
+    return out
+
+
+def splice(running: HermiteTrajectory, res: LocalResult) -> HermiteTrajectory:
+    """The running trajectory up to ``res.t_start`` followed by the new tail, as the sim's preemption builds it."""
+    keep = running.t < res.t_start - 1e-12
+    tail = res.tail
+    return HermiteTrajectory(np.concatenate([running.t[keep], tail.times + res.t_start]),
+                             np.vstack([running.p[keep], tail.positions]),
+                             np.vstack([running.v[keep], tail.velocities]))
