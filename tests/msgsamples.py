@@ -11,6 +11,7 @@ import schemas
 from schemas.core import legacy_versions
 
 CHOICES = {"frame": "tool", "action": "position", "direction": "in"}
+SIZES = {"start": 6, "goal": 6}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
 
 
 def all_types() -> list[type]:
@@ -39,7 +40,7 @@ def _value(spec, name, rng, k):
     if kind == "msg":
         return sample(extra, rng, k)
     if kind == "arr":
-        shape = tuple(k if (s is None or type(s) is not int) else s for s in extra.shape)
+        shape = tuple(SIZES.get(name, k) if (s is None or type(s) is not int) else s for s in extra.shape)
         dt = np.dtype(extra.dtype)
         if dt.kind == "f":
             a = rng.uniform(0.0, 1.0, shape).astype(dt)

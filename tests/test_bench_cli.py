@@ -27,7 +27,7 @@ def test_every_registered_benchmark_resolves_to_a_function():
     from pbd.contract import benches, import_node_packages
 
     import_node_packages()
-    assert {"sim", "camera", "recorder", "hole", "track"} <= set(benches())
+    assert {"sim", "camera", "recorder", "hole", "track", "plan", "replan"} <= set(benches())
     for name in benches():
         assert callable(bench.resolve(name)), name
     with pytest.raises(ValueError, match="no benchmark 'nope'"):
