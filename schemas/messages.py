@@ -14,7 +14,7 @@ import dataclasses as _dc
 
 import numpy as np
 
-from .core import F32, F64, U16, message
+from .core import F32, F64, U8, U16, message
 
 _QTOL = 1e-3
 
@@ -254,14 +254,17 @@ class PointCloud:
     points: F32(None, 3) = _dc.field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
-@message("pbd.GloveImu", 1)
+@message("pbd.GloveImu", 2)
 class GloveImu:
     """Orientation of each glove IMU (Cobra: 16 hand IMUs + forearm + upper arm)
-    as quaternions (k, 4) wxyz in the glove's inertial frame, with names."""
+    as quaternions (k, 4) wxyz in the glove's inertial frame, with names.
+    v2: ``valid`` (k,) per sensor, nonzero = a fresh reading, 0 = a dropout (the
+    orientation is the last good one, held); None = all valid."""
 
     header: Header = _h()
     sensor_names: list[str] = _dc.field(default_factory=list)
     orientations: F64("k", 4) = _arr(0, 4)
+    valid: U8("k") | None = None
 
     def __validate__(self):
         if len(self.sensor_names) != len(self.orientations):
@@ -269,15 +272,18 @@ class GloveImu:
         return _unit_quats(self.orientations)
 
 
-@message("pbd.TrackerFrame", 1)
+@message("pbd.TrackerFrame", 2)
 class TrackerFrame:
     """One frame of the magnetic tracker (Liberty): pose of each sensor in the
-    transmitter frame ``header.frame_id``; positions (k,3) m, orientations wxyz."""
+    transmitter frame ``header.frame_id``; positions (k,3) m, orientations wxyz.
+    v2: ``valid`` (k,) per sensor, nonzero = a fresh measurement, 0 = a dropout
+    (the pose is the last good one, held); None = all valid."""
 
     header: Header = _h()
     sensor_names: list[str] = _dc.field(default_factory=list)
     positions: F64("k", 3) = _arr(0, 3)
     orientations: F64("k", 4) = _arr(0, 4)
+    valid: U8("k") | None = None
 
     def __validate__(self):
         if len(self.sensor_names) != len(self.positions):
@@ -296,6 +302,75 @@ class HandJoints:
     def __validate__(self):
         if len(self.name) != len(self.position):
             return "name and position differ in length"
+
+
+DEMONSTRATION_METHODS = ("kinesthetic", "teleoperation", "pendant")
+
+
+@message("pbd.GripperEvent", 1)
+class GripperEvent:
+    """A gripper command of a demonstration: ``time_s`` (s, relative to the
+    demonstration's first sample), ``action`` "open" | "close", and the
+    commanded ``opening`` (m)."""
+
+    time_s: float = 0.0
+    action: str = "close"
+    opening: float = 0.0
+
+    def __validate__(self):
+        if self.action not in ("open", "close"):
+            return f"action must be open or close, got {self.action!r}"
+
+
+@message("pbd.Demonstration", 1)
+class Demonstration:
+    """One demonstration of the peg-in-hole task, whatever the method.
+
+    ``method`` kinesthetic | teleoperation | pendant, ``subject`` who taught.
+    The path: ``times`` (m,) s from the first sample, strictly increasing;
+    ``positions`` (m, n) rad the arm joints ``joint_names``; ``tcp_positions``
+    (m, 3) m and ``tcp_orientations`` (m, 4) wxyz the TCP in ``header.frame_id``
+    (base); ``object_positions`` (m, 3) m the held object's centre (the TCP path
+    plus the grasp offset while held, the object's resting place otherwise).
+    ``gripper_events`` in time order. ``grasp_pose`` the TCP at the grasp,
+    ``release_pose`` the TCP at the release, ``target_pose`` the object at the
+    release (the demonstrated target, T_base_target of Algorithm 1).
+    ``grasp_time_s`` / ``release_time_s`` (s, relative), ``teach_time_s`` their
+    difference (Table I), ``object_path_length`` (m) the object's path from
+    grasp to release; ``object`` the object's name, ``target`` the hole's."""
+
+    header: Header = _h()
+    method: str = "kinesthetic"
+    subject: str = ""
+    joint_names: list[str] = _dc.field(default_factory=list)
+    times: F64("m") = _arr(0)
+    positions: F64("m", "n") = _arr(0, 0)
+    tcp_positions: F64("m", 3) = _arr(0, 3)
+    tcp_orientations: F64("m", 4) = _arr(0, 4)
+    object_positions: F64("m", 3) = _arr(0, 3)
+    gripper_events: list[GripperEvent] = _dc.field(default_factory=list)
+    grasp_pose: Pose = _dc.field(default_factory=Pose)
+    release_pose: Pose = _dc.field(default_factory=Pose)
+    target_pose: Pose = _dc.field(default_factory=Pose)
+    grasp_time_s: float = 0.0
+    release_time_s: float = 0.0
+    teach_time_s: float = 0.0
+    object_path_length: float = 0.0
+    object: str = ""
+    target: str = ""
+
+    def __validate__(self):
+        if self.method not in DEMONSTRATION_METHODS:
+            return f"method must be one of {DEMONSTRATION_METHODS}, got {self.method!r}"
+        if self.positions.shape[1] != len(self.joint_names):
+            return f"positions has {self.positions.shape[1]} columns but {len(self.joint_names)} joint_names"
+        if len(self.times) > 1 and not np.all(np.diff(self.times) > 0):
+            return "times must be strictly increasing"
+        if self.release_time_s < self.grasp_time_s:
+            return "release_time_s must not precede grasp_time_s"
+        if any(b.time_s < a.time_s for a, b in zip(self.gripper_events, self.gripper_events[1:])):
+            return "gripper_events must be in time order"
+        return _unit_quats(self.tcp_orientations, "tcp_orientations")
 
 
 @message("pbd.Path", 1)

@@ -35,7 +35,7 @@ def _value(kind, extra, dims, rng, name):
     if kind == "bool":
         return True
     if kind == "str":
-        return {"action": "close", "frame": "tool"}.get(name, "text")
+        return {"action": "close", "frame": "tool", "method": "teleoperation"}.get(name, "text")
     if kind == "bytes":
         return b"\x00\x01"
     if kind == "msg":
@@ -53,7 +53,7 @@ def _value(kind, extra, dims, rng, name):
             shape = (4, dims["n"])
         a = rng.uniform(0.1, 1.0, shape).astype(extra.dtype) if np.dtype(extra.dtype).kind == "f" \
             else rng.integers(0, 1000, shape).astype(extra.dtype)
-        if shape[-1:] == (4,) and name in ("orientation", "orientations"):
+        if shape[-1:] == (4,) and name.endswith(("orientation", "orientations")):
             a = a / np.linalg.norm(a, axis=-1, keepdims=True)
         if name == "times":
             a = np.cumsum(a)

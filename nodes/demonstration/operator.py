@@ -1,0 +1,314 @@
+"""Synthetic operators who demonstrate the peg-in-hole task as people do, not as a planner would.
+
+An `OperatorModel` (a `Subject` with its habits, a teaching method and a seed) turns the task geometry of a cell
+(`TaskGeometry`: where the sample stands, which hole it goes to) into the *intended* tool path over time
+(`IntendedPath`): minimum-jerk reaches between via points with a sideways detour and an overshoot that is then
+corrected, hesitations (pauses with only tremor), corrective sub-movements of shrinking size near the goal (more of
+them in teleoperation, where the safety distance spoils the view), and physiological tremor (8-12 Hz, sub-mm). The
+path is the TCP's (base frame, tool pointing down, with small yaw wobble) and carries the gripper events (close at
+the grasp, open at the release). For the pendant the operator instead produces jog steps, one Cartesian axis at a
+time (`pendant_jogs`).
+
+Time is relative to the start of the demonstration [s]; every draw comes from ``numpy.random.default_rng(seed)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.kinematics import make_T, rot_z
+
+R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool pointing down; TCP y (closing axis) along base -y at zero yaw
+METHODS = ("kinesthetic", "teleoperation", "pendant")
+
+
+@dataclass(frozen=True)
+class Subject:
+    """One operator's habits.
+
+    name; speed: how fast they move (1 = typical; reach durations scale with 1/speed) [1];
+    detour: sideways detour of a long reach, as a fraction of its length [1]; overshoot: overshoot past a via
+    point as a fraction of the reach [1]; tremor: physiological tremor amplitude (RMS per axis) [m];
+    tremor_hz: its peak frequency [Hz]; hesitation: mean pause before a fine move [s]; corrections: mean number
+    of corrective sub-movements at the goal in kinesthetic teaching [1]; precision: the std of the first
+    placement error at the goal [m]; reaction: pendant button reaction time [s].
+    """
+
+    name: str
+    speed: float = 1.0
+    detour: float = 0.08
+    overshoot: float = 0.04
+    tremor: float = 0.0003
+    tremor_hz: float = 10.0
+    hesitation: float = 0.8
+    corrections: float = 3.0
+    precision: float = 0.004
+    reaction: float = 0.35
+
+
+SUBJECTS = (
+    Subject("s1_steady", speed=1.0, detour=0.06, overshoot=0.03, tremor=0.00025, tremor_hz=9.0, hesitation=0.6,
+            corrections=3.0, precision=0.003, reaction=0.30),
+    Subject("s2_fast", speed=1.35, detour=0.10, overshoot=0.07, tremor=0.00035, tremor_hz=11.0, hesitation=0.4,
+            corrections=4.0, precision=0.005, reaction=0.25),
+    Subject("s3_cautious", speed=0.75, detour=0.05, overshoot=0.02, tremor=0.0002, tremor_hz=8.5, hesitation=1.3,
+            corrections=3.0, precision=0.002, reaction=0.45),
+    Subject("s4_shaky", speed=1.0, detour=0.09, overshoot=0.05, tremor=0.0006, tremor_hz=10.5, hesitation=0.9,
+            corrections=4.0, precision=0.005, reaction=0.35),
+    Subject("s5_wanderer", speed=0.9, detour=0.16, overshoot=0.05, tremor=0.0003, tremor_hz=9.5, hesitation=0.8,
+            corrections=3.5, precision=0.004, reaction=0.40),
+)
+
+# how the method changes the habits: reach duration, detours, corrections, hesitation, first-placement error
+_METHOD_FACTORS = {
+    "kinesthetic": dict(duration=1.0, detour=1.0, corrections=1.0, hesitation=1.0, precision=1.0),
+    "teleoperation": dict(duration=1.7, detour=1.35, corrections=2.6, hesitation=2.2, precision=2.0),
+    "pendant": dict(duration=1.0, detour=0.0, corrections=1.0, hesitation=1.0, precision=1.0),
+}
+
+
+@dataclass(frozen=True)
+class TaskGeometry:
+    """The task in the base frame [m]: TCP start, grasp TCP pose (T_base_tcp at the grasp), release TCP pose
+    (sample in the hole, its bottom ``release_height`` above the platen), transport height of the TCP, the sample
+    and hole names, and T_tcp_sample at the grasp (ideal, on the tool axis)."""
+
+    T_start: np.ndarray
+    T_grasp: np.ndarray
+    T_release: np.ndarray
+    transport_z: float
+    sample: str
+    hole: str
+    hole_T: np.ndarray
+    sample_height: float
+
+    @staticmethod
+    def from_cell(cell, sample: int = 4, hole: int | None = None, release_height: float = 0.004,
+                  clearance: float = 0.035) -> "TaskGeometry":
+        """Task of ``cell``: tray sample ``sample`` into hole ``hole`` (default: the hole nearest the robot, the
+        one an operator reaches first); the transport height keeps the sample's bottom ``clearance`` [m] above the
+        machine's splash guard."""
+        from sim.kinematics import Kinematics
+
+        kin = Kinematics(cell)
+        T_start = kin.T_base_tcp(np.array(cell.params.robot.home_q))
+        h = float(cell.sample_heights[sample])
+        xy = cell.sample_xy[sample]
+        plate = cell.params.tray.plate_size[2]
+        z_grasp = plate + h - min(0.012, h - 0.0165)  # pads' centre 12 mm below the top (as the sim's grasp test)
+        below = z_grasp - plate  # TCP above the sample's bottom
+        holes = cell.hole_poses()
+        if hole is None:
+            hole = int(np.argmin(np.linalg.norm(holes[:, :2, 3], axis=1)))
+        H = holes[hole]
+        z_release = cell.platen_top_z + release_height + below
+        guard_top = cell.disk_top_z + cell.params.machine.guard_height_above_disk
+        transport_z = guard_top + clearance + below
+        # yaw the closing axis tangentially to the disk (fingers clear of the neighbouring holes' rims)
+        return TaskGeometry(T_start=T_start, T_grasp=make_T(R_DOWN, (xy[0], xy[1], z_grasp)),
+                            T_release=make_T(R_DOWN, H[:3, 3] + np.array([0, 0, z_release - H[2, 3]])),
+                            transport_z=float(transport_z), sample=cell.sample_body_names[sample],
+                            hole=cell.hole_site_names[hole], hole_T=H, sample_height=h)
+
+
+@dataclass
+class IntendedPath:
+    """What the operator means to do: times t (m,) [s], TCP positions p (m, 3) [m] and yaw (m,) [rad] about the
+    downward tool axis (T_base_tcp = make_T(R_DOWN @ rot_z(yaw), p)), gripper events [(time s, "open"|"close")],
+    and the grasp and release times [s]."""
+
+    t: np.ndarray
+    p: np.ndarray
+    yaw: np.ndarray
+    events: list
+    t_grasp: float
+    t_release: float
+
+    def T(self, i: int) -> np.ndarray:
+        """T_base_tcp at sample ``i``."""
+        return make_T(R_DOWN @ rot_z(float(self.yaw[i])), self.p[i])
+
+    def at(self, time: float) -> tuple[np.ndarray, float]:
+        """(position (3,), yaw) interpolated at ``time`` [s] (clamped)."""
+        p = np.array([np.interp(time, self.t, self.p[:, k]) for k in range(3)])
+        return p, float(np.interp(time, self.t, self.yaw))
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 on s in [0, 1]."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+class OperatorModel:
+    """A subject teaching with ``method`` ("kinesthetic" | "teleoperation" | "pendant"), seeded.
+
+    rate: sampling rate of the intended path [Hz] (the tracker's 240 Hz)."""
+
+    def __init__(self, subject: Subject, method: str, seed: int = 0, rate: float = 240.0):
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if not rate > 0:
+            raise ValueError(f"rate must be > 0 Hz, got {rate}")
+        self.subject, self.method, self.rate = subject, method, float(rate)
+        self.f = _METHOD_FACTORS[method]
+        self.rng = np.random.default_rng(seed)
+
+    # ------------------------------------------------------------------ pieces of movement
+    def _reach_time(self, dist: float) -> float:
+        """Fitts-like duration [s] of a reach over ``dist`` [m]."""
+        base = 0.45 + 1.6 * np.log2(1.0 + dist / 0.02) * 0.42
+        return float(base * self.f["duration"] / self.subject.speed * self.rng.uniform(0.85, 1.15))
+
+    def _segment(self, p0, p1, duration, detour: float, overshoot: float):
+        """Positions of a reach p0 -> p1 over ``duration`` [s]: min-jerk along the line, a sideways (horizontal,
+        else vertical) bump of ``detour`` x length, overshooting by ``overshoot`` x length and returning."""
+        n = max(2, int(round(duration * self.rate)))
+        s = np.arange(1, n + 1) / n
+        d = p1 - p0
+        L = float(np.linalg.norm(d))
+        if L < 1e-9:
+            return np.repeat(p1[None], n, axis=0)
+        u = d / L
+        side = np.cross(u, [0.0, 0.0, 1.0])
+        if np.linalg.norm(side) < 0.3:
+            side = np.cross(u, [1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        b = min_jerk(s)
+        # overshoot: the profile goes to 1 + o and back (o decays in the last quarter)
+        o = overshoot * np.exp(-((s - 0.8) / 0.12) ** 2) * (s > 0.5)
+        bump = detour * L * np.sin(np.pi * b) * self.rng.choice([-1.0, 1.0])
+        return p0 + np.outer(b + o, d) + np.outer(bump, side)
+
+    def _tremor(self, n: int) -> np.ndarray:
+        """(n, 3) physiological tremor: two narrow-band components around ``tremor_hz`` per axis, RMS ``tremor``."""
+        t = np.arange(n) / self.rate
+        out = np.zeros((n, 3))
+        for _ in range(2):
+            f = self.subject.tremor_hz * self.rng.uniform(0.92, 1.08, 3)
+            ph = self.rng.uniform(0, 2 * np.pi, 3)
+            out += np.sin(2 * np.pi * t[:, None] * f + ph)
+        return out * self.subject.tremor  # sum of two unit sines has RMS 1
+
+    def _pause(self, p, mean: float):
+        n = max(1, int(round(self.rng.gamma(2.0, mean / 2.0) * self.rate)))
+        return np.repeat(np.asarray(p, float)[None], n, axis=0)
+
+    # ------------------------------------------------------------------ the demonstration
+    def intended_path(self, task: TaskGeometry) -> IntendedPath:
+        """The intended TCP path of the whole demonstration: start -> above the sample -> down -> grasp -> lift ->
+        transport -> above the hole -> fine alignment (corrective sub-movements, hesitations) -> insertion ->
+        release -> retreat."""
+        if self.method == "pendant":
+            raise ValueError("the pendant operator jogs: use pendant_jogs")
+        sj, f, rng = self.subject, self.f, self.rng
+        hes = sj.hesitation * f["hesitation"]
+        g, r = task.T_grasp[:3, 3], task.T_release[:3, 3]
+        above_g = np.array([g[0], g[1], task.transport_z])
+        above_h = np.array([r[0], r[1], task.transport_z])
+        pre_h = np.array([r[0], r[1], r[2] + 0.035])
+        parts = [task.T_start[:3, 3][None]]
+        cur = parts[0][-1]
+        events, marks = [], {}
+
+        def reach(p1, detour=0.0, overshoot=0.0, dur=None):
+            nonlocal cur
+            p1 = np.asarray(p1, float)
+            seg = self._segment(cur, p1, dur or self._reach_time(float(np.linalg.norm(p1 - cur))), detour, overshoot)
+            parts.append(seg)
+            cur = seg[-1]
+
+        def pause(mean):
+            parts.append(self._pause(cur, mean))
+
+        def fine(goal, err0):
+            """corrective sub-movements towards ``goal``, each leaving a smaller error, with hesitations."""
+            k = 1 + rng.poisson(max(sj.corrections * f["corrections"] - 1.0, 0.0))
+            for i in range(k):
+                e = rng.normal(0, err0 * 0.55**i, 3) * np.array([1.0, 1.0, 0.4])
+                pause(hes * 0.6)
+                reach(goal + e, dur=self._reach_time(float(np.linalg.norm(goal + e - cur))) * 0.6)
+            pause(hes * 0.5)
+            reach(goal, dur=0.5 * self.f["duration"] / sj.speed)  # the last, small, settling adjustment
+
+        def now():
+            return (sum(len(x) for x in parts) - 1) / self.rate
+
+        reach(above_g + rng.normal(0, 0.01, 3), detour=sj.detour * f["detour"] * 0.5, overshoot=sj.overshoot)
+        pause(hes * 0.4)
+        reach(g + np.array([0, 0, 0.01]))
+        fine(g, sj.precision * f["precision"] * 0.4)
+        pause(0.3)
+        marks["grasp"] = now()
+        events.append((now(), "close"))
+        pause(0.9)  # the gripper closes
+        reach(above_g + np.array([0, 0, 0.01]) + rng.normal(0, 0.01, 3))
+        reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"], overshoot=sj.overshoot)
+        pause(hes)
+        reach(pre_h + rng.normal(0, sj.precision * f["precision"], 3))
+        fine(pre_h, sj.precision * f["precision"])
+        pause(hes * 0.5)
+        reach(r + np.array([0, 0, 0.004]), dur=1.6 * f["duration"] / sj.speed)
+        fine(r, sj.precision * f["precision"] * 0.25)
+        pause(0.3)
+        marks["release"] = now()
+        events.append((now(), "open"))
+        pause(0.8)
+        reach(pre_h + np.array([0, 0, 0.04]))
+        pause(0.3)
+        p = np.concatenate(parts)
+        p = p + self._tremor(len(p))
+        t = np.arange(len(p)) / self.rate
+        yaw = np.cumsum(rng.normal(0, 0.002, len(p)))
+        yaw = 0.03 * np.tanh((yaw - np.linspace(0, yaw[-1], len(p))) / 0.03)  # bounded wobble (< 2 deg)
+        return IntendedPath(t=t, p=p, yaw=yaw, events=events, t_grasp=marks["grasp"], t_release=marks["release"])
+
+    # ------------------------------------------------------------------ pendant
+    def pendant_jogs(self, task: TaskGeometry, speeds=(0.25, 0.05, 0.01), steps=(0.01, 0.001, 0.0001)):
+        """The pendant operator's plan: a list of ``(t_press [s], axis 0..2, signed speed [m/s], duration [s],
+        kind)`` jog commands in base axes, one axis at a time, plus the gripper events, the grasp and release
+        times: continuous jogs at the fastest pendant speed the remaining distance allows (released after a
+        reaction time, so they over- or undershoot), then incremental steps (``steps`` [m], each at the slow speed)
+        when within 15 mm, with a pause between presses. Returns (jogs, events, t_grasp, t_release); the
+        operator's view of the remaining distance is exact (they look), their timing is not."""
+        sj, rng = self.subject, self.rng
+        g, r = task.T_grasp[:3, 3], task.T_release[:3, 3]
+        start = task.T_start[:3, 3]
+        plan_pts = [np.array([start[0], start[1], task.transport_z]), np.array([g[0], start[1], task.transport_z]),
+                    np.array([g[0], g[1], task.transport_z]), g, "close",
+                    np.array([g[0], g[1], task.transport_z]), np.array([r[0], g[1], task.transport_z]),
+                    np.array([r[0], r[1], task.transport_z]), np.array([r[0], r[1], r[2] + 0.03]), r, "open",
+                    np.array([r[0], r[1], r[2] + 0.06])]
+        jogs, events, marks = [], [], {}
+        t, pos = 0.0, start.copy()
+        for item in plan_pts:
+            if isinstance(item, str):
+                t += sj.hesitation + rng.uniform(0.5, 1.5)  # find the gripper button
+                events.append((t, item))
+                marks["grasp" if item == "close" else "release"] = t
+                t += 1.2
+                continue
+            for axis in np.argsort(-np.abs(item - pos)):  # the largest remaining axis first
+                if abs(item[axis] - pos[axis]) >= 0.0004:
+                    t += 2.0 + sj.hesitation  # switch the pendant to this axis, look where the tool is
+                for _ in range(60):
+                    rem = float(item[axis] - pos[axis])
+                    if abs(rem) < 0.0004:
+                        break
+                    t += sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)  # look, decide, press
+                    if abs(rem) > 0.015:
+                        v = next(v for v in speeds if abs(rem) > v * 0.6 or v == speeds[-1])
+                        v = min(v, 0.25)
+                        hold = abs(rem) / v + rng.normal(0.0, sj.reaction * 0.3)  # released late or early
+                        hold = float(np.clip(hold, 0.05, 1.0))
+                        kind = "continuous"
+                    else:
+                        step = next(s for s in steps if abs(rem) >= s * 0.8 or s == steps[-1])
+                        v, hold, kind = speeds[-1], step / speeds[-1], "step"
+                        hold = float(min(hold, 1.0))
+                    jogs.append((t, int(axis), float(np.sign(rem) * v), hold, kind))
+                    pos[axis] += np.sign(rem) * v * hold
+                    t += hold
+        return jogs, events, marks["grasp"], marks["release"]
