@@ -73,7 +73,9 @@ _METHOD_FACTORS = {
 class TaskGeometry:
     """The task in the base frame [m]: TCP start, grasp TCP pose (T_base_tcp at the grasp), release TCP pose
     (sample in the hole, its bottom ``release_height`` above the platen), transport height of the TCP, the sample
-    and hole names, and T_tcp_sample at the grasp (ideal, on the tool axis)."""
+    and hole names, the hole's pose, the sample's height [m], the tool yaw [rad] at the grasp (the start's) and at
+    the release (T_base_tcp = make_T(R_DOWN @ rot_z(yaw), p)), and the via point [m] outside the splash guard
+    (at transport height) from which the tool descends over the hole without meeting the machine's head."""
 
     T_start: np.ndarray
     T_grasp: np.ndarray
@@ -83,6 +85,9 @@ class TaskGeometry:
     hole: str
     hole_T: np.ndarray
     sample_height: float
+    yaw: float = 0.0
+    yaw_release: float = 0.0
+    via_hole: np.ndarray | None = None
 
     @staticmethod
     def from_cell(cell, sample: int = 4, hole: int | None = None, release_height: float = 0.004,
@@ -100,15 +105,32 @@ class TaskGeometry:
         z_grasp = plate + h - min(0.012, h - 0.0165)  # pads' centre 12 mm below the top (as the sim's grasp test)
         below = z_grasp - plate  # TCP above the sample's bottom
         holes = cell.hole_poses()
-        if hole is None:
-            hole = int(np.argmin(np.linalg.norm(holes[:, :2, 3], axis=1)))
+        mp = cell.params.machine
+        c = np.array(mp.center_xy)
+        if hole is None:  # the hole farthest from the machine head's arm (its footprint on the disk): easiest reach
+            rel = holes[:, :2, 3] - c
+            dx = np.maximum(-mp.head_overhang - rel[:, 0], 0.0)
+            dy = np.maximum(np.abs(rel[:, 1]) - mp.head_arm_width / 2, 0.0)
+            hole = int(np.argmax(np.hypot(dx, dy) - 1e-3 * np.linalg.norm(holes[:, :2, 3] - xy, axis=1)))
         H = holes[hole]
-        z_release = cell.platen_top_z + release_height + below
+        # the sample's bottom release_height above the platen, the pads kept 2 mm above the disk's top face
+        z_release = max(cell.platen_top_z + release_height + below,
+                        cell.disk_top_z + cell.params.gripper.pad_height / 2 + 0.002)
         guard_top = cell.disk_top_z + cell.params.machine.guard_height_above_disk
         transport_z = guard_top + clearance + below
-        # yaw the closing axis tangentially to the disk (fingers clear of the neighbouring holes' rims)
-        return TaskGeometry(T_start=T_start, T_grasp=make_T(R_DOWN, (xy[0], xy[1], z_grasp)),
-                            T_release=make_T(R_DOWN, H[:3, 3] + np.array([0, 0, z_release - H[2, 3]])),
+        # grasp at the start's yaw about the vertical (the samples are round); at the hole the operator turns the
+        # tool so the camera (TCP +x) faces away from the disk centre and the head
+        R0 = T_start[:3, :3]
+        yaw = float(np.arctan2(-R0[1, 0], R0[0, 0]))  # R0 = R_DOWN rot_z(yaw): TCP x = (cos yaw, -sin yaw, 0)
+        u = H[:2, 3] - c
+        yaw_h = float(np.arctan2(-u[1], u[0]))
+        yaw_h = yaw + float(np.angle(np.exp(1j * (yaw_h - yaw))))
+        # come in from outside the splash guard, below the head: transport height until then
+        via = np.array([*(H[:2, 3] + u / np.linalg.norm(u) * (mp.guard_radius + 0.05 - mp.hole_ring_radius)),
+                        transport_z])
+        return TaskGeometry(T_start=T_start, T_grasp=make_T(R_DOWN @ rot_z(yaw), (xy[0], xy[1], z_grasp)),
+                            yaw=yaw, yaw_release=yaw_h, via_hole=via,
+                            T_release=make_T(R_DOWN @ rot_z(yaw_h), H[:3, 3] + np.array([0, 0, z_release - H[2, 3]])),
                             transport_z=float(transport_z), sample=cell.sample_body_names[sample],
                             hole=cell.hole_site_names[hole], hole_T=H, sample_height=h)
 
@@ -207,7 +229,7 @@ class OperatorModel:
         hes = sj.hesitation * f["hesitation"]
         g, r = task.T_grasp[:3, 3], task.T_release[:3, 3]
         above_g = np.array([g[0], g[1], task.transport_z])
-        above_h = np.array([r[0], r[1], task.transport_z])
+        above_h = task.via_hole
         pre_h = np.array([r[0], r[1], r[2] + 0.035])
         parts = [task.T_start[:3, 3][None]]
         cur = parts[0][-1]
@@ -245,7 +267,9 @@ class OperatorModel:
         events.append((now(), "close"))
         pause(0.9)  # the gripper closes
         reach(above_g + np.array([0, 0, 0.01]) + rng.normal(0, 0.01, 3))
+        marks["transport"] = now()
         reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"], overshoot=sj.overshoot)
+        marks["transported"] = now()
         pause(hes)
         reach(pre_h + rng.normal(0, sj.precision * f["precision"], 3))
         fine(pre_h, sj.precision * f["precision"])
@@ -262,53 +286,96 @@ class OperatorModel:
         p = p + self._tremor(len(p))
         t = np.arange(len(p)) / self.rate
         yaw = np.cumsum(rng.normal(0, 0.002, len(p)))
-        yaw = 0.03 * np.tanh((yaw - np.linspace(0, yaw[-1], len(p))) / 0.03)  # bounded wobble (< 2 deg)
+        turn = min_jerk((t - marks["transport"]) / max(marks["transported"] - marks["transport"], 1e-6))
+        yaw = task.yaw + turn * (task.yaw_release - task.yaw) \
+            + 0.03 * np.tanh((yaw - np.linspace(0, yaw[-1], len(p))) / 0.03)  # wobble < 2 deg
         return IntendedPath(t=t, p=p, yaw=yaw, events=events, t_grasp=marks["grasp"], t_release=marks["release"])
 
     # ------------------------------------------------------------------ pendant
-    def pendant_jogs(self, task: TaskGeometry, speeds=(0.25, 0.05, 0.01), steps=(0.01, 0.001, 0.0001)):
-        """The pendant operator's plan: a list of ``(t_press [s], axis 0..2, signed speed [m/s], duration [s],
-        kind)`` jog commands in base axes, one axis at a time, plus the gripper events, the grasp and release
-        times: continuous jogs at the fastest pendant speed the remaining distance allows (released after a
-        reaction time, so they over- or undershoot), then incremental steps (``steps`` [m], each at the slow speed)
-        when within 15 mm, with a pause between presses. Returns (jogs, events, t_grasp, t_release); the
-        operator's view of the remaining distance is exact (they look), their timing is not."""
-        sj, rng = self.subject, self.rng
-        g, r = task.T_grasp[:3, 3], task.T_release[:3, 3]
-        start = task.T_start[:3, 3]
-        plan_pts = [np.array([start[0], start[1], task.transport_z]), np.array([g[0], start[1], task.transport_z]),
-                    np.array([g[0], g[1], task.transport_z]), g, "close",
-                    np.array([g[0], g[1], task.transport_z]), np.array([r[0], g[1], task.transport_z]),
-                    np.array([r[0], r[1], task.transport_z]), np.array([r[0], r[1], r[2] + 0.03]), r, "open",
-                    np.array([r[0], r[1], r[2] + 0.06])]
-        jogs, events, marks = [], [], {}
-        t, pos = 0.0, start.copy()
-        for item in plan_pts:
+    def pendant(self, task: TaskGeometry, **kw) -> "PendantOperator":
+        """The closed-loop pendant operator of this subject for ``task`` (see `PendantOperator`)."""
+        if self.method != "pendant":
+            raise ValueError("pendant() is for the pendant method")
+        return PendantOperator(self.subject, task, self.rng, **kw)
+
+
+class PendantOperator:
+    """A subject at the teach pendant: jogs the TCP one Cartesian (base) axis at a time to each via point (up to the
+    transport height, over the sample, down, close; up, over the hole, down to the pre-insertion height, down into
+    the hole, open; up), looking at where the tool actually is before every press.
+
+    Far from the goal on an axis they hold the jog button at the fastest pendant speed (``speeds`` [m/s]) the
+    remaining distance allows and let go after a reaction time (so they over- or undershoot); within
+    ``fine_zone`` [m] they use incremental steps (``steps`` [m], moved at the slowest speed). Switching to another
+    axis costs a pause. `decide(t, p)` is called at sim time t [s] (>= ``t_next``) with the TCP position p [m] and
+    returns a command or None: ("jog", axis, signed speed [m/s] (axis 5: about base z [rad/s]), duration [s]), ("gripper", "close" | "open"), or
+    ("done",). Marks the grasp and release times in ``t_grasp`` / ``t_release``."""
+
+    def __init__(self, subject: Subject, task: TaskGeometry, rng, speeds=(0.25, 0.05, 0.01),
+                 steps=(0.005, 0.001, 0.0002), fine_zone: float = 0.012, tolerance: float = 0.0005,
+                 acceleration: float = 1.0):
+        self.sj, self.rng = subject, rng
+        self.speeds, self.steps = speeds, steps
+        self.fine_zone, self.tol, self.acc = fine_zone, tolerance, acceleration
+        g, r, s = task.T_grasp[:3, 3], task.T_release[:3, 3], task.T_start[:3, 3]
+        zt = task.transport_z
+        v = task.via_hole
+        self.plan = [np.array([s[0], s[1], zt]), np.array([g[0], g[1], zt]), g + [0, 0, 0.02], g, "close",
+                     np.array([g[0], g[1], zt]), np.array([v[0], g[1], zt]), v.copy(), ("yaw", task.yaw_release),
+                     np.array([r[0], r[1], v[2]]), r + [0, 0, 0.03], r, "open", r + [0, 0, 0.06]]
+        self.k, self.axis, self.t_next = 0, None, 0.0
+        self.t_grasp = self.t_release = None
+        self._pending = None
+
+    def decide(self, t: float, p, yaw: float = 0.0) -> tuple | None:
+        sj, rng = self.sj, self.rng
+        if self._pending is not None:
+            cmd, self._pending = self._pending, None
+            if cmd == "close":
+                self.t_grasp = t
+            else:
+                self.t_release = t
+            self.t_next = t + 1.2  # watch the gripper move
+            return ("gripper", cmd)
+        while self.k < len(self.plan):
+            item = self.plan[self.k]
+            if isinstance(item, tuple):  # turn the tool about the vertical: rotation jog about base z
+                d = float(np.angle(np.exp(1j * (item[1] - yaw))))
+                if abs(d) < np.radians(1.0):
+                    self.k += 1
+                    continue
+                if self.axis != 5:
+                    self.axis = 5
+                    self.t_next = t + 2.0 + sj.hesitation
+                    return None
+                w = 0.5 if abs(d) > 0.1 else 0.05
+                hold = float(np.clip(abs(d) / w + rng.normal(0.0, sj.reaction * 0.3), 0.05, 1.0))
+                self.t_next = t + hold + w / 5.0 + sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)
+                return ("jog", 5, float(-np.sign(d) * w), hold)  # about base z: the yaw turns the other way
             if isinstance(item, str):
-                t += sj.hesitation + rng.uniform(0.5, 1.5)  # find the gripper button
-                events.append((t, item))
-                marks["grasp" if item == "close" else "release"] = t
-                t += 1.2
+                self.k += 1
+                self._pending = item
+                self.t_next = t + sj.hesitation + rng.uniform(0.5, 1.5)  # find the gripper button
+                return None
+            rem = item - np.asarray(p, float)
+            todo = np.abs(rem) > self.tol
+            if not todo.any():
+                self.k += 1
+                self.axis = None
                 continue
-            for axis in np.argsort(-np.abs(item - pos)):  # the largest remaining axis first
-                if abs(item[axis] - pos[axis]) >= 0.0004:
-                    t += 2.0 + sj.hesitation  # switch the pendant to this axis, look where the tool is
-                for _ in range(60):
-                    rem = float(item[axis] - pos[axis])
-                    if abs(rem) < 0.0004:
-                        break
-                    t += sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)  # look, decide, press
-                    if abs(rem) > 0.015:
-                        v = next(v for v in speeds if abs(rem) > v * 0.6 or v == speeds[-1])
-                        v = min(v, 0.25)
-                        hold = abs(rem) / v + rng.normal(0.0, sj.reaction * 0.3)  # released late or early
-                        hold = float(np.clip(hold, 0.05, 1.0))
-                        kind = "continuous"
-                    else:
-                        step = next(s for s in steps if abs(rem) >= s * 0.8 or s == steps[-1])
-                        v, hold, kind = speeds[-1], step / speeds[-1], "step"
-                        hold = float(min(hold, 1.0))
-                    jogs.append((t, int(axis), float(np.sign(rem) * v), hold, kind))
-                    pos[axis] += np.sign(rem) * v * hold
-                    t += hold
-        return jogs, events, marks["grasp"], marks["release"]
+            if self.axis is None or not todo[self.axis]:
+                self.axis = int(np.argmax(np.where(todo, np.abs(rem), -1.0)))
+                self.t_next = t + 2.0 + sj.hesitation  # switch the pendant to this axis, look at the tool
+                return None
+            a = self.axis
+            d = float(rem[a])
+            if abs(d) > self.fine_zone:
+                v = next((v for v in self.speeds if abs(d) > v * 0.6), self.speeds[-1])
+                hold = abs(d) / v + rng.normal(0.0, sj.reaction * 0.3)  # released late or early
+                hold = float(np.clip(hold, 0.05, 1.0))
+            else:
+                step = next((s for s in self.steps if abs(d) >= s * 0.8), self.steps[-1])
+                v, hold = self.speeds[-1], min(step / self.speeds[-1], 1.0)
+            self.t_next = t + hold + v / self.acc + sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)
+            return ("jog", a, float(np.sign(d) * v), float(hold))
+        return ("done",)

@@ -1,0 +1,103 @@
+"""Benchmarks of the demonstration package (DESIGN: `bench_<what>(...) -> dict`, JSON figures, print nothing).
+
+`bench_fusion`: fingertip accuracy of IMU-only vs fused (Eq. 1-3) hands against the emulator's true hand, the
+IMU-only drift, and the fusion's per-frame solve time. `bench_teach`: teaching time, user path length and direct
+replay success per teaching method over synthetic subjects.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .fusion import FusionIK, FusionParams
+from .glove import GloveEmulator, GloveParams, HandMotion
+from .hand_model import shared_model
+
+
+def session_motion(seconds: float, seed: int, rate: float = 240.0) -> HandMotion:
+    """A glove session of ``seconds``: the hand wanders in front of the operator (slow sums of sines, ~0.1 m/s,
+    with small wrist rotations) and pinches about every 4 s."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    n = int(round(seconds * rate)) + 1
+    t = np.arange(n) / rate
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    p = np.zeros((n, 3))
+    rv = np.zeros((n, 3))
+    for k in range(3):
+        for f, a in ((0.05, 0.08), (0.13, 0.04), (0.31, 0.015)):
+            p[:, k] += a * np.sin(2 * np.pi * f * rng.uniform(0.8, 1.2) * t + rng.uniform(0, 2 * np.pi))
+            rv[:, k] += a * 2.0 * np.sin(2 * np.pi * f * rng.uniform(0.8, 1.2) * t + rng.uniform(0, 2 * np.pi))
+    T[:, :3, 3] = p + np.array([0.05, -0.05, 0.02])
+    T[:, :3, :3] = Rotation.from_rotvec(rv).as_matrix()
+    ph = np.cumsum(2 * np.pi / 4.0 * rng.uniform(0.7, 1.3, n) / rate)
+    pinch = 0.5 - 0.5 * np.cos(ph)
+    return HandMotion.from_hand_poses(t, T, pinch, seed=seed)
+
+
+def bench_fusion(seconds: float = 120.0, seed: int = 0) -> dict:
+    """Replay a ``seconds`` glove session (`session_motion`, seed ``seed``) through `FusionIK` frame by frame.
+
+    Fingertip error [mm] = |estimated - true| sensor position (transmitter frame) over all valid Liberty frames
+    and five fingers. IMU-only: the Cobra's joint angles through the same model from the measured hand pose (the
+    glove alone has no absolute reference, so both estimates get the Liberty wrist sensor). Returns
+    tip_err_mm_imu_only_p95 / _p50, tip_err_mm_fused_p95 / _p50, drift_mm_imu_only_end and drift_mm_fused_end
+    (mean error over the last second), imu_only_over_10mm_s (first time the 1 s mean IMU-only error passes 10 mm,
+    or None), ik_ms_p50 / ik_ms_p99 (wall time of `FingerIK.solve`, all five fingers, per frame) and
+    frame_ms_p50 / frame_ms_p99 (the whole `on_liberty` handler), frames, bridged_frames."""
+    motion = session_motion(seconds, seed)
+    emu = GloveEmulator(motion, GloveParams(), seed=seed + 1)
+    m = shared_model()
+    fus = FusionIK(FusionParams(), m)
+    ik_solve = fus.ik.solve
+    ik_times = []
+
+    def timed(*a, **k):
+        t0 = time.perf_counter()
+        out = ik_solve(*a, **k)
+        ik_times.append(time.perf_counter() - t0)
+        return out
+
+    fus.ik.solve = timed
+    frame_times, err_f, err_i, tt = [], [], [], []
+    q_imu_tips = fus.ik.tips
+    for stream, msg in emu.frames():
+        if stream == "imu":
+            fus.on_imu(msg)
+            continue
+        t0 = time.perf_counter()
+        out = fus.on_liberty(msg)
+        frame_times.append(time.perf_counter() - t0)
+        if out is None:
+            continue
+        i = int(round((msg.header.stamp_ns - emu.t0_ns) * 1e-9 * emu.params.tracker_rate))
+        valid = np.asarray(msg.valid)[1:] != 0
+        true = emu.true_tips(i)[:, :3, 3]
+        fused = out[1][1].positions
+        p_imu, _ = q_imu_tips(fus.q_imu[7:])
+        imu = p_imu @ fus.T_tx_hand[:3, :3].T + fus.T_tx_hand[:3, 3]
+        err_f.append(np.where(valid, np.linalg.norm(fused - true, axis=1), np.nan))
+        err_i.append(np.linalg.norm(imu - true, axis=1))
+        tt.append(motion.t[i])
+    err_f, err_i, tt = np.array(err_f) * 1e3, np.array(err_i) * 1e3, np.array(tt)
+    last = tt >= tt[-1] - 1.0
+    win = np.convolve(np.nanmean(err_i, axis=1), np.ones(240) / 240, mode="valid")
+    over = np.nonzero(win > 10.0)[0]
+    ik = np.array(ik_times) * 1e3
+    fr = np.array(frame_times) * 1e3
+    return {
+        "seconds": float(seconds), "seed": int(seed), "frames": int(len(tt)),
+        "tip_err_mm_imu_only_p50": float(np.nanpercentile(err_i, 50)),
+        "tip_err_mm_imu_only_p95": float(np.nanpercentile(err_i, 95)),
+        "tip_err_mm_fused_p50": float(np.nanpercentile(err_f, 50)),
+        "tip_err_mm_fused_p95": float(np.nanpercentile(err_f, 95)),
+        "drift_mm_imu_only_end": float(np.nanmean(err_i[last])),
+        "drift_mm_fused_end": float(np.nanmean(err_f[last])),
+        "imu_only_over_10mm_s": float(tt[over[0] + 239]) if len(over) else None,
+        "ik_ms_p50": float(np.percentile(ik, 50)), "ik_ms_p99": float(np.percentile(ik, 99)),
+        "frame_ms_p50": float(np.percentile(fr, 50)), "frame_ms_p99": float(np.percentile(fr, 99)),
+        "bridged_frames": int(fus.bridged_frames),
+    }

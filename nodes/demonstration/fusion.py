@@ -1,0 +1,255 @@
+"""Fusion IK (paper III.B, Eq. 1-3): correct the drifting IMU joint angles with the Liberty fingertip poses.
+
+Per finger, with q its four joint angles, x = f(q) and R the fingertip sensor's position and orientation from
+forward kinematics (pinocchio, the shared `ArmHandModel`'s hand model, in the hand frame), the goal the Liberty
+fingertip pose expressed in the hand frame (through the wrist sensor), and q_imu the Cobra's joint angles:
+
+    dtheta = arccos((trace(R^-1 R_goal) - 1) / 2)                                                  (1)
+    C(q)   = w_x ||x - x_goal|| + w_r dtheta + w_s ||q - q_imu||                                    (2)
+    q*     = argmin_{q in [q-, q+]} C(q)                                                            (3)
+
+The norms are not squared (as written in the paper), so C is not smooth where a term vanishes; the solver minimises
+the Charbonnier-smoothed C (each norm ||r|| read as sqrt(||r||^2 + eps^2), ``eps_*`` far below the sensors'
+noise) by iteratively reweighted Gauss-Newton: each iteration weighs the squared residuals by w / sqrt(||r||^2 +
+eps^2) (a majorizer of the smoothed cost), takes the Gauss-Newton step over the pinocchio Jacobians and projects it
+onto the joint limits. All five fingers are solved together as one block-diagonal system (their joints are
+disjoint), warm-started from the last frame's solution, a fixed small number of iterations per frame.
+
+Dropouts are bridged, never turned into a jump: while a fingertip sensor is marked invalid its finger follows the
+IMU angles plus the correction (q* - q_imu) it had at its last valid frame; a hand (wrist sensor) dropout keeps
+the last good hand pose, as the driver holds it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy.spatial.transform import Rotation
+
+from schemas import GloveImu, HandJoints, Header, PoseArray, TrackerFrame
+
+from .hand_model import FINGERS, IMU_SEGMENTS, LIBERTY_SENSORS, ArmHandModel, shared_model
+
+
+def rotation_angle(R: np.ndarray, R_goal: np.ndarray) -> np.ndarray:
+    """Eq. (1): the angle [rad] between rotations, arccos((trace(R^-1 R_goal) - 1) / 2), for (3, 3) or (..., 3, 3)
+    inputs (clipped into arccos's domain)."""
+    R, R_goal = np.asarray(R, float), np.asarray(R_goal, float)
+    tr = np.einsum("...ji,...ji->...", R, R_goal)  # trace(R^T R_goal)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] of rotation matrices (..., 3, 3); exact below pi - 1e-6."""
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = np.linalg.norm(w, axis=-1)
+    c = (np.einsum("...ii->...", R) - 1.0) / 2.0
+    th = np.arctan2(s, c)
+    k = np.where(s > 1e-12, th / np.maximum(s, 1e-12), 1.0)
+    return w * k[..., None]
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Weights of Eq. (2) and the solver.
+
+    w_x: position weight [1/m]; w_r: rotation weight [1/rad]; w_s: similarity weight [1/rad]. Non-negative and
+        summing to one (the paper's rule). The defaults trust the Liberty: a 1 mm tip error costs as much as a
+        0.1 rad departure from the IMU angles, so the distal joints (2 cm levers) still follow the tip.
+    iterations: Gauss-Newton iterations per frame (warm-started) [1]. eps_x [m], eps_r [rad], eps_s [rad]: the
+        Charbonnier smoothing of the three norms. damping: Levenberg-Marquardt term added to the normal
+        equations [1/rad^2]. max_step: largest joint change per iteration [rad].
+    """
+
+    w_x: float = 0.97
+    w_r: float = 0.02
+    w_s: float = 0.01
+    iterations: int = 3
+    eps_x: float = 5e-5
+    eps_r: float = 5e-4
+    eps_s: float = 5e-4
+    damping: float = 0.05
+    max_step: float = 0.3
+
+    def __post_init__(self):
+        w = (self.w_x, self.w_r, self.w_s)
+        if not all(np.isfinite(v) and v >= 0 for v in w):
+            raise ValueError(f"weights must be finite and >= 0, got w_x={self.w_x}, w_r={self.w_r}, w_s={self.w_s}")
+        if abs(sum(w) - 1.0) > 1e-6:
+            raise ValueError(f"weights must sum to one, got {sum(w):.6g}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"iterations must be an int >= 1, got {self.iterations!r}")
+        for nm in ("eps_x", "eps_r", "eps_s", "max_step"):
+            if not getattr(self, nm) > 0:
+                raise ValueError(f"{nm} must be > 0, got {getattr(self, nm)}")
+        if not self.damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {self.damping}")
+
+
+class FingerIK:
+    """The per-finger problem of Eq. (2)-(3) for all five fingers at once, on the hand-only model."""
+
+    def __init__(self, params: FusionParams = FusionParams(), model: ArmHandModel | None = None):
+        self.params = params
+        self.m = model or shared_model()
+        self.hm = self.m.hand
+        self.hd = self.hm.createData()  # own data: the emulator may share the model object
+        self.lo, self.hi = self.m.hand_lower, self.m.hand_upper
+        self.tip_ids = [int(i) for i in self.m.hand_tip_ids]
+        self._cols = np.arange(20).reshape(5, 4)
+        self._eye = np.eye(4)[None]
+
+    def tips(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (5, 3), rotations (5, 3, 3)) of the fingertip sensors in the hand frame at ``q`` (20,)."""
+        pin.framesForwardKinematics(self.hm, self.hd, q)
+        oMf = self.hd.oMf
+        return (np.array([oMf[i].translation for i in self.tip_ids]),
+                np.array([oMf[i].rotation for i in self.tip_ids]))
+
+    def cost(self, q, p_goal, R_goal, q_imu) -> np.ndarray:
+        """Eq. (2) per finger (5,) at ``q`` (20,) (unsmoothed)."""
+        p, R = self.tips(np.asarray(q, float))
+        w = self.params
+        return (w.w_x * np.linalg.norm(p - p_goal, axis=1) + w.w_r * rotation_angle(R, R_goal)
+                + w.w_s * np.linalg.norm((np.asarray(q) - q_imu).reshape(5, 4), axis=1))
+
+    def solve(self, p_goal: np.ndarray, R_goal: np.ndarray, q_imu: np.ndarray, q0: np.ndarray,
+              iterations: int | None = None) -> np.ndarray:
+        """Eq. (3) for the five fingers: goals ``p_goal`` (5, 3) [m] and ``R_goal`` (5, 3, 3) in the hand frame,
+        IMU angles ``q_imu`` (20,), warm start ``q0`` (20,); returns q* (20,) within the limits."""
+        w = self.params
+        hm, hd = self.hm, self.hd
+        q = np.clip(np.asarray(q0, float), self.lo, self.hi)
+        q_imu = np.asarray(q_imu, float)
+        for _ in range(iterations or w.iterations):
+            pin.computeJointJacobians(hm, hd, q)
+            pin.updateFramePlacements(hm, hd)
+            J = np.empty((5, 6, 4))
+            p = np.empty((5, 3))
+            R = np.empty((5, 3, 3))
+            for f, fid in enumerate(self.tip_ids):
+                J[f] = pin.getFrameJacobian(hm, hd, fid, pin.LOCAL_WORLD_ALIGNED)[:, 4 * f:4 * f + 4]
+                M = hd.oMf[fid]
+                p[f] = M.translation
+                R[f] = M.rotation
+            rx = p - p_goal
+            rr = log_so3(np.einsum("fji,fjk->fik", R, R_goal))  # log(R^T R_goal), in the tip frame
+            rs = (q - q_imu).reshape(5, 4)
+            Jx = J[:, :3]
+            Jr = -np.einsum("fji,fjk->fik", R, J[:, 3:])  # d rr / dq = -R^T J_ang
+            ox = w.w_x / np.sqrt(np.einsum("fi,fi->f", rx, rx) + w.eps_x**2)
+            orr = w.w_r / np.sqrt(np.einsum("fi,fi->f", rr, rr) + w.eps_r**2)
+            os_ = w.w_s / np.sqrt(np.einsum("fi,fi->f", rs, rs) + w.eps_s**2)
+            H = (ox[:, None, None] * np.einsum("fji,fjk->fik", Jx, Jx)
+                 + orr[:, None, None] * np.einsum("fji,fjk->fik", Jr, Jr)
+                 + (os_ + w.damping)[:, None, None] * self._eye)
+            g = (ox[:, None] * np.einsum("fji,fj->fi", Jx, rx) + orr[:, None] * np.einsum("fji,fj->fi", Jr, rr)
+                 + os_[:, None] * rs)
+            dq = -np.linalg.solve(H, g[..., None])[..., 0].reshape(20)
+            s = np.max(np.abs(dq))
+            if s > w.max_step:
+                dq *= w.max_step / s
+            q = np.clip(q + dq, self.lo, self.hi)
+        return q
+
+
+def _quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, float)
+    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1)).as_matrix()
+
+
+def _R_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    x = Rotation.from_matrix(R).as_quat()
+    q = np.concatenate([x[..., 3:], x[..., :3]], axis=-1)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+class FusionIK:
+    """The fusion_ik logic: Cobra IMU frames and Liberty frames in, calibrated hand joints and fingertip poses out.
+
+    ``on_imu(GloveImu)`` stores the IMU joint angles (returns nothing). ``on_liberty(TrackerFrame)`` solves Eq. (3)
+    for the fingers with a valid tip sensor (bridging the others) once an IMU frame has arrived, and returns
+    [("hand_joints", HandJoints), ("fingertips", PoseArray)]: all 27 joints (arm from the IMUs, fingers fused) and
+    the five fused fingertip sensor poses in the transmitter frame (stamp of the Liberty frame). Also kept:
+    ``T_tx_hand`` (the hand pose of the last frame), ``q_imu`` (27,), ``q`` (27,) the last output."""
+
+    def __init__(self, params: FusionParams = FusionParams(), model: ArmHandModel | None = None):
+        self.params = params
+        self.m = model or shared_model()
+        self.ik = FingerIK(params, self.m)
+        self.q_imu: np.ndarray | None = None
+        self.q = np.zeros(27)
+        self._q_f: np.ndarray | None = None  # last fused finger joints (warm start)
+        self._offset = np.zeros(20)  # q* - q_imu per finger joint at the last valid tip frame
+        self.T_tx_hand: np.ndarray | None = None
+        self.T_hand_ws_inv = np.linalg.inv(self.m.T_hand_wrist_sensor)
+        self._lib_idx = None
+        self._imu_idx = None
+        self.bridged_frames = 0
+
+    @staticmethod
+    def _index(names, want, what) -> np.ndarray:
+        try:
+            return np.array([list(names).index(n) for n in want])
+        except ValueError as e:
+            raise ValueError(f"{what}: sensor names {list(names)} lack one of {list(want)}") from e
+
+    def on_imu(self, msg: GloveImu):
+        idx = self._index(msg.sensor_names, IMU_SEGMENTS, "imu")
+        R = _quat_wxyz_to_R(msg.orientations[idx])
+        self.q_imu = self.m.joints_from_segments(R)
+        return None
+
+    def on_liberty(self, msg: TrackerFrame):
+        if self.q_imu is None:
+            return None  # no IMU angles yet: nothing to correct
+        idx = self._index(msg.sensor_names, LIBERTY_SENSORS, "liberty")
+        pos = np.asarray(msg.positions)[idx]
+        quat = np.asarray(msg.orientations)[idx]
+        valid = np.ones(6, bool) if msg.valid is None else np.asarray(msg.valid)[idx] != 0
+        Rs = _quat_wxyz_to_R(quat)
+        if valid[0] or self.T_tx_hand is None:
+            T_ws = np.eye(4)
+            T_ws[:3, :3], T_ws[:3, 3] = Rs[0], pos[0]
+            self.T_tx_hand = T_ws @ self.T_hand_ws_inv
+        Rh, ph = self.T_tx_hand[:3, :3], self.T_tx_hand[:3, 3]
+        p_goal = (pos[1:] - ph) @ Rh  # Rh^T (p - ph), row-wise
+        R_goal = np.einsum("ji,fjk->fik", Rh, Rs[1:])
+        q_imu_f = self.q_imu[7:]
+        q_f = self.fuse(p_goal, R_goal, q_imu_f, valid[1:])
+        self.q = np.concatenate([self.q_imu[:7], q_f])
+        return self._outputs(msg.header.stamp_ns, msg.header.frame_id, q_f)
+
+    def fuse(self, p_goal, R_goal, q_imu_f, tip_valid) -> np.ndarray:
+        """Fused finger joints (20,): Eq. (3) for fingers with a valid tip, the bridge for the others."""
+        q0 = q_imu_f if self._q_f is None else self._q_f
+        tip_valid = np.asarray(tip_valid, bool)
+        sol = self.ik.solve(p_goal, R_goal, q_imu_f, q0)
+        bridge = np.clip(q_imu_f + self._offset, self.m.hand_lower, self.m.hand_upper)
+        use = np.repeat(tip_valid, 4)
+        if self._q_f is None and not tip_valid.all():
+            bridge = q_imu_f  # never had a correction for those fingers: the IMU alone
+        q_f = np.where(use, sol, bridge)
+        self._offset = np.where(use, q_f - q_imu_f, self._offset)
+        self.bridged_frames += int(not tip_valid.all())
+        self._q_f = q_f
+        return q_f
+
+    def fingertips_tx(self, q_f: np.ndarray) -> np.ndarray:
+        """(5, 4, 4) fingertip sensor poses in the transmitter frame for finger joints ``q_f`` at the last hand
+        pose."""
+        p, R = self.ik.tips(q_f)
+        T = np.repeat(np.eye(4)[None], 5, axis=0)
+        T[:, :3, :3] = np.einsum("ij,fjk->fik", self.T_tx_hand[:3, :3], R)
+        T[:, :3, 3] = p @ self.T_tx_hand[:3, :3].T + self.T_tx_hand[:3, 3]
+        return T
+
+    def _outputs(self, stamp_ns: int, frame: str, q_f: np.ndarray) -> list:
+        T = self.fingertips_tx(q_f)
+        h = Header(stamp_ns=int(stamp_ns), frame_id=frame)
+        return [("hand_joints", HandJoints(header=h, name=list(self.m.joint_names), position=self.q.copy())),
+                ("fingertips", PoseArray(header=Header(stamp_ns=int(stamp_ns), frame_id=frame),
+                                         names=[f"{f}_tip" for f in FINGERS], positions=T[:, :3, 3].copy(),
+                                         orientations=_R_to_quat_wxyz(T[:, :3, :3])))]

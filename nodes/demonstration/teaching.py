@@ -1,0 +1,386 @@
+"""Teaching the task three ways on the simulated cell, and the `Demonstration` record they all end in.
+
+* **Kinesthetic** (`KinestheticTeacher`): the robot is in free-drive (gravity compensated, position gains off) and
+  the operator's hand pulls the flange along their intended path: a spring-damper wrench at the TCP,
+  F = K (p_goal - p) + D (v_goal - v), tau = K_r log(R_goal R^T) + D_r (0 - w), clamped to what a hand exerts;
+  the gripper follows an external trigger (the operator's button). The wrench goes to the sim through the
+  `pbd.FreeDrive` command (`SimRobot.apply_wrench`, which exists: no change to the sim was needed).
+* **Teleoperation**: the operator's hand (glove emulator) -> `FusionIK` -> `TeleopMapping` -> servo targets and
+  gripper commands.
+* **Pendant** (`PendantOperator` in `operator`): Cartesian jogs along one base axis at a time.
+
+`DemonstrationRecorder` samples the robot at ``record_rate`` in sim time and builds one `pbd.Demonstration` (joint,
+TCP and object paths, gripper events, grasp / release / target poses, teaching time from grasp to release as in
+Table I). The object path is the TCP path carried through the nominal grasp offset while the gripper is closed
+(no ground truth is read to make the record). `run_demonstration` runs a whole demonstration offline on
+`sim.robot.SimRobot`; `replay` replays one directly (servo streaming at the recorded times) and checks with the
+sim's ground truth whether the sample ended in the hole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from schemas import Demonstration, GripperEvent, Header, Pose
+from sim.kinematics import R_from_quat_wxyz, inv_T, log_SO3, make_T, rot_z
+
+from .operator import R_DOWN, SUBJECTS, OperatorModel, Subject, TaskGeometry
+
+
+@dataclass(frozen=True)
+class KinestheticParams:
+    """The operator's hand on the robot: stiffness [N/m], damping [N s/m] (on the velocity error),
+    rot_stiffness [N m/rad], rot_damping [N m s/rad], max_force [N], max_torque [N m] (what a hand exerts),
+    control_rate: how often the hand's wrench is updated [Hz]."""
+
+    stiffness: float = 800.0
+    damping: float = 60.0
+    rot_stiffness: float = 15.0
+    rot_damping: float = 0.8
+    max_force: float = 120.0
+    max_torque: float = 15.0
+    control_rate: float = 250.0
+
+
+class KinestheticTeacher:
+    """The hand's spring-damper: `wrench(T_goal, v_goal, T_tcp, v_tcp, w_tcp)` -> (6,) (fx, fy, fz [N],
+    tx, ty, tz [N m]) in base axes at the TCP, clamped in magnitude to ``max_force`` / ``max_torque``."""
+
+    def __init__(self, params: KinestheticParams = KinestheticParams()):
+        self.p = params
+
+    def wrench(self, T_goal, v_goal, T_tcp, v_tcp, w_tcp) -> np.ndarray:
+        p = self.p
+        f = p.stiffness * (T_goal[:3, 3] - T_tcp[:3, 3]) + p.damping * (np.asarray(v_goal) - v_tcp)
+        tau = p.rot_stiffness * log_SO3(T_goal[:3, :3] @ T_tcp[:3, :3].T) - p.rot_damping * np.asarray(w_tcp)
+        nf, nt = np.linalg.norm(f), np.linalg.norm(tau)
+        if nf > p.max_force:
+            f = f * (p.max_force / nf)
+        if nt > p.max_torque:
+            tau = tau * (p.max_torque / nt)
+        return np.concatenate([f, tau])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the record
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DemonstrationRecorder:
+    """Collects robot samples and gripper events in sim time and builds the `Demonstration`.
+
+    T_tcp_object: the object's pose in the TCP frame while held (nominal grasp); object_start / object_rest: where
+    the object stands before the grasp [m]."""
+
+    method: str
+    subject: str
+    joint_names: tuple
+    T_tcp_object: np.ndarray
+    object_start: np.ndarray
+    object: str = ""
+    target: str = ""
+    t: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    T: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+
+    def sample(self, time: float, q, T_base_tcp) -> None:
+        if self.t and time <= self.t[-1]:
+            return
+        self.t.append(float(time))
+        self.q.append(np.asarray(q, float).copy())
+        self.T.append(np.asarray(T_base_tcp, float).copy())
+
+    def gripper(self, time: float, action: str, opening: float) -> None:
+        self.events.append((float(time), action, float(opening)))
+
+    def build(self, stamp_ns: int = 0) -> Demonstration:
+        """The record. Grasp = the first close, release = the first open after it (else the last sample)."""
+        if len(self.t) < 2:
+            raise ValueError("a demonstration needs at least two samples")
+        t = np.array(self.t)
+        t0 = t[0]
+        T = np.array(self.T)
+        closes = [e for e in self.events if e[1] == "close"]
+        tg = closes[0][0] if closes else t[-1]
+        opens = [e for e in self.events if e[1] == "open" and e[0] >= tg]
+        tr = opens[0][0] if opens else t[-1]
+        held = (t >= tg) & (t <= tr)
+        obj_held = (T @ self.T_tcp_object)[:, :3, 3]
+        ig, ir = int(np.searchsorted(t, tg)), int(min(np.searchsorted(t, tr), len(t) - 1))
+        ig = min(ig, len(t) - 1)
+        obj = np.where(held[:, None], obj_held, np.nan)
+        obj[t < tg] = obj_held[ig] if closes else self.object_start
+        obj[t > tr] = obj_held[ir]
+        seg = obj[ig:ir + 1]
+        length = float(np.sum(np.linalg.norm(np.diff(seg, axis=0), axis=1))) if len(seg) > 1 else 0.0
+        quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+        quat *= np.where(quat[:, :1] < 0, -1.0, 1.0)
+        ev = [GripperEvent(time_s=e[0] - t0, action=e[1], opening=e[2]) for e in self.events if e[1] in
+              ("open", "close")]
+        return Demonstration(
+            header=Header(stamp_ns=int(stamp_ns), frame_id="base"), method=self.method, subject=self.subject,
+            joint_names=list(self.joint_names), times=t - t0, positions=np.array(self.q),
+            tcp_positions=T[:, :3, 3].copy(), tcp_orientations=quat, object_positions=obj,
+            gripper_events=ev, grasp_pose=Pose.from_matrix(T[ig]), release_pose=Pose.from_matrix(T[ir]),
+            target_pose=Pose.from_matrix(T[ir] @ self.T_tcp_object), grasp_time_s=tg - t0, release_time_s=tr - t0,
+            teach_time_s=tr - tg, object_path_length=length, object=self.object, target=self.target)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# running a demonstration on the sim
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TeachResult:
+    """A demonstration and how it went: ``demo``; ``completed`` (the operator got through the task without the
+    robot stopping), ``in_hole`` (the sim's ground truth: the sample ended in the target hole), ``reason`` (the
+    robot's stop reason, if any), ``sim_time_s``."""
+
+    demo: Demonstration
+    completed: bool
+    in_hole: bool
+    reason: str
+    sim_time_s: float
+
+
+def sample_in_hole(robot, cell, task: TaskGeometry, sample_index: int) -> bool:
+    """Ground truth (evaluation only): the sample's axis is inside the hole's rim and its bottom below the disk's
+    top face."""
+    tr = robot.truth()
+    ps = tr.sample_poses[sample_index, :3]
+    hole = task.hole_T[:3, 3]
+    r_hole = cell.params.machine.hole_diameter / 2
+    bottom = ps[2] - cell.sample_heights[sample_index] / 2
+    return bool(np.hypot(*(ps[:2] - hole[:2])) < r_hole and bottom < cell.disk_top_z - 0.004)
+
+
+def _T_tcp_object(task: TaskGeometry) -> np.ndarray:
+    """The sample's centre in the TCP frame at the nominal grasp (on the tool axis)."""
+    h = task.sample_height
+    # the TCP is (h - min(12 mm, h - 16.5 mm)) above the sample's bottom; the centre is h/2 above the bottom
+    below = h - min(0.012, h - 0.0165)
+    return make_T(None, (0.0, 0.0, -(h / 2 - below)))  # TCP z points down
+
+
+def _twist(robot, q, qd):
+    J = robot.kinematics.jacobian(q, "tcp", reference="base")
+    v = J @ qd
+    return v[:3], v[3:]
+
+
+def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample: int = 4,
+                      record_rate: float = 125.0, kinesthetic: KinestheticParams = KinestheticParams(),
+                      teleop_params=None, glove_params=None, fusion_params=None,
+                      max_time: float = 240.0) -> TeachResult:
+    """One demonstration of ``subject`` teaching ``method`` on a fresh `SimRobot` of ``cell``; deterministic in
+    ``seed``."""
+    from sim.robot import CommandRejected, SimRobot
+
+    robot = SimRobot(cell, seed=seed)
+    robot.step(25)  # the samples settle
+    task = TaskGeometry.from_cell(cell, sample=sample)
+    op = OperatorModel(subject, method, seed=seed)
+    rec = DemonstrationRecorder(method, subject.name, cell.arm_joint_names, _T_tcp_object(task),
+                                task.T_grasp[:3, 3].copy(), object=task.sample, target=task.hole)
+    every = max(1, int(round(1.0 / (record_rate * robot.dt))))
+    t_start = robot.time
+    kin = robot.kinematics
+    step_i = 0
+    stopped_reason = ""
+
+    def record():
+        rec.sample(robot.time - t_start, robot.q(), kin.T_base_tcp(robot.q()))
+
+    if method == "kinesthetic":
+        ip = op.intended_path(task)
+        hand = KinestheticTeacher(kinesthetic)
+        ctrl_every = max(1, int(round(1.0 / (kinesthetic.control_rate * robot.dt))))
+        ev = list(ip.events)
+        robot.freedrive(True)
+        vel = np.gradient(ip.p, ip.t, axis=0)
+        while robot.time - t_start < ip.t[-1] + 1.0:
+            t = robot.time - t_start
+            while ev and ev[0][0] <= t:
+                _, a = ev.pop(0)
+                robot.gripper(a)
+                rec.gripper(t, a, cell.params.gripper.opening_range[0 if a == "close" else 1])
+            if step_i % ctrl_every == 0:
+                q, qd = robot.q(), robot.qd()
+                p_goal, yaw = ip.at(t)
+                v_goal = np.array([np.interp(t, ip.t, vel[:, k]) for k in range(3)])
+                v, w = _twist(robot, q, qd)
+                wr = hand.wrench(make_T(R_DOWN @ rot_z(yaw), p_goal), v_goal, kin.T_base_tcp(q), v, w)
+                robot.apply_wrench(wr, frame="base")
+            if step_i % every == 0:
+                record()
+            robot.step()
+            step_i += 1
+            if robot.status().stopped:
+                stopped_reason = robot.status().reason
+                break
+        robot.apply_wrench(np.zeros(6))
+        robot.freedrive(False)
+    elif method == "teleoperation":
+        from .fusion import FusionIK, FusionParams
+        from .glove import GloveEmulator, GloveParams, HandMotion
+        from .teleop import TeleopMapping, TeleopParams
+
+        tp = teleop_params or TeleopParams()
+        ip = op.intended_path(task)
+        mapping = TeleopMapping(cell, tp, kinematics=kin)
+        T_base_tx = tp.T_base_tx
+        T_tx_base = inv_T(T_base_tx)
+        R_hand_tcp = tp.R_hand_tcp
+        from .hand_model import shared_model
+
+        m = shared_model()
+        p_tx_hand0 = np.array(m.geometry.T_tx_shoulder) + np.array([0.30, 0.0, -0.20])
+        n = len(ip.t)
+        T_tx_hand = np.empty((n, 4, 4))
+        p0 = ip.p[0]
+        for i in range(n):
+            T_b_tcp = ip.T(i)
+            T_tx_hand[i] = make_T(T_tx_base[:3, :3] @ T_b_tcp[:3, :3] @ R_hand_tcp.T,
+                                  p_tx_hand0 + T_tx_base[:3, :3] @ (ip.p[i] - p0) / tp.translation_scale)
+        pinch = np.zeros(n)
+        state = 0.0
+        dt = ip.t[1] - ip.t[0]
+        evs = list(ip.events)
+        for i in range(n):
+            while evs and evs[0][0] <= ip.t[i]:
+                state = 1.0 if evs.pop(0)[1] == "close" else 0.0
+            pinch[i] = pinch[i - 1] + np.clip(state - pinch[i - 1], -dt / 0.4, dt / 0.4) if i else 0.0
+        motion = HandMotion.from_hand_poses(ip.t, T_tx_hand, pinch, seed=seed, model=m)
+        t0_ns = int(round(t_start * 1e9))
+        glove = GloveEmulator(motion, glove_params or GloveParams(), seed=seed + 1, t0_ns=t0_ns, model=m)
+        fus = FusionIK(fusion_params or FusionParams(), m)
+        closed = False
+        o_close = 0.5 * (tp.opening_range[0] + tp.opening_range[1])
+        while not glove.finished or robot.time - t_start < ip.t[-1] + 1.0:
+            now_ns = int(round(robot.time * 1e9))
+            if step_i % every == 0:
+                mapping.on_joint_states(robot.q(), now_ns)
+            for stream, msg in glove.poll(now_ns):
+                if stream == "imu":
+                    fus.on_imu(msg)
+                    continue
+                out = fus.on_liberty(msg)
+                if out is None:
+                    continue
+                tips = out[1][1].positions
+                for name, cmd in mapping.on_hand(msg.header.stamp_ns, fus.T_tx_hand, tips[0], tips[1]):
+                    try:
+                        if name == "servo":
+                            robot.servo(cmd.position)
+                        elif name == "gripper":
+                            robot.gripper(cmd.position, force=cmd.force)
+                            if (cmd.position < o_close) != closed:
+                                closed = not closed
+                                rec.gripper(robot.time - t_start, "close" if closed else "open", cmd.position)
+                    except CommandRejected:
+                        pass
+            for name, cmd in mapping.on_clock(now_ns):
+                robot.stop(cmd.reason)
+            if step_i % every == 0:
+                record()
+            robot.step()
+            step_i += 1
+            if robot.status().stopped and "contact" in robot.status().reason:
+                stopped_reason = robot.status().reason
+                break
+            if robot.time - t_start > max_time:
+                break
+    elif method == "pendant":
+        po = op.pendant(task)
+        done = False
+        while not done and robot.time - t_start < max_time:
+            t = robot.time - t_start
+            if t >= po.t_next:
+                T_now = kin.T_base_tcp(robot.reference()[0])
+                R_rel = R_DOWN.T @ T_now[:3, :3]  # = rot_z(yaw)
+                cmd = po.decide(t, T_now[:3, 3], float(np.arctan2(R_rel[1, 0], R_rel[0, 0])))
+                if cmd is not None:
+                    if cmd[0] == "jog":
+                        tw = np.zeros(6)
+                        tw[cmd[1]] = cmd[2]
+                        try:
+                            robot.jog(tw, frame="base", dt=cmd[3])
+                        except CommandRejected as e:
+                            stopped_reason = e.reason
+                            break
+                    elif cmd[0] == "gripper":
+                        robot.gripper(cmd[1])
+                        rec.gripper(t, cmd[1], cell.params.gripper.opening_range[0 if cmd[1] == "close" else 1])
+                    else:
+                        done = True
+            if step_i % every == 0:
+                record()
+            robot.step()
+            step_i += 1
+            if robot.status().stopped:
+                stopped_reason = robot.status().reason
+                break
+        robot.step(250)
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    record()
+    robot.step(250)
+    demo = rec.build(stamp_ns=int(round(t_start * 1e9)))
+    completed = not stopped_reason and any(e.action == "open" for e in demo.gripper_events)
+    return TeachResult(demo=demo, completed=completed, in_hole=sample_in_hole(robot, cell, task, sample),
+                       reason=stopped_reason, sim_time_s=robot.time)
+
+
+def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None) -> dict:
+    """Direct replay of ``demo`` on a fresh sim of ``cell``: the recorded joint positions streamed as servo
+    targets at their recorded times, the gripper events at theirs. The sample stands where the tray's placement
+    tolerance puts it this time: moved by a seeded offset of up to ``jitter`` [m] (default the tray's
+    ``position_jitter``) in x and y. Returns {"in_hole", "stopped", "reason", "sample_offset_m"}."""
+    from sim.robot import CommandRejected, SimRobot
+
+    rng = np.random.default_rng(seed)
+    jitter = cell.params.tray.position_jitter if jitter is None else float(jitter)
+    robot = SimRobot(cell, seed=seed)
+    m, d = robot.model, robot.data
+    fj = m.joint(f"{cell.sample_body_names[sample]}_free")
+    off = rng.uniform(-jitter, jitter, 2)
+    d.qpos[fj.qposadr[0]:fj.qposadr[0] + 2] += off
+    import mujoco
+
+    mujoco.mj_forward(m, d)
+    robot.step(25)
+    task = TaskGeometry.from_cell(cell, sample=sample)
+    t_start = robot.time
+    times, Q = np.asarray(demo.times), np.asarray(demo.positions)
+    ev = sorted(((e.time_s, e.action) for e in demo.gripper_events))
+    k = 0
+    reason = ""
+    try:
+        robot.servo(Q[0])
+        while robot.time - t_start < times[-1] + 0.5:
+            t = robot.time - t_start
+            while ev and ev[0][0] <= t:
+                robot.gripper(ev.pop(0)[1])
+            kk = int(np.searchsorted(times, t, side="right") - 1)
+            if kk > k:
+                k = kk
+                robot.servo(Q[k])
+            robot.step()
+            if robot.status().stopped:
+                reason = robot.status().reason
+                break
+    except CommandRejected as e:
+        reason = e.reason
+    robot.step(250)
+    return {"in_hole": sample_in_hole(robot, cell, task, sample), "stopped": bool(reason), "reason": reason,
+            "sample_offset_m": float(np.hypot(*off))}
+
+
+__all__ = ["KinestheticParams", "KinestheticTeacher", "DemonstrationRecorder", "TeachResult", "run_demonstration",
+           "replay", "sample_in_hole", "SUBJECTS", "R_from_quat_wxyz"]
