@@ -104,19 +104,28 @@ def _finger_postures(m: ArmHandModel) -> tuple[np.ndarray, np.ndarray]:
 @dataclass
 class HandMotion:
     """True arm-hand motion at the tracker rate: times t (m,) [s], joint angles q (m, 27) [rad] of the shared model,
-    shoulder positions (m, 3) [m] (the torso leans), and the pinch synergy s (m,) in [0, 1]."""
+    shoulder positions (m, 3) [m] and torso yaw (m,) [rad] (the operator leans, steps and turns: the shoulder's
+    placement in the transmitter frame is make_T(rot_z(yaw), shoulder)), and the pinch synergy s (m,) in [0, 1]."""
 
     t: np.ndarray
     q: np.ndarray
     shoulder: np.ndarray
     s: np.ndarray
+    torso_yaw: np.ndarray | None = None
+
+    def placement(self, i: int):
+        """The shoulder's placement (pinocchio SE3) in the transmitter frame at frame ``i``."""
+        import pinocchio as pin
+
+        yaw = 0.0 if self.torso_yaw is None else float(self.torso_yaw[i])
+        return pin.SE3(Rotation.from_rotvec([0.0, 0.0, yaw]).as_matrix(), self.shoulder[i].copy())
 
     @staticmethod
     def from_hand_poses(t, T_tx_hand, pinch, seed: int = 0, model: ArmHandModel | None = None,
                         lean: float = 0.7, finger_wobble: float = 0.03, finger_tremor: float = 0.004,
                         tremor_hz: float = 10.0) -> "HandMotion":
         """The arm follows the hand poses ``T_tx_hand`` (m, 4, 4) by IK (warm-started, the torso following
-        ``lean`` of the horizontal hand displacement); the fingers follow the pinch synergy ``pinch`` (m,) in
+        ``lean`` of the hand displacement (stepping, bending) and turning by ``lean`` of the hand's yaw); the fingers follow the pinch synergy ``pinch`` (m,) in
         [0, 1] with smooth per-joint wobble (``finger_wobble`` rad) and tremor (``finger_tremor`` rad at about
         ``tremor_hz`` Hz), clipped to the joint limits."""
         m = model or shared_model()
@@ -140,19 +149,25 @@ class HandMotion:
         priv = ArmHandModel(geo)
         sh0 = np.array(geo.T_tx_shoulder, float)
         d = T_tx_hand[:, :3, 3] - T_tx_hand[0, :3, 3]
-        shoulder = sh0 + lean * np.column_stack([d[:, 0], d[:, 1], np.zeros(n)])
+        hx = T_tx_hand[:, :3, 0]
+        hyaw = np.unwrap(np.arctan2(hx[:, 1], hx[:, 0]))
+        torso_yaw = lean * (hyaw - hyaw[0])
+        # the body carries the hand's starting offset round with it; the arm makes (1 - lean) of the displacement
+        c, sn = np.cos(torso_yaw), np.sin(torso_yaw)
+        off = T_tx_hand[0, :3, 3] - sh0
+        off_t = np.column_stack([c * off[0] - sn * off[1], sn * off[0] + c * off[1], np.full(n, off[2])])
+        shoulder = T_tx_hand[:, :3, 3] - off_t - (1.0 - lean) * d
         q = np.zeros((n, 27))
         qc = np.zeros(27)
         qc[:7] = (0.6, 0.5, 0.0, 0.9, 0.0, 0.0, 0.0)
         qc[7:] = qf[0]
-        import pinocchio as pin
-
+        motion = HandMotion(t=t, q=q, shoulder=shoulder, s=s, torso_yaw=torso_yaw)
         for i in range(n):
-            priv.model.jointPlacements[1] = pin.SE3(np.eye(3), shoulder[i])
+            priv.model.jointPlacements[1] = motion.placement(i)
             qc[7:] = qf[i]
             qc = priv.arm_ik(T_tx_hand[i], qc, iterations=12 if i == 0 else 3)
             q[i] = qc
-        return HandMotion(t=t, q=q, shoulder=shoulder, s=s)
+        return motion
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -200,17 +215,15 @@ class GloveEmulator:
         n = len(motion.t)
         dt = 1.0 / p.tracker_rate
         self.every = int(round(p.tracker_rate / p.imu_rate))
-        m = self.model
+        m = ArmHandModel(self.model.geometry)  # private: the shoulder's placement follows the torso
         # true sensor poses and segment orientations
         self.T_true = np.empty((n, 6, 4, 4))
         R_seg = np.empty((n, 18, 3, 3))
         for i in range(n):
+            m.model.jointPlacements[1] = motion.placement(i)
             m.forward(motion.q[i])
             self.T_true[i] = [m.data.oMf[int(f)].homogeneous for f in (m.wrist_sensor_id, *m.tip_ids)]
             R_seg[i] = [m.data.oMf[int(f)].rotation for f in m.imu_ids]
-        # the torso leans: the model's shoulder is fixed, so shift the poses by the lean (orientations unchanged)
-        shift = motion.shoulder - np.array(m.geometry.T_tx_shoulder)
-        self.T_true[:, :, :3, 3] += shift[:, None, :]
         self.R_seg_true = R_seg
         # --- IMU: drift = integral of a random-walk bias, plus white noise (body-frame errors)
         ni = (n + self.every - 1) // self.every

@@ -92,7 +92,7 @@ class ArmHandGeometry:
     T_tx_shoulder: tuple[float, float, float] = (-0.35, -0.20, 0.25)
     upper_arm: float = 0.30
     forearm: float = 0.26
-    arm_lower: tuple[float, ...] = (-1.00, -1.60, -1.20, 0.00, -1.30, -1.20, -0.50)
+    arm_lower: tuple[float, ...] = (-1.50, -1.60, -1.20, 0.00, -1.30, -1.20, -0.50)
     arm_upper: tuple[float, ...] = (1.60, 1.40, 1.20, 2.50, 1.30, 1.20, 0.35)
     wrist_sensor: tuple[float, float, float] = (0.040, 0.0, 0.015)
     nail_offset: tuple[float, float] = (-0.006, 0.006)
@@ -225,8 +225,8 @@ class ArmHandModel:
     # ------------------------------------------------------------------ IMU orientations -> joint angles
     def joints_from_segments(self, R: np.ndarray) -> np.ndarray:
         """Joint angles (27,) [rad] from the 18 segment orientations ``R`` (18, 3, 3) (transmitter axes): each joint
-        group is read off the relative rotation of its two segments (shoulder from the torso, which stands aligned
-        with the transmitter), clipped to the joint limits. Noise or drift in the orientations shows up as joint
+        group is read off the relative rotation of its two segments (shoulder: from the transmitter axes, as the Cobra
+        set has no torso IMU, a turned torso shows in the shoulder angles), clipped to the joint limits. Noise or drift in the orientations shows up as joint
         errors, exactly as in the real glove's skeleton."""
         R = np.asarray(R, float)
         ua, fa, hd = R[0], R[1], R[2]

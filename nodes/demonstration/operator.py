@@ -343,10 +343,11 @@ class PendantOperator:
                 d = float(np.angle(np.exp(1j * (item[1] - yaw))))
                 if abs(d) < np.radians(1.0):
                     self.k += 1
+                    self.axis = None
                     continue
                 if self.axis != 5:
                     self.axis = 5
-                    self.t_next = t + 2.0 + sj.hesitation
+                    self.t_next = t + 1.2 + sj.hesitation
                     return None
                 w = 0.5 if abs(d) > 0.1 else 0.05
                 hold = float(np.clip(abs(d) / w + rng.normal(0.0, sj.reaction * 0.3), 0.05, 1.0))
@@ -365,7 +366,7 @@ class PendantOperator:
                 continue
             if self.axis is None or not todo[self.axis]:
                 self.axis = int(np.argmax(np.where(todo, np.abs(rem), -1.0)))
-                self.t_next = t + 2.0 + sj.hesitation  # switch the pendant to this axis, look at the tool
+                self.t_next = t + 1.2 + sj.hesitation  # switch the pendant to this axis, look at the tool
                 return None
             a = self.axis
             d = float(rem[a])

@@ -140,13 +140,14 @@ class DemonstrationRecorder:
 class TeachResult:
     """A demonstration and how it went: ``demo``; ``completed`` (the operator got through the task without the
     robot stopping), ``in_hole`` (the sim's ground truth: the sample ended in the target hole), ``reason`` (the
-    robot's stop reason, if any), ``sim_time_s``."""
+    robot's stop reason, if any), ``sim_time_s``, ``info`` (method-specific counters)."""
 
     demo: Demonstration
     completed: bool
     in_hole: bool
     reason: str
     sim_time_s: float
+    info: dict = field(default_factory=dict)
 
 
 def sample_in_hole(robot, cell, task: TaskGeometry, sample_index: int) -> bool:
@@ -193,6 +194,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
     kin = robot.kinematics
     step_i = 0
     stopped_reason = ""
+    info: dict = {}
 
     def record():
         rec.sample(robot.time - t_start, robot.q(), kin.T_base_tcp(robot.q()))
@@ -240,7 +242,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         from .hand_model import shared_model
 
         m = shared_model()
-        p_tx_hand0 = np.array(m.geometry.T_tx_shoulder) + np.array([0.30, 0.0, -0.20])
+        p_tx_hand0 = np.array(m.geometry.T_tx_shoulder) + np.array([0.38, -0.10, -0.12])
         n = len(ip.t)
         T_tx_hand = np.empty((n, 4, 4))
         p0 = ip.p[0]
@@ -261,6 +263,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         glove = GloveEmulator(motion, glove_params or GloveParams(), seed=seed + 1, t0_ns=t0_ns, model=m)
         fus = FusionIK(fusion_params or FusionParams(), m)
         closed = False
+        stops = 0
         o_close = 0.5 * (tp.opening_range[0] + tp.opening_range[1])
         while not glove.finished or robot.time - t_start < ip.t[-1] + 1.0:
             now_ns = int(round(robot.time * 1e9))
@@ -287,6 +290,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
                         pass
             for name, cmd in mapping.on_clock(now_ns):
                 robot.stop(cmd.reason)
+                stops += 1
             if step_i % every == 0:
                 record()
             robot.step()
@@ -296,6 +300,8 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
                 break
             if robot.time - t_start > max_time:
                 break
+        info = {"ik_rejected": mapping.rejected, "workspace_clamped": mapping.clamped,
+                "bridged_frames": fus.bridged_frames, "stops": stops}
     elif method == "pendant":
         po = op.pendant(task)
         done = False
@@ -334,7 +340,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
     demo = rec.build(stamp_ns=int(round(t_start * 1e9)))
     completed = not stopped_reason and any(e.action == "open" for e in demo.gripper_events)
     return TeachResult(demo=demo, completed=completed, in_hole=sample_in_hole(robot, cell, task, sample),
-                       reason=stopped_reason, sim_time_s=robot.time)
+                       reason=stopped_reason, sim_time_s=robot.time, info=info)
 
 
 def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None) -> dict:

@@ -40,7 +40,8 @@ class TeleopParams:
     """The mapping.
 
     tx_position: transmitter origin in the base frame [m]; tx_rotvec: its orientation (rotation vector) [rad]
-        (the common frame: identity = transmitter axes along the base's).
+        (the common frame). Default: the operator stands beyond the tray side at a safety distance, facing the
+        machine (transmitter +x = base -y), so a palm-down hand pointing forward maps to the tool at home.
     hand_tcp_rotvec: R_hand_tcp as a rotation vector [rad] (default: hand x -> tool x, back of hand -> -tool z).
     translation_scale: s [1]. aperture_range: (d_min, d_max) thumb-index distance [m] mapped onto
         opening_range (o_min, o_max) [m] (the gripper's range). grip_force: force limit of gripper commands [N].
@@ -50,10 +51,12 @@ class TeleopParams:
         the base z axis through the shoulder [m].
     ik_pos_tol [m] / ik_rot_tol [rad]: IK acceptance; max_joint_jump: largest accepted change of any joint
         between two servo targets [rad]; ik_iterations: IK iterations per frame.
+    smoothing_hz: cut-off of the first-order low-pass on the hand pose before the mapping [Hz] (tracker noise and
+        physiological tremor would otherwise shake the robot); 0 turns it off.
     """
 
-    tx_position: tuple[float, float, float] = (-0.35, 0.45, 0.0)
-    tx_rotvec: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tx_position: tuple[float, float, float] = (0.30, 1.00, 0.0)
+    tx_rotvec: tuple[float, float, float] = (0.0, 0.0, -np.pi / 2)
     hand_tcp_rotvec: tuple[float, float, float] = (np.pi, 0.0, 0.0)
     translation_scale: float = 1.0
     aperture_range: tuple[float, float] = (0.025, 0.095)
@@ -69,6 +72,7 @@ class TeleopParams:
     ik_rot_tol: float = 1e-2
     max_joint_jump: float = 0.35
     ik_iterations: int = 30
+    smoothing_hz: float = 2.0
 
     def __post_init__(self):
         if not self.stale_s > 0:
@@ -77,6 +81,8 @@ class TeleopParams:
             raise ValueError(f"aperture_range {self.aperture_range} must be increasing")
         if not self.translation_scale > 0:
             raise ValueError("translation_scale must be > 0")
+        if not self.smoothing_hz >= 0:
+            raise ValueError("smoothing_hz must be >= 0")
 
     @property
     def T_base_tx(self) -> np.ndarray:
@@ -111,6 +117,7 @@ class TeleopMapping:
         self.stopped_reason = ""
         self.rejected = 0
         self.clamped = 0
+        self._T_f: np.ndarray | None = None  # low-passed hand pose in the base frame
 
     def on_joint_states(self, q, stamp_ns: int = 0):
         self.q_meas = np.asarray(q, float).copy()
@@ -134,11 +141,25 @@ class TeleopMapping:
             q = d * (self.p.reach_max / n) + np.array([0.0, 0.0, 0.089])
         return q, bool(np.any(np.abs(q - p) > 1e-12))
 
+    def _smooth(self, T: np.ndarray, dt: float) -> np.ndarray:
+        if self._T_f is None or self.p.smoothing_hz <= 0 or dt <= 0:
+            self._T_f = T.copy()
+            return self._T_f
+        a = 1.0 - np.exp(-2.0 * np.pi * self.p.smoothing_hz * dt)
+        Tf = self._T_f
+        Tf[:3, 3] += a * (T[:3, 3] - Tf[:3, 3])
+        rv = Rotation.from_matrix(Tf[:3, :3].T @ T[:3, :3]).as_rotvec()
+        Tf[:3, :3] = Tf[:3, :3] @ Rotation.from_rotvec(a * rv).as_matrix()
+        return Tf
+
     def on_hand(self, stamp_ns: int, T_tx_hand: np.ndarray, thumb_tip, index_tip) -> list:
+        dt = 0.0 if self.last_hand_ns is None else (int(stamp_ns) - self.last_hand_ns) * 1e-9
         self.last_hand_ns = int(stamp_ns)
         if self.q_meas is None and self.q_target is None:
             return []  # no robot state yet: nothing to anchor on
-        T_b_hand = self.T_base_tx @ T_tx_hand
+        if not self.engaged:
+            self._T_f = None
+        T_b_hand = self._smooth(self.T_base_tx @ T_tx_hand, dt)
         if not self.engaged:
             q0 = self.q_meas if self.q_meas is not None else self.q_target
             self.p_hand0 = T_b_hand[:3, 3].copy()
