@@ -101,3 +101,47 @@ def bench_fusion(seconds: float = 120.0, seed: int = 0) -> dict:
         "frame_ms_p50": float(np.percentile(fr, 50)), "frame_ms_p99": float(np.percentile(fr, 99)),
         "bridged_frames": int(fus.bridged_frames),
     }
+
+
+def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic", "teleoperation", "pendant"),
+                replay_demos: bool = True, cell_seed: int = 0) -> dict:
+    """Each of ``subjects`` synthetic subjects (`operator.SUBJECTS`, cycled with new seeds beyond five) teaches
+    the task with each method on the sim (`teaching.run_demonstration`, cell `teaching.teach_cell_params`,
+    seed ``cell_seed``); successful demonstrations (the sample ended in the hole) are replayed directly
+    (`teaching.replay`, the sample placed anew within the tray's tolerance).
+
+    Per method: teach_time_s (mean, grasp to release, Table I), teach_time_s_std, user_len_m (mean object path,
+    grasp to release), demo_success_rate, replay_success_rate (over the successful demonstrations; None if
+    none), n; plus per_subject rows and the wall time of the whole run (wall_s)."""
+    from sim.cell import build_cell
+
+    from .operator import SUBJECTS
+    from .teaching import replay, run_demonstration, teach_cell_params
+
+    t_wall = time.perf_counter()
+    cell = build_cell(teach_cell_params(), seed=cell_seed)
+    out: dict = {"subjects": int(subjects), "seed": int(seed), "methods": {}, "per_subject": []}
+    for method in methods:
+        rows = []
+        for k in range(subjects):
+            sj = SUBJECTS[k % len(SUBJECTS)]
+            s = seed * 1000 + k
+            r = run_demonstration(cell, sj, method, seed=s)
+            row = {"method": method, "subject": sj.name, "seed": s, "teach_time_s": r.demo.teach_time_s,
+                   "user_len_m": r.demo.object_path_length, "in_hole": r.in_hole, "reason": r.reason}
+            if replay_demos and r.in_hole:
+                rp = replay(cell, r.demo, seed=s + 1)
+                row["replay_in_hole"] = rp["in_hole"]
+                row["replay_reason"] = rp["reason"]
+            rows.append(row)
+        ok = [r for r in rows if r["in_hole"]]
+        rep = [r["replay_in_hole"] for r in ok if "replay_in_hole" in r]
+        tt = np.array([r["teach_time_s"] for r in rows])
+        out["methods"][method] = {
+            "teach_time_s": float(tt.mean()), "teach_time_s_std": float(tt.std()),
+            "user_len_m": float(np.mean([r["user_len_m"] for r in rows])),
+            "demo_success_rate": len(ok) / len(rows),
+            "replay_success_rate": (float(np.mean(rep)) if rep else None), "n": len(rows)}
+        out["per_subject"] += rows
+    out["wall_s"] = time.perf_counter() - t_wall
+    return out

@@ -17,7 +17,7 @@ disjoint), warm-started from the last frame's solution, a fixed small number of 
 
 Dropouts are bridged, never turned into a jump: while a fingertip sensor is marked invalid its finger follows the
 IMU angles plus the correction (q* - q_imu) it had at its last valid frame; a hand (wrist sensor) dropout keeps
-the last good hand pose, as the driver holds it.
+the last good hand pose, as the driver holds it. A returning sensor is blended in over ``reacquire_s``.
 """
 
 from __future__ import annotations
@@ -61,6 +61,8 @@ class FusionParams:
     iterations: Gauss-Newton iterations per frame (warm-started) [1]. eps_x [m], eps_r [rad], eps_s [rad]: the
         Charbonnier smoothing of the three norms. damping: Levenberg-Marquardt term added to the normal
         equations [1/rad^2]. max_step: largest joint change per iteration [rad].
+    reacquire_s: a fingertip sensor back from a dropout is blended in over this long [s] (Liberty frames at
+        240 Hz), so the correction grown during the bridge is not applied in one frame.
     """
 
     w_x: float = 0.97
@@ -72,6 +74,7 @@ class FusionParams:
     eps_s: float = 5e-4
     damping: float = 0.05
     max_step: float = 0.3
+    reacquire_s: float = 0.1
 
     def __post_init__(self):
         w = (self.w_x, self.w_r, self.w_s)
@@ -81,7 +84,7 @@ class FusionParams:
             raise ValueError(f"weights must sum to one, got {sum(w):.6g}")
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise ValueError(f"iterations must be an int >= 1, got {self.iterations!r}")
-        for nm in ("eps_x", "eps_r", "eps_s", "max_step"):
+        for nm in ("eps_x", "eps_r", "eps_s", "max_step", "reacquire_s"):
             if not getattr(self, nm) > 0:
                 raise ValueError(f"{nm} must be > 0, got {getattr(self, nm)}")
         if not self.damping >= 0:
@@ -223,16 +226,19 @@ class FusionIK:
         return self._outputs(msg.header.stamp_ns, msg.header.frame_id, q_f)
 
     def fuse(self, p_goal, R_goal, q_imu_f, tip_valid) -> np.ndarray:
-        """Fused finger joints (20,): Eq. (3) for fingers with a valid tip, the bridge for the others."""
+        """Fused finger joints (20,): Eq. (3) for fingers with a valid tip, the bridge for the others; a finger
+        whose tip comes back blends from the bridge into the solution over ``FusionParams.reacquire_s``."""
         q0 = q_imu_f if self._q_f is None else self._q_f
         tip_valid = np.asarray(tip_valid, bool)
         sol = self.ik.solve(p_goal, R_goal, q_imu_f, q0)
         bridge = np.clip(q_imu_f + self._offset, self.m.hand_lower, self.m.hand_upper)
-        use = np.repeat(tip_valid, 4)
-        if self._q_f is None and not tip_valid.all():
-            bridge = q_imu_f  # never had a correction for those fingers: the IMU alone
-        q_f = np.where(use, sol, bridge)
-        self._offset = np.where(use, q_f - q_imu_f, self._offset)
+        if self._q_f is None:
+            self._blend = np.where(tip_valid, 1.0, 0.0)
+        step = 1.0 / max(1.0, self.params.reacquire_s * 240.0)
+        self._blend = np.where(tip_valid, np.minimum(self._blend + step, 1.0), 0.0)
+        w = np.repeat(self._blend, 4)
+        q_f = bridge + w * (sol - bridge)
+        self._offset = np.where(np.repeat(tip_valid, 4), q_f - q_imu_f, self._offset)
         self.bridged_frames += int(not tip_valid.all())
         self._q_f = q_f
         return q_f

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.kinematics import make_T, rot_z
+from schemas.geometry import make_T, rot_z
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool pointing down; TCP y (closing axis) along base -y at zero yaw
 METHODS = ("kinesthetic", "teleoperation", "pendant")

@@ -23,7 +23,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas import EndEffectorTarget, GripperCommand, Header, JointServo, Pose, Stop
-from sim.kinematics import Kinematics, make_T
+from schemas.geometry import make_T
+from sim.kinematics import Kinematics
 
 
 def aperture_to_opening(distance, d_min: float, d_max: float, o_min: float, o_max: float):
