@@ -1,0 +1,138 @@
+"""Operators, kinesthetic and pendant teaching logic, the Demonstration record, and one kinesthetic
+demonstration on the sim (free-drive pushed by the hand's spring-damper) checked against the sim's truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.demonstration.operator import SUBJECTS, OperatorModel, PendantOperator, TaskGeometry, min_jerk
+from nodes.demonstration.teaching import (DemonstrationRecorder, KinestheticParams, KinestheticTeacher,
+                                          run_demonstration, teach_cell_params)
+from schemas import Demonstration, decode, encode
+from schemas.geometry import make_T, rot_z
+from sim.cell import build_cell
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return build_cell(teach_cell_params(), seed=0)
+
+
+@pytest.fixture(scope="module")
+def task(cell):
+    return TaskGeometry.from_cell(cell)
+
+
+def _path_len(p):
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+def test_min_jerk_profile():
+    s = np.linspace(0, 1, 101)
+    b = min_jerk(s)
+    assert b[0] == 0 and b[-1] == 1 and np.all(np.diff(b) >= 0)
+    assert min_jerk(np.array([0.5]))[0] == pytest.approx(0.5)
+
+
+def test_operators_differ_are_seeded_and_tremble_at_8_to_12_hz(task):
+    paths = {sj.name: OperatorModel(sj, "kinesthetic", seed=0).intended_path(task) for sj in SUBJECTS}
+    again = OperatorModel(SUBJECTS[0], "kinesthetic", seed=0).intended_path(task)
+    np.testing.assert_array_equal(again.p, paths[SUBJECTS[0].name].p)
+    durations = [p.t_release - p.t_grasp for p in paths.values()]
+    assert len(set(np.round(durations, 2))) == len(SUBJECTS)
+    for sj in SUBJECTS:
+        ip = paths[sj.name]
+        # the path starts at the start and ends where it should: grasp and release at the task's poses
+        i_g, i_r = np.searchsorted(ip.t, [ip.t_grasp, ip.t_release])
+        assert np.linalg.norm(ip.p[i_g] - task.T_grasp[:3, 3]) < 2e-3
+        assert np.linalg.norm(ip.p[i_r] - task.T_release[:3, 3]) < 2e-3
+        # tremor: the band 8-12 Hz holds the spectrum's peak above 4 Hz, sub-mm amplitude
+        x = ip.p[:, 0] - np.convolve(ip.p[:, 0], np.ones(24) / 24, mode="same")
+        f = np.fft.rfftfreq(len(x), 1 / 240.0)
+        spec = np.abs(np.fft.rfft(x[100:-100] if len(x) > 300 else x, n=len(x)))
+        band = (f > 4) & (f < 40)
+        assert 7.5 < f[band][np.argmax(spec[band])] < 12.5
+        assert np.std(x[200:-200]) < 1e-3
+
+
+def test_teleoperation_is_slower_with_more_corrections_than_kinesthetic(task):
+    for sj in SUBJECTS:
+        k = OperatorModel(sj, "kinesthetic", seed=1).intended_path(task)
+        t = OperatorModel(sj, "teleoperation", seed=1).intended_path(task)
+        assert t.t_release - t.t_grasp > 1.4 * (k.t_release - k.t_grasp)
+
+
+def test_kinesthetic_wrench_is_a_clamped_spring_damper():
+    h = KinestheticTeacher(KinestheticParams(stiffness=500.0, damping=40.0, max_force=50.0))
+    T = make_T(rot_z(0.2), [0.3, 0.1, 0.2])
+    np.testing.assert_allclose(h.wrench(T, np.zeros(3), T, np.zeros(3), np.zeros(3)), 0.0, atol=1e-12)
+    w = h.wrench(make_T(rot_z(0.2), [0.31, 0.1, 0.2]), np.zeros(3), T, np.zeros(3), np.zeros(3))
+    np.testing.assert_allclose(w[:3], [5.0, 0.0, 0.0], atol=1e-9)  # K * 10 mm towards the goal
+    w = h.wrench(T, np.zeros(3), T, np.array([0.0, 0.1, 0.0]), np.zeros(3))
+    np.testing.assert_allclose(w[:3], [0.0, -4.0, 0.0], atol=1e-9)  # damps the velocity error
+    w = h.wrench(make_T(rot_z(0.2), [1.3, 0.1, 0.2]), np.zeros(3), T, np.zeros(3), np.zeros(3))
+    assert np.linalg.norm(w[:3]) == pytest.approx(50.0)
+    w = h.wrench(make_T(rot_z(0.3), [0.3, 0.1, 0.2]), np.zeros(3), T, np.zeros(3), np.zeros(3))
+    assert w[5] > 0 and abs(w[3]) < 1e-9  # turns it towards the goal about z
+
+
+def test_pendant_jogs_one_cartesian_axis_at_a_time(task):
+    rng = np.random.default_rng(0)
+    po = PendantOperator(SUBJECTS[0], task, rng)
+    p, yaw, t = task.T_start[:3, 3].copy(), task.yaw, 0.0
+    jogs = []
+    for _ in range(5000):
+        t = max(t, po.t_next)
+        cmd = po.decide(t, p, yaw)
+        if cmd is None:
+            continue
+        if cmd[0] == "done":
+            break
+        if cmd[0] == "jog":
+            jogs.append(cmd)
+            if cmd[1] == 5:
+                yaw -= cmd[2] * cmd[3]
+            else:
+                p[cmd[1]] += cmd[2] * cmd[3]
+    assert cmd == ("done",)
+    assert po.t_grasp is not None and po.t_release > po.t_grasp
+    assert {j[1] for j in jogs} <= {0, 1, 2, 5}
+    assert all(abs(j[2]) in (0.25, 0.05, 0.01, 0.5) for j in jogs)
+    assert any(j[2] == pytest.approx(0.01) and j[3] <= 0.5 for j in jogs), "fine steps near the goal"
+    assert np.linalg.norm(p - po.plan[-1]) < 2e-3
+
+
+def test_recorder_builds_the_demonstration(task):
+    rec = DemonstrationRecorder("kinesthetic", "s", ("a", "b"), make_T(None, (0, 0, -0.01)), np.zeros(3),
+                                object="sample_4", target="hole_5")
+    for k in range(101):
+        t = 0.1 * k
+        rec.sample(t, [t, -t], make_T(np.diag([1.0, -1.0, -1.0]), [0.01 * k, 0.0, 0.2]))
+        if k == 20:
+            rec.gripper(t, "close", 0.02)
+        if k == 70:
+            rec.gripper(t, "open", 0.09)
+    d = rec.build(stamp_ns=5)
+    assert isinstance(d, Demonstration)
+    assert d.teach_time_s == pytest.approx(5.0) and d.grasp_time_s == pytest.approx(2.0)
+    assert d.object_path_length == pytest.approx(0.5, rel=1e-9)  # 50 steps of 1 cm while held
+    np.testing.assert_allclose(d.target_pose.position, [0.7, 0.0, 0.21], atol=1e-12)  # object 1 cm below the TCP
+    back = decode(encode(d))
+    assert back.teach_time_s == d.teach_time_s and back.positions.shape == (101, 2)
+    with pytest.raises(ValueError, match="two samples"):
+        DemonstrationRecorder("pendant", "s", ("a",), np.eye(4), np.zeros(3)).build()
+
+
+def test_kinesthetic_demonstration_on_the_sim_puts_the_sample_in_the_hole(cell, task):
+    r = run_demonstration(cell, SUBJECTS[1], "kinesthetic", seed=2)
+    d = r.demo
+    assert r.completed and r.in_hole, r.reason
+    assert [e.action for e in d.gripper_events] == ["close", "open"]
+    assert 5.0 < d.teach_time_s < 40.0
+    # the record's object path is the object's (grasp to release) and at least the straight line
+    i_g, i_r = np.searchsorted(d.times, [d.grasp_time_s, d.release_time_s])
+    direct = np.linalg.norm(d.object_positions[i_r] - d.object_positions[i_g])
+    assert direct < d.object_path_length < 3 * direct
+    assert np.linalg.norm(d.release_pose.position[:2] - task.hole_T[:2, 3]) < 2e-3
+    assert np.all(d.positions >= cell.joint_position_lower) and np.all(d.positions <= cell.joint_position_upper)
