@@ -189,6 +189,37 @@ def _twist(robot, q, qd):
     return v[:3], v[3:]
 
 
+def teleop_hand_motion(ip, tp=None, seed: int = 0, model=None, hand_offset=(0.38, -0.10, -0.12)):
+    """The operator's true arm-hand motion for an intended TCP path ``ip`` (`operator.IntendedPath`) under the
+    teleoperation mapping ``tp`` (`teleop.TeleopParams`) inverted: the hand starts ``hand_offset`` [m] from the
+    shoulder (transmitter axes), moves by the TCP's displacement / translation_scale (in transmitter axes) and
+    turns with the tool (absolute rotation); the pinch closes over 0.4 s at a "close" event and opens at "open"."""
+    from .glove import HandMotion
+    from .hand_model import shared_model
+    from .teleop import TeleopParams
+
+    tp = tp or TeleopParams()
+    m = model or shared_model()
+    T_tx_base = inv_T(tp.T_base_tx)
+    R_hand_tcp = tp.R_hand_tcp
+    p_tx_hand0 = np.array(m.geometry.T_tx_shoulder) + np.asarray(hand_offset, float)
+    n = len(ip.t)
+    T_tx_hand = np.empty((n, 4, 4))
+    for i in range(n):
+        T_b_tcp = ip.T(i)
+        T_tx_hand[i] = make_T(T_tx_base[:3, :3] @ T_b_tcp[:3, :3] @ R_hand_tcp.T,
+                              p_tx_hand0 + T_tx_base[:3, :3] @ (ip.p[i] - ip.p[0]) / tp.translation_scale)
+    pinch = np.zeros(n)
+    state = 0.0
+    dt = ip.t[1] - ip.t[0] if n > 1 else 1.0
+    evs = list(ip.events)
+    for i in range(n):
+        while evs and evs[0][0] <= ip.t[i]:
+            state = 1.0 if evs.pop(0)[1] == "close" else 0.0
+        pinch[i] = pinch[i - 1] + np.clip(state - pinch[i - 1], -dt / 0.4, dt / 0.4) if i else 0.0
+    return HandMotion.from_hand_poses(ip.t, T_tx_hand, pinch, seed=seed, model=m)
+
+
 def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample: int = 4,
                       record_rate: float = 125.0, kinesthetic: KinestheticParams = KinestheticParams(),
                       teleop_params=None, glove_params=None, fusion_params=None,
@@ -244,35 +275,16 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         robot.freedrive(False)
     elif method == "teleoperation":
         from .fusion import FusionIK, FusionParams
-        from .glove import GloveEmulator, GloveParams, HandMotion
+        from .glove import GloveEmulator, GloveParams
         from .teleop import TeleopMapping, TeleopParams
 
         tp = teleop_params or TeleopParams()
         ip = op.intended_path(task)
         mapping = TeleopMapping(cell, tp, kinematics=kin)
-        T_base_tx = tp.T_base_tx
-        T_tx_base = inv_T(T_base_tx)
-        R_hand_tcp = tp.R_hand_tcp
         from .hand_model import shared_model
 
         m = shared_model()
-        p_tx_hand0 = np.array(m.geometry.T_tx_shoulder) + np.array([0.38, -0.10, -0.12])
-        n = len(ip.t)
-        T_tx_hand = np.empty((n, 4, 4))
-        p0 = ip.p[0]
-        for i in range(n):
-            T_b_tcp = ip.T(i)
-            T_tx_hand[i] = make_T(T_tx_base[:3, :3] @ T_b_tcp[:3, :3] @ R_hand_tcp.T,
-                                  p_tx_hand0 + T_tx_base[:3, :3] @ (ip.p[i] - p0) / tp.translation_scale)
-        pinch = np.zeros(n)
-        state = 0.0
-        dt = ip.t[1] - ip.t[0]
-        evs = list(ip.events)
-        for i in range(n):
-            while evs and evs[0][0] <= ip.t[i]:
-                state = 1.0 if evs.pop(0)[1] == "close" else 0.0
-            pinch[i] = pinch[i - 1] + np.clip(state - pinch[i - 1], -dt / 0.4, dt / 0.4) if i else 0.0
-        motion = HandMotion.from_hand_poses(ip.t, T_tx_hand, pinch, seed=seed, model=m)
+        motion = teleop_hand_motion(ip, tp, seed=seed, model=m)
         t0_ns = int(round(t_start * 1e9))
         glove = GloveEmulator(motion, glove_params or GloveParams(), seed=seed + 1, t0_ns=t0_ns, model=m)
         fus = FusionIK(fusion_params or FusionParams(), m)

@@ -1,0 +1,93 @@
+"""fusion_ik: the glove's IMUs corrected by the Liberty fingertips (paper Eq. 1-3), then the teleoperation mapping.
+
+Consumes ``imu`` (pbd.GloveImu), ``liberty`` (pbd.TrackerFrame) from the glove and the robot's ``joint_states``
+(pbd.JointState, also its sim clock). Per Liberty frame it publishes
+
+  ``hand_joints`` pbd.HandJoints   the 27 arm-hand joints: arm from the IMUs, fingers fused (Eq. 3, joint limits)
+  ``fingertips``  pbd.PoseArray    the five fused fingertip sensor poses in ``liberty_tx``
+  ``ee_target``   pbd.EndEffectorTarget  the TCP target (translation relative to the initial position, rotation
+                                          absolute in the common frame, workspace guard) and the gripper opening
+  ``servo``       pbd.JointServo   the UR5 joint target of the robot IK (pinocchio), within the joint limits
+  ``gripper``     pbd.GripperCommand  opening from the thumb-index distance (monotonic), on change
+
+and on a ``joint_states`` sample when the glove stream is older than ``stale_s`` of sim time, ``stop``
+(pbd.Stop, once); the mapping re-anchors when frames come again. Logic: `nodes.demonstration.fusion.FusionIK`
+and `nodes.demonstration.teleop.TeleopMapping`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from pbd.contract import Input, Logic, NodeSpec, Output, param
+from schemas import (EndEffectorTarget, GloveImu, GripperCommand, HandJoints, JointServo, JointState, PoseArray,
+                     Stop, TrackerFrame)
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionIKNodeParams:
+    w_x: float = param(0.97, unit="1/m", doc="Eq. (2) position weight", ge=0)
+    w_r: float = param(0.02, unit="1/rad", doc="Eq. (2) rotation weight", ge=0)
+    w_s: float = param(0.01, unit="1/rad", doc="Eq. (2) similarity weight (to the IMU angles)", ge=0)
+    iterations: int = param(3, unit="1", doc="Gauss-Newton iterations per Liberty frame (warm-started)", ge=1)
+    stale_s: float = param(0.1, unit="s", doc="glove stream age (sim time) that stops the robot", gt=0)
+    smoothing_hz: float = param(2.0, unit="Hz", doc="low-pass of the hand pose before the mapping; 0: off", ge=0)
+    translation_scale: float = param(1.0, unit="1", doc="robot displacement per hand displacement", gt=0)
+    grip_force: float = param(25.0, unit="N", doc="force limit of the gripper commands", gt=0)
+
+    def __post_init__(self):
+        if abs(self.w_x + self.w_r + self.w_s - 1.0) > 1e-6:
+            raise ValueError(f"w_x + w_r + w_s must be 1, got {self.w_x + self.w_r + self.w_s:.6g}")
+
+
+class FusionIKLogic(Logic):
+    def __init__(self, params: FusionIKNodeParams):
+        super().__init__(params)
+        from nodes.demonstration.fusion import FusionIK, FusionParams
+        from nodes.demonstration.teleop import TeleopMapping, TeleopParams
+
+        p = params
+        self.fusion = FusionIK(FusionParams(w_x=p.w_x, w_r=p.w_r, w_s=p.w_s, iterations=p.iterations))
+        self.mapping = TeleopMapping(self.cell, TeleopParams(stale_s=p.stale_s, smoothing_hz=p.smoothing_hz,
+                                                             translation_scale=p.translation_scale,
+                                                             grip_force=p.grip_force))
+        self._names = list(self.cell.arm_joint_names)
+
+    def on_imu(self, msg: GloveImu):
+        return self.fusion.on_imu(msg)
+
+    def on_liberty(self, msg: TrackerFrame):
+        out = self.fusion.on_liberty(msg)
+        if out is None:
+            return None
+        tips = out[1][1].positions
+        return out + self.mapping.on_hand(msg.header.stamp_ns, self.fusion.T_tx_hand, tips[0], tips[1])
+
+    def on_joint_states(self, msg: JointState):
+        names = list(msg.name)
+        if sorted(names) != sorted(self._names):
+            raise ValueError(f"joint_states names {names} are not the arm's {self._names}")
+        q = np.asarray(msg.position)[[names.index(n) for n in self._names]]
+        self.mapping.on_joint_states(q, msg.header.stamp_ns)
+        return self.mapping.on_clock(msg.header.stamp_ns)
+
+
+NODE = NodeSpec(
+    name="fusion_ik", logic=FusionIKLogic, params=FusionIKNodeParams, needs_cell=True,
+    inputs={
+        "imu": Input(GloveImu, source="glove/imu", policy="all", doc="Cobra segment orientations"),
+        "liberty": Input(TrackerFrame, source="glove/liberty", policy="all", doc="Liberty sensor poses"),
+        "joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", queue=1,
+                              doc="the robot's joints (IK seed, anchor) and sim clock (staleness)"),
+    },
+    outputs={
+        "hand_joints": Output(HandJoints, doc="27 calibrated arm-hand joints"),
+        "fingertips": Output(PoseArray, doc="fused fingertip sensor poses in liberty_tx"),
+        "ee_target": Output(EndEffectorTarget, doc="TCP target in base + gripper opening"),
+        "servo": Output(JointServo, doc="UR5 joint servo target"),
+        "gripper": Output(GripperCommand, doc="gripper opening from the thumb-index distance"),
+        "stop": Output(Stop, doc="the glove stream went stale"),
+    },
+)

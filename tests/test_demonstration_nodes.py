@@ -1,0 +1,79 @@
+"""The glove and fusion_ik node shells driven with messages through their specs (no bus): the glove publishes
+what is due by the sim clock, fusion_ik turns it into hand joints, fingertips and robot commands, reproduces the
+pure logic's outputs, and stops the robot when the glove stream goes stale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.demonstration.fusion import FusionIK
+from nodes.demonstration.teaching import teach_cell_params
+from nodes.fusion_ik import NODE as FUSION
+from nodes.glove import NODE as GLOVE
+from schemas import GloveImu, Header, JointState, Scalar, TrackerFrame, encode
+from sim.cell import build_cell
+
+MS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return build_cell(teach_cell_params(), seed=0)
+
+
+@pytest.fixture(scope="module")
+def glove_frames(cell):
+    glove = GLOVE.make_logic({"seed": 3, "max_duration_s": 3.0}, cell=cell)
+    frames = []
+    for k in range(0, 1600):  # 2 ms clock ticks, 3.2 s
+        frames += glove.handle("clock", Scalar(header=Header(stamp_ns=k * 2 * MS), value=k * 0.002, unit="s"))
+    return frames
+
+
+def _js(cell, t_ns):
+    q = np.array(cell.params.robot.home_q)
+    return JointState(header=Header(stamp_ns=t_ns, frame_id="base"), name=list(cell.arm_joint_names), position=q,
+                      velocity=np.zeros(6), effort=np.zeros(6))
+
+
+def test_glove_publishes_both_devices_at_their_rates_in_stamp_order(glove_frames):
+    lib = [m for s, m in glove_frames if s == "liberty"]
+    imu = [m for s, m in glove_frames if s == "imu"]
+    assert all(isinstance(m, TrackerFrame) for m in lib) and all(isinstance(m, GloveImu) for m in imu)
+    assert 650 < len(lib) <= 721 and 325 < len(imu) <= 361  # 3 s at 240 / 120 Hz, minus dropouts
+    stamps = [m.header.stamp_ns for _, m in glove_frames]
+    assert stamps == sorted(stamps)
+    assert lib[0].header.frame_id == "liberty_tx" and lib[0].valid is not None
+
+
+def test_fusion_ik_node_reproduces_the_logic_and_stops_on_a_stale_stream(cell, glove_frames):
+    node = FUSION.make_logic({}, cell=cell)
+    ref = FusionIK()
+    outs = {}
+    last = 0
+    for k, (stream, msg) in enumerate(glove_frames):
+        if k % 4 == 0:
+            outs.setdefault("stop", []).extend(m for _, m in node.handle("joint_states", _js(cell, msg.header.stamp_ns)))
+        got = node.handle(stream, msg)
+        want = ref.on_imu(msg) if stream == "imu" else ref.on_liberty(msg)
+        if want is not None:
+            assert [encode(m) for _, m in got[:2]] == [encode(m) for _, m in want]
+        for name, m in got:
+            outs.setdefault(name, []).append(m)
+        last = msg.header.stamp_ns
+    assert outs["stop"] == []  # the stream was fresh throughout (a device dropout shorter than stale_s)
+    assert len(outs["hand_joints"]) > 600 and len(outs["fingertips"]) == len(outs["hand_joints"])
+    assert len(outs["servo"]) > 600 and len(outs["gripper"]) >= 1
+    q = np.array([m.position for m in outs["servo"]])
+    assert np.all(q >= cell.joint_position_lower) and np.all(q <= cell.joint_position_upper)
+    # the glove goes quiet: the next joint_states past stale_s stops the robot, once
+    assert node.handle("joint_states", _js(cell, last + 50 * MS)) == []
+    stop = node.handle("joint_states", _js(cell, last + 150 * MS))
+    assert [n for n, _ in stop] == ["stop"] and "stale" in stop[0][1].reason
+    assert node.handle("joint_states", _js(cell, last + 250 * MS)) == []
+
+
+def test_fusion_ik_params_check_the_weights():
+    with pytest.raises(ValueError, match="must be 1"):
+        FUSION.make_params({"w_x": 0.5, "w_r": 0.2, "w_s": 0.2})
