@@ -213,6 +213,16 @@ def rand_msg(rng, cls):
         kw["frame"] = rng.choice(["tool", "base", "tool", "x"])
     if cls.__msg_name__ == "pbd.GripperCommand":
         kw["action"] = rng.choice(["open", "close", "position", "nope"])
+    if cls.__msg_name__ == "pbd.GripperEvent":
+        kw["action"] = rng.choice(["open", "close", "close", "nope"])
+    if cls.__msg_name__ == "pbd.Demonstration":
+        kw["method"] = rng.choice(["kinesthetic", "teleoperation", "pendant", "teleoperation", "x"])
+        q = kw["tcp_orientations"]
+        if isinstance(q, np.ndarray) and q.ndim == 2 and q.shape[1] == 4 and q.size and rng.random() < 0.8:
+            kw["tcp_orientations"] = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-9)
+        g, r = kw["grasp_time_s"], kw["release_time_s"]
+        if isinstance(g, float) and isinstance(r, float) and rng.random() < 0.8:
+            kw["grasp_time_s"], kw["release_time_s"] = min(g, r), max(g, r)
     return cls(**kw)
 
 
