@@ -68,7 +68,7 @@ class FusionParams:
     w_x: float = 0.97
     w_r: float = 0.02
     w_s: float = 0.01
-    iterations: int = 3
+    iterations: int = 2
     eps_x: float = 5e-5
     eps_r: float = 5e-4
     eps_s: float = 5e-4
