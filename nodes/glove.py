@@ -10,7 +10,8 @@ the peg-in-hole task of the pipeline's cell; the glove publishes what the real d
                                   whole-device dropout publishes nothing for a while (the stream goes stale)
 
 Consumes the sim's ``clock`` (pbd.Scalar, sim time): every frame due by that time is published, in stamp order.
-The operator starts at ``start_s`` of sim time. Logic: `nodes.demonstration.glove.GloveEmulator`.
+The operator starts ``start_s`` of sim time after the first clock sample the glove receives (building the
+operator's motion takes a few seconds at start-up; starting then means no burst of overdue frames). Logic: `nodes.demonstration.glove.GloveEmulator`.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class GloveNodeParams:
                          choices=_SUBJECT_NAMES)
     seed: int = param(0, unit="1", doc="seed of the operator's motion and of the devices' noise", ge=0)
     sample: int = param(4, unit="1", doc="tray sample the operator moves", ge=0)
-    start_s: float = param(0.0, unit="s", doc="sim time at which the operator starts", ge=0)
+    start_s: float = param(0.0, unit="s", doc="sim time from the first clock sample to the operator's start", ge=0)
     max_duration_s: float = param(0.0, unit="s", doc="cut the demonstration after this long; 0: all of it", ge=0)
     gyro_bias_deg_s: float = param(0.05, unit="deg/s", doc="std of each IMU's initial residual gyro bias", ge=0)
     imu_noise_deg: float = param(0.3, unit="deg", doc="white IMU orientation noise per axis", ge=0)
@@ -65,16 +66,23 @@ class GloveLogic(Logic):
         gp = GloveParams(gyro_bias_deg_s=p.gyro_bias_deg_s, imu_noise_deg=p.imu_noise_deg,
                          liberty_pos_rms=p.liberty_pos_rms, liberty_rot_rms_deg=p.liberty_rot_rms_deg,
                          sensor_dropout_rate=p.sensor_dropout_rate, device_dropout_rate=p.device_dropout_rate)
-        self.emulator = GloveEmulator(motion, gp, seed=p.seed + 1, t0_ns=int(np.round(p.start_s * 1e9)))
+        self.emulator = GloveEmulator(motion, gp, seed=p.seed + 1)
         self.intended = ip
+        self._start_ns = int(np.round(p.start_s * 1e9))
+        self._t0_set = False
 
     def on_clock(self, msg: Scalar):
-        return self.emulator.poll(int(msg.header.stamp_ns))
+        t = int(msg.header.stamp_ns)
+        if not self._t0_set:  # the operator starts start_s after the first clock the glove sees
+            self.emulator.t0_ns = t + self._start_ns
+            self._t0_set = True
+        return self.emulator.poll(t)
 
 
 NODE = NodeSpec(
     name="glove", logic=GloveLogic, params=GloveNodeParams, needs_cell=True,
-    inputs={"clock": Input(Scalar, source="sim_robot/clock", policy="all", doc="sim time: publish what is due")},
+    inputs={"clock": Input(Scalar, source="sim_robot/clock", policy="latest", queue=1,
+                           doc="sim time: publish what is due (the newest time is all that matters)")},
     outputs={"imu": Output(GloveImu, doc="Cobra segment orientations, 120 Hz, valid flags"),
              "liberty": Output(TrackerFrame, doc="Liberty wrist + fingertip sensors in liberty_tx, 240 Hz")},
 )

@@ -110,3 +110,12 @@ def test_stale_glove_stream_stops_the_robot_and_resumes_without_a_jump(cell):
     np.testing.assert_allclose(out["ee_target"].pose.position, m.kin.T_base_tcp(q_now)[:3, 3], atol=1e-9)
     assert isinstance(out["ee_target"], EndEffectorTarget)
     assert np.max(np.abs(out["servo"].position - q_now)) < 1e-3
+
+
+def test_frames_already_stale_on_arrival_do_not_drive_the_robot(cell):
+    m = _mapping(cell, smoothing_hz=0.0)
+    m.on_joint_states(np.array(cell.params.robot.home_q), 10_000 * MS)  # the robot's clock is at 10 s
+    assert m.on_hand(2_000 * MS, _hand([0.0, 0.0, 0.0]), [0, 0, 0], [0.1, 0, 0]) == []  # 8 s late
+    assert m.late_frames == 1 and not m.engaged
+    out = _by_name(m.on_hand(9_990 * MS, _hand([0.0, 0.0, 0.0]), [0, 0, 0], [0.1, 0, 0]))  # fresh
+    assert "servo" in out and m.engaged

@@ -10,7 +10,8 @@
 * workspace guard: the TCP target is clamped into a box in the base frame (above the table) and a reach shell
   around the shoulder axis;
 * a stale glove stream stops the robot: `on_clock` returns a `Stop` once the last hand frame is older than
-  ``stale_s`` (sim time), and the mapping disengages until frames come again.
+  ``stale_s`` (sim time), and the mapping disengages until frames come again; a frame that is already older than
+  ``stale_s`` against the robot's clock when it arrives (a backlog) is dropped and counted (``late_frames``).
 
 Pure logic: stamps (sim time, ns) come with the calls; no clock is read.
 """
@@ -119,9 +120,13 @@ class TeleopMapping:
         self.rejected = 0
         self.clamped = 0
         self._T_f: np.ndarray | None = None  # low-passed hand pose in the base frame
+        self.clock_ns: int | None = None  # the robot's newest stamp (joint states / clock)
+        self.late_frames = 0
 
-    def on_joint_states(self, q, stamp_ns: int = 0):
+    def on_joint_states(self, q, stamp_ns: int | None = None):
         self.q_meas = np.asarray(q, float).copy()
+        if stamp_ns is not None:
+            self.clock_ns = int(stamp_ns) if self.clock_ns is None else max(self.clock_ns, int(stamp_ns))
         return None
 
     def opening(self, thumb_tip, index_tip) -> float:
@@ -154,6 +159,9 @@ class TeleopMapping:
         return Tf
 
     def on_hand(self, stamp_ns: int, T_tx_hand: np.ndarray, thumb_tip, index_tip) -> list:
+        if self.clock_ns is not None and (self.clock_ns - int(stamp_ns)) * 1e-9 > self.p.stale_s:
+            self.late_frames += 1  # already stale when it arrives (a backlog): it must not drive the robot
+            return []
         dt = 0.0 if self.last_hand_ns is None else (int(stamp_ns) - self.last_hand_ns) * 1e-9
         self.last_hand_ns = int(stamp_ns)
         if self.q_meas is None and self.q_target is None:
@@ -191,6 +199,7 @@ class TeleopMapping:
         return out
 
     def on_clock(self, stamp_ns: int) -> list:
+        self.clock_ns = int(stamp_ns) if self.clock_ns is None else max(self.clock_ns, int(stamp_ns))
         if not self.engaged or self.last_hand_ns is None:
             return []
         age = (int(stamp_ns) - self.last_hand_ns) * 1e-9

@@ -1,0 +1,36 @@
+# yaml-language-server: $schema=pipeline.schema.json
+# Teleoperated teaching: a synthetic operator wears the data glove (Cobra IMUs + Liberty tracker, emulated in sim
+# time); fusion_ik corrects the IMU hand with the fingertip sensors (Eq. 1-3) and maps the hand onto the UR5
+# (relative translation, absolute rotation, pinch -> gripper) as servo targets; a stale glove stream stops the robot.
+#   pbd launch pipelines/teleop.yaml --duration 90 --rerun save
+# The head of the polishing machine is raised (head_clearance 0.20 m, motor radius 0.03 m): with the default head
+# no hole can be reached with the tool vertical (nodes/demonstration/teaching.py, teach_cell_params).
+name: teleop
+cell:
+  name: teleop
+  seed: 0
+  overrides: {machine: {head_clearance: 0.20, head_motor_radius: 0.03}}
+router: {port: 0}
+nodes:
+  sim_robot:
+    type: sim_robot
+    params: {rtf: 1.0, tick_hz: 125.0, seed: 0}
+    inputs: {servo: fusion_ik/servo, gripper: fusion_ik/gripper, stop: fusion_ik/stop}
+    restart: on-failure
+  glove:
+    type: glove
+    inputs: {clock: sim_robot/clock}
+    params: {subject: s1_steady, seed: 1, start_s: 0.5}
+    restart: on-failure
+  fusion_ik:
+    type: fusion_ik
+    inputs: {imu: glove/imu, liberty: glove/liberty, joint_states: sim_robot/joint_states}
+    params: {w_x: 0.97, w_r: 0.02, w_s: 0.01, stale_s: 0.1}
+    restart: on-failure
+  recorder:
+    type: recorder
+    restart: on-failure
+  rerun:
+    type: rerun_mirror
+    params: {mode: save}
+    required: false
