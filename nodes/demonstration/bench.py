@@ -103,6 +103,22 @@ def bench_fusion(seconds: float = 120.0, seed: int = 0) -> dict:
     }
 
 
+def summarize_teach(rows: list) -> dict:
+    """Per-method figures from `bench_teach`'s per-subject rows (teach_time_s [s], user_len_m [m], in_hole,
+    replay_in_hole): means over the successful demonstrations (all of them if none succeeded), std, the same over
+    all, and the success rates."""
+    ok = [r for r in rows if r["in_hole"]]
+    use = ok or rows
+    rep = [r["replay_in_hole"] for r in ok if "replay_in_hole" in r]
+    tt = np.array([r["teach_time_s"] for r in use])
+    return {"teach_time_s": float(tt.mean()), "teach_time_s_std": float(tt.std()),
+            "user_len_m": float(np.mean([r["user_len_m"] for r in use])),
+            "teach_time_s_all": float(np.mean([r["teach_time_s"] for r in rows])),
+            "user_len_m_all": float(np.mean([r["user_len_m"] for r in rows])),
+            "demo_success_rate": len(ok) / len(rows),
+            "replay_success_rate": (float(np.mean(rep)) if rep else None), "n": len(rows)}
+
+
 def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic", "teleoperation", "pendant"),
                 replay_demos: bool = True, cell_seed: int = 0) -> dict:
     """Each of ``subjects`` synthetic subjects (`operator.SUBJECTS`, cycled with new seeds beyond five) teaches
@@ -110,9 +126,9 @@ def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic
     seed ``cell_seed``); successful demonstrations (the sample ended in the hole) are replayed directly
     (`teaching.replay`, the sample placed anew within the tray's tolerance).
 
-    Per method: teach_time_s (mean, grasp to release, Table I), teach_time_s_std, user_len_m (mean object path,
-    grasp to release), demo_success_rate, replay_success_rate (over the successful demonstrations; None if
-    none), n; plus per_subject rows and the wall time of the whole run (wall_s)."""
+    Per method (`summarize_teach`): teach_time_s and user_len_m over the successful demonstrations (as Table I
+    counts only those), their _all versions over every one, demo_success_rate, replay_success_rate (over the
+    successful demonstrations; None if none), n; plus per_subject rows and the wall time (wall_s)."""
     from sim.cell import build_cell
 
     from .operator import SUBJECTS
@@ -134,14 +150,7 @@ def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic
                 row["replay_in_hole"] = rp["in_hole"]
                 row["replay_reason"] = rp["reason"]
             rows.append(row)
-        ok = [r for r in rows if r["in_hole"]]
-        rep = [r["replay_in_hole"] for r in ok if "replay_in_hole" in r]
-        tt = np.array([r["teach_time_s"] for r in rows])
-        out["methods"][method] = {
-            "teach_time_s": float(tt.mean()), "teach_time_s_std": float(tt.std()),
-            "user_len_m": float(np.mean([r["user_len_m"] for r in rows])),
-            "demo_success_rate": len(ok) / len(rows),
-            "replay_success_rate": (float(np.mean(rep)) if rep else None), "n": len(rows)}
+        out["methods"][method] = summarize_teach(rows)
         out["per_subject"] += rows
     out["wall_s"] = time.perf_counter() - t_wall
     return out

@@ -347,11 +347,11 @@ class PendantOperator:
                     continue
                 if self.axis != 5:
                     self.axis = 5
-                    self.t_next = t + 1.2 + sj.hesitation
+                    self.t_next = t + 0.8 + sj.hesitation
                     return None
                 w = 0.5 if abs(d) > 0.1 else 0.05
                 hold = float(np.clip(abs(d) / w + rng.normal(0.0, sj.reaction * 0.3), 0.05, 1.0))
-                self.t_next = t + hold + w / 5.0 + sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)
+                self.t_next = t + hold + w / 5.0 + sj.reaction + rng.gamma(2.0, sj.hesitation / 2.5)
                 return ("jog", 5, float(-np.sign(d) * w), hold)  # about base z: the yaw turns the other way
             if isinstance(item, str):
                 self.k += 1
@@ -366,7 +366,7 @@ class PendantOperator:
                 continue
             if self.axis is None or not todo[self.axis]:
                 self.axis = int(np.argmax(np.where(todo, np.abs(rem), -1.0)))
-                self.t_next = t + 1.2 + sj.hesitation  # switch the pendant to this axis, look at the tool
+                self.t_next = t + 0.8 + sj.hesitation  # switch the pendant to this axis, look at the tool
                 return None
             a = self.axis
             d = float(rem[a])
@@ -377,6 +377,6 @@ class PendantOperator:
             else:
                 step = next((s for s in self.steps if abs(d) >= s * 0.8), self.steps[-1])
                 v, hold = self.speeds[-1], min(step / self.speeds[-1], 1.0)
-            self.t_next = t + hold + v / self.acc + sj.reaction + rng.gamma(2.0, sj.hesitation / 1.5)
+            self.t_next = t + hold + v / self.acc + sj.reaction + rng.gamma(2.0, sj.hesitation / 2.5)
             return ("jog", a, float(np.sign(d) * v), float(hold))
         return ("done",)
