@@ -166,3 +166,13 @@ def test_glove_frames_replayed_through_fusion_reproduce_its_outputs():
             outs_live += [encode(x) for _, x in o1]
             outs_rep += [encode(x) for _, x in o2]
     assert len(outs_live) > 1000 and outs_live == outs_rep
+
+
+def test_a_live_hand_shift_moves_every_liberty_sensor_and_nothing_else():
+    emu = GloveEmulator(session_motion(1.0, seed=9), GloveParams(), seed=10)
+    a = emu.tracker_message(5)
+    emu.hand_shift = np.array([0.003, -0.002, 0.001])
+    b = emu.tracker_message(5)
+    np.testing.assert_allclose(b.positions - a.positions, np.tile(emu.hand_shift, (6, 1)), atol=1e-15)
+    np.testing.assert_array_equal(a.orientations, b.orientations)
+    np.testing.assert_array_equal(emu.imu_message(2).orientations, emu.imu_message(2).orientations)

@@ -268,6 +268,7 @@ class GloveEmulator:
         self.lib_present = ~_dropout_mask(rng, n, 1, p.device_dropout_rate, p.device_dropout_s, dt)[:, 0]
         self.imu_present = ~_dropout_mask(rng, ni, 1, p.device_dropout_rate, p.device_dropout_s, dti)[:, 0]
         self._next_lib, self._next_imu = 0, 0
+        self.hand_shift = np.zeros(3)  # a live translation of the whole hand [m, transmitter axes], see tracker_message
 
     # ------------------------------------------------------------------ publishing
     def stamp_ns(self, i: int) -> int:
@@ -281,9 +282,11 @@ class GloveEmulator:
                         valid=self.imu_valid[j].astype(np.uint8))
 
     def tracker_message(self, i: int) -> TrackerFrame:
-        """The Liberty frame ``i``."""
+        """The Liberty frame ``i``. ``hand_shift`` (set live by the caller: an operator's visual corrections of a
+        few mm, made by moving the whole hand) is added to every sensor position; orientations, and so the IMUs,
+        are unchanged by a translation."""
         return TrackerFrame(header=Header(stamp_ns=self.stamp_ns(i), frame_id=self.params.tx_frame),
-                            sensor_names=list(LIBERTY_SENSORS), positions=self.lib_pos[i].copy(),
+                            sensor_names=list(LIBERTY_SENSORS), positions=self.lib_pos[i] + self.hand_shift,
                             orientations=self.lib_quat[i].copy(), valid=self.lib_valid[i].astype(np.uint8))
 
     def poll(self, t_ns: int) -> list:

@@ -223,9 +223,12 @@ def teleop_hand_motion(ip, tp=None, seed: int = 0, model=None, hand_offset=(0.38
 def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample: int = 4,
                       record_rate: float = 125.0, kinesthetic: KinestheticParams = KinestheticParams(),
                       teleop_params=None, glove_params=None, fusion_params=None,
-                      max_time: float = 240.0) -> TeachResult:
+                      max_time: float = 240.0, visual_gain: float = 1.5, visual_delay: float = 0.25,
+                      visual_period: float = 0.1, visual_zone: float = 0.06) -> TeachResult:
     """One demonstration of ``subject`` teaching ``method`` on a fresh `SimRobot` of ``cell``; deterministic in
-    ``seed``."""
+    ``seed``. Teleoperation closes the operator's visual loop near the grasp and the release (within
+    ``visual_zone`` [m] of them): every ``visual_period`` [s] they add ``visual_gain`` [1/s] x period x the tool's
+    position error seen ``visual_delay`` [s] ago to their hand's position (up to 20 mm)."""
     from sim.robot import CommandRejected, SimRobot
 
     robot = SimRobot(cell, seed=seed)
@@ -290,11 +293,29 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         fus = FusionIK(fusion_params or FusionParams(), m)
         closed = False
         stops = 0
+        # the operator watches the robot: near the grasp and the release they correct, with a visual delay, for
+        # where the tool is against where they want it (a slow integral of the seen error, moving the whole hand)
+        look_every = max(1, int(round(visual_period / robot.dt)))
+        seen: list = []
+        corr = np.zeros(3)
+        goals = (task.T_grasp[:3, 3], task.T_release[:3, 3])
+        R_tx_base = tp.T_base_tx[:3, :3].T
         o_close = 0.5 * (tp.opening_range[0] + tp.opening_range[1])
         while not glove.finished or robot.time - t_start < ip.t[-1] + 1.0:
             now_ns = int(round(robot.time * 1e9))
             if step_i % every == 0:
                 mapping.on_joint_states(robot.q(), now_ns)
+            if step_i % look_every == 0:
+                t_rel = robot.time - t_start
+                seen.append((t_rel, kin.T_base_tcp(robot.q())[:3, 3]))
+                t_seen = t_rel - visual_delay
+                if seen[0][0] <= t_seen and t_rel < ip.t_release:
+                    while len(seen) > 1 and seen[1][0] <= t_seen:
+                        seen.pop(0)
+                    p_int, _ = ip.at(t_seen)
+                    if min(np.linalg.norm(p_int - g) for g in goals) < visual_zone:
+                        corr = np.clip(corr + visual_gain * visual_period * (p_int - seen[0][1]), -0.02, 0.02)
+                        glove.hand_shift = R_tx_base @ corr / tp.translation_scale
             for stream, msg in glove.poll(now_ns):
                 if stream == "imu":
                     fus.on_imu(msg)
