@@ -170,9 +170,9 @@ def test_glove_frames_replayed_through_fusion_reproduce_its_outputs():
 
 def test_a_live_hand_shift_moves_every_liberty_sensor_and_nothing_else():
     emu = GloveEmulator(session_motion(1.0, seed=9), GloveParams(), seed=10)
-    a = emu.tracker_message(5)
+    a, imu_a = emu.tracker_message(5), emu.imu_message(2)
     emu.hand_shift = np.array([0.003, -0.002, 0.001])
     b = emu.tracker_message(5)
     np.testing.assert_allclose(b.positions - a.positions, np.tile(emu.hand_shift, (6, 1)), atol=1e-15)
     np.testing.assert_array_equal(a.orientations, b.orientations)
-    np.testing.assert_array_equal(emu.imu_message(2).orientations, emu.imu_message(2).orientations)
+    np.testing.assert_array_equal(emu.imu_message(2).orientations, imu_a.orientations)
