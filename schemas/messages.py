@@ -14,7 +14,7 @@ import dataclasses as _dc
 
 import numpy as np
 
-from .core import F32, F64, U16, legacy, message, same_len
+from .core import F32, F64, U8, U16, legacy, message, same_len
 
 _QTOL = 1e-3
 
@@ -246,8 +246,8 @@ class PointCloud:
     points: F32(None, 3) = _dc.field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
-@message("pbd.GloveImu", 1, rules=(same_len("sensor_names", "orientations"),))
-class GloveImu:
+@legacy("pbd.GloveImu", 1, rules=(same_len("sensor_names", "orientations"),))
+class GloveImuV1:
     """Orientation of each glove IMU (Cobra: 16 hand IMUs + forearm + upper arm)
     as quaternions (k, 4) wxyz in the glove's inertial frame, with names."""
 
@@ -259,8 +259,29 @@ class GloveImu:
         return _unit_quats(self.orientations)
 
 
-@message("pbd.TrackerFrame", 1, rules=(same_len("sensor_names", "positions"),))
-class TrackerFrame:
+def _glove_from_v1(m: GloveImuV1) -> "GloveImu":
+    return GloveImu(header=m.header, sensor_names=m.sensor_names, orientations=m.orientations)  # all valid
+
+
+@message("pbd.GloveImu", 2, rules=(same_len("sensor_names", "orientations"), same_len("sensor_names", "valid")),
+         supersedes=((GloveImuV1, _glove_from_v1),))
+class GloveImu:
+    """Orientation of each glove IMU (Cobra: 16 hand IMUs + forearm + upper arm)
+    as quaternions (k, 4) wxyz in the glove's inertial frame, with names.
+    v2: ``valid`` (k,) per sensor, nonzero = a fresh reading, 0 = a dropout (the
+    orientation is the last good one, held); None = all valid."""
+
+    header: Header = _h()
+    sensor_names: list[str] = _dc.field(default_factory=list)
+    orientations: F64("k", 4) = _arr(0, 4)
+    valid: U8("k") | None = None
+
+    def __validate__(self):
+        return _unit_quats(self.orientations)
+
+
+@legacy("pbd.TrackerFrame", 1, rules=(same_len("sensor_names", "positions"),))
+class TrackerFrameV1:
     """One frame of the magnetic tracker (Liberty): pose of each sensor in the
     transmitter frame ``header.frame_id``; positions (k,3) m, orientations wxyz."""
 
@@ -273,6 +294,30 @@ class TrackerFrame:
         return _unit_quats(self.orientations)
 
 
+def _tracker_from_v1(m: TrackerFrameV1) -> "TrackerFrame":
+    return TrackerFrame(header=m.header, sensor_names=m.sensor_names, positions=m.positions,
+                        orientations=m.orientations)  # all valid
+
+
+@message("pbd.TrackerFrame", 2, rules=(same_len("sensor_names", "positions"), same_len("sensor_names", "orientations"),
+                                        same_len("sensor_names", "valid")),
+         supersedes=((TrackerFrameV1, _tracker_from_v1),))
+class TrackerFrame:
+    """One frame of the magnetic tracker (Liberty): pose of each sensor in the
+    transmitter frame ``header.frame_id``; positions (k,3) m, orientations wxyz.
+    v2: ``valid`` (k,) per sensor, nonzero = a fresh measurement, 0 = a dropout
+    (the pose is the last good one, held); None = all valid."""
+
+    header: Header = _h()
+    sensor_names: list[str] = _dc.field(default_factory=list)
+    positions: F64("k", 3) = _arr(0, 3)
+    orientations: F64("k", 4) = _arr(0, 4)
+    valid: U8("k") | None = None
+
+    def __validate__(self):
+        return _unit_quats(self.orientations)
+
+
 @message("pbd.HandJoints", 1, rules=(same_len("name", "position"),))
 class HandJoints:
     """Human arm-hand joint angles (rad) after fusion."""
@@ -280,6 +325,76 @@ class HandJoints:
     header: Header = _h()
     name: list[str] = _dc.field(default_factory=list)
     position: F64("n") = _arr(0)
+
+
+
+DEMONSTRATION_METHODS = ("kinesthetic", "teleoperation", "pendant")
+
+
+@message("pbd.GripperEvent", 1)
+class GripperEvent:
+    """A gripper command of a demonstration: ``time_s`` (s, relative to the
+    demonstration's first sample), ``action`` "open" | "close", and the
+    commanded ``opening`` (m)."""
+
+    time_s: float = 0.0
+    action: str = "close"
+    opening: float = 0.0
+
+    def __validate__(self):
+        if self.action not in ("open", "close"):
+            return f"action must be open or close, got {self.action!r}"
+
+
+@message("pbd.Demonstration", 1)
+class Demonstration:
+    """One demonstration of the peg-in-hole task, whatever the method.
+
+    ``method`` kinesthetic | teleoperation | pendant, ``subject`` who taught.
+    The path: ``times`` (m,) s from the first sample, strictly increasing;
+    ``positions`` (m, n) rad the arm joints ``joint_names``; ``tcp_positions``
+    (m, 3) m and ``tcp_orientations`` (m, 4) wxyz the TCP in ``header.frame_id``
+    (base); ``object_positions`` (m, 3) m the held object's centre (the TCP path
+    plus the grasp offset while held, the object's resting place otherwise).
+    ``gripper_events`` in time order. ``grasp_pose`` the TCP at the grasp,
+    ``release_pose`` the TCP at the release, ``target_pose`` the object at the
+    release (the demonstrated target, T_base_target of Algorithm 1).
+    ``grasp_time_s`` / ``release_time_s`` (s, relative), ``teach_time_s`` their
+    difference (Table I), ``object_path_length`` (m) the object's path from
+    grasp to release; ``object`` the object's name, ``target`` the hole's."""
+
+    header: Header = _h()
+    method: str = "kinesthetic"
+    subject: str = ""
+    joint_names: list[str] = _dc.field(default_factory=list)
+    times: F64("m") = _arr(0)
+    positions: F64("m", "n") = _arr(0, 0)
+    tcp_positions: F64("m", 3) = _arr(0, 3)
+    tcp_orientations: F64("m", 4) = _arr(0, 4)
+    object_positions: F64("m", 3) = _arr(0, 3)
+    gripper_events: list[GripperEvent] = _dc.field(default_factory=list)
+    grasp_pose: Pose = _dc.field(default_factory=Pose)
+    release_pose: Pose = _dc.field(default_factory=Pose)
+    target_pose: Pose = _dc.field(default_factory=Pose)
+    grasp_time_s: float = 0.0
+    release_time_s: float = 0.0
+    teach_time_s: float = 0.0
+    object_path_length: float = 0.0
+    object: str = ""
+    target: str = ""
+
+    def __validate__(self):
+        if self.method not in DEMONSTRATION_METHODS:
+            return f"method must be one of {DEMONSTRATION_METHODS}, got {self.method!r}"
+        if self.positions.shape[1] != len(self.joint_names):
+            return f"positions has {self.positions.shape[1]} columns but {len(self.joint_names)} joint_names"
+        if len(self.times) > 1 and not np.all(np.diff(self.times) > 0):
+            return "times must be strictly increasing"
+        if self.release_time_s < self.grasp_time_s:
+            return "release_time_s must not precede grasp_time_s"
+        if any(b.time_s < a.time_s for a, b in zip(self.gripper_events, self.gripper_events[1:])):
+            return "gripper_events must be in time order"
+        return _unit_quats(self.tcp_orientations, "tcp_orientations")
 
 
 @message("pbd.Path", 1, rules=(same_len("joint_names", "waypoints[1]"),))

@@ -11,7 +11,11 @@ import schemas
 from schemas.core import legacy_versions
 
 CHOICES = {"frame": "tool", "action": "position", "direction": "in"}
-SIZES = {"start": 6, "goal": 6}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
+SIZES = {"start": 6, "goal": 6}
+TYPE_CHOICES = {  # enumerated strings of one type that differ from the same field name elsewhere
+    "pbd.GripperEvent": {"action": "close"},
+    "pbd.Demonstration": {"method": "kinesthetic"},
+}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
 
 
 def all_types() -> list[type]:
@@ -58,4 +62,18 @@ def sample(cls, rng: np.random.Generator, k: int | None = None):
     """A valid instance of ``cls`` (encodes without error)."""
     if k is None:
         k = int(rng.integers(0, 5))
-    return cls(**{name: _value(spec, name, rng, k) for name, spec in cls.__msg_fields__})
+    kw = {name: _value(spec, name, rng, k) for name, spec in cls.__msg_fields__}
+    name = schemas.type_name(cls).split("/")[0]
+    kw.update(TYPE_CHOICES.get(name, {}))
+    if name in TYPE_FIXUPS:
+        TYPE_FIXUPS[name](kw)
+    return cls(**kw)
+
+
+def _ordered_demonstration(kw):
+    """A demonstration's release follows its grasp and its gripper events are in time order."""
+    kw["grasp_time_s"], kw["release_time_s"] = sorted((kw["grasp_time_s"], kw["release_time_s"]))
+    kw["gripper_events"] = sorted(kw["gripper_events"], key=lambda e: e.time_s)
+
+
+TYPE_FIXUPS = {"pbd.Demonstration": _ordered_demonstration}
