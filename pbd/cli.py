@@ -68,11 +68,28 @@ def cmd_info(args):
 
 
 def cmd_rerun(args):
-    from .rerun_mirror import mcap_to_rrd
+    from . import rerun_blueprint as rb
+    from . import rerun_mirror as rm
 
+    if args.run is None and not args.blueprint:
+        print("pbd rerun: name a recording to convert, or --blueprint OUT.rbl to write the layout", file=sys.stderr)
+        return 2
+    if args.blueprint:
+        if args.run is not None:  # the layout of that recording's streams
+            from .mcap_io import info
+
+            d = info(args.run)
+            streams = [(e["topic"], e["schema"]) for e in d["streams"].values()]
+            cell = rm._cell_of([k for k, _ in streams])
+        else:  # the layout of a pipeline's streams
+            with open(args.pipeline) as f:
+                cell, streams = rm.streams_of_pipeline(f.read())
+        print(rb.save_blueprint(args.blueprint, rb.build_blueprint(cell, streams)))
+        if args.output is None:
+            return 0
     # default next to the recording, never over the live mirror's run.rrd
     out = args.output or os.path.join(os.path.dirname(os.path.abspath(args.run)), "run.offline.rrd")
-    mcap_to_rrd(args.run, out)
+    rm.mcap_to_rrd(args.run, out, full_rate=args.full_rate)
     print(out)
     return 0
 
@@ -157,9 +174,13 @@ def main(argv=None):
     a.add_argument("--json", action="store_true")
     a.set_defaults(fn=cmd_info)
 
-    a = sub.add_parser("rerun", help="convert a recording to a rerun .rrd")
-    a.add_argument("run")
-    a.add_argument("-o", "--output")
+    a = sub.add_parser("rerun", help="convert a recording to a rerun .rrd (with its blueprint), or write the blueprint")
+    a.add_argument("run", nargs="?", help="RUN.mcap (a run's first file or folder)")
+    a.add_argument("-o", "--output", metavar="OUT.rrd", help="default: run.offline.rrd next to the recording")
+    a.add_argument("--full-rate", action="store_true", help="every sample (default: depth 5 Hz, points 2 Hz, ...)")
+    a.add_argument("--blueprint", metavar="OUT.rbl", help="write the layout (of RUN's streams, else of --pipeline's) "
+                                                          "to open and edit in the viewer")
+    a.add_argument("--pipeline", default="pipelines/cell.yaml", help="with --blueprint and no RUN (default %(default)s)")
     a.set_defaults(fn=cmd_rerun)
 
     a = sub.add_parser("replay", help="republish a recording, or regression-test a node against it")

@@ -72,9 +72,13 @@ import rerun as rr
 import schemas
 from schemas import (
     CameraInfo, Contacts, DepthImage, Diagnostics, EndEffectorTarget, GripperState, HandJoints, HoleEstimate,
-    JointServo, JointState, Log, ObjectPose, Path as PathMsg, PointCloud, Pose, PoseArray, PoseStamped, Scalar,
-    SceneState, SchemaError, TaskState, TrackerFrame,
+    JointServo, JointState, Log, ObjectPose, Path as PathMsg, PointCloud, Pose, PoseArray, PoseStamped, RobotStatus,
+    Scalar, SceneState, SchemaError, TaskState, TrackerFrame,
 )
+
+from . import rerun_blueprint as rb
+from .rerun_blueprint import DIAGNOSTICS, GRIPPER, IMAGE, JOINTS, LOG, SIGNALS
+from .rerun_decimate import Decimator
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
 from .node import Input, Logic, NodeSpec, Param
@@ -86,8 +90,14 @@ APP_ID = "pbd"
 SIM_TIME = "sim_time"
 LOG_TIME = "log_time"
 AXIS_M = 0.05  # length of the axes drawn at a pose (m)
+BASE_AXIS_M = 0.15  # length of the base frame's axes, drawn at the cell's root (m)
 POINT_RADIUS_M = 0.002  # radius of cloud points (m)
+POINT_RGB = (110, 200, 255)  # colour of cloud points
 MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
+CONTACT_RADIUS_M = 0.006  # radius of contact markers (m)
+CONTACT_RGB = (255, 70, 70)
+FRUSTUM_M = 0.12  # distance of the camera frustum's image plane from the optical centre in 3D (m)
+SHOW_LABELS_MAX = 3  # a batch of at most this many named points shows its labels; larger ones on hover only
 _AXIS_RGB = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
 _LEVELS = ((40, rr.TextLogLevel.ERROR), (30, rr.TextLogLevel.WARN), (20, rr.TextLogLevel.INFO))
 CLOSE_FLUSH_S = 1.0  # close() waits at most this long for rerun to write out (the stop budget is 2 s)
@@ -180,8 +190,26 @@ class Mirror:
         self._stamp = 0
         self._log_ns: int | None = None
         self._has_log_time = False
+        self._last: dict[str, Any] = {}
+        self.streams: dict[str, str | None] = {}  # key -> type name of every stream logged, in order seen
 
     # -- operations the mappers use
+    def changed(self, ent: str, value) -> bool:
+        """Whether ``value`` differs from the one last passed for ``ent`` (mappings that log a line per
+        change rather than per sample: robot status, contact pairs). The first value is a change."""
+        if ent in self._last and self._last[ent] == value:
+            return False
+        self._last[ent] = value
+        return True
+
+    def last(self, ent: str, default=None):
+        """The value last passed to :meth:`changed` for ``ent``."""
+        return self._last.get(ent, default)
+
+    def once(self, ent: str) -> bool:
+        """True the first time it is called for ``ent`` (static extras such as a depth legend)."""
+        return self.changed("once:" + ent, True)
+
     def log(self, ent: str, *archetypes) -> None:
         self.rec.log(ent, *archetypes)
 
@@ -220,7 +248,9 @@ class Mirror:
         cell = key.split("/")[1] if key.startswith("pbd/") and key.count("/") >= 2 else None
         if cell is not None and cell not in self._cells:
             self._cells.add(cell)
-            log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP)
+            # the cell's root is the base frame: z up, and its axes (the first of the four frames drawn)
+            log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP,
+                       rr.TransformAxes3D(BASE_AXIS_M))
         self._stamp, self._log_ns = int(stamp_ns), log_time_ns
         self.rec.set_time(SIM_TIME, duration=np.timedelta64(int(stamp_ns), "ns"))
         if log_time_ns is not None:
@@ -238,6 +268,8 @@ class Mirror:
         self._set_time(key, stamp_ns, log_time_ns)
         ent = entity_path(key)
         fn = MAPPERS.get(type(msg))
+        if key not in self.streams:
+            self.streams[key] = schemas.type_name(msg) if hasattr(msg, "__msg_fields__") else None
         try:
             if fn is None:
                 self.log(ent, rr.TextLog(summary_line(msg), level=rr.TextLogLevel.DEBUG))
@@ -256,6 +288,7 @@ class Mirror:
             msg = schemas.decode(payload)
         except SchemaError as e:
             self._set_time(key, stamp_ns or 0, log_time_ns)
+            self.streams.setdefault(key, None)
             self.log(entity_path(key), rr.TextLog(f"{type_name or 'untyped payload'} ({len(payload)} B): {e}",
                                                   level=rr.TextLogLevel.WARN))
             return False
@@ -278,17 +311,64 @@ def log_sample(rec: rr.RecordingStream, key: str, msg: Any, stamp_ns: int | None
 # ---------------------------------------------------------------- the mapping
 
 MAPPERS: dict[type, Callable[[Mirror, str, Any], None]] = {}
+RATES_HZ: dict[type, float] = {}  # default mirror rate of a message class (sim time; 0 = every sample)
+ENTITY_OF: dict[type, Callable[[str], str]] = {}  # where a class's stream entity is, if not entity_path(key)
+KEEP_ALL: set[type] = set()  # classes whose every sample is an event (never thinned)
 
 
-def mapper(*classes):
-    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes."""
+def mapper(*classes, views: dict[str, tuple[str, ...]] | None = None, rate_hz: float = 0.0,
+           keep_all: bool = False, entity: Callable[[str], str] | None = None):
+    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes.
+
+    ``views``: which views of the blueprint its entities go to (:data:`pbd.rerun_blueprint.ROLES` ->
+    suffixes below the stream's entity; spatial entities need none: the 3D view shows the whole cell).
+    ``rate_hz``: the mirror's default rate for these streams (sim time; first and last sample always kept;
+    the MCAP keeps every sample). ``keep_all``: every sample is an event (a task state change, a log line)
+    or feeds a change detector, so none is ever thinned, whatever the rates. ``entity``: ``fn(stream entity) -> entity`` when the mapping logs
+    elsewhere than the stream's own entity (a convention, e.g. a node's ``pose`` on the node's entity)."""
 
     def reg(fn):
         for c in classes:
             MAPPERS[c] = fn
+            RATES_HZ[c] = float(rate_hz)
+            rb.register_views(c, views)
+            (KEEP_ALL.add if keep_all else KEEP_ALL.discard)(c)
+            if entity is not None:
+                ENTITY_OF[c] = entity
+            else:
+                ENTITY_OF.pop(c, None)
         return fn
 
     return reg
+
+
+def stream_entity(key: str, type_name: str | None) -> str:
+    """The entity a stream of ``type_name`` on ``key`` is logged at (after the mappings' conventions)."""
+    ent = entity_path(key)
+    try:
+        cls = schemas.by_name(type_name) if type_name else None
+    except KeyError:
+        cls = None
+    fn = ENTITY_OF.get(cls)
+    return fn(ent) if fn else ent
+
+
+def _node_frame(ent: str) -> str:
+    """Convention: a node's stream named ``pose`` is the pose of the node's own frame (a sensor's
+    T_base_<sensor>), so it is logged on the node's entity ``/<cell>/<node>`` and every other stream of that
+    node (a point cloud in the sensor frame, say) is drawn in place."""
+    if ent.rsplit("/", 1)[-1] == "pose" and ent.count("/") == 3:
+        return ent.rsplit("/", 1)[0]
+    return ent
+
+
+def _image_of_info(ent: str) -> str:
+    """Convention: a node's ``camera_info`` describes its ``depth`` stream, so the pinhole goes on that entity
+    (the depth image then sits under it) and, like the image, below the node's entity that its ``pose``
+    places: the camera frame of the pinhole is the node's (optical) frame."""
+    if ent.rsplit("/", 1)[-1] == "camera_info" and ent.count("/") == 3:
+        return child(ent.rsplit("/", 1)[0], "depth")
+    return ent
 
 
 @mapper(Pose)
@@ -296,66 +376,67 @@ def _pose(m: Mirror, ent, msg: Pose):
     m.log(ent, transform(msg), rr.TransformAxes3D(AXIS_M))
 
 
-@mapper(PoseStamped)
+# Axes are drawn on the frames that matter (a node's own frame, the TCP and flange poses of the robot, the
+# camera); the scene's bodies are posed without axes (SceneState), and so are arrays of poses.
+@mapper(PoseStamped, entity=_node_frame)
 def _pose_stamped(m: Mirror, ent, msg: PoseStamped):
-    # Convention: a node's stream named ``pose`` is the pose of the node's own frame (a sensor's
-    # T_base_<sensor>), so it is logged on the node's entity and every other stream of that node
-    # (a point cloud in the sensor frame, say) is drawn in place.
-    if ent.rsplit("/", 1)[-1] == "pose" and ent.count("/") == 3:
-        ent = ent.rsplit("/", 1)[0]
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+    m.log(_node_frame(ent), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
 
 
-@mapper(EndEffectorTarget)
+@mapper(EndEffectorTarget, views={SIGNALS: ("gripper_opening",)})
 def _ee_target(m: Mirror, ent, msg: EndEffectorTarget):
     m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
     m.scalar(child(ent, "gripper_opening"), msg.gripper_opening)
 
 
+def named_points(positions, names, radius: float = MARKER_RADIUS_M, **kw) -> rr.Points3D:
+    """Points with their names as labels, shown only for a few (:data:`SHOW_LABELS_MAX`); a crowd of labels
+    cannot be read, so larger batches name their points on hover."""
+    return rr.Points3D(positions, labels=list(names), radii=radius, show_labels=len(names) <= SHOW_LABELS_MAX, **kw)
+
+
 @mapper(PoseArray)
 def _pose_array(m: Mirror, ent, msg: PoseArray):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.names, radii=MARKER_RADIUS_M))
-    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
+    m.log(ent, named_points(msg.positions, msg.names))
 
 
 @mapper(TrackerFrame)
 def _tracker(m: Mirror, ent, msg: TrackerFrame):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.sensor_names, radii=MARKER_RADIUS_M))
-    m.log(child(ent, "axes"), axes_arrows(msg.positions, msg.orientations))
+    m.log(ent, named_points(msg.positions, msg.sensor_names))
 
 
-@mapper(JointState, HandJoints)
+@mapper(JointState, JointServo, views={JOINTS: ("position",)})
 def _joints(m: Mirror, ent, msg):
+    m.scalars(child(ent, "position"), msg.name if isinstance(msg, JointState) else msg.joint_names, msg.position)
+
+
+@mapper(HandJoints, views={SIGNALS: ("position",)})
+def _hand_joints(m: Mirror, ent, msg: HandJoints):
     m.scalars(child(ent, "position"), msg.name, msg.position)
 
 
-@mapper(JointServo)
-def _servo(m: Mirror, ent, msg: JointServo):
-    m.scalars(child(ent, "position"), msg.joint_names, msg.position)
-
-
-@mapper(DepthImage)
+@mapper(DepthImage, views={IMAGE: ("",)}, rate_hz=5.0)
 def _depth(m: Mirror, ent, msg: DepthImage):
-    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit))
+    # one colour map over one fixed range for every frame, so that the legend (logged once) holds
+    if m.once(ent):
+        rb.log_depth_legend(m.rec, ent)
+    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit, colormap=rb.DEPTH_COLORMAP,
+                             depth_range=rb.depth_range_units(msg.depth_unit)))
 
 
-@mapper(CameraInfo)
+@mapper(CameraInfo, entity=_image_of_info, rate_hz=1.0)  # intrinsics: they rarely change
 def _camera_info(m: Mirror, ent, msg: CameraInfo):
-    # Convention: a node's ``camera_info`` describes its ``depth`` stream, so the pinhole goes on
-    # that entity (the depth image then sits under it) and, like the image, below the node's entity
-    # that its ``pose`` places: the camera frame of the pinhole is the node's (optical) frame.
-    if ent.rsplit("/", 1)[-1] == "camera_info" and ent.count("/") == 3:
-        ent = child(ent.rsplit("/", 1)[0], "depth")
-    m.log(ent, rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy], width=msg.width,
-                          height=msg.height, camera_xyz=rr.ViewCoordinates.RDF))
+    m.log(_image_of_info(ent), rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy],
+                                          width=msg.width, height=msg.height, camera_xyz=rr.ViewCoordinates.RDF,
+                                          image_plane_distance=FRUSTUM_M))
 
 
-@mapper(PointCloud)
+@mapper(PointCloud, rate_hz=2.0)
 def _cloud(m: Mirror, ent, msg: PointCloud):
-    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M))
+    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M, colors=POINT_RGB))
 
 
-@mapper(PathMsg)
+@mapper(PathMsg, views={SIGNALS: ("length", "tcp_length", "planning_time_s", "waypoints")})
 def _path(m: Mirror, ent, msg: PathMsg):
     if [n.lower() for n in msg.joint_names[:3]] == ["x", "y", "z"] and len(msg.waypoints):
         m.log(ent, rr.LineStrips3D([msg.waypoints[:, :3]]))
@@ -365,7 +446,7 @@ def _path(m: Mirror, ent, msg: PathMsg):
     m.scalar(child(ent, "waypoints"), len(msg.waypoints))
 
 
-@mapper(HoleEstimate)
+@mapper(HoleEstimate, views={SIGNALS: ("found", "inliers")})
 def _hole(m: Mirror, ent, msg: HoleEstimate):
     m.log(child(ent, "pose"), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
     m.log(child(ent, "candidates"), rr.Points3D(msg.candidates, radii=MARKER_RADIUS_M,
@@ -374,26 +455,35 @@ def _hole(m: Mirror, ent, msg: HoleEstimate):
     m.scalar(child(ent, "inliers"), msg.inliers)
 
 
-@mapper(ObjectPose)
+@mapper(ObjectPose, views={SIGNALS: ("fitness", "rmse")})
 def _object_pose(m: Mirror, ent, msg: ObjectPose):
     m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
     m.scalar(child(ent, "fitness"), msg.fitness)
     m.scalar(child(ent, "rmse"), msg.rmse)
 
 
-@mapper(TaskState)
+@mapper(TaskState, views={LOG: ("",), SIGNALS: ("progress",)}, keep_all=True)
 def _task(m: Mirror, ent, msg: TaskState):
     m.log(ent, rr.TextLog(f"{msg.state}: {msg.detail}" if msg.detail else msg.state, level=rr.TextLogLevel.INFO))
     m.scalar(child(ent, "progress"), msg.progress)
 
 
-@mapper(Log)
+@mapper(Log, views={LOG: ("",)}, keep_all=True)
 def _log(m: Mirror, ent, msg: Log):
     level = next((lv for n, lv in _LEVELS if msg.level >= n), rr.TextLogLevel.DEBUG)
     m.log(ent, rr.TextLog(f"[{msg.node}] {msg.text}" if msg.node else msg.text, level=level))
 
 
-@mapper(Diagnostics)
+@mapper(RobotStatus, views={LOG: ("",)}, keep_all=True)
+def _status(m: Mirror, ent, msg: RobotStatus):
+    # published at a steady rate, read as events: a line when anything but the counters changes
+    what = (msg.mode, msg.stopped, msg.reason, msg.last_command, msg.accepted, msg.detail)
+    if m.changed(ent, what):
+        m.log(ent, rr.TextLog(summary_line(msg), level=rr.TextLogLevel.WARN if msg.stopped or not msg.accepted
+                              else rr.TextLogLevel.INFO))
+
+
+@mapper(Diagnostics, views={DIAGNOSTICS: ("",)}, keep_all=True)
 def _diag(m: Mirror, ent, msg: Diagnostics):
     m.scalar(child(ent, "latency_p50_s"), msg.latency_p50_s)
     m.scalar(child(ent, "latency_p99_s"), msg.latency_p99_s)
@@ -404,30 +494,46 @@ def _diag(m: Mirror, ent, msg: Diagnostics):
                                                 else rr.TextLogLevel.ERROR))
 
 
-@mapper(Scalar)
+@mapper(Scalar, views={SIGNALS: ("",)})
 def _scalar(m: Mirror, ent, msg: Scalar):
     m.scalar(ent, msg.value)
 
 
-@mapper(SceneState)
+def _scene_root(ent: str) -> str:
+    return "/" + ent.split("/")[1] + "/scene"
+
+
+@mapper(SceneState, entity=_scene_root)
 def _scene(m: Mirror, ent, msg: SceneState):
-    root = "/" + ent.split("/")[1] + "/scene"
+    root = _scene_root(ent)
     pos, quats = msg.positions, xyzw(msg.orientations)
     for i, body in enumerate(msg.body_names):
-        m.log(child(root, body), rr.Transform3D(translation=pos[i], quaternion=rr.Quaternion(xyzw=quats[i])),
-              rr.TransformAxes3D(AXIS_M))
+        m.log(child(root, body), rr.Transform3D(translation=pos[i], quaternion=rr.Quaternion(xyzw=quats[i])))
 
 
-@mapper(GripperState)
+@mapper(GripperState, views={GRIPPER: ("opening",), SIGNALS: ("force", "grasped"), LOG: ("events",)},
+        keep_all=True)
 def _gripper(m: Mirror, ent, msg: GripperState):
     m.scalar(child(ent, "opening"), msg.opening)
     m.scalar(child(ent, "force"), msg.force)
     m.scalar(child(ent, "grasped"), float(msg.grasped))
+    if m.changed(child(ent, "events"), (msg.grasped, msg.object)):
+        m.log(child(ent, "events"), rr.TextLog(f"grasped {msg.object or '(unknown)'}" if msg.grasped else "released",
+                                               level=rr.TextLogLevel.INFO))
 
 
-@mapper(Contacts)
+@mapper(Contacts, views={LOG: ("events",)}, keep_all=True)
 def _contacts(m: Mirror, ent, msg: Contacts):
-    m.log(ent, rr.Points3D(msg.positions, labels=msg.pairs, radii=MARKER_RADIUS_M))
+    # markers where the contacts are (pairs on hover), and a line in the task log when the set of pairs changes
+    m.log(ent, rr.Points3D(msg.positions, labels=list(msg.pairs), radii=CONTACT_RADIUS_M, colors=CONTACT_RGB,
+                           show_labels=False))
+    pairs = frozenset(msg.pairs)
+    before = m.last(child(ent, "events"), frozenset())
+    if m.changed(child(ent, "events"), pairs):
+        gained, lost = sorted(pairs - before), sorted(before - pairs)
+        m.log(child(ent, "events"), rr.TextLog(
+            " ".join([f"+{p}" for p in gained] + [f"-{p}" for p in lost]) or "no contacts",
+            level=rr.TextLogLevel.DEBUG))
 
 
 # ---------------------------------------------------------------- static scene
@@ -461,36 +567,90 @@ def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
     return None
 
 
+# ---------------------------------------------------------------- rates and layout
+
+def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: float = 0.0) -> Callable:
+    """``rate_of(type_name) -> Hz`` for :class:`pbd.rerun_decimate.Decimator`: the mapping's ``rate_hz`` unless
+    ``rates`` (type name, with or without ``/version`` -> Hz, 0 = every sample) overrides it, capped at
+    ``max_hz`` (> 0) for every type that may be thinned (:func:`rate_capped`); ``full_rate``: 0 for all."""
+    over = {}
+    for k, v in (rates or {}).items():
+        name = str(k).split("/")[0]
+        if not any(c.__msg_name__ == name for c in schemas.registry().values()):
+            raise ValueError(f"rerun_mirror: rates names unknown message type {k!r}")
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"rerun_mirror: rates[{k!r}] must be a rate >= 0 (Hz), got {v!r}")
+        over[name] = float(v)
+
+    @lru_cache(maxsize=1024)
+    def rate_of(type_name: str | None) -> float:
+        if full_rate or not rate_capped(type_name):
+            return 0.0
+        cls = schemas.by_name(type_name)
+        r = over.get(cls.__msg_name__, RATES_HZ.get(cls, 0.0))
+        if max_hz > 0:
+            r = min(r, max_hz) if r > 0 else max_hz
+        return r
+
+    return rate_of
+
+
+def _cell_of(keys) -> str:
+    for k in keys:
+        parts = k.split("/")
+        if len(parts) >= 3 and parts[0] == "pbd":
+            return parts[1]
+    return "cell"
+
+
+def streams_of_pipeline(text: str) -> tuple[str, list[tuple[str, str]]]:
+    """(cell, ``(key, type name)`` of every output) of a pipeline given as YAML text (what the live mirror
+    lays its blueprint out from before the first sample arrives)."""
+    from .pipeline import load
+
+    g = load("<pipeline>", text=text).graph()
+    return g["cell"], [(o["key"], o["schema"]) for n in g["nodes"].values() for o in n["outputs"].values()]
+
+
 # ---------------------------------------------------------------- offline
 
-def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None) -> dict:
-    """Convert a recording to a rerun ``.rrd`` through the same mapping as the live mirror.
+def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None,
+                full_rate: bool = False, rates: dict | None = None) -> dict:
+    """Convert a recording to a rerun ``.rrd`` through the same mapping and decimation as the live mirror,
+    with the blueprint of its streams (:func:`pbd.rerun_blueprint.build_blueprint`).
     ``mcap_path`` as for :func:`pbd.mcap_io.read_messages`: a run's first file or folder (every
     part of the run), a later part (that file), or a list of files. ``recording_id`` defaults to
-    the run id in the first file's metadata. Returns ``messages``, ``undecodable``, ``errors``,
+    the run id in the first file's metadata. ``full_rate``: every sample (else the mappings' rates, or
+    ``rates``, see :func:`rate_function`). Returns ``messages``, ``mirrored``, ``undecodable``, ``errors``,
     ``path``, ``parts`` (the files read)."""
     paths = resolve_files(mcap_path)
+    meta = read_metadata(paths[0])
     if recording_id is None:
-        recording_id = read_metadata(paths[0]).get("pbd", {}).get("run_id") or None
+        recording_id = meta.get("pbd", {}).get("run_id") or None
+    dec = Decimator(rate_function(full_rate, rates))
     rrd_path = Path(rrd_path)
     rrd_path.parent.mkdir(parents=True, exist_ok=True)
     rec = new_recording(application_id, recording_id)
     rec.save(rrd_path)
     m = Mirror(rec, batch_scalars=True)
     n = bad = 0
-    scene = _recorded_scene(read_metadata(paths[0]))
+    scene = _recorded_scene(meta)
     try:
         if scene is not None:
             log_scene_hook(rec, *scene)
         for msg in read_messages(paths):
             n += 1
-            if not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns):
-                bad += 1
+            if dec.offer(msg.key, msg.schema_name, msg.publish_time_ns, msg):
+                bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
+        for _, msg in dec.finish():  # each stream's last sample
+            bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
         m.flush()
+        cell = scene[0] if scene is not None else _cell_of(m.streams)
+        rec.send_blueprint(rb.build_blueprint(cell, m.streams.items()))
         rec.flush()
     finally:
         rec.disconnect()
-    return {"messages": n, "undecodable": bad, "errors": m.errors, "path": str(rrd_path),
+    return {"messages": n, "mirrored": dec.kept, "undecodable": bad, "errors": m.errors, "path": str(rrd_path),
             "parts": [p.name for p in paths]}
 
 
@@ -536,21 +696,18 @@ def new_rrd_path(path: str | os.PathLike) -> Path:
             i += 1
 
 
-# Types drawn as text: a rate cap would drop lines, not thin a signal, so they are never capped.
-TEXT_TYPES = (Log, TaskState, Diagnostics)
-
-
 @lru_cache(maxsize=1024)
 def rate_capped(type_name: str | None) -> bool:
-    """Whether ``max_hz`` may thin samples of ``type_name``: only types with a mapping that draws
-    a continuous signal (not :data:`TEXT_TYPES`, not the TextLog fallback, not unknown types)."""
+    """Whether the mirror may thin samples of ``type_name``: only types with a mapping that draws a continuous
+    signal (not the event types registered ``keep_all``: task state, logs, diagnostics, status; not the
+    TextLog fallback, not unknown types)."""
     if not type_name:
         return False
     try:
         cls = schemas.by_name(type_name)
     except KeyError:
         return False
-    return cls in MAPPERS and cls not in TEXT_TYPES
+    return cls in MAPPERS and cls not in KEEP_ALL
 
 
 class RerunMirror(Logic):
@@ -560,8 +717,7 @@ class RerunMirror(Logic):
         if not _MEMORY.match(p.memory_limit):
             raise ValueError(f"rerun_mirror: memory_limit must look like '25%' or '1GB', got {p.memory_limit!r}")
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
-        self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
-        self._last_stamp: dict[str, int] = {}
+        self.decimator = Decimator(rate_function(p.full_rate, p.rates, p.max_hz))
         self._web = None
         self.rec = None
         self.mirror = None
@@ -589,35 +745,55 @@ class RerunMirror(Logic):
                     preexec_fn=_die_with_parent)
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
-        self._scene_done = not p.scene
+        self._started = False
+        self._cell, self._planned = None, []
+        if p.pipeline_yaml:
+            try:
+                self._cell, self._planned = streams_of_pipeline(p.pipeline_yaml)
+            except Exception as e:  # the layout then follows the streams as they come
+                log.warning("rerun mirror: no streams from the pipeline for the blueprint: %s", e)
+        self._laid_out: dict = {}
         log.info("rerun mirror: %s %s", p.mode, self.target)
 
-    def _log_scene(self, key: str):
-        """Log the static scene once, under ``/<cell>`` (the cell's name from the first key)."""
-        self._scene_done = True
-        cell = key.split("/")[1] if key.startswith("pbd/") else "cell"
-        try:
-            log_scene_hook(self.rec, cell, self.params.scene, self.params.scene_args)
-        except Exception as e:  # a broken hook must not take the mirror down
-            log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
+    def _start(self, key: str):
+        """On the first sample: the blueprint (from the pipeline's streams, if known) and the static scene,
+        under ``/<cell>`` (the cell's name from the pipeline, else from the first key)."""
+        self._started = True
+        self._cell = self._cell or _cell_of([key])
+        self._send_blueprint([(key, None)] if not self._planned else [])
+        if self.params.scene:
+            try:
+                log_scene_hook(self.rec, self._cell, self.params.scene, self.params.scene_args)
+            except Exception as e:  # a broken hook must not take the mirror down
+                log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
+
+    def _send_blueprint(self, extra=()) -> None:
+        streams = dict(self._planned)
+        streams.update({k: t for k, t in self.mirror.streams.items() if t or k not in streams})
+        streams.update({k: t for k, t in extra if k not in streams})
+        self._laid_out = rb.streams_by_role(streams.items())
+        self.rec.send_blueprint(rb.build_blueprint(self._cell, streams.items()))
 
     def on_message(self, input, s):
         if self.mirror is None or not self.filter(s.key):
             return None
-        if not self._scene_done:
-            self._log_scene(s.key)
-        if self._min_dt_ns and s.stamp_ns and rate_capped(s.type):  # stamp 0 / None: no time to thin by
-            last = self._last_stamp.get(s.key)
-            if last is not None and 0 <= s.stamp_ns - last < self._min_dt_ns:
-                return None
-            self._last_stamp[s.key] = s.stamp_ns
-        self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
+        if not self._started:
+            self._start(s.key)
+        if self.decimator.offer(s.key, s.type, s.stamp_ns, s):
+            self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
         return None
 
     def close(self):
         # bounded: CLOSE_FLUSH_S + VIEWER_STOP_S, inside the 2 s a node has to stop
         if self.rec is not None:
             try:
+                for _, s in self.decimator.finish():  # each stream's last sample
+                    self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
+                # streams the pipeline did not name (a replay, a node added by hand): lay them out too (a saved
+                # file opens with the last blueprint; a live viewer keeps its own until the user resets it)
+                if self._started and self.params.mode == "save" and rb.streams_by_role(
+                        {**dict(self._planned), **self.mirror.streams}.items()) != self._laid_out:
+                    self._send_blueprint()
                 self.rec.flush(timeout_sec=CLOSE_FLUSH_S)
             except Exception as e:  # rerun raises when the timeout is reached
                 log.warning("rerun mirror: not everything reached %s within %.1f s: %s", self.target, CLOSE_FLUSH_S, e)
@@ -635,7 +811,8 @@ class RerunMirror(Logic):
 
 NODE = NodeSpec(
     name="rerun_mirror", logic=RerunMirror,
-    doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer).",
+    doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer), with a "
+        "blueprint; depth images and point clouds thinned (full_rate: every sample).",
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
                                  "the cell (and a busy stream never pushes out a quiet one's messages)")},
@@ -644,14 +821,19 @@ NODE = NodeSpec(
                       choices=("save", "serve", "none")),
         "run_dir": Param("", "", "run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/"),
         "pipeline": Param("default", "", "pipeline name (run folder)"),
+        "pipeline_yaml": Param("", "", "the pipeline's YAML text (set by the launcher): its streams lay out the "
+                                       "blueprint sent before the first sample"),
         "path": Param("", "", "explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)"),
         "grpc_port": Param(9876, "1", "serve: gRPC port on 127.0.0.1"),
         "web_port": Param(9090, "1", "serve: web viewer port on 127.0.0.1 (0 = no web viewer)"),
         "memory_limit": Param("25%", "", "serve: memory the gRPC server buffers for late viewers ('25%', '1GB')"),
         "include": Param(["**"], "", "key globs to mirror; relative ones are under pbd/<cell>/"),
         "exclude": Param([], "", "key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
-        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time (0 = every message; never on text types or "
-                                   "unstamped samples); the MCAP keeps everything"),
+        "full_rate": Param(False, "", "mirror every sample (default: each mapping's rate, e.g. depth images 5 Hz, "
+                                      "point clouds 2 Hz; first and last sample of a stream always kept)"),
+        "rates": Param({}, "Hz", "per message type rate overrides, e.g. {'pbd.DepthImage': 10} (0 = every sample)"),
+        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time on every thinnable type (0 = none; never on event "
+                                   "types or unstamped samples); the MCAP keeps everything"),
         "scene": Param("", "", "'module:function(rec, root, **scene_args)' logging the static scene (meshes) once"),
         "scene_args": Param("{}", "", "JSON object of keyword arguments for the scene function"),
     },

@@ -43,7 +43,7 @@ CASES = {
     PoseStamped: (PoseStamped(header=H(), child_frame_id="tcp", pose=Pose(position=np.ones(3), orientation=Q)),
                   [("", "Transform3D:quaternion"), ("", "TransformAxes3D:axis_length")]),
     PoseArray: (PoseArray(header=H(), names=["a", "b"], positions=np.eye(3)[:2], orientations=_quats(2)),
-                [("", "Points3D:positions"), ("/axes", "Arrows3D:vectors")]),
+                [("", "Points3D:positions"), ("", "Points3D:labels")]),
     JointState: (JointState(header=H(), name=["shoulder", "elbow"], position=np.array([0.1, -0.2]),
                             velocity=np.zeros(2), effort=np.zeros(2)),
                  [("/position/shoulder", "Scalars:scalars"), ("/position/elbow", "Scalars:scalars")]),
@@ -64,7 +64,7 @@ CASES = {
                  [("", "Points3D:positions")]),
     GloveImu: (GloveImu(header=H(), sensor_names=["index"], orientations=_quats(1)), [("", "TextLog:text")]),
     TrackerFrame: (TrackerFrame(header=H(), sensor_names=["wrist", "thumb"], positions=np.eye(3)[:2],
-                                orientations=_quats(2)), [("", "Points3D:positions"), ("/axes", "Arrows3D:vectors")]),
+                                orientations=_quats(2)), [("", "Points3D:positions"), ("", "Points3D:show_labels")]),
     HandJoints: (HandJoints(header=H(), name=["thumb_cmc"], position=np.array([0.4])), [("/position/thumb_cmc", "Scalars:scalars")]),
     Path: (Path(header=H(), joint_names=["x", "y", "z"], waypoints=np.array([[0.0, 0, 0], [0.1, 0, 0.2]]), length=0.22),
            [("", "LineStrips3D:strips"), ("/length", "Scalars:scalars")]),
@@ -80,7 +80,7 @@ CASES = {
                             orientations=_quats(2)), [("@/cell/scene/peg", "Transform3D:translation"),
                                                       ("@/cell/scene/box", "Transform3D:quaternion")]),
     Contacts: (Contacts(header=H(), pairs=["peg|box"], forces=np.array([2.0]), positions=np.ones((1, 3))),
-               [("", "Points3D:positions")]),
+               [("", "Points3D:positions"), ("/events", "TextLog:text")]),
     StreamStats: (StreamStats(name="pose", key="pbd/c/a/pose", received=3), [("", "TextLog:text")]),
     Diagnostics: (Diagnostics(header=H(), node="n", level=1, message="slow", streams=[StreamStats(name="x")],
                               latency_p50_s=0.001, latency_p99_s=0.002, latency_max_s=0.003),
@@ -263,7 +263,8 @@ def test_node_save_mode_writes_run_rrd_with_filters_and_rate_cap(tmp_path):
     logic.on_message("streams", raw("pbd/cell/sim_robot/truth/holes", PoseStamped(header=Header(seq=1)), T0))
     logic.close()
     comps, batches = rrd_contents(tmp_path / "run.rrd")
-    assert column(batches["/cell/a/x"], "sim_time") == [(i + 1) * 1_000_000 for i in range(0, 100, 10)]
+    # every 10th, and the last (held back, logged at close)
+    assert column(batches["/cell/a/x"], "sim_time") == [(i + 1) * 1_000_000 for i in range(0, 100, 10)] + [100_000_000]
     assert not any(e.startswith("/cell/sim_robot") for e in comps)
     assert RrdReader(str(tmp_path / "run.rrd")).recordings()[0].recording_id == tmp_path.name
 
@@ -300,7 +301,7 @@ def test_rate_cap_never_drops_text_or_unstamped_samples(tmp_path):
     assert texts(batches["/cell/a/diagnostics/message"]) == ["d0", "d1", "d2"]
     assert len(texts(batches["/cell/m/gripper"])) == 3  # a command drawn as text: never thinned either
     assert len(column(batches["/cell/b/x"], "log_time")) == 5
-    assert column(batches["/cell/c/x"], "sim_time") == [stamp]
+    assert column(batches["/cell/c/x"], "sim_time") == [stamp, stamp + 4_000_000]  # the first and the last
 
 
 def test_restarted_mirror_never_overwrites_run_rrd(tmp_path):
