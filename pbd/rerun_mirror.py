@@ -56,6 +56,7 @@ are never dropped.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import logging
 import os
 import re
@@ -81,7 +82,7 @@ from .rerun_blueprint import DIAGNOSTICS, GRIPPER, IMAGE, JOINTS, LOG, SIGNALS
 from .rerun_decimate import Decimator
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
-from .node import Input, Logic, NodeSpec, Param
+from .contract import Input, Logic, NodeSpec, param
 from .recorder import resolve_run_dir
 
 log = logging.getLogger("pbd.rerun_mirror")
@@ -561,7 +562,9 @@ def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
         raw = yaml.safe_load(text)
         for n in (raw.get("nodes") or {}).values():
             if n.get("type") == "rerun_mirror" and (n.get("params") or {}).get("scene"):
-                return raw.get("cell", raw.get("name", "cell")), n["params"]["scene"], n["params"].get("scene_args", "{}")
+                cell = raw.get("cell", raw.get("name", "cell"))
+                cell = cell.get("name", raw.get("name", "cell")) if isinstance(cell, dict) else cell  # cell: section
+                return cell, n["params"]["scene"], n["params"].get("scene_args", "{}")
     except Exception:
         return None
     return None
@@ -645,7 +648,7 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
         for _, msg in dec.finish():  # each stream's last sample
             bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
         m.flush()
-        cell = scene[0] if scene is not None else _cell_of(m.streams)
+        cell = _cell_of(m.streams) if m.streams else scene[0] if scene is not None else "cell"
         rec.send_blueprint(rb.build_blueprint(cell, m.streams.items()))
         rec.flush()
     finally:
@@ -710,12 +713,41 @@ def rate_capped(type_name: str | None) -> bool:
     return cls in MAPPERS and cls not in KEEP_ALL
 
 
+@dataclasses.dataclass(frozen=True)
+class RerunMirrorParams:
+    mode: str = param("save", doc="save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
+                      choices=("save", "serve", "none"))
+    run_dir: str = param("", doc="run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/")
+    pipeline: str = param("default", doc="pipeline name (run folder)")
+    pipeline_yaml: str = param("", doc="the pipeline's YAML text (set by the launcher): its streams lay out the "
+                                       "blueprint sent before the first sample")
+    path: str = param("", doc="explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)")
+    grpc_port: int = param(9876, unit="1", doc="serve: gRPC port on 127.0.0.1", ge=0, le=65535)
+    web_port: int = param(9090, unit="1", doc="serve: web viewer port on 127.0.0.1 (0 = no web viewer)", ge=0,
+                          le=65535)
+    memory_limit: str = param("25%", doc="serve: memory the gRPC server buffers for late viewers ('25%', '1GB')")
+    include: list[str] = param(["**"], doc="key globs to mirror; relative ones are under pbd/<cell>/")
+    exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground "
+                                       "truth)")
+    full_rate: bool = param(False, doc="mirror every sample (default: each mapping's rate, e.g. depth images 5 Hz, "
+                                       "point clouds 2 Hz; first and last sample of a stream always kept)")
+    rates: dict[str, float] = param({}, unit="Hz", doc="per message type rate overrides, e.g. {'pbd.DepthImage': 10} "
+                                                        "(0 = every sample); the MCAP keeps everything")
+    max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time on every thinnable type (0 = none; never on "
+                                              "event types or unstamped samples); the MCAP keeps everything", ge=0)
+    scene: str = param("", doc="'module:function(rec, root, **scene_args)' logging the static scene (meshes) once")
+    scene_args: str = param("{}", doc="JSON object of keyword arguments for the scene function")
+
+    def __post_init__(self):
+        if not _MEMORY.match(self.memory_limit):
+            raise ValueError(f"memory_limit must look like '25%' or '1GB', got {self.memory_limit!r}")
+        rate_function(self.full_rate, self.rates, self.max_hz)  # raises on an unknown type or a bad rate
+
+
 class RerunMirror(Logic):
-    def __init__(self, params):
+    def __init__(self, params: RerunMirrorParams):
         super().__init__(params)
         p = params
-        if not _MEMORY.match(p.memory_limit):
-            raise ValueError(f"rerun_mirror: memory_limit must look like '25%' or '1GB', got {p.memory_limit!r}")
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
         self.decimator = Decimator(rate_function(p.full_rate, p.rates, p.max_hz))
         self._web = None
@@ -774,7 +806,7 @@ class RerunMirror(Logic):
         self._laid_out = rb.streams_by_role(streams.items())
         self.rec.send_blueprint(rb.build_blueprint(self._cell, streams.items()))
 
-    def on_message(self, input, s):
+    def on_streams(self, s):
         if self.mirror is None or not self.filter(s.key):
             return None
         if not self._started:
@@ -816,25 +848,5 @@ NODE = NodeSpec(
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
                                  "the cell (and a busy stream never pushes out a quiet one's messages)")},
-    params={
-        "mode": Param("save", "", "save: write run.rrd; serve: loopback gRPC + web viewer; none: off",
-                      choices=("save", "serve", "none")),
-        "run_dir": Param("", "", "run folder for save; '' = $PBD_RUN_DIR or recordings/<pipeline>/<UTC timestamp>/"),
-        "pipeline": Param("default", "", "pipeline name (run folder)"),
-        "pipeline_yaml": Param("", "", "the pipeline's YAML text (set by the launcher): its streams lay out the "
-                                       "blueprint sent before the first sample"),
-        "path": Param("", "", "explicit .rrd path for save (overrides run_dir; if it exists, <stem>_001.rrd ...)"),
-        "grpc_port": Param(9876, "1", "serve: gRPC port on 127.0.0.1"),
-        "web_port": Param(9090, "1", "serve: web viewer port on 127.0.0.1 (0 = no web viewer)"),
-        "memory_limit": Param("25%", "", "serve: memory the gRPC server buffers for late viewers ('25%', '1GB')"),
-        "include": Param(["**"], "", "key globs to mirror; relative ones are under pbd/<cell>/"),
-        "exclude": Param([], "", "key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground truth)"),
-        "full_rate": Param(False, "", "mirror every sample (default: each mapping's rate, e.g. depth images 5 Hz, "
-                                      "point clouds 2 Hz; first and last sample of a stream always kept)"),
-        "rates": Param({}, "Hz", "per message type rate overrides, e.g. {'pbd.DepthImage': 10} (0 = every sample)"),
-        "max_hz": Param(0.0, "Hz", "per-stream cap in sim time on every thinnable type (0 = none; never on event "
-                                   "types or unstamped samples); the MCAP keeps everything"),
-        "scene": Param("", "", "'module:function(rec, root, **scene_args)' logging the static scene (meshes) once"),
-        "scene_args": Param("{}", "", "JSON object of keyword arguments for the scene function"),
-    },
+    params=RerunMirrorParams,
 )

@@ -18,7 +18,7 @@ import schemas
 from pbd import rerun_blueprint as rb
 from pbd import rerun_mirror as rm
 from pbd.mcap_io import read_messages
-from pbd.node import RawSample
+from pbd.contract import RawSample
 from pbd.rerun_decimate import Decimator
 
 FIXTURES = Path(__file__).parent / "fixtures"
