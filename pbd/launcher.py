@@ -83,12 +83,16 @@ class Launcher:
                 n.params["run_dir"] = self.run_dir
                 if "pipeline" in n.spec.param_fields:
                     n.params["pipeline"] = pipeline.name
+            # each only where the spec declares it (the recorder takes all three, the rerun mirror the text)
             if "pipeline_yaml" in n.spec.param_fields:
                 n.params["pipeline_yaml"] = pipeline.text
+            if "git_rev" in n.spec.param_fields:
                 n.params["git_rev"] = rev
+            if "params_json" in n.spec.param_fields:
                 # every node's parameters as the run used them: defaults resolved, --set applied
-                n.params["params_json"] = json.dumps({k: dataclasses.asdict(v.spec.make_params(v.params))
-                                                     for k, v in pipeline.nodes.items()}, default=str)
+                n.params["params_json"] = json.dumps({k: dataclasses.asdict(v.spec.make_params(
+                    {p: x for p, x in v.params.items() if p in v.spec.param_fields})) for k, v in pipeline.nodes.items()},
+                    default=str)
             if n.type == "rerun_mirror" and rerun:
                 n.params["mode"] = rerun
         for n in nodes.values():  # params the launcher injected must exist in the node's spec

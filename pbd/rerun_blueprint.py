@@ -181,7 +181,7 @@ def build_blueprint(cell: str, streams: Iterable[tuple[str, str | None]] = (),
             rrb.Spatial2DView(name=f"Depth {_short(e)} ({lo:g}-{hi:g} m, {DEPTH_COLORMAP.lower()})", origin=e),
             rrb.Spatial2DView(name=f"Depth legend (m), {_short(e)}", origin=legend_entity(e),
                               contents=["+ $origin/**"]),
-            row_shares=[6, 1]))
+            row_shares=[5, 1]))
         shares.append(3.0)
     right.append(_series_view(VIEW_JOINTS, roles[JOINTS]))
     shares.append(2.0)
