@@ -101,8 +101,9 @@ def _join(ent: str, suffix: str) -> str:
 
 def streams_by_role(streams: Iterable[tuple[str, str | None]]) -> dict[str, list[str]]:
     """role -> entity paths (sorted, unique) the streams put there."""
-    from .rerun_mirror import stream_entity
+    from .rerun_mirror import load_mappings, stream_entity
 
+    load_mappings()  # the node packages' mappings declare the roles of their types
     out: dict[str, set[str]] = {r: set() for r in ROLES}
     for key, type_name in streams:
         ent = stream_entity(key, type_name)

@@ -9,46 +9,33 @@ injected ``log_time``/``log_tick`` are switched off on recordings made by :func:
 ``/<cell>`` is declared right-handed z-up (the sim's world frame). Quaternions arrive (w, x, y, z)
 and are handed to rerun as (x, y, z, w).
 
-Mapping (see ``MAPPERS``; add a type with ``@mapper(Cls)``):
+Mappings are registered by the message families and nodes that own them, never here: a module calls
+``@mapper(Cls)`` for its types (``text=True`` for text-like ones that are never thinned, ``views`` for where its
+entities go in the blueprint, :mod:`pbd.rerun_blueprint`; ``rate_hz`` for its default mirror rate) and
+``@scene_logger`` for a function logging a cell's static scene; a node package names its mapping modules with
+:func:`pbd.contract.add_rerun_mappings`, and :func:`load_mappings` imports them (the live mirror and the offline
+conversion alike). This module maps only the runtime's own messages:
 
 ===================================  ==========================================================
-PoseStamped, Pose, EndEffectorTarget  Transform3D + TransformAxes3D (children live in the pose); a
-                                     node's stream ``pose`` goes on the node's entity ``/<cell>/<node>``
-                                     so that its other streams (clouds in its frame) sit in that frame
-PoseArray, TrackerFrame              Points3D (labels = names) + per-pose axes as Arrows3D at ``.../axes``
-JointState, HandJoints, JointServo   Scalars per joint at ``.../position/<name>``
-DepthImage                           DepthImage, meter = 1 / depth_unit
-CameraInfo                           Pinhole (RDF optical frame); a node's stream ``camera_info`` goes on
-                                     the entity of the node's ``depth`` stream, ``/<cell>/<node>/depth``,
-                                     so the depth image sits under its pinhole (see below)
-PointCloud                           Points3D
-Path                                 LineStrips3D of the waypoints if its first joints are x, y, z
-                                     (Cartesian); always Scalars length, tcp_length, planning_time_s,
-                                     waypoints (joint-space paths have nothing to draw in 3D yet)
-HoleEstimate                         Transform3D + axes at ``.../pose``, Points3D ``.../candidates``
-ObjectPose                           Transform3D + axes, Scalars ``.../fitness``, ``.../rmse``
-TaskState, Log                       TextLog (+ Scalars ``.../progress`` for TaskState)
+Log                                  TextLog
 Diagnostics                          Scalars ``.../latency_{p50,p99,max}_s``, ``.../level``
 Scalar                               Scalars
-SceneState                           Transform3D + axes per body at ``/<cell>/scene/<body>``
-GripperState                         Scalars ``.../opening``, ``.../force``, ``.../grasped``
-Contacts                             Points3D at the contact positions (labels = pairs)
 anything else                        TextLog: type name + top-level text/number fields (summary_line)
 undecodable payload                  TextLog: the type name and the decode error (never raises)
 ===================================  ==========================================================
 
-A depth camera node (``depth_camera``: ``pose``, ``camera_info``, ``depth``, ``points``) thus lands as
-
-* ``/<cell>/<node>``          Transform3D of ``pose`` (T_base_<optical>: where the optical frame is)
-* ``/<cell>/<node>/depth``    Pinhole of ``camera_info`` + DepthImage of ``depth``: the image is
-                              projected into 3D from the optical frame
-* ``/<cell>/<node>/points``   Points3D of ``points``, in the optical frame: in place in 3D
+When the pipeline describes a cell (a ``cell:`` mapping), the mirror gets it (``needs_cell="optional"``) and
+the registered scene loggers draw its static scene once under ``/<cell>``; offline, the cell comes from the
+recorded pipeline's ``cell:`` section.
 
 Live (:data:`NODE`, ``mode`` save | serve | none) each sample is logged as it arrives; offline
-(:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls.
+(:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls. Both send a
+blueprint (:func:`pbd.rerun_blueprint.build_blueprint`: live from the pipeline's streams, offline from the
+recording's) and thin each stream to its mapping's rate in sim time (:mod:`pbd.rerun_decimate`: first and last
+sample of a stream kept, text types never thinned; ``full_rate`` keeps everything; the MCAP always does).
 Save mode never overwrites: if ``run.rrd`` exists (a restarted mirror), it writes ``run_001.rrd``,
 ... with the same recording id (the run folder's name), so the viewer shows the files as one
-recording (``rerun run*.rrd``). ``max_hz`` thins continuous streams only: text-mapped types (Log,
+recording (``rerun run*.rrd``). ``max_hz`` caps continuous streams only: text-mapped types (Log,
 TaskState, Diagnostics, and types without a mapping, e.g. commands) and samples without a stamp
 are never dropped.
 """
@@ -71,19 +58,15 @@ import numpy as np
 import rerun as rr
 
 import schemas
-from schemas import (
-    CameraInfo, Contacts, DepthImage, Diagnostics, EndEffectorTarget, GripperState, HandJoints, HoleEstimate,
-    JointServo, JointState, Log, ObjectPose, Path as PathMsg, PointCloud, Pose, PoseArray, PoseStamped, RobotStatus,
-    Scalar, SceneState, SchemaError, TaskState, TrackerFrame,
-)
-
-from . import rerun_blueprint as rb
-from .rerun_blueprint import DIAGNOSTICS, GRIPPER, IMAGE, JOINTS, LOG, SIGNALS
-from .rerun_decimate import Decimator
+from schemas import Diagnostics, Log, Pose, Scalar, SchemaError
+from schemas.geometry import quat_to_mat
 
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
-from .contract import Input, Logic, NodeSpec, param
+from .contract import Input, Logic, NodeSpec, build_cell, param, rerun_mappings
 from .recorder import resolve_run_dir
+from . import rerun_blueprint as rb
+from .rerun_blueprint import DIAGNOSTICS, LOG, SIGNALS
+from .rerun_decimate import Decimator
 
 log = logging.getLogger("pbd.rerun_mirror")
 
@@ -92,13 +75,9 @@ SIM_TIME = "sim_time"
 LOG_TIME = "log_time"
 AXIS_M = 0.05  # length of the axes drawn at a pose (m)
 BASE_AXIS_M = 0.15  # length of the base frame's axes, drawn at the cell's root (m)
-POINT_RADIUS_M = 0.002  # radius of cloud points (m)
-POINT_RGB = (110, 200, 255)  # colour of cloud points
-MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
-CONTACT_RADIUS_M = 0.006  # radius of contact markers (m)
-CONTACT_RGB = (255, 70, 70)
-FRUSTUM_M = 0.12  # distance of the camera frustum's image plane from the optical centre in 3D (m)
 SHOW_LABELS_MAX = 3  # a batch of at most this many named points shows its labels; larger ones on hover only
+POINT_RADIUS_M = 0.002  # radius of cloud points (m)
+MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
 _AXIS_RGB = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
 _LEVELS = ((40, rr.TextLogLevel.ERROR), (30, rr.TextLogLevel.WARN), (20, rr.TextLogLevel.INFO))
 CLOSE_FLUSH_S = 1.0  # close() waits at most this long for rerun to write out (the stop budget is 2 s)
@@ -126,21 +105,10 @@ def xyzw(q_wxyz) -> np.ndarray:
     return np.asarray(q_wxyz, np.float64)[..., [1, 2, 3, 0]]
 
 
-def quat_matrices(q_wxyz) -> np.ndarray:
-    """Rotation matrices (k, 3, 3) of unit quaternions (k, 4) in (w, x, y, z)."""
-    q = np.asarray(q_wxyz, np.float64).reshape(-1, 4)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def axes_arrows(positions, orientations_wxyz, length: float = AXIS_M) -> rr.Arrows3D:
     """x, y, z axes (red, green, blue) of k poses as one batch of 3k arrows."""
     p = np.asarray(positions, np.float64).reshape(-1, 3)
-    R = quat_matrices(orientations_wxyz)
+    R = quat_to_mat(np.asarray(orientations_wxyz, np.float64).reshape(-1, 4))
     vectors = np.swapaxes(R, 1, 2).reshape(-1, 3) * length  # rows: R[i,:,0], R[i,:,1], R[i,:,2]
     return rr.Arrows3D(origins=np.repeat(p, 3, axis=0), vectors=vectors, colors=np.tile(_AXIS_RGB, (len(p), 1)))
 
@@ -169,6 +137,13 @@ def new_recording(application_id: str = APP_ID, recording_id: str | None = None)
     return rec
 
 
+def named_points(positions, names, radius: float = MARKER_RADIUS_M, **kw) -> rr.Points3D:
+    """Points with their names as labels, shown only for a few (:data:`SHOW_LABELS_MAX`); a crowd of labels
+    cannot be read, so larger batches name their points on hover."""
+    names = list(names)
+    return rr.Points3D(positions, labels=names, radii=radius, show_labels=len(names) <= SHOW_LABELS_MAX, **kw)
+
+
 def log_static(rec: rr.RecordingStream, entity: str, *archetypes) -> None:
     """Log timeless data (meshes, the static scene) at ``entity``."""
     rec.log(entity, *archetypes, static=True)
@@ -183,6 +158,7 @@ class Mirror:
     BATCH_ROWS = 4096
 
     def __init__(self, rec: rr.RecordingStream, batch_scalars: bool = False):
+        load_mappings()
         self.rec = rec
         self.batch = batch_scalars
         self.errors = 0
@@ -193,6 +169,9 @@ class Mirror:
         self._has_log_time = False
         self._last: dict[str, Any] = {}
         self.streams: dict[str, str | None] = {}  # key -> type name of every stream logged, in order seen
+        self.frames: dict[str, np.ndarray] = {}  # frame name -> latest T_base_<frame> (4x4), see set_frame
+        self.cell = None  # the cell description, when the mirror has one (mappings may use it, e.g. kinematics)
+        self.cache: dict[str, Any] = {}  # what mappings build once per mirror (e.g. the cell's kinematics)
 
     # -- operations the mappers use
     def changed(self, ent: str, value) -> bool:
@@ -210,6 +189,20 @@ class Mirror:
     def once(self, ent: str) -> bool:
         """True the first time it is called for ``ent`` (static extras such as a depth legend)."""
         return self.changed("once:" + ent, True)
+
+    def set_frame(self, frame: str, T_base_frame: np.ndarray) -> None:
+        """Remember where frame ``frame`` is (T_base_<frame>, from a pose stream such as the TCP's), so that
+        messages expressed in it can be drawn in the base frame (:meth:`to_base`)."""
+        if frame:
+            self.frames[frame] = T_base_frame
+
+    def to_base(self, frame: str, T_frame_x: np.ndarray) -> np.ndarray | None:
+        """T_base_x of a pose given in ``frame``: itself if ``frame`` is the base (``base``, ``world`` or
+        empty), composed with the frame's latest pose if known, else None."""
+        if frame in ("", "base", "world"):
+            return T_frame_x
+        T = self.frames.get(frame)
+        return None if T is None else T @ T_frame_x
 
     def log(self, ent: str, *archetypes) -> None:
         self.rec.log(ent, *archetypes)
@@ -249,7 +242,7 @@ class Mirror:
         cell = key.split("/")[1] if key.startswith("pbd/") and key.count("/") >= 2 else None
         if cell is not None and cell not in self._cells:
             self._cells.add(cell)
-            # the cell's root is the base frame: z up, and its axes (the first of the four frames drawn)
+            # the cell's root is the base frame: z up, and its axes (the first of the frames drawn with axes)
             log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP,
                        rr.TransformAxes3D(BASE_AXIS_M))
         self._stamp, self._log_ns = int(stamp_ns), log_time_ns
@@ -312,28 +305,30 @@ def log_sample(rec: rr.RecordingStream, key: str, msg: Any, stamp_ns: int | None
 # ---------------------------------------------------------------- the mapping
 
 MAPPERS: dict[type, Callable[[Mirror, str, Any], None]] = {}
+TEXT_TYPES: set[type] = set()  # mapped as text (events): never thinned
 RATES_HZ: dict[type, float] = {}  # default mirror rate of a message class (sim time; 0 = every sample)
 ENTITY_OF: dict[type, Callable[[str], str]] = {}  # where a class's stream entity is, if not entity_path(key)
-KEEP_ALL: set[type] = set()  # classes whose every sample is an event (never thinned)
+SCENE_LOGGERS: list[Callable[[rr.RecordingStream, str, Any], None]] = []
 
 
-def mapper(*classes, views: dict[str, tuple[str, ...]] | None = None, rate_hz: float = 0.0,
-           keep_all: bool = False, entity: Callable[[str], str] | None = None):
+def mapper(*classes, text: bool = False, views: dict[str, tuple[str, ...]] | None = None, rate_hz: float = 0.0,
+           entity: Callable[[str], str] | None = None):
     """Register ``fn(mirror, entity, msg)`` as the mapping of message classes.
 
-    ``views``: which views of the blueprint its entities go to (:data:`pbd.rerun_blueprint.ROLES` ->
-    suffixes below the stream's entity; spatial entities need none: the 3D view shows the whole cell).
-    ``rate_hz``: the mirror's default rate for these streams (sim time; first and last sample always kept;
-    the MCAP keeps every sample). ``keep_all``: every sample is an event (a task state change, a log line)
-    or feeds a change detector, so none is ever thinned, whatever the rates. ``entity``: ``fn(stream entity) -> entity`` when the mapping logs
-    elsewhere than the stream's own entity (a convention, e.g. a node's ``pose`` on the node's entity)."""
+    ``text``: every sample is an event (a task state change, a log line) or feeds a change detector
+    (:meth:`Mirror.changed`), so none is ever thinned. ``views``: which views of the blueprint its entities go
+    to (:data:`pbd.rerun_blueprint.ROLES` -> suffixes below the stream's entity; spatial entities need none: the
+    3D view shows the whole cell). ``rate_hz``: the mirror's default rate for these streams (sim time; first and
+    last sample always kept; the MCAP keeps every sample). ``entity``: ``fn(stream entity) -> entity`` when the
+    mapping logs elsewhere than the stream's own entity (a convention, e.g. a node's ``pose`` on the node's
+    entity), so that the blueprint finds it."""
 
     def reg(fn):
         for c in classes:
             MAPPERS[c] = fn
+            (TEXT_TYPES.add if text else TEXT_TYPES.discard)(c)
             RATES_HZ[c] = float(rate_hz)
             rb.register_views(c, views)
-            (KEEP_ALL.add if keep_all else KEEP_ALL.discard)(c)
             if entity is not None:
                 ENTITY_OF[c] = entity
             else:
@@ -354,137 +349,48 @@ def stream_entity(key: str, type_name: str | None) -> str:
     return fn(ent) if fn else ent
 
 
-def _node_frame(ent: str) -> str:
-    """Convention: a node's stream named ``pose`` is the pose of the node's own frame (a sensor's
-    T_base_<sensor>), so it is logged on the node's entity ``/<cell>/<node>`` and every other stream of that
-    node (a point cloud in the sensor frame, say) is drawn in place."""
-    if ent.rsplit("/", 1)[-1] == "pose" and ent.count("/") == 3:
-        return ent.rsplit("/", 1)[0]
-    return ent
+def scene_logger(fn):
+    """Register ``fn(rec, root, cell)`` logging a cell's static scene under ``root`` (``/<cell name>``)."""
+    SCENE_LOGGERS.append(fn)
+    return fn
 
 
-def _image_of_info(ent: str) -> str:
-    """Convention: a node's ``camera_info`` describes its ``depth`` stream, so the pinhole goes on that entity
-    (the depth image then sits under it) and, like the image, below the node's entity that its ``pose``
-    places: the camera frame of the pinhole is the node's (optical) frame."""
-    if ent.rsplit("/", 1)[-1] == "camera_info" and ent.count("/") == 3:
-        return child(ent.rsplit("/", 1)[0], "depth")
-    return ent
+_loaded: set[str] = set()
 
 
-@mapper(Pose)
-def _pose(m: Mirror, ent, msg: Pose):
-    m.log(ent, transform(msg), rr.TransformAxes3D(AXIS_M))
+def load_mappings() -> None:
+    """Import the mapping modules the node packages registered (pbd.contract.add_rerun_mappings)."""
+    import importlib
+
+    from .contract import import_node_packages
+
+    import_node_packages()
+    for mod in rerun_mappings():
+        if mod not in _loaded:
+            importlib.import_module(mod)
+            _loaded.add(mod)
 
 
-# Axes are drawn on the frames that matter (a node's own frame, the TCP and flange poses of the robot, the
-# camera); the scene's bodies are posed without axes (SceneState), and so are arrays of poses.
-@mapper(PoseStamped, entity=_node_frame)
-def _pose_stamped(m: Mirror, ent, msg: PoseStamped):
-    m.log(_node_frame(ent), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+def log_scene(rec: rr.RecordingStream, cell_name: str, cell) -> int:
+    """Log ``cell``'s static scene under ``/<cell_name>`` with every registered scene logger; a failing logger
+    is logged, never raised. Returns how many loggers ran."""
+    n = 0
+    for fn in SCENE_LOGGERS:
+        try:
+            fn(rec, entity_path(f"pbd/{cell_name}"), cell)
+            n += 1
+        except Exception as e:  # a broken scene must not take the mirror down
+            log.error("rerun_mirror: scene logger %s failed: %s", getattr(fn, "__name__", fn), e)
+    return n
 
 
-@mapper(EndEffectorTarget, views={SIGNALS: ("gripper_opening",)})
-def _ee_target(m: Mirror, ent, msg: EndEffectorTarget):
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.scalar(child(ent, "gripper_opening"), msg.gripper_opening)
-
-
-def named_points(positions, names, radius: float = MARKER_RADIUS_M, **kw) -> rr.Points3D:
-    """Points with their names as labels, shown only for a few (:data:`SHOW_LABELS_MAX`); a crowd of labels
-    cannot be read, so larger batches name their points on hover."""
-    return rr.Points3D(positions, labels=list(names), radii=radius, show_labels=len(names) <= SHOW_LABELS_MAX, **kw)
-
-
-@mapper(PoseArray)
-def _pose_array(m: Mirror, ent, msg: PoseArray):
-    m.log(ent, named_points(msg.positions, msg.names))
-
-
-@mapper(TrackerFrame)
-def _tracker(m: Mirror, ent, msg: TrackerFrame):
-    m.log(ent, named_points(msg.positions, msg.sensor_names))
-
-
-@mapper(JointState, JointServo, views={JOINTS: ("position",)})
-def _joints(m: Mirror, ent, msg):
-    m.scalars(child(ent, "position"), msg.name if isinstance(msg, JointState) else msg.joint_names, msg.position)
-
-
-@mapper(HandJoints, views={SIGNALS: ("position",)})
-def _hand_joints(m: Mirror, ent, msg: HandJoints):
-    m.scalars(child(ent, "position"), msg.name, msg.position)
-
-
-@mapper(DepthImage, views={IMAGE: ("",)}, rate_hz=5.0)
-def _depth(m: Mirror, ent, msg: DepthImage):
-    # one colour map over one fixed range for every frame, so that the legend (logged once) holds
-    if m.once(ent):
-        rb.log_depth_legend(m.rec, ent)
-    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit, colormap=rb.DEPTH_COLORMAP,
-                             depth_range=rb.depth_range_units(msg.depth_unit)))
-
-
-@mapper(CameraInfo, entity=_image_of_info, rate_hz=1.0)  # intrinsics: they rarely change
-def _camera_info(m: Mirror, ent, msg: CameraInfo):
-    m.log(_image_of_info(ent), rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy],
-                                          width=msg.width, height=msg.height, camera_xyz=rr.ViewCoordinates.RDF,
-                                          image_plane_distance=FRUSTUM_M))
-
-
-@mapper(PointCloud, rate_hz=2.0)
-def _cloud(m: Mirror, ent, msg: PointCloud):
-    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M, colors=POINT_RGB))
-
-
-@mapper(PathMsg, views={SIGNALS: ("length", "tcp_length", "planning_time_s", "waypoints")})
-def _path(m: Mirror, ent, msg: PathMsg):
-    if [n.lower() for n in msg.joint_names[:3]] == ["x", "y", "z"] and len(msg.waypoints):
-        m.log(ent, rr.LineStrips3D([msg.waypoints[:, :3]]))
-    m.scalar(child(ent, "length"), msg.length)
-    m.scalar(child(ent, "tcp_length"), msg.tcp_length)
-    m.scalar(child(ent, "planning_time_s"), msg.planning_time_s)
-    m.scalar(child(ent, "waypoints"), len(msg.waypoints))
-
-
-@mapper(HoleEstimate, views={SIGNALS: ("found", "inliers")})
-def _hole(m: Mirror, ent, msg: HoleEstimate):
-    m.log(child(ent, "pose"), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.log(child(ent, "candidates"), rr.Points3D(msg.candidates, radii=MARKER_RADIUS_M,
-                                                labels=[f"{r:.2f}" for r in msg.area_ratios.tolist()]))
-    m.scalar(child(ent, "found"), float(msg.found))
-    m.scalar(child(ent, "inliers"), msg.inliers)
-
-
-@mapper(ObjectPose, views={SIGNALS: ("fitness", "rmse")})
-def _object_pose(m: Mirror, ent, msg: ObjectPose):
-    m.log(ent, transform(msg.pose), rr.TransformAxes3D(AXIS_M))
-    m.scalar(child(ent, "fitness"), msg.fitness)
-    m.scalar(child(ent, "rmse"), msg.rmse)
-
-
-@mapper(TaskState, views={LOG: ("",), SIGNALS: ("progress",)}, keep_all=True)
-def _task(m: Mirror, ent, msg: TaskState):
-    m.log(ent, rr.TextLog(f"{msg.state}: {msg.detail}" if msg.detail else msg.state, level=rr.TextLogLevel.INFO))
-    m.scalar(child(ent, "progress"), msg.progress)
-
-
-@mapper(Log, views={LOG: ("",)}, keep_all=True)
+@mapper(Log, text=True, views={LOG: ("",)})
 def _log(m: Mirror, ent, msg: Log):
     level = next((lv for n, lv in _LEVELS if msg.level >= n), rr.TextLogLevel.DEBUG)
     m.log(ent, rr.TextLog(f"[{msg.node}] {msg.text}" if msg.node else msg.text, level=level))
 
 
-@mapper(RobotStatus, views={LOG: ("",)}, keep_all=True)
-def _status(m: Mirror, ent, msg: RobotStatus):
-    # published at a steady rate, read as events: a line when anything but the counters changes
-    what = (msg.mode, msg.stopped, msg.reason, msg.last_command, msg.accepted, msg.detail)
-    if m.changed(ent, what):
-        m.log(ent, rr.TextLog(summary_line(msg), level=rr.TextLogLevel.WARN if msg.stopped or not msg.accepted
-                              else rr.TextLogLevel.INFO))
-
-
-@mapper(Diagnostics, views={DIAGNOSTICS: ("",)}, keep_all=True)
+@mapper(Diagnostics, text=True, views={DIAGNOSTICS: ("",)})
 def _diag(m: Mirror, ent, msg: Diagnostics):
     m.scalar(child(ent, "latency_p50_s"), msg.latency_p50_s)
     m.scalar(child(ent, "latency_p99_s"), msg.latency_p99_s)
@@ -500,71 +406,22 @@ def _scalar(m: Mirror, ent, msg: Scalar):
     m.scalar(ent, msg.value)
 
 
-def _scene_root(ent: str) -> str:
-    return "/" + ent.split("/")[1] + "/scene"
-
-
-@mapper(SceneState, entity=_scene_root)
-def _scene(m: Mirror, ent, msg: SceneState):
-    root = _scene_root(ent)
-    pos, quats = msg.positions, xyzw(msg.orientations)
-    for i, body in enumerate(msg.body_names):
-        m.log(child(root, body), rr.Transform3D(translation=pos[i], quaternion=rr.Quaternion(xyzw=quats[i])))
-
-
-@mapper(GripperState, views={GRIPPER: ("opening",), SIGNALS: ("force", "grasped"), LOG: ("events",)},
-        keep_all=True)
-def _gripper(m: Mirror, ent, msg: GripperState):
-    m.scalar(child(ent, "opening"), msg.opening)
-    m.scalar(child(ent, "force"), msg.force)
-    m.scalar(child(ent, "grasped"), float(msg.grasped))
-    if m.changed(child(ent, "events"), (msg.grasped, msg.object)):
-        m.log(child(ent, "events"), rr.TextLog(f"grasped {msg.object or '(unknown)'}" if msg.grasped else "released",
-                                               level=rr.TextLogLevel.INFO))
-
-
-@mapper(Contacts, views={LOG: ("events",)}, keep_all=True)
-def _contacts(m: Mirror, ent, msg: Contacts):
-    # markers where the contacts are (pairs on hover), and a line in the task log when the set of pairs changes
-    m.log(ent, rr.Points3D(msg.positions, labels=list(msg.pairs), radii=CONTACT_RADIUS_M, colors=CONTACT_RGB,
-                           show_labels=False))
-    pairs = frozenset(msg.pairs)
-    before = m.last(child(ent, "events"), frozenset())
-    if m.changed(child(ent, "events"), pairs):
-        gained, lost = sorted(pairs - before), sorted(before - pairs)
-        m.log(child(ent, "events"), rr.TextLog(
-            " ".join([f"+{p}" for p in gained] + [f"-{p}" for p in lost]) or "no contacts",
-            level=rr.TextLogLevel.DEBUG))
-
-
 # ---------------------------------------------------------------- static scene
 
-def log_scene_hook(rec, cell: str, target: str, args_json: str = "{}") -> None:
-    """Call ``module:function(rec, "/<cell>", **json.loads(args_json))`` to log static geometry."""
-    import importlib
-    import json
-
-    if not target:
-        return
-    mod, _, fn = target.partition(":")
-    kwargs = json.loads(args_json or "{}")
-    getattr(importlib.import_module(mod), fn)(rec, f"/{cell}", **kwargs)
-
-
-def _recorded_scene(meta: dict) -> tuple[str, str, str] | None:
-    """(cell, scene, scene_args) of the recorded pipeline's rerun mirror, if it had a scene hook."""
+def _recorded_cell(meta: dict) -> tuple[str, dict] | None:
+    """(cell name, cell section) of the recorded pipeline, if it described a cell (a ``cell:`` mapping)."""
     import yaml
+
+    from .contract import cell_section
+    from .pipeline import raw_cell_name
 
     text = meta.get("pbd", {}).get("pipeline_yaml")
     if not text:
         return None
     try:
         raw = yaml.safe_load(text)
-        for n in (raw.get("nodes") or {}).values():
-            if n.get("type") == "rerun_mirror" and (n.get("params") or {}).get("scene"):
-                cell = raw.get("cell", raw.get("name", "cell"))
-                cell = cell.get("name", raw.get("name", "cell")) if isinstance(cell, dict) else cell  # cell: section
-                return cell, n["params"]["scene"], n["params"].get("scene_args", "{}")
+        if isinstance(raw.get("cell"), dict):
+            return raw_cell_name(raw), cell_section(raw["cell"])
     except Exception:
         return None
     return None
@@ -580,9 +437,9 @@ def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: fl
     for k, v in (rates or {}).items():
         name = str(k).split("/")[0]
         if not any(c.__msg_name__ == name for c in schemas.registry().values()):
-            raise ValueError(f"rerun_mirror: rates names unknown message type {k!r}")
+            raise ValueError(f"rates names unknown message type {k!r}")
         if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
-            raise ValueError(f"rerun_mirror: rates[{k!r}] must be a rate >= 0 (Hz), got {v!r}")
+            raise ValueError(f"rates[{k!r}] must be a rate >= 0 (Hz), got {v!r}")
         over[name] = float(v)
 
     @lru_cache(maxsize=1024)
@@ -607,7 +464,7 @@ def _cell_of(keys) -> str:
 
 
 def streams_of_pipeline(text: str) -> tuple[str, list[tuple[str, str]]]:
-    """(cell, ``(key, type name)`` of every output) of a pipeline given as YAML text (what the live mirror
+    """(cell name, ``(key, type name)`` of every output) of a pipeline given as YAML text (what the live mirror
     lays its blueprint out from before the first sample arrives)."""
     from .pipeline import load
 
@@ -630,17 +487,22 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
     meta = read_metadata(paths[0])
     if recording_id is None:
         recording_id = meta.get("pbd", {}).get("run_id") or None
-    dec = Decimator(rate_function(full_rate, rates))
     rrd_path = Path(rrd_path)
     rrd_path.parent.mkdir(parents=True, exist_ok=True)
     rec = new_recording(application_id, recording_id)
     rec.save(rrd_path)
     m = Mirror(rec, batch_scalars=True)
+    dec = Decimator(rate_function(full_rate, rates))
     n = bad = 0
-    scene = _recorded_scene(meta)
+    recorded = _recorded_cell(meta)
     try:
-        if scene is not None:
-            log_scene_hook(rec, *scene)
+        if recorded is not None:
+            try:
+                m.cell = build_cell(recorded[1])
+                if SCENE_LOGGERS:
+                    log_scene(rec, recorded[0], m.cell)
+            except Exception as e:  # the recording is still worth converting
+                log.error("rerun: cannot build the recorded cell for its scene: %s", e)
         for msg in read_messages(paths):
             n += 1
             if dec.offer(msg.key, msg.schema_name, msg.publish_time_ns, msg):
@@ -648,7 +510,7 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
         for _, msg in dec.finish():  # each stream's last sample
             bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
         m.flush()
-        cell = _cell_of(m.streams) if m.streams else scene[0] if scene is not None else "cell"
+        cell = _cell_of(m.streams) if m.streams else recorded[0] if recorded is not None else "cell"
         rec.send_blueprint(rb.build_blueprint(cell, m.streams.items()))
         rec.flush()
     finally:
@@ -702,15 +564,15 @@ def new_rrd_path(path: str | os.PathLike) -> Path:
 @lru_cache(maxsize=1024)
 def rate_capped(type_name: str | None) -> bool:
     """Whether the mirror may thin samples of ``type_name``: only types with a mapping that draws a continuous
-    signal (not the event types registered ``keep_all``: task state, logs, diagnostics, status; not the
-    TextLog fallback, not unknown types)."""
+    signal (not :data:`TEXT_TYPES`: a rate cap would drop events, not thin a signal; not the TextLog fallback,
+    not unknown types)."""
     if not type_name:
         return False
     try:
         cls = schemas.by_name(type_name)
     except KeyError:
         return False
-    return cls in MAPPERS and cls not in KEEP_ALL
+    return cls in MAPPERS and cls not in TEXT_TYPES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -734,9 +596,8 @@ class RerunMirrorParams:
     rates: dict[str, float] = param({}, unit="Hz", doc="per message type rate overrides, e.g. {'pbd.DepthImage': 10} "
                                                         "(0 = every sample); the MCAP keeps everything")
     max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time on every thinnable type (0 = none; never on "
-                                              "event types or unstamped samples); the MCAP keeps everything", ge=0)
-    scene: str = param("", doc="'module:function(rec, root, **scene_args)' logging the static scene (meshes) once")
-    scene_args: str = param("{}", doc="JSON object of keyword arguments for the scene function")
+                                              "text types or unstamped samples); the MCAP keeps everything", ge=0)
+    scene: bool = param(True, doc="log the cell's static scene once, when the pipeline describes a cell")
 
     def __post_init__(self):
         if not _MEMORY.match(self.memory_limit):
@@ -777,11 +638,14 @@ class RerunMirror(Logic):
                     preexec_fn=_die_with_parent)
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
+        self.mirror.cell = self.cell
         self._started = False
-        self._cell, self._planned = None, []
+        self._planned: list[tuple[str, str]] = []
+        self._cell_name = self.cell_name or None
         if p.pipeline_yaml:
             try:
-                self._cell, self._planned = streams_of_pipeline(p.pipeline_yaml)
+                name, self._planned = streams_of_pipeline(p.pipeline_yaml)
+                self._cell_name = self._cell_name or name
             except Exception as e:  # the layout then follows the streams as they come
                 log.warning("rerun mirror: no streams from the pipeline for the blueprint: %s", e)
         self._laid_out: dict = {}
@@ -791,20 +655,17 @@ class RerunMirror(Logic):
         """On the first sample: the blueprint (from the pipeline's streams, if known) and the static scene,
         under ``/<cell>`` (the cell's name from the pipeline, else from the first key)."""
         self._started = True
-        self._cell = self._cell or _cell_of([key])
+        self._cell_name = self._cell_name or _cell_of([key])
         self._send_blueprint([(key, None)] if not self._planned else [])
-        if self.params.scene:
-            try:
-                log_scene_hook(self.rec, self._cell, self.params.scene, self.params.scene_args)
-            except Exception as e:  # a broken hook must not take the mirror down
-                log.error("rerun_mirror: scene hook %s failed: %s", self.params.scene, e)
+        if self.params.scene and self.cell is not None:
+            log_scene(self.rec, self._cell_name, self.cell)
 
     def _send_blueprint(self, extra=()) -> None:
         streams = dict(self._planned)
         streams.update({k: t for k, t in self.mirror.streams.items() if t or k not in streams})
         streams.update({k: t for k, t in extra if k not in streams})
         self._laid_out = rb.streams_by_role(streams.items())
-        self.rec.send_blueprint(rb.build_blueprint(self._cell, streams.items()))
+        self.rec.send_blueprint(rb.build_blueprint(self._cell_name, streams.items()))
 
     def on_streams(self, s):
         if self.mirror is None or not self.filter(s.key):
@@ -842,7 +703,7 @@ class RerunMirror(Logic):
 
 
 NODE = NodeSpec(
-    name="rerun_mirror", logic=RerunMirror,
+    name="rerun_mirror", logic=RerunMirror, needs_cell="optional",
     doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer), with a "
         "blueprint; depth images and point clouds thinned (full_rate: every sample).",
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,

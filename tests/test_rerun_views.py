@@ -230,17 +230,17 @@ def test_rates_are_checked_and_overridable():
 def test_every_registered_mapping_draws_its_stream(offline):
     path, _ = offline
     comps, batches = rrd_rows(path)
-    streams = {}
+    streams = defaultdict(set)
     for k, msg in views_fixture.samples():
-        streams.setdefault(type(msg), k)
+        streams[type(msg)].add(k)
+    under = lambda e: any(x == e or x.startswith(e + "/") for x in comps)  # noqa: E731
     for cls in rm.MAPPERS:
-        key = streams[cls]
-        ent = rm.stream_entity(key, schemas.type_name(cls))
-        assert any(e == ent or e.startswith(ent + "/") for e in comps), f"{cls.__name__}: nothing at {ent}"
+        ents = [rm.stream_entity(k, schemas.type_name(cls)) for k in sorted(streams[cls])]
+        for ent in ents:
+            assert under(ent), f"{cls.__name__}: nothing at {ent}"
         for role, suffixes in rb.views_of(schemas.type_name(cls)).items():
-            for s in suffixes:  # what the blueprint puts in a view exists
-                e = ent + ("/" + s if s else "")
-                assert any(x == e or x.startswith(e + "/") for x in comps), f"{cls.__name__}: {role} view has no {e}"
+            for s in suffixes:  # what the blueprint puts in a view exists (on some stream of the type)
+                assert any(under(e + ("/" + s if s else "")) for e in ents), f"{cls.__name__}: {role} view has no {s}"
 
 
 def test_declutter_axes_labels_contacts_and_events(offline):
