@@ -19,11 +19,12 @@ PoseArray                            Points3D (labels = names, shown for 3 or fe
 TaskState                            TextLog (the task log; never thinned) + Scalars ``.../progress``
 JointState, JointServo               Scalars per joint at ``.../position/<name>`` (the joints plot)
 DepthImage (5 Hz)                    DepthImage, meter = 1 / depth_unit, one colour map over one fixed range
-                                     (pbd.rerun_blueprint.DEPTH_RANGE_M) and its legend at ``/<cell>/legend/...``
-CameraInfo (1 Hz)                    Pinhole (RDF optical frame, a small frustum in 3D); a node's stream
+                                     (pbd.rerun_blueprint.DEPTH_RANGE_M) and its legend at ``/<cell>/legend/...``;
+                                     every DEPTH_STRIDE-th pixel unless the mirror is full
+CameraInfo (1 Hz)                    Pinhole (RDF optical frame, a small frustum in 3D; scaled as the image); a node's stream
                                      ``camera_info`` goes on the entity of the node's ``depth`` stream,
                                      ``/<cell>/<node>/depth``, so the depth image sits under its pinhole
-PointCloud (2 Hz)                    Points3D
+PointCloud (2 Hz)                    Points3D (every POINTS_STRIDE-th point unless the mirror is full)
 SceneState                           Transform3D per body at ``/<cell>/scene/<body>`` (no axes)
 GripperState                         Scalars ``.../opening`` (gripper plot), ``.../force``, ``.../grasped``;
                                      a line at ``.../events`` when it grasps or releases
@@ -56,6 +57,10 @@ POINT_RGB = (110, 200, 255)  # colour of cloud points
 CONTACT_RADIUS_M = 0.006  # radius of contact markers (m)
 CONTACT_RGB = (255, 70, 70)
 FRUSTUM_M = 0.12  # distance of the camera frustum's image plane from the optical centre, in 3D (m)
+# the light mirror (not Mirror.full) also thins space: every DEPTH_STRIDE-th pixel of a depth image (its pinhole
+# scaled to match) and every POINTS_STRIDE-th point of a cloud; the MCAP keeps them all
+DEPTH_STRIDE = 2
+POINTS_STRIDE = 4
 HAND_RGB = (240, 200, 150)  # the operator's hand (glove): fingertips and the lines from the wrist
 WRIST_NAMES = ("wrist", "hand", "palm")  # a point of one of these names is the root of a hand's fingertips
 
@@ -122,7 +127,8 @@ def _depth(m: Mirror, ent, msg: DepthImage):
     # one colour map over one fixed range for every frame, so that the legend (logged once) holds
     if m.once(ent):
         rb.log_depth_legend(m.rec, ent)
-    m.log(ent, rr.DepthImage(msg.data, meter=1.0 / msg.depth_unit, colormap=rb.DEPTH_COLORMAP,
+    s = 1 if m.full else DEPTH_STRIDE
+    m.log(ent, rr.DepthImage(msg.data[::s, ::s], meter=1.0 / msg.depth_unit, colormap=rb.DEPTH_COLORMAP,
                              depth_range=rb.depth_range_units(msg.depth_unit)))
 
 
@@ -137,14 +143,15 @@ def image_of_info(ent: str) -> str:
 
 @mapper(CameraInfo, entity=image_of_info, rate_hz=1.0)  # intrinsics: they rarely change
 def _camera_info(m: Mirror, ent, msg: CameraInfo):
-    m.log(image_of_info(ent), rr.Pinhole(focal_length=[msg.fx, msg.fy], principal_point=[msg.cx, msg.cy],
-                                         width=msg.width, height=msg.height, camera_xyz=rr.ViewCoordinates.RDF,
-                                         image_plane_distance=FRUSTUM_M))
+    s = 1 if m.full else DEPTH_STRIDE  # the image keeps pixels 0, s, 2s ...: its intrinsics scale by 1 / s
+    m.log(image_of_info(ent), rr.Pinhole(focal_length=[msg.fx / s, msg.fy / s], principal_point=[msg.cx / s, msg.cy / s],
+                                         width=-(-msg.width // s), height=-(-msg.height // s),
+                                         camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=FRUSTUM_M))
 
 
 @mapper(PointCloud, rate_hz=2.0)
 def _cloud(m: Mirror, ent, msg: PointCloud):
-    m.log(ent, rr.Points3D(msg.points, radii=POINT_RADIUS_M, colors=POINT_RGB))
+    m.log(ent, rr.Points3D(msg.points[::1 if m.full else POINTS_STRIDE], radii=POINT_RADIUS_M, colors=POINT_RGB))
 
 
 def scene_root(ent: str) -> str:

@@ -193,7 +193,7 @@ def main(argv=None):
     a = sub.add_parser("rerun", help="convert a recording to a rerun .rrd (with its blueprint), or write the blueprint")
     a.add_argument("run", nargs="?", help="RUN.mcap (a run's first file or folder)")
     a.add_argument("-o", "--output", metavar="OUT.rrd", help="default: run.offline.rrd next to the recording")
-    a.add_argument("--full-rate", action="store_true", help="every sample (default: depth 5 Hz, points 2 Hz, ...)")
+    a.add_argument("--full-rate", action="store_true", help="every sample in full (default: depth 5 Hz at half resolution, points 2 Hz, a quarter of them, ...)")
     a.add_argument("--blueprint", metavar="OUT.rbl", help="write the layout (of RUN's streams, else of --pipeline's) "
                                                           "to open and edit in the viewer")
     a.add_argument("--pipeline", default="pipelines/cell.yaml", help="with --blueprint and no RUN (default %(default)s)")

@@ -172,6 +172,7 @@ class Mirror:
         self.frames: dict[str, np.ndarray] = {}  # frame name -> latest T_base_<frame> (4x4), see set_frame
         self.cell = None  # the cell description, when the mirror has one (mappings may use it, e.g. kinematics)
         self.cache: dict[str, Any] = {}  # what mappings build once per mirror (e.g. the cell's kinematics)
+        self.full = False  # full detail: mappings that thin space (image pixels, cloud points) keep everything
 
     # -- operations the mappers use
     def changed(self, ent: str, value) -> bool:
@@ -492,6 +493,7 @@ def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id:
     rec = new_recording(application_id, recording_id)
     rec.save(rrd_path)
     m = Mirror(rec, batch_scalars=True)
+    m.full = full_rate
     dec = Decimator(rate_function(full_rate, rates))
     n = bad = 0
     recorded = _recorded_cell(meta)
@@ -591,8 +593,9 @@ class RerunMirrorParams:
     include: list[str] = param(["**"], doc="key globs to mirror; relative ones are under pbd/<cell>/")
     exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['sim_robot/truth/**'] (the sim's ground "
                                        "truth)")
-    full_rate: bool = param(False, doc="mirror every sample (default: each mapping's rate, e.g. depth images 5 Hz, "
-                                       "point clouds 2 Hz; first and last sample of a stream always kept)")
+    full_rate: bool = param(False, doc="mirror every sample in full (default: each mapping's rate and detail, e.g. "
+                                       "depth images 5 Hz at half resolution, point clouds 2 Hz, a quarter of the "
+                                       "points; first and last sample of a stream always kept)")
     rates: dict[str, float] = param({}, unit="Hz", doc="per message type rate overrides, e.g. {'pbd.DepthImage': 10} "
                                                         "(0 = every sample); the MCAP keeps everything")
     max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time on every thinnable type (0 = none; never on "
@@ -639,6 +642,7 @@ class RerunMirror(Logic):
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
         self.mirror.cell = self.cell
+        self.mirror.full = p.full_rate
         self._started = False
         self._planned: list[tuple[str, str]] = []
         self._cell_name = self.cell_name or None

@@ -172,6 +172,13 @@ def test_offline_mirror_thins_images_and_keeps_first_last_and_every_event(offlin
     assert times(batches["/cell/sim_robot/joint_states/position/elbow_joint"]) == \
         recorded["pbd/cell/sim_robot/joint_states"]  # plots keep their rate
     assert res["mirrored"] < res["messages"]
+    # and thinned in space: half the pixels per side, the pinhole scaled to match; a quarter of the points
+    fmt = column_rows(batches["/cell/depth_camera/depth"], "DepthImage:format")[-1][0]
+    assert (fmt["width"], fmt["height"]) == (16, 12)
+    assert column_rows(batches["/cell/depth_camera/depth"], "Pinhole:resolution")[-1] == [[16.0, 12.0]]
+    assert np.allclose(column_rows(batches["/cell/depth_camera/depth"], "Pinhole:image_from_camera")[-1][0],
+                       [15.0, 0, 0, 0, 15.0, 0, 7.75, 5.75, 1.0])  # fx 30 -> 15, cx 15.5 -> 7.75 (column major)
+    assert len(column_rows(batches["/cell/depth_camera/points"], "Points3D:positions")[-1]) == 50
 
 
 def test_full_rate_keeps_every_sample(tmp_path):
@@ -181,6 +188,9 @@ def test_full_rate_keeps_every_sample(tmp_path):
     _, batches = rrd_rows(out)
     n = sum(1 for m in read_messages(FIXTURE) if m.key == "pbd/cell/depth_camera/depth")
     assert len(times(batches["/cell/depth_camera/depth"], having="DepthImage:buffer")) == n
+    fmt = column_rows(batches["/cell/depth_camera/depth"], "DepthImage:format")[-1][0]
+    assert (fmt["width"], fmt["height"]) == (32, 24)  # full resolution
+    assert len(column_rows(batches["/cell/depth_camera/points"], "Points3D:positions")[-1]) == 200
 
 
 @settings(max_examples=60, deadline=None)
@@ -267,3 +277,121 @@ def test_declutter_axes_labels_contacts_and_events(offline):
     assert "DepthImage:colormap" in comps["/cell/depth_camera/depth"]
     legend = rb.legend_entity("/cell/depth_camera/depth")
     assert "DepthImage:buffer" in comps[legend] and "Points2D:labels" in comps[legend + "/ticks"]
+
+
+# ---------------------------------------------------------------- the task, as the paper draws it
+
+def column_rows(batches, name):
+    """Every row of component ``name`` at an entity (rows of the batches that have it), in time order."""
+    rows = []
+    for b in batches:
+        if name in b.schema.names:
+            t = b.column(b.schema.get_field_index("sim_time")).cast(pa.int64()).to_pylist()
+            rows += zip(t, b.column(b.schema.get_field_index(name)).to_pylist())
+    return [r for _, r in sorted(rows, key=lambda x: x[0])]
+
+
+def test_hole_estimate_candidates_ring_and_kept_target(offline):
+    path, _ = offline
+    comps, batches = rrd_rows(path)
+    pose = "/cell/hole_estimator/hole/pose"
+    assert "LineStrips3D:strips" in comps[pose] and "TransformAxes3D:axis_length" in comps[pose]
+    ring = np.asarray(column_rows(batches[pose], "LineStrips3D:strips")[-1][0])
+    from nodes.perception.viz import HOLE_RADIUS_M
+
+    assert np.allclose(np.linalg.norm(ring[:, :2], axis=1), HOLE_RADIUS_M, atol=1e-6)  # the hole's diameter
+    labels = column_rows(batches[pose], "Points3D:labels")
+    assert labels[0] == ["hole (demonstrated)"] and labels[-1] == ["hole"]  # found after 0.3 s
+    colors = column_rows(batches["/cell/hole_estimator/hole/candidates"], "Points3D:colors")[-1]
+    rgba = [((c >> 24) & 255, (c >> 16) & 255) for c in colors]  # (red, green) per candidate
+    assert rgba[0][1] > rgba[0][0] and rgba[1][0] > rgba[1][1]  # ratio 0.97 green, 0.4 reddish
+    assert texts(batches["/cell/hole_estimator/hole/message"]) == ["no hole in view: demonstrated target kept"]
+
+
+def test_object_pose_is_drawn_against_the_gripper(offline):
+    path, _ = offline
+    comps, batches = rrd_rows(path)
+    ent = "/cell/tracker/object_pose"
+    tr = column_rows(batches[ent], "Transform3D:translation")
+    # in the TCP frame (0, 0, 0.01); the TCP moves (0.4 + 0.05 s, 0.1, 0.3 - 0.05 s) with identity orientation
+    stamps = [t for t in times(batches[ent], having="Transform3D:translation")]
+    assert len(stamps) == len(tr) > 10
+    for t, p in zip(stamps, tr):
+        if t == 0:  # at 0 also the sample in the camera frame, before the camera's pose was known
+            continue
+        s = t / 1e9
+        assert np.allclose(p, [[0.4 + 0.05 * s, 0.1, 0.3 - 0.05 * s + 0.01]], atol=1e-6), (t, p)
+    link = np.asarray(column_rows(batches[ent + "/link"], "LineStrips3D:strips")[-1][0])
+    assert np.allclose(link[1], [0.0, 0.0, -0.01])  # back to the gripper frame's origin
+    assert texts(batches[ent + "/message"]) == ["frame 'd435_optical' unknown to the mirror: drawn as if in base"]
+    assert texts(batches[ent + "/events"]) == ["lost sample_0", "tracking sample_0"]
+
+
+def test_paths_as_the_paper_draws_them(offline):
+    path, _ = offline
+    comps, batches = rrd_rows(path)
+    from nodes.planning.viz import DEMO_RGB, GLOBAL_RGB, LOCAL_RGB
+
+    def rgb(ent):
+        c = column_rows(batches[ent], "LineStrips3D:colors")[-1][0]
+        return ((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255)
+
+    assert rgb("/cell/master/demonstration") == DEMO_RGB
+    assert rgb("/cell/global_planner/path") == GLOBAL_RGB
+    assert rgb("/cell/local_replanner/path") == LOCAL_RGB
+    assert column_rows(batches["/cell/master/demonstration/points"], "Points3D:labels")[-1] == ["A", "C"]
+    assert column_rows(batches["/cell/local_replanner/path/points"],
+                       "Points3D:labels")[-1] == ["B", "C"]
+    ball = "/cell/local_replanner/path/ball"
+    b, c = np.array([0.45, -0.1, 0.3]), np.array([0.58, -0.22, 0.25])  # the fixture's replanned tail
+    assert np.allclose(column_rows(batches[ball], "Ellipsoids3D:centers")[-1][0], (b + c) / 2, atol=1e-6)  # O
+    assert np.allclose(column_rows(batches[ball], "Ellipsoids3D:half_sizes")[-1][0],
+                       [np.linalg.norm(b - c)] * 3, atol=1e-6)  # r = |x_start_loc - x_goal_final|
+    assert "Ellipsoids3D:centers" not in comps.get("/cell/global_planner/path/ball", set())
+    # joint space without the cell's kinematics (the fixture carries no cell): scalars, and a line saying so
+    assert "LineStrips3D:strips" not in comps["/cell/global_planner/joint_path"]
+    assert "not drawn in 3D" in texts(batches["/cell/global_planner/joint_path/message"])[0]
+    assert "Scalars:scalars" in comps["/cell/global_planner/joint_path/length"]
+
+
+def test_joint_space_path_through_the_cells_kinematics(tmp_path):
+    from pbd.contract import build_cell
+    from sim.kinematics import Kinematics
+
+    cell = build_cell({"name": "cell"})
+    q = np.array([[0.0, -1.2, 1.5, -1.8, -1.57, 0.0], [0.3, -1.1, 1.4, -1.8, -1.57, 0.0]])
+    names = list(cell.arm_joint_names)
+    order = [3, 0, 1, 2, 5, 4]  # the message's own joint order, not the arm's
+    msg = schemas.Path(header=schemas.Header(stamp_ns=5, seq=1), joint_names=[names[i] for i in order],
+                       waypoints=q[:, order], planner="rrtstar")
+    p = tmp_path / "k.rrd"
+    rec = rm.new_recording("pbd_test", "kin")
+    rec.save(p)
+    m = rm.Mirror(rec)
+    m.cell = cell
+    m.log_sample("pbd/cell/global_planner/path", msg)
+    traj = schemas.JointTrajectory(header=schemas.Header(stamp_ns=6, seq=1), joint_names=names,
+                                   times=np.array([0.0, 1.0]), positions=q)
+    m.log_sample("pbd/cell/master/trajectory", traj)
+    rec.flush()
+    rec.disconnect()
+    assert m.errors == 0
+    _, batches = rrd_rows(p)
+    strip = np.asarray(column_rows(batches["/cell/global_planner/path"], "LineStrips3D:strips")[-1][0])
+    kin = Kinematics(cell)
+    assert np.allclose(strip, [kin.T_base_tcp(row)[:3, 3] for row in q], atol=1e-5)
+    tstrip = np.asarray(column_rows(batches["/cell/master/trajectory/tcp"], "LineStrips3D:strips")[-1][0])
+    assert np.allclose(tstrip, strip, atol=1e-5)
+    assert "points=2" in texts(batches["/cell/master/trajectory"])[0]  # a command: a line in the task log
+
+
+def test_glove_hand_with_fingertips(offline):
+    path, _ = offline
+    comps, batches = rrd_rows(path)
+    hand = column_rows(batches["/cell/fusion_ik/fingertips/hand"], "LineStrips3D:strips")[-1]
+    assert len(hand) == 3 and all(np.allclose(s[0], [0.3, 0.0, 0.3]) for s in hand)  # wrist -> each fingertip
+    assert len(column_rows(batches["/cell/glove/liberty/hand"], "LineStrips3D:strips")[-1]) == 2
+    assert "/cell/sim_robot/truth/holes/hand" not in comps  # holes are no hand
+    angles = batches["/cell/glove/imu/angle/thumb_1"]
+    assert np.isclose(column_rows(angles, "Scalars:scalars")[-1][0], 0.5)
+    assert "Scalars:scalars" in comps["/cell/fusion_ik/hand_joints/position/thumb_cmc"]
