@@ -171,7 +171,8 @@ def _gripper(m: Mirror, ent, msg: GripperState):
     m.scalar(child(ent, "opening"), msg.opening)
     m.scalar(child(ent, "force"), msg.force)
     m.scalar(child(ent, "grasped"), float(msg.grasped))
-    if m.changed(child(ent, "events"), (msg.grasped, msg.object)):
+    first = m.last(child(ent, "events")) is None
+    if m.changed(child(ent, "events"), (msg.grasped, msg.object)) and not (first and not msg.grasped):
         m.log(child(ent, "events"), rr.TextLog(f"grasped {msg.object or '(unknown)'}" if msg.grasped else "released",
                                                level=rr.TextLogLevel.INFO))
 

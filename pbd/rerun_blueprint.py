@@ -58,8 +58,8 @@ class Framing:
     origin on the table top z = 0, tray at (0.10, 0.45), polishing machine at (0.50, -0.22), floor 0.75 m
     below the table top)."""
 
-    target: tuple[float, float, float] = (0.28, 0.05, 0.12)
-    eye: tuple[float, float, float] = (1.20, 0.85, 0.75)
+    target: tuple[float, float, float] = (0.30, 0.02, 0.15)
+    eye: tuple[float, float, float] = (1.00, 0.70, 0.62)
     floor_z: float = -0.75
 
 

@@ -271,7 +271,7 @@ def test_declutter_axes_labels_contacts_and_events(offline):
     # contact pairs: a line per change of the set, not floating text
     assert texts(batches["/cell/sim_robot/truth/contacts/events"]) == [
         "+sample_0|tray", "+sample_0|pad_left", "-sample_0|pad_left"]
-    assert texts(batches["/cell/sim_robot/gripper_state/events"]) == ["released", "grasped sample_0"]
+    assert texts(batches["/cell/sim_robot/gripper_state/events"]) == ["grasped sample_0"]  # open at start: no line
     status = texts(batches["/cell/sim_robot/status"])
     assert len(status) == 2 and "stopped=True" in status[1]  # a line per change, not per sample (10 Hz)
     assert "DepthImage:colormap" in comps["/cell/depth_camera/depth"]
