@@ -608,11 +608,15 @@ class RerunMirrorParams:
         rate_function(self.full_rate, self.rates, self.max_hz)  # raises on an unknown type or a bad rate
 
 
+EVENTS_SOURCE = "*/task_state"  # streams the mirror must never drop, on their own input
+
+
 class RerunMirror(Logic):
     def __init__(self, params: RerunMirrorParams):
         super().__init__(params)
         p = params
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
+        self._events = KeyFilter.for_cell([EVENTS_SOURCE])  # come on their own never-drop input
         self.decimator = Decimator(rate_function(p.full_rate, p.rates, p.max_hz))
         self._web = None
         self.rec = None
@@ -672,8 +676,17 @@ class RerunMirror(Logic):
         self.rec.send_blueprint(rb.build_blueprint(self._cell_name, streams.items()))
 
     def on_streams(self, s):
+        if self.mirror is None or not self.filter(s.key) or self._events(s.key):
+            return None
+        return self._mirror(s)
+
+    def on_events(self, s):
+        """Task states: on a never-drop input of their own (the ``latest`` one drops under load)."""
         if self.mirror is None or not self.filter(s.key):
             return None
+        return self._mirror(s)
+
+    def _mirror(self, s):
         if not self._started:
             self._start(s.key)
         if self.decimator.offer(s.key, s.type, s.stamp_ns, s):
@@ -712,6 +725,9 @@ NODE = NodeSpec(
         "blueprint; depth images and point clouds thinned (full_rate: every sample).",
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
-                                 "the cell (and a busy stream never pushes out a quiet one's messages)")},
+                                 "the cell (and a busy stream never pushes out a quiet one's messages)"),
+            "events": Input(None, source=EVENTS_SOURCE, policy="all", required=False,
+                            doc="every node's task state, never dropped (a change of task state is what a user "
+                                "reads the run by); the streams input skips them")},
     params=RerunMirrorParams,
 )

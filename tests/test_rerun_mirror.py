@@ -283,7 +283,7 @@ def test_rate_cap_never_drops_text_or_unstamped_samples(tmp_path):
     for i in range(3):  # a node's log lines share the stamp of its last output
         logic.on_message("streams", raw("pbd/cell/a/log", Log(header=Header(stamp_ns=stamp, seq=i + 1), level=20,
                                                                   text=f"line {i}"), T0 + i))
-        logic.on_message("streams", raw("pbd/cell/m/task_state", TaskState(header=Header(stamp_ns=stamp, seq=i + 1),
+        logic.on_message("events", raw("pbd/cell/m/task_state", TaskState(header=Header(stamp_ns=stamp, seq=i + 1),
                                                                            state=f"s{i}"), T0 + i))
         logic.on_message("streams", raw("pbd/cell/a/diagnostics", Diagnostics(
             header=Header(stamp_ns=stamp + i, seq=i + 1), node="a", level=1, message=f"d{i}"), T0 + i))

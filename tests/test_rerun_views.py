@@ -395,3 +395,18 @@ def test_glove_hand_with_fingertips(offline):
     angles = batches["/cell/glove/imu/angle/thumb_1"]
     assert np.isclose(column_rows(angles, "Scalars:scalars")[-1][0], 0.5)
     assert "Scalars:scalars" in comps["/cell/fusion_ik/hand_joints/position/thumb_cmc"]
+
+
+def test_task_states_come_on_a_never_drop_input_of_their_own(tmp_path):
+    from pbd.rerun_mirror import NODE
+
+    assert NODE.inputs["events"].policy == "all" and NODE.inputs["streams"].policy == "latest"
+    logic = NODE.make_logic({"mode": "save", "run_dir": str(tmp_path)})
+    for i, state in enumerate(["idle", "approach", "insert"]):
+        ts = schemas.TaskState(header=schemas.Header(stamp_ns=10 + i, seq=i + 1), state=state)
+        s = RawSample("pbd/cell/master/task_state", schemas.encode(ts), "pbd.TaskState/1", i + 1, 10 + i, 0)
+        logic.handle("events", s)
+        logic.handle("streams", s)  # the wildcard input gets it too: not logged twice
+    logic.close()
+    _, batches = rrd_rows(tmp_path / "run.rrd")
+    assert texts(batches["/cell/master/task_state"]) == ["idle", "approach", "insert"]
