@@ -35,6 +35,7 @@ import dataclasses
 import difflib
 import importlib
 import math
+import numbers
 import os
 import re
 import typing
@@ -44,7 +45,7 @@ from schemas import Header
 
 __all__ = [
     "FatalError", "Input", "Logic", "NodeSpec", "NoParams", "Output", "OutputError", "ParamError", "ParamField",
-    "RateGate", "RawSample", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
+    "RateGate", "RawSample", "add_bench", "add_rerun_mappings", "build_cell", "cell_section", "header", "param", "param_fields",
     "set_cell_builder", "to_ns",
 ]
 
@@ -428,6 +429,18 @@ def rerun_mappings() -> tuple[str, ...]:
     return tuple(_rerun_modules)
 
 
+_benches: dict[str, str] = {}
+
+
+def add_bench(name: str, target: str) -> None:
+    """Name a benchmark ``"module:function"`` (``fn(seconds) -> dict`` of JSON figures) for ``pbd bench NAME``."""
+    _benches[name] = target
+
+
+def benches() -> dict[str, str]:
+    return dict(_benches)
+
+
 # ---------------------------------------------------------------- the spec
 
 @dataclasses.dataclass(frozen=True)
@@ -561,7 +574,7 @@ def header(stamp, frame_id: str = "") -> Header:
         ns = stamp.stamp_ns
     elif hasattr(stamp, "header"):
         ns = stamp.header.stamp_ns
-    elif isinstance(stamp, int) or type(stamp).__name__.startswith(("int", "uint")):
+    elif isinstance(stamp, numbers.Integral) and not isinstance(stamp, bool):  # int, numpy integers
         ns = int(stamp)
     else:
         raise TypeError(f"header(): stamp must be int ns, a Header or a message with a header, got "
