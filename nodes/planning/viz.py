@@ -30,7 +30,7 @@ from pbd.rerun_mirror import Mirror, child, mapper, summary_line
 from schemas import JointTrajectory, Path
 
 DEMO_RGB, GLOBAL_RGB, LOCAL_RGB, TRAJ_RGB = (255, 150, 40), (70, 140, 255), (60, 220, 90), (180, 180, 220)
-BALL_RGBA = (60, 220, 90, 90)
+BALL_RGBA = (60, 220, 90, 60)  # faint: the space searched, not an obstacle
 PATH_RADIUS_M = 0.002
 
 
@@ -98,7 +98,7 @@ def _path(m: Mirror, ent, msg: Path):
         if kind == "local":
             o, r = fig5_ball(tcp[0], tcp[-1])
             m.log(child(ent, "ball"), rr.Ellipsoids3D(centers=[o], half_sizes=[[r, r, r]], colors=[BALL_RGBA],
-                                                      fill_mode="MajorWireframe", line_radii=0.0008))
+                                                      fill_mode="MajorWireframe", line_radii=0.0005))
     m.scalar(child(ent, "length"), msg.length)
     m.scalar(child(ent, "tcp_length"), msg.tcp_length)
     m.scalar(child(ent, "planning_time_s"), msg.planning_time_s)
