@@ -430,10 +430,8 @@ def _recorded_cell(meta: dict) -> tuple[str, dict] | None:
 
 # ---------------------------------------------------------------- rates and layout
 
-def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: float = 0.0) -> Callable:
-    """``rate_of(type_name) -> Hz`` for :class:`pbd.rerun_decimate.Decimator`: the mapping's ``rate_hz`` unless
-    ``rates`` (type name, with or without ``/version`` -> Hz, 0 = every sample) overrides it, capped at
-    ``max_hz`` (> 0) for every type that may be thinned (:func:`rate_capped`); ``full_rate``: 0 for all."""
+def checked_rates(rates: dict | None) -> dict[str, float]:
+    """``rates`` as {type name without version: Hz}; ValueError on an unknown type or a rate < 0."""
     over = {}
     for k, v in (rates or {}).items():
         name = str(k).split("/")[0]
@@ -442,6 +440,15 @@ def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: fl
         if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
             raise ValueError(f"rates[{k!r}] must be a rate >= 0 (Hz), got {v!r}")
         over[name] = float(v)
+    return over
+
+
+def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: float = 0.0) -> Callable:
+    """``rate_of(type_name) -> Hz`` for :class:`pbd.rerun_decimate.Decimator`: the mapping's ``rate_hz`` unless
+    ``rates`` (type name, with or without ``/version`` -> Hz, 0 = every sample) overrides it, capped at
+    ``max_hz`` (> 0) for every type that may be thinned (:func:`rate_capped`); ``full_rate``: 0 for all."""
+    over = checked_rates(rates)
+    load_mappings()  # the rates and text flags are the mappings' (rate_capped caches what it answers)
 
     @lru_cache(maxsize=1024)
     def rate_of(type_name: str | None) -> float:
@@ -605,7 +612,7 @@ class RerunMirrorParams:
     def __post_init__(self):
         if not _MEMORY.match(self.memory_limit):
             raise ValueError(f"memory_limit must look like '25%' or '1GB', got {self.memory_limit!r}")
-        rate_function(self.full_rate, self.rates, self.max_hz)  # raises on an unknown type or a bad rate
+        checked_rates(self.rates)  # raises on an unknown type or a bad rate
 
 
 EVENTS_SOURCE = "*/task_state"  # streams the mirror must never drop, on their own input

@@ -410,3 +410,11 @@ def test_task_states_come_on_a_never_drop_input_of_their_own(tmp_path):
     logic.close()
     _, batches = rrd_rows(tmp_path / "run.rrd")
     assert texts(batches["/cell/master/task_state"]) == ["idle", "approach", "insert"]
+
+
+def test_bad_rates_are_refused_at_check_time():
+    from pbd.contract import ParamError
+    from pbd.rerun_mirror import NODE
+
+    with pytest.raises((ParamError, ValueError), match="unknown message type"):
+        NODE.make_params({"rates": {"pbd.Nope": 1.0}})
