@@ -184,14 +184,15 @@ def build_blueprint(cell: str, streams: Iterable[tuple[str, str | None]] = (),
                               contents=["+ $origin/**"]),
             row_shares=[5, 1]))
         shares.append(3.0)
-    right.append(_series_view(VIEW_JOINTS, roles[JOINTS]))
-    shares.append(2.0)
-    right.append(_series_view(VIEW_GRIPPER, roles[GRIPPER], axis_y=rrb.ScalarAxis(range=GRIPPER_RANGE_M)))
-    shares.append(1.2)
-    cell_tab = rrb.Horizontal(
-        rrb.Vertical(view3d, task, row_shares=[4, 1]),
-        rrb.Vertical(*right, row_shares=shares),
-        column_shares=[3, 2], name=CELL_TAB)
+    if roles[JOINTS]:  # plots only for what the streams have (a pipeline without a robot gets none)
+        right.append(_series_view(VIEW_JOINTS, roles[JOINTS]))
+        shares.append(2.0)
+    if roles[GRIPPER]:
+        right.append(_series_view(VIEW_GRIPPER, roles[GRIPPER], axis_y=rrb.ScalarAxis(range=GRIPPER_RANGE_M)))
+        shares.append(1.2)
+    left = rrb.Vertical(view3d, task, row_shares=[4, 1])
+    cell_tab = (rrb.Horizontal(left, rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2], name=CELL_TAB)
+                if right else rrb.Horizontal(left, name=CELL_TAB))
 
     signals = [_series_view(_short(e), [e]) for e in roles[SIGNALS]]
     signals_tab = rrb.Grid(*signals, name=SIGNALS_TAB) if signals else None

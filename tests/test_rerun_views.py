@@ -118,6 +118,7 @@ def test_blueprint_lists_the_views_it_builds():
     assert "fusion_ik/hand_joints/position" in names  # the hand's joints: a signal of their own
     empty = rb.build_blueprint("cell", [])  # nothing known yet: still a layout with the 3D view first
     assert {rb.CELL_TAB, rb.VIEW_3D, rb.VIEW_TASK, rb.DIAGNOSTICS_TAB} <= set(rb.view_names(empty))
+    assert rb.VIEW_JOINTS not in rb.view_names(empty)  # no empty plots
 
 
 def test_cli_writes_the_blueprint(tmp_path, capsys):
