@@ -11,8 +11,9 @@ points show their names on hover only. The task's own messages are drawn by thei
 PoseStamped, Pose                    Transform3D + TransformAxes3D (children live in the pose); a
                                      node's stream ``pose`` goes on the node's entity ``/<cell>/<node>``
                                      so that its other streams (clouds in its frame) sit in that frame;
-                                     the pose of ``child_frame_id`` is remembered (Mirror.set_frame) so
-                                     that messages in that frame (an object in the gripper) are placed
+                                     its ``child_frame_id`` is named once at ``.../frame``, and its pose
+                                     remembered (Mirror.set_frame) so that messages in that frame (an
+                                     object in the gripper) are placed
 PoseArray                            Points3D (labels = names, shown for 3 or fewer, else on hover); a set
                                      with a ``wrist`` (the glove's fingertips) is drawn as a hand: a line
                                      strip from the wrist to each fingertip
@@ -61,6 +62,7 @@ FRUSTUM_M = 0.12  # distance of the camera frustum's image plane from the optica
 # scaled to match) and every POINTS_STRIDE-th point of a cloud; the MCAP keeps them all
 DEPTH_STRIDE = 2
 POINTS_STRIDE = 4
+FRAME_RGB = (230, 230, 230)  # the name of a frame drawn with axes (tcp, flange, the camera's optical frame)
 HAND_RGB = (240, 200, 150)  # the operator's hand (glove): fingertips and the lines from the wrist
 WRIST_NAMES = ("wrist", "hand", "palm")  # a point of one of these names is the root of a hand's fingertips
 
@@ -84,6 +86,9 @@ def _pose_stamped(m: Mirror, ent, msg: PoseStamped):
     if msg.header.frame_id in ("", "base", "world"):
         m.set_frame(msg.child_frame_id, msg.pose.matrix())
     m.log(node_frame(ent), transform(msg.pose), rr.TransformAxes3D(AXIS_M))
+    if msg.child_frame_id and m.changed(child(node_frame(ent), "frame"), msg.child_frame_id):  # its name, once
+        m.log(child(node_frame(ent), "frame"), rr.Points3D([[0.0, 0.0, 0.0]], radii=0.001, colors=FRAME_RGB,
+                                                         labels=[msg.child_frame_id], show_labels=True))
 
 
 def hand_strips(names, positions) -> list | None:

@@ -263,6 +263,10 @@ def test_declutter_axes_labels_contacts_and_events(offline):
                     "/cell/master/home", "/cell/sim_robot/ee_pose", "/cell/sim_robot/flange_pose",
                     "/cell/tracker/object_pose"], axes
     assert not any(e.startswith("/cell/scene/") for e in axes)  # scene bodies: posed, no axes
+    # the frames that matter are named, once each
+    for ent, name in (("/cell/sim_robot/ee_pose", "tcp"), ("/cell/sim_robot/flange_pose", "flange"),
+                      ("/cell/depth_camera", "d435_optical")):
+        assert column_rows(batches[ent + "/frame"], "Points3D:labels") == [[name]]
     holes = batches["/cell/sim_robot/truth/holes"][0]
     assert holes.column(holes.schema.get_field_index("Points3D:show_labels")).to_pylist()[0] == [False]  # hover
     glove = batches["/cell/glove/liberty"][0]
