@@ -26,7 +26,7 @@ CameraInfo (1 Hz)                    Pinhole (RDF optical frame, a small frustum
                                      ``camera_info`` goes on the entity of the node's ``depth`` stream,
                                      ``/<cell>/<node>/depth``, so the depth image sits under its pinhole
 PointCloud (2 Hz)                    Points3D (every POINTS_STRIDE-th point unless the mirror is full)
-SceneState                           Transform3D per body at ``/<cell>/scene/<body>`` (no axes)
+SceneState (30 Hz)                   Transform3D per body at ``/<cell>/scene/<body>`` (no axes)
 GripperState                         Scalars ``.../opening`` (gripper plot), ``.../force``, ``.../grasped``;
                                      a line at ``.../events`` when it grasps or releases
 RobotStatus                          TextLog, a line when anything but its counters changes
@@ -163,7 +163,7 @@ def scene_root(ent: str) -> str:
     return "/" + ent.split("/")[1] + "/scene"
 
 
-@mapper(SceneState, entity=scene_root)
+@mapper(SceneState, entity=scene_root, rate_hz=30.0)  # the bodies move smoothly at 30 Hz on screen
 def _scene(m: Mirror, ent, msg: SceneState):
     root = scene_root(ent)
     pos, quats = msg.positions, xyzw(msg.orientations)
