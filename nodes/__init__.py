@@ -11,7 +11,10 @@ mappings of the cell's messages (:mod:`nodes.viz`, imported by the rerun mirror 
 from pbd.contract import add_bench, add_rerun_mappings, set_cell_builder
 
 set_cell_builder("sim.cell:cell_from_section")
-add_rerun_mappings("nodes.viz")
+add_rerun_mappings("nodes.viz")  # the cell; each family owns its own:
+add_rerun_mappings("nodes.perception.viz")
+add_rerun_mappings("nodes.planning.viz")
+add_rerun_mappings("nodes.demonstration.viz")
 add_bench("sim", "sim.bench:bench_sim")
 add_bench("camera", "sim.bench:bench_camera_all")
 add_bench("recorder", "bench.recording:bench_recorder")

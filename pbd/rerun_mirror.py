@@ -10,7 +10,8 @@ injected ``log_time``/``log_tick`` are switched off on recordings made by :func:
 and are handed to rerun as (x, y, z, w).
 
 Mappings are registered by the message families and nodes that own them, never here: a module calls
-``@mapper(Cls)`` for its types (``text=True`` for text-like ones that ``max_hz`` must never thin) and
+``@mapper(Cls)`` for its types (``text=True`` for text-like ones that are never thinned, ``views`` for where its
+entities go in the blueprint, :mod:`pbd.rerun_blueprint`; ``rate_hz`` for its default mirror rate) and
 ``@scene_logger`` for a function logging a cell's static scene; a node package names its mapping modules with
 :func:`pbd.contract.add_rerun_mappings`, and :func:`load_mappings` imports them (the live mirror and the offline
 conversion alike). This module maps only the runtime's own messages:
@@ -28,10 +29,13 @@ the registered scene loggers draw its static scene once under ``/<cell>``; offli
 recorded pipeline's ``cell:`` section.
 
 Live (:data:`NODE`, ``mode`` save | serve | none) each sample is logged as it arrives; offline
-(:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls.
+(:func:`mcap_to_rrd`) the same mapping runs with scalars batched into ``send_columns`` calls. Both send a
+blueprint (:func:`pbd.rerun_blueprint.build_blueprint`: live from the pipeline's streams, offline from the
+recording's) and thin each stream to its mapping's rate in sim time (:mod:`pbd.rerun_decimate`: first and last
+sample of a stream kept, text types never thinned; ``full_rate`` keeps everything; the MCAP always does).
 Save mode never overwrites: if ``run.rrd`` exists (a restarted mirror), it writes ``run_001.rrd``,
 ... with the same recording id (the run folder's name), so the viewer shows the files as one
-recording (``rerun run*.rrd``). ``max_hz`` thins continuous streams only: text-mapped types (Log,
+recording (``rerun run*.rrd``). ``max_hz`` caps continuous streams only: text-mapped types (Log,
 TaskState, Diagnostics, and types without a mapping, e.g. commands) and samples without a stamp
 are never dropped.
 """
@@ -60,6 +64,9 @@ from schemas.geometry import quat_to_mat
 from .mcap_io import KeyFilter, part_path, read_messages, read_metadata, resolve_files
 from .contract import Input, Logic, NodeSpec, build_cell, param, rerun_mappings
 from .runs import resolve_run_dir
+from . import rerun_blueprint as rb
+from .rerun_blueprint import DIAGNOSTICS, LOG, SIGNALS
+from .rerun_decimate import Decimator
 
 log = logging.getLogger("pbd.rerun_mirror")
 
@@ -67,6 +74,8 @@ APP_ID = "pbd"
 SIM_TIME = "sim_time"
 LOG_TIME = "log_time"
 AXIS_M = 0.05  # length of the axes drawn at a pose (m)
+BASE_AXIS_M = 0.15  # length of the base frame's axes, drawn at the cell's root (m)
+SHOW_LABELS_MAX = 3  # a batch of at most this many named points shows its labels; larger ones on hover only
 POINT_RADIUS_M = 0.002  # radius of cloud points (m)
 MARKER_RADIUS_M = 0.01  # radius of pose/candidate markers (m)
 _AXIS_RGB = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
@@ -128,6 +137,13 @@ def new_recording(application_id: str = APP_ID, recording_id: str | None = None)
     return rec
 
 
+def named_points(positions, names, radius: float = MARKER_RADIUS_M, **kw) -> rr.Points3D:
+    """Points with their names as labels, shown only for a few (:data:`SHOW_LABELS_MAX`); a crowd of labels
+    cannot be read, so larger batches name their points on hover."""
+    names = list(names)
+    return rr.Points3D(positions, labels=names, radii=radius, show_labels=len(names) <= SHOW_LABELS_MAX, **kw)
+
+
 def log_static(rec: rr.RecordingStream, entity: str, *archetypes) -> None:
     """Log timeless data (meshes, the static scene) at ``entity``."""
     rec.log(entity, *archetypes, static=True)
@@ -151,8 +167,44 @@ class Mirror:
         self._stamp = 0
         self._log_ns: int | None = None
         self._has_log_time = False
+        self._last: dict[str, Any] = {}
+        self.streams: dict[str, str | None] = {}  # key -> type name of every stream logged, in order seen
+        self.frames: dict[str, np.ndarray] = {}  # frame name -> latest T_base_<frame> (4x4), see set_frame
+        self.cell = None  # the cell description, when the mirror has one (mappings may use it, e.g. kinematics)
+        self.cache: dict[str, Any] = {}  # what mappings build once per mirror (e.g. the cell's kinematics)
+        self.full = False  # full detail: mappings that thin space (image pixels, cloud points) keep everything
 
     # -- operations the mappers use
+    def changed(self, ent: str, value) -> bool:
+        """Whether ``value`` differs from the one last passed for ``ent`` (mappings that log a line per
+        change rather than per sample: robot status, contact pairs). The first value is a change."""
+        if ent in self._last and self._last[ent] == value:
+            return False
+        self._last[ent] = value
+        return True
+
+    def last(self, ent: str, default=None):
+        """The value last passed to :meth:`changed` for ``ent``."""
+        return self._last.get(ent, default)
+
+    def once(self, ent: str) -> bool:
+        """True the first time it is called for ``ent`` (static extras such as a depth legend)."""
+        return self.changed("once:" + ent, True)
+
+    def set_frame(self, frame: str, T_base_frame: np.ndarray) -> None:
+        """Remember where frame ``frame`` is (T_base_<frame>, from a pose stream such as the TCP's), so that
+        messages expressed in it can be drawn in the base frame (:meth:`to_base`)."""
+        if frame:
+            self.frames[frame] = T_base_frame
+
+    def to_base(self, frame: str, T_frame_x: np.ndarray) -> np.ndarray | None:
+        """T_base_x of a pose given in ``frame``: itself if ``frame`` is the base (``base``, ``world`` or
+        empty), composed with the frame's latest pose if known, else None."""
+        if frame in ("", "base", "world"):
+            return T_frame_x
+        T = self.frames.get(frame)
+        return None if T is None else T @ T_frame_x
+
     def log(self, ent: str, *archetypes) -> None:
         self.rec.log(ent, *archetypes)
 
@@ -191,7 +243,9 @@ class Mirror:
         cell = key.split("/")[1] if key.startswith("pbd/") and key.count("/") >= 2 else None
         if cell is not None and cell not in self._cells:
             self._cells.add(cell)
-            log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP)
+            # the cell's root is the base frame: z up, and its axes (the first of the frames drawn with axes)
+            log_static(self.rec, entity_path(f"pbd/{cell}"), rr.ViewCoordinates.RIGHT_HAND_Z_UP,
+                       rr.TransformAxes3D(BASE_AXIS_M))
         self._stamp, self._log_ns = int(stamp_ns), log_time_ns
         self.rec.set_time(SIM_TIME, duration=np.timedelta64(int(stamp_ns), "ns"))
         if log_time_ns is not None:
@@ -209,6 +263,8 @@ class Mirror:
         self._set_time(key, stamp_ns, log_time_ns)
         ent = entity_path(key)
         fn = MAPPERS.get(type(msg))
+        if key not in self.streams:
+            self.streams[key] = schemas.type_name(msg) if hasattr(msg, "__msg_fields__") else None
         try:
             if fn is None:
                 self.log(ent, rr.TextLog(summary_line(msg), level=rr.TextLogLevel.DEBUG))
@@ -227,6 +283,7 @@ class Mirror:
             msg = schemas.decode(payload)
         except SchemaError as e:
             self._set_time(key, stamp_ns or 0, log_time_ns)
+            self.streams.setdefault(key, None)
             self.log(entity_path(key), rr.TextLog(f"{type_name or 'untyped payload'} ({len(payload)} B): {e}",
                                                   level=rr.TextLogLevel.WARN))
             return False
@@ -249,22 +306,48 @@ def log_sample(rec: rr.RecordingStream, key: str, msg: Any, stamp_ns: int | None
 # ---------------------------------------------------------------- the mapping
 
 MAPPERS: dict[type, Callable[[Mirror, str, Any], None]] = {}
-TEXT_TYPES: set[type] = set()  # mapped as text: max_hz never thins them
+TEXT_TYPES: set[type] = set()  # mapped as text (events): never thinned
+RATES_HZ: dict[type, float] = {}  # default mirror rate of a message class (sim time; 0 = every sample)
+ENTITY_OF: dict[type, Callable[[str], str]] = {}  # where a class's stream entity is, if not entity_path(key)
 SCENE_LOGGERS: list[Callable[[rr.RecordingStream, str, Any], None]] = []
 
 
-def mapper(*classes, text: bool = False):
-    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes (``text``: a text-like type,
-    never thinned by ``max_hz``)."""
+def mapper(*classes, text: bool = False, views: dict[str, tuple[str, ...]] | None = None, rate_hz: float = 0.0,
+           entity: Callable[[str], str] | None = None):
+    """Register ``fn(mirror, entity, msg)`` as the mapping of message classes.
+
+    ``text``: every sample is an event (a task state change, a log line) or feeds a change detector
+    (:meth:`Mirror.changed`), so none is ever thinned. ``views``: which views of the blueprint its entities go
+    to (:data:`pbd.rerun_blueprint.ROLES` -> suffixes below the stream's entity; spatial entities need none: the
+    3D view shows the whole cell). ``rate_hz``: the mirror's default rate for these streams (sim time; first and
+    last sample always kept; the MCAP keeps every sample). ``entity``: ``fn(stream entity) -> entity`` when the
+    mapping logs elsewhere than the stream's own entity (a convention, e.g. a node's ``pose`` on the node's
+    entity), so that the blueprint finds it."""
 
     def reg(fn):
         for c in classes:
             MAPPERS[c] = fn
-            if text:
-                TEXT_TYPES.add(c)
+            (TEXT_TYPES.add if text else TEXT_TYPES.discard)(c)
+            RATES_HZ[c] = float(rate_hz)
+            rb.register_views(c, views)
+            if entity is not None:
+                ENTITY_OF[c] = entity
+            else:
+                ENTITY_OF.pop(c, None)
         return fn
 
     return reg
+
+
+def stream_entity(key: str, type_name: str | None) -> str:
+    """The entity a stream of ``type_name`` on ``key`` is logged at (after the mappings' conventions)."""
+    ent = entity_path(key)
+    try:
+        cls = schemas.by_name(type_name) if type_name else None
+    except KeyError:
+        cls = None
+    fn = ENTITY_OF.get(cls)
+    return fn(ent) if fn else ent
 
 
 def scene_logger(fn):
@@ -302,13 +385,13 @@ def log_scene(rec: rr.RecordingStream, cell_name: str, cell) -> int:
     return n
 
 
-@mapper(Log, text=True)
+@mapper(Log, text=True, views={LOG: ("",)})
 def _log(m: Mirror, ent, msg: Log):
     level = next((lv for n, lv in _LEVELS if msg.level >= n), rr.TextLogLevel.DEBUG)
     m.log(ent, rr.TextLog(f"[{msg.node}] {msg.text}" if msg.node else msg.text, level=level))
 
 
-@mapper(Diagnostics, text=True)
+@mapper(Diagnostics, text=True, views={DIAGNOSTICS: ("",)})
 def _diag(m: Mirror, ent, msg: Diagnostics):
     m.scalar(child(ent, "latency_p50_s"), msg.latency_p50_s)
     m.scalar(child(ent, "latency_p99_s"), msg.latency_p99_s)
@@ -319,7 +402,7 @@ def _diag(m: Mirror, ent, msg: Diagnostics):
                                                 else rr.TextLogLevel.ERROR))
 
 
-@mapper(Scalar)
+@mapper(Scalar, views={SIGNALS: ("",)})
 def _scalar(m: Mirror, ent, msg: Scalar):
     m.scalar(ent, msg.value)
 
@@ -345,39 +428,103 @@ def _recorded_cell(meta: dict) -> tuple[str, dict] | None:
     return None
 
 
+# ---------------------------------------------------------------- rates and layout
+
+def checked_rates(rates: dict | None) -> dict[str, float]:
+    """``rates`` as {type name without version: Hz}; ValueError on an unknown type or a rate < 0."""
+    over = {}
+    for k, v in (rates or {}).items():
+        name = str(k).split("/")[0]
+        if not any(c.__msg_name__ == name for c in schemas.registry().values()):
+            raise ValueError(f"rates names unknown message type {k!r}")
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+            raise ValueError(f"rates[{k!r}] must be a rate >= 0 (Hz), got {v!r}")
+        over[name] = float(v)
+    return over
+
+
+def rate_function(full_rate: bool = False, rates: dict | None = None, max_hz: float = 0.0) -> Callable:
+    """``rate_of(type_name) -> Hz`` for :class:`pbd.rerun_decimate.Decimator`: the mapping's ``rate_hz`` unless
+    ``rates`` (type name, with or without ``/version`` -> Hz, 0 = every sample) overrides it, capped at
+    ``max_hz`` (> 0) for every type that may be thinned (:func:`rate_capped`); ``full_rate``: 0 for all."""
+    over = checked_rates(rates)
+    load_mappings()  # the rates and text flags are the mappings' (rate_capped caches what it answers)
+
+    @lru_cache(maxsize=1024)
+    def rate_of(type_name: str | None) -> float:
+        if full_rate or not rate_capped(type_name):
+            return 0.0
+        cls = schemas.by_name(type_name)
+        r = over.get(cls.__msg_name__, RATES_HZ.get(cls, 0.0))
+        if max_hz > 0:
+            r = min(r, max_hz) if r > 0 else max_hz
+        return r
+
+    return rate_of
+
+
+def _cell_of(keys) -> str:
+    for k in keys:
+        parts = k.split("/")
+        if len(parts) >= 3 and parts[0] == "pbd":
+            return parts[1]
+    return "cell"
+
+
+def streams_of_pipeline(text: str) -> tuple[str, list[tuple[str, str]]]:
+    """(cell name, ``(key, type name)`` of every output) of a pipeline given as YAML text (what the live mirror
+    lays its blueprint out from before the first sample arrives)."""
+    from .pipeline import load
+
+    g = load("<pipeline>", text=text).graph()
+    return g["cell"], [(o["key"], o["schema"]) for n in g["nodes"].values() for o in n["outputs"].values()]
+
+
 # ---------------------------------------------------------------- offline
 
-def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None) -> dict:
-    """Convert a recording to a rerun ``.rrd`` through the same mapping as the live mirror.
+def mcap_to_rrd(mcap_path, rrd_path, application_id: str = APP_ID, recording_id: str | None = None,
+                full_rate: bool = False, rates: dict | None = None) -> dict:
+    """Convert a recording to a rerun ``.rrd`` through the same mapping and decimation as the live mirror,
+    with the blueprint of its streams (:func:`pbd.rerun_blueprint.build_blueprint`).
     ``mcap_path`` as for :func:`pbd.mcap_io.read_messages`: a run's first file or folder (every
     part of the run), a later part (that file), or a list of files. ``recording_id`` defaults to
-    the run id in the first file's metadata. Returns ``messages``, ``undecodable``, ``errors``,
+    the run id in the first file's metadata. ``full_rate``: every sample (else the mappings' rates, or
+    ``rates``, see :func:`rate_function`). Returns ``messages``, ``mirrored``, ``undecodable``, ``errors``,
     ``path``, ``parts`` (the files read)."""
     paths = resolve_files(mcap_path)
+    meta = read_metadata(paths[0])
     if recording_id is None:
-        recording_id = read_metadata(paths[0]).get("pbd", {}).get("run_id") or None
+        recording_id = meta.get("pbd", {}).get("run_id") or None
     rrd_path = Path(rrd_path)
     rrd_path.parent.mkdir(parents=True, exist_ok=True)
     rec = new_recording(application_id, recording_id)
     rec.save(rrd_path)
     m = Mirror(rec, batch_scalars=True)
+    m.full = full_rate
+    dec = Decimator(rate_function(full_rate, rates))
     n = bad = 0
-    recorded = _recorded_cell(read_metadata(paths[0]))
+    recorded = _recorded_cell(meta)
     try:
-        if recorded is not None and SCENE_LOGGERS:
+        if recorded is not None:
             try:
-                log_scene(rec, recorded[0], build_cell(recorded[1]))
+                m.cell = build_cell(recorded[1])
+                if SCENE_LOGGERS:
+                    log_scene(rec, recorded[0], m.cell)
             except Exception as e:  # the recording is still worth converting
                 log.error("rerun: cannot build the recorded cell for its scene: %s", e)
         for msg in read_messages(paths):
             n += 1
-            if not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns):
-                bad += 1
+            if dec.offer(msg.key, msg.schema_name, msg.publish_time_ns, msg):
+                bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
+        for _, msg in dec.finish():  # each stream's last sample
+            bad += not m.log_raw(msg.key, msg.payload, msg.schema_name, msg.publish_time_ns, msg.log_time_ns)
         m.flush()
+        cell = _cell_of(m.streams) if m.streams else recorded[0] if recorded is not None else "cell"
+        rec.send_blueprint(rb.build_blueprint(cell, m.streams.items()))
         rec.flush()
     finally:
         rec.disconnect()
-    return {"messages": n, "undecodable": bad, "errors": m.errors, "path": str(rrd_path),
+    return {"messages": n, "mirrored": dec.kept, "undecodable": bad, "errors": m.errors, "path": str(rrd_path),
             "parts": [p.name for p in paths]}
 
 
@@ -423,11 +570,11 @@ def new_rrd_path(path: str | os.PathLike) -> Path:
             i += 1
 
 
-# Types drawn as text: a rate cap would drop lines, not thin a signal, so they are never capped.
 @lru_cache(maxsize=1024)
 def rate_capped(type_name: str | None) -> bool:
-    """Whether ``max_hz`` may thin samples of ``type_name``: only types with a mapping that draws
-    a continuous signal (not :data:`TEXT_TYPES`, not the TextLog fallback, not unknown types)."""
+    """Whether the mirror may thin samples of ``type_name``: only types with a mapping that draws a continuous
+    signal (not :data:`TEXT_TYPES`: a rate cap would drop events, not thin a signal; not the TextLog fallback,
+    not unknown types)."""
     if not type_name:
         return False
     try:
@@ -453,13 +600,22 @@ class RerunMirrorParams:
     include: list[str] = param(["**"], doc="key globs to mirror; relative ones are under pbd/<cell>/")
     exclude: list[str] = param([], doc="key globs not to mirror, e.g. ['<node>/truth/**'] (a "
                                        "simulator's ground truth)")
-    max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time (0 = every message; never on text types "
-                                              "or unstamped samples); the MCAP keeps everything", ge=0)
+    full_rate: bool = param(False, doc="mirror every sample in full (default: each mapping's rate and detail, e.g. "
+                                       "depth images 5 Hz at half resolution, point clouds 2 Hz, a quarter of the "
+                                       "points; first and last sample of a stream always kept)")
+    rates: dict[str, float] = param({}, unit="Hz", doc="per message type rate overrides, e.g. {'pbd.DepthImage': 10} "
+                                                        "(0 = every sample); the MCAP keeps everything")
+    max_hz: float = param(0.0, unit="Hz", doc="per-stream cap in sim time on every thinnable type (0 = none; never on "
+                                              "text types or unstamped samples); the MCAP keeps everything", ge=0)
     scene: bool = param(True, doc="log the cell's static scene once, when the pipeline describes a cell")
 
     def __post_init__(self):
         if not _MEMORY.match(self.memory_limit):
             raise ValueError(f"memory_limit must look like '25%' or '1GB', got {self.memory_limit!r}")
+        checked_rates(self.rates)  # raises on an unknown type or a bad rate
+
+
+EVENTS_SOURCE = "*/task_state"  # streams the mirror must never drop, on their own input
 
 
 class RerunMirror(Logic):
@@ -470,8 +626,8 @@ class RerunMirror(Logic):
         if self.mode not in MODES:
             raise ValueError(f"rerun mirror: mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         self.filter = KeyFilter.for_cell(p.include, p.exclude)
-        self._min_dt_ns = int(1e9 / p.max_hz) if p.max_hz > 0 else 0
-        self._last_stamp: dict[str, int] = {}
+        self._events = KeyFilter.for_cell([EVENTS_SOURCE])  # come on their own never-drop input
+        self.decimator = Decimator(rate_function(p.full_rate, p.rates, p.max_hz))
         self._web = None
         self.rec = None
         self.mirror = None
@@ -499,30 +655,65 @@ class RerunMirror(Logic):
                     preexec_fn=_die_with_parent)
                 self.target = f"http://127.0.0.1:{p.web_port}/?url={sink.uri}"
         self.mirror = Mirror(self.rec)
-        self._scene_done = not p.scene or self.cell is None
+        self.mirror.cell = self.cell
+        self.mirror.full = p.full_rate
+        self._started = False
+        self._planned: list[tuple[str, str]] = []
+        self._cell_name = self.cell_name or None
+        if run.pipeline_yaml:
+            try:
+                name, self._planned = streams_of_pipeline(run.pipeline_yaml)
+                self._cell_name = self._cell_name or name
+            except Exception as e:  # the layout then follows the streams as they come
+                log.warning("rerun mirror: no streams from the pipeline for the blueprint: %s", e)
+        self._laid_out: dict = {}
         log.info("rerun mirror: %s %s", self.mode, self.target)
 
-    def _log_scene(self):
-        self._scene_done = True
-        log_scene(self.rec, self.cell_name or "cell", self.cell)
+    def _start(self, key: str):
+        """On the first sample: the blueprint (from the pipeline's streams, if known) and the static scene,
+        under ``/<cell>`` (the cell's name from the pipeline, else from the first key)."""
+        self._started = True
+        self._cell_name = self._cell_name or _cell_of([key])
+        self._send_blueprint([(key, None)] if not self._planned else [])
+        if self.params.scene and self.cell is not None:
+            log_scene(self.rec, self._cell_name, self.cell)
+
+    def _send_blueprint(self, extra=()) -> None:
+        streams = dict(self._planned)
+        streams.update({k: t for k, t in self.mirror.streams.items() if t or k not in streams})
+        streams.update({k: t for k, t in extra if k not in streams})
+        self._laid_out = rb.streams_by_role(streams.items())
+        self.rec.send_blueprint(rb.build_blueprint(self._cell_name, streams.items()))
 
     def on_streams(self, s):
+        if self.mirror is None or not self.filter(s.key) or self._events(s.key):
+            return None
+        return self._mirror(s)
+
+    def on_events(self, s):
+        """Task states: on a never-drop input of their own (the ``latest`` one drops under load)."""
         if self.mirror is None or not self.filter(s.key):
             return None
-        if not self._scene_done:
-            self._log_scene()
-        if self._min_dt_ns and s.stamp_ns and rate_capped(s.type):  # stamp 0 / None: no time to thin by
-            last = self._last_stamp.get(s.key)
-            if last is not None and 0 <= s.stamp_ns - last < self._min_dt_ns:
-                return None
-            self._last_stamp[s.key] = s.stamp_ns
-        self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
+        return self._mirror(s)
+
+    def _mirror(self, s):
+        if not self._started:
+            self._start(s.key)
+        if self.decimator.offer(s.key, s.type, s.stamp_ns, s):
+            self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
         return None
 
     def close(self):
         # bounded: CLOSE_FLUSH_S + VIEWER_STOP_S, inside the 2 s a node has to stop
         if self.rec is not None:
             try:
+                for _, s in self.decimator.finish():  # each stream's last sample
+                    self.mirror.log_raw(s.key, s.payload, s.type, s.stamp_ns, s.recv_wall_ns)
+                # streams the pipeline did not name (a replay, a node added by hand): lay them out too (a saved
+                # file opens with the last blueprint; a live viewer keeps its own until the user resets it)
+                if self._started and self.mode == "save" and rb.streams_by_role(
+                        {**dict(self._planned), **self.mirror.streams}.items()) != self._laid_out:
+                    self._send_blueprint()
                 self.rec.flush(timeout_sec=CLOSE_FLUSH_S)
             except Exception as e:  # rerun raises when the timeout is reached
                 log.warning("rerun mirror: not everything reached %s within %.1f s: %s", self.target, CLOSE_FLUSH_S, e)
@@ -540,9 +731,13 @@ class RerunMirror(Logic):
 
 NODE = NodeSpec(
     name="rerun_mirror", logic=RerunMirror, needs_cell="optional",
-    doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer).",
+    doc="Mirrors every stream of the cell to rerun (run.rrd next to run.mcap, or a loopback viewer), with a "
+        "blueprint; depth images and point clouds thinned (full_rate: every sample).",
     inputs={"streams": Input(None, source="**", policy="latest", queue=8,
                              doc="every stream, raw; a slow viewer drops each stream's oldest rather than stall "
-                                 "the cell (and a busy stream never pushes out a quiet one's messages)")},
-    params=RerunMirrorParams, switch="rerun", run_context=("run_dir", "pipeline", "switch"),
+                                 "the cell (and a busy stream never pushes out a quiet one's messages)"),
+            "events": Input(None, source=EVENTS_SOURCE, policy="all", required=False,
+                            doc="every node's task state, never dropped (a change of task state is what a user "
+                                "reads the run by); the streams input skips them")},
+    params=RerunMirrorParams, switch="rerun", run_context=("run_dir", "pipeline", "pipeline_yaml", "switch"),
 )
