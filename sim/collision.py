@@ -86,10 +86,18 @@ def unexpected_contacts(g1: np.ndarray, g2: np.ndarray, sets: dict, held_index: 
 
 
 def contact_counts(g1: np.ndarray, g2: np.ndarray, dist: np.ndarray, sets: dict, held_index: int,
-                   penetration_tolerance: float) -> np.ndarray:
+                   penetration_tolerance: float, clearance: float = 0.0) -> np.ndarray:
     """Vectorized collision filter: which of the contacts (geom ids ``g1``, ``g2``, distances ``dist`` [m]) are
-    collisions, i.e. `unexpected_contacts` that penetrate by more than ``penetration_tolerance`` [m]."""
-    return unexpected_contacts(g1, g2, sets, held_index) & (dist < -penetration_tolerance)
+    collisions, i.e. `unexpected_contacts` that penetrate by more than ``penetration_tolerance`` [m]; with a
+    ``clearance`` [m] > 0 also those closer than it between the robot (or held object) and the world (anything
+    else: environment, other samples); the robot's own contacts (self, held object against the arm) only count
+    when they penetrate."""
+    u = unexpected_contacts(g1, g2, sets, held_index)
+    hit = dist < -penetration_tolerance
+    if clearance > 0:
+        mine = sets["robot"] | ((sets["sample_index"] == held_index) & (held_index >= 0))
+        hit = hit | ((~mine[g1] | ~mine[g2]) & (dist < clearance))
+    return u & hit
 
 
 class CollisionModel:
@@ -97,6 +105,10 @@ class CollisionModel:
 
     penetration_tolerance: contacts shallower than this [m] are not collisions.
     n_threads: worker threads for `in_collision_batch` (each with its own MjData; MuJoCo releases the GIL).
+
+    Every query takes an optional ``clearance`` [m] (default 0: exact): contacts closer than it between the robot
+    (or held object) and the world count too (see `contact_counts`; MuJoCo contact margins on the robot's and the
+    samples' geoms of this model's private copy while the query runs).
     """
 
     def __init__(self, cell: Cell, penetration_tolerance: float = 2e-4, n_threads: int = 1):
@@ -124,6 +136,8 @@ class CollisionModel:
         self.n_threads = max(1, int(n_threads))
         self._scene_qpos = self.data.qpos.copy()
         self._pool = None
+        self._clearance = 0.0
+        self._movable = self.sets["robot"] | self.sets["sample"]
 
     # ---------------------------------------------------------------- scene the planner believes in
     def set_scene_qpos(self, qpos: np.ndarray) -> None:
@@ -187,26 +201,58 @@ class CollisionModel:
                 raise ValueError(f"unknown held object {held.name!r}; samples are {self.cell.sample_body_names}")
             self.model.geom_conaffinity[self._sample_geoms[held.name]] = 7
 
+    def _set_clearance(self, clearance: float) -> None:
+        clearance = float(clearance)
+        if not (np.isfinite(clearance) and clearance >= 0):
+            raise ValueError(f"clearance must be >= 0 m, got {clearance}")
+        if clearance != self._clearance:
+            self.model.geom_margin[self._movable] = clearance
+            self._clearance = clearance
+
     def _counted(self, data: mujoco.MjData, held_index: int) -> np.ndarray:
         n = data.ncon
         c = data.contact
         return contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
-                              self.penetration_tolerance)
+                              self.penetration_tolerance, self._clearance)
 
-    def in_collision(self, q, gripper_opening: float | None = None, held_object=None) -> bool:
+    def in_collision(self, q, gripper_opening: float | None = None, held_object=None,
+                     clearance: float = 0.0) -> bool:
         """True if the robot at ``q`` [rad] (gripper ``gripper_opening`` [m], default: as in the scene; holding
-        ``held_object`` = `HeldObject` or (name, T_tcp_object)) has a counted contact."""
+        ``held_object`` = `HeldObject` or (name, T_tcp_object)) has a counted contact (within ``clearance`` [m]
+        of the world, see the class docstring)."""
         q = self._check_q(q)
         held = self._held(held_object)
         self._enable_held(held)
+        self._set_clearance(clearance)
         hi = self._pose(self.data, q, gripper_opening, held)
         return bool(np.any(self._counted(self.data, hi)))
 
-    def contacts(self, q, gripper_opening: float | None = None, held_object=None) -> list[Contact]:
+    def geom_poses(self, q=None, gripper_opening: float | None = None,
+                   held_object=None) -> tuple[np.ndarray, np.ndarray]:
+        """World (= base) poses of every geom of the model in the scene the model believes in, with the robot at
+        ``q`` [rad] (None: as in the scene) and the given gripper opening / held object: positions (ngeom, 3) [m]
+        and rotation matrices (ngeom, 3, 3). For fast approximate checkers that need the same geometry."""
+        held = self._held(held_object)
+        if q is None:
+            self.data.qpos[:] = self._scene_qpos
+            mujoco.mj_kinematics(self.model, self.data)
+        else:
+            self._enable_held(held)
+            self._pose(self.data, self._check_q(q), gripper_opening, held)
+        return self.data.geom_xpos.copy(), self.data.geom_xmat.reshape(-1, 3, 3).copy()
+
+    @property
+    def scene_qpos(self) -> np.ndarray:
+        """A copy of the full ``qpos`` of the scene the model believes in (see `set_scene_qpos`)."""
+        return self._scene_qpos.copy()
+
+    def contacts(self, q, gripper_opening: float | None = None, held_object=None,
+                 clearance: float = 0.0) -> list[Contact]:
         """The counted contacts at ``q`` (see `in_collision`), with geom/body names and signed distance [m]."""
         q = self._check_q(q)
         held = self._held(held_object)
         self._enable_held(held)
+        self._set_clearance(clearance)
         hi = self._pose(self.data, q, gripper_opening, held)
         mask = self._counted(self.data, hi)
         m = self.model
@@ -220,12 +266,14 @@ class CollisionModel:
                                float(self.data.contact.dist[i])))
         return out
 
-    def in_collision_batch(self, Q, gripper_opening: float | None = None, held_object=None) -> np.ndarray:
+    def in_collision_batch(self, Q, gripper_opening: float | None = None, held_object=None,
+                           clearance: float = 0.0) -> np.ndarray:
         """`in_collision` for every row of ``Q`` (N, 6) [rad]; returns a bool array (N,). With ``n_threads`` > 1
         the rows are split over threads, each with its own MjData (results are identical)."""
         Q = self._check_q(np.atleast_2d(Q))
         held = self._held(held_object)
         self._enable_held(held)
+        self._set_clearance(clearance)
         out = np.zeros(len(Q), dtype=bool)
 
         def run(data: mujoco.MjData, rows: np.ndarray) -> None:

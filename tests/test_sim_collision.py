@@ -139,3 +139,43 @@ def test_fingers_on_a_sample_that_is_not_held_collide(cell):
     # the same contacts with that sample declared held are the grasp (the sample stays where it is)
     held = HeldObject(name, inv_T(kin.T_base_tcp(res.q)) @ cm.T_base_object(name))
     assert not cm.in_collision(res.q, gripper_opening=closed, held_object=held)
+
+
+def test_clearance_and_geom_poses_are_public_and_consistent(cell):
+    """`in_collision(..., clearance=c)` counts world contacts closer than c (not the robot's own), leaves the exact
+    answer unchanged afterwards; `geom_poses` is the pose the query collides."""
+    cm = CollisionModel(cell)
+    home = np.array(cell.params.robot.home_q)
+    assert not cm.in_collision(home)
+    # lower the arm towards the table until it collides exactly, then step back: free, but near the table
+    rng = np.random.default_rng(3)
+    found = False
+    for _ in range(200):
+        q = home + rng.uniform(-1.0, 1.0, 6)
+        if not cm.in_collision(q) or cm.contacts(q)[0].body1 == cm.contacts(q)[0].body2:
+            continue
+        lo, hi = home, q  # free .. colliding
+        if cm.in_collision(lo):
+            continue
+        for _ in range(30):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if cm.in_collision(mid) else (mid, hi)
+        found = True
+        break
+    assert found
+    assert not cm.in_collision(lo)
+    assert cm.in_collision(lo, clearance=0.005)  # within 5 mm of whatever it hit
+    assert all(c.distance < 0.005 for c in cm.contacts(lo, clearance=0.005))
+    assert not cm.in_collision(lo)  # the clearance does not stick
+    np.testing.assert_array_equal(cm.in_collision_batch(np.vstack([lo, hi]), clearance=0.005), [True, True])
+    with pytest.raises(ValueError):
+        cm.in_collision(home, clearance=-1.0)
+    xpos, xmat = cm.geom_poses(lo)
+    m = cm.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = cm.scene_qpos
+    d.qpos[[m.joint(j).qposadr[0] for j in cell.arm_joint_names]] = lo
+    mujoco.mj_kinematics(m, d)
+    robot = cm.sets["robot"]
+    np.testing.assert_allclose(xpos[robot], d.geom_xpos[robot], atol=1e-12)
+    np.testing.assert_allclose(xmat[robot], d.geom_xmat.reshape(-1, 3, 3)[robot], atol=1e-12)

@@ -18,8 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.cell import Cell
-from sim.collision import CollisionModel, HeldObject, contact_counts, unexpected_contacts
-from schemas.geometry import pose_from_T
+from sim.collision import CollisionModel, HeldObject
 from sim.kinematics import Kinematics
 
 
@@ -167,11 +166,9 @@ class PlanningScene:
         self.gripper_opening = None if gripper_opening is None else float(gripper_opening)
         self.held = held
         self._held_pts = None
-        self.cm._enable_held(held)  # the held sample's geoms collide (conaffinity), as CollisionModel does per query
-        self._held_index = -1
         if held is not None:
-            self._held_index = self.cell.sample_body_names.index(held.name)
-            self._held_qadr = self.cm._free_qadr[held.name]
+            if held.name not in self.cell.sample_body_names:
+                raise ValueError(f"unknown held object {held.name!r}; samples are {self.cell.sample_body_names}")
             i = self.cell.sample_body_names.index(held.name)
             h = float(self.cell.sample_heights[i])
             r = self.cell.params.tray.sample_diameter / 2
@@ -187,16 +184,9 @@ class PlanningScene:
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
     def planning_clearance(self, on: bool) -> None:
-        """Switch the search clearance (``SceneParams.planning_clearance``) on or off: MuJoCo contact margins on
-        the robot's and samples' geoms of this scene's (private) collision model copy; the contact rule then counts
-        contacts closer than the clearance. Off: exact, as `CollisionModel.in_collision`."""
-        on = bool(on) and self.params.planning_clearance > 0
-        if on == self._clearance_on:
-            return
-        m = self.cm.model
-        movable = self.cm.sets["robot"] | self.cm.sets["sample"]
-        m.geom_margin[movable] = self.params.planning_clearance if on else 0.0
-        self._clearance_on = on
+        """Switch the search clearance (``SceneParams.planning_clearance``) on or off: `CollisionModel.in_collision`
+        with ``clearance`` (contacts with the world closer than it count). Off: exact."""
+        self._clearance_on = bool(on) and self.params.planning_clearance > 0
 
     def valid(self, q: np.ndarray, check_limits: bool = True) -> bool:
         """True if ``q`` [rad] is within the joint limits (unless ``check_limits`` is False: the caller's states
@@ -207,56 +197,27 @@ class PlanningScene:
             return False
         if self._collides(q):
             return False
-        return self._tree is None or not self._hits_voxels()
+        return self._tree is None or not self._hits_voxels(q)
 
     def _collides(self, q: np.ndarray) -> bool:
-        """`CollisionModel.in_collision` for the current attachment, without its per-call set-up: the same model,
-        scene and contact rule (`sim.collision.contact_counts`); the held sample placed with pinocchio's TCP pose
-        (the same URDF; tests/test_planning_scene.py holds the two to agree)."""
-        cm = self.cm
-        m, d = cm.model, cm.data
-        d.qpos[:] = cm._scene_qpos
-        d.qpos[cm._arm_qadr] = q
-        if self.gripper_opening is not None:
-            d.qpos[cm._finger_qadr] = self.gripper_opening / 2.0
-        d.qpos[cm._pad_qadr] = 0.0
-        if self.held is not None:
-            a = self._held_qadr
-            d.qpos[a:a + 7] = pose_from_T(self.kin.T_base_tcp(q) @ self.held.T_tcp_object)
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-        n = d.ncon
-        if n == 0:
-            return False
-        c = d.contact
-        g1, g2, dist = c.geom1[:n], c.geom2[:n], c.dist[:n]
-        if not self._clearance_on:
-            return bool(np.any(contact_counts(g1, g2, dist, cm.sets, self._held_index, cm.penetration_tolerance)))
-        # clearance: only against the world (not robot self-contacts, which sit within it by design)
-        u = unexpected_contacts(g1, g2, cm.sets, self._held_index)
-        mine = cm.sets["robot"] | (cm.sets["sample_index"] == self._held_index)
-        world = ~mine[g1] | ~mine[g2]
-        return bool(np.any(u & ((dist < -cm.penetration_tolerance)
-                                | (world & (dist < self.params.planning_clearance)))))
-
-    def _points_now(self) -> np.ndarray:
-        """The robot's (and held sample's) surface points [m] for the pose the collision model just computed."""
-        d = self.cm.data
-        g = self._pts_geom
-        P = np.einsum("nij,nj->ni", d.geom_xmat[g].reshape(-1, 3, 3), self._pts_local) + d.geom_xpos[g]
-        if self._held_pts is not None:
-            s = self.cm._tcp_site
-            P = np.vstack([P, self._held_pts @ d.site_xmat[s].reshape(3, 3).T + d.site_xpos[s]])
-        return P
+        """`CollisionModel.in_collision` for the current attachment (public API only): exact, or with the search
+        clearance from the world while `planning_clearance` is on."""
+        clearance = self.params.planning_clearance if self._clearance_on else 0.0
+        return self.cm.in_collision(q, self.gripper_opening, self.held, clearance=clearance)
 
     def robot_points(self, q: np.ndarray) -> np.ndarray:
         """Surface points (P, 3) [m] of the robot and the held sample at ``q``, as the voxel test uses them."""
-        self._collides(np.asarray(q, dtype=float))
-        return self._points_now()
+        xpos, xmat = self.cm.geom_poses(np.asarray(q, dtype=float), self.gripper_opening, self.held)
+        g = self._pts_geom
+        P = np.einsum("nij,nj->ni", xmat[g], self._pts_local) + xpos[g]
+        if self._held_pts is not None:
+            T = self.kin.T_base_tcp(q)
+            P = np.vstack([P, self._held_pts @ T[:3, :3].T + T[:3, 3]])
+        return P
 
-    def _hits_voxels(self) -> bool:
-        """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
-        dist, _ = self._tree.query(self._points_now(), k=1, distance_upper_bound=self._voxel_thr)
+    def _hits_voxels(self, q: np.ndarray) -> bool:
+        """Voxel test at ``q``: a surface point within the threshold of an occupied voxel centre."""
+        dist, _ = self._tree.query(self.robot_points(q), k=1, distance_upper_bound=self._voxel_thr)
         return bool(np.any(np.isfinite(dist)))
 
     def first_invalid(self, Q: np.ndarray) -> int:

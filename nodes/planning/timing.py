@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import toppra as ta
@@ -66,6 +67,14 @@ def _dense(path: np.ndarray, spacing: float) -> np.ndarray:
     return np.vstack(out)
 
 
+@lru_cache(maxsize=64)
+def _constraints(v: tuple[float, ...], a: tuple[float, ...]) -> tuple:
+    """toppra's velocity and acceleration constraints for the limits ``v`` [rad/s], ``a`` [rad/s^2] (cached:
+    building them formats the limit arrays into messages, a large share of a short tail's timing)."""
+    v, a = np.asarray(v), np.asarray(a)
+    return (tcon.JointVelocityConstraint(np.stack([-v, v], 1)), tcon.JointAccelerationConstraint(np.stack([-a, a], 1)))
+
+
 def check_limits(tp: TimedPath, vmax: np.ndarray, amax: np.ndarray, lower=None, upper=None) -> str:
     """"" if the Hermite interpolation of ``tp`` respects the limits exactly as the sim checks them
     (`sim.motion.limit_violation`; position limits ``lower``/``upper`` [rad] if given), else why not."""
@@ -101,8 +110,7 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
     why = ""
     for _ in range(params.tries):
         v, a = vmax * vs, amax * as_
-        inst = talgo.TOPPRA([tcon.JointVelocityConstraint(np.stack([-v, v], 1)),
-                             tcon.JointAccelerationConstraint(np.stack([-a, a], 1))], spline,
+        inst = talgo.TOPPRA(list(_constraints(tuple(map(float, v)), tuple(map(float, a)))), spline,
                             gridpoints=np.linspace(0, s[-1], n_grid), parametrizer="ParametrizeConstAccel")
         traj = inst.compute_trajectory(sd0, 0.0)
         if traj is None:
