@@ -184,11 +184,13 @@ class CollisionModel:
         held_index = -1
         if held is not None:
             mujoco.mj_kinematics(m, data)
-            T_base_tcp = np.eye(4)
-            T_base_tcp[:3, :3] = data.site_xmat[self._tcp_site].reshape(3, 3)
-            T_base_tcp[:3, 3] = data.site_xpos[self._tcp_site]
+            R_tcp = data.site_xmat[self._tcp_site].reshape(3, 3)
+            T = held.T_tcp_object
             a = self._free_qadr[held.name]
-            data.qpos[a:a + 7] = pose_from_T(T_base_tcp @ held.T_tcp_object)
+            data.qpos[a:a + 3] = R_tcp @ T[:3, 3] + data.site_xpos[self._tcp_site]
+            quat = np.empty(4)  # per call: the batch's threads share this model
+            mujoco.mju_mat2Quat(quat, (R_tcp @ T[:3, :3]).ravel())
+            data.qpos[a + 3:a + 7] = quat
             held_index = self.cell.sample_body_names.index(held.name)
         mujoco.mj_kinematics(m, data)
         mujoco.mj_collision(m, data)

@@ -149,10 +149,12 @@ def test_clearance_and_geom_poses_are_public_and_consistent(cell):
     assert not cm.in_collision(home)
     # lower the arm towards the table until it collides exactly, then step back: free, but near the table
     rng = np.random.default_rng(3)
+    robot = set(cell.robot_body_names) | {"base_link"}
     found = False
-    for _ in range(200):
+    for _ in range(500):
         q = home + rng.uniform(-1.0, 1.0, 6)
-        if not cm.in_collision(q) or cm.contacts(q)[0].body1 == cm.contacts(q)[0].body2:
+        hits = cm.contacts(q)
+        if not hits or not all({c.body1, c.body2} - robot for c in hits):  # only contacts with the world
             continue
         lo, hi = home, q  # free .. colliding
         if cm.in_collision(lo):
@@ -176,6 +178,6 @@ def test_clearance_and_geom_poses_are_public_and_consistent(cell):
     d.qpos[:] = cm.scene_qpos
     d.qpos[[m.joint(j).qposadr[0] for j in cell.arm_joint_names]] = lo
     mujoco.mj_kinematics(m, d)
-    robot = cm.sets["robot"]
-    np.testing.assert_allclose(xpos[robot], d.geom_xpos[robot], atol=1e-12)
-    np.testing.assert_allclose(xmat[robot], d.geom_xmat.reshape(-1, 3, 3)[robot], atol=1e-12)
+    robot_geoms = cm.sets["robot"]
+    np.testing.assert_allclose(xpos[robot_geoms], d.geom_xpos[robot_geoms], atol=1e-12)
+    np.testing.assert_allclose(xmat[robot_geoms], d.geom_xmat.reshape(-1, 3, 3)[robot_geoms], atol=1e-12)

@@ -7,7 +7,11 @@ Modules (each names its units and frames):
 * `scene`: `PlanningScene(cell)` — what every planner checks: the cell through `sim.collision.CollisionModel`
   (same model, scene and contact rule), an optional voxel obstacle map (`set_obstacles(centres (N, 3) m,
   voxel_size m)`), the gripper opening and held sample (`set_attachment(opening, HeldObject)`); `valid(q)`,
-  `check_path(path)` (fine re-check, exact), `densify`, `tcp_length(path)` (Table I's measure, m).
+  `valid_batch(Q)` (exact, one `CollisionModel.in_collision_batch` call), `check_path(path)` (fine re-check, exact,
+  batched), `densify`, `tcp_length(path)` (Table I's measure, m). Uses only `sim.collision`'s public API.
+* `fastcheck`: `FastChecker(collision_model).check(Q, clearance) -> FastResult(cell_free, voxel_free)`: a
+  conservative sphere filter (batched FK, sphere covers, environment distance grid); not yet used by the planners
+  (see its docstring for why).
 * `segment`: `Demonstration`, `SegmentParams`, `segment_demonstration(demo, tcp_positions) -> [Segment]`,
   `assemble(q, segments, replacement)`.
 * `plan`: `PlannerParams` (planner in `PLANNERS`: rrtstar, rrtconnect, informed_rrtstar, bitstar, aorrtc),
@@ -20,5 +24,6 @@ Modules (each names its units and frames):
 * `local`: `LocalReplanner(scene).replan(running HermiteTrajectory, t_observ, T_goal_tcp, q_goal_old, seed) ->
   LocalResult`, `splice`, `goal_from_hole`, `deformed_tail`.
 * `demos`: `DemoGenerator(scene).generate(rng)`: synthetic sub-optimal demonstrations in the cell.
-* `bench`: `bench_plan(demos, seed) -> dict`, `bench_replan(trials, seed) -> dict`.
+* `bench`: `bench_plan(demos, seed) -> dict`, `bench_replan(trials, seed) -> dict`,
+  `bench_fastcheck(samples, seed) -> dict` (the filter against the exact model: missed collisions, false positives).
 """

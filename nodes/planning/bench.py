@@ -184,3 +184,44 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
             "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
             "ball_searches": ball_searches, "deformed_tails": deformed,
             "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
+
+
+def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clearance: float = 0.0) -> dict:
+    """The conservative sphere filter (`nodes.planning.fastcheck`) against the exact `CollisionModel` on
+    ``samples`` configurations per attachment (half uniform in the joint ranges, half around a synthetic
+    demonstration): missed collisions (must be 0), the false-positive rate (exactly free states the filter
+    cannot clear), the share of exactly free states it clears, which part of the filter flags most, and the
+    cost per state [us] of both (figures only)."""
+    from nodes.planning.fastcheck import FastChecker
+    from sim.collision import CollisionModel
+
+    cell = build_cell(seed=cell_seed)
+    cm = CollisionModel(cell)
+    fc = FastChecker(cm)
+    demo = DemoGenerator(PlanningScene(cell)).generate(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    lo, hi = np.array(cell.joint_position_lower), np.array(cell.joint_position_upper)
+    out = {"samples": samples, "seed": seed, "clearance_m": clearance, "spheres": int(len(fc.robot_r)),
+           "attachments": {}}
+    for label, opening, held in (("free", demo.opening_free, None), ("holding", demo.opening_grasp, demo.held)):
+        fc.set_attachment(opening, held)
+        n = samples // 2
+        Q = np.vstack([rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (n, 6)),
+                       np.clip(demo.q[rng.integers(0, len(demo.q), samples - n)]
+                               + rng.normal(0, 0.1, (samples - n, 6)), lo, hi)])
+        t0 = time.perf_counter()
+        got = fc.check(Q, clearance=clearance)
+        t_fast = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        exact = cm.in_collision_batch(Q, opening, held, clearance=clearance)
+        t_exact = time.perf_counter() - t0
+        free = ~exact
+        out["attachments"][label] = {
+            "exact_collision_rate": float(exact.mean()),
+            "missed_collisions": int(np.sum(exact & got.cell_free)),
+            "false_positive_rate": float(np.mean(~got.cell_free[free])) if free.any() else float("nan"),
+            "cleared_free_rate": float(np.mean(got.cell_free[free])) if free.any() else float("nan"),
+            "fast_us_per_state": t_fast / len(Q) * 1e6, "exact_us_per_state": t_exact / len(Q) * 1e6,
+            "self_sphere_pairs": int(len(fc.pair_i)),
+        }
+    return out

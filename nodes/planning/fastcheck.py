@@ -26,6 +26,17 @@ Geometry (all from the cell's own MuJoCo model, as `CollisionModel` collides it)
 every sphere clear by its radius, plus ``clearance`` [m] from the world) and clear of the obstacle map
 (``voxel_free``). cell_free False means "maybe in collision": the caller asks the exact model. The voxel test is
 decided by the spheres alone (the map is itself a voxel approximation). Frames: base; units m, rad.
+
+Status (measured with `nodes.planning.bench.bench_fastcheck`): conservative (no exactly colliding configuration
+is called free, random and near-contact states, tests/test_planning_fastcheck.py), but not yet selective: it
+clears almost no exactly free state, so the planners do not use it yet. What flags every state: pairs of the arm
+that sit a few millimetres apart by construction (base/shoulder 3 mm at every pan angle, wrist 1/wrist 3 about
+14 mm, base/upper arm and forearm/wrist 2 about 13 mm typically), and the shoulder and upper arm within 2-3 cm of
+the table top, below the spheres' inflation (slab balls of the links' convex hulls, up to about 3 cm beyond the
+surface near the joint housings) plus the grid's slack (up to h sqrt(3) = 17 mm at h = 1 cm). Next steps: pairs
+whose relative pose depends on one or two joints decided by Lipschitz-bounded distance tables over those joints
+(built once per cell from the exact model), analytic distances to the large boxes (table top) for the spheres the
+grid cannot clear, and tighter covers (balls split further across the link where a slab ball is fat).
 """
 
 from __future__ import annotations

@@ -32,6 +32,8 @@ class SceneParams:
         than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
     densify_safety: factor on the measured point motion when sampling a path for the re-check (see
         `PlanningScene.densify`).
+    check_threads: threads of the batched exact checks (`PlanningScene.valid_batch`; MuJoCo releases the GIL,
+        each thread has its own MjData, results identical) [count].
     planning_clearance: while searching, states closer than this [m] to the cell count as invalid (MuJoCo
         contact margins on the robot and held sample), so that paths keep room for the re-check's finer sampling,
         for the spline of the time parameterisation and for local deformations; the re-check itself is exact
@@ -43,6 +45,7 @@ class SceneParams:
     fine_resolution: float = 0.003
     planning_clearance: float = 0.01
     densify_safety: float = 1.5
+    check_threads: int = 1
 
 
 def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
@@ -124,7 +127,7 @@ class PlanningScene:
                  kinematics: Kinematics | None = None):
         self.cell = cell
         self.params = params
-        self.cm = collision if collision is not None else CollisionModel(cell)
+        self.cm = collision if collision is not None else CollisionModel(cell, n_threads=params.check_threads)
         self.kin = kinematics if kinematics is not None else Kinematics(cell)
         self.lower = np.array(cell.joint_position_lower, dtype=float)
         self.upper = np.array(cell.joint_position_upper, dtype=float)
@@ -220,11 +223,30 @@ class PlanningScene:
         dist, _ = self._tree.query(self.robot_points(q), k=1, distance_upper_bound=self._voxel_thr)
         return bool(np.any(np.isfinite(dist)))
 
-    def first_invalid(self, Q: np.ndarray) -> int:
-        """Index of the first invalid row of ``Q`` (N, 6), or -1 if all are valid."""
-        for i, q in enumerate(np.atleast_2d(Q)):
-            if not self.valid(q):
-                return i
+    def valid_batch(self, Q: np.ndarray) -> np.ndarray:
+        """`valid` for every row of ``Q`` (N, 6) [rad], batched: joint limits vectorized, the cell through one
+        `CollisionModel.in_collision_batch` call (exact; ``SceneParams.check_threads`` threads), the obstacle
+        map per state. Returns a bool array (N,)."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        self.checks += len(Q)
+        ok = np.all((Q >= self.lower) & (Q <= self.upper), axis=1)
+        idx = np.nonzero(ok)[0]
+        if len(idx):
+            clearance = self.params.planning_clearance if self._clearance_on else 0.0
+            ok[idx] = ~self.cm.in_collision_batch(Q[idx], self.gripper_opening, self.held, clearance=clearance)
+        if self._tree is not None:
+            for i in np.nonzero(ok)[0]:
+                ok[i] = not self._hits_voxels(Q[i])
+        return ok
+
+    def first_invalid(self, Q: np.ndarray, chunk: int = 48) -> int:
+        """Index of the first invalid row of ``Q`` (N, 6), or -1 if all are valid (checked in batches of
+        ``chunk`` states, stopping after the first batch with an invalid state)."""
+        Q = np.atleast_2d(Q)
+        for a in range(0, len(Q), chunk):
+            ok = self.valid_batch(Q[a:a + chunk])
+            if not ok.all():
+                return a + int(np.argmin(ok))
         return -1
 
     def key_points(self, q: np.ndarray) -> np.ndarray:
