@@ -112,3 +112,24 @@ def test_the_obstacle_map_is_checked_with_the_spheres(cell, fc, demo):
         assert fc.check(q[None]).voxel_free[0] == (d > 0.01 * np.sqrt(3) / 2 + 0.011)
     finally:
         fc.set_obstacles(None)
+
+
+def test_a_scene_with_the_filter_answers_exactly(cell, demo):
+    """PlanningScene(fast_filter=True): the filter only skips exact checks; every verdict is the exact model's."""
+    from nodes.planning.scene import SceneParams
+
+    sc = PlanningScene(cell, SceneParams(fast_filter=True))
+    cm = CollisionModel(cell)
+    rng = np.random.default_rng(4)
+    Q = np.clip(demo.q[rng.integers(0, len(demo.q), 400)] + rng.normal(0, 0.15, (400, 6)),
+                cell.joint_position_lower, cell.joint_position_upper)
+    for opening, held in ((demo.opening_free, None), (demo.opening_grasp, demo.held)):
+        sc.set_attachment(opening, held)
+        e0 = sc.exact_checks
+        got = sc.valid_batch(Q)
+        np.testing.assert_array_equal(got, ~cm.in_collision_batch(Q, opening, held))
+        assert sc.exact_checks - e0 < len(Q)  # some states were cleared without the exact model
+        np.testing.assert_array_equal([sc.valid(q) for q in Q[:50]], got[:50])
+        sc.planning_clearance(True)
+        np.testing.assert_array_equal(sc.valid_batch(Q), ~cm.in_collision_batch(Q, opening, held, clearance=0.01))
+        sc.planning_clearance(False)

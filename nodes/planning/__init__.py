@@ -10,8 +10,8 @@ Modules (each names its units and frames):
   `valid_batch(Q)` (exact, one `CollisionModel.in_collision_batch` call), `check_path(path)` (fine re-check, exact,
   batched), `densify`, `tcp_length(path)` (Table I's measure, m). Uses only `sim.collision`'s public API.
 * `fastcheck`: `FastChecker(collision_model).check(Q, clearance) -> FastResult(cell_free, voxel_free)`: a
-  conservative sphere filter (batched FK, sphere covers, environment distance grid); not yet used by the planners
-  (see its docstring for why).
+  conservative sphere filter (batched FK, sphere covers, environment distance grid, joint-space distance tables);
+  optional in `PlanningScene` (``SceneParams.fast_filter``, off by default: see its docstring for why).
 * `segment`: `Demonstration`, `SegmentParams`, `segment_demonstration(demo, tcp_positions) -> [Segment]`,
   `assemble(q, segments, replacement)`.
 * `plan`: `PlannerParams` (planner in `PLANNERS`: rrtstar, rrtconnect, informed_rrtstar, bitstar, aorrtc),

@@ -29,7 +29,7 @@ from nodes.planning.demos import DemoGenerator, DemoParams
 from nodes.planning.local import LocalParams, LocalReplanner, goal_from_hole
 from nodes.planning.optimize import OptimizeParams, optimize_demonstration
 from nodes.planning.plan import PLANNERS, PlannerParams
-from nodes.planning.scene import PlanningScene
+from nodes.planning.scene import PlanningScene, SceneParams
 from nodes.planning.segment import segment_demonstration
 from nodes.planning.timing import time_parameterize
 from schemas.geometry import make_T, rot_z
@@ -67,13 +67,13 @@ def _lower_bound(scene: PlanningScene, demo) -> float:
 
 
 def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNERS, check_budget: int = 1500,
-               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True) -> dict:
+               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True, fast_filter: bool = True) -> dict:
     """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
     non-functional part) and compare (module docstring). ``tcp_shortcut``: the TCP-space shortcutting after each
-    planner (off: the planners' own paths, shortcut in joint space only)."""
+    planner (off: the planners' own paths, shortcut in joint space only). ``fast_filter``: `SceneParams.fast_filter`."""
     op = OptimizeParams() if tcp_shortcut else OptimizeParams(tcp_shortcut=None)
     cell = build_cell(seed=cell_seed)
-    scene = PlanningScene(cell)
+    scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
     gen = DemoGenerator(scene, DemoParams())
     rng = np.random.default_rng(seed)
     ds = [gen.generate(rng) for _ in range(demos)]
@@ -125,12 +125,14 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
 
 
 def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe_distance: tuple = (0.15, 0.35),
-                 demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams()) -> dict:
+                 demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams(),
+                 fast_filter: bool = True) -> dict:
     """Fig. 5 local replans towards ``trials`` random final goals (module docstring), spread over ``demos``
     optimised demonstrations; each trial observes the hole when the TCP is within a random distance in
-    ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad]."""
+    ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad].
+    ``fast_filter``: `SceneParams.fast_filter` (the sphere filter before the exact checks)."""
     cell = build_cell(seed=cell_seed)
-    scene = PlanningScene(cell)
+    scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
     rng = np.random.default_rng(seed)
     gen = DemoGenerator(scene)
     cases = []

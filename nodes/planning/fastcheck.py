@@ -27,16 +27,20 @@ every sphere clear by its radius, plus ``clearance`` [m] from the world) and cle
 (``voxel_free``). cell_free False means "maybe in collision": the caller asks the exact model. The voxel test is
 decided by the spheres alone (the map is itself a voxel approximation). Frames: base; units m, rad.
 
-Status (measured with `nodes.planning.bench.bench_fastcheck`): conservative (no exactly colliding configuration
-is called free, random and near-contact states, tests/test_planning_fastcheck.py), but not yet selective: it
-clears almost no exactly free state, so the planners do not use it yet. What flags every state: pairs of the arm
-that sit a few millimetres apart by construction (base/shoulder 3 mm at every pan angle, wrist 1/wrist 3 about
-14 mm, base/upper arm and forearm/wrist 2 about 13 mm typically), and the shoulder and upper arm within 2-3 cm of
-the table top, below the spheres' inflation (slab balls of the links' convex hulls, up to about 3 cm beyond the
-surface near the joint housings) plus the grid's slack (up to h sqrt(3) = 17 mm at h = 1 cm). Next steps: pairs
-whose relative pose depends on one or two joints decided by Lipschitz-bounded distance tables over those joints
-(built once per cell from the exact model), analytic distances to the large boxes (table top) for the spheres the
-grid cannot clear, and tighter covers (balls split further across the link where a slab ball is fat).
+* pairs whose relative pose depends on one or two arm joints only (base/shoulder, base/upper arm, wrist 1/wrist 3,
+  forearm/wrist 2, ...; and the shoulder and upper arm against the world) are not sphere-checked: their exact
+  MuJoCo distance is tabulated once per cell over those joints (`JointTable`, periodic grid, a model copy in which
+  only that pair collides, contact margin ``table_margin``), and looked up with a Lipschitz bound
+  (``T[node] - sum_j L_j |q_j - node_j|``, L_j from the joint anchors' chain): these pairs sit a few millimetres
+  apart by construction, below any sphere cover's inflation.
+
+Status (`nodes.planning.bench.bench_fastcheck`, 1000 states per attachment): no missed collision; it clears
+about 72 % of the exactly free states (false-positive rate about 28 %). Cost: building the tables and grids takes
+about 10 s per cell (cached per process); a call costs about 0.5-1 ms for one state and about 100 us per state in
+batches of 20, i.e. more than MuJoCo's exact check here (50-80 us per state), so `PlanningScene` leaves it off by
+default (``SceneParams.fast_filter``). What remains to make it pay: fewer numpy calls per query (the FK loop over
+bodies and the per-part gathers dominate), tighter sphere covers for the remaining 3-joint pairs
+(forearm/camera, forearm/flange).
 """
 
 from __future__ import annotations
@@ -57,7 +61,9 @@ class FastCheckParams:
     """slab: thickness [m] of the slabs each convex geom is cut into (one sphere per slab). margin: added to every
     sphere radius [m]. grid: spacing [m] of the environment's distance grid. grid_lo / grid_hi: its box [m] in the
     base frame (spheres outside it are "maybe in collision"). prism_sides: sides of the prism that replaces a
-    cylinder. floor_z: height [m] of the floor plane (None: the cell's table height below the base)."""
+    cylinder. table_slack: target Lipschitz slack [m] of the joint-space distance tables (sets their step, between
+    0.005 and 0.05 rad); table_margin: distances tabulated up to this [m]; max_table_joints: pairs whose relative
+    pose depends on at most this many arm joints (1 or 2) are tabulated instead of sphere-checked."""
 
     slab: float = 0.035
     margin: float = 1e-3
@@ -65,6 +71,9 @@ class FastCheckParams:
     grid_lo: tuple[float, float, float] = (-1.1, -1.1, -0.3)
     grid_hi: tuple[float, float, float] = (1.1, 1.1, 1.2)
     prism_sides: int = 16
+    table_slack: float = 0.004
+    table_margin: float = 0.05
+    max_table_joints: int = 2
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -142,12 +151,16 @@ def _quat_R(q: np.ndarray) -> np.ndarray:
     return R.reshape(3, 3)
 
 
+_EYE3 = np.eye(3)
+
+
 def _axis_angle(axis: np.ndarray, th: np.ndarray) -> np.ndarray:
     """Rotation matrices (K, 3, 3) about the unit ``axis`` by the angles ``th`` (K,)."""
     x, y, z = axis
     K = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    KK = K @ K
     s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
+    return _EYE3 + s * K + (1 - c) * KK
 
 
 class BodyTreeFK:
@@ -305,6 +318,19 @@ def _environment_grid(key: str, model_bytes_holder, lo: tuple, hi: tuple, h: flo
     return DistanceGrid(occ, lo_a, h, h * np.sqrt(3) / 2)
 
 
+def _stacks(tables: list) -> list[TableStack]:
+    by = {}
+    for t in tables:
+        by.setdefault((len(t.joints), t.step, t.n), []).append(t)
+    return [TableStack(v) for v in by.values()]
+
+
+@lru_cache(maxsize=64)
+def _cached_table(key: str, holder) -> JointTable:
+    cell, ga, gb, joints, scene_qpos, p, step = holder.value
+    return build_joint_table(cell, ga, gb, joints, scene_qpos, step, p.table_margin, key)
+
+
 class _Holder:
     """Carries unhashable arguments through the cache (hashed by the key only)."""
 
@@ -316,6 +342,108 @@ class _Holder:
 
     def __eq__(self, other):
         return isinstance(other, _Holder)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# joint-space distance tables (pairs whose relative pose depends on one or two arm joints)
+# ---------------------------------------------------------------------------------------------------------------
+
+class TableStack:
+    """Tables of one dimension with the same step, looked up together: a state passes when every table's lower
+    bound exceeds ``threshold`` [m]."""
+
+    def __init__(self, tables: list["JointTable"]):
+        self.tables = tables
+        self.n = tables[0].n if tables else 0
+        self.step = tables[0].step if tables else 1.0
+        self.J = np.array([t.joints for t in tables], dtype=int).reshape(len(tables), -1)  # (T, dim)
+        self.L = np.array([t.L for t in tables]).reshape(len(tables), -1)
+        self.V = np.stack([t.values.reshape(-1) for t in tables]) if tables else np.zeros((0, 1))
+        self.dim = self.J.shape[1] if tables else 0
+
+    def passes(self, Q: np.ndarray, threshold: float) -> np.ndarray:
+        if not self.tables:
+            return np.ones(len(Q), dtype=bool)
+        x = Q[:, self.J]                      # (K, T, dim)
+        f = (x + np.pi) / self.step
+        idx = np.rint(f).astype(np.int64)
+        delta = np.abs(f - idx) * self.step
+        idx %= self.n
+        flat = idx[..., 0] if self.dim == 1 else idx[..., 0] * self.n + idx[..., 1]
+        v = self.V[np.arange(len(self.tables))[None, :], flat]   # (K, T)
+        lb = v - np.sum(delta * self.L[None], axis=2)
+        return np.all(lb > threshold, axis=1)
+
+
+class JointTable:
+    """Exact (MuJoCo) distance between two geom sets tabulated over the arm joints ``joints`` (1 or 2, periodic
+    over [-pi, pi)), with Lipschitz constants ``L`` [m/rad] (how fast any point of one set can move relative to the
+    other per radian of each joint): ``lower_bound(Q) = T[nearest node] - sum_j L_j |q_j - node_j|``. Values are
+    capped at the tabulation margin (no contact within it)."""
+
+    def __init__(self, joints: tuple[int, ...], step: float, values: np.ndarray, L: np.ndarray, name: str):
+        self.joints, self.step, self.values, self.L, self.name = tuple(joints), float(step), values, L, name
+        self.n = values.shape[0]
+
+    def lower_bound(self, Q: np.ndarray) -> np.ndarray:
+        x = Q[:, self.joints]
+        f = (x + np.pi) / self.step
+        idx = np.rint(f).astype(np.int64)
+        delta = np.abs(f - idx) * self.step
+        idx %= self.n
+        v = self.values[tuple(idx.T)]
+        return v - delta @ self.L
+
+
+def _anchor_chain_L(model: mujoco.MjModel, d: mujoco.MjData, joints: list[int], far_body: int,
+                    points: np.ndarray) -> np.ndarray:
+    """Per joint of the serial chain ``joints`` (model joint ids, proximal first, ending at or above
+    ``far_body``): an upper bound [m/rad] of the speed of ``points`` (world, rigid with ``far_body``) relative to
+    the chain's base per unit joint rate: |p - a_j| <= |p - a_last| + sum |a_{k+1} - a_k| (anchor distances are
+    configuration independent along a serial chain)."""
+    a = d.xanchor[joints]
+    tail = float(np.max(np.linalg.norm(points - a[-1], axis=1)))
+    L = np.empty(len(joints))
+    for i in range(len(joints)):
+        L[i] = tail + float(np.sum(np.linalg.norm(np.diff(a[i:], axis=0), axis=1)))
+    return L
+
+
+def build_joint_table(cell, geoms_a: np.ndarray, geoms_b: np.ndarray, arm_joints: tuple[int, ...],
+                      scene_qpos: np.ndarray, step: float, margin: float, name: str) -> JointTable:
+    """Tabulate the MuJoCo distance between geom sets A (proximal or static) and B (moved by the arm joints
+    ``arm_joints``, indices 0..5) over a periodic grid of ``step`` [rad]: a private model copy in which only A-B
+    pairs collide, with contact margin ``margin`` [m] (no contact: distance >= margin)."""
+    m = cell.model()
+    d = mujoco.MjData(m)
+    m.geom_contype[:] = 0
+    m.geom_conaffinity[:] = 0
+    m.geom_contype[geoms_a] = 1
+    m.geom_conaffinity[geoms_b] = 1
+    m.geom_margin[:] = 0.0
+    m.geom_margin[np.concatenate([geoms_a, geoms_b])] = margin
+    m.geom_gap[:] = 0.0
+    jids = [m.joint(j).id for j in cell.arm_joint_names]
+    qadr = np.array([m.jnt_qposadr[j] for j in jids])
+    n = int(round(2 * np.pi / step))
+    step = 2 * np.pi / n
+    grid = -np.pi + step * np.arange(n)
+    vals = np.full((n,) * len(arm_joints), margin)
+    d.qpos[:] = scene_qpos
+    d.qpos[qadr] = 0.0
+    mujoco.mj_kinematics(m, d)
+    pts = []
+    for g in geoms_b:
+        V = geom_vertices(m, g)
+        pts.append(V @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g])
+    L = _anchor_chain_L(m, d, [jids[j] for j in arm_joints], int(m.geom_bodyid[geoms_b[0]]), np.vstack(pts))
+    for idx in np.ndindex(*vals.shape):
+        d.qpos[qadr[list(arm_joints)]] = grid[list(idx)]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        if d.ncon:
+            vals[idx] = min(margin, float(np.min(d.contact.dist[:d.ncon])))
+    return JointTable(arm_joints, step, vals, L, name)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -380,9 +508,10 @@ class FastChecker:
         self.env_grid: DistanceGrid | None = None
         self._sample_geoms = {s: np.nonzero(sets["sample_index"] == i)[0] for i, s in
                               enumerate(cell.sample_body_names)}
-        self._pairs_cache: dict = {}
         self.voxel_grid: DistanceGrid | None = None
         self.voxel_threshold = 0.0
+        self._build_self_tables()
+        self.held = None
         self.set_attachment(None, None)
 
     # ------------------------------------------------------------------ set-up
@@ -394,6 +523,7 @@ class FastChecker:
 
     def _refresh_environment(self) -> None:
         """(Re)build the environment grid when the environment's geoms moved (e.g. the disk turned)."""
+        self._scene_seen = self.cm.scene_qpos
         xpos, xmat = self.cm.geom_poses()
         g = self.env_geoms
         key = (self.cm.cell.id, np.round(xpos[g], 9).tobytes(), np.round(xmat[g], 9).tobytes())
@@ -403,7 +533,18 @@ class FastChecker:
             self.env_grid = _environment_grid(key, _Holder((self.model, g, xpos, xmat)), tuple(p.grid_lo),
                                               tuple(p.grid_hi), p.grid)
             self._env_key = key
+            m = self.model
+            robot_geoms = np.array(self.geoms)
+            weld_of = m.body_weldid[m.geom_bodyid[robot_geoms]]
+            env_all = np.array(sorted(set(g.tolist()) | set(self.planes)))
+            self.env_tables = {wb: self._table(env_all, robot_geoms[weld_of == wb], self._hinges_between(0, wb),
+                                               f"world/{m.body(wb).name}", key + "-env-")
+                               for wb in self._env_table_welds}
+            self._env_stacks = _stacks(list(self.env_tables.values()))
+            tabled = np.isin(m.body_weldid[m.geom_bodyid[self.robot_geom]], list(self.env_tables))
+            self._grid_spheres = self._moving & ~tabled
         self.plane_z = [(xmat[g][:, 2], float(xmat[g][:, 2] @ xpos[g])) for g in self.planes]
+        self._sample_arrays = None
         # samples that are not held: cylinders at their scene poses
         self._samples = []
         held_name = None if self.held is None else self.held.name
@@ -416,6 +557,13 @@ class FastChecker:
                                           float(self.model.geom_size[gg][1])))
                 else:
                     raise ValueError("samples are expected to be cylinders")
+        if self._samples:
+            R = np.array([a[0] for a in self._samples])
+            c = np.array([a[1] for a in self._samples])
+            rad = np.array([a[2] for a in self._samples])
+            half = np.array([a[3] for a in self._samples])
+            ext = np.sqrt(rad ** 2 + half ** 2)[:, None]   # each cylinder lies within this of its centre
+            self._sample_arrays = (R, c, rad, half, (c - ext).min(0), (c + ext).max(0))
 
     def set_attachment(self, gripper_opening: float | None, held: HeldObject | None) -> None:
         """Gripper opening [m] (None: as in the scene) and held sample; decides the rigidly attached pairs once."""
@@ -449,6 +597,59 @@ class FastChecker:
             self._held_index = -1
         self._refresh_environment()
         self._self_pairs()
+
+    def _hinges_between(self, b_anc: int, b_desc: int) -> list[int] | None:
+        """Arm joint indices (0..5) moving ``b_desc`` relative to its ancestor ``b_anc``, or None if ``b_anc`` is
+        not an ancestor or a slide joint lies between."""
+        m = self.model
+        arm = {j: i for i, j in enumerate(self.arm_joints)}
+        out, b = [], b_desc
+        while b != b_anc:
+            if b == 0:
+                return None
+            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                if j not in arm:
+                    return None
+                out.append(arm[j])
+            b = m.body_parentid[b]
+        return sorted(out)
+
+    def _table(self, ga: np.ndarray, gb: np.ndarray, joints: list[int], name: str, key: str) -> JointTable:
+        p = self.params
+        step = 0.01 if len(joints) == 1 else 0.03
+        return _cached_table(key + name, _Holder((self.cm.cell, ga, gb, tuple(joints), self.cm.scene_qpos, p, step)))
+
+    def _build_self_tables(self) -> None:
+        """Tables for the robot's own pairs (weld bodies A ancestor of B, no slide joint between, at most
+        ``max_table_joints`` arm joints) and for the links moved by at most that many joints against the world."""
+        m = self.model
+        robot_geoms = np.array(self.geoms)
+        weld_of = m.body_weldid[m.geom_bodyid[robot_geoms]]
+        welds = sorted(set(int(w) for w in weld_of))
+        self.self_tables: dict[tuple[int, int], JointTable] = {}
+        key = f"{self.cm.cell.id}-self-"
+        for wa in welds:
+            for wb in welds:
+                if wa == wb:
+                    continue
+                J = self._hinges_between(wa, wb)
+                if J is None or not (1 <= len(J) <= self.params.max_table_joints):
+                    continue
+                ga, gb = robot_geoms[weld_of == wa], robot_geoms[weld_of == wb]
+                name = f"{m.body(wa).name}/{m.body(wb).name}"
+                self.self_tables[(wa, wb)] = self._table(ga, gb, J, name, key)
+        self._self_stacks = _stacks(list(self.self_tables.values()))
+        # links against the world: the environment geoms (not the samples, not the robot)
+        self.env_tables: dict[int, JointTable] = {}
+        self._env_table_welds = []
+        for wb in welds:
+            J = self._hinges_between(0, wb)
+            if J is not None and 1 <= len(J) <= self.params.max_table_joints:
+                self._env_table_welds.append(wb)
+
+    def _tabled(self, b1: int, b2: int) -> bool:
+        w1, w2 = int(self.model.body_weldid[b1]), int(self.model.body_weldid[b2])
+        return (w1, w2) in self.self_tables or (w2, w1) in self.self_tables
 
     def _weld_group(self, b: int) -> int:
         """Rigid group of body ``b`` at a fixed gripper opening: the weld body, with the fingers and pads (moved by
@@ -505,11 +706,31 @@ class FastChecker:
                     if self._weld_group(b1) == self._weld_group(b2):
                         self.rigid_pairs.append((g1, g2))
                         continue
+                    if self._tabled(b1, b2):
+                        continue
                     ii, jj = np.meshgrid(idx_robot[g1], idx_robot[g2], indexing="ij")
                 I.append(ii.ravel())
                 J.append(jj.ravel())
         self.pair_i = np.concatenate(I) if I else np.zeros(0, int)
         self.pair_j = np.concatenate(J) if J else np.zeros(0, int)
+        # one bounding ball per part (about one of its spheres, which is rigid with the rest): a block of pairs
+        # whose two bounding balls are apart in every state is skipped
+        C0, r0 = self.spheres(np.zeros((1, 6)))
+        C0 = C0[0]
+        rep_a, rep_b, rsum, block = [], [], [], []
+        for k, (ii, jj) in enumerate(zip(I, J)):
+            out = []
+            for idx in (np.unique(ii), np.unique(jj)):
+                c = C0[idx].mean(0)
+                rep = idx[int(np.argmin(np.linalg.norm(C0[idx] - c, axis=1)))]
+                out.append((rep, float(np.max(np.linalg.norm(C0[idx] - C0[rep], axis=1) + r0[idx]))))
+            rep_a.append(out[0][0])
+            rep_b.append(out[1][0])
+            rsum.append(out[0][1] + out[1][1])
+            block.append(np.full(len(ii), k))
+        self._block_a, self._block_b = np.array(rep_a, dtype=int), np.array(rep_b, dtype=int)
+        self._block_r = np.array(rsum)
+        self._pair_block = np.concatenate(block) if block else np.zeros(0, int)
         self.rigid_collides = self._rigid_verdict()
 
     def _rigid_verdict(self) -> bool:
@@ -569,18 +790,43 @@ class FastChecker:
     def check(self, Q: np.ndarray, clearance: float = 0.0) -> FastResult:
         """Conservative verdicts for the states ``Q`` (K, 6) [rad] (module docstring); ``clearance`` [m] from the
         world (environment, other samples) as in `CollisionModel.in_collision`."""
+        if not np.array_equal(self._scene_seen, self.cm.scene_qpos):
+            self._refresh_environment()  # the collision model's scene changed (samples moved, disk turned)
         C, r = self.spheres(Q)
         K = len(C)
         mv = np.concatenate([self._moving, np.ones(len(self.held_r), dtype=bool)])
         Cm, rm = C[:, mv], r[mv] + clearance
-        free = np.all(self.env_grid.lower_bound(Cm) > rm, axis=1)
+        gs = np.concatenate([self._grid_spheres, np.ones(len(self.held_r), dtype=bool)])
+        Cg, rg = C[:, gs], r[gs] + clearance
+        free = np.all(self.env_grid.lower_bound(Cg) > rg, axis=1)
         for n, off in self.plane_z:
-            free &= np.all(Cm @ n - off > rm, axis=1)
-        for R, c, rad, half in self._samples:
-            free &= np.all(_cylinder_distance(Cm, R, c, rad, half) > rm, axis=1)
+            free &= np.all(Cg @ n - off > rg, axis=1)
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        for st in self._env_stacks:
+            free &= st.passes(Q, clearance + self.params.margin)
+        for st in self._self_stacks:
+            free &= st.passes(Q, self.params.margin)
+        if self._samples:
+            SR, Sc, Srad, Shalf, lo, hi = self._sample_arrays
+            box = np.linalg.norm(np.maximum(np.maximum(lo - Cm, Cm - hi), 0.0), axis=-1)   # to the samples' box
+            kk, nn = np.nonzero(box <= rm)
+            if len(kk):
+                P = Cm[kk, nn]
+                L = np.einsum("psj,sji->psi", P[:, None] - Sc, SR)    # (P, S, 3) in each sample's frame
+                dr = np.sqrt(L[..., 0] ** 2 + L[..., 1] ** 2) - Srad
+                dz = np.abs(L[..., 2]) - Shalf
+                d = np.sqrt(np.maximum(dr, 0) ** 2 + np.maximum(dz, 0) ** 2) + np.minimum(np.maximum(dr, dz), 0)
+                bad = np.any(d <= rm[nn][:, None], axis=1)
+                free[kk[bad]] = False
         if len(self.pair_i):
-            d = np.linalg.norm(C[:, self.pair_i] - C[:, self.pair_j], axis=2)
-            free &= np.all(d > r[self.pair_i] + r[self.pair_j], axis=1)
+            db = np.linalg.norm(C[:, self._block_a] - C[:, self._block_b], axis=2)
+            near = db <= self._block_r                       # (K, blocks)
+            active = np.nonzero(near.any(0))[0]
+            if len(active):
+                sel = np.nonzero(np.isin(self._pair_block, active))[0]
+                pi, pj = self.pair_i[sel], self.pair_j[sel]
+                d = np.linalg.norm(C[:, pi] - C[:, pj], axis=2)
+                free &= np.all(d > r[pi] + r[pj], axis=1)
         if self.rigid_collides:
             free[:] = False
         if self.voxel_grid is not None:

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.cell import Cell
+from nodes.planning.fastcheck import FastChecker
 from sim.collision import CollisionModel, HeldObject
 from sim.kinematics import Kinematics
 
@@ -32,6 +33,13 @@ class SceneParams:
         than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
     densify_safety: factor on the measured point motion when sampling a path for the re-check (see
         `PlanningScene.densify`).
+    fast_filter: clear states first with the conservative sphere filter (`nodes.planning.fastcheck`), which
+        never calls a colliding state free (tests/test_planning_fastcheck.py); only the states it cannot clear go
+        to the exact `CollisionModel` (so every answer equals the exact one). False (default): the exact model for
+        all; the filter clears about 70 % of the free states but its numpy cost per call (about 0.5-1 ms for one
+        state, 100 us per state in batches) still exceeds MuJoCo's exact check (50-80 us per state) here.
+    recheck_filter: the fine re-check (`check_path`) uses the filter too (its verdicts are the exact model's, as
+        above); False: MuJoCo on every re-checked state (batched).
     check_threads: threads of the batched exact checks (`PlanningScene.valid_batch`; MuJoCo releases the GIL,
         each thread has its own MjData, results identical) [count].
     planning_clearance: while searching, states closer than this [m] to the cell count as invalid (MuJoCo
@@ -46,6 +54,8 @@ class SceneParams:
     planning_clearance: float = 0.01
     densify_safety: float = 1.5
     check_threads: int = 1
+    fast_filter: bool = False
+    recheck_filter: bool = True
 
 
 def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
@@ -134,6 +144,8 @@ class PlanningScene:
         self.gripper_opening: float | None = None
         self.held: HeldObject | None = None
         self.checks = 0
+        self.exact_checks = 0  # states the exact model decided (the filter could not clear them)
+        self.fast = FastChecker(self.cm) if params.fast_filter else None
         m = self.cm.model
         robot_geoms = np.nonzero(self.cm.sets["robot"] & (m.geom_contype + m.geom_conaffinity > 0))[0]
         robot_geoms = robot_geoms[m.geom_bodyid[robot_geoms] != m.body("base_link").id]
@@ -169,6 +181,8 @@ class PlanningScene:
         self.gripper_opening = None if gripper_opening is None else float(gripper_opening)
         self.held = held
         self._held_pts = None
+        if self.fast is not None:
+            self.fast.set_attachment(self.gripper_opening, held)
         if held is not None:
             if held.name not in self.cell.sample_body_names:
                 raise ValueError(f"unknown held object {held.name!r}; samples are {self.cell.sample_body_names}")
@@ -202,11 +216,29 @@ class PlanningScene:
             return False
         return self._tree is None or not self._hits_voxels(q)
 
+    def _clearance(self) -> float:
+        return self.params.planning_clearance if self._clearance_on else 0.0
+
     def _collides(self, q: np.ndarray) -> bool:
         """`CollisionModel.in_collision` for the current attachment (public API only): exact, or with the search
-        clearance from the world while `planning_clearance` is on."""
-        clearance = self.params.planning_clearance if self._clearance_on else 0.0
-        return self.cm.in_collision(q, self.gripper_opening, self.held, clearance=clearance)
+        clearance from the world while `planning_clearance` is on; states the sphere filter clears skip it."""
+        if self.fast is not None and self.fast.check(q[None], self._clearance()).cell_free[0]:
+            return False
+        self.exact_checks += 1
+        return self.cm.in_collision(q, self.gripper_opening, self.held, clearance=self._clearance())
+
+    def collides_batch(self, Q: np.ndarray) -> np.ndarray:
+        """`_collides` for every row of ``Q`` (N, 6): one filter call, the exact model for the rest in one batch."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        out = np.zeros(len(Q), dtype=bool)
+        todo = np.arange(len(Q))
+        if self.fast is not None and len(Q):
+            todo = np.nonzero(~self.fast.check(Q, self._clearance()).cell_free)[0]
+        if len(todo):
+            self.exact_checks += len(todo)
+            out[todo] = self.cm.in_collision_batch(Q[todo], self.gripper_opening, self.held,
+                                                   clearance=self._clearance())
+        return out
 
     def robot_points(self, q: np.ndarray) -> np.ndarray:
         """Surface points (P, 3) [m] of the robot and the held sample at ``q``, as the voxel test uses them."""
@@ -225,15 +257,14 @@ class PlanningScene:
 
     def valid_batch(self, Q: np.ndarray) -> np.ndarray:
         """`valid` for every row of ``Q`` (N, 6) [rad], batched: joint limits vectorized, the cell through one
-        `CollisionModel.in_collision_batch` call (exact; ``SceneParams.check_threads`` threads), the obstacle
-        map per state. Returns a bool array (N,)."""
+        `collides_batch` (the sphere filter, then the exact model for what it cannot clear; ``check_threads``
+        threads), the obstacle map per state. Returns a bool array (N,)."""
         Q = np.atleast_2d(np.asarray(Q, dtype=float))
         self.checks += len(Q)
         ok = np.all((Q >= self.lower) & (Q <= self.upper), axis=1)
         idx = np.nonzero(ok)[0]
         if len(idx):
-            clearance = self.params.planning_clearance if self._clearance_on else 0.0
-            ok[idx] = ~self.cm.in_collision_batch(Q[idx], self.gripper_opening, self.held, clearance=clearance)
+            ok[idx] = ~self.collides_batch(Q[idx])
         if self._tree is not None:
             for i in np.nonzero(ok)[0]:
                 ok[i] = not self._hits_voxels(Q[i])
@@ -290,10 +321,15 @@ class PlanningScene:
     def check_path(self, path: np.ndarray, resolution: float | None = None) -> tuple[bool, str]:
         """Re-check the polyline ``path`` (K, 6) at fine resolution (see `densify`). Returns (ok, reason)."""
         D = self.densify(path, resolution)
-        on = self._clearance_on
+        on, fast = self._clearance_on, self.fast
         self.planning_clearance(False)
-        i = self.first_invalid(D)
-        self.planning_clearance(on)
+        if not self.params.recheck_filter:
+            self.fast = None
+        try:
+            i = self.first_invalid(D)
+        finally:
+            self.planning_clearance(on)
+            self.fast = fast
         if i < 0:
             return True, ""
         return False, self.describe_invalid(D[i], f"state {i} of {len(D)} (fine re-check)")
