@@ -67,7 +67,7 @@ def _lower_bound(scene: PlanningScene, demo) -> float:
 
 
 def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNERS, check_budget: int = 1500,
-               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True, fast_filter: bool = True) -> dict:
+               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True, fast_filter: bool = False) -> dict:
     """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
     non-functional part) and compare (module docstring). ``tcp_shortcut``: the TCP-space shortcutting after each
     planner (off: the planners' own paths, shortcut in joint space only). ``fast_filter``: `SceneParams.fast_filter`."""
@@ -126,7 +126,7 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
 
 def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe_distance: tuple = (0.15, 0.35),
                  demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams(),
-                 fast_filter: bool = True) -> dict:
+                 fast_filter: bool = False) -> dict:
     """Fig. 5 local replans towards ``trials`` random final goals (module docstring), spread over ``demos``
     optimised demonstrations; each trial observes the hole when the TCP is within a random distance in
     ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad].
