@@ -188,12 +188,13 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
             "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
 
 
-def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clearance: float = 0.0) -> dict:
+def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clearance: float = 0.0,
+                    batch: int = 32) -> dict:
     """The conservative sphere filter (`nodes.planning.fastcheck`) against the exact `CollisionModel` on
     ``samples`` configurations per attachment (half uniform in the joint ranges, half around a synthetic
     demonstration): missed collisions (must be 0), the false-positive rate (exactly free states the filter
-    cannot clear), the share of exactly free states it clears, which part of the filter flags most, and the
-    cost per state [us] of both (figures only)."""
+    cannot clear), the share of exactly free states it clears, and the cost per state [us] of both (figures only;
+    the filter called on ``batch`` states at a time, about an edge's interpolation points)."""
     from nodes.planning.fastcheck import FastChecker
     from sim.collision import CollisionModel
 
@@ -203,7 +204,7 @@ def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clea
     demo = DemoGenerator(PlanningScene(cell)).generate(np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 1)
     lo, hi = np.array(cell.joint_position_lower), np.array(cell.joint_position_upper)
-    out = {"samples": samples, "seed": seed, "clearance_m": clearance, "spheres": int(len(fc.robot_r)),
+    out = {"samples": samples, "seed": seed, "clearance_m": clearance, "batch": batch, "spheres": int(len(fc.robot_r)),
            "attachments": {}}
     for label, opening, held in (("free", demo.opening_free, None), ("holding", demo.opening_grasp, demo.held)):
         fc.set_attachment(opening, held)
@@ -212,8 +213,9 @@ def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clea
                        np.clip(demo.q[rng.integers(0, len(demo.q), samples - n)]
                                + rng.normal(0, 0.1, (samples - n, 6)), lo, hi)])
         t0 = time.perf_counter()
-        got = fc.check(Q, clearance=clearance)
+        parts = [fc.check(Q[a:a + batch], clearance=clearance) for a in range(0, len(Q), batch)]
         t_fast = time.perf_counter() - t0
+        got = type(parts[0])(np.concatenate([g.cell_free for g in parts]), np.concatenate([g.voxel_free for g in parts]))
         t0 = time.perf_counter()
         exact = cm.in_collision_batch(Q, opening, held, clearance=clearance)
         t_exact = time.perf_counter() - t0
