@@ -29,7 +29,7 @@ from nodes.planning.demos import DemoGenerator, DemoParams
 from nodes.planning.local import LocalParams, LocalReplanner, goal_from_hole
 from nodes.planning.optimize import OptimizeParams, optimize_demonstration
 from nodes.planning.plan import PLANNERS, PlannerParams
-from nodes.planning.scene import PlanningScene
+from nodes.planning.scene import PlanningScene, SceneParams
 from nodes.planning.segment import segment_demonstration
 from nodes.planning.timing import time_parameterize
 from schemas.geometry import make_T, rot_z
@@ -67,13 +67,13 @@ def _lower_bound(scene: PlanningScene, demo) -> float:
 
 
 def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNERS, check_budget: int = 1500,
-               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True) -> dict:
+               best_factor: int = 20, cell_seed: int = 0, tcp_shortcut: bool = True, fast_filter: bool = False) -> dict:
     """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
     non-functional part) and compare (module docstring). ``tcp_shortcut``: the TCP-space shortcutting after each
-    planner (off: the planners' own paths, shortcut in joint space only)."""
+    planner (off: the planners' own paths, shortcut in joint space only). ``fast_filter``: `SceneParams.fast_filter`."""
     op = OptimizeParams() if tcp_shortcut else OptimizeParams(tcp_shortcut=None)
     cell = build_cell(seed=cell_seed)
-    scene = PlanningScene(cell)
+    scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
     gen = DemoGenerator(scene, DemoParams())
     rng = np.random.default_rng(seed)
     ds = [gen.generate(rng) for _ in range(demos)]
@@ -125,12 +125,14 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
 
 
 def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe_distance: tuple = (0.15, 0.35),
-                 demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams()) -> dict:
+                 demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams(),
+                 fast_filter: bool = False) -> dict:
     """Fig. 5 local replans towards ``trials`` random final goals (module docstring), spread over ``demos``
     optimised demonstrations; each trial observes the hole when the TCP is within a random distance in
-    ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad]."""
+    ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad].
+    ``fast_filter``: `SceneParams.fast_filter` (the sphere filter before the exact checks)."""
     cell = build_cell(seed=cell_seed)
-    scene = PlanningScene(cell)
+    scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
     rng = np.random.default_rng(seed)
     gen = DemoGenerator(scene)
     cases = []
@@ -184,3 +186,46 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
             "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
             "ball_searches": ball_searches, "deformed_tails": deformed,
             "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
+
+
+def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clearance: float = 0.0,
+                    batch: int = 32) -> dict:
+    """The conservative sphere filter (`nodes.planning.fastcheck`) against the exact `CollisionModel` on
+    ``samples`` configurations per attachment (half uniform in the joint ranges, half around a synthetic
+    demonstration): missed collisions (must be 0), the false-positive rate (exactly free states the filter
+    cannot clear), the share of exactly free states it clears, and the cost per state [us] of both (figures only;
+    the filter called on ``batch`` states at a time, about an edge's interpolation points)."""
+    from nodes.planning.fastcheck import FastChecker
+    from sim.collision import CollisionModel
+
+    cell = build_cell(seed=cell_seed)
+    cm = CollisionModel(cell)
+    fc = FastChecker(cm)
+    demo = DemoGenerator(PlanningScene(cell)).generate(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    lo, hi = np.array(cell.joint_position_lower), np.array(cell.joint_position_upper)
+    out = {"samples": samples, "seed": seed, "clearance_m": clearance, "batch": batch, "spheres": int(len(fc.robot_r)),
+           "attachments": {}}
+    for label, opening, held in (("free", demo.opening_free, None), ("holding", demo.opening_grasp, demo.held)):
+        fc.set_attachment(opening, held)
+        n = samples // 2
+        Q = np.vstack([rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (n, 6)),
+                       np.clip(demo.q[rng.integers(0, len(demo.q), samples - n)]
+                               + rng.normal(0, 0.1, (samples - n, 6)), lo, hi)])
+        t0 = time.perf_counter()
+        parts = [fc.check(Q[a:a + batch], clearance=clearance) for a in range(0, len(Q), batch)]
+        t_fast = time.perf_counter() - t0
+        got = type(parts[0])(np.concatenate([g.cell_free for g in parts]), np.concatenate([g.voxel_free for g in parts]))
+        t0 = time.perf_counter()
+        exact = cm.in_collision_batch(Q, opening, held, clearance=clearance)
+        t_exact = time.perf_counter() - t0
+        free = ~exact
+        out["attachments"][label] = {
+            "exact_collision_rate": float(exact.mean()),
+            "missed_collisions": int(np.sum(exact & got.cell_free)),
+            "false_positive_rate": float(np.mean(~got.cell_free[free])) if free.any() else float("nan"),
+            "cleared_free_rate": float(np.mean(got.cell_free[free])) if free.any() else float("nan"),
+            "fast_us_per_state": t_fast / len(Q) * 1e6, "exact_us_per_state": t_exact / len(Q) * 1e6,
+            "self_sphere_pairs": int(len(fc.pair_i)),
+        }
+    return out
