@@ -196,3 +196,75 @@ def test_deterministic_and_rejects_bad_input(scene):
         est.estimate(pts, np.full((4, 4), np.nan), T_bo)
     with pytest.raises(ValueError):
         H.HoleParams(area_ratio_min=1.5)
+
+
+def _plate(rng=None, drop=0.0):
+    """A 60 mm plate sampled every 1 mm with a 20 mm hole at (5, 0) mm; optionally a share of points dropped."""
+    g = np.arange(-0.03, 0.0301, 0.001)
+    X, Y = np.meshgrid(g, g)
+    uv = np.column_stack([X.ravel(), Y.ravel()])
+    uv = uv[np.hypot(uv[:, 0] - 0.005, uv[:, 1]) > 0.01]
+    if drop:
+        uv = uv[rng.random(len(uv)) >= drop]
+    return uv
+
+
+def test_raster_regions_find_the_hole_and_close_dropped_points():
+    rng = np.random.default_rng(1)
+    uv = _plate(rng, drop=0.15)  # 15 % of the points missing, as the D435 drops pixels
+    a = 2.5 * H.point_spacing(uv)
+    regs = H.raster_regions(uv, a, a / 3)
+    inner = [g for g in regs if g.inner]
+    outer = [g for g in regs if not g.inner]
+    assert len(outer) == 1 and abs(outer[0].area / 0.06**2 - 1) < 0.1
+    big = [g for g in inner if g.area > 0.05 * math.pi * 0.01**2]
+    assert len(big) == 1  # the dropped points make no hole
+    assert np.linalg.norm(big[0].centroid - [0.005, 0.0]) < 5e-4
+    assert abs(big[0].area / (math.pi * 0.01**2) - 1) < 0.15
+    # traced from the points around it, the region's contour is the full alpha shape's
+    traced = H.traced_contour(uv, big[0], a, 2 * a + 2 * a / 3)
+    full = [c for c in H.concave_hull(uv, a) if c.inner and c.area > 0.05 * math.pi * 0.01**2]
+    assert len(full) == 1 and traced is not None and traced.inner
+    assert np.allclose(np.sort(traced.vertices, axis=0), np.sort(full[0].vertices, axis=0), atol=1e-12)
+    assert traced.area == pytest.approx(full[0].area, rel=1e-12)
+    assert H.raster_regions(uv[:2], a, a / 3) == []
+
+
+def test_raster_hull_agrees_with_the_full_alpha_shape(scene):
+    _, ap, frames = scene
+    model = sample_model(0.01475, 0.03)
+    fast = H.HoleEstimator(model)
+    ref = H.HoleEstimator(model, H.HoleParams(hull="delaunay"))
+    assert fast.params.hull == "raster"
+    for pts, T_bo in frames:
+        a = fast.estimate(pts, ap.T_base_target, T_bo, T_bo[:3, 3])
+        b = ref.estimate(pts, ap.T_base_target, T_bo, T_bo[:3, 3])
+        assert a.found and b.found
+        assert np.linalg.norm(a.position - b.position) < 1e-4
+        ca, cb = a.candidates[a.chosen], b.candidates[b.chosen]
+        assert ca.inner and cb.inner and ca.area == pytest.approx(cb.area, rel=0.02)
+
+
+def test_circle_fit_matches_scipy_soft_l1_least_squares():
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 2 * np.pi, 60)
+    P = np.column_stack([0.01 + 0.015 * np.cos(a), 0.015 * np.sin(a)]) + rng.normal(0, 2e-4, (60, 2))
+    P[:6] *= 1.2
+    c, r, _ = H.fit_circle(P, 0.0005)
+    ref = least_squares(lambda x: np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2], [0.0, 0.0, 0.01],
+                        loss="soft_l1", f_scale=0.0005, xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    assert np.allclose([*c, r], ref.x, atol=1e-7)
+    c2, r2, _ = H.fit_circle(P, 0.0005, radius=0.015)
+    ref2 = least_squares(lambda x: np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - 0.015, [0.0, 0.0],
+                         loss="soft_l1", f_scale=0.0005, xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    assert r2 == 0.015 and np.allclose(c2, ref2.x, atol=1e-7)
+
+
+def test_plane_from_a_ransac_subset_is_the_full_plane(near):
+    _, _, Pc, plane = near
+    sub = H.segment_plane(Pc, 0.0015, 3, 200, seed=0, max_points=len(Pc) // 4)
+    assert math.degrees(math.acos(min(1.0, float(sub.normal @ plane.normal)))) < 0.05
+    assert abs(sub.d - plane.d) < 5e-5
+    assert abs(len(sub.inliers) - len(plane.inliers)) <= 0.01 * len(plane.inliers)

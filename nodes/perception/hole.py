@@ -68,6 +68,20 @@ class HoleParams:
         [m] and fits only the centre (0: radius fitted too); the default is the cell's design clearance,
         (30.2 - 29.5) / 2 mm.
     seed: seed of Open3D's RANSAC (open3d.utility.random.seed) [1].
+    ransac_points: RANSAC scores its hypotheses on at most this many points of the crop (an even stride through
+        it) [1]; the least-squares refits that follow use every point of the crop.
+    hull: "raster" (default): the contours are found on an occupancy raster of the projected points closed by
+        a disk of radius alpha (`raster_regions`: the alpha hull's topology), and each region whose area may
+        pass rho is traced exactly by the alpha shape of the points around it (`traced_contour`), so the
+        chosen contour and its area are those of the full alpha shape at a fraction of the cost; "delaunay":
+        the alpha shape of all projected points (`concave_hull`), the reference.
+    raster_cells_per_alpha: raster cells per alpha radius [1] (cell = alpha / this).
+    raster_ratio_slack: a raster region is traced when its raster area ratio exceeds rho x this [1] (the
+        raster's area differs from the alpha shape's by up to about a cell along the rim).
+    trace_margin_alphas: a traced region's contour is the alpha shape of the points within this many alphas
+        (plus two cells) of its raster cells [1]; 2 makes it provably the full alpha shape's (see
+        `traced_contour`); 1 (about half the points) gave the same contours as 2 on all 130 frames of
+        `bench_hole` seeds 0 and 1.
     """
 
     crop_side: float = 0.08
@@ -88,6 +102,11 @@ class HoleParams:
     steep_view_deg: float = 8.0
     hole_clearance: float = 0.00035
     seed: int = 0
+    ransac_points: int = 1500
+    hull: str = "raster"
+    raster_cells_per_alpha: float = 3.0
+    raster_ratio_slack: float = 0.7
+    trace_margin_alphas: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("crop_side", "alpha", "plane_distance", "circle_loss_scale"):
@@ -97,6 +116,12 @@ class HoleParams:
             raise ValueError("HoleParams.area_ratio_min (rho) must be in (0, 1)")
         if self.ransac_n < 3 or self.ransac_iterations < 1:
             raise ValueError("HoleParams.ransac_n must be >= 3 and ransac_iterations >= 1")
+        if self.hull not in ("raster", "delaunay"):
+            raise ValueError(f"HoleParams.hull must be 'raster' or 'delaunay', got {self.hull!r}")
+        if self.ransac_points < self.ransac_n or not self.raster_cells_per_alpha >= 1:
+            raise ValueError("HoleParams.ransac_points must be >= ransac_n and raster_cells_per_alpha >= 1")
+        if not 0.0 < self.raster_ratio_slack <= 1.0:
+            raise ValueError("HoleParams.raster_ratio_slack must be in (0, 1]")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -135,17 +160,20 @@ class Plane:
 
 
 def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterations: int = 200,
-                  seed: int = 0, up=(0.0, 0.0, 1.0), refine: int = 5) -> Plane:
+                  seed: int = 0, up=(0.0, 0.0, 1.0), refine: int = 5, max_points: int | None = None) -> Plane:
     """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded, on one thread), then up to ``refine``
-    least-squares refits of the plane to its inliers (inliers recomputed each time). The normal is turned to the
-    side of ``up``. Raises ValueError for fewer than ransac_n points."""
+    least-squares refits of the plane to its inliers (inliers recomputed each time, among all points). With
+    ``max_points``, RANSAC runs on at most that many points (an even stride through them): its cost is
+    hypotheses x points, and the refits on all points make the plane as good. The normal is turned to the side
+    of ``up``. Raises ValueError for fewer than ransac_n points."""
     import open3d as o3d
 
     P = np.asarray(points, dtype=np.float64)
     if len(P) < ransac_n:
         raise ValueError(f"plane segmentation needs >= {ransac_n} points, got {len(P)}")
     o3d.utility.random.seed(int(seed))
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    step = 1 if max_points is None or len(P) <= max_points else -(-len(P) // int(max_points))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[::step]))
     threads = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)  # Open3D's RANSAC reproduces its result for a seed only on one thread
     try:
@@ -156,7 +184,8 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     m = np.asarray(model, float)
     s = np.linalg.norm(m[:3])
     n, d = m[:3] / s, m[3] / s
-    inl = np.asarray(inl, dtype=np.int64)
+    # the inliers among all points (RANSAC saw a subset)
+    inl = np.asarray(inl, dtype=np.int64) if step == 1 else np.nonzero(np.abs(P @ n + d) <= distance)[0]
     # a few least-squares refits on the inliers: a better plane than any sample of 3
     for _ in range(refine):
         if len(inl) < 3:
@@ -235,7 +264,7 @@ def concave_hull(uv: np.ndarray, alpha: float, spacing_factor: float = 0.0) -> l
     except QhullError:
         return []
     tri = dl.simplices
-    a = alpha_radius(uv, alpha, spacing_factor, tri)
+    a = alpha_radius(uv, alpha, spacing_factor, tri) if spacing_factor > 0 else float(alpha)
     A, B, C = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
     la = np.linalg.norm(B - C, axis=1)
     lb = np.linalg.norm(C - A, axis=1)
@@ -275,6 +304,93 @@ def concave_hull(uv: np.ndarray, alpha: float, spacing_factor: float = 0.0) -> l
     return out
 
 
+def point_spacing(uv: np.ndarray, stride: int = 11) -> float:
+    """Typical spacing of 2-D points [m]: the median distance from every stride-th point to its 6 nearest
+    neighbours (a Delaunay vertex has about 6 edges: this is close to the median Delaunay edge length, at a
+    fraction of the cost of the triangulation)."""
+    from scipy.spatial import cKDTree
+
+    k = min(7, len(uv))
+    d, _ = cKDTree(uv).query(uv[::stride], k=k)
+    return float(np.median(d[:, 1:])) if k > 1 else 0.0
+
+
+@dataclass(frozen=True)
+class RasterRegion:
+    """A closed region of the alpha hull found on the raster (`raster_regions`): inner (an enclosed empty region:
+    a hole) or outer (a connected part of the hull, its holes filled); area [m^2], centroid (2,) [m] in plane
+    coordinates; cells: its raster cells within its bounding box (bool array), whose corner (cell [0, 0]'s low
+    corner) lies at origin (2,) [m]; cell: the raster's cell size [m]."""
+
+    inner: bool
+    area: float
+    centroid: np.ndarray
+    cells: np.ndarray
+    origin: np.ndarray
+    cell: float
+
+
+def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegion]:
+    """The alpha hull of 2-D points on a raster: cells holding a point, closed (dilated, then eroded) by a disk
+    of radius alpha [m] -- the closing of a point set by a disk is its alpha hull, the complement of every empty
+    disk of radius alpha -- with cell size ``cell`` [m]. Returns every region: each enclosed empty component
+    (inner) and each connected component of the hull with its holes filled (outer). Distance transforms and
+    labelling by scipy.ndimage; the raster's boundary is about a cell off the points' (see `concave_hull`)."""
+    from scipy import ndimage
+
+    uv = np.asarray(uv, float)
+    if len(uv) < 3:
+        return []
+    r = alpha / cell
+    pad = int(math.ceil(r)) + 2
+    lo = uv.min(axis=0) - pad * cell
+    ij = np.floor((uv - lo) / cell).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + pad + 1)
+    occ = np.zeros(shape, bool)
+    occ[ij[:, 0], ij[:, 1]] = True
+    dil = ndimage.distance_transform_edt(~occ) <= r
+    closed = (ndimage.distance_transform_edt(dil) > r) | occ  # a closing holds the set
+    out: list[RasterRegion] = []
+    gi, gj = np.indices(shape)
+    bg, _ = ndimage.label(~closed)
+    edge = np.unique(np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]]))
+    outside = np.isin(bg, edge[edge > 0])  # the background around everything
+    for mask, inner in ((~closed & ~outside, True), (~outside, False)):
+        # the hull's parts 8-connected, the background 4-connected (a diagonal step joins cells, never gaps)
+        lab, n = ndimage.label(mask, None if inner else np.ones((3, 3), bool))
+        if n == 0:
+            continue
+        flat = lab.ravel()
+        cnt = np.bincount(flat, minlength=n + 1)
+        ci = np.bincount(flat, gi.ravel(), minlength=n + 1)
+        cj = np.bincount(flat, gj.ravel(), minlength=n + 1)
+        for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+            cen = lo + (np.array([ci[k], cj[k]]) / cnt[k] + 0.5) * cell
+            out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
+                                    lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
+    return out
+
+
+def traced_contour(uv: np.ndarray, region: RasterRegion, alpha: float, margin: float) -> Contour | None:
+    """The alpha-shape contour (`concave_hull` with the given alpha [m]) of a raster region, from the points
+    within ``margin`` [m] of the region's cells only: a triangle with a vertex on the rim and circumradius
+    <= alpha has its circumcircle within 2 alpha of that vertex, so it is a Delaunay triangle of these points
+    exactly when it is one of all the points, and with margin >= 2 alpha + a cell (the raster's rim is within a
+    cell of the points') the contour is the one the alpha shape of all the points has. The contour of the same
+    kind (inner/outer) whose centroid is nearest the region's, or None."""
+    from scipy import ndimage
+
+    k = int(math.ceil(margin / region.cell)) + 1
+    near = ndimage.distance_transform_edt(~np.pad(region.cells, k)) * region.cell <= margin
+    ij = np.floor((uv - (region.origin - k * region.cell)) / region.cell).astype(np.int64)
+    m = np.all((ij >= 0) & (ij < near.shape), axis=1)
+    m[m] = near[ij[m, 0], ij[m, 1]]
+    cs = [c for c in concave_hull(uv[m], alpha) if c.inner == region.inner]
+    if not cs:
+        return None
+    return min(cs, key=lambda c: float(np.linalg.norm(c.centroid - region.centroid)))
+
+
 def _points_in_triangles(p: np.ndarray, uv: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """For each point (k, 2), whether it lies in any of the triangles tri (m, 3) of vertices uv (vectorized)."""
     A, B, C = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
@@ -307,40 +423,39 @@ def area_ratio(contour_area: float, object_area: float) -> float:
     return float(min(contour_area, object_area) / max(contour_area, object_area))
 
 
-def fit_circle(points: np.ndarray, loss_scale: float = 0.0005,
-               radius: float | None = None) -> tuple[np.ndarray, float, float]:
+def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | None = None,
+               max_iterations: int = 30, tol: float = 1e-8) -> tuple[np.ndarray, float, float]:
     """Robust circle fit of 2-D points (k, 2): algebraic (Kasa) start, then soft-L1 least squares on the radial
-    residuals (scipy); with ``radius`` given, only the centre is fitted. Returns (centre (2,), radius, RMS of the
-    inlying residuals) [m]."""
-    from scipy.optimize import least_squares
-
+    residuals r_i = |p_i - c| - R, i.e. minimising sum 2 f^2 (sqrt(1 + (r_i / f)^2) - 1) with f = loss_scale,
+    by iteratively reweighted Gauss-Newton (weights (1 + (r / f)^2)^-1/2, the loss's derivative: the same
+    stationary point as scipy's soft_l1 least_squares, without its per-call overhead); with ``radius`` given, only
+    the centre is fitted. Returns (centre (2,), radius, RMS of the inlying residuals) [m]."""
     P = np.asarray(points, float)
     if len(P) < 3:
         raise ValueError("a circle fit needs >= 3 points")
     A = np.column_stack([2 * P, np.ones(len(P))])
     b = (P**2).sum(1)
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-    c0 = sol[:2]
-    r0 = math.sqrt(max(sol[2] + c0 @ c0, 1e-12))
-
-    def res(x):
-        return np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2]
-
-    def jac(x):
-        d = np.hypot(P[:, 0] - x[0], P[:, 1] - x[1])
-        d = np.maximum(d, 1e-12)
-        return np.column_stack([-(P[:, 0] - x[0]) / d, -(P[:, 1] - x[1]) / d, -np.ones(len(P))])
-
-    if radius is not None:
-        r = least_squares(lambda x: res([x[0], x[1], radius]), c0, jac=lambda x: jac([x[0], x[1], radius])[:, :2],
-                          loss="soft_l1", f_scale=loss_scale, method="trf")
-        r.x = np.array([r.x[0], r.x[1], radius])
-    else:
-        r = least_squares(res, np.array([*c0, r0]), jac=jac, loss="soft_l1", f_scale=loss_scale, method="trf")
-    e = res(r.x)
+    x = np.array([sol[0], sol[1], math.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-12)) if radius is None else radius])
+    k = 3 if radius is None else 2
+    for _ in range(max_iterations):
+        D = P - x[:2]
+        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
+        e = dist - x[2]
+        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
+        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(P))])[:, :k]
+        JW = J * w[:, None]
+        try:
+            dx = np.linalg.solve(JW.T @ J + 1e-12 * np.eye(k), -(JW.T @ e))
+        except np.linalg.LinAlgError:
+            break
+        x[:k] += dx
+        if float(np.abs(dx).max()) < tol:
+            break
+    e = np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2]
     inl = np.abs(e) < 3 * loss_scale
     rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
-    return r.x[:2].copy(), float(r.x[2]), rms
+    return x[:2].copy(), float(x[2]), rms
 
 
 @dataclass(frozen=True)
@@ -444,13 +559,15 @@ class HoleEstimator:
             raise ValueError(f"points must be (N, 3), got {P.shape}")
         res = HoleResult(found=False, T_base_hole=T_bt.copy(), reason=EMPTY_CROP)
         T_tp = inv_T(T_bt) if T_base_points is None else inv_T(T_bt) @ np.asarray(T_base_points, float)
+        P = P[self._cube_box(P, T_tp)]  # the cube's bounding box in the points' frame: few points to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
         Pt = Pt[crop_cube(Pt, p.crop_side)]  # step 3
         Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
         res.n_crop = len(Pt)
         if len(Pt) < max(p.min_crop_points, p.ransac_n):  # step 4
             return res
-        plane = segment_plane(Pt, p.plane_distance, p.ransac_n, p.ransac_iterations, p.seed)  # step 5
+        plane = segment_plane(Pt, p.plane_distance, p.ransac_n, p.ransac_iterations, p.seed,  # step 5
+                              max_points=p.ransac_points)
         res.n_inliers = len(plane.inliers)
         tilt = math.acos(min(1.0, abs(float(plane.normal[2]))))
         if len(plane.inliers) < p.min_plane_inliers or tilt > p.max_plane_tilt:
@@ -459,8 +576,7 @@ class HoleEstimator:
         res.plane = plane
         _, uv, R_tp = project_inliers(Pt, plane)  # step 6
         origin = -plane.d * plane.normal  # the target origin's foot on the plane = (0, 0) in uv
-        contours = [c for c in concave_hull(uv, p.alpha, p.alpha_spacing_factor)  # step 7
-                    if len(c.vertices) >= p.min_contour_vertices]
+        contours, untraced = self.contours(uv)  # step 7
         best, ratios = select_candidate(contours, self.object_area, p.area_ratio_min, p.crop_side)  # steps 8-14
 
         def to_base(uv2):
@@ -468,6 +584,8 @@ class HoleEstimator:
 
         res.candidates = [Candidate(to_base(c.centroid), c.area, float(r), bool(r > p.area_ratio_min), c.inner)
                           for c, r in zip(contours, ratios)]
+        res.candidates += [Candidate(to_base(g.centroid), g.area, area_ratio(g.area, self.object_area), False,
+                                     g.inner) for g in untraced]
         if best < 0:
             res.reason = NO_CONTOUR
             return res
@@ -488,6 +606,45 @@ class HoleEstimator:
         res.found, res.reason, res.chosen = True, "", best
         res.covariance = view_covariance(rms, n_edge, p.plane_distance / 2.0, R_base_plane)
         return res
+
+    def _cube_box(self, P: np.ndarray, T_tp: np.ndarray) -> np.ndarray:
+        """Mask of the points (frame p) inside the axis-aligned box around the crop cube (side crop_side, centred
+        on the target, axes the target's) in that frame: a superset of the crop, NaNs out."""
+        h = self.params.crop_side / 2.0
+        corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+        T_pt = inv_T(T_tp)
+        c = corners @ T_pt[:3, :3].T + T_pt[:3, 3]
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        m = (P[:, 2] >= lo[2]) & (P[:, 2] <= hi[2])
+        for k in (0, 1):
+            m &= (P[:, k] >= lo[k]) & (P[:, k] <= hi[k])
+        return m
+
+    def contours(self, uv: np.ndarray) -> tuple[list[Contour], list[RasterRegion]]:
+        """Step 7 on the projected inliers (M, 2): (the closed contours with at least min_contour_vertices
+        vertices, the raster regions not traced). hull "delaunay": every contour of the alpha shape of all the
+        points. hull "raster": the regions of `raster_regions` at the effective alpha (max(alpha,
+        alpha_spacing_factor x `point_spacing`)); those whose raster area ratio exceeds rho x raster_ratio_slack
+        are traced by `traced_contour` (the exact alpha-shape contour) and returned as contours, the others
+        (far from the object's area: never candidates) are returned as regions, for the record."""
+        p = self.params
+        if p.hull == "delaunay":
+            return [c for c in concave_hull(uv, p.alpha, p.alpha_spacing_factor)
+                    if len(c.vertices) >= p.min_contour_vertices], []
+        if len(uv) < 3:
+            return [], []
+        a = max(p.alpha, p.alpha_spacing_factor * point_spacing(uv))
+        cell = a / p.raster_cells_per_alpha
+        out, untraced = [], []
+        for g in raster_regions(uv, a, cell):
+            c = None
+            if area_ratio(g.area, self.object_area) > p.area_ratio_min * p.raster_ratio_slack:
+                c = traced_contour(uv, g, a, p.trace_margin_alphas * a + 2 * cell)
+            if c is not None and len(c.vertices) >= p.min_contour_vertices:
+                out.append(c)
+            else:
+                untraced.append(g)
+        return out, untraced
 
     def refine_centre(self, c: Contour, cam_uvh: np.ndarray | None = None):
         """(centre (2,), source "circle" | "centroid", residual RMS [m], edge points used, radius [m]).
