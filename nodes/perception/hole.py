@@ -146,6 +146,21 @@ def crop_cube(points_target: np.ndarray, side: float) -> np.ndarray:
     return np.all(np.abs(points_target) <= side / 2.0, axis=1)
 
 
+def box_precut(points: np.ndarray, T_points_box: np.ndarray, lo, hi) -> np.ndarray:
+    """Mask of the points (N, 3) that may lie in the box [lo, hi] (3,) [m] of another frame (``T_points_box``
+    maps box coordinates to the points' frame): those inside the box's axis-aligned bounding box in the points'
+    own frame, three comparisons a point and no transform (a superset of the box; NaNs out). Cut a large cloud
+    with it before transforming what is left."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    c = corners @ np.asarray(T_points_box, float)[:3, :3].T + np.asarray(T_points_box, float)[:3, 3]
+    a, b = c.min(axis=0), c.max(axis=0)
+    m = (points[:, 2] >= a[2]) & (points[:, 2] <= b[2])
+    for k in (0, 1):
+        m &= (points[:, k] >= a[k]) & (points[:, k] <= b[k])
+    return m
+
+
 @dataclass(frozen=True)
 class Plane:
     """A plane n . p + d = 0 with unit normal n (oriented towards the target's +z); inlier indices."""
@@ -559,7 +574,8 @@ class HoleEstimator:
             raise ValueError(f"points must be (N, 3), got {P.shape}")
         res = HoleResult(found=False, T_base_hole=T_bt.copy(), reason=EMPTY_CROP)
         T_tp = inv_T(T_bt) if T_base_points is None else inv_T(T_bt) @ np.asarray(T_base_points, float)
-        P = P[self._cube_box(P, T_tp)]  # the cube's bounding box in the points' frame: few points to transform
+        h = p.crop_side / 2.0
+        P = P[box_precut(P, inv_T(T_tp), (-h, -h, -h), (h, h, h))]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
         Pt = Pt[crop_cube(Pt, p.crop_side)]  # step 3
         Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
@@ -606,19 +622,6 @@ class HoleEstimator:
         res.found, res.reason, res.chosen = True, "", best
         res.covariance = view_covariance(rms, n_edge, p.plane_distance / 2.0, R_base_plane)
         return res
-
-    def _cube_box(self, P: np.ndarray, T_tp: np.ndarray) -> np.ndarray:
-        """Mask of the points (frame p) inside the axis-aligned box around the crop cube (side crop_side, centred
-        on the target, axes the target's) in that frame: a superset of the crop, NaNs out."""
-        h = self.params.crop_side / 2.0
-        corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
-        T_pt = inv_T(T_tp)
-        c = corners @ T_pt[:3, :3].T + T_pt[:3, 3]
-        lo, hi = c.min(axis=0), c.max(axis=0)
-        m = (P[:, 2] >= lo[2]) & (P[:, 2] <= hi[2])
-        for k in (0, 1):
-            m &= (P[:, k] >= lo[k]) & (P[:, k] <= hi[k])
-        return m
 
     def contours(self, uv: np.ndarray) -> tuple[list[Contour], list[RasterRegion]]:
         """Step 7 on the projected inliers (M, 2): (the closed contours with at least min_contour_vertices

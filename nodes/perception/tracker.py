@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nodes.perception.gripper_filter import FilterParams, gripper_primitives, inside_primitives
-from nodes.perception.hole import transform_points
+from nodes.perception.hole import box_precut, transform_points
 from sim.cell import Cell
 from sim.kinematics import inv_T
 
@@ -39,7 +39,10 @@ class TrackerParams:
         ransac_confidence: its convergence criteria [1]; edge_length_check: similarity of correspondence edge
         lengths for the pre-rejection [1]. global_attempts: global registrations tried per initialisation, each
         with the next seed, until one passes the acceptance tests [1].
-    icp_distance: ICP correspondence distance [m]; icp_iterations [1].
+    icp_distance: ICP correspondence distance [m]; icp_iterations [1]. icp_voxel: ICP aligns to the model
+        down-sampled to this voxel size [m] (0: the full model): Open3D builds a KD-tree of the ICP target on
+        every call, and the model's exact normals keep point-to-plane as accurate on the sparser points (the
+        tangent-plane error on the cylinder is about voxel^2 / (8 radius), 0.02 mm at 1.5 mm).
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
@@ -56,7 +59,7 @@ class TrackerParams:
         edge's depth and viewing angle, with the focal length focal_px [px]: 216.5 at 424x240, 433 at 848x480).
     """
 
-    voxel: float = 0.0015
+    voxel: float = 0.002
     normal_radius: float = 0.004
     feature_radius: float = 0.008
     ransac_distance: float = 0.002
@@ -66,6 +69,7 @@ class TrackerParams:
     global_attempts: int = 5
     icp_distance: float = 0.003
     icp_iterations: int = 30
+    icp_voxel: float = 0.0015
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
@@ -132,6 +136,7 @@ class InHandTracker:
         self.params = params
         self.cell = cell
         self.T_tcp_optical = inv_T(cell.T_flange_tcp) @ cell.T_flange_optical
+        self.T_optical_tcp = inv_T(self.T_tcp_optical)
         self.T_flange_tcp = np.asarray(cell.T_flange_tcp, float)
         P = np.asarray(model_points, float)
         N = np.asarray(model_normals, float)
@@ -140,9 +145,11 @@ class InHandTracker:
         self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
         self.model_down = self.model.voxel_down_sample(params.voxel)
+        self.model_icp = self.model.voxel_down_sample(params.icp_voxel) if params.icp_voxel > 0 else self.model
         self.model_fpfh = self._fpfh(self.model_down)
         self.T_tcp_object: np.ndarray | None = None
         self._seed = int(params.seed)
+        self._prims = None
 
     # -- pieces ----------------------------------------------------------------------------------------------
     def _fpfh(self, pc):
@@ -154,11 +161,16 @@ class InHandTracker:
         """The observed points (K, 3) of the held object in the tcp frame: the cloud in tcp, cropped to the region
         around the tool axis, finger and pad points removed."""
         p = self.params
-        P = transform_points(self.T_tcp_optical.astype(np.float32), np.asarray(points_optical, np.float32))
+        P = np.asarray(points_optical, np.float32)
+        r = p.roi_radius
+        P = P[box_precut(P, self.T_optical_tcp, (-r, -r, p.roi_z[0]), (r, r, p.roi_z[1]))]
+        P = transform_points(self.T_tcp_optical.astype(np.float32), P)
         roi = (np.hypot(P[:, 0], P[:, 1]) <= p.roi_radius) & (P[:, 2] >= p.roi_z[0]) & (P[:, 2] <= p.roi_z[1])
         P = P[roi]
         if len(P):
-            prims = gripper_primitives(self.cell, opening, params=FilterParams(held=False))
+            if self._prims is None or self._prims[0] != opening:  # the fingers' primitives, per opening
+                self._prims = (opening, gripper_primitives(self.cell, opening, params=FilterParams(held=False)))
+            prims = self._prims[1]
             Pf = transform_points(self.T_flange_tcp.astype(np.float32), P)
             P = P[~inside_primitives(Pf, prims, FilterParams().margin / 2)]
         return P.astype(np.float64)
@@ -201,7 +213,7 @@ class InHandTracker:
         o3d = self._o3d
         reg = o3d.pipelines.registration
         return reg.registration_icp(
-            scene, self.model, self.params.icp_distance, T_object_tcp_init,
+            scene, self.model_icp, self.params.icp_distance, T_object_tcp_init,
             reg.TransformationEstimationPointToPlane(),
             reg.ICPConvergenceCriteria(max_iteration=self.params.icp_iterations))
 
