@@ -30,6 +30,9 @@ class HoleEstimatorParams:
     ransac_iterations: int = param(200, unit="1", doc="RANSAC plane hypotheses", ge=1)
     max_plane_tilt_deg: float = param(30.0, unit="deg", doc="max angle of the plane normal from the target's z",
                                       gt=0, le=90)
+    hull: str = param("raster", unit="", doc="concave hull: 'raster' (alpha-closed raster, candidate regions traced "
+                      "by the alpha shape) or 'delaunay' (alpha shape of all points, slower)",
+                      choices=("raster", "delaunay"))
     refine_circle: bool = param(True, unit="", doc="refine the centre by a robust circle fit")
     fuse: bool = param(True, unit="", doc="publish the fusion of the views since the target was set")
     gate_chi2: float = param(16.27, unit="1", doc="fusion outlier gate (Mahalanobis^2)", gt=0)
@@ -51,7 +54,7 @@ class HoleEstimatorLogic(Logic):
                                       hole_clearance=max(0.0, (m.hole_diameter - tr.sample_diameter) / 2),
                                       plane_distance=p.plane_distance, ransac_iterations=p.ransac_iterations,
                                       max_plane_tilt=math.radians(p.max_plane_tilt_deg),
-                                      refine_circle=p.refine_circle, seed=p.seed)
+                                      refine_circle=p.refine_circle, hull=p.hull, seed=p.seed)
         self.fusion = HoleFusion(FusionParams(gate_chi2=p.gate_chi2))
         self.frames = FramePairer()
         self.filter = GripperFilter(self.cell)

@@ -4,9 +4,10 @@
 * `gripper_filter`: the distance-limit filter that removes the gripper, fingers and held sample from a camera
   cloud (`GripperFilter(cell).mask(points_optical, opening, T_tcp_object=None)`).
 * `hole`: Algorithm 1 step by step (`transform_cloud`, `crop_cube`, `segment_plane`, `project_inliers`,
-  `concave_hull`, `object_projected_area`, `area_ratio`, `select_candidate`), the circle refinement
-  (`fit_circle`, `HoleEstimator.refine_centre`), `HoleEstimator(object_points).estimate(...) -> HoleResult`,
-  and `HoleFusion` over successive views.
+  `concave_hull` and its fast path `raster_regions` + `traced_contour`, `object_projected_area`, `area_ratio`,
+  `select_candidate`), the circle refinement (`fit_circle`, `HoleEstimator.refine_centre`),
+  `HoleEstimator(object_points).estimate(...) -> HoleResult`, and `HoleFusion` over successive views;
+  `box_precut` (a cheap superset cut of a cloud to a box of another frame, before transforming it).
 * `tracker`: `InHandTracker(cell, model_points, model_normals).update(points_optical, opening) -> TrackResult`
   (FPFH + RANSAC, then point-to-plane ICP; pose in tcp), `cylinder_model`.
 * `occupancy`: `OccupancyMap` (sparse voxels merged over views; centres for the planners).

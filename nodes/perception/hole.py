@@ -10,7 +10,9 @@ Algorithm 1 (HoleEstimate(P_base, T_base_target, l, alpha, P_obj, rho)), one fun
 5. `segment_plane`: RANSAC plane (Open3D ``segment_plane``), inliers and model (a, b, c, d);
 6. `project_inliers`: inliers onto the plane, with 2-D coordinates in a plane basis;
 7. `concave_hull`: an alpha shape of the projected points, every closed contour it bounds, the outer boundary
-   and the inner contours the holes make;
+   and the inner contours the holes make (by default found on an alpha-closed occupancy raster,
+   `raster_regions`, and only the regions whose area may pass rho traced exactly by the alpha shape of the
+   points around them, `traced_contour`: the same contours at a fraction of the cost);
 8-14. `area_ratio` of each contour against `object_projected_area` (the grasped object's model projected along
    the plane normal); of the contours with ratio > rho the one whose centroid is nearest the target (and nearer
    than l) is the hole (`select_candidate`).
@@ -490,7 +492,9 @@ class HoleResult:
 
     found: a candidate replaced the demonstrated target. T_base_hole: the estimate (the demonstrated target when
     not found): origin at the hole centre on the plane, +z the plane normal, +x the target's x projected.
-    reason: "" when found, else EMPTY_CROP | NO_PLANE | NO_CONTOUR. candidates: every contour considered.
+    reason: "" when found, else EMPTY_CROP | NO_PLANE | NO_CONTOUR. candidates: every contour considered
+    (with hull "raster", the regions too far from the object's area to be traced come last, with their raster
+    area, never accepted).
     n_crop, n_inliers: point counts. plane: the plane in the target frame (or None). chosen: index into
     candidates or -1. centre_source: "circle" or "centroid". circle_radius, circle_rms [m] (nan if not fitted).
     n_edge: edge points of the chosen contour. covariance: 3x3 position covariance [m^2] in base (a view model:
