@@ -268,3 +268,16 @@ def test_plane_from_a_ransac_subset_is_the_full_plane(near):
     assert math.degrees(math.acos(min(1.0, float(sub.normal @ plane.normal)))) < 0.05
     assert abs(sub.d - plane.d) < 5e-5
     assert abs(len(sub.inliers) - len(plane.inliers)) <= 0.01 * len(plane.inliers)
+
+
+def test_box_precut_keeps_every_point_of_the_box_and_drops_most_others():
+    rng = np.random.default_rng(2)
+    P = rng.uniform(-0.2, 0.2, (50000, 3)).astype(np.float32)
+    P[:5] = np.nan
+    T = make_T(rot_x(0.7) @ H.plane_basis([0.3, -0.2, 1.0]), (0.1, -0.05, 0.2))  # box frame -> points frame
+    lo, hi = np.array([-0.04, -0.03, -0.02]), np.array([0.04, 0.03, 0.05])
+    m = H.box_precut(P, T, lo, hi)
+    Q = H.transform_points(inv_T(T), P)
+    inside = np.all((Q >= lo) & (Q <= hi), axis=1)
+    assert inside.sum() > 50 and np.all(m[inside])  # a superset of the box
+    assert not m[:5].any() and m.sum() < 0.1 * len(P)
