@@ -24,8 +24,7 @@ class TrackerNodeParams:
     fitness_min: float = param(0.6, unit="1", doc="below this ICP fitness: re-initialise globally", gt=0, le=1)
     rmse_max: float = param(0.0015, unit="m", doc="above this ICP inlier RMSE: re-initialise globally", gt=0)
     voxel: float = param(0.002, unit="m", doc="voxel size for the FPFH features", gt=0)
-    icp_voxel: float = param(0.0015, unit="m", doc="ICP aligns to the model down-sampled to this voxel (0: all of it)",
-                             ge=0)
+    icp_stride: int = param(2, unit="1", doc="ICP aligns to every n-th point of the model (1: all of it)", ge=1)
     model_spacing: float = param(0.001, unit="m", doc="point spacing of the cylinder model", gt=0)
     seed: int = param(0, unit="1", doc="Open3D RANSAC seed", ge=0)
 
@@ -45,7 +44,7 @@ class TrackerLogic(Logic):
         h = float(c.sample_heights[c.sample_body_names.index(name)])
         mp, mn = cylinder_model(c.params.tray.sample_diameter / 2, h, p.model_spacing)
         tp = TrackerParams(icp_distance=p.icp_distance, fitness_min=p.fitness_min, rmse_max=p.rmse_max,
-                           voxel=p.voxel, icp_voxel=p.icp_voxel, object_height=h, seed=p.seed,
+                           voxel=p.voxel, icp_stride=p.icp_stride, object_height=h, seed=p.seed,
                            **({} if self.focal_px is None else {"focal_px": self.focal_px}))
         return InHandTracker(c, mp, mn, tp)
 

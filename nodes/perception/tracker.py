@@ -39,10 +39,11 @@ class TrackerParams:
         ransac_confidence: its convergence criteria [1]; edge_length_check: similarity of correspondence edge
         lengths for the pre-rejection [1]. global_attempts: global registrations tried per initialisation, each
         with the next seed, until one passes the acceptance tests [1].
-    icp_distance: ICP correspondence distance [m]; icp_iterations [1]. icp_voxel: ICP aligns to the model
-        down-sampled to this voxel size [m] (0: the full model): Open3D builds a KD-tree of the ICP target on
-        every call, and the model's exact normals keep point-to-plane as accurate on the sparser points (the
-        tangent-plane error on the cylinder is about voxel^2 / (8 radius), 0.02 mm at 1.5 mm).
+    icp_distance: ICP correspondence distance [m]; icp_iterations [1]. icp_stride: ICP aligns to every
+        icp_stride-th point of the model [1] (1: all of it): Open3D builds a KD-tree of the ICP target on every
+        call; the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
+        side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
+        deg p95 on `bench_track` seed 0).
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
@@ -69,7 +70,7 @@ class TrackerParams:
     global_attempts: int = 5
     icp_distance: float = 0.003
     icp_iterations: int = 30
-    icp_voxel: float = 0.0015
+    icp_stride: int = 2
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
@@ -145,7 +146,7 @@ class InHandTracker:
         self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
         self.model_down = self.model.voxel_down_sample(params.voxel)
-        self.model_icp = self.model.voxel_down_sample(params.icp_voxel) if params.icp_voxel > 0 else self.model
+        self.model_icp = self.model.select_by_index(np.arange(0, len(P), max(1, int(params.icp_stride))))
         self.model_fpfh = self._fpfh(self.model_down)
         self.T_tcp_object: np.ndarray | None = None
         self._seed = int(params.seed)
