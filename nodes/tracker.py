@@ -24,7 +24,7 @@ class TrackerNodeParams:
     fitness_min: float = param(0.6, unit="1", doc="below this ICP fitness: re-initialise globally", gt=0, le=1)
     rmse_max: float = param(0.0015, unit="m", doc="above this ICP inlier RMSE: re-initialise globally", gt=0)
     voxel: float = param(0.002, unit="m", doc="voxel size for the FPFH features", gt=0)
-    icp_stride: int = param(2, unit="1", doc="ICP aligns to every n-th point of the model (1: all of it)", ge=1)
+    icp_stride: int = param(1, unit="1", doc="ICP aligns to every n-th point of the model (1: all of it)", ge=1)
     model_spacing: float = param(0.001, unit="m", doc="point spacing of the cylinder model", gt=0)
     seed: int = param(0, unit="1", doc="Open3D RANSAC seed", ge=0)
 

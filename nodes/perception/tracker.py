@@ -43,7 +43,9 @@ class TrackerParams:
         icp_stride-th point of the model [1] (1: all of it): Open3D builds a KD-tree of the ICP target on every
         call; the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
         side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
-        deg p95 on `bench_track` seed 0).
+        deg p95 on `bench_track` seed 0). 2 makes an ICP frame about 25 % cheaper at the same accuracy on that
+        bench, but widens ICP's basin enough that it, not a global registration, recovers the 8 mm / 20 deg
+        wrong start of the tests (with a larger RMSE, 0.59 against 0.38 mm): 1 keeps the tracker's behaviour.
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
@@ -70,7 +72,7 @@ class TrackerParams:
     global_attempts: int = 5
     icp_distance: float = 0.003
     icp_iterations: int = 30
-    icp_stride: int = 2
+    icp_stride: int = 1
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
