@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nodes.perception.gripper_filter import FilterParams, gripper_primitives, inside_primitives
-from nodes.perception.hole import transform_points
+from nodes.perception.hole import box_precut, transform_points
 from sim.cell import Cell
 from sim.kinematics import inv_T
 
@@ -39,7 +39,13 @@ class TrackerParams:
         ransac_confidence: its convergence criteria [1]; edge_length_check: similarity of correspondence edge
         lengths for the pre-rejection [1]. global_attempts: global registrations tried per initialisation, each
         with the next seed, until one passes the acceptance tests [1].
-    icp_distance: ICP correspondence distance [m]; icp_iterations [1].
+    icp_distance: ICP correspondence distance [m]; icp_iterations [1]. icp_stride: ICP aligns to every
+        icp_stride-th point of the model [1] (1: all of it): Open3D builds a KD-tree of the ICP target on every
+        call; the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
+        side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
+        deg p95 on `bench_track` seed 0). 2 makes an ICP frame about 25 % cheaper at the same accuracy on that
+        bench, but widens ICP's basin enough that it, not a global registration, recovers the 8 mm / 20 deg
+        wrong start of the tests (with a larger RMSE, 0.59 against 0.38 mm): 1 keeps the tracker's behaviour.
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
@@ -56,7 +62,7 @@ class TrackerParams:
         edge's depth and viewing angle, with the focal length focal_px [px]: 216.5 at 424x240, 433 at 848x480).
     """
 
-    voxel: float = 0.0015
+    voxel: float = 0.002
     normal_radius: float = 0.004
     feature_radius: float = 0.008
     ransac_distance: float = 0.002
@@ -66,6 +72,7 @@ class TrackerParams:
     global_attempts: int = 5
     icp_distance: float = 0.003
     icp_iterations: int = 30
+    icp_stride: int = 1
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
@@ -132,6 +139,7 @@ class InHandTracker:
         self.params = params
         self.cell = cell
         self.T_tcp_optical = inv_T(cell.T_flange_tcp) @ cell.T_flange_optical
+        self.T_optical_tcp = inv_T(self.T_tcp_optical)
         self.T_flange_tcp = np.asarray(cell.T_flange_tcp, float)
         P = np.asarray(model_points, float)
         N = np.asarray(model_normals, float)
@@ -140,9 +148,11 @@ class InHandTracker:
         self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
         self.model_down = self.model.voxel_down_sample(params.voxel)
+        self.model_icp = self.model.select_by_index(np.arange(0, len(P), max(1, int(params.icp_stride))))
         self.model_fpfh = self._fpfh(self.model_down)
         self.T_tcp_object: np.ndarray | None = None
         self._seed = int(params.seed)
+        self._prims = None
 
     # -- pieces ----------------------------------------------------------------------------------------------
     def _fpfh(self, pc):
@@ -154,11 +164,16 @@ class InHandTracker:
         """The observed points (K, 3) of the held object in the tcp frame: the cloud in tcp, cropped to the region
         around the tool axis, finger and pad points removed."""
         p = self.params
-        P = transform_points(self.T_tcp_optical.astype(np.float32), np.asarray(points_optical, np.float32))
+        P = np.asarray(points_optical, np.float32)
+        r = p.roi_radius
+        P = P[box_precut(P, self.T_optical_tcp, (-r, -r, p.roi_z[0]), (r, r, p.roi_z[1]))]
+        P = transform_points(self.T_tcp_optical.astype(np.float32), P)
         roi = (np.hypot(P[:, 0], P[:, 1]) <= p.roi_radius) & (P[:, 2] >= p.roi_z[0]) & (P[:, 2] <= p.roi_z[1])
         P = P[roi]
         if len(P):
-            prims = gripper_primitives(self.cell, opening, params=FilterParams(held=False))
+            if self._prims is None or self._prims[0] != opening:  # the fingers' primitives, per opening
+                self._prims = (opening, gripper_primitives(self.cell, opening, params=FilterParams(held=False)))
+            prims = self._prims[1]
             Pf = transform_points(self.T_flange_tcp.astype(np.float32), P)
             P = P[~inside_primitives(Pf, prims, FilterParams().margin / 2)]
         return P.astype(np.float64)
@@ -201,7 +216,7 @@ class InHandTracker:
         o3d = self._o3d
         reg = o3d.pipelines.registration
         return reg.registration_icp(
-            scene, self.model, self.params.icp_distance, T_object_tcp_init,
+            scene, self.model_icp, self.params.icp_distance, T_object_tcp_init,
             reg.TransformationEstimationPointToPlane(),
             reg.ICPConvergenceCriteria(max_iteration=self.params.icp_iterations))
 
