@@ -341,14 +341,69 @@ class ObjectPose:
     tracking: bool = False
 
 
-@message("pbd.TaskState", 1)
+TASK_COMMANDS = ("teach", "optimise", "execute", "run", "abort", "status", "reset")
+
+
+@message("pbd.TaskCommand", 1)
+class TaskCommand:
+    """A command to the master's state machine.
+
+    ``command``: teach | optimise | execute | run | abort | status | reset. ``method`` (teach): kinesthetic |
+    teleoperation | pendant. ``skill`` (run): the skill file to load ("" = the skill in hand). ``cycles`` (run,
+    execute): how many polishing cycles, >= 1. ``auto`` (teach): go on to execute once the skill is ready.
+    ``id``: the sender's tag, echoed in ``TaskState.command_id``; ``reason``: why (abort), for the record."""
+
+    header: Header = _h()
+    command: str = "status"
+    method: str = ""
+    skill: str = ""
+    cycles: int = 1
+    auto: bool = False
+    id: str = ""
+    reason: str = ""
+
+    def __validate__(self):
+        if self.command not in TASK_COMMANDS:
+            return f"command must be one of {TASK_COMMANDS}, got {self.command!r}"
+        if self.cycles < 1:
+            return f"cycles must be >= 1, got {self.cycles}"
+
+
+@message("pbd.TaskState", 2)
 class TaskState:
-    """The master's state machine: ``state`` name, ``detail`` text, progress 0..1."""
+    """The master's state machine, published on every transition (and on a status command).
+
+    ``state``: idle | teach | segment | optimise | ready | execute | observe_hole | replan | align | verify |
+    release | done | failed. ``previous``: the state it left. ``phase``: the user-facing phase (teaching,
+    optimising, executing, verifying, finished, idle) for progress lines. ``reason``: why the transition happened
+    (on failed: what failed). ``detail``: free text; ``progress`` 0..1 within the run. ``cycle`` / ``cycles``:
+    the polishing cycle (1-based) of a run. ``command_id``: the id of the command that started the run.
+    v2 (from v1: state, detail, progress): previous, phase, reason, cycle, cycles, command_id."""
 
     header: Header = _h()
     state: str = ""
+    previous: str = ""
+    phase: str = ""
+    reason: str = ""
     detail: str = ""
     progress: float = 0.0
+    cycle: int = 0
+    cycles: int = 0
+    command_id: str = ""
+
+
+@message("pbd.Enable", 1)
+class Enable:
+    """Switch a node's work on or off (the master runs the camera and perception only in the phases that need
+    them). ``node``: the instance name it is meant for (a node ignores the others); ``enabled``; ``mode``: what
+    to do when on (e.g. the teaching method for the demonstration nodes, "" = the node's default);
+    ``reason``: why, for the record."""
+
+    header: Header = _h()
+    node: str = ""
+    enabled: bool = False
+    mode: str = ""
+    reason: str = ""
 
 
 @message("pbd.Scalar", 1)

@@ -1,0 +1,746 @@
+"""The master's state machine (paper IV, "PbD Master"): teaching, optimisation, execution with local replanning,
+the "Z" alignment and verification, and the supervision that keeps the robot safe. Pure logic: no bus, no wall
+clock; time is the sim time of the messages it is given (ns).
+
+States (``TaskState.state``) and what moves them::
+
+    idle --teach(method)--> teach --demonstration--> segment --segments--> optimise --trajectory--> ready
+    ready --execute / run(cycles)--> execute          (optimised path sent, gripper events timed, camera +
+                                                        hole estimator on; tracker on once grasped)
+    execute --fresh hole estimate found--> observe_hole --fresh in-hand pose--> replan (goal corrected by the
+                                                        grasp offset, sent to the local replanner)
+    replan --spliced tail accepted--> execute --tail done--> align (Z in the estimated hole plane, tracker on)
+    align --sample within the hole's edges--> verify --confirmed--> release --gripper open--> done
+    done --cycles left--> execute (next cycle: the disk turned to a new angle, path back to the start)
+    any --abort / a failure--> failed                 (robot stopped in place, with the reason)
+    ready | done | failed --optimise--> optimise;  --teach--> teach;  done | failed --reset--> ready or idle
+
+Failures that stop the robot (``Stop`` with the reason, then ``failed``): a required input goes stale (its node
+died or its sensor stopped: ``stale(source)`` from the runtime, or no message within its timeout in sim time), a
+plan or replan fails or times out, the robot refuses a command or stops by itself (unexpected contact), the
+grasp does not hold, no hole estimate in time (the master does not guess the hole), the sample not in the hole.
+
+Sources the master supervises: ``robot`` (joint_states, status), ``camera`` (a camera heartbeat such as
+camera_info), ``hole`` (hole estimates), ``tracker`` (in-hand object poses); which are required depends on the
+state (``_required``). Outputs are ``(output, message)`` pairs: ``task_state``, ``stop``, ``trajectory``,
+``gripper``, ``enable``, ``cycle``, and the adapters ``plan_request`` / ``replan_request``
+(:mod:`nodes.master.interfaces`) and ``skill`` (a :class:`nodes.master.skill.Skill` to save).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from pbd.contract import header, param, to_ns
+from schemas import (Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory, ObjectPose,
+                     PoseStamped, RobotStatus, Scalar, Stop, TaskCommand, TaskState)
+from sim.kinematics import inv_T
+
+from .interfaces import (DemoView, PlanRequest, PlanResult, ReplanRequest, ReplanResult, pose_matrix)
+from .skill import Skill
+from .zmotion import ZMotionSpec, approach_pose, check_insertion, z_motion
+
+STATES = ("idle", "teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
+          "release", "done", "failed")
+PHASE = {"idle": "idle", "teach": "teaching", "segment": "optimising", "optimise": "optimising", "ready": "idle",
+         "execute": "executing", "observe_hole": "executing", "replan": "executing", "align": "verifying",
+         "verify": "verifying", "release": "verifying", "done": "finished", "failed": "finished"}
+METHODS = ("kinesthetic", "teleoperation", "pendant")
+SOURCES = ("robot", "camera", "hole", "tracker")
+_MOVING = ("execute", "observe_hole", "replan", "align", "verify", "release")
+
+
+@dataclasses.dataclass(frozen=True)
+class MasterParams:
+    # supervision (sim time)
+    robot_timeout_s: float = param(0.5, unit="s", doc="joint_states older than this (sim time) while the robot is "
+                                                      "needed: robot stale", gt=0)
+    camera_timeout_s: float = param(1.0, unit="s", doc="camera heartbeat timeout while the camera is on", gt=0)
+    hole_timeout_s: float = param(1.5, unit="s", doc="hole estimate timeout while the hole estimator is on", gt=0)
+    tracker_timeout_s: float = param(1.0, unit="s", doc="in-hand pose timeout while the tracker is on", gt=0)
+    startup_grace_s: float = param(1.0, unit="s", doc="time a node switched on gets before its first message is "
+                                                      "due", ge=0)
+    plan_timeout_s: float = param(60.0, unit="s", doc="sim time a segment/optimise/move request may take", gt=0)
+    replan_timeout_s: float = param(0.5, unit="s", doc="sim time a local replan may take", gt=0)
+    teach_timeout_s: float = param(900.0, unit="s", doc="sim time a demonstration may take", gt=0)
+    # execution
+    start_lead_s: float = param(0.05, unit="s", doc="a trajectory starts this long after it is sent (sim time)",
+                                ge=0)
+    settle_speed: float = param(0.02, unit="rad/s", doc="joint speed below which a finished trajectory is at rest",
+                                gt=0)
+    grasp_timeout_s: float = param(2.0, unit="s", doc="after the close event the gripper must report a grasp "
+                                                      "within this", gt=0)
+    hole_max_age_s: float = param(0.5, unit="s", doc="a hole estimate older than this is not used", gt=0)
+    hole_deadline_s: float = param(0.5, unit="s", doc="no found hole estimate by this long before the path ends: "
+                                                      "stop (never guess the hole)", ge=0)
+    tracker_max_age_s: float = param(0.3, unit="s", doc="an in-hand pose older than this is not used", gt=0)
+    tracker_min_fitness: float = param(0.5, unit="1", doc="ICP fitness below which a pose is not used", ge=0, le=1)
+    # Z motion (hole frame)
+    z_amplitude: float = param(0.003, unit="m", doc="half-width of the Z search", gt=0)
+    z_approach_height: float = param(0.01, unit="m", doc="sample bottom above the hole plane where the Z starts "
+                                                         "(the replanner's goal)", gt=0)
+    z_press_depth: float = param(0.004, unit="m", doc="commanded depth below the hole plane during the search "
+                                                      "(light downward compliance)", ge=0)
+    z_descent_s: float = param(1.0, unit="s", doc="descent at the hole centre", gt=0)
+    z_pattern_s: float = param(4.0, unit="s", doc="duration of the Z strokes", gt=0)
+    z_rate_hz: float = param(25.0, unit="Hz", doc="knots per second of the Z trajectory", gt=0)
+    z_max_speed: float = param(0.05, unit="m/s", doc="peak TCP speed allowed in the Z", gt=0)
+    # verification
+    hole_radius: float = param(0.0151, unit="m", doc="hole radius (object model of the disk)", gt=0)
+    sample_radius: float = param(0.01475, unit="m", doc="sample radius (object model)", gt=0)
+    sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre)",
+                                 gt=0)
+    lateral_margin: float = param(0.0005, unit="m", doc="tracker accuracy added to the hole clearance", ge=0)
+    min_insert_depth: float = param(0.002, unit="m", doc="sample bottom at least this far below the hole plane "
+                                                       "(less than z_press_depth: the gripper takes it no deeper)",
+                                    ge=0)
+    verify_samples: int = param(2, unit="1", doc="consecutive fresh in-hand poses inside the hole to confirm",
+                                ge=1)
+    verify_timeout_s: float = param(2.0, unit="s", doc="after the Z ends, time to confirm the insertion", gt=0)
+    release_opening: float = param(0.036, unit="m", doc="gripper opening at which the release is done", gt=0)
+    release_timeout_s: float = param(3.0, unit="s", doc="time the release may take", gt=0)
+    # nodes switched by the master
+    camera_node: str = param("depth_camera", doc="instance name of the depth camera (Enable.node)")
+    hole_node: str = param("hole_estimator", doc="instance name of the hole estimator")
+    tracker_node: str = param("tracker", doc="instance name of the in-hand tracker")
+    demo_node: str = param("demonstration", doc="instance name of the node that records demonstrations")
+
+    def __post_init__(self):
+        if self.min_insert_depth >= self.z_press_depth:
+            raise ValueError(f"min_insert_depth {self.min_insert_depth} m must be less than z_press_depth "
+                             f"{self.z_press_depth} m (the Z takes the sample no deeper)")
+        if self.hole_radius <= self.sample_radius:
+            raise ValueError(f"hole_radius {self.hole_radius} m must exceed sample_radius {self.sample_radius} m")
+
+    @property
+    def zspec(self) -> ZMotionSpec:
+        return ZMotionSpec(amplitude=self.z_amplitude, approach_height=self.z_approach_height,
+                           press_depth=self.z_press_depth, descent_s=self.z_descent_s, pattern_s=self.z_pattern_s,
+                           rate_hz=self.z_rate_hz, max_speed=self.z_max_speed)
+
+
+IK = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""``ik(T_base_tcp (k, 4, 4), q_seed (n,)) -> (k, n)`` joint positions, each seeded by the previous; raises
+ValueError naming the pose it could not reach."""
+
+
+def kinematics_ik(kin, pos_tol: float = 1e-4, rot_tol: float = 1e-3) -> IK:
+    """An :data:`IK` over ``sim.kinematics.Kinematics`` (damped least squares, seeded pose by pose)."""
+    def ik(T_targets: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+        out, q = [], np.asarray(q_seed, float)
+        for i, T in enumerate(T_targets):
+            r = kin.ik(T, q, pos_tol=pos_tol, rot_tol=rot_tol)
+            if not r.success:
+                raise ValueError(f"IK failed at pose {i} of {len(T_targets)}: position error "
+                                 f"{r.position_error * 1e3:.2f} mm, rotation error {r.rotation_error:.4f} rad")
+            q = r.q
+            out.append(q)
+        return np.array(out)
+    return ik
+
+
+@dataclasses.dataclass
+class _Run:
+    """What one execution (one cycle) keeps."""
+
+    traj: JointTrajectory | None = None  # what the robot runs now (absolute start_ns)
+    traj_end_ns: int = 0
+    close_at_ns: int = 0
+    close_sent: bool = False
+    grasped: bool = False
+    spliced: bool = False
+    t_observ_ns: int = 0
+    T_base_hole: np.ndarray | None = None
+    T_tcp_obj: np.ndarray | None = None
+    R_hole_obj: np.ndarray | None = None
+    z_end_ns: int = 0
+    inside_count: int = 0
+    release_ns: int = 0
+    replan_ms: float = 0.0
+    returning: bool = False  # on the free path back to the start (cycles after the first)
+    checks: list = dataclasses.field(default_factory=list)
+
+
+class TaskMachine:
+    """See the module docstring. Feed it with the ``on_*`` methods; each returns a list of ``(output, message)``.
+
+    ``ik``: Cartesian -> joint conversion for the Z motion (:func:`kinematics_ik`); without it the align step
+    fails with a clear reason. ``skill``: a skill in hand (e.g. loaded from a file): the machine starts in
+    ``ready``. ``history`` lists every transition ``(stamp_ns, state, reason)``; ``results`` one dict per
+    executed cycle (success, reason, cycle_s, replan_ms, lateral_m, depth_m)."""
+
+    def __init__(self, params: MasterParams = MasterParams(), ik: IK | None = None, skill: Skill | None = None,
+                 name: str = "skill"):
+        self.p = params
+        self.ik = ik
+        self.state = "idle"
+        self.reason = ""
+        self.skill: Skill | None = skill
+        self.skill_name = name
+        self.now_ns = 0
+        self.q = None
+        self.qd = None
+        self.joint_names: list[str] = []
+        self.method = ""
+        self.cycle = 0
+        self.cycles = 0
+        self.command_id = ""
+        self.auto = False
+        self.demo: DemoView | None = None
+        self.segments = []
+        self.run = _Run()
+        self.history: list[tuple[int, str, str]] = []
+        self.results: list[dict] = []
+        self._out: list = []
+        self._entered_ns = 0
+        self._cycle_start_ns = 0
+        self._req_seq = 0
+        self._pending: tuple[str, str, int] | None = None  # (request_id, kind, deadline_ns)
+        self._enabled = {"demo": False, "camera": False, "hole": False, "tracker": False}
+        self._last: dict[str, int | None] = {s: None for s in SOURCES}
+        self._needed_since: dict[str, int | None] = {s: None for s in SOURCES}
+        self._stale: set[str] = set()
+        self._status: RobotStatus | None = None
+        self._own_stop = ""
+        self._awaiting: dict[str, int] = {}  # robot command kind -> commands_rejected when it was sent
+        self._ee: deque = deque(maxlen=64)  # (stamp_ns, T_base_tcp)
+        self._hole: HoleEstimate | None = None
+        self._obj: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, T_tcp_obj, T_base_obj)
+        self._gripper: GripperState | None = None
+        if skill is not None:
+            self.state = "ready"
+
+    # ================================================================ inputs
+    def _begin(self, stamp_ns: int | None = None) -> None:
+        self._out = []
+        if stamp_ns is not None and stamp_ns > self.now_ns:
+            self.now_ns = int(stamp_ns)
+
+    def on_command(self, cmd: TaskCommand) -> list:
+        self._begin(cmd.header.stamp_ns)
+        c = cmd.command
+        idle = self.state in ("idle", "ready", "done", "failed")
+        if c == "status":
+            self._say(self.reason or "status requested")
+        elif c == "abort":
+            if idle:
+                self._say(f"abort ignored: nothing running ({self.state})")
+            else:
+                self._fail(f"aborted by command{': ' + cmd.reason if cmd.reason else ''}")
+        elif not idle:
+            self._say(f"command {c!r} refused: busy in {self.state} (abort first)")
+        elif c == "reset":
+            self.run = _Run()
+            self._go("ready" if self.skill is not None else "idle", "reset by command")
+        elif c == "teach":
+            if cmd.method not in METHODS:
+                self._say(f"teach refused: method must be one of {METHODS}, got {cmd.method!r}")
+            else:
+                self.command_id, self.method, self.auto, self.cycles = cmd.id, cmd.method, cmd.auto, cmd.cycles
+                self.demo, self.segments = None, []
+                self._go("teach", f"teaching by {cmd.method}")
+                self._enable("demo", True, cmd.method, "teaching")
+        elif c == "optimise":
+            if self.demo is None and self.skill is None:
+                self._say("optimise refused: no demonstration (teach first)")
+            else:
+                if self.demo is None:
+                    self.demo, self.segments = self.skill.demonstration, list(self.skill.segments)
+                self.command_id, self.auto = cmd.id, False
+                self._start_optimise("re-optimising the demonstration")
+        elif c in ("execute", "run"):
+            if self.skill is None:
+                self._say(f"{c} refused: no skill (teach, or run with a skill file)")
+            else:
+                self.command_id, self.cycles, self.cycle = cmd.id, cmd.cycles, 0
+                self._start_cycle(f"{c}: {cmd.cycles} cycle(s)")
+        return self._out
+
+    def on_demonstration(self, demo: DemoView) -> list:
+        self._begin(demo.stamp_ns)
+        if self.state != "teach":
+            self._say(f"demonstration ignored: not teaching ({self.state})")
+            return self._out
+        problems = demo.problems()
+        if demo.method != self.method:
+            problems.append(f"method {demo.method!r} is not the one asked for ({self.method!r})")
+        if problems:
+            self._fail("demonstration unusable: " + "; ".join(problems))
+            return self._out
+        self.demo = demo
+        self._enable("demo", False, "", "demonstration received")
+        self._go("segment", f"demonstration of {len(demo.times)} samples, taught in {demo.teach_time_s:.2f} s")
+        self._request("segment", demonstration=demo)
+        return self._out
+
+    def on_plan_result(self, res: PlanResult) -> list:
+        self._begin()
+        if self._pending is None or res.request_id != self._pending[0] or self._pending[1] == "replan":
+            self._say(f"plan result {res.request_id!r} ignored: not the one awaited")
+            return self._out
+        kind = self._pending[1]
+        self._pending = None
+        if not res.success:
+            self._fail(f"{kind} failed: {res.reason or 'no reason given'}")
+        elif kind == "segment":
+            if not res.segments:
+                self._fail("segment failed: the planner returned no segments")
+            else:
+                self.segments = list(res.segments)
+                n_f = sum(s.functional for s in self.segments)
+                self._start_optimise(f"{len(self.segments)} segments, {n_f} functional")
+        elif kind == "optimise":
+            self._optimised(res)
+        elif kind == "move":
+            if self._send_motion(res.trajectory, "path back to the start"):
+                self._say(f"cycle {self.cycle + 1}/{self.cycles}: returning to the start", transition=False)
+        return self._out
+
+    def on_replan_result(self, res: ReplanResult) -> list:
+        self._begin()
+        if self.state != "replan" or self._pending is None or res.request_id != self._pending[0]:
+            self._say(f"replan result {res.request_id!r} ignored: not the one awaited")
+            return self._out
+        self._pending = None
+        if not res.success or res.trajectory is None:
+            self._fail(f"local replanning failed: {res.reason or 'no trajectory'}")
+            return self._out
+        self.run.replan_ms = res.plan_s * 1e3
+        if self._send_motion(res.trajectory, "spliced tail"):
+            self.run.spliced = True
+            self._go("execute", f"spliced tail to the hole ({res.plan_s * 1e3:.1f} ms to plan)")
+        return self._out
+
+    def on_joint_states(self, js: JointState) -> list:
+        self._begin(js.header.stamp_ns)
+        self._heard("robot", js.header.stamp_ns)
+        self.q, self.qd = np.asarray(js.position, float), np.asarray(js.velocity, float)
+        self.joint_names = list(js.name)
+        self._step()
+        return self._out
+
+    def on_ee_pose(self, msg: PoseStamped) -> list:
+        self._begin(msg.header.stamp_ns)
+        self._ee.append((msg.header.stamp_ns, msg.pose.matrix()))
+        return self._out
+
+    def on_gripper_state(self, msg: GripperState) -> list:
+        self._begin(msg.header.stamp_ns)
+        self._gripper = msg
+        self._step()
+        return self._out
+
+    def on_status(self, st: RobotStatus) -> list:
+        self._begin(st.header.stamp_ns)
+        prev, self._status = self._status, st
+        self._heard("robot", st.header.stamp_ns)
+        kind = st.last_command
+        if kind in self._awaiting:
+            rejected_before = self._awaiting.pop(kind)
+            if not st.accepted and st.commands_rejected > rejected_before:
+                self._fail(f"robot refused the {kind} command: {st.detail}")
+                return self._out
+        new_stop = prev is not None and st.stopped and (not prev.stopped or st.reason != prev.reason)
+        if new_stop and not (self._own_stop and st.reason == self._own_stop) \
+                and (self.state in _MOVING or self.state == "teach"):
+            self._fail(f"robot stopped by itself: {st.reason or 'no reason given'}")
+        return self._out
+
+    def on_camera(self, stamp_ns: int) -> list:
+        """A camera heartbeat (e.g. camera_info) stamped ``stamp_ns``."""
+        self._begin(stamp_ns)
+        self._heard("camera", stamp_ns)
+        return self._out
+
+    def on_hole(self, msg: HoleEstimate) -> list:
+        self._begin(msg.header.stamp_ns)
+        self._heard("hole", msg.header.stamp_ns)
+        if self._enabled["hole"]:
+            self._hole = msg
+        self._step()
+        return self._out
+
+    def on_object_pose(self, msg: ObjectPose) -> list:
+        self._begin(msg.header.stamp_ns)
+        self._heard("tracker", msg.header.stamp_ns)
+        if msg.tracking and msg.fitness >= self.p.tracker_min_fitness:
+            T = msg.pose.matrix()
+            T_base_tcp = self._ee_at(msg.header.stamp_ns)
+            if T_base_tcp is not None:
+                if (msg.header.frame_id or "tcp") == "base":
+                    self._obj = (msg.header.stamp_ns, inv_T(T_base_tcp) @ T, T)
+                else:  # in the gripper (TCP) frame
+                    self._obj = (msg.header.stamp_ns, T, T_base_tcp @ T)
+        self._step()
+        return self._out
+
+    def on_stale(self, source: str) -> list:
+        """The runtime saw no message of ``source`` (one of :data:`SOURCES`) within its input timeout: its node
+        died or its sensor stopped. Fails (robot stopped) if the current state needs it."""
+        self._begin()
+        self._stale.add(source)
+        self._supervise()
+        return self._out
+
+    def on_tick(self, stamp_ns: int) -> list:
+        """Advance to sim time ``stamp_ns`` (a clock message) and check deadlines."""
+        self._begin(stamp_ns)
+        self._step()
+        return self._out
+
+    # ================================================================ the step
+    def _step(self) -> None:
+        if self._supervise():
+            return
+        s, now, r, p = self.state, self.now_ns, self.run, self.p
+        if self._pending is not None and now > self._pending[2]:
+            rid, kind, _ = self._pending
+            self._pending = None
+            self._fail(f"{kind} request {rid} timed out: no answer within "
+                       f"{p.replan_timeout_s if kind == 'replan' else p.plan_timeout_s:g} s (planner dead?)")
+            return
+        if s == "teach" and now - self._entered_ns > to_ns(p.teach_timeout_s):
+            self._fail(f"no demonstration within {p.teach_timeout_s:g} s")
+        elif s == "execute" and r.returning:
+            if self._at_rest_after(r.traj_end_ns):  # back at the start: the disk turns to a new angle
+                self._emit("cycle", Scalar(header=header(now), value=0.0, unit="random"))
+                self._start_cycle(f"cycle {self.cycle + 1}/{self.cycles}: disk turned to a new angle")
+        elif s in ("execute", "observe_hole", "replan") and not self._grasp_step():
+            pass
+        elif s == "execute":
+            if r.spliced:
+                if self._at_rest_after(r.traj_end_ns):
+                    self._start_align()
+            elif r.grasped and self._fresh_hole() is not None:
+                r.t_observ_ns = self._hole.header.stamp_ns
+                self._go("observe_hole", f"hole found ({self._hole.message or 'estimate'})")
+                self._observe()
+            elif r.traj_end_ns and now > r.traj_end_ns - to_ns(p.hole_deadline_s):
+                why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
+                       "no fresh hole estimate")
+                self._fail(f"{why} before the insertion: not guessing the hole")
+        elif s == "observe_hole":
+            self._observe()
+        elif s == "align":
+            if self._inside_now():
+                self._own_stop = "master: sample inside the hole, Z motion stopped"
+                self._emit("stop", Stop(header=header(now), reason=self._own_stop))
+                r.z_end_ns = now
+                self._go("verify", "sample detected within the hole's edges during the Z")
+                if r.inside_count >= p.verify_samples:
+                    self._release()
+            elif self._at_rest_after(r.z_end_ns):
+                self._go("verify", "Z motion done")
+        elif s == "verify":
+            if self._inside_now() and r.inside_count >= p.verify_samples:
+                self._release()
+            elif r.checks and not r.checks[-1].inside and r.checks[-1].stamp_ns > r.z_end_ns:
+                self._fail(f"insertion not verified: {r.checks[-1].text}")
+            elif now > max(r.z_end_ns, self._entered_ns) + to_ns(p.verify_timeout_s):
+                last = r.checks[-1].text if r.checks else "no in-hand pose"
+                self._fail(f"insertion not verified within {p.verify_timeout_s:g} s: {last}")
+        elif s == "release":
+            g = self._gripper
+            if g is not None and g.opening >= p.release_opening and g.header.stamp_ns >= r.release_ns:
+                self._cycle_done()
+            elif now > r.release_ns + to_ns(p.release_timeout_s):
+                self._fail("gripper did not open to release the sample")
+
+    def _grasp_step(self) -> bool:
+        """Close the gripper at the demonstrated grasp, confirm it holds; False if that failed."""
+        r, now = self.run, self.now_ns
+        if not r.close_sent and r.close_at_ns and now >= r.close_at_ns:
+            r.close_sent = True
+            self._awaiting["gripper"] = self._rejected()
+            self._emit("gripper", GripperCommand(header=header(now), action="close"))
+            self._say("grasp: closing the gripper", transition=False)
+        elif r.close_sent and not r.grasped:
+            g = self._gripper
+            if g is not None and g.grasped and g.header.stamp_ns >= r.close_at_ns:
+                r.grasped = True
+                self._enable("tracker", True, "", "sample grasped: tracking it in hand")
+                self._say(f"grasped {g.object or 'the sample'}", transition=False)
+            elif now > r.close_at_ns + to_ns(self.p.grasp_timeout_s):
+                self._fail("grasp failed: the gripper reports no object held")
+                return False
+        return True
+
+    def _observe(self) -> None:
+        hole = self._fresh_hole()
+        if hole is None:
+            self._fail("hole estimate went stale while observing: not guessing the hole")
+            return
+        obj = self._fresh_obj()
+        if obj is not None:  # else wait for the tracker (supervision fails it if it goes stale)
+            self._request_replan(hole, obj)
+
+    # ================================================================ supervision
+    def _required(self) -> set[str]:
+        s, r, req = self.state, self.run, set()
+        if s in _MOVING or s == "teach":
+            req.add("robot")
+        if s in ("execute", "observe_hole", "replan") and not (r.spliced or r.returning):
+            req |= {"camera", "hole"}
+        if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.grasped):
+            req |= {"camera", "tracker"}
+        return req
+
+    def _timeout_ns(self, src: str) -> int:
+        return to_ns({"robot": self.p.robot_timeout_s, "camera": self.p.camera_timeout_s,
+                      "hole": self.p.hole_timeout_s, "tracker": self.p.tracker_timeout_s}[src])
+
+    def _supervise(self) -> bool:
+        """Fail (True) if a source the state needs is stale: reported by the runtime, or silent (sim time)."""
+        req = self._required()
+        for src in SOURCES:
+            if src not in req:
+                self._needed_since[src] = None
+                continue
+            if src in self._stale:
+                self._fail(f"{src} stale: its node stopped publishing (died?)")
+                return True
+            if self._needed_since[src] is None:
+                self._needed_since[src] = self.now_ns
+            grace = 0 if src == "robot" else to_ns(self.p.startup_grace_s)
+            last = self._last[src]
+            ref = self._needed_since[src] + grace
+            if last is not None and (src == "robot" or last > ref):
+                ref = last
+            if self.now_ns - ref > self._timeout_ns(src):
+                age = f"{(self.now_ns - last) * 1e-9:.2f} s ago" if last is not None else "never"
+                self._fail(f"{src} stale: last message {age} (timeout {self._timeout_ns(src) * 1e-9:g} s)")
+                return True
+        return False
+
+    def _heard(self, src: str, stamp_ns: int) -> None:
+        self._last[src] = max(self._last[src] or 0, int(stamp_ns))
+        self._stale.discard(src)
+
+    # ================================================================ phases
+    def _start_optimise(self, why: str) -> None:
+        self._go("optimise", why)
+        self._request("optimise", demonstration=self.demo, segments=self.segments)
+
+    def _optimised(self, res: PlanResult) -> None:
+        tr, d = res.trajectory, self.demo
+        if tr is None or len(tr.times) < 2:
+            self._fail("optimise failed: the planner returned no trajectory")
+            return
+        try:
+            self.skill = Skill(
+                name=self.skill_name, method=d.method, demonstration=d, segments=list(self.segments),
+                joint_names=list(tr.joint_names), times=np.asarray(tr.times, float),
+                positions=np.asarray(tr.positions, float), events=list(res.events or d.gripper_events),
+                T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target, teach_time_s=d.teach_time_s,
+                demo_tcp_length=res.demo_tcp_length, tcp_length=res.tcp_length,
+                planning_time_s=res.planning_time_s,
+                params={"master": dataclasses.asdict(self.p), "planner": dict(res.params)})
+        except ValueError as e:
+            self._fail(f"optimise result unusable: {e}")
+            return
+        self._emit("skill", self.skill)
+        self._go("ready", f"skill ready: TCP path {res.demo_tcp_length:.3f} m demonstrated, "
+                          f"{res.tcp_length:.3f} m optimised")
+        if self.auto:
+            self.cycle = 0
+            self._start_cycle(f"auto: executing {self.cycles} cycle(s)")
+
+    def _start_cycle(self, why: str) -> None:
+        """Send the optimised path up to the release (the local replanner splices its tail to the observed hole),
+        time the grasp, switch the camera and the hole estimator on."""
+        sk = self.skill
+        if self.q is None:
+            self._fail("no joint state from the robot: cannot start")
+            return
+        self.cycle += 1
+        self.run = _Run()
+        self._hole, self._obj = None, None
+        self._cycle_start_ns = self.now_ns
+        k = max(2, int(np.searchsorted(sk.times, sk.t_open, side="right")))
+        start = self.now_ns + to_ns(self.p.start_lead_s)
+        tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(sk.joint_names), start_ns=start,
+                             times=sk.times[:k].copy(), positions=sk.positions[:k].copy())
+        self._go("execute", why)
+        if self._send_motion(tr, "optimised path"):
+            self.run.close_at_ns = start + to_ns(sk.t_close)
+            self._enable("camera", True, "", "observing the hole")
+            self._enable("hole", True, "", "observing the hole")
+
+    def _request_replan(self, hole: HoleEstimate, obj) -> None:
+        r, sk = self.run, self.skill
+        T_base_hole, T_tcp_obj = hole.pose.matrix(), obj[1]
+        # object orientation relative to the hole: as demonstrated (relative to the taught hole when known, else
+        # the demonstrated orientation in base kept)
+        R_ref = sk.T_base_hole_taught[:3, :3] if sk.T_base_hole_taught is not None else T_base_hole[:3, :3]
+        r.R_hole_obj = R_ref.T @ sk.T_base_target[:3, :3]
+        r.T_base_hole, r.T_tcp_obj = T_base_hole, T_tcp_obj
+        goal = approach_pose(self.p.zspec, T_base_hole, r.R_hole_obj, T_tcp_obj, self.p.sample_height)
+        self._go("replan", f"goal above the hole, corrected by the in-hand pose (object "
+                           f"{np.linalg.norm(T_tcp_obj[:3, 3]) * 1e3:.1f} mm from the TCP)")
+        rid = self._next_id("replan")
+        self._pending = (rid, "replan", self.now_ns + to_ns(self.p.replan_timeout_s))
+        self._emit("replan_request", ReplanRequest(request_id=rid, stamp_ns=self.now_ns, t_observ_ns=r.t_observ_ns,
+                                                   running=r.traj, T_base_tcp_goal=goal, T_base_hole=T_base_hole))
+
+    def _start_align(self) -> None:
+        r, p = self.run, self.p
+        self._enable("hole", False, "", "hole fixed for the Z motion")
+        try:
+            if self.ik is None:
+                raise ValueError("no inverse kinematics given to the master")
+            zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, p.sample_height)
+            q = self.ik(zm.T_base_tcp, self.q)
+        except ValueError as e:
+            self._fail(f"Z motion: {e}")
+            return
+        times = np.r_[0.0, zm.times + 1.0 / p.z_rate_hz]  # from where the robot stands to the Z's first pose
+        tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(self.joint_names),
+                             start_ns=self.now_ns + to_ns(p.start_lead_s), times=times,
+                             positions=np.vstack([self.q, q]))
+        self._go("align", f"Z motion in the hole plane: +-{p.z_amplitude * 1e3:.1f} mm over {times[-1]:.2f} s")
+        if self._send_motion(tr, "Z motion"):
+            r.z_end_ns = r.traj_end_ns
+
+    def _release(self) -> None:
+        r = self.run
+        r.release_ns = self.now_ns
+        self._go("release", f"insertion verified: {r.checks[-1].text}")
+        self._awaiting["gripper"] = self._rejected()
+        self._emit("gripper", GripperCommand(header=header(self.now_ns), action="open"))
+        self._enable("tracker", False, "", "released")
+        self._enable("camera", False, "", "released")
+
+    def _cycle_done(self) -> None:
+        r = self.run
+        c = r.checks[-1]
+        self.results.append({"cycle": self.cycle, "success": True, "reason": c.text,
+                             "cycle_s": (self.now_ns - self._cycle_start_ns) * 1e-9, "replan_ms": r.replan_ms,
+                             "lateral_m": c.lateral, "depth_m": c.depth})
+        self._go("done", f"cycle {self.cycle}/{self.cycles}: sample inserted and released")
+        if self.cycle < self.cycles:  # a free path back to the start, then the disk turns to a new angle
+            self.run = _Run(returning=True)
+            self._go("execute", f"cycle {self.cycle + 1}/{self.cycles}: planning the path back to the start")
+            self._request("move", q_start=self.q.copy(), q_goal=self.skill.positions[0].copy())
+
+    # ================================================================ helpers
+    def _emit(self, output: str, msg) -> None:
+        self._out.append((output, msg))
+
+    def _go(self, state: str, reason: str) -> None:
+        assert state in STATES, state
+        prev, self.state, self.reason = self.state, state, reason
+        self._entered_ns = self.now_ns
+        self.history.append((self.now_ns, state, reason))
+        self._emit("task_state", self._state_msg(reason, previous=prev))
+
+    def _say(self, reason: str, transition: bool = True) -> None:
+        """Publish the current state again (a status, a refused command, progress within a state)."""
+        self._emit("task_state", self._state_msg(reason, detail="" if transition else "progress"))
+
+    def _state_msg(self, reason: str, previous: str | None = None, detail: str = "") -> TaskState:
+        s = self.state
+        return TaskState(header=header(self.now_ns), state=s, previous=s if previous is None else previous,
+                         phase=PHASE[s], reason=reason, detail=detail, progress=PROGRESS[s], cycle=self.cycle,
+                         cycles=self.cycles, command_id=self.command_id)
+
+    def _fail(self, reason: str) -> None:
+        """Stop the robot in place (when it may be moving), switch perception off, go to ``failed``."""
+        was = self.state
+        if was == "failed":
+            return
+        if was in _MOVING or was == "teach":
+            self._own_stop = f"master: {reason}"
+            self._emit("stop", Stop(header=header(self.now_ns), reason=self._own_stop))
+            if was in _MOVING:
+                self.results.append({"cycle": self.cycle, "success": False, "reason": reason,
+                                     "cycle_s": (self.now_ns - self._cycle_start_ns) * 1e-9,
+                                     "replan_ms": self.run.replan_ms})
+        self._pending = None
+        for src, on in list(self._enabled.items()):
+            if on:
+                self._enable(src, False, "", "failed")
+        self._go("failed", f"{reason} (in {was})")
+
+    def _enable(self, src: str, on: bool, mode: str, reason: str) -> None:
+        node = {"demo": self.p.demo_node, "camera": self.p.camera_node, "hole": self.p.hole_node,
+                "tracker": self.p.tracker_node}[src]
+        self._enabled[src] = on
+        self._emit("enable", Enable(header=header(self.now_ns), node=node, enabled=on, mode=mode, reason=reason))
+
+    def _next_id(self, kind: str) -> str:
+        self._req_seq += 1
+        return f"{kind}-{self._req_seq}"
+
+    def _request(self, kind: str, **kw) -> None:
+        rid = self._next_id(kind)
+        self._pending = (rid, kind, self.now_ns + to_ns(self.p.plan_timeout_s))
+        self._emit("plan_request", PlanRequest(request_id=rid, kind=kind, stamp_ns=self.now_ns, **kw))
+
+    def _rejected(self) -> int:
+        return self._status.commands_rejected if self._status is not None else 0
+
+    def _send_motion(self, tr: JointTrajectory | None, what: str) -> bool:
+        """Send ``tr`` to the robot (``start_ns`` absolute; 0 = now); False (and failed) if there is none."""
+        if tr is None or len(tr.times) < 2:
+            self._fail(f"{what}: no trajectory to send")
+            return False
+        start = tr.start_ns or self.now_ns
+        t = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(tr.joint_names), start_ns=start,
+                            times=np.asarray(tr.times, float), positions=np.asarray(tr.positions, float),
+                            velocities=tr.velocities)
+        self.run.traj, self.run.traj_end_ns = t, start + to_ns(float(t.times[-1]))
+        self._awaiting["trajectory"] = self._rejected()
+        self._own_stop = ""
+        self._emit("trajectory", t)
+        return True
+
+    def _at_rest_after(self, end_ns: int) -> bool:
+        return bool(end_ns and self.now_ns >= end_ns and self.qd is not None
+                    and np.max(np.abs(self.qd)) < self.p.settle_speed)
+
+    def _fresh_hole(self) -> HoleEstimate | None:
+        h = self._hole
+        if h is None or not h.found or self.now_ns - h.header.stamp_ns > to_ns(self.p.hole_max_age_s):
+            return None
+        return h
+
+    def _fresh_obj(self):
+        o = self._obj
+        if o is None or self.now_ns - o[0] > to_ns(self.p.tracker_max_age_s):
+            return None
+        return o
+
+    def _ee_at(self, stamp_ns: int) -> np.ndarray | None:
+        if not self._ee:
+            return None
+        st = np.fromiter((s for s, _ in self._ee), np.int64, len(self._ee))
+        return self._ee[int(np.argmin(np.abs(st - stamp_ns)))][1]
+
+    def _inside_now(self) -> bool:
+        """Check the newest fresh in-hand pose against the hole (once per pose); counts consecutive insides."""
+        r, o = self.run, self._fresh_obj()
+        if o is None or r.T_base_hole is None or (r.checks and r.checks[-1].stamp_ns >= o[0]):
+            return False
+        c = check_insertion(o[2], r.T_base_hole, self.p.hole_radius, self.p.sample_radius, self.p.sample_height,
+                            self.p.lateral_margin, self.p.min_insert_depth)
+        r.checks.append(_Check(o[0], c.inside, c.lateral, c.depth, c.text))
+        r.inside_count = r.inside_count + 1 if c.inside else 0
+        return c.inside
+
+
+PROGRESS = {"idle": 0.0, "teach": 0.1, "segment": 0.2, "optimise": 0.3, "ready": 0.4, "execute": 0.5,
+            "observe_hole": 0.6, "replan": 0.7, "align": 0.8, "verify": 0.9, "release": 0.95, "done": 1.0,
+            "failed": 1.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Check:
+    stamp_ns: int
+    inside: bool
+    lateral: float
+    depth: float
+    text: str

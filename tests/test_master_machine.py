@@ -1,0 +1,187 @@
+"""The master's state machine against scripted fakes (tests/master_world.py): a full run, and every failure path
+stops the robot with the reason in task_state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nodes.master.machine import PHASE, STATES, MasterParams, TaskMachine
+from tests.master_world import World, point_ik
+
+FULL = ["teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "execute", "align",
+        "verify", "release", "done"]
+
+
+def machine(**kw):
+    return TaskMachine(MasterParams(**kw), ik=point_ik)
+
+
+def taught(world: World, auto=False, cycles=1):
+    world.step()
+    world.command("teach", method="kinesthetic", auto=auto, cycles=cycles, id="t1")
+    assert world.m.state == "teach"
+    world.run_until(lambda: False, 0.2)
+    world.deliver_demo()
+    return world
+
+
+def test_full_run_teach_to_done():
+    w = taught(World(machine()), auto=True)
+    assert w.run_until(lambda: w.m.state in ("done", "failed"), 40.0), w.visited()
+    assert w.m.state == "done", w.states[-1].reason
+    assert w.visited() == FULL
+    # every transition published, with its reason, previous state and phase
+    tr = [s for s in w.states if s.previous != s.state]
+    assert [s.state for s in tr] == FULL and all(s.reason for s in tr)
+    assert all(s.phase == PHASE[s.state] and s.command_id == "t1" for s in w.states)
+    assert [h[1] for h in w.m.history] == FULL
+    # the skill was produced once, with the planner's figures
+    assert len(w.skills) == 1 and w.skills[0].tcp_length == pytest.approx(0.81)
+    # the sample really is in the (moved) hole, and it was released there
+    assert w.in_hole  # the fake world: the sample was in the true hole when it was released
+    res = w.m.results[-1]
+    assert res["success"] and res["lateral_m"] < 0.0151 - 0.01475 + 0.0005 and res["depth_m"] > 0.002
+    assert not w.grasped and w.opening > 0.036
+    # the replanner's goal followed the moved hole and the measured grasp, not the demonstration
+    req = next(m for _, n, m in w.outputs if n == "replan_request")
+    goal = req.T_base_tcp_goal[:3, 3]
+    assert np.linalg.norm(goal[:2] - (w.hole[:2] + w.hole_error[:2] - [0.0012, 0.0008])) < 1e-9
+    # camera and perception only on while needed, all off at the end
+    assert not any(w.enabled.values())
+    first_cam = next(t for t, n, on in w.enable_log if n == "depth_camera" and on)
+    assert first_cam >= next(t for t, n, m in w.outputs if n == "trajectory")
+    assert w.stops == ["master: sample inside the hole, Z motion stopped"]
+
+
+def test_run_several_cycles_returns_to_start_and_turns_disk():
+    w = taught(World(machine()), auto=True, cycles=2)
+    # the fake tray hands over a new sample at the same place every cycle
+    assert w.run_until(lambda: len(w.m.results) == 2 or w.m.state == "failed", 80.0)
+    assert [r["success"] for r in w.m.results] == [True, True], w.states[-1].reason
+    assert w.sent.get("cycle") == 1 and w.m.state == "done"
+    assert all(r["cycle_s"] > 0 for r in w.m.results)
+
+
+def test_node_dies_mid_execution_stops_robot_with_reason():
+    w = taught(World(machine(), tracker_dies_at=3.0), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed"
+    last = w.states[-1]
+    assert "tracker stale" in last.reason and last.previous in ("execute", "observe_hole", "replan", "align",
+                                                                 "verify")
+    assert w.stops and "tracker stale" in w.stops[-1] and w.mode == "stopped"
+    # the robot holds after the stop
+    q = w.q.copy()
+    w.run_until(lambda: False, 0.5)
+    assert np.allclose(w.q, q)
+
+
+def test_runtime_stale_hook_stops_robot():
+    w = taught(World(machine()), auto=True)
+    w.run_until(lambda: w.m.state == "execute" and w.m.run.grasped, 20.0)
+    w.route(w.m.on_stale("hole"))
+    assert w.m.state == "failed" and "hole stale" in w.states[-1].reason and w.stops
+
+
+def test_stale_hook_ignored_when_not_needed():
+    w = taught(World(machine()))
+    w.run_until(lambda: w.m.state == "ready", 5.0)
+    w.route(w.m.on_stale("camera"))
+    assert w.m.state == "ready" and not w.stops
+
+
+def test_stale_camera_blocks_hole_step():
+    w = taught(World(machine(), camera_dies_at=0.5), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "camera stale" in w.states[-1].reason
+    assert "replan_request" not in w.sent and "observe_hole" not in w.visited()
+    assert w.stops and w.mode == "stopped"
+
+
+def test_hole_never_found_stops_before_insertion_rather_than_guessing():
+    w = taught(World(machine(), hole_not_found=True), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "not guessing the hole" in w.states[-1].reason
+    assert "replan_request" not in w.sent and w.stops
+    # stopped before the end of the path (the insertion at the demonstrated place never ran)
+    assert w.m.now_ns < w.m.run.traj_end_ns
+
+
+@pytest.mark.parametrize("kind", ["segment", "optimise"])
+def test_plan_failure_fails_safely(kind):
+    w = taught(World(machine(), plan_fails=kind), auto=True)
+    w.run_until(lambda: w.m.state in ("ready", "failed"), 5.0)
+    assert w.m.state == "failed" and f"{kind} failed" in w.states[-1].reason
+    assert "no collision-free path" in w.states[-1].reason
+    assert "trajectory" not in w.sent and w.m.skill is None
+
+
+def test_replan_failure_stops_robot():
+    w = taught(World(machine(), replan_fails=True), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "local replanning failed" in w.states[-1].reason
+    assert w.stops and "local replanning failed" in w.stops[-1] and w.mode == "stopped"
+
+
+def test_silent_planner_times_out():
+    w = taught(World(machine(plan_timeout_s=2.0), planner_silent=True))
+    w.run_until(lambda: w.m.state == "failed", 5.0)
+    assert "timed out" in w.states[-1].reason and "segment" in w.states[-1].reason
+
+
+def test_unexpected_contact_fails_with_robot_reason():
+    w = taught(World(machine(), robot_contact_at=3.0), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed"
+    assert "robot stopped by itself: unexpected contact sample_0 / carrier_disk" in w.states[-1].reason
+
+
+def test_grasp_failure():
+    w = taught(World(machine(), grasp_fails=True), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 20.0)
+    assert w.m.state == "failed" and "grasp failed" in w.states[-1].reason and w.stops
+
+
+def test_abort_and_refused_commands():
+    w = taught(World(machine()), auto=True)
+    w.run_until(lambda: w.m.state == "execute", 5.0)
+    w.command("teach", method="kinesthetic")
+    assert w.m.state == "execute" and "refused: busy" in w.states[-1].reason
+    w.command("abort", reason="operator")
+    assert w.m.state == "failed" and "aborted by command: operator" in w.states[-1].reason and w.stops
+    w.command("reset")
+    assert w.m.state == "ready"
+    w.command("teach", method="glove")
+    assert w.m.state == "ready" and "method must be one of" in w.states[-1].reason
+    w.command("status")
+    assert w.states[-1].state == "ready"
+
+
+def test_execute_needs_a_skill_and_optimise_a_demonstration():
+    w = World(machine())
+    w.step()
+    w.command("execute")
+    assert w.m.state == "idle" and "no skill" in w.states[-1].reason
+    w.command("optimise")
+    assert w.m.state == "idle" and "no demonstration" in w.states[-1].reason
+
+
+def test_bad_demonstration_is_refused():
+    w = World(machine())
+    w.step()
+    w.command("teach", method="teleoperation")
+    w.deliver_demo("kinesthetic")
+    assert w.m.state == "failed" and "method 'kinesthetic' is not the one asked for" in w.states[-1].reason
+
+
+def test_sample_outside_hole_is_not_success():
+    # a hole estimate 4 mm off, a Z too small to find the hole: the sample never drops in
+    w = taught(World(machine(z_amplitude=0.001), hole_error=(0.004, 0.0, 0.0)), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "insertion not verified" in w.states[-1].reason
+    assert w.grasped  # never released
+
+
+def test_states_are_declared():
+    assert set(FULL) | {"idle", "failed"} == set(STATES)
