@@ -91,6 +91,15 @@ def test_stale_hook_ignored_when_not_needed():
     assert w.m.state == "ready" and not w.stops
 
 
+def test_quiet_while_switched_off_is_no_fault():
+    w = taught(World(machine()))
+    w.run_until(lambda: w.m.state == "ready", 5.0)
+    for src in ("camera", "hole", "tracker"):  # the runtime saw them go quiet while the master had them off
+        w.route(w.m.on_stale(src))
+    w.command("execute")
+    assert w.run_until(lambda: w.m.state in ("done", "failed"), 40.0) and w.m.state == "done", w.states[-1].reason
+
+
 def test_stale_camera_blocks_hole_step():
     w = taught(World(machine(), camera_dies_at=0.5), auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)

@@ -66,6 +66,7 @@ class DemoView:
     object: str = ""
     target: str = ""
     stamp_ns: int = 0
+    message: object = None  # the pbd.Demonstration it was read from (passed on to the planner as is)
 
     @classmethod
     def from_message(cls, msg) -> "DemoView":
@@ -77,7 +78,7 @@ class DemoView:
                    T_base_grasp=pose_matrix(msg.grasp_pose), T_base_release=pose_matrix(msg.release_pose),
                    T_base_target=pose_matrix(msg.target_pose), teach_time_s=float(msg.teach_time_s),
                    object_path_length=float(msg.object_path_length), subject=msg.subject, object=msg.object,
-                   target=msg.target, stamp_ns=int(msg.header.stamp_ns))
+                   target=msg.target, stamp_ns=int(msg.header.stamp_ns), message=msg)
 
     def problems(self) -> list[str]:
         """What makes this demonstration unusable for a skill (empty: fine)."""
@@ -171,3 +172,55 @@ class ReplanResult:
     reason: str = ""
     trajectory: JointTrajectory | None = None
     plan_s: float = 0.0
+
+
+# ---------------------------------------------------------------- adapters <-> messages (by field name)
+# The planning branch's messages are not there yet; these map an adapter to a message class with fields of the
+# same names (4x4 transforms <-> pbd.Pose, ``stamp_ns`` -> header, nested views <-> nested messages), so that
+# messages named like the adapters need no further code. Fields the message lacks are dropped, fields the adapter
+# lacks keep the message's default.
+
+import dataclasses as _dc  # noqa: E402
+
+
+def _is_T(v) -> bool:
+    return isinstance(v, np.ndarray) and v.shape == (4, 4)
+
+
+def to_message(obj, cls):
+    """Message ``cls`` from adapter ``obj`` (see above)."""
+    from schemas import Header, Pose
+
+    names = [n for n, _ in cls.__msg_fields__]
+    kw = {}
+    for n in names:
+        if n == "header" and hasattr(obj, "stamp_ns"):
+            kw[n] = Header(stamp_ns=int(obj.stamp_ns), frame_id="base")
+        elif hasattr(obj, n):
+            v = getattr(obj, n)
+            if v is None:
+                continue
+            if _is_T(v):
+                v = Pose.from_matrix(v)
+            elif isinstance(v, DemoView):
+                v = v.message if v.message is not None else v
+            kw[n] = v
+    return cls(**kw)
+
+
+def from_message(msg, cls):
+    """Adapter ``cls`` (a dataclass of this module) from message ``msg`` (see above)."""
+    kw = {}
+    for f in _dc.fields(cls):
+        if not hasattr(msg, f.name):
+            continue
+        v = getattr(msg, f.name)
+        if f.name.startswith("T_") and hasattr(v, "matrix"):
+            v = v.matrix()
+        elif f.name == "segments":
+            v = [SegmentView(s.kind, int(s.start), int(s.end), bool(s.functional), bool(getattr(s, "holding", False)))
+                 for s in v]
+        elif f.name == "events":
+            v = [GripperEventView(float(e.time_s), e.action, float(getattr(e, "opening", 0.0))) for e in v]
+        kw[f.name] = v
+    return cls(**kw)

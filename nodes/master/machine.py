@@ -108,6 +108,10 @@ class MasterParams:
     hole_node: str = param("hole_estimator", doc="instance name of the hole estimator")
     tracker_node: str = param("tracker", doc="instance name of the in-hand tracker")
     demo_node: str = param("demonstration", doc="instance name of the node that records demonstrations")
+    # skill file (the node shell)
+    skill_file: str = param("", doc="skill file: loaded at start when it exists, written when teaching produces a "
+                                    "skill ('' = neither)")
+    skill_name: str = param("peg_in_hole", doc="name given to a taught skill")
 
     def __post_init__(self):
         if self.min_insert_depth >= self.z_press_depth:
@@ -174,13 +178,13 @@ class TaskMachine:
     executed cycle (success, reason, cycle_s, replan_ms, lateral_m, depth_m)."""
 
     def __init__(self, params: MasterParams = MasterParams(), ik: IK | None = None, skill: Skill | None = None,
-                 name: str = "skill"):
+                 name: str | None = None):
         self.p = params
         self.ik = ik
         self.state = "idle"
         self.reason = ""
         self.skill: Skill | None = skill
-        self.skill_name = name
+        self.skill_name = name or params.skill_name
         self.now_ns = 0
         self.q = None
         self.qd = None
@@ -378,6 +382,18 @@ class TaskMachine:
         self._step()
         return self._out
 
+    def on_skill_refused(self, why: str, cmd: TaskCommand) -> list:
+        """A run command whose skill file could not be loaded: say why, change nothing."""
+        self._begin(cmd.header.stamp_ns)
+        self._say(f"{cmd.command} refused: {why}")
+        return self._out
+
+    def on_adapter_missing(self, why: str) -> list:
+        """A request the build cannot send (an interface type missing): fail safely, saying which."""
+        self._begin()
+        self._fail(why)
+        return self._out
+
     def on_stale(self, source: str) -> list:
         """The runtime saw no message of ``source`` (one of :data:`SOURCES`) within its input timeout: its node
         died or its sensor stopped. Fails (robot stopped) if the current state needs it."""
@@ -500,11 +516,13 @@ class TaskMachine:
             if src not in req:
                 self._needed_since[src] = None
                 continue
+            if self._needed_since[src] is None:  # needed from now: a node switched on gets its grace period
+                self._needed_since[src] = self.now_ns
+                if src != "robot":
+                    self._stale.discard(src)  # quiet while switched off is no fault
             if src in self._stale:
                 self._fail(f"{src} stale: its node stopped publishing (died?)")
                 return True
-            if self._needed_since[src] is None:
-                self._needed_since[src] = self.now_ns
             grace = 0 if src == "robot" else to_ns(self.p.startup_grace_s)
             last = self._last[src]
             ref = self._needed_since[src] + grace
