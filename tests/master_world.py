@@ -84,7 +84,7 @@ class World:
 
     ``tracker_dies_at`` / ``camera_dies_at`` / ``hole_dies_at`` (s): that node stops publishing;
     ``robot_contact_at`` (s): the robot stops on an unexpected contact; ``plan_fails``: segment | optimise | move;
-    ``replan_fails``: bool; ``hole_not_found``: the estimator never finds the hole; ``grasp_fails``: bool;
+    ``replan_fails``: bool; ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the estimator never finds the hole; ``grasp_fails``: bool;
     ``planner_silent``: the planner never answers. ``hole_error``: estimate minus truth (m, base)."""
 
     def __init__(self, machine, hole_error=(0.0003, -0.0002, 0.0), grasp_offset=(0.0012, -0.0008, 0.052),
@@ -143,6 +143,12 @@ class World:
                 self.skills.append(msg)
 
     def _trajectory(self, tr: JointTrajectory):
+        if self.fail.get("reject_trajectory_after") is not None and \
+                self.t_ns >= to_ns(self.fail["reject_trajectory_after"]):
+            self.last_cmd = ("trajectory", False, "trajectory: joint j2 velocity 3.4 rad/s over its limit 3.1 rad/s")
+            self.rejected += 1
+            self.status_dirty = True
+            return
         self.last_cmd = ("trajectory", True, "trajectory")
         self.accepted += 1
         self.status_dirty = True

@@ -146,6 +146,22 @@ def test_unexpected_contact_fails_with_robot_reason():
     assert "robot stopped by itself: unexpected contact sample_0 / carrier_disk" in w.states[-1].reason
 
 
+def test_robot_refusing_a_trajectory_fails_with_its_reason():
+    w = taught(World(machine(), reject_trajectory_after=2.41), auto=True)  # the spliced tail is refused
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "robot refused the trajectory command" in w.states[-1].reason
+    assert "velocity 3.4 rad/s" in w.states[-1].reason and w.stops
+
+
+def test_same_inputs_same_decisions():
+    runs = []
+    for _ in range(2):
+        w = taught(World(machine()), auto=True)
+        w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+        runs.append([(t, n, getattr(m, "state", None), getattr(m, "reason", None)) for t, n, m in w.outputs])
+    assert runs[0] == runs[1] and len(runs[0]) > 20
+
+
 def test_grasp_failure():
     w = taught(World(machine(), grasp_fails=True), auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 20.0)

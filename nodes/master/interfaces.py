@@ -152,7 +152,8 @@ class PlanResult:
 class ReplanRequest:
     """To the local replanner: replan the tail of ``running`` (the trajectory executing, absolute ``start_ns``)
     from about ``t_observ_ns`` + its look-ahead to ``T_base_tcp_goal`` (the grasp-corrected TCP pose above the
-    estimated hole ``T_base_hole``)."""
+    estimated hole ``T_base_hole``); ``q_goal_hint`` (rad): the old goal (the running path's end), to seed the
+    IK of the new one (``LocalReplanner.replan``'s ``q_goal_old``)."""
 
     request_id: str
     stamp_ns: int
@@ -160,6 +161,7 @@ class ReplanRequest:
     running: JointTrajectory
     T_base_tcp_goal: np.ndarray
     T_base_hole: np.ndarray
+    q_goal_hint: np.ndarray | None = None
 
 
 @dataclass

@@ -602,7 +602,8 @@ class TaskMachine:
         rid = self._next_id("replan")
         self._pending = (rid, "replan", self.now_ns + to_ns(self.p.replan_timeout_s))
         self._emit("replan_request", ReplanRequest(request_id=rid, stamp_ns=self.now_ns, t_observ_ns=r.t_observ_ns,
-                                                   running=r.traj, T_base_tcp_goal=goal, T_base_hole=T_base_hole))
+                                                   running=r.traj, T_base_tcp_goal=goal, T_base_hole=T_base_hole,
+                                                   q_goal_hint=r.traj.positions[-1].copy()))
 
     def _start_align(self) -> None:
         r, p = self.run, self.p
