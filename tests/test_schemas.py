@@ -26,6 +26,8 @@ def _example(cls):
 
 
 def _value(kind, extra, dims, rng, name):
+    if kind == "str" and name == "command":  # pbd.TaskCommand: one of TASK_COMMANDS
+        return "teach"
     if kind == "opt":
         return _value(*extra, dims, rng, name)
     if kind == "float":
