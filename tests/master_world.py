@@ -84,7 +84,7 @@ class World:
 
     ``tracker_dies_at`` / ``camera_dies_at`` / ``hole_dies_at`` (s): that node stops publishing;
     ``robot_contact_at`` (s): the robot stops on an unexpected contact; ``plan_fails``: segment | optimise | move;
-    ``replan_fails``: bool; ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the estimator never finds the hole; ``grasp_fails``: bool;
+    ``hole_jump_at`` (s) / ``hole_jump`` (m): the hole moves then (the disk settling); ``replan_fails``: bool; ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the estimator never finds the hole; ``grasp_fails``: bool;
     ``planner_silent``: the planner never answers. ``hole_error``: estimate minus truth (m, base)."""
 
     def __init__(self, machine, hole_error=(0.0003, -0.0002, 0.0), grasp_offset=(0.0012, -0.0008, 0.052),
@@ -231,6 +231,10 @@ class World:
             if lateral < HOLE_R + SAMPLE_R and bottom[2] < floor:
                 self.t_tcp_obj[2] -= floor - bottom[2]  # slides in the hand (tool z is down)
             self.in_hole = bool(lateral < HOLE_R - SAMPLE_R and bottom[2] < self.hole[2] - 0.001)
+        at = self.fail.get("hole_jump_at")
+        if at is not None and self.t_ns >= to_ns(at) and not getattr(self, "_jumped", False):
+            self._jumped = True
+            self.hole = self.hole + np.asarray(self.fail["hole_jump"], float)
         at = self.fail.get("robot_contact_at")
         if at is not None and self.t_ns >= to_ns(at) and not self.stopped:
             self._halt("unexpected contact sample_0 / carrier_disk: 41.2 N > 30.0 N")

@@ -54,6 +54,16 @@ def test_full_run_teach_to_done():
     assert w.stops == ["master: sample inside the hole, Z motion stopped"]
 
 
+def test_hole_moving_during_the_tail_is_replanned():
+    w = taught(World(machine(), hole_jump_at=2.6, hole_jump=(0.003, -0.002, 0.0)), auto=True)
+    assert w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "done", w.states[-1].reason
+    reqs = [m for _, n, m in w.outputs if n == "replan_request"]
+    assert len(reqs) == 2 and "moved 3.6 mm" in next(s.reason for s in w.states if "moved" in s.reason)
+    assert np.allclose(reqs[1].T_base_hole[:3, 3], w.hole + w.hole_error, atol=1e-12)  # the new estimate
+    assert w.in_hole
+
+
 def test_run_several_cycles_returns_to_start_and_turns_disk():
     w = taught(World(machine()), auto=True, cycles=2)
     # the fake tray hands over a new sample at the same place every cycle

@@ -10,6 +10,7 @@ States (``TaskState.state``) and what moves them::
     execute --fresh hole estimate found--> observe_hole --fresh in-hand pose--> replan (goal corrected by the
                                                         grasp offset, sent to the local replanner)
     replan --spliced tail accepted--> execute --tail done--> align (Z in the estimated hole plane, tracker on)
+    execute (spliced) --hole estimate moved > replan_threshold--> observe_hole (replan again, max_replans)
     align --sample within the hole's edges--> verify --confirmed--> release --gripper open--> done
     done --cycles left--> execute (next cycle: the disk turned to a new angle, path back to the start)
     any --abort / a failure--> failed                 (robot stopped in place, with the reason)
@@ -77,6 +78,9 @@ class MasterParams:
     hole_max_age_s: float = param(0.5, unit="s", doc="a hole estimate older than this is not used", gt=0)
     hole_deadline_s: float = param(0.5, unit="s", doc="no found hole estimate by this long before the path ends: "
                                                       "stop (never guess the hole)", ge=0)
+    replan_threshold: float = param(0.002, unit="m", doc="replan the tail again when the hole estimate moves more "
+                                                         "than this while approaching it", gt=0)
+    max_replans: int = param(3, unit="1", doc="local replans per cycle at most", ge=1)
     tracker_max_age_s: float = param(0.3, unit="s", doc="an in-hand pose older than this is not used", gt=0)
     tracker_min_fitness: float = param(0.5, unit="1", doc="ICP fitness below which a pose is not used", ge=0, le=1)
     # Z motion (hole frame)
@@ -157,6 +161,7 @@ class _Run:
     close_sent: bool = False
     grasped: bool = False
     spliced: bool = False
+    replans: int = 0
     t_observ_ns: int = 0
     T_base_hole: np.ndarray | None = None
     T_tcp_obj: np.ndarray | None = None
@@ -429,7 +434,14 @@ class TaskMachine:
             pass
         elif s == "execute":
             if r.spliced:
-                if self._at_rest_after(r.traj_end_ns):
+                h, moved = self._fresh_hole(), 0.0
+                if h is not None and r.T_base_hole is not None and h.header.stamp_ns > r.t_observ_ns:
+                    moved = float(np.linalg.norm(h.pose.position - r.T_base_hole[:3, 3]))
+                if moved > p.replan_threshold and r.replans < p.max_replans and now < r.traj_end_ns:
+                    r.t_observ_ns = h.header.stamp_ns
+                    self._go("observe_hole", f"hole estimate moved {moved * 1e3:.1f} mm: replanning the tail")
+                    self._observe()
+                elif self._at_rest_after(r.traj_end_ns):
                     self._start_align()
             elif r.grasped and self._fresh_hole() is not None:
                 r.t_observ_ns = self._hole.header.stamp_ns
@@ -599,6 +611,7 @@ class TaskMachine:
         goal = approach_pose(self.p.zspec, T_base_hole, r.R_hole_obj, T_tcp_obj, self.p.sample_height)
         self._go("replan", f"goal above the hole, corrected by the in-hand pose (object "
                            f"{np.linalg.norm(T_tcp_obj[:3, 3]) * 1e3:.1f} mm from the TCP)")
+        r.replans += 1
         rid = self._next_id("replan")
         self._pending = (rid, "replan", self.now_ns + to_ns(self.p.replan_timeout_s))
         self._emit("replan_request", ReplanRequest(request_id=rid, stamp_ns=self.now_ns, t_observ_ns=r.t_observ_ns,
