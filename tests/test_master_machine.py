@@ -163,6 +163,24 @@ def test_robot_refusing_a_trajectory_fails_with_its_reason():
     assert "velocity 3.4 rad/s" in w.states[-1].reason and w.stops
 
 
+def test_a_repeated_old_ack_does_not_hide_a_refusal():
+    from pbd.contract import header
+    from schemas import RobotStatus
+
+    w = taught(World(machine()))
+    w.run_until(lambda: w.m.state == "ready", 5.0)
+    st = w.m._status
+    w.command("execute")  # trajectory sent; the robot has not answered yet
+    old = RobotStatus(header=header(w.t_ns), mode="hold", last_command="trajectory", accepted=True,
+                      commands_accepted=st.commands_accepted, commands_rejected=st.commands_rejected)
+    assert w.m.on_status(old) == [] and w.m.state == "execute"  # the periodic status of the previous command
+    refusal = RobotStatus(header=header(w.t_ns), mode="hold", last_command="trajectory", accepted=False,
+                          detail="trajectory: start 0.2 rad from the held position",
+                          commands_accepted=st.commands_accepted, commands_rejected=st.commands_rejected + 1)
+    w.route(w.m.on_status(refusal))
+    assert w.m.state == "failed" and "start 0.2 rad from the held position" in w.states[-1].reason
+
+
 def test_same_inputs_same_decisions():
     runs = []
     for _ in range(2):

@@ -215,7 +215,7 @@ class TaskMachine:
         self._stale: set[str] = set()
         self._status: RobotStatus | None = None
         self._own_stop = ""
-        self._awaiting: dict[str, int] = {}  # robot command kind -> commands_rejected when it was sent
+        self._awaiting: dict[str, tuple[int, int]] = {}  # command kind -> the robot's (accepted, rejected) then
         self._ee: deque = deque(maxlen=64)  # (stamp_ns, T_base_tcp)
         self._hole: HoleEstimate | None = None
         self._obj: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, T_tcp_obj, T_base_obj)
@@ -348,11 +348,13 @@ class TaskMachine:
         prev, self._status = self._status, st
         self._heard("robot", st.header.stamp_ns)
         kind = st.last_command
-        if kind in self._awaiting:
-            rejected_before = self._awaiting.pop(kind)
-            if not st.accepted and st.commands_rejected > rejected_before:
-                self._fail(f"robot refused the {kind} command: {st.detail}")
-                return self._out
+        if kind in self._awaiting:  # the answer to our command: the robot's counters moved past their values then
+            acc, rej = self._awaiting[kind]
+            if st.commands_accepted + st.commands_rejected > acc + rej:
+                del self._awaiting[kind]
+                if not st.accepted and st.commands_rejected > rej:
+                    self._fail(f"robot refused the {kind} command: {st.detail}")
+                    return self._out
         new_stop = prev is not None and st.stopped and (not prev.stopped or st.reason != prev.reason)
         if new_stop and not (self._own_stop and st.reason == self._own_stop) \
                 and (self.state in _MOVING or self.state == "teach"):
@@ -405,12 +407,6 @@ class TaskMachine:
         self._begin()
         self._stale.add(source)
         self._supervise()
-        return self._out
-
-    def on_tick(self, stamp_ns: int) -> list:
-        """Advance to sim time ``stamp_ns`` (a clock message) and check deadlines."""
-        self._begin(stamp_ns)
-        self._step()
         return self._out
 
     # ================================================================ the step
@@ -483,7 +479,7 @@ class TaskMachine:
         r, now = self.run, self.now_ns
         if not r.close_sent and r.close_at_ns and now >= r.close_at_ns:
             r.close_sent = True
-            self._awaiting["gripper"] = self._rejected()
+            self._awaiting["gripper"] = self._counts()
             self._emit("gripper", GripperCommand(header=header(now), action="close"))
             self._say("grasp: closing the gripper", transition=False)
         elif r.close_sent and not r.grasped:
@@ -641,7 +637,7 @@ class TaskMachine:
         r = self.run
         r.release_ns = self.now_ns
         self._go("release", f"insertion verified: {r.checks[-1].text}")
-        self._awaiting["gripper"] = self._rejected()
+        self._awaiting["gripper"] = self._counts()
         self._emit("gripper", GripperCommand(header=header(self.now_ns), action="open"))
         self._enable("tracker", False, "", "released")
         self._enable("camera", False, "", "released")
@@ -712,8 +708,9 @@ class TaskMachine:
         self._pending = (rid, kind, self.now_ns + to_ns(self.p.plan_timeout_s))
         self._emit("plan_request", PlanRequest(request_id=rid, kind=kind, stamp_ns=self.now_ns, **kw))
 
-    def _rejected(self) -> int:
-        return self._status.commands_rejected if self._status is not None else 0
+    def _counts(self) -> tuple[int, int]:
+        st = self._status
+        return (st.commands_accepted, st.commands_rejected) if st is not None else (0, 0)
 
     def _send_motion(self, tr: JointTrajectory | None, what: str) -> bool:
         """Send ``tr`` to the robot (``start_ns`` absolute; 0 = now); False (and failed) if there is none."""
@@ -725,7 +722,7 @@ class TaskMachine:
                             times=np.asarray(tr.times, float), positions=np.asarray(tr.positions, float),
                             velocities=tr.velocities)
         self.run.traj, self.run.traj_end_ns = t, start + to_ns(float(t.times[-1]))
-        self._awaiting["trajectory"] = self._rejected()
+        self._awaiting["trajectory"] = self._counts()
         self._own_stop = ""
         self._emit("trajectory", t)
         return True
