@@ -90,3 +90,23 @@ def test_missing_planner_interface_fails_safely(cell):
     logic.handle("command", TaskCommand(header=header(2_000_000), command="teach", method="kinesthetic"))
     out = logic._publish(logic.m.on_demonstration(demonstration()))
     assert out[-1][1].state == "failed" and "no pbd.PlanRequest message type" in out[-1][1].reason
+
+
+def test_adapters_map_to_messages_by_field_name():
+    """The planners' messages are not in this build: the by-name mapping, on types that are."""
+    from types import SimpleNamespace
+
+    from nodes.master.interfaces import PlanResult, from_message, to_message
+    from schemas import HoleEstimate
+
+    T = np.eye(4)
+    T[:3, 3] = [0.5, -0.2, 0.1]
+    obj = SimpleNamespace(stamp_ns=42, found=True, pose=T, message="x", unknown_field=3)
+    msg = to_message(obj, HoleEstimate)
+    assert msg.header.stamp_ns == 42 and msg.found and np.allclose(msg.pose.matrix(), T) and msg.message == "x"
+    seg = SimpleNamespace(kind="reach", start=0, end=9, functional=False, holding=False)
+    ev = SimpleNamespace(time_s=1.5, action="close", opening=0.034)
+    res = from_message(SimpleNamespace(request_id="optimise-2", kind="optimise", success=True, reason="",
+                                       segments=[seg], events=[ev], tcp_length=0.8), PlanResult)
+    assert res.request_id == "optimise-2" and res.segments[0].end == 9 and res.events[0].time_s == 1.5
+    assert res.tcp_length == 0.8 and res.trajectory is None

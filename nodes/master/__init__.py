@@ -24,7 +24,7 @@ from pbd.contract import Input, Logic, NodeSpec, Output, RawSample
 from schemas import (CameraInfo, Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory,
                      ObjectPose, PoseStamped, RobotStatus, Scalar, Stop, TaskCommand, TaskState, registry)
 
-from .interfaces import DemoView, PlanRequest, PlanResult, ReplanRequest, ReplanResult, to_message, from_message
+from .interfaces import DemoView, PlanResult, ReplanResult, from_message, to_message
 from .machine import MasterParams, TaskMachine, kinematics_ik
 from .skill import Skill, SkillError, load, save
 

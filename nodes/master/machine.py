@@ -41,7 +41,7 @@ from schemas import (Enable, GripperCommand, GripperState, HoleEstimate, JointSt
                      PoseStamped, RobotStatus, Scalar, Stop, TaskCommand, TaskState)
 from sim.kinematics import inv_T
 
-from .interfaces import (DemoView, PlanRequest, PlanResult, ReplanRequest, ReplanResult, pose_matrix)
+from .interfaces import DemoView, PlanRequest, PlanResult, ReplanRequest, ReplanResult
 from .skill import Skill
 from .zmotion import ZMotionSpec, approach_pose, check_insertion, z_motion
 
