@@ -114,6 +114,7 @@ class World:
         self.stops: list = []
         self.sent: dict[str, int] = {}
         self.in_hole = False
+        self.released_T = None  # the released sample's pose in base (the tracker keeps following it)
 
     # ------------------------------------------------------------ the master's outputs
     def route(self, out):
@@ -220,7 +221,10 @@ class World:
             if act == "close":
                 self.grasped = not self.fail.get("grasp_fails")
                 self.opening = 0.034 if self.grasped else 0.0
+                self.released_T = None
             else:
+                if self.grasped:
+                    self._drop()
                 self.grasped, self.opening = False, 0.08
         if self.grasped:  # the disk top pushes the held sample up unless it is over the hole
             self.t_tcp_obj = self.t_tcp_nominal.copy()
@@ -230,7 +234,7 @@ class World:
             floor = self.hole[2] - HOLE_Z_DEPTH if lateral < HOLE_R - SAMPLE_R else self.hole[2]
             if lateral < HOLE_R + SAMPLE_R and bottom[2] < floor:
                 self.t_tcp_obj[2] -= floor - bottom[2]  # slides in the hand (tool z is down)
-            self.in_hole = bool(lateral < HOLE_R - SAMPLE_R and bottom[2] < self.hole[2] - 0.001)
+            self.held_in_hole = bool(lateral < HOLE_R - SAMPLE_R and bottom[2] < self.hole[2] - 0.0003)
         at = self.fail.get("hole_jump_at")
         if at is not None and self.t_ns >= to_ns(at) and not getattr(self, "_jumped", False):
             self._jumped = True
@@ -238,6 +242,18 @@ class World:
         at = self.fail.get("robot_contact_at")
         if at is not None and self.t_ns >= to_ns(at) and not self.stopped:
             self._halt("unexpected contact sample_0 / carrier_disk: 41.2 N > 30.0 N")
+
+    def _drop(self):
+        """Released: the sample falls into the hole when its bottom is within the clearance (+0.5 mm: it
+        self-centres, as in the sim) of the true hole axis, else it stays on the disk top (or where it is)."""
+        c = self.q[:3] + R_TOOL @ self.t_tcp_obj
+        bottom = c - [0, 0, SAMPLE_H / 2]
+        lateral = np.hypot(*(bottom[:2] - self.hole[:2]))
+        if lateral < HOLE_R - SAMPLE_R + 0.0005 and bottom[2] < self.hole[2] + 0.002:
+            bottom = np.r_[self.hole[:2], self.hole[2] - HOLE_Z_DEPTH]
+        self.released_T = np.eye(4)
+        self.released_T[:3, 3] = bottom + [0, 0, SAMPLE_H / 2]
+        self.in_hole = bool(bottom[2] < self.hole[2] - 0.003)
 
     def _alive(self, node, t_s):
         at = self.fail.get(f"{node}_dies_at")
@@ -270,12 +286,16 @@ class World:
             found = not self.fail.get("hole_not_found") and self.grasped
             self.route(m.on_hole(HoleEstimate(header=h, found=found, pose=Pose(position=est), inliers=500,
                                               message="fake estimate")))
-        if cam_on and self.enabled.get("tracker") and self._alive("tracker", t_s) and self.grasped and k % 8 == 0:
-            T_tcp_obj = np.eye(4)
-            T_tcp_obj[:3, :3] = R_TOOL.T  # object z up in base
-            T_tcp_obj[:3, 3] = self.t_tcp_obj
-            self.route(m.on_object_pose(ObjectPose(header=header(self.t_ns, "tcp"), object="sample_0",
-                                                   pose=Pose.from_matrix(T_tcp_obj), fitness=0.9, rmse=0.0004,
+        tracking = cam_on and self.enabled.get("tracker") and self._alive("tracker", t_s)
+        if tracking and k % 8 == 0 and (self.grasped or self.released_T is not None):
+            if self.grasped:  # in the gripper frame
+                T, frame = np.eye(4), "tcp"
+                T[:3, :3] = R_TOOL.T  # object z up in base
+                T[:3, 3] = self.t_tcp_obj
+            else:  # released: where it lies, in base
+                T, frame = self.released_T, "base"
+            self.route(m.on_object_pose(ObjectPose(header=header(self.t_ns, frame), object="sample_0",
+                                                   pose=Pose.from_matrix(T), fitness=0.9, rmse=0.0004,
                                                    tracking=True)))
         due = [x for x in self.inbox if x[0] <= self.t_ns]
         self.inbox = [x for x in self.inbox if x[0] > self.t_ns]

@@ -10,7 +10,8 @@ from nodes.master.machine import PHASE, STATES, MasterParams, TaskMachine
 from tests.master_world import World, point_ik
 
 FULL = ["teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "execute", "align",
-        "verify", "release", "done"]
+        "release", "verify", "done"]
+PAPER_ORDER = FULL[:-3] + ["verify", "release", "done"]
 
 
 def machine(**kw):
@@ -39,9 +40,9 @@ def test_full_run_teach_to_done():
     # the skill was produced once, with the planner's figures
     assert len(w.skills) == 1 and w.skills[0].tcp_length == pytest.approx(0.81)
     # the sample really is in the (moved) hole, and it was released there
-    assert w.in_hole  # the fake world: the sample was in the true hole when it was released
+    assert w.in_hole  # the fake world: the released sample lies in the true hole
     res = w.m.results[-1]
-    assert res["success"] and res["lateral_m"] < 0.0151 - 0.01475 + 0.0005 and res["depth_m"] > 0.002
+    assert res["success"] and res["lateral_m"] < 0.0151 - 0.01475 + 0.0005 and res["depth_m"] > 0.003
     assert not w.grasped and w.opening > 0.036
     # the replanner's goal followed the moved hole and the measured grasp, not the demonstration
     req = next(m for _, n, m in w.outputs if n == "replan_request")
@@ -52,6 +53,14 @@ def test_full_run_teach_to_done():
     first_cam = next(t for t, n, on in w.enable_log if n == "depth_camera" and on)
     assert first_cam >= next(t for t, n, m in w.outputs if n == "trajectory")
     assert w.stops == ["master: sample inside the hole, Z motion stopped"]
+
+
+def test_paper_order_verifies_the_held_sample_then_releases():
+    w = taught(World(machine(release_first=False)), auto=True)
+    assert w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "done", w.states[-1].reason
+    assert w.visited() == PAPER_ORDER and w.in_hole
+    assert w.m.results[-1]["depth_m"] > 0.0004  # the held sample, pressed into the hole
 
 
 def test_hole_moving_during_the_tail_is_replanned():
@@ -228,12 +237,16 @@ def test_bad_demonstration_is_refused():
     assert w.m.state == "failed" and "method 'kinesthetic' is not the one asked for" in w.states[-1].reason
 
 
-def test_sample_outside_hole_is_not_success():
+@pytest.mark.parametrize("release_first", [True, False])
+def test_sample_outside_hole_is_not_success(release_first):
     # a hole estimate 4 mm off, a Z too small to find the hole: the sample never drops in
-    w = taught(World(machine(z_amplitude=0.001), hole_error=(0.004, 0.0, 0.0)), auto=True)
+    w = taught(World(machine(z_amplitude=0.001, release_first=release_first), hole_error=(0.004, 0.0, 0.0)),
+               auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
     assert w.m.state == "failed" and "insertion not verified" in w.states[-1].reason
-    assert w.grasped  # never released
+    assert "below the hole plane" in w.states[-1].reason and not w.in_hole
+    assert w.grasped != release_first  # the paper's order never lets go of a sample it did not verify
+    assert not w.m.results[-1]["success"]
 
 
 def test_states_are_declared():

@@ -11,7 +11,9 @@ States (``TaskState.state``) and what moves them::
                                                         grasp offset, sent to the local replanner)
     replan --spliced tail accepted--> execute --tail done--> align (Z in the estimated hole plane, tracker on)
     execute (spliced) --hole estimate moved > replan_threshold--> observe_hole (replan again, max_replans)
-    align --sample within the hole's edges--> verify --confirmed--> release --gripper open--> done
+    align --Z done, or the sample dropped into the hole--> release --gripper open--> verify --the released
+          sample within the hole's edges--> done                 (release_first, the default; see MasterParams)
+    align --the held sample within the hole's edges--> verify --confirmed--> release --open--> done  (paper order)
     done --cycles left--> execute (next cycle: the disk turned to a new angle, path back to the start)
     any --abort / a failure--> failed                 (robot stopped in place, with the reason)
     ready | done | failed --optimise--> optimise;  --teach--> teach;  done | failed --reset--> ready or idle
@@ -87,10 +89,11 @@ class MasterParams:
     z_amplitude: float = param(0.003, unit="m", doc="half-width of the Z search", gt=0)
     z_approach_height: float = param(0.01, unit="m", doc="sample bottom above the hole plane where the Z starts "
                                                          "(the replanner's goal)", gt=0)
-    z_press_depth: float = param(0.004, unit="m", doc="commanded depth below the hole plane during the search "
-                                                      "(light downward compliance)", ge=0)
-    z_descent_s: float = param(1.0, unit="s", doc="descent at the hole centre", gt=0)
-    z_pattern_s: float = param(4.0, unit="s", doc="duration of the Z strokes", gt=0)
+    z_press_depth: float = param(0.0006, unit="m", doc="commanded depth below the hole plane during the search "
+                                                       "(light downward compliance; in the sim, 1.2 mm and more "
+                                                       "trip the 30 N contact stop)", ge=0)
+    z_descent_s: float = param(2.0, unit="s", doc="descent at the hole centre", gt=0)
+    z_pattern_s: float = param(6.0, unit="s", doc="duration of the Z strokes", gt=0)
     z_rate_hz: float = param(25.0, unit="Hz", doc="knots per second of the Z trajectory", gt=0)
     z_max_speed: float = param(0.05, unit="m/s", doc="peak TCP speed allowed in the Z", gt=0)
     # verification
@@ -99,12 +102,18 @@ class MasterParams:
     sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre)",
                                  gt=0)
     lateral_margin: float = param(0.0005, unit="m", doc="tracker accuracy added to the hole clearance", ge=0)
-    min_insert_depth: float = param(0.002, unit="m", doc="sample bottom at least this far below the hole plane "
-                                                       "(less than z_press_depth: the gripper takes it no deeper)",
-                                    ge=0)
-    verify_samples: int = param(2, unit="1", doc="consecutive fresh in-hand poses inside the hole to confirm",
-                                ge=1)
-    verify_timeout_s: float = param(2.0, unit="s", doc="after the Z ends, time to confirm the insertion", gt=0)
+    min_insert_depth: float = param(0.0004, unit="m", doc="a held sample whose bottom is this far below the hole "
+                                                        "plane has dropped into the hole (less than z_press_depth: "
+                                                        "the gripper takes it no deeper)", ge=0)
+    release_first: bool = param(True, doc="release at the end of the Z (or when the sample drops in) and verify "
+                                          "the released sample; False: the paper's order (verify the held sample, "
+                                          "then release). The sim's grip is firm: a held sample does not drop in")
+    released_min_depth: float = param(0.003, unit="m", doc="a released sample's bottom at least this far below the "
+                                                           "hole plane is in the hole", ge=0)
+    release_settle_s: float = param(0.3, unit="s", doc="after the gripper opened, in-hand poses older than this "
+                                                       "are not used to verify (the sample is still falling)", ge=0)
+    verify_samples: int = param(2, unit="1", doc="consecutive fresh object poses inside the hole to confirm", ge=1)
+    verify_timeout_s: float = param(2.0, unit="s", doc="time to confirm the insertion once verifying", gt=0)
     release_opening: float = param(0.036, unit="m", doc="gripper opening at which the release is done", gt=0)
     release_timeout_s: float = param(3.0, unit="s", doc="time the release may take", gt=0)
     # nodes switched by the master
@@ -169,6 +178,9 @@ class _Run:
     z_end_ns: int = 0
     inside_count: int = 0
     release_ns: int = 0
+    released: bool = False  # the gripper opened on the sample
+    verified: bool = False  # the held sample was verified in the hole (paper order)
+    verify_from_ns: int = 0  # object poses stamped before this are not used to verify
     replan_ms: float = 0.0
     returning: bool = False  # on the free path back to the start (cycles after the first)
     checks: list = dataclasses.field(default_factory=list)
@@ -450,29 +462,45 @@ class TaskMachine:
         elif s == "observe_hole":
             self._observe()
         elif s == "align":
-            if self._inside_now():
+            if self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
                 self._own_stop = "master: sample inside the hole, Z motion stopped"
                 self._emit("stop", Stop(header=header(now), reason=self._own_stop))
                 r.z_end_ns = now
-                self._go("verify", "sample detected within the hole's edges during the Z")
-                if r.inside_count >= p.verify_samples:
-                    self._release()
+                if p.release_first:
+                    self._release(f"sample dropped into the hole during the Z: {r.checks[-1].text}")
+                else:
+                    self._go("verify", "sample detected within the hole's edges during the Z")
+                    self._verify()
             elif self._at_rest_after(r.z_end_ns):
-                self._go("verify", "Z motion done")
+                if p.release_first:
+                    self._release("Z motion done")
+                else:
+                    self._go("verify", "Z motion done")
         elif s == "verify":
-            if self._inside_now() and r.inside_count >= p.verify_samples:
-                self._release()
-            elif r.checks and not r.checks[-1].inside and r.checks[-1].stamp_ns > r.z_end_ns:
-                self._fail(f"insertion not verified: {r.checks[-1].text}")
-            elif now > max(r.z_end_ns, self._entered_ns) + to_ns(p.verify_timeout_s):
-                last = r.checks[-1].text if r.checks else "no in-hand pose"
-                self._fail(f"insertion not verified within {p.verify_timeout_s:g} s: {last}")
+            self._verify()
         elif s == "release":
             g = self._gripper
             if g is not None and g.opening >= p.release_opening and g.header.stamp_ns >= r.release_ns:
-                self._cycle_done()
+                if r.verified:
+                    self._cycle_done()
+                else:
+                    r.released, r.verify_from_ns, r.inside_count = True, now + to_ns(p.release_settle_s), 0
+                    self._go("verify", "released: verifying the sample in the hole")
             elif now > r.release_ns + to_ns(p.release_timeout_s):
                 self._fail("gripper did not open to release the sample")
+
+    def _verify(self) -> None:
+        r, p = self.run, self.p
+        if self._inside_now(p.released_min_depth if r.released else p.min_insert_depth) \
+                and r.inside_count >= p.verify_samples:
+            if r.released:
+                self._cycle_done()
+            else:
+                r.verified = True
+                self._release(f"insertion verified: {r.checks[-1].text}")
+        elif self.now_ns > max(self._entered_ns, r.verify_from_ns) + to_ns(p.verify_timeout_s):
+            last = next((c.text for c in reversed(r.checks) if c.stamp_ns >= r.verify_from_ns), "no object pose")
+            self._fail(f"insertion not verified within {p.verify_timeout_s:g} s: {last}")
 
     def _grasp_step(self) -> bool:
         """Close the gripper at the demonstrated grasp, confirm it holds; False if that failed."""
@@ -633,14 +661,12 @@ class TaskMachine:
         if self._send_motion(tr, "Z motion"):
             r.z_end_ns = r.traj_end_ns
 
-    def _release(self) -> None:
+    def _release(self, why: str) -> None:
         r = self.run
         r.release_ns = self.now_ns
-        self._go("release", f"insertion verified: {r.checks[-1].text}")
+        self._go("release", why)
         self._awaiting["gripper"] = self._counts()
         self._emit("gripper", GripperCommand(header=header(self.now_ns), action="open"))
-        self._enable("tracker", False, "", "released")
-        self._enable("camera", False, "", "released")
 
     def _cycle_done(self) -> None:
         r = self.run
@@ -648,6 +674,8 @@ class TaskMachine:
         self.results.append({"cycle": self.cycle, "success": True, "reason": c.text,
                              "cycle_s": (self.now_ns - self._cycle_start_ns) * 1e-9, "replan_ms": r.replan_ms,
                              "lateral_m": c.lateral, "depth_m": c.depth})
+        for src in ("tracker", "camera"):
+            self._enable(src, False, "", "cycle done")
         self._go("done", f"cycle {self.cycle}/{self.cycles}: sample inserted and released")
         if self.cycle < self.cycles:  # a free path back to the start, then the disk turns to a new angle
             self.run = _Run(returning=True)
@@ -749,13 +777,14 @@ class TaskMachine:
         st = np.fromiter((s for s, _ in self._ee), np.int64, len(self._ee))
         return self._ee[int(np.argmin(np.abs(st - stamp_ns)))][1]
 
-    def _inside_now(self) -> bool:
-        """Check the newest fresh in-hand pose against the hole (once per pose); counts consecutive insides."""
-        r, o = self.run, self._fresh_obj()
-        if o is None or r.T_base_hole is None or (r.checks and r.checks[-1].stamp_ns >= o[0]):
+    def _inside_now(self, min_depth: float) -> bool:
+        """Check the newest fresh object pose (not before ``verify_from_ns``) against the hole, once per pose;
+        counts consecutive insides. ``min_depth``: how far below the hole plane the bottom must be [m]."""
+        r, o, p = self.run, self._fresh_obj(), self.p
+        if o is None or r.T_base_hole is None or o[0] < r.verify_from_ns or (r.checks and r.checks[-1].stamp_ns >= o[0]):
             return False
-        c = check_insertion(o[2], r.T_base_hole, self.p.hole_radius, self.p.sample_radius, self.p.sample_height,
-                            self.p.lateral_margin, self.p.min_insert_depth)
+        c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, p.sample_height, p.lateral_margin,
+                            min_depth, search_radius=p.z_amplitude * np.sqrt(2.0))
         r.checks.append(_Check(o[0], c.inside, c.lateral, c.depth, c.text))
         r.inside_count = r.inside_count + 1 if c.inside else 0
         return c.inside

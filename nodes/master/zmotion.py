@@ -35,9 +35,9 @@ class ZMotionSpec:
 
     amplitude: float = 0.003
     approach_height: float = 0.01
-    press_depth: float = 0.004
-    descent_s: float = 1.0
-    pattern_s: float = 4.0
+    press_depth: float = 0.0006
+    descent_s: float = 2.0
+    pattern_s: float = 6.0
     rate_hz: float = 25.0
     max_speed: float = 0.05
 
@@ -136,16 +136,19 @@ class InsertionCheck:
 
 
 def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius: float, sample_radius: float,
-                    sample_height: float, lateral_margin: float = 0.0005, min_depth: float = 0.002) -> InsertionCheck:
+                    sample_height: float, lateral_margin: float = 0.0005, min_depth: float = 0.002,
+                    search_radius: float = 0.0) -> InsertionCheck:
     """Is the sample (object pose ``T_base_obj`` from the tracker) within the edges of the hole ``T_base_hole``?
 
-    Inside when its bottom centre is less than ``hole_radius - sample_radius + lateral_margin`` [m] off the hole
-    axis (the clearance, widened by the tracker's accuracy) and at least ``min_depth`` [m] below the hole plane."""
+    Inside when its bottom centre is at least ``min_depth`` [m] below the hole plane (it cannot be, but in a hole)
+    and less than ``hole_radius - sample_radius + lateral_margin + search_radius`` [m] off the estimated hole axis:
+    the clearance, widened by the tracker's accuracy and by how far the Z search reaches from the estimate (the
+    hole found may lie that far from where it was estimated: the search compensates exactly that error)."""
     T_hole_obj = inv_T(np.asarray(T_base_hole, float)) @ np.asarray(T_base_obj, float)
     b = T_hole_obj[:3, 3] - T_hole_obj[:3, 2] * (sample_height / 2.0)
     lateral = float(np.hypot(b[0], b[1]))
     depth = float(-b[2])
-    tol = float(hole_radius - sample_radius + lateral_margin)
+    tol = float(hole_radius - sample_radius + lateral_margin + search_radius)
     if lateral >= tol:
         return InsertionCheck(False, lateral, depth, tol, f"sample {lateral * 1e3:.2f} mm off the hole axis "
                                                           f"(>= {tol * 1e3:.2f} mm)")
