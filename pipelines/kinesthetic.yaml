@@ -45,10 +45,14 @@ nodes:
       command: operator/command         # pbd demo / pbd run publish pbd.TaskCommand here
     params:
       skill_file: recordings/kinesthetic/skill.json   # written when taught; `pbd run` loads it
-      # Z alignment in the estimated hole plane (m, s): a +-3 mm search, 4 mm light press
+      # Z alignment in the estimated hole plane (m, s): a +-3 mm search with a 0.6 mm light press (1.2 mm and
+      # more trip the sim's 30 N contact stop); then release and verify the released sample (release_first)
       z_amplitude: 0.003
-      z_press_depth: 0.004
-      z_pattern_s: 4.0
+      z_press_depth: 0.0006
+      z_descent_s: 2.0
+      z_pattern_s: 6.0
+      release_first: true
+      released_min_depth: 0.003         # a released sample this far below the disk top is in the hole
       # object model used for the insertion check (m): 29.5 mm samples in 30.2 mm holes
       sample_radius: 0.01475
       hole_radius: 0.0151
