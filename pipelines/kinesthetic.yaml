@@ -86,8 +86,5 @@ nodes:
     restart: on-failure
   rerun:
     type: rerun_mirror
-    params:
-      mode: save
-      scene: "sim.rerun_scene:log_scene"
-      scene_args: '{"cell_seed": 0}'
+    params: {mode: save}     # the cell's meshes (from the cell: section), posed by sim_robot/state
     required: false
