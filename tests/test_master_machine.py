@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nodes.master.machine import PHASE, STATES, MasterParams, TaskMachine
+from nodes.master.machine import PHASE, STATES, MasterParams, TaskMachine, run_summary
 from tests.master_world import World, point_ik
 
 FULL = ["teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "execute", "align",
@@ -80,6 +80,10 @@ def test_run_several_cycles_returns_to_start_and_turns_disk():
     assert [r["success"] for r in w.m.results] == [True, True], w.states[-1].reason
     assert w.sent.get("cycle") == 1 and w.m.state == "done"
     assert all(r["cycle_s"] > 0 for r in w.m.results)
+    s = run_summary(w.m.results)
+    assert (s["cycles"], s["successes"], s["success_rate"], s["failures"]) == (2, 2, 1.0, [])
+    assert s["cycle_s_p50"] == pytest.approx(np.median([r["cycle_s"] for r in w.m.results]))
+    assert s["replan_ms_mean"] == pytest.approx(12.0)
 
 
 def test_node_dies_mid_execution_stops_robot_with_reason():
@@ -247,6 +251,7 @@ def test_sample_outside_hole_is_not_success(release_first):
     assert "below the hole plane" in w.states[-1].reason and not w.in_hole
     assert w.grasped != release_first  # the paper's order never lets go of a sample it did not verify
     assert not w.m.results[-1]["success"]
+    assert run_summary(w.m.results)["failures"] == [w.m.results[-1]["reason"]]
 
 
 def test_states_are_declared():

@@ -802,3 +802,19 @@ class _Check:
     lateral: float
     depth: float
     text: str
+
+
+def run_summary(results: list[dict]) -> dict:
+    """The figures of a run (``pbd run SKILL --cycles N --json``) from :attr:`TaskMachine.results`: cycles,
+    successes, success_rate, cycle_s_p50 / cycle_s_max (s, successful cycles, sim time), replan_ms_mean /
+    replan_ms_p99 (wall time the replanner reported), failures (reasons)."""
+    ok = [r for r in results if r["success"]]
+    cyc = np.array([r["cycle_s"] for r in ok], float)
+    rep = np.array([r["replan_ms"] for r in results if r.get("replan_ms")], float)
+    return {"cycles": len(results), "successes": len(ok),
+            "success_rate": len(ok) / len(results) if results else 0.0,
+            "cycle_s_p50": float(np.median(cyc)) if len(cyc) else None,
+            "cycle_s_max": float(cyc.max()) if len(cyc) else None,
+            "replan_ms_mean": float(rep.mean()) if len(rep) else None,
+            "replan_ms_p99": float(np.percentile(rep, 99)) if len(rep) else None,
+            "failures": [r["reason"] for r in results if not r["success"]]}
