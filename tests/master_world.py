@@ -84,7 +84,9 @@ class World:
 
     ``tracker_dies_at`` / ``camera_dies_at`` / ``hole_dies_at`` (s): that node stops publishing;
     ``robot_contact_at`` (s): the robot stops on an unexpected contact; ``plan_fails``: segment | optimise | move;
-    ``hole_jump_at`` (s) / ``hole_jump`` (m): the hole moves then (the disk settling); ``replan_fails``: bool; ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the estimator never finds the hole; ``grasp_fails``: bool;
+    ``hole_jump_at`` (s) / ``hole_jump`` (m): the hole moves then (the disk settling); ``replan_fails``: bool;
+    ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the
+    estimator never finds the hole; ``grasp_fails``: bool;
     ``planner_silent``: the planner never answers. ``hole_error``: estimate minus truth (m, base)."""
 
     def __init__(self, machine, hole_error=(0.0003, -0.0002, 0.0), grasp_offset=(0.0012, -0.0008, 0.052),

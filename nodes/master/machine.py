@@ -781,7 +781,8 @@ class TaskMachine:
         """Check the newest fresh object pose (not before ``verify_from_ns``) against the hole, once per pose;
         counts consecutive insides. ``min_depth``: how far below the hole plane the bottom must be [m]."""
         r, o, p = self.run, self._fresh_obj(), self.p
-        if o is None or r.T_base_hole is None or o[0] < r.verify_from_ns or (r.checks and r.checks[-1].stamp_ns >= o[0]):
+        if o is None or r.T_base_hole is None or o[0] < r.verify_from_ns or \
+                (r.checks and r.checks[-1].stamp_ns >= o[0]):
             return False
         c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, p.sample_height, p.lateral_margin,
                             min_depth, search_radius=p.z_amplitude * np.sqrt(2.0))

@@ -213,7 +213,8 @@ def from_dict(doc: dict, where: str = "skill") -> Skill:
             T_base_target=_T(dm.get("T_base_target"), w + "demonstration.T_base_target"),
             teach_time_s=_get(dm, "teach_time_s", float, w + "demonstration."),
             object_path_length=_get(dm, "object_path_length_m", float, w + "demonstration."),
-            subject=_get(dm, "subject", str, w + "demonstration."), object=_get(dm, "object", str, w + "demonstration."),
+            subject=_get(dm, "subject", str, w + "demonstration."),
+            object=_get(dm, "object", str, w + "demonstration."),
             target=_get(dm, "target", str, w + "demonstration."),
             stamp_ns=_get(dm, "stamp_ns", int, w + "demonstration."))
         return Skill(

@@ -1,5 +1,6 @@
-# yaml-language-server: $schema=pipeline.schema.json
-# DRAFT (master branch): peg-in-hole by kinesthetic teaching, the whole cell.
+# yaml-language-server: $schema=../pipeline.schema.json
+# DRAFT (master branch): peg-in-hole by kinesthetic teaching, the whole cell. It lives in drafts/ (not checked
+# by tests/test_pipeline.py) until the missing nodes exist; then it moves to pipelines/kinesthetic.yaml.
 #   pbd launch pipelines/kinesthetic.yaml          # then: teach, optimise, execute (pbd demo --method kinesthetic)
 # Status of the nodes named here, on the master branch:
 #   present: sim_robot, depth_camera, master, recorder, rerun_mirror
@@ -14,7 +15,7 @@
 #   `enable: master/enable` (pbd.Enable/1: act only on messages whose node is its own instance name); the
 #   present depth_camera has none yet, so it renders all the time.
 #   Pacing (pacing branch): sim_robot should pace on master, hole_estimator, tracker, local_replanner.
-# `pbd check pipelines/kinesthetic.yaml` today: types, params and input names pass; it reports dangling inputs for
+# `pbd check pipelines/drafts/kinesthetic.yaml` today: types, params and input names pass; it reports dangling inputs for
 # the missing nodes, for `*/gripper` (the checker takes `*` for a node name; the engine supports the wildcard)
 # and for `operator/command` (the CLI publishes commands: the checker needs to know of it).
 name: kinesthetic
