@@ -584,11 +584,14 @@ class TaskMachine:
         if tr is None or len(tr.times) < 2:
             self._fail("optimise failed: the planner returned no trajectory")
             return
+        if not res.events:  # the demonstration's event times do not hold on the re-timed path
+            self._fail("optimise result unusable: no gripper events re-timed onto the optimised trajectory")
+            return
         try:
             self.skill = Skill(
                 name=self.skill_name, method=d.method, demonstration=d, segments=list(self.segments),
                 joint_names=list(tr.joint_names), times=np.asarray(tr.times, float),
-                positions=np.asarray(tr.positions, float), events=list(res.events or d.gripper_events),
+                positions=np.asarray(tr.positions, float), events=list(res.events),
                 T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target, teach_time_s=d.teach_time_s,
                 demo_tcp_length=res.demo_tcp_length, tcp_length=res.tcp_length,
                 planning_time_s=res.planning_time_s,
