@@ -10,7 +10,7 @@ import numpy as np
 import schemas
 from schemas.core import legacy_versions
 
-CHOICES = {"frame": "tool", "action": "position", "direction": "in"}
+CHOICES = {"frame": "tool", "action": "position", "direction": "in", "command": "teach"}
 SIZES = {"start": 6, "goal": 6}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
 
 
