@@ -17,7 +17,8 @@ import logging
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, header, param
-from schemas import CameraInfo, DepthImage, PointCloud, Pose, PoseStamped, SceneState
+from nodes.switch import Switch
+from schemas import CameraInfo, DepthImage, Enable, PointCloud, Pose, PoseStamped, SceneState
 
 log = logging.getLogger("depth_camera")
 
@@ -31,6 +32,8 @@ class DepthCameraParams:
     points_stride: int = param(2, unit="px", doc="point cloud decimation (every n-th pixel per row and column)",
                                ge=1)
     seed: int = param(0, unit="1", doc="noise seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class DepthCameraLogic(Logic):
@@ -44,6 +47,7 @@ class DepthCameraLogic(Logic):
         self.renderer = None  # made on first use, on the thread that renders (OpenGL contexts are per thread)
         self.frame = 0
         self._warned_cell = False
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _renderer(self):
         if self.renderer is None:
@@ -53,7 +57,14 @@ class DepthCameraLogic(Logic):
                                           params=self.cam)
         return self.renderer
 
+    def on_enable(self, msg: Enable):
+        if self.switch.update(msg) and self.switch.on:
+            self.gate = RateGate(self.params.fps)  # render at once when switched on
+        return None
+
     def on_state(self, msg: SceneState):
+        if not self.switch.on:
+            return None
         if msg.cell != self.cell.id:
             if not self._warned_cell:
                 self._warned_cell = True
@@ -96,7 +107,9 @@ class DepthCameraLogic(Logic):
 NODE = NodeSpec(
     name="depth_camera", logic=DepthCameraLogic, params=DepthCameraParams, role="renderer", needs_cell=True,
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0,
-                           doc="the sim's scene state (qpos + body poses), latest wins")},
+                           doc="the sim's scene state (qpos + body poses), latest wins"),
+            "enable": Input(Enable, source="master/enable", policy="all", required=False,
+                            doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)")},
     outputs={
         "depth": Output(DepthImage, express=False, doc="uint16 depth, D435 noise model"),
         "camera_info": Output(CameraInfo, doc="pinhole intrinsics of the mode"),

@@ -17,7 +17,8 @@ import math
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import GripperState, HoleEstimate, PointCloud, PoseStamped
+from nodes.switch import Switch
+from schemas import Enable, GripperState, HoleEstimate, PointCloud, PoseStamped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +37,8 @@ class HoleEstimatorParams:
     retarget_m: float = param(0.001, unit="m", doc="a target moved by more than this restarts the fusion", gt=0)
     object_radius: float = param(0.0, unit="m", doc="grasped object's radius (0: the cell's sample radius)", ge=0)
     seed: int = param(0, unit="1", doc="RANSAC seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class HoleEstimatorLogic(Logic):
@@ -59,6 +62,7 @@ class HoleEstimatorLogic(Logic):
         self.opening = self.cell.params.gripper.opening_range[1]
         self.object = ""
         self._estimators: dict[tuple[float, float], object] = {}
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _estimator(self):
         from nodes.perception.hole import HoleEstimator
@@ -86,11 +90,15 @@ class HoleEstimatorLogic(Logic):
         self.object = msg.object if msg.grasped else ""
         return None
 
+    def on_enable(self, msg: Enable):
+        self.switch.update(msg)
+        return None
+
     def on_points(self, msg: PointCloud):
-        return self._frame(self.frames.add_points(msg))
+        return self._frame(self.frames.add_points(msg)) if self.switch.on else None
 
     def on_pose(self, msg: PoseStamped):
-        return self._frame(self.frames.add_pose(msg))
+        return self._frame(self.frames.add_pose(msg)) if self.switch.on else None
 
     def _frame(self, frame):
         from nodes.perception.convert import hole_estimate_msg
@@ -116,6 +124,8 @@ NODE = NodeSpec(
                         doc="the demonstrated target T_base_target"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
                          doc="opening and held object"),
+        "enable": Input(Enable, source="master/enable", policy="all", required=False,
+                        doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"hole": Output(HoleEstimate, tolerance=1e-6, doc="fused hole pose in base, candidates, reason")},
 )

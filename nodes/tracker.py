@@ -15,7 +15,8 @@ from __future__ import annotations
 import dataclasses
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import CameraInfo, GripperState, ObjectPose, PointCloud
+from nodes.switch import Switch
+from schemas import CameraInfo, Enable, GripperState, ObjectPose, PointCloud
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,6 +27,8 @@ class TrackerNodeParams:
     voxel: float = param(0.0015, unit="m", doc="voxel size for the FPFH features", gt=0)
     model_spacing: float = param(0.001, unit="m", doc="point spacing of the cylinder model", gt=0)
     seed: int = param(0, unit="1", doc="Open3D RANSAC seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class TrackerLogic(Logic):
@@ -35,6 +38,7 @@ class TrackerLogic(Logic):
         self.object = ""
         self.focal_px = None
         self.tracker = None
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _make(self, name: str):
         from nodes.perception.tracker import InHandTracker, TrackerParams, cylinder_model
@@ -59,10 +63,14 @@ class TrackerLogic(Logic):
             self.tracker = self._make(name) if name else None
         return None
 
+    def on_enable(self, msg: Enable):
+        self.switch.update(msg)
+        return None
+
     def on_points(self, msg: PointCloud):
         from nodes.perception.convert import object_pose_msg
 
-        if self.tracker is None:
+        if self.tracker is None or not self.switch.on:
             return None
         r = self.tracker.update(msg.points, self.opening)
         return [("object_pose", object_pose_msg(r, msg.header.stamp_ns, self.object))]
@@ -76,6 +84,8 @@ NODE = NodeSpec(
                              doc="intrinsics (focal length)"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest",
                          doc="opening, held sample"),
+        "enable": Input(Enable, source="master/enable", policy="all", required=False,
+                        doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"object_pose": Output(ObjectPose, tolerance=1e-6, doc="held sample in tcp, fitness, RMSE")},
 )

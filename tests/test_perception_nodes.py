@@ -136,3 +136,42 @@ def test_perception_pipeline_reads_no_truth(tmp_path):
                                             "inputs: {points: 'sim_robot/truth/*', camera_info"))
     with pytest.raises(PipelineError, match="node 'tracker': key 'inputs.points'.*reaches ground truth"):
         load(str(bad))
+
+
+def test_the_master_switches_camera_and_perception_by_instance_name(cell):
+    """pbd.Enable (nodes.switch): a node works only while enabled for its own instance name; others' are ignored."""
+    from schemas import Enable
+
+    sv = SimViews(cell, mode="424x240", stride=1)
+    name = cell.sample_body_names[0]
+    T_ts = held_pose(np.random.default_rng(5))
+    q = sv.ik_optical(optical_pose_looking_at(cell, np.array([0.3, 0.15, 0.0]), 0.4, tool_down_R(0.4)))
+    qpos = sv.scene_qpos(q, OPENING, held=(name, T_ts))
+    sv.close()
+    cam = CAMERA.make_logic({"mode": "424x240", "points_stride": 1, "start_enabled": False}, cell=cell,
+                            node_name="cam")
+    st = [SceneState(header=Header(stamp_ns=(i + 1) * 100_000_000), cell=cell.id, qpos=qpos) for i in range(3)]
+    assert cam.handle("state", st[0]) == []  # off until switched on
+    assert cam.handle("enable", _wire(Enable(node="depth_camera", enabled=True))) == []  # not its name
+    assert cam.handle("state", st[1]) == []
+    cam.handle("enable", _wire(Enable(node="cam", enabled=True, reason="observing the hole")))
+    frame = cam.handle("state", st[2])
+    assert [n for n, _ in frame] == ["depth", "camera_info", "points", "pose"]
+    cam.handle("enable", Enable(node="cam", enabled=False))
+    assert cam.handle("state", SceneState(header=Header(stamp_ns=10**9), cell=cell.id, qpos=qpos)) == []
+    cam.close()
+    points, pose = dict(frame)["points"], dict(frame)["pose"]
+
+    tracker = TRACKER.make_logic({}, cell=cell)  # start_enabled: works as before until told otherwise
+    tracker.handle("gripper", GripperState(opening=OPENING, grasped=True, object=name))
+    assert [n for n, _ in tracker.handle("points", points)] == ["object_pose"]
+    tracker.handle("enable", Enable(node="tracker", enabled=False))
+    assert tracker.handle("points", points) == []
+    tracker.handle("enable", Enable(node="tracker", enabled=True))
+    assert [n for n, _ in tracker.handle("points", points)] == ["object_pose"]
+
+    hole = HOLE.make_logic({"start_enabled": False}, cell=cell)
+    hole.handle("target", PoseStamped(header=Header(frame_id="base"), pose=Pose.from_matrix(cell.hole_poses()[0])))
+    assert hole.handle("points", points) + hole.handle("pose", pose) == []
+    hole.handle("enable", Enable(node="hole_estimator", enabled=True))
+    assert [n for n, _ in hole.handle("points", points) + hole.handle("pose", pose)] == ["hole"]
