@@ -6,7 +6,8 @@ by stamp; the demonstrated ``target`` (pbd.PoseStamped, T_base_target, from the 
 Produces ``hole`` (pbd.HoleEstimate/2, base): per camera frame, the fusion of the views since the target was set
 (`nodes.perception.hole.HoleFusion`), or, while no view has found a candidate, the demonstrated target with the
 reason (empty crop, no plane, no contour within rho). A new target (moved by more than ``retarget_m``) restarts
-the fusion. The algorithm is `nodes.perception.hole.HoleEstimator`; this module is its shell.
+the fusion, and so does switching the node on (``enable``: the master's next observation phase). The algorithm
+is `nodes.perception.hole.HoleEstimator`; this module is its shell.
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ class HoleEstimatorLogic(Logic):
         return None
 
     def on_enable(self, msg: Enable):
-        self.switch.update(msg)
+        if self.switch.update(msg) and self.switch.on:
+            self.fusion.reset()  # a new observation phase (the next cycle's hole): fuse its views only
         return None
 
     def on_points(self, msg: PointCloud):

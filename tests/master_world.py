@@ -4,18 +4,20 @@ A point robot: the six joints are the TCP position (m) and three unused ones, th
 joint trajectories by linear interpolation, splices a trajectory whose start lies inside the running one, holds on
 a stop. Its gripper grasps the sample at a close; the sample sits in the hand at an offset the tracker reports. The
 sample drops into the (true) hole when its bottom is over it within the clearance; elsewhere the disk top pushes
-it up in the hand (the adaptive gripper yields). Fake planner, local replanner, camera heartbeat, hole estimator
-(true hole + an error) and tracker answer the master's requests in sim time. Failures are injected by name.
+it up in the hand (the adaptive gripper yields). A fake global planner (pbd.PlanRequest -> pbd.PlanResult, the
+real segment kinds), a fake local replanner acting as the real one does (on the plan, the running trajectory and
+each found hole estimate: a tail to the old goal moved with the hole, pbd.ReplanResult), camera heartbeat, hole
+estimator (true hole + an error) and tracker answer in sim time. Failures are injected by name.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from nodes.master.interfaces import (DemoView, GripperEventView, PlanRequest, PlanResult, ReplanRequest,
-                                     ReplanResult, SegmentView)
-from schemas import (GripperState, HoleEstimate, JointState, JointTrajectory, ObjectPose, Pose, PoseStamped,
-                     RobotStatus, TaskCommand)
+from nodes.master.interfaces import DemoView, GripperEventView
+from nodes.planning.local import goal_from_hole
+from schemas import (GripperState, HoleEstimate, JointState, JointTrajectory, ObjectPose, Path, PlanRequest,
+                     PlanResult, Pose, PoseStamped, ReplanResult, RobotStatus, TaskCommand)
 from pbd.contract import header, to_ns
 
 JOINTS = [f"j{i}" for i in range(6)]
@@ -53,19 +55,31 @@ def _line(p0, p1, n):
     return p0 + np.linspace(0.0, 1.0, n)[:, None] * (p1 - p0)
 
 
-def taught_path():
-    """The optimised path of the fake planner: start -> grasp (dwell) -> transport -> above the taught target
-    (-> release). Returns times, positions (k, 6), t_close, t_open."""
+KINDS = ("reach", "grasp_approach", "grasp_retreat", "transport", "alignment_insertion", "release_retreat")
+
+
+def taught_segments():
+    """The fake planner's optimised demonstration: (kind, functional, times, positions) per segment, each from
+    rest to rest: start -> above the grasp -> grasp -> lifted -> above the taught target -> inserted -> up."""
     start = np.r_[0.30, -0.20, 0.30, 0, 0, 0]
     grasp = np.r_[GRASP_XYZ, 0, 0, 0]
-    above = np.r_[HOLE_TRUE + [0.0, 0.0, 0.06 + 0.01 + SAMPLE_H / 2], 0, 0, 0]  # demonstrated target, hole not moved
+    up = np.r_[0, 0, 0.05, 0, 0, 0]
+    above = np.r_[HOLE_TRUE + [0.0, 0.0, 0.06 + 0.01 + SAMPLE_H / 2], 0, 0, 0]  # demonstrated target, not moved
     inserted = above - np.r_[0, 0, 0.012, 0, 0, 0]
-    parts = [_line(start, grasp, 11), _line(grasp, grasp, 4)[1:], _line(grasp, grasp + [0, 0, 0.1, 0, 0, 0], 6)[1:],
-             _line(grasp + [0, 0, 0.1, 0, 0, 0], above, 21)[1:], _line(above, inserted, 5)[1:],
-             _line(inserted, inserted, 3)[1:]]
-    P = np.vstack(parts)
+    pts = [(start, grasp + up, 8), (grasp + up, grasp, 5), (grasp, grasp + 2 * up, 6), (grasp + 2 * up, above, 20),
+           (above, inserted, 5), (inserted, inserted + up, 5)]
+    return [(k, k not in ("reach", "transport"), np.arange(n) * 0.1, _line(a, b, n))
+            for k, (a, b, n) in zip(KINDS, pts)]
+
+
+def taught_path():
+    """The demonstration's path: the segments joined (times, positions (k, 6), t_close, t_open)."""
+    segs = taught_segments()
+    P = np.vstack([segs[0][3]] + [g[3][1:] for g in segs[1:]])
     t = np.arange(len(P)) * 0.1
-    return t, P, 1.15, t[-1] - 0.05
+    n_close = sum(len(g[3]) - 1 for g in segs[:2])
+    n_open = sum(len(g[3]) - 1 for g in segs[:5])
+    return t, P, t[n_close], t[n_open]
 
 
 def demonstration(method="kinesthetic") -> DemoView:
@@ -73,17 +87,20 @@ def demonstration(method="kinesthetic") -> DemoView:
     t = t * 2.0  # the user was slower
     T_target = np.eye(4)
     T_target[:3, 3] = HOLE_TRUE + [0, 0, SAMPLE_H / 2 - 0.012]
+    T_hole = np.eye(4)
+    T_hole[:3, 3] = HOLE_TRUE
+    i_open = int(np.searchsorted(t, to * 2))
     return DemoView(method=method, joint_names=list(JOINTS), times=t, positions=P + 0.001, tcp_positions=P[:, :3],
                     gripper_events=[GripperEventView(tc * 2, "close", 0.034), GripperEventView(to * 2, "open", 0.04)],
-                    T_base_grasp=fk(P[10]), T_base_release=fk(P[-1]), T_base_target=T_target, teach_time_s=8.0,
-                    object_path_length=0.5, subject="s1", object="sample_0", target="hole_0")
+                    T_base_grasp=fk(P[11]), T_base_release=fk(P[i_open]), T_base_target=T_target, teach_time_s=8.0,
+                    object_path_length=0.5, subject="s1", object="sample_0", target="hole_0", T_base_hole=T_hole)
 
 
 class World:
     """Runs a :class:`nodes.master.machine.TaskMachine` against the fakes; ``fail`` names injected failures:
 
     ``tracker_dies_at`` / ``camera_dies_at`` / ``hole_dies_at`` (s): that node stops publishing;
-    ``robot_contact_at`` (s): the robot stops on an unexpected contact; ``plan_fails``: segment | optimise | move;
+    ``robot_contact_at`` (s): the robot stops on an unexpected contact; ``plan_fails``: optimise | move;
     ``hole_jump_at`` (s) / ``hole_jump`` (m): the hole moves then (the disk settling); ``replan_fails``: bool;
     ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the
     estimator never finds the hole; ``grasp_fails``: bool;
@@ -117,6 +134,11 @@ class World:
         self.sent: dict[str, int] = {}
         self.in_hole = False
         self.released_T = None  # the released sample's pose in base (the tracker keeps following it)
+        self.plan: PlanResult | None = None  # the fake local replanner's state
+        self.running: JointTrajectory | None = None
+        self.last_goal = None
+        self.plan_requests: list = []
+        self.replans: list = []  # (hole stamp, T_goal) of the fake replanner
 
     # ------------------------------------------------------------ the master's outputs
     def route(self, out):
@@ -126,6 +148,7 @@ class World:
             if name == "task_state":
                 self.states.append(msg)
             elif name == "trajectory":
+                self.running = msg
                 self._trajectory(msg)
             elif name == "stop":
                 self.stops.append(msg.reason)
@@ -139,9 +162,10 @@ class World:
                 self.enabled[msg.node] = msg.enabled
                 self.enable_log.append((self.t_ns, msg.node, msg.enabled))
             elif name == "plan_request":
+                self.plan_requests.append(msg)
                 self._plan(msg)
-            elif name == "replan_request":
-                self._replan(msg)
+            elif name == "plan":
+                self.plan, self.last_goal = msg, None
             elif name == "skill":
                 self.skills.append(msg)
 
@@ -173,33 +197,57 @@ class World:
     def _plan(self, req: PlanRequest):
         if self.fail.get("planner_silent"):
             return
-        if self.fail.get("plan_fails") == req.kind:
-            res = PlanResult(req.request_id, req.kind, False, reason=f"{req.kind}: no collision-free path (fake)")
-        elif req.kind == "segment":
-            res = PlanResult(req.request_id, req.kind, True, segments=[
-                SegmentView("reach", 0, 10, False), SegmentView("grasp", 10, 18, True, True),
-                SegmentView("transport", 18, 38, False, True), SegmentView("insert", 38, 44, True, True)])
-        elif req.kind == "optimise":
-            t, P, tc, to = taught_path()
-            res = PlanResult(req.request_id, req.kind, True, trajectory=_traj(t, P),
-                             events=[GripperEventView(tc, "close", 0.034), GripperEventView(to, "open", 0.04)],
-                             demo_tcp_length=1.02, tcp_length=0.81, planning_time_s=1.5, params={"planner": "fake"})
+        kind = "optimise" if len(req.times) else "move"
+        res = PlanResult(header=req.header, request_id=req.request_id, target_pose=req.target_pose,
+                         hole_pose=req.hole_pose, held_object=req.held_object, object_in_tcp=req.object_in_tcp,
+                         opening_grasp=req.opening_grasp)
+        if self.fail.get("plan_fails") == kind:
+            res.reason = f"{kind}: no collision-free path (fake)"
+        elif kind == "optimise":
+            segs = taught_segments()
+            res.success = True
+            res.segment_kinds = [g[0] for g in segs]
+            res.segment_functional = [g[1] for g in segs]
+            res.trajectories = [_traj(g[2], g[3]) for g in segs]
+            res.path = Path(joint_names=list(JOINTS), waypoints=taught_path()[1], tcp_length=0.81, planner="fake",
+                            planning_time_s=1.5)
+            res.demo_tcp_length = 1.02
         else:  # move
-            P = _line(self.q, req.q_goal, 20)
-            res = PlanResult(req.request_id, req.kind, True, trajectory=_traj(np.arange(20) * 0.1, P))
+            P = _line(np.asarray(req.start), np.asarray(req.goal), 20)
+            res.success, res.segment_kinds, res.segment_functional = True, ["query"], [False]
+            res.trajectories = [_traj(np.arange(20) * 0.1, P)]
         self.inbox.append((self.t_ns + to_ns(0.3), self.m.on_plan_result, res))
 
-    def _replan(self, req: ReplanRequest):
+    def _local_replanner(self, est: HoleEstimate):
+        """As nodes/local_replanner.py: while the running trajectory ends at the plan's transport goal (or a tail
+        near it), a found estimate whose goal moved past 2 mm gives a tail from 0.1 s after the observation."""
+        if self.plan is None or self.running is None or not est.found:
+            return
+        tr = self.plan.trajectories[self.plan.segment_kinds.index("transport")]
+        T_goal_old = fk(tr.positions[-1])
+        if np.linalg.norm(self.running.positions[-1][:3] - T_goal_old[:3, 3]) > 0.1:
+            return
+        T_goal = goal_from_hole(self.plan.hole_pose.matrix(), est.pose.matrix(), T_goal_old)
+        if self.last_goal is not None and np.linalg.norm(T_goal[:3, 3] - self.last_goal[:3, 3]) <= 0.002:
+            return
+        rid, due = str(est.header.stamp_ns), self.t_ns + to_ns(0.02)
         if self.fail.get("replan_fails"):
-            res = ReplanResult(req.request_id, False, reason="local RRT*: start and goal not connected in the ball")
-        else:
-            t_loc = max(req.t_observ_ns, self.t_ns) + to_ns(0.1)
-            q_loc = self._evaluate(req.running, t_loc)
-            q_goal = np.r_[req.T_base_tcp_goal[:3, 3], 0, 0, 0]
-            n = 10
-            res = ReplanResult(req.request_id, True, trajectory=_traj(np.arange(n) * 0.1, _line(q_loc, q_goal, n),
-                                                                     start_ns=t_loc), plan_s=0.012)
-        self.inbox.append((self.t_ns + to_ns(0.02), self.m.on_replan_result, res))
+            res = ReplanResult(header=est.header, request_id=rid, reason="local RRT*: start and goal not connected "
+                                                                         "in the ball")
+            self.inbox.append((due, self.m.on_replan_result, res))
+            return
+        self.last_goal = T_goal
+        self.replans.append((est.header.stamp_ns, T_goal))
+        t_loc = est.header.stamp_ns + to_ns(0.1)
+        q_loc = self._evaluate(self.running, t_loc)
+        q_goal = np.r_[T_goal[:3, 3], 0, 0, 0]
+        n = 10
+        tail = _traj(np.arange(n) * 0.1, _line(q_loc, q_goal, n), start_ns=t_loc)
+        tail.header = header(est.header.stamp_ns, "base")
+        res = ReplanResult(header=est.header, request_id=rid, success=True, start_ns=t_loc, q_start=q_loc,
+                           q_goal=q_goal, plan_time_s=0.012)
+        self.inbox.append((due, self.m.on_replan_trajectory, tail))
+        self.inbox.append((due, self.m.on_replan_result, res))
 
     # ------------------------------------------------------------ the world
     @staticmethod
@@ -286,8 +334,10 @@ class World:
         if cam_on and self.enabled.get("hole_estimator") and self._alive("hole", t_s) and k % 25 == 0:
             est = HOLE_TRUE + self.hole_error + (self.hole - HOLE_TRUE)
             found = not self.fail.get("hole_not_found") and self.grasped
-            self.route(m.on_hole(HoleEstimate(header=h, found=found, pose=Pose(position=est), inliers=500,
-                                              message="fake estimate")))
+            hm = HoleEstimate(header=h, found=found, pose=Pose(position=est), inliers=500, message="fake estimate",
+                              views=1)
+            self.route(m.on_hole(hm))
+            self._local_replanner(hm)
         tracking = cam_on and self.enabled.get("tracker") and self._alive("tracker", t_s)
         if tracking and k % 8 == 0 and (self.grasped or self.released_T is not None):
             if self.grasped:  # in the gripper frame

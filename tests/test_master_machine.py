@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from nodes.master.machine import PHASE, STATES, MasterParams, TaskMachine, run_summary
-from tests.master_world import World, point_ik
+from schemas import PlanRequest
+from tests.master_world import HOLE_TRUE, KINDS, World, demonstration, point_ik
 
-FULL = ["teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "execute", "align",
+FULL = ["teach", "optimise", "ready", "execute", "observe_hole", "replan", "execute", "align",
         "release", "verify", "done"]
 PAPER_ORDER = FULL[:-3] + ["verify", "release", "done"]
 
@@ -44,10 +45,23 @@ def test_full_run_teach_to_done():
     res = w.m.results[-1]
     assert res["success"] and res["lateral_m"] < 0.0151 - 0.01475 + 0.0005 and res["depth_m"] > 0.003
     assert not w.grasped and w.opening > 0.036
-    # the replanner's goal followed the moved hole and the measured grasp, not the demonstration
-    req = next(m for _, n, m in w.outputs if n == "replan_request")
-    goal = req.T_base_tcp_goal[:3, 3]
-    assert np.linalg.norm(goal[:2] - (w.hole[:2] + w.hole_error[:2] - [0.0012, 0.0008])) < 1e-9
+    # one real pbd.PlanRequest: the demonstration, its events, the taught hole, the held sample
+    [req] = w.plan_requests
+    assert isinstance(req, PlanRequest) and len(req.times) == len(demonstration().times)
+    assert req.t_close < req.t_open and req.held_object == "sample_0"
+    assert np.allclose(req.hole_pose.position, HOLE_TRUE)
+    # the local replanner got the skill's plan; its tail went to the old goal moved with the estimated hole, and
+    # the master relayed it to the robot as is
+    plan = next(m for _, n, m in w.outputs if n == "plan")
+    assert plan.segment_kinds == list(KINDS) and np.allclose(plan.hole_pose.position, HOLE_TRUE)
+    [(stamp, T_goal)] = w.replans
+    relayed = [m for _, n, m in w.outputs if n == "trajectory" and m.start_ns == stamp + 100_000_000]
+    assert len(relayed) == 1 and np.allclose(relayed[0].positions[-1][:3], T_goal[:3, 3])
+    # the Z is centred on the estimated hole, corrected by the measured grasp (not the demonstrated one)
+    z = next(m for _, n, m in w.outputs if n == "trajectory" and m is not relayed[0] and len(m.times) > 100)
+    xy, count = np.unique(np.round(z.positions[:, :2], 9), axis=0, return_counts=True)
+    centre = xy[np.argmax(count)]  # the descent at the hole centre: the most repeated TCP xy
+    assert np.linalg.norm(centre - (w.hole[:2] + w.hole_error[:2] - [0.0012, 0.0008])) < 1e-6
     # camera and perception only on while needed, all off at the end
     assert not any(w.enabled.values())
     first_cam = next(t for t, n, on in w.enable_log if n == "depth_camera" and on)
@@ -67,9 +81,11 @@ def test_hole_moving_during_the_tail_is_replanned():
     w = taught(World(machine(), hole_jump_at=2.6, hole_jump=(0.003, -0.002, 0.0)), auto=True)
     assert w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
     assert w.m.state == "done", w.states[-1].reason
-    reqs = [m for _, n, m in w.outputs if n == "replan_request"]
-    assert len(reqs) == 2 and "moved 3.6 mm" in next(s.reason for s in w.states if "moved" in s.reason)
-    assert np.allclose(reqs[1].T_base_hole[:3, 3], w.hole + w.hole_error, atol=1e-12)  # the new estimate
+    assert len(w.replans) == 2  # the fake replanner splices again for the moved estimate
+    assert [s.state for s in w.states if s.previous != s.state].count("replan") == 2
+    assert "tail 2 of this cycle" in w.states[-1 - [s.state for s in reversed(w.states)].index("execute")].reason \
+        or any("tail 2 of this cycle" in s.reason for s in w.states)
+    assert np.allclose(w.m.run.T_base_hole[:3, 3], w.hole + w.hole_error, atol=1e-12)  # aligned to the new one
     assert w.in_hole
 
 
@@ -78,7 +94,8 @@ def test_run_several_cycles_returns_to_start_and_turns_disk():
     # the fake tray hands over a new sample at the same place every cycle
     assert w.run_until(lambda: len(w.m.results) == 2 or w.m.state == "failed", 80.0)
     assert [r["success"] for r in w.m.results] == [True, True], w.states[-1].reason
-    assert w.sent.get("cycle") == 1 and w.m.state == "done"
+    assert w.sent.get("cycle") == 2 and w.m.state == "done"  # a new disk angle at each cycle's start
+    assert w.sent.get("plan") == 2 and w.sent.get("hole_target") == 2  # the replanner and estimator told each time
     assert all(r["cycle_s"] > 0 for r in w.m.results)
     s = run_summary(w.m.results)
     assert (s["cycles"], s["successes"], s["success_rate"], s["failures"]) == (2, 2, 1.0, [])
@@ -102,9 +119,9 @@ def test_node_dies_mid_execution_stops_robot_with_reason():
 
 def test_runtime_stale_hook_stops_robot():
     w = taught(World(machine()), auto=True)
-    w.run_until(lambda: w.m.state == "execute" and w.m.run.grasped, 20.0)
-    w.route(w.m.on_stale("hole"))
-    assert w.m.state == "failed" and "hole stale" in w.states[-1].reason and w.stops
+    w.run_until(lambda: w.m.state == "execute" and w.m.run.spliced, 20.0)
+    w.route(w.m.on_stale("tracker"))
+    assert w.m.state == "failed" and "tracker stale" in w.states[-1].reason and w.stops
 
 
 def test_stale_hook_ignored_when_not_needed():
@@ -140,13 +157,20 @@ def test_hole_never_found_stops_before_insertion_rather_than_guessing():
     assert w.m.now_ns < w.m.run.traj_end_ns
 
 
-@pytest.mark.parametrize("kind", ["segment", "optimise"])
-def test_plan_failure_fails_safely(kind):
-    w = taught(World(machine(), plan_fails=kind), auto=True)
+def test_plan_failure_fails_safely():
+    w = taught(World(machine(), plan_fails="optimise"), auto=True)
     w.run_until(lambda: w.m.state in ("ready", "failed"), 5.0)
-    assert w.m.state == "failed" and f"{kind} failed" in w.states[-1].reason
+    assert w.m.state == "failed" and "optimise failed" in w.states[-1].reason
     assert "no collision-free path" in w.states[-1].reason
     assert "trajectory" not in w.sent and w.m.skill is None
+
+
+def test_failed_path_back_to_the_start_stops_the_next_cycle():
+    w = taught(World(machine(), plan_fails="move"), auto=True, cycles=2)
+    w.run_until(lambda: w.m.state == "failed", 60.0)
+    assert w.m.state == "failed" and "move failed: move: no collision-free path" in w.states[-1].reason
+    assert [r["success"] for r in w.m.results] == [True, False] and w.stops[-1].startswith("master: move failed")
+    assert w.mode == "stopped"
 
 
 def test_replan_failure_stops_robot():
@@ -159,7 +183,7 @@ def test_replan_failure_stops_robot():
 def test_silent_planner_times_out():
     w = taught(World(machine(plan_timeout_s=2.0), planner_silent=True))
     w.run_until(lambda: w.m.state == "failed", 5.0)
-    assert "timed out" in w.states[-1].reason and "segment" in w.states[-1].reason
+    assert "timed out" in w.states[-1].reason and "optimise" in w.states[-1].reason
 
 
 def test_unexpected_contact_fails_with_robot_reason():

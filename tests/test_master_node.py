@@ -59,8 +59,8 @@ def test_skill_file_loaded_at_start_and_run(cell, skill, tmp_path):
     logic.handle("status", RobotStatus(header=header(1_000_000), mode="hold"))
     out = logic.handle("command", TaskCommand(header=header(2_000_000), command="execute"))
     names = [n for n, _ in out]
-    assert names == ["task_state", "trajectory", "enable", "enable"]
-    tr = out[1][1]
+    assert names == ["cycle", "plan", "hole_target", "task_state", "trajectory"]  # camera on once grasped
+    tr = out[-1][1]
     assert tr.start_ns == 2_000_000 + 50_000_000 and np.array_equal(tr.positions[0], skill.positions[0])
     # an abort mid-execution: failed (the stop is checked in test_master_machine)
     out = logic.handle("command", TaskCommand(header=header(3_000_000), command="abort"))
@@ -79,34 +79,82 @@ def test_damaged_skill_refused(cell, skill, tmp_path):
     assert out[-1][1].state == "idle" and "run refused" in out[-1][1].reason and "sha256" in out[-1][1].reason
 
 
-def test_missing_planner_interface_fails_safely(cell):
-    from nodes.master import _PlanRequest
-    from tests.master_world import demonstration
+def _wire(m):
+    import schemas
 
-    if _PlanRequest is not None:
-        pytest.skip("the planners' messages are in this build")
-    logic = NODE.make_logic({}, cell=cell)
-    logic.handle("joint_states", _js(1_000_000, np.zeros(6)))
-    logic.handle("command", TaskCommand(header=header(2_000_000), command="teach", method="kinesthetic"))
-    out = logic._publish(logic.m.on_demonstration(demonstration()))
-    assert out[-1][1].state == "failed" and "no pbd.PlanRequest message type" in out[-1][1].reason
+    return schemas.decode(schemas.encode(m))
 
 
-def test_adapters_map_to_messages_by_field_name():
-    """The planners' messages are not in this build: the by-name mapping, on types that are."""
-    from types import SimpleNamespace
+def test_master_drives_the_real_planners_through_their_messages(cell):
+    """The master shell, the global planner and the local replanner handing each other their real messages
+    (through the codec, no bus): a UR5 demonstration optimised into a skill, its execution started, the plan
+    and the running path taken by the local replanner, a moved hole estimate spliced and the tail relayed."""
+    from nodes.global_planner import NODE as GLOBAL
+    from nodes.local_replanner import NODE as LOCAL
+    from nodes.master.interfaces import DemoView, GripperEventView
+    from nodes.planning.demos import DemoGenerator
+    from nodes.planning.scene import PlanningScene
+    from schemas import GripperState, HoleEstimate, Pose, PoseStamped, ReplanResult
 
-    from nodes.master.interfaces import PlanResult, from_message, to_message
-    from schemas import HoleEstimate
-
-    T = np.eye(4)
-    T[:3, 3] = [0.5, -0.2, 0.1]
-    obj = SimpleNamespace(stamp_ns=42, found=True, pose=T, message="x", unknown_field=3)
-    msg = to_message(obj, HoleEstimate)
-    assert msg.header.stamp_ns == 42 and msg.found and np.allclose(msg.pose.matrix(), T) and msg.message == "x"
-    seg = SimpleNamespace(kind="reach", start=0, end=9, functional=False, holding=False)
-    ev = SimpleNamespace(time_s=1.5, action="close", opening=0.034)
-    res = from_message(SimpleNamespace(request_id="optimise-2", kind="optimise", success=True, reason="",
-                                       segments=[seg], events=[ev], tcp_length=0.8), PlanResult)
-    assert res.request_id == "optimise-2" and res.segments[0].end == 9 and res.events[0].time_s == 1.5
-    assert res.tcp_length == 0.8 and res.trajectory is None
+    scene = PlanningScene(cell)
+    d = DemoGenerator(scene).generate(np.random.default_rng(0))
+    T_obj = d.T_base_target @ d.held.T_tcp_object  # planning's T_base_target is the TCP at the target
+    tcp = np.array([scene.kin.T_base_tcp(q)[:3, 3] for q in d.q])
+    demo = DemoView(method="kinesthetic", joint_names=list(cell.arm_joint_names), times=d.times, positions=d.q,
+                    tcp_positions=tcp, gripper_events=[GripperEventView(d.t_close, "close", d.opening_grasp),
+                                                       GripperEventView(d.t_open, "open", d.opening_free)],
+                    T_base_grasp=d.T_base_grasp, T_base_release=d.T_base_target, T_base_target=T_obj,
+                    teach_time_s=float(d.times[-1]), object=d.held.name, stamp_ns=3_000_000)
+    master = NODE.make_logic({}, cell=cell)
+    demo.T_base_hole = master.taught_hole(T_obj)
+    master.handle("joint_states", _js(1_000_000, d.q[0]))
+    master.handle("status", RobotStatus(header=header(1_000_000), mode="hold"))
+    master.handle("command", TaskCommand(header=header(2_000_000), command="teach", method="kinesthetic"))
+    out = dict(master._publish(master.m.on_demonstration(demo)))
+    req = _wire(out["plan_request"])
+    assert req.held_object == d.held.name and np.allclose(req.object_in_tcp.matrix(), d.held.T_tcp_object)
+    assert np.allclose(req.hole_pose.matrix()[:2, 3], T_obj[:2, 3], atol=0.003)  # the hole it was put in
+    planner = GLOBAL.make_logic({"check_budget": 1200}, cell=cell)
+    [(_, res)] = planner.handle("request", req)
+    assert res.success, res.reason
+    out = master.handle("plan_result", _wire(res))
+    assert master.m.state == "ready", out[-1][1].reason
+    sk = master.m.skill
+    k = [g.kind for g in sk.segments].index("transport")
+    assert sk.tcp_length == res.path.tcp_length and sk.segments[k].kind == "transport"
+    # the chained trajectory keeps every segment's samples, with a rest at the grasp
+    assert np.array_equal(sk.positions[sk.segments[k].end], res.trajectories[k].positions[-1])
+    assert sk.t_close + master.params.grasp_dwell_s <= sk.times[sk.segments[2].start] + 1e-12
+    out = master.handle("command", TaskCommand(header=header(4_000_000), command="execute"))
+    o = {n: m for n, m in out}
+    assert [n for n, _ in out if n != "task_state"] == ["cycle", "plan", "hole_target", "trajectory"]
+    tr = o["trajectory"]
+    assert np.array_equal(tr.positions[-1], res.trajectories[k].positions[-1])  # up to the transport's end
+    replanner = LOCAL.make_logic({}, cell=cell)
+    assert replanner.handle("plan", _wire(o["plan"])) == []
+    assert replanner.handle("trajectory", _wire(tr)) == []
+    # grasped: camera and perception switched on, the moved hole estimate found during the transport
+    t_grasp = tr.start_ns + int(sk.t_close * 1e9) + 300_000_000
+    master.handle("joint_states", _js(t_grasp, sk.positions[sk.segments[1].end]))
+    out = master.handle("gripper_state", GripperState(header=header(t_grasp), opening=0.034, grasped=True,
+                                                      object=d.held.name))
+    assert {m.node for n, m in out if n == "enable" and m.enabled} == {"depth_camera", "hole_estimator", "tracker"}
+    t_obs = tr.start_ns + int((sk.times[sk.segments[k].start] + 0.4 * (sk.times[sk.segments[k].end] -
+                                                                          sk.times[sk.segments[k].start])) * 1e9)
+    hole = o["hole_target"].pose.matrix()
+    hole[:2, 3] += [0.006, -0.004]
+    est = HoleEstimate(header=header(t_obs, "base"), found=True, pose=Pose.from_matrix(hole), views=1)
+    master.handle("joint_states", _js(t_obs, sk.positions[sk.segments[k].start]))
+    master.handle("hole", est)
+    assert master.m.state == "observe_hole"
+    rep = dict(replanner.handle("hole", _wire(est)))
+    assert isinstance(rep["result"], ReplanResult) and rep["result"].success, rep["result"].reason
+    master.handle("replan_trajectory", _wire(rep["trajectory"]))
+    out = master.handle("replan_result", _wire(rep["result"]))
+    sent = [m for n, m in out if n == "trajectory"]
+    assert len(sent) == 1 and sent[0].start_ns == rep["result"].start_ns
+    assert np.array_equal(sent[0].positions, rep["trajectory"].positions)
+    assert master.m.state == "execute" and master.m.run.spliced
+    assert [s.state for n, s in out if n == "task_state"] == ["replan", "execute"]
+    # the relayed tail is what the replanner now takes as the running trajectory
+    assert replanner.handle("trajectory", _wire(sent[0])) == []

@@ -32,7 +32,16 @@ def test_round_trip(taught_skill, tmp_path):
     assert np.array_equal(b.times, a.times) and np.array_equal(b.positions, a.positions)
     for f in ("T_base_grasp", "T_base_target"):
         assert np.allclose(getattr(b, f), getattr(a, f), atol=1e-12)
-    assert b.T_base_hole_taught is None
+    assert np.allclose(b.T_base_hole_taught, a.T_base_hole_taught, atol=1e-12)
+    assert np.allclose(b.demonstration.T_base_hole, a.T_base_hole_taught, atol=1e-12)
+    # the plan handed to the local replanner at each cycle is the same from the file as from the teaching
+    from nodes.master.interfaces import skill_plan
+
+    pa, pb = skill_plan(a, 7), skill_plan(b, 7)
+    assert pa.segment_kinds == pb.segment_kinds and "transport" in pa.segment_kinds
+    assert all(np.array_equal(x.positions, y.positions) and np.allclose(x.times, y.times)
+               for x, y in zip(pa.trajectories, pb.trajectories))
+    assert np.allclose(pa.object_in_tcp.matrix(), pb.object_in_tcp.matrix(), atol=1e-12)
     assert (b.teach_time_s, b.demo_tcp_length, b.tcp_length) == (a.teach_time_s, a.demo_tcp_length, a.tcp_length)
     assert b.params == json.loads(json.dumps(a.params))
     d, e = a.demonstration, b.demonstration

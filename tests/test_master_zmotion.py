@@ -112,3 +112,21 @@ def test_z_motion_on_the_ur5_reaches_every_pose():
     T_fk = np.array([kin.T_base_tcp(qi) for qi in q])
     assert np.abs(T_fk[:, :3, 3] - zm.T_base_tcp[:, :3, 3]).max() < 2e-4
     assert np.abs(np.diff(q, axis=0)).max() < 0.05  # no branch flips along the Z
+
+
+def test_straight_line_approach_rests_at_both_ends_within_its_speeds():
+    from nodes.master.zmotion import straight_line
+    from scipy.spatial.transform import Rotation
+
+    T0, T1 = np.eye(4), np.eye(4)
+    T0[:3, 3], T1[:3, 3] = [0.4, 0.1, 0.2], [0.43, 0.06, 0.17]
+    T1[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix()
+    t, T = straight_line(T0, T1, speed=0.02, rate_hz=25.0, angular_speed=0.5)
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0) and np.array_equal(T[0], T0) and np.array_equal(T[-1], T1)
+    p = T[:, :3, 3]
+    v = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(t)
+    assert v.max() <= 0.02 * 1.01 and v[0] < 0.1 * v.max() and v[-1] < 0.1 * v.max()
+    # straight: every knot on the segment from start to end
+    d = (p - p[0]) @ (p[-1] - p[0]) / np.sum((p[-1] - p[0]) ** 2)
+    assert np.allclose(p, p[0] + d[:, None] * (p[-1] - p[0]), atol=1e-12)
+    assert t[-1] == pytest.approx(1.875 * np.linalg.norm(p[-1] - p[0]) / 0.02)

@@ -8,11 +8,14 @@ requests, and skill files. The logic is :class:`nodes.master.machine.TaskMachine
 the Z motion and the insertion check are in :mod:`nodes.master.zmotion`, skill files in :mod:`nodes.master.skill`,
 and what the master assumes of the planners and the demonstration node in :mod:`nodes.master.interfaces`.
 
-Interfaces not on this branch yet (see the report / interfaces module): ``pbd.Demonstration`` (demonstration
-branch) and the planners' request/result messages (planning branch). The shell finds them in the schema registry
-by name (``pbd.Demonstration``, ``pbd.PlanRequest``, ``pbd.PlanResult``, ``pbd.ReplanRequest``,
-``pbd.ReplanResult``); without them those inputs take raw samples and refuse them with a clear log, and a plan
-request fails the task with a clear reason, the robot held.
+The planners' messages are the real ones: ``plan_request`` (pbd.PlanRequest) to the global planner, its
+``result`` back; the skill's plan (pbd.PlanResult) on ``plan`` to the local replanner, whose spliced tail
+(``replan_trajectory``) the master relays to the robot when its ``replan_result`` says success (so the robot has
+one commander and the replanner sees the tail as the running trajectory). ``pbd.Demonstration`` comes with the
+demonstration branch: the shell finds it in the schema registry by name; without it the ``demonstration`` input
+takes raw samples and refuses them with a clear log. The demonstrated hole (the planner's ``hole_pose``, the hole
+estimator's target) is the cell description's hole nearest to the demonstrated object target (the disk stands at
+its described angle while teaching).
 """
 
 from __future__ import annotations
@@ -20,20 +23,20 @@ from __future__ import annotations
 import logging
 import os
 
+import numpy as np
+
 from pbd.contract import Input, Logic, NodeSpec, Output, RawSample
 from schemas import (CameraInfo, Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory,
-                     ObjectPose, PoseStamped, RobotStatus, Scalar, Stop, TaskCommand, TaskState, registry)
+                     ObjectPose, PlanRequest, PlanResult, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop,
+                     TaskCommand, TaskState, registry)
 
-from .interfaces import DemoView, PlanResult, ReplanResult, from_message, to_message
-from .machine import MasterParams, TaskMachine, kinematics_ik
+from .interfaces import DemoView
+from .machine import MasterParams, TaskMachine, kinematics_ik, run_summary
 from .skill import Skill, SkillError, load, save
 
 log = logging.getLogger("master")
 
-_REG = registry()
-_Demonstration = _REG.get("pbd.Demonstration")
-_PlanRequest, _PlanResult = _REG.get("pbd.PlanRequest"), _REG.get("pbd.PlanResult")
-_ReplanRequest, _ReplanResult = _REG.get("pbd.ReplanRequest"), _REG.get("pbd.ReplanResult")
+_Demonstration = registry().get("pbd.Demonstration")
 
 # the runtime's input names -> the sources the machine supervises
 _SOURCE_OF = {"joint_states": "robot", "status": "robot", "camera_info": "camera", "hole": "hole",
@@ -56,14 +59,6 @@ class MasterLogic(Logic):
         for name, msg in items:
             if name == "skill":
                 out += self._save(msg)
-            elif name in ("plan_request", "replan_request"):
-                cls = _PlanRequest if name == "plan_request" else _ReplanRequest
-                if cls is None:
-                    out += self._publish(self.m.on_adapter_missing(
-                        f"{name}: no {'pbd.PlanRequest' if name == 'plan_request' else 'pbd.ReplanRequest'} "
-                        f"message type in this build (planning branch not merged)"))
-                else:
-                    out.append((name, to_message(msg, cls)))
             else:
                 out.append((name, msg))
         return out
@@ -114,19 +109,25 @@ class MasterLogic(Logic):
         if isinstance(msg, RawSample):
             log.error("demonstration of type %s refused: no pbd.Demonstration message type in this build", msg.type)
             return None
-        return self._publish(self.m.on_demonstration(DemoView.from_message(msg)))
+        demo = DemoView.from_message(msg)
+        demo.T_base_hole = self.taught_hole(demo.T_base_target)
+        return self._publish(self.m.on_demonstration(demo))
 
-    def on_plan_result(self, msg):
-        if isinstance(msg, RawSample):
-            log.error("plan result of type %s refused: no pbd.PlanResult message type in this build", msg.type)
+    def taught_hole(self, T_base_target: np.ndarray) -> np.ndarray | None:
+        """The described cell's hole nearest to the demonstrated object target (None without a cell)."""
+        if self.cell is None:
             return None
-        return self._publish(self.m.on_plan_result(from_message(msg, PlanResult)))
+        holes = self.cell.hole_poses()  # at the described disk angle (the teaching happens before any turn)
+        return holes[int(np.argmin(np.linalg.norm(holes[:, :2, 3] - T_base_target[:2, 3], axis=1)))].copy()
 
-    def on_replan_result(self, msg):
-        if isinstance(msg, RawSample):
-            log.error("replan result of type %s refused: no pbd.ReplanResult message type in this build", msg.type)
-            return None
-        return self._publish(self.m.on_replan_result(from_message(msg, ReplanResult)))
+    def on_plan_result(self, msg: PlanResult):
+        return self._publish(self.m.on_plan_result(msg))
+
+    def on_replan_result(self, msg: ReplanResult):
+        return self._publish(self.m.on_replan_result(msg))
+
+    def on_replan_trajectory(self, msg: JointTrajectory):
+        return self._publish(self.m.on_replan_trajectory(msg))
 
     def on_stale(self, input: str):
         src = _SOURCE_OF.get(input)
@@ -159,10 +160,12 @@ NODE = NodeSpec(
                              required=False, doc="in-hand pose of the sample (gripper frame)"),
         "demonstration": Input(_Demonstration, source="demonstration/demonstration", policy="all", required=False,
                                doc="pbd.Demonstration (demonstration branch)"),
-        "plan_result": Input(_PlanResult, source="global_planner/result", policy="all", required=False,
-                             doc="pbd.PlanResult (planning branch), same request id"),
-        "replan_result": Input(_ReplanResult, source="local_replanner/result", policy="all", required=False,
-                               doc="pbd.ReplanResult (planning branch), same request id"),
+        "plan_result": Input(PlanResult, source="global_planner/result", policy="all", required=False,
+                             doc="the optimised demonstration or the path back to the start, same request id"),
+        "replan_result": Input(ReplanResult, source="local_replanner/result", policy="all", required=False,
+                               doc="what the local replanner did for a hole estimate (request id: its stamp)"),
+        "replan_trajectory": Input(JointTrajectory, source="local_replanner/trajectory", policy="all",
+                                   required=False, doc="the spliced tail, relayed to the robot"),
     },
     outputs={
         "task_state": Output(TaskState, doc="on every transition, with the reason"),
@@ -171,10 +174,11 @@ NODE = NodeSpec(
         "gripper": Output(GripperCommand, doc="to sim_robot/gripper"),
         "cycle": Output(Scalar, doc="to sim_robot/cycle: the disk stops at a new angle (unit 'random')"),
         "enable": Output(Enable, doc="switches the camera, perception and demonstration nodes per phase"),
-        **({"plan_request": Output(_PlanRequest, doc="to the global planner")} if _PlanRequest else {}),
-        **({"replan_request": Output(_ReplanRequest, doc="to the local replanner")} if _ReplanRequest else {}),
+        "plan_request": Output(PlanRequest, doc="to the global planner: optimise a demonstration, or a free path"),
+        "plan": Output(PlanResult, doc="the skill's plan, to the local replanner at every cycle's start"),
+        "hole_target": Output(PoseStamped, doc="the taught hole, to the hole estimator at every cycle's start"),
     },
 )
 
 __all__ = ["NODE", "MasterLogic", "MasterParams", "TaskMachine", "Skill", "SkillError", "load", "save",
-           "kinematics_ik"]
+           "kinematics_ik", "run_summary"]

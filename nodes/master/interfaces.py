@@ -1,17 +1,11 @@
-"""What the master assumes of the nodes around it, as small adapter types (plain dataclasses, no bus).
+"""The master's view of a demonstration, and its conversions to the planners' messages.
 
-The master's logic (:mod:`nodes.master.machine`) consumes and produces these; the shell converts them from and to
-messages. Where the other branches already define a message the adapter reads it by field name
-(:meth:`DemoView.from_message` reads ``pbd.Demonstration/1``); where they do not yet (the global planner's plan
-request/result and the local replanner's request/result: the planning branch has the algorithms but no messages
-yet), these dataclasses ARE the interface the master needs, for the integrator to turn into messages:
-
-* global planner: ``PlanRequest`` (kind "segment": segment a demonstration; "optimise": RRT* on its
-  non-functional parts; "move": a free path from ``q_start`` to ``q_goal``) -> ``PlanResult`` with the same
-  ``request_id``.
-* local replanner: ``ReplanRequest`` (the running trajectory, the observation time, the grasp-corrected TCP goal
-  above the estimated hole) -> ``ReplanResult`` (a trajectory whose ``start_ns`` lies inside the running one: the
-  sim splices it, see ``JointTrajectory``).
+The planners speak the real messages (``pbd.PlanRequest/1`` -> ``pbd.PlanResult/1`` from the global planner,
+``pbd.ReplanResult/1`` plus a spliced ``JointTrajectory`` tail from the local replanner): the machine builds and
+reads them directly (:func:`plan_request`, :func:`query_request`, :func:`skill_plan`). A demonstration is held as a
+:class:`DemoView`, read from ``pbd.Demonstration/1`` by field name (:meth:`DemoView.from_message`), because that
+type comes with the demonstration branch; :class:`SegmentView` is a segment of the optimised trajectory as the
+skill keeps it (the planner's ``segment_kinds`` / ``segment_functional``, with sample indices).
 
 Frames: 4x4 transforms ``T_<to>_<from>`` in the base frame, m and rad; quaternions (w, x, y, z).
 """
@@ -22,9 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas import JointTrajectory
-
-PLAN_KINDS = ("segment", "optimise", "move")
+from schemas import Header, JointTrajectory, PlanRequest, PlanResult, Pose
 
 
 def pose_matrix(pose) -> np.ndarray:
@@ -66,7 +58,7 @@ class DemoView:
     object: str = ""
     target: str = ""
     stamp_ns: int = 0
-    message: object = None  # the pbd.Demonstration it was read from (passed on to the planner as is)
+    T_base_hole: np.ndarray | None = None  # the hole the sample was put in (the shell finds it; None: unknown)
 
     @classmethod
     def from_message(cls, msg) -> "DemoView":
@@ -78,7 +70,7 @@ class DemoView:
                    T_base_grasp=pose_matrix(msg.grasp_pose), T_base_release=pose_matrix(msg.release_pose),
                    T_base_target=pose_matrix(msg.target_pose), teach_time_s=float(msg.teach_time_s),
                    object_path_length=float(msg.object_path_length), subject=msg.subject, object=msg.object,
-                   target=msg.target, stamp_ns=int(msg.header.stamp_ns), message=msg)
+                   target=msg.target, stamp_ns=int(msg.header.stamp_ns))
 
     def problems(self) -> list[str]:
         """What makes this demonstration unusable for a skill (empty: fine)."""
@@ -102,6 +94,16 @@ class DemoView:
         tc = self.t_close
         return next(e.time_s for e in self.gripper_events if e.action == "open" and e.time_s > tc)
 
+    @property
+    def T_tcp_object(self) -> np.ndarray:
+        """The held sample in the TCP frame, as demonstrated (object and TCP at the release)."""
+        return np.linalg.solve(self.T_base_release, self.T_base_target)
+
+    @property
+    def opening_grasp(self) -> float:
+        """The gripper opening on the sample (m), from the close event."""
+        return next(e.opening for e in self.gripper_events if e.action == "close")
+
 
 @dataclass(frozen=True)
 class SegmentView:
@@ -114,115 +116,73 @@ class SegmentView:
     holding: bool = False
 
 
-@dataclass
-class PlanRequest:
-    """To the global planner. ``kind``: segment | optimise | move. ``demonstration`` (segment, optimise),
-    ``segments`` (optimise: the segmentation to use), ``q_start`` / ``q_goal`` (move) rad."""
-
-    request_id: str
-    kind: str
-    stamp_ns: int
-    demonstration: DemoView | None = None
-    segments: list[SegmentView] = field(default_factory=list)
-    q_start: np.ndarray | None = None
-    q_goal: np.ndarray | None = None
-
-
-@dataclass
-class PlanResult:
-    """From the global planner, same ``request_id``. ``trajectory`` (optimise, move): the time-parameterised
-    path (``times`` relative); ``events``: the demonstration's gripper events re-timed onto it (optimise);
-    ``demo_tcp_length`` / ``tcp_length`` (m): Table I's user and optimised trajectory; ``planning_time_s``;
-    ``params``: the planner parameters used (stored in the skill)."""
-
-    request_id: str
-    kind: str
-    success: bool
-    reason: str = ""
-    segments: list[SegmentView] = field(default_factory=list)
-    trajectory: JointTrajectory | None = None
-    events: list[GripperEventView] = field(default_factory=list)
-    demo_tcp_length: float = 0.0
-    tcp_length: float = 0.0
-    planning_time_s: float = 0.0
-    params: dict = field(default_factory=dict)
+def plan_request(demo: DemoView, request_id: str, stamp_ns: int, seed: int = 0, planner: str = "") -> PlanRequest:
+    """The global planner's request to optimise ``demo`` (paper IV.C): the joint path, the gripper events, the TCP
+    at the grasp and at the release (the target), the demonstrated hole (``demo.T_base_hole``, else the object's
+    target pose), the held sample and its pose in the TCP."""
+    T_hole = demo.T_base_hole if demo.T_base_hole is not None else demo.T_base_target
+    op = demo.opening_grasp
+    return PlanRequest(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=request_id,
+                       planner=planner, seed=seed, joint_names=list(demo.joint_names), times=demo.times.copy(),
+                       positions=demo.positions.copy(), t_close=demo.t_close, t_open=demo.t_open,
+                       grasp_pose=Pose.from_matrix(demo.T_base_grasp),
+                       target_pose=Pose.from_matrix(demo.T_base_release), hole_pose=Pose.from_matrix(T_hole),
+                       held_object=demo.object, object_in_tcp=Pose.from_matrix(demo.T_tcp_object),
+                       **({"opening_grasp": op} if op > 0 else {}))
 
 
-@dataclass
-class ReplanRequest:
-    """To the local replanner: replan the tail of ``running`` (the trajectory executing, absolute ``start_ns``)
-    from about ``t_observ_ns`` + its look-ahead to ``T_base_tcp_goal`` (the grasp-corrected TCP pose above the
-    estimated hole ``T_base_hole``); ``q_goal_hint`` (rad): the old goal (the running path's end), to seed the
-    IK of the new one (``LocalReplanner.replan``'s ``q_goal_old``)."""
-
-    request_id: str
-    stamp_ns: int
-    t_observ_ns: int
-    running: JointTrajectory
-    T_base_tcp_goal: np.ndarray
-    T_base_hole: np.ndarray
-    q_goal_hint: np.ndarray | None = None
+def query_request(request_id: str, stamp_ns: int, q_start, q_goal, seed: int = 0) -> PlanRequest:
+    """A free path from ``q_start`` to ``q_goal`` (rad), nothing held (the way back to the start)."""
+    return PlanRequest(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=request_id, seed=seed,
+                       start=np.asarray(q_start, float), goal=np.asarray(q_goal, float))
 
 
-@dataclass
-class ReplanResult:
-    """From the local replanner, same ``request_id``: ``trajectory`` to splice (``start_ns`` inside the running
-    one), ``plan_s`` the wall time it took (figures only)."""
-
-    request_id: str
-    success: bool
-    reason: str = ""
-    trajectory: JointTrajectory | None = None
-    plan_s: float = 0.0
-
-
-# ---------------------------------------------------------------- adapters <-> messages (by field name)
-# The planning branch's messages are not there yet; these map an adapter to a message class with fields of the
-# same names (4x4 transforms <-> pbd.Pose, ``stamp_ns`` -> header, nested views <-> nested messages), so that
-# messages named like the adapters need no further code. Fields the message lacks are dropped, fields the adapter
-# lacks keep the message's default.
-
-import dataclasses as _dc  # noqa: E402
-
-
-def _is_T(v) -> bool:
-    return isinstance(v, np.ndarray) and v.shape == (4, 4)
-
-
-def to_message(obj, cls):
-    """Message ``cls`` from adapter ``obj`` (see above)."""
-    from schemas import Header, Pose
-
-    names = [n for n, _ in cls.__msg_fields__]
-    kw = {}
-    for n in names:
-        if n == "header" and hasattr(obj, "stamp_ns"):
-            kw[n] = Header(stamp_ns=int(obj.stamp_ns), frame_id="base")
-        elif hasattr(obj, n):
-            v = getattr(obj, n)
-            if v is None:
-                continue
-            if _is_T(v):
-                v = Pose.from_matrix(v)
-            elif isinstance(v, DemoView):
-                v = v.message if v.message is not None else v
-            kw[n] = v
-    return cls(**kw)
+def chain(res: PlanResult, dwell_s: dict[str, float]) -> tuple[np.ndarray, np.ndarray, list[SegmentView], dict]:
+    """The planner's per-segment trajectories (each from rest to rest) as one trajectory: ``times`` (k,) s,
+    ``positions`` (k, n) rad, the segments with their sample ranges, and the end time of each segment kind. After
+    a segment whose kind is in ``dwell_s`` the robot rests that long (s) (e.g. while the gripper closes)."""
+    if not res.trajectories:
+        raise ValueError("the plan has no trajectories")
+    ts, ps, segs, ends = [], [], [], {}
+    t0, n, rest = 0.0, 0, 0.0
+    for kind, functional, tr in zip(res.segment_kinds, res.segment_functional, res.trajectories):
+        t, p = np.asarray(tr.times, float) - float(tr.times[0]), np.asarray(tr.positions, float)
+        if ps:
+            if not np.allclose(p[0], ps[-1][-1], atol=1e-9):
+                raise ValueError(f"segment {kind} does not start where the one before it ends")
+            if rest > 0:  # the robot rests: the join point again, later
+                t = t + t0 + rest
+            else:  # joined: the shared point once
+                t, p = t[1:] + t0, p[1:]
+        start = n if (not ps or rest > 0) else n - 1
+        ts.append(t)
+        ps.append(p)
+        n += len(t)
+        t0 = float(t[-1]) if len(t) else t0
+        segs.append(SegmentView(kind, start, n - 1, bool(functional),
+                                kind in ("grasp_retreat", "transport", "alignment_insertion")))
+        ends[kind] = t0
+        rest = float(dwell_s.get(kind, 0.0))
+    times, positions = np.concatenate(ts), np.vstack(ps)
+    return times, positions, segs, ends
 
 
-def from_message(msg, cls):
-    """Adapter ``cls`` (a dataclass of this module) from message ``msg`` (see above)."""
-    kw = {}
-    for f in _dc.fields(cls):
-        if not hasattr(msg, f.name):
-            continue
-        v = getattr(msg, f.name)
-        if f.name.startswith("T_") and hasattr(v, "matrix"):
-            v = v.matrix()
-        elif f.name == "segments":
-            v = [SegmentView(s.kind, int(s.start), int(s.end), bool(s.functional), bool(getattr(s, "holding", False)))
-                 for s in v]
-        elif f.name == "events":
-            v = [GripperEventView(float(e.time_s), e.action, float(getattr(e, "opening", 0.0))) for e in v]
-        kw[f.name] = v
-    return cls(**kw)
+def skill_plan(skill, stamp_ns: int) -> PlanResult:
+    """The plan of a skill as the local replanner takes it (``plan`` input): its transport (whose end is the old
+    goal), the taught hole, the held sample; rebuilt from the skill's segments (a skill loaded from a file has
+    no planner answer to resend)."""
+    segs = skill.segments
+    trs = []
+    for g in segs:
+        t = skill.times[g.start:g.end + 1]
+        trs.append(JointTrajectory(header=Header(stamp_ns=int(stamp_ns), frame_id="base"),
+                                   joint_names=list(skill.joint_names), times=t - t[0],
+                                   positions=skill.positions[g.start:g.end + 1].copy()))
+    d = skill.demonstration
+    T_hole = skill.T_base_hole_taught if skill.T_base_hole_taught is not None else skill.T_base_target
+    return PlanResult(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=f"skill:{skill.name}",
+                      success=True, segment_kinds=[g.kind for g in segs],
+                      segment_functional=[g.functional for g in segs], trajectories=trs,
+                      demo_tcp_length=skill.demo_tcp_length, target_pose=Pose.from_matrix(d.T_base_release),
+                      hole_pose=Pose.from_matrix(T_hole), held_object=d.object,
+                      object_in_tcp=Pose.from_matrix(d.T_tcp_object), opening_grasp=d.opening_grasp)

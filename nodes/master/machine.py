@@ -4,13 +4,16 @@ clock; time is the sim time of the messages it is given (ns).
 
 States (``TaskState.state``) and what moves them::
 
-    idle --teach(method)--> teach --demonstration--> segment --segments--> optimise --trajectory--> ready
-    ready --execute / run(cycles)--> execute          (optimised path sent, gripper events timed, camera +
-                                                        hole estimator on; tracker on once grasped)
-    execute --fresh hole estimate found--> observe_hole --fresh in-hand pose--> replan (goal corrected by the
-                                                        grasp offset, sent to the local replanner)
-    replan --spliced tail accepted--> execute --tail done--> align (Z in the estimated hole plane, tracker on)
-    execute (spliced) --hole estimate moved > replan_threshold--> observe_hole (replan again, max_replans)
+    idle --teach(method)--> teach --demonstration--> optimise (pbd.PlanRequest: the global planner segments
+          the demonstration and re-plans its non-functional parts) --pbd.PlanResult--> ready (skill)
+    ready --execute / run(cycles)--> execute          (disk turned to a new angle; the plan and the taught hole
+                                                        sent to the local replanner and the hole estimator; the
+                                                        optimised path up to the transport's end sent, the grasp
+                                                        timed; once grasped: camera, hole estimator, tracker on)
+    execute --fresh hole estimate found--> observe_hole --the local replanner's pbd.ReplanResult and tail-->
+    replan (the tail relayed to the robot) --> execute (spliced; the replanner may splice again, max_replans)
+    execute --tail done, fresh in-hand pose--> align (a straight approach to above the estimated hole corrected
+          by the tracker's in-hand pose, then the Z in the estimated hole plane)
     align --Z done, or the sample dropped into the hole--> release --gripper open--> verify --the released
           sample within the hole's edges--> done                 (release_first, the default; see MasterParams)
     align --the held sample within the hole's edges--> verify --confirmed--> release --open--> done  (paper order)
@@ -20,14 +23,15 @@ States (``TaskState.state``) and what moves them::
 
 Failures that stop the robot (``Stop`` with the reason, then ``failed``): a required input goes stale (its node
 died or its sensor stopped: ``stale(source)`` from the runtime, or no message within its timeout in sim time), a
-plan or replan fails or times out, the robot refuses a command or stops by itself (unexpected contact), the
+plan or replan fails or times out (the local replanner's first answer), the robot refuses a command or stops by itself (unexpected contact), the
 grasp does not hold, no hole estimate in time (the master does not guess the hole), the sample not in the hole.
 
 Sources the master supervises: ``robot`` (joint_states, status), ``camera`` (a camera heartbeat such as
 camera_info), ``hole`` (hole estimates), ``tracker`` (in-hand object poses); which are required depends on the
 state (``_required``). Outputs are ``(output, message)`` pairs: ``task_state``, ``stop``, ``trajectory``,
-``gripper``, ``enable``, ``cycle``, and the adapters ``plan_request`` / ``replan_request``
-(:mod:`nodes.master.interfaces`) and ``skill`` (a :class:`nodes.master.skill.Skill` to save).
+``gripper``, ``enable``, ``cycle``, ``plan_request`` (pbd.PlanRequest), ``plan`` (pbd.PlanResult, the skill's
+plan for the local replanner), ``hole_target`` (PoseStamped, the taught hole for the hole estimator) and ``skill``
+(a :class:`nodes.master.skill.Skill` to save).
 """
 
 from __future__ import annotations
@@ -40,16 +44,16 @@ import numpy as np
 
 from pbd.contract import header, param, to_ns
 from schemas import (Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory, ObjectPose,
-                     PoseStamped, RobotStatus, Scalar, Stop, TaskCommand, TaskState)
+                     PlanResult, Pose, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop, TaskCommand, TaskState)
 from sim.kinematics import inv_T
 
-from .interfaces import DemoView, PlanRequest, PlanResult, ReplanRequest, ReplanResult
+from .interfaces import DemoView, GripperEventView, chain, plan_request, query_request, skill_plan
 from .skill import Skill
-from .zmotion import ZMotionSpec, approach_pose, check_insertion, z_motion
+from .zmotion import ZMotionSpec, check_insertion, straight_line, z_motion
 
-STATES = ("idle", "teach", "segment", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
+STATES = ("idle", "teach", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
           "release", "done", "failed")
-PHASE = {"idle": "idle", "teach": "teaching", "segment": "optimising", "optimise": "optimising", "ready": "idle",
+PHASE = {"idle": "idle", "teach": "teaching", "optimise": "optimising", "ready": "idle",
          "execute": "executing", "observe_hole": "executing", "replan": "executing", "align": "verifying",
          "verify": "verifying", "release": "verifying", "done": "finished", "failed": "finished"}
 METHODS = ("kinesthetic", "teleoperation", "pendant")
@@ -67,8 +71,9 @@ class MasterParams:
     tracker_timeout_s: float = param(1.0, unit="s", doc="in-hand pose timeout while the tracker is on", gt=0)
     startup_grace_s: float = param(1.0, unit="s", doc="time a node switched on gets before its first message is "
                                                       "due", ge=0)
-    plan_timeout_s: float = param(60.0, unit="s", doc="sim time a segment/optimise/move request may take", gt=0)
-    replan_timeout_s: float = param(0.5, unit="s", doc="sim time a local replan may take", gt=0)
+    plan_timeout_s: float = param(60.0, unit="s", doc="sim time an optimise / move request may take", gt=0)
+    replan_timeout_s: float = param(0.5, unit="s", doc="sim time from a found hole estimate to the local "
+                                                      "replanner's first answer", gt=0)
     teach_timeout_s: float = param(900.0, unit="s", doc="sim time a demonstration may take", gt=0)
     # execution
     start_lead_s: float = param(0.05, unit="s", doc="a trajectory starts this long after it is sent (sim time)",
@@ -80,9 +85,18 @@ class MasterParams:
     hole_max_age_s: float = param(0.5, unit="s", doc="a hole estimate older than this is not used", gt=0)
     hole_deadline_s: float = param(0.5, unit="s", doc="no found hole estimate by this long before the path ends: "
                                                       "stop (never guess the hole)", ge=0)
-    replan_threshold: float = param(0.002, unit="m", doc="replan the tail again when the hole estimate moves more "
-                                                         "than this while approaching it", gt=0)
-    max_replans: int = param(3, unit="1", doc="local replans per cycle at most", ge=1)
+    max_replans: int = param(3, unit="1", doc="spliced tails relayed per cycle at most (the local replanner "
+                                              "splices again when the estimate moves past its threshold)", ge=1)
+    grasp_dwell_s: float = param(1.0, unit="s", doc="rest at the grasp while the gripper closes (inserted after "
+                                                    "the grasp approach of the optimised path)", gt=0)
+    approach_speed: float = param(0.02, unit="m/s", doc="TCP speed of the straight approach from the tail's end "
+                                                        "to the Z's start above the hole", gt=0)
+    turn_disk: bool = param(True, doc="ask the sim for a new disk angle at the start of every cycle (pbd.Scalar "
+                                      "on cycle, unit 'random')")
+    planner: str = param("", doc="planner named in the optimise request ('' = the global planner's default)")
+    plan_seed: int = param(0, unit="1", doc="seed named in the plan requests", ge=0)
+    start_tolerance: float = param(0.01, unit="rad", doc="farther than this from the skill's start (any joint): "
+                                                         "a free path there first", gt=0)
     tracker_max_age_s: float = param(0.3, unit="s", doc="an in-hand pose older than this is not used", gt=0)
     tracker_min_fitness: float = param(0.5, unit="1", doc="ICP fitness below which a pose is not used", ge=0, le=1)
     # Z motion (hole frame)
@@ -183,6 +197,9 @@ class _Run:
     verify_from_ns: int = 0  # object poses stamped before this are not used to verify
     replan_ms: float = 0.0
     returning: bool = False  # on the free path back to the start (cycles after the first)
+    tails: dict = dataclasses.field(default_factory=dict)  # hole stamp -> spliced tail from the local replanner
+    answers: dict = dataclasses.field(default_factory=dict)  # hole stamp -> its pbd.ReplanResult
+    holes: dict = dataclasses.field(default_factory=dict)  # hole stamp -> T_base_hole (found estimates)
     checks: list = dataclasses.field(default_factory=list)
 
 
@@ -278,7 +295,7 @@ class TaskMachine:
                 self._say(f"{c} refused: no skill (teach, or run with a skill file)")
             else:
                 self.command_id, self.cycles, self.cycle = cmd.id, cmd.cycles, 0
-                self._start_cycle(f"{c}: {cmd.cycles} cycle(s)")
+                self._begin_cycle(f"{c}: {cmd.cycles} cycle(s)")
         return self._out
 
     def on_demonstration(self, demo: DemoView) -> list:
@@ -294,46 +311,52 @@ class TaskMachine:
             return self._out
         self.demo = demo
         self._enable("demo", False, "", "demonstration received")
-        self._go("segment", f"demonstration of {len(demo.times)} samples, taught in {demo.teach_time_s:.2f} s")
-        self._request("segment", demonstration=demo)
+        self._start_optimise(f"demonstration of {len(demo.times)} samples, taught in {demo.teach_time_s:.2f} s")
         return self._out
 
     def on_plan_result(self, res: PlanResult) -> list:
         self._begin()
-        if self._pending is None or res.request_id != self._pending[0] or self._pending[1] == "replan":
+        if self._pending is None or res.request_id != self._pending[0]:
             self._say(f"plan result {res.request_id!r} ignored: not the one awaited")
             return self._out
         kind = self._pending[1]
         self._pending = None
         if not res.success:
             self._fail(f"{kind} failed: {res.reason or 'no reason given'}")
-        elif kind == "segment":
-            if not res.segments:
-                self._fail("segment failed: the planner returned no segments")
-            else:
-                self.segments = list(res.segments)
-                n_f = sum(s.functional for s in self.segments)
-                self._start_optimise(f"{len(self.segments)} segments, {n_f} functional")
         elif kind == "optimise":
             self._optimised(res)
         elif kind == "move":
-            if self._send_motion(res.trajectory, "path back to the start"):
+            tr = res.trajectories[0] if res.trajectories else None
+            if self._send_motion(tr, "path back to the start"):
                 self._say(f"cycle {self.cycle + 1}/{self.cycles}: returning to the start", transition=False)
         return self._out
 
     def on_replan_result(self, res: ReplanResult) -> list:
+        """The local replanner's answer to a hole estimate (``request_id``: the estimate's stamp)."""
         self._begin()
-        if self.state != "replan" or self._pending is None or res.request_id != self._pending[0]:
-            self._say(f"replan result {res.request_id!r} ignored: not the one awaited")
+        r = self.run
+        first = self.state == "observe_hole"
+        if not (first or (self.state == "execute" and r.spliced and self.now_ns < r.traj_end_ns)):
+            return self._out  # not approaching the hole (or already there): nothing of the replanner is used
+        if not res.success:
+            if first:
+                self._fail(f"local replanning failed: {res.reason or 'no reason given'}")
+            else:  # the tail spliced before still leads to an earlier estimate of the hole
+                self._say(f"local replan for a moved estimate failed, keeping the spliced tail: {res.reason}",
+                          transition=False)
             return self._out
-        self._pending = None
-        if not res.success or res.trajectory is None:
-            self._fail(f"local replanning failed: {res.reason or 'no trajectory'}")
-            return self._out
-        self.run.replan_ms = res.plan_s * 1e3
-        if self._send_motion(res.trajectory, "spliced tail"):
-            self.run.spliced = True
-            self._go("execute", f"spliced tail to the hole ({res.plan_s * 1e3:.1f} ms to plan)")
+        r.answers[res.request_id] = res
+        self._relay(res.request_id)
+        return self._out
+
+    def on_replan_trajectory(self, tr: JointTrajectory) -> list:
+        """A spliced tail from the local replanner (header stamp: the hole estimate it goes to); relayed to the
+        robot once its pbd.ReplanResult is in."""
+        self._begin()
+        r = self.run
+        if self.state in ("observe_hole", "execute") and r.grasped and not r.returning:
+            r.tails[str(tr.header.stamp_ns)] = tr
+            self._relay(str(tr.header.stamp_ns))
         return self._out
 
     def on_joint_states(self, js: JointState) -> list:
@@ -407,12 +430,6 @@ class TaskMachine:
         self._say(f"{cmd.command} refused: {why}")
         return self._out
 
-    def on_adapter_missing(self, why: str) -> list:
-        """A request the build cannot send (an interface type missing): fail safely, saying which."""
-        self._begin()
-        self._fail(why)
-        return self._out
-
     def on_stale(self, source: str) -> list:
         """The runtime saw no message of ``source`` (one of :data:`SOURCES`) within its input timeout: its node
         died or its sensor stopped. Fails (robot stopped) if the current state needs it."""
@@ -429,38 +446,32 @@ class TaskMachine:
         if self._pending is not None and now > self._pending[2]:
             rid, kind, _ = self._pending
             self._pending = None
-            self._fail(f"{kind} request {rid} timed out: no answer within "
-                       f"{p.replan_timeout_s if kind == 'replan' else p.plan_timeout_s:g} s (planner dead?)")
+            self._fail(f"{kind} request {rid} timed out: no answer within {p.plan_timeout_s:g} s (planner dead?)")
             return
         if s == "teach" and now - self._entered_ns > to_ns(p.teach_timeout_s):
             self._fail(f"no demonstration within {p.teach_timeout_s:g} s")
         elif s == "execute" and r.returning:
-            if self._at_rest_after(r.traj_end_ns):  # back at the start: the disk turns to a new angle
-                self._emit("cycle", Scalar(header=header(now), value=0.0, unit="random"))
-                self._start_cycle(f"cycle {self.cycle + 1}/{self.cycles}: disk turned to a new angle")
+            if self._at_rest_after(r.traj_end_ns):  # at the start: the next cycle (the disk turns first)
+                self._start_cycle(f"cycle {self.cycle + 1}/{self.cycles}: at the start")
         elif s in ("execute", "observe_hole", "replan") and not self._grasp_step():
             pass
         elif s == "execute":
             if r.spliced:
-                h, moved = self._fresh_hole(), 0.0
-                if h is not None and r.T_base_hole is not None and h.header.stamp_ns > r.t_observ_ns:
-                    moved = float(np.linalg.norm(h.pose.position - r.T_base_hole[:3, 3]))
-                if moved > p.replan_threshold and r.replans < p.max_replans and now < r.traj_end_ns:
-                    r.t_observ_ns = h.header.stamp_ns
-                    self._go("observe_hole", f"hole estimate moved {moved * 1e3:.1f} mm: replanning the tail")
-                    self._observe()
-                elif self._at_rest_after(r.traj_end_ns):
+                if self._at_rest_after(r.traj_end_ns) and self._fresh_obj() is not None:
                     self._start_align()
             elif r.grasped and self._fresh_hole() is not None:
-                r.t_observ_ns = self._hole.header.stamp_ns
-                self._go("observe_hole", f"hole found ({self._hole.message or 'estimate'})")
-                self._observe()
+                h = self._hole
+                r.t_observ_ns = h.header.stamp_ns
+                self._go("observe_hole", f"hole found ({h.message or h.reason or 'estimate'}, {h.views} view(s)): "
+                                         f"the local replanner splices the tail")
             elif r.traj_end_ns and now > r.traj_end_ns - to_ns(p.hole_deadline_s):
                 why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
                        "no fresh hole estimate")
                 self._fail(f"{why} before the insertion: not guessing the hole")
         elif s == "observe_hole":
-            self._observe()
+            if now > self._entered_ns + to_ns(p.replan_timeout_s):
+                self._fail(f"local replanner gave no tail within {p.replan_timeout_s:g} s of the hole estimate "
+                           f"(replanner dead?)")
         elif s == "align":
             if self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
                 self._own_stop = "master: sample inside the hole, Z motion stopped"
@@ -514,6 +525,8 @@ class TaskMachine:
             g = self._gripper
             if g is not None and g.grasped and g.header.stamp_ns >= r.close_at_ns:
                 r.grasped = True
+                self._enable("camera", True, "", "observing the hole")
+                self._enable("hole", True, "", "observing the hole")
                 self._enable("tracker", True, "", "sample grasped: tracking it in hand")
                 self._say(f"grasped {g.object or 'the sample'}", transition=False)
             elif now > r.close_at_ns + to_ns(self.p.grasp_timeout_s):
@@ -521,21 +534,12 @@ class TaskMachine:
                 return False
         return True
 
-    def _observe(self) -> None:
-        hole = self._fresh_hole()
-        if hole is None:
-            self._fail("hole estimate went stale while observing: not guessing the hole")
-            return
-        obj = self._fresh_obj()
-        if obj is not None:  # else wait for the tracker (supervision fails it if it goes stale)
-            self._request_replan(hole, obj)
-
     # ================================================================ supervision
     def _required(self) -> set[str]:
         s, r, req = self.state, self.run, set()
         if s in _MOVING or s == "teach":
             req.add("robot")
-        if s in ("execute", "observe_hole", "replan") and not (r.spliced or r.returning):
+        if s in ("execute", "observe_hole", "replan") and r.grasped and not (r.spliced or r.returning):
             req |= {"camera", "hole"}
         if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.grasped):
             req |= {"camera", "tracker"}
@@ -577,38 +581,45 @@ class TaskMachine:
     # ================================================================ phases
     def _start_optimise(self, why: str) -> None:
         self._go("optimise", why)
-        self._request("optimise", demonstration=self.demo, segments=self.segments)
+        rid = self._next_id("optimise")
+        self._pending = (rid, "optimise", self.now_ns + to_ns(self.p.plan_timeout_s))
+        self._emit("plan_request", plan_request(self.demo, rid, self.now_ns, seed=self.p.plan_seed,
+                                                planner=self.p.planner))
 
     def _optimised(self, res: PlanResult) -> None:
-        tr, d = res.trajectory, self.demo
-        if tr is None or len(tr.times) < 2:
-            self._fail("optimise failed: the planner returned no trajectory")
-            return
-        if not res.events:  # the demonstration's event times do not hold on the re-timed path
-            self._fail("optimise result unusable: no gripper events re-timed onto the optimised trajectory")
+        d = self.demo
+        kinds = list(res.segment_kinds)
+        missing = [k for k in ("grasp_approach", "transport", "alignment_insertion") if k not in kinds]
+        if missing:
+            self._fail(f"optimise result unusable: no {', '.join(missing)} segment (segments: {kinds})")
             return
         try:
+            times, positions, segs, ends = chain(res, {"grasp_approach": self.p.grasp_dwell_s})
+            events = [GripperEventView(ends["grasp_approach"], "close", d.opening_grasp),
+                      GripperEventView(ends["alignment_insertion"], "open", 0.0)]
             self.skill = Skill(
-                name=self.skill_name, method=d.method, demonstration=d, segments=list(self.segments),
-                joint_names=list(tr.joint_names), times=np.asarray(tr.times, float),
-                positions=np.asarray(tr.positions, float), events=list(res.events),
-                T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target, teach_time_s=d.teach_time_s,
-                demo_tcp_length=res.demo_tcp_length, tcp_length=res.tcp_length,
-                planning_time_s=res.planning_time_s,
-                params={"master": dataclasses.asdict(self.p), "planner": dict(res.params)})
+                name=self.skill_name, method=d.method, demonstration=d, segments=segs,
+                joint_names=list(res.path.joint_names or res.trajectories[0].joint_names), times=times,
+                positions=positions, events=events, T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target,
+                T_base_hole_taught=d.T_base_hole, teach_time_s=d.teach_time_s,
+                demo_tcp_length=res.demo_tcp_length, tcp_length=res.path.tcp_length,
+                planning_time_s=res.path.planning_time_s,
+                params={"master": dataclasses.asdict(self.p), "planner": {"planner": res.path.planner}})
         except ValueError as e:
             self._fail(f"optimise result unusable: {e}")
             return
+        self.segments = segs
         self._emit("skill", self.skill)
         self._go("ready", f"skill ready: TCP path {res.demo_tcp_length:.3f} m demonstrated, "
-                          f"{res.tcp_length:.3f} m optimised")
+                          f"{res.path.tcp_length:.3f} m optimised")
         if self.auto:
             self.cycle = 0
-            self._start_cycle(f"auto: executing {self.cycles} cycle(s)")
+            self._begin_cycle(f"auto: executing {self.cycles} cycle(s)")
 
     def _start_cycle(self, why: str) -> None:
-        """Send the optimised path up to the release (the local replanner splices its tail to the observed hole),
-        time the grasp, switch the camera and the hole estimator on."""
+        """Turn the disk to a new angle, hand the skill's plan to the local replanner and the taught hole to the
+        hole estimator, send the optimised path up to the transport's end (the local replanner splices its tail
+        to the observed hole) and time the grasp."""
         sk = self.skill
         if self.q is None:
             self._fail("no joint state from the robot: cannot start")
@@ -617,52 +628,79 @@ class TaskMachine:
         self.run = _Run()
         self._hole, self._obj = None, None
         self._cycle_start_ns = self.now_ns
-        k = max(2, int(np.searchsorted(sk.times, sk.t_open, side="right")))
+        h = header(self.now_ns, "base")
+        if self.p.turn_disk:
+            self._emit("cycle", Scalar(header=h, value=0.0, unit="random"))
+        self._emit("plan", skill_plan(sk, self.now_ns))
+        T_hole = sk.T_base_hole_taught if sk.T_base_hole_taught is not None else sk.T_base_target
+        self._emit("hole_target", PoseStamped(header=h, child_frame_id="hole", pose=Pose.from_matrix(T_hole)))
+        k = next(g.end for g in sk.segments if g.kind == "transport") + 1
         start = self.now_ns + to_ns(self.p.start_lead_s)
-        tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(sk.joint_names), start_ns=start,
+        tr = JointTrajectory(header=h, joint_names=list(sk.joint_names), start_ns=start,
                              times=sk.times[:k].copy(), positions=sk.positions[:k].copy())
         self._go("execute", why)
         if self._send_motion(tr, "optimised path"):
             self.run.close_at_ns = start + to_ns(sk.t_close)
-            self._enable("camera", True, "", "observing the hole")
-            self._enable("hole", True, "", "observing the hole")
 
-    def _request_replan(self, hole: HoleEstimate, obj) -> None:
-        r, sk = self.run, self.skill
-        T_base_hole, T_tcp_obj = hole.pose.matrix(), obj[1]
-        # object orientation relative to the hole: as demonstrated (relative to the taught hole when known, else
+    def _start_align(self) -> None:
+        """The goal corrected by the in-hand pose: a straight approach from the tail's end to the Z's first pose
+        above the estimated hole (the newest found estimate), then the Z in the hole plane."""
+        r, p, sk = self.run, self.p, self.skill
+        h, obj = self._fresh_hole(), self._fresh_obj()
+        T_base_hole = h.pose.matrix() if h is not None else r.T_base_hole
+        self._enable("hole", False, "", "hole fixed for the Z motion")
+        if T_base_hole is None:
+            self._fail("no hole estimate to align to: not guessing the hole")
+            return
+        # object orientation relative to the hole as demonstrated (relative to the taught hole when known, else
         # the demonstrated orientation in base kept)
         R_ref = sk.T_base_hole_taught[:3, :3] if sk.T_base_hole_taught is not None else T_base_hole[:3, :3]
         r.R_hole_obj = R_ref.T @ sk.T_base_target[:3, :3]
-        r.T_base_hole, r.T_tcp_obj = T_base_hole, T_tcp_obj
-        goal = approach_pose(self.p.zspec, T_base_hole, r.R_hole_obj, T_tcp_obj, self.p.sample_height)
-        self._go("replan", f"goal above the hole, corrected by the in-hand pose (object "
-                           f"{np.linalg.norm(T_tcp_obj[:3, 3]) * 1e3:.1f} mm from the TCP)")
-        r.replans += 1
-        rid = self._next_id("replan")
-        self._pending = (rid, "replan", self.now_ns + to_ns(self.p.replan_timeout_s))
-        self._emit("replan_request", ReplanRequest(request_id=rid, stamp_ns=self.now_ns, t_observ_ns=r.t_observ_ns,
-                                                   running=r.traj, T_base_tcp_goal=goal, T_base_hole=T_base_hole,
-                                                   q_goal_hint=r.traj.positions[-1].copy()))
-
-    def _start_align(self) -> None:
-        r, p = self.run, self.p
-        self._enable("hole", False, "", "hole fixed for the Z motion")
+        r.T_base_hole, r.T_tcp_obj = T_base_hole, obj[1]
         try:
             if self.ik is None:
                 raise ValueError("no inverse kinematics given to the master")
             zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, p.sample_height)
-            q = self.ik(zm.T_base_tcp, self.q)
+            T_now = self._ee[-1][1] if self._ee else None
+            if T_now is None:
+                raise ValueError("no TCP pose from the robot")
+            ta, Ta = straight_line(T_now, zm.T_base_tcp[0], p.approach_speed, p.z_rate_hz)
+            q = self.ik(np.concatenate([Ta[1:], zm.T_base_tcp]), self.q)
         except ValueError as e:
             self._fail(f"Z motion: {e}")
             return
-        times = np.r_[0.0, zm.times + 1.0 / p.z_rate_hz]  # from where the robot stands to the Z's first pose
+        times = np.r_[ta, zm.times + ta[-1] + 1.0 / p.z_rate_hz]
         tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(self.joint_names),
                              start_ns=self.now_ns + to_ns(p.start_lead_s), times=times,
                              positions=np.vstack([self.q, q]))
-        self._go("align", f"Z motion in the hole plane: +-{p.z_amplitude * 1e3:.1f} mm over {times[-1]:.2f} s")
+        lat = np.linalg.norm((obj[2][:3, 3] - T_base_hole[:3, 3])[:2])
+        self._go("align", f"approach {ta[-1]:.2f} s to above the hole (sample {lat * 1e3:.1f} mm off its axis), "
+                          f"then the Z in the hole plane: +-{p.z_amplitude * 1e3:.1f} mm over "
+                          f"{zm.times[-1]:.2f} s")
         if self._send_motion(tr, "Z motion"):
             r.z_end_ns = r.traj_end_ns
+
+    def _relay(self, rid: str) -> None:
+        """Send the local replanner's tail for hole estimate ``rid`` to the robot once both its answer and its
+        trajectory are in (in either order)."""
+        r, p = self.run, self.p
+        if rid not in r.answers or rid not in r.tails:
+            return
+        res, tail = r.answers.pop(rid), r.tails.pop(rid)
+        if r.replans >= p.max_replans:
+            self._say(f"spliced tail for estimate {rid} not sent: {p.max_replans} tails this cycle already",
+                      transition=False)
+            return
+        r.replans += 1
+        r.replan_ms = res.plan_time_s * 1e3
+        h = self._hole
+        if h is not None and str(h.header.stamp_ns) == rid:
+            r.T_base_hole = h.pose.matrix()
+        self._go("replan", f"local replanner: tail from {res.start_ns * 1e-9:.3f} s "
+                           f"({res.plan_time_s * 1e3:.1f} ms{', fallback' if res.fallback else ''})")
+        if self._send_motion(tail, "spliced tail"):
+            r.spliced = True
+            self._go("execute", f"spliced tail to the observed hole (tail {r.replans} of this cycle)")
 
     def _release(self, why: str) -> None:
         r = self.run
@@ -681,9 +719,24 @@ class TaskMachine:
             self._enable(src, False, "", "cycle done")
         self._go("done", f"cycle {self.cycle}/{self.cycles}: sample inserted and released")
         if self.cycle < self.cycles:  # a free path back to the start, then the disk turns to a new angle
-            self.run = _Run(returning=True)
-            self._go("execute", f"cycle {self.cycle + 1}/{self.cycles}: planning the path back to the start")
-            self._request("move", q_start=self.q.copy(), q_goal=self.skill.positions[0].copy())
+            self._to_start(f"cycle {self.cycle + 1}/{self.cycles}: planning the path back to the start")
+
+    def _begin_cycle(self, why: str) -> None:
+        """The next cycle, from the skill's start: the robot goes there first when it stands elsewhere."""
+        if self.q is None:
+            self._fail("no joint state from the robot: cannot start")
+        elif np.max(np.abs(self.q - self.skill.positions[0])) > self.p.start_tolerance:
+            self._to_start(f"{why}: planning the path to the skill's start")
+        else:
+            self._start_cycle(why)
+
+    def _to_start(self, why: str) -> None:
+        self.run = _Run(returning=True)
+        self._go("execute", why)
+        rid = self._next_id("move")
+        self._pending = (rid, "move", self.now_ns + to_ns(self.p.plan_timeout_s))
+        self._emit("plan_request", query_request(rid, self.now_ns, self.q.copy(), self.skill.positions[0].copy(),
+                                                 seed=self.p.plan_seed))
 
     # ================================================================ helpers
     def _emit(self, output: str, msg) -> None:
@@ -733,11 +786,6 @@ class TaskMachine:
     def _next_id(self, kind: str) -> str:
         self._req_seq += 1
         return f"{kind}-{self._req_seq}"
-
-    def _request(self, kind: str, **kw) -> None:
-        rid = self._next_id(kind)
-        self._pending = (rid, kind, self.now_ns + to_ns(self.p.plan_timeout_s))
-        self._emit("plan_request", PlanRequest(request_id=rid, kind=kind, stamp_ns=self.now_ns, **kw))
 
     def _counts(self) -> tuple[int, int]:
         st = self._status
@@ -794,7 +842,7 @@ class TaskMachine:
         return c.inside
 
 
-PROGRESS = {"idle": 0.0, "teach": 0.1, "segment": 0.2, "optimise": 0.3, "ready": 0.4, "execute": 0.5,
+PROGRESS = {"idle": 0.0, "teach": 0.1, "optimise": 0.3, "ready": 0.4, "execute": 0.5,
             "observe_hole": 0.6, "replan": 0.7, "align": 0.8, "verify": 0.9, "release": 0.95, "done": 1.0,
             "failed": 1.0}
 

@@ -1,7 +1,8 @@
 """A skill: what teaching once produces and every later cycle runs.
 
-A skill holds the demonstration (joint path, gripper events), its segmentation, the optimised trajectory (the
-non-functional parts replaced by the global planner, gripper events re-timed onto it), the grasp and target
+A skill holds the demonstration (joint path, gripper events), the optimised trajectory (the global planner's
+per-segment trajectories chained, a rest at the grasp; its segments by sample range, the gripper events at their
+ends: :func:`nodes.master.interfaces.chain`), the taught hole, the grasp and target
 frames, the figures of the teaching (teaching time, demonstrated and optimised TCP path length) and the
 parameters used. On disk it is one JSON file (readable, diffable) with a format name and version and a SHA-256 of
 its content, so a damaged or hand-edited file is refused with a clear error rather than run.
@@ -216,7 +217,8 @@ def from_dict(doc: dict, where: str = "skill") -> Skill:
             subject=_get(dm, "subject", str, w + "demonstration."),
             object=_get(dm, "object", str, w + "demonstration."),
             target=_get(dm, "target", str, w + "demonstration."),
-            stamp_ns=_get(dm, "stamp_ns", int, w + "demonstration."))
+            stamp_ns=_get(dm, "stamp_ns", int, w + "demonstration."),
+            T_base_hole=None if hole is None else _T(hole, w + "frames.T_base_hole_taught"))
         return Skill(
             name=_get(body, "name", str, w), method=_get(body, "method", str, w), demonstration=demo, segments=segs,
             joint_names=list(_get(body, "joint_names", list, w)),

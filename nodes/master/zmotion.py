@@ -123,6 +123,28 @@ def approach_pose(spec: ZMotionSpec, T_base_hole: np.ndarray, R_hole_obj: np.nda
     return np.asarray(T_base_hole, float) @ T_hole_obj @ inv_T(np.asarray(T_tcp_obj, float))
 
 
+def straight_line(T_start: np.ndarray, T_end: np.ndarray, speed: float, rate_hz: float,
+                  angular_speed: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A straight TCP move from ``T_start`` to ``T_end`` (4x4, base): ``(times (k,) s, T (k, 4, 4))`` from rest to
+    rest, minimum-jerk in time, the orientation slerped; peak speeds ``speed`` m/s and ``angular_speed`` rad/s,
+    knots at ``rate_hz``. ``times[0] = 0`` and ``T[0] = T_start``."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    T0, T1 = np.asarray(T_start, float), np.asarray(T_end, float)
+    dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
+    ang = float((rots[0].inv() * rots[1]).magnitude())
+    dur = max(1.875 * dist / speed, 1.875 * ang / angular_speed, 2.0 / rate_hz)
+    n = max(2, int(np.ceil(dur * rate_hz)))
+    tau = np.linspace(0.0, 1.0, n + 1)
+    s = _min_jerk(tau)
+    T = np.tile(np.eye(4), (n + 1, 1, 1))
+    T[:, :3, 3] = T0[:3, 3] + s[:, None] * (T1[:3, 3] - T0[:3, 3])
+    T[:, :3, :3] = Slerp([0.0, 1.0], rots)(s).as_matrix()
+    T[0], T[-1] = T0, T1
+    return tau * dur, T
+
+
 @dataclass(frozen=True)
 class InsertionCheck:
     """inside: the sample is within the hole's edges; lateral [m]: bottom centre off the hole axis; depth [m]:
