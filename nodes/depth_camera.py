@@ -108,8 +108,8 @@ NODE = NodeSpec(
     name="depth_camera", logic=DepthCameraLogic, params=DepthCameraParams, role="renderer", needs_cell=True,
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0,
                            doc="the sim's scene state (qpos + body poses), latest wins"),
-            "enable": Input(Enable, source="master/enable", policy="all", required=False,
-                            doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)")},
+            "enable": Input(Enable, policy="all", required=False,
+                            doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)")},
     outputs={
         "depth": Output(DepthImage, express=False, doc="uint16 depth, D435 noise model"),
         "camera_info": Output(CameraInfo, doc="pinhole intrinsics of the mode"),

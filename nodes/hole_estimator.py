@@ -126,8 +126,8 @@ NODE = NodeSpec(
                         doc="the demonstrated target T_base_target"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
                          doc="opening and held object"),
-        "enable": Input(Enable, source="master/enable", policy="all", required=False,
-                        doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"hole": Output(HoleEstimate, tolerance=1e-6, doc="fused hole pose in base, candidates, reason")},
 )

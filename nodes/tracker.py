@@ -84,8 +84,8 @@ NODE = NodeSpec(
                              doc="intrinsics (focal length)"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest",
                          doc="opening, held sample"),
-        "enable": Input(Enable, source="master/enable", policy="all", required=False,
-                        doc="on/off per phase (pbd.Enable for this instance name; nodes.switch)"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"object_pose": Output(ObjectPose, tolerance=1e-6, doc="held sample in tcp, fitness, RMSE")},
 )

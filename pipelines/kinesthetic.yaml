@@ -1,0 +1,110 @@
+# yaml-language-server: $schema=pipeline.schema.json
+# Peg-in-hole by kinesthetic teaching: the whole cell, taught once, then optimised and executed every cycle.
+#   pbd launch pipelines/kinesthetic.yaml          # then send pbd.TaskCommand on pbd/kinesthetic/<you>/command:
+#                                                  # teach (method kinesthetic), optimise, execute / run SKILL
+# What flows (see each node's `pbd describe TYPE`):
+#   sim_robot --state--> depth_camera --points, pose--> hole_estimator, tracker, obstacle_map
+#   master --plan_request--> global_planner --result--> master (the skill)
+#   master --plan (the skill's plan), trajectory--> local_replanner <--hole-- hole_estimator
+#   local_replanner --trajectory (spliced tail), result--> master --trajectory, gripper, stop, cycle--> sim_robot
+#   master --enable--> depth_camera, hole_estimator, tracker (on only from the grasp to the end of the Z)
+#   master --hole_target--> hole_estimator (the taught hole: where Algorithm 1 crops)
+# Teaching: the kinesthetic teacher (demonstration node: an operator model moving the arm in free drive, with the
+# gripper trigger, publishing pbd.Demonstration on demonstration/demonstration) comes with the demonstration
+# branch and is not in this pipeline yet (the master's `demonstration` input is left unwired until it is); a skill
+# file taught elsewhere runs here (`skill_file`, or the run command's skill).
+# Pacing: none yet (the pacing branch adds it); the sim runs at rtf <= 1.
+name: kinesthetic
+cell:
+  name: kinesthetic
+  seed: 0                       # disk angle of the demonstration; every cycle then asks the sim for a new one
+router: {port: 0}
+nodes:
+  sim_robot:
+    type: sim_robot
+    inputs:
+      trajectory: master/trajectory       # the master alone moves the robot (it relays the replanner's tail)
+      stop: master/stop                   # hold in place, with the reason
+      cycle: master/cycle                 # a new disk angle at each cycle's start
+      gripper: master/gripper
+      servo: ""
+      jog: ""
+      freedrive: ""                       # the kinesthetic teacher's (demonstration branch)
+    params: {rtf: 1.0, tick_hz: 125.0, seed: 0}   # seed: the cycles' disk angles
+    restart: never                        # a dead robot is a failed run (the master stops on stale joint_states)
+  depth_camera:
+    type: depth_camera
+    inputs: {state: sim_robot/state, enable: master/enable}
+    # 424x240: at 848x480 the D435's Min-Z (195 mm) hides the held sample; 15 Hz keeps the pipeline on 2 cores
+    params: {mode: "424x240", fps: 15.0, points_stride: 1, start_enabled: false}
+    restart: on-failure
+  hole_estimator:
+    type: hole_estimator
+    inputs: {points: depth_camera/points, pose: depth_camera/pose, gripper: sim_robot/gripper_state,
+             target: master/hole_target, enable: master/enable}
+    params:
+      crop_side: 0.08                     # l of Algorithm 1 (m): holds the nearest hole after a disk turn
+      area_ratio_min: 0.6                 # rho
+      start_enabled: false
+    restart: on-failure
+  tracker:
+    type: tracker
+    inputs: {points: depth_camera/points, camera_info: depth_camera/camera_info, gripper: sim_robot/gripper_state,
+             enable: master/enable}
+    params: {icp_distance: 0.003, start_enabled: false}   # m
+    restart: on-failure
+  obstacle_map:
+    type: obstacle_map                    # recorded; the master does not send it to the planners yet
+    inputs: {points: depth_camera/points, pose: depth_camera/pose, gripper: sim_robot/gripper_state, clear: ""}
+    restart: on-failure
+    required: false
+  global_planner:
+    type: global_planner
+    inputs: {request: master/plan_request}
+    params:
+      planner: rrtstar
+      check_budget: 1500                  # collision checks per non-functional part (deterministic)
+      time_budget_s: 5.0                  # s, wall-clock safety net per part
+    restart: on-failure
+  local_replanner:
+    type: local_replanner
+    inputs: {plan: master/plan, trajectory: master/trajectory, hole: hole_estimator/hole}
+    params:
+      lookahead_s: 0.1                    # s: the tail starts this long after the observation
+      replan_threshold: 0.002             # m: splice again when the goal moves more than this
+    restart: on-failure
+  master:
+    type: master
+    inputs:
+      command: pbd/kinesthetic/*/command  # whoever commands from outside the pipeline (pbd demo / pbd run)
+      demonstration: ""                   # demonstration/demonstration once the teacher node is in (see above)
+    params:
+      skill_file: ""                      # a skill file to load at start and to write when taught ('' = neither)
+      grasp_dwell_s: 1.0                  # s at rest at the grasp while the gripper closes
+      approach_speed: 0.02                # m/s, the straight approach from the tail's end to above the hole
+      # Z alignment in the estimated hole plane (m, s): a +-3 mm search with a 0.6 mm light press (1.2 mm and
+      # more trip the sim's 30 N contact stop); then release and verify the released sample (release_first)
+      z_amplitude: 0.003
+      z_press_depth: 0.0006
+      z_descent_s: 2.0
+      z_pattern_s: 6.0
+      release_first: true
+      released_min_depth: 0.003           # m: a released sample this far below the disk top is in the hole
+      # object model of the insertion check (m): 29.5 mm samples in 30.2 mm holes
+      sample_radius: 0.01475
+      hole_radius: 0.0151
+      sample_height: 0.03
+      lateral_margin: 0.0005              # m, tracker accuracy added to the 0.35 mm clearance
+      # supervision, sim time (s)
+      camera_timeout_s: 1.0
+      tracker_timeout_s: 1.0
+      replan_timeout_s: 0.5
+      plan_timeout_s: 60.0
+    restart: never                        # the master is the supervisor: if it dies the run has failed
+  recorder:
+    type: recorder
+    restart: on-failure
+  rerun:
+    type: rerun_mirror
+    params: {mode: save}
+    required: false
