@@ -3,7 +3,7 @@
 Consumes ``plan`` pbd.PlanResult (the global plan: its transport's end is the old goal; the demonstrated hole, the
 held sample), ``trajectory`` pbd.JointTrajectory (what the robot is executing, as sent to the sim: ``start_ns``, or
 the header stamp when 0, is when it started) and ``hole`` pbd.HoleEstimate (the hole in base; its stamp is when it
-was observed: x_observ). Produces ``trajectory`` pbd.JointTrajectory: the new tail, to start at sim time
+was observed: x_observ; one that found no hole is ignored). Produces ``trajectory`` pbd.JointTrajectory: the new tail, to start at sim time
 ``start_ns`` (x_start_loc, ``lookahead_s`` after the observation) with the running trajectory's position and
 velocity there (the sim's preemption replaces the running tail from then on); and ``result`` pbd.ReplanResult for
 every estimate acted on (``request_id``: the estimate's stamp), saying why when it failed (then the robot keeps
@@ -71,8 +71,8 @@ class LocalReplannerLogic(Logic):
         return None
 
     def on_hole(self, msg: HoleEstimate):
-        if self.plan is None or self.running is None:
-            return None
+        if self.plan is None or self.running is None or not msg.found:
+            return None  # an estimate that found no hole carries the taught target back: nothing to act on
         # only while the robot runs towards the transport's goal (or a tail we sent)
         end = self.scene.kin.T_base_tcp(self.running.p[-1])[:3, 3]
         if np.linalg.norm(end - self.T_goal_old[:3, 3]) > 0.1:

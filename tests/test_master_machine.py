@@ -144,7 +144,7 @@ def test_stale_camera_blocks_hole_step():
     w = taught(World(machine(), camera_dies_at=0.5), auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
     assert w.m.state == "failed" and "camera stale" in w.states[-1].reason
-    assert "replan_request" not in w.sent and "observe_hole" not in w.visited()
+    assert not w.replans and "observe_hole" not in w.visited()
     assert w.stops and w.mode == "stopped"
 
 
@@ -152,9 +152,10 @@ def test_hole_never_found_stops_before_insertion_rather_than_guessing():
     w = taught(World(machine(), hole_not_found=True), auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
     assert w.m.state == "failed" and "not guessing the hole" in w.states[-1].reason
-    assert "replan_request" not in w.sent and w.stops
-    # stopped before the end of the path (the insertion at the demonstrated place never ran)
-    assert w.m.now_ns < w.m.run.traj_end_ns
+    assert not w.replans and w.stops
+    # waited at the transport's end (above the taught hole), then stopped: no insertion at the taught place
+    assert w.m.run.traj_end_ns < w.m.now_ns <= w.m.run.traj_end_ns + 2_000_000_000 + 20_000_000
+    assert w.sent["trajectory"] == 1 and "align" not in w.visited()
 
 
 def test_plan_failure_fails_safely():

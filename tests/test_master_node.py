@@ -59,7 +59,7 @@ def test_skill_file_loaded_at_start_and_run(cell, skill, tmp_path):
     logic.handle("status", RobotStatus(header=header(1_000_000), mode="hold"))
     out = logic.handle("command", TaskCommand(header=header(2_000_000), command="execute"))
     names = [n for n, _ in out]
-    assert names == ["cycle", "plan", "hole_target", "task_state", "trajectory"]  # camera on once grasped
+    assert names == ["cycle", "plan", "hole_target", "task_state", "gripper", "trajectory"]  # camera: once grasped
     tr = out[-1][1]
     assert tr.start_ns == 2_000_000 + 50_000_000 and np.array_equal(tr.positions[0], skill.positions[0])
     # an abort mid-execution: failed (the stop is checked in test_master_machine)
@@ -127,7 +127,8 @@ def test_master_drives_the_real_planners_through_their_messages(cell):
     assert sk.t_close + master.params.grasp_dwell_s <= sk.times[sk.segments[2].start] + 1e-12
     out = master.handle("command", TaskCommand(header=header(4_000_000), command="execute"))
     o = {n: m for n, m in out}
-    assert [n for n, _ in out if n != "task_state"] == ["cycle", "plan", "hole_target", "trajectory"]
+    assert [n for n, _ in out if n != "task_state"] == ["cycle", "plan", "hole_target", "gripper", "trajectory"]
+    assert o["gripper"].action == "position" and o["gripper"].position == d.opening_free  # as planned
     tr = o["trajectory"]
     assert np.array_equal(tr.positions[-1], res.trajectories[k].positions[-1])  # up to the transport's end
     replanner = LOCAL.make_logic({}, cell=cell)

@@ -85,6 +85,9 @@ def test_local_replanner_splices_on_a_moved_hole_and_respects_the_threshold(cell
     hole = plan.hole_pose.matrix()
     hole[:2, 3] += [0.008, -0.006]
     t_obs_ns = running.start_ns + int(0.6 * running.times[-1] * 1e9)
+    lost = HoleEstimate(header=Header(stamp_ns=t_obs_ns, frame_id="base"), found=False, reason="empty_crop",
+                        pose=plan.hole_pose)  # no hole seen: the estimator hands back the taught target
+    assert logic.handle("hole", lost) == [] and logic.replanner.last_goal_tcp is None
     est = HoleEstimate(header=Header(stamp_ns=t_obs_ns, frame_id="base"), found=True, pose=Pose.from_matrix(hole))
     out = dict(logic.handle("hole", schemas.decode(schemas.encode(est))))
     res, tail = out["result"], out["trajectory"]

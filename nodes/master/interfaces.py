@@ -100,6 +100,11 @@ class DemoView:
         return np.linalg.solve(self.T_base_release, self.T_base_target)
 
     @property
+    def opening_free(self) -> float:
+        """The gripper opening before the grasp (m): the release's (the open event), 0 when not stated."""
+        return next(e.opening for e in self.gripper_events if e.action == "open")
+
+    @property
     def opening_grasp(self) -> float:
         """The gripper opening on the sample (m), from the close event."""
         return next(e.opening for e in self.gripper_events if e.action == "close")
@@ -121,14 +126,14 @@ def plan_request(demo: DemoView, request_id: str, stamp_ns: int, seed: int = 0, 
     at the grasp and at the release (the target), the demonstrated hole (``demo.T_base_hole``, else the object's
     target pose), the held sample and its pose in the TCP."""
     T_hole = demo.T_base_hole if demo.T_base_hole is not None else demo.T_base_target
-    op = demo.opening_grasp
+    op, free = demo.opening_grasp, demo.opening_free
     return PlanRequest(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=request_id,
                        planner=planner, seed=seed, joint_names=list(demo.joint_names), times=demo.times.copy(),
                        positions=demo.positions.copy(), t_close=demo.t_close, t_open=demo.t_open,
                        grasp_pose=Pose.from_matrix(demo.T_base_grasp),
                        target_pose=Pose.from_matrix(demo.T_base_release), hole_pose=Pose.from_matrix(T_hole),
                        held_object=demo.object, object_in_tcp=Pose.from_matrix(demo.T_tcp_object),
-                       **({"opening_grasp": op} if op > 0 else {}))
+                       **({"opening_grasp": op} if op > 0 else {}), **({"opening_free": free} if free > 0 else {}))
 
 
 def query_request(request_id: str, stamp_ns: int, q_start, q_goal, seed: int = 0) -> PlanRequest:
@@ -137,34 +142,39 @@ def query_request(request_id: str, stamp_ns: int, q_start, q_goal, seed: int = 0
                        start=np.asarray(q_start, float), goal=np.asarray(q_goal, float))
 
 
-def chain(res: PlanResult, dwell_s: dict[str, float]) -> tuple[np.ndarray, np.ndarray, list[SegmentView], dict]:
+def chain(res: PlanResult, dwell_s: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[SegmentView],
+                                                               dict]:
     """The planner's per-segment trajectories (each from rest to rest) as one trajectory: ``times`` (k,) s,
-    ``positions`` (k, n) rad, the segments with their sample ranges, and the end time of each segment kind. After
-    a segment whose kind is in ``dwell_s`` the robot rests that long (s) (e.g. while the gripper closes)."""
+    ``positions`` (k, n) rad, ``velocities`` (k, n) rad/s (the planner's: the robot's interpolation must be the one
+    the planner timed, or its limits do not hold; None when a segment has none), the segments with their
+    sample ranges, and the end time of each segment kind. After a segment whose kind is in ``dwell_s`` the robot
+    rests that long (s) (e.g. while the gripper closes)."""
     if not res.trajectories:
         raise ValueError("the plan has no trajectories")
-    ts, ps, segs, ends = [], [], [], {}
+    ts, ps, vs, segs, ends = [], [], [], [], {}
     t0, n, rest = 0.0, 0, 0.0
     for kind, functional, tr in zip(res.segment_kinds, res.segment_functional, res.trajectories):
         t, p = np.asarray(tr.times, float) - float(tr.times[0]), np.asarray(tr.positions, float)
+        v = np.asarray(tr.velocities, float) if tr.velocities is not None else np.full_like(p, np.nan)
         if ps:
             if not np.allclose(p[0], ps[-1][-1], atol=1e-9):
                 raise ValueError(f"segment {kind} does not start where the one before it ends")
             if rest > 0:  # the robot rests: the join point again, later
                 t = t + t0 + rest
             else:  # joined: the shared point once
-                t, p = t[1:] + t0, p[1:]
+                t, p, v = t[1:] + t0, p[1:], v[1:]
         start = n if (not ps or rest > 0) else n - 1
         ts.append(t)
         ps.append(p)
+        vs.append(v)
         n += len(t)
         t0 = float(t[-1]) if len(t) else t0
         segs.append(SegmentView(kind, start, n - 1, bool(functional),
                                 kind in ("grasp_retreat", "transport", "alignment_insertion")))
         ends[kind] = t0
         rest = float(dwell_s.get(kind, 0.0))
-    times, positions = np.concatenate(ts), np.vstack(ps)
-    return times, positions, segs, ends
+    vel = np.vstack(vs)
+    return np.concatenate(ts), np.vstack(ps), None if np.isnan(vel).any() else vel, segs, ends
 
 
 def skill_plan(skill, stamp_ns: int) -> PlanResult:
@@ -177,7 +187,9 @@ def skill_plan(skill, stamp_ns: int) -> PlanResult:
         t = skill.times[g.start:g.end + 1]
         trs.append(JointTrajectory(header=Header(stamp_ns=int(stamp_ns), frame_id="base"),
                                    joint_names=list(skill.joint_names), times=t - t[0],
-                                   positions=skill.positions[g.start:g.end + 1].copy()))
+                                   positions=skill.positions[g.start:g.end + 1].copy(),
+                                   velocities=None if skill.velocities is None else
+                                   skill.velocities[g.start:g.end + 1].copy()))
     d = skill.demonstration
     T_hole = skill.T_base_hole_taught if skill.T_base_hole_taught is not None else skill.T_base_target
     return PlanResult(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=f"skill:{skill.name}",

@@ -83,8 +83,9 @@ class MasterParams:
     grasp_timeout_s: float = param(2.0, unit="s", doc="after the close event the gripper must report a grasp "
                                                       "within this", gt=0)
     hole_max_age_s: float = param(0.5, unit="s", doc="a hole estimate older than this is not used", gt=0)
-    hole_deadline_s: float = param(0.5, unit="s", doc="no found hole estimate by this long before the path ends: "
-                                                      "stop (never guess the hole)", ge=0)
+    hole_wait_s: float = param(2.0, unit="s", doc="no found hole estimate by this long after the transport "
+                                                  "ended (the robot resting above the taught hole, the camera "
+                                                  "looking): stop, never guess the hole", ge=0)
     max_replans: int = param(3, unit="1", doc="spliced tails relayed per cycle at most (the local replanner "
                                               "splices again when the estimate moves past its threshold)", ge=1)
     grasp_dwell_s: float = param(1.0, unit="s", doc="rest at the grasp while the gripper closes (inserted after "
@@ -94,6 +95,9 @@ class MasterParams:
     turn_disk: bool = param(True, doc="ask the sim for a new disk angle at the start of every cycle (pbd.Scalar "
                                       "on cycle, unit 'random')")
     planner: str = param("", doc="planner named in the optimise request ('' = the global planner's default)")
+    free_opening: float = param(0.05, unit="m", doc="gripper opening on the way to the grasp when the "
+                                                    "demonstration states none (the planner checks the path with "
+                                                    "it)", gt=0)
     plan_seed: int = param(0, unit="1", doc="seed named in the plan requests", ge=0)
     start_tolerance: float = param(0.01, unit="rad", doc="farther than this from the skill's start (any joint): "
                                                          "a free path there first", gt=0)
@@ -464,7 +468,7 @@ class TaskMachine:
                 r.t_observ_ns = h.header.stamp_ns
                 self._go("observe_hole", f"hole found ({h.message or h.reason or 'estimate'}, {h.views} view(s)): "
                                          f"the local replanner splices the tail")
-            elif r.traj_end_ns and now > r.traj_end_ns - to_ns(p.hole_deadline_s):
+            elif r.traj_end_ns and now > r.traj_end_ns + to_ns(p.hole_wait_s):
                 why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
                        "no fresh hole estimate")
                 self._fail(f"{why} before the insertion: not guessing the hole")
@@ -594,13 +598,13 @@ class TaskMachine:
             self._fail(f"optimise result unusable: no {', '.join(missing)} segment (segments: {kinds})")
             return
         try:
-            times, positions, segs, ends = chain(res, {"grasp_approach": self.p.grasp_dwell_s})
+            times, positions, velocities, segs, ends = chain(res, {"grasp_approach": self.p.grasp_dwell_s})
             events = [GripperEventView(ends["grasp_approach"], "close", d.opening_grasp),
                       GripperEventView(ends["alignment_insertion"], "open", 0.0)]
             self.skill = Skill(
                 name=self.skill_name, method=d.method, demonstration=d, segments=segs,
                 joint_names=list(res.path.joint_names or res.trajectories[0].joint_names), times=times,
-                positions=positions, events=events, T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target,
+                positions=positions, velocities=velocities, events=events, T_base_grasp=d.T_base_grasp, T_base_target=d.T_base_target,
                 T_base_hole_taught=d.T_base_hole, teach_time_s=d.teach_time_s,
                 demo_tcp_length=res.demo_tcp_length, tcp_length=res.path.tcp_length,
                 planning_time_s=res.path.planning_time_s,
@@ -637,8 +641,11 @@ class TaskMachine:
         k = next(g.end for g in sk.segments if g.kind == "transport") + 1
         start = self.now_ns + to_ns(self.p.start_lead_s)
         tr = JointTrajectory(header=h, joint_names=list(sk.joint_names), start_ns=start,
-                             times=sk.times[:k].copy(), positions=sk.positions[:k].copy())
+                             times=sk.times[:k].copy(), positions=sk.positions[:k].copy(),
+                             velocities=None if sk.velocities is None else sk.velocities[:k].copy())
         self._go("execute", why)
+        free = sk.demonstration.opening_free or self.p.free_opening
+        self._emit("gripper", GripperCommand(header=h, action="position", position=free))  # as planned
         if self._send_motion(tr, "optimised path"):
             self.run.close_at_ns = start + to_ns(sk.t_close)
 

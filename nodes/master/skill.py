@@ -52,6 +52,7 @@ class Skill:
     tcp_length: float = 0.0
     planning_time_s: float = 0.0
     params: dict = field(default_factory=dict)
+    velocities: np.ndarray | None = None  # (k, n) rad/s, the planner's timing (None: the robot interpolates)
 
     def __post_init__(self):
         problems = validate_arrays(self)
@@ -73,7 +74,10 @@ def validate_arrays(s: Skill) -> list[str]:
     k, n = len(s.times), len(s.joint_names)
     if k < 2 or s.positions.shape != (k, n):
         out.append(f"trajectory: times ({k},) and positions {s.positions.shape} must be (k >= 2,) and (k, {n})")
-    elif not (np.all(np.isfinite(s.times)) and np.all(np.isfinite(s.positions))):
+    elif s.velocities is not None and np.shape(s.velocities) != s.positions.shape:
+        out.append(f"trajectory: velocities {np.shape(s.velocities)} must match positions {s.positions.shape}")
+    elif not (np.all(np.isfinite(s.times)) and np.all(np.isfinite(s.positions))
+              and (s.velocities is None or np.all(np.isfinite(s.velocities)))):
         out.append("trajectory: times and positions must be finite")
     elif abs(s.times[0]) > 1e-12 or not np.all(np.diff(s.times) > 0):
         out.append("trajectory: times must start at 0 and increase strictly")
@@ -117,7 +121,8 @@ def to_dict(s: Skill) -> dict:
     d = s.demonstration
     body = {
         "name": s.name, "method": s.method, "joint_names": list(s.joint_names),
-        "trajectory": {"times": s.times.tolist(), "positions": s.positions.tolist()},
+        "trajectory": {"times": s.times.tolist(), "positions": s.positions.tolist(),
+                       "velocities": None if s.velocities is None else s.velocities.tolist()},
         "events": [{"time_s": e.time_s, "action": e.action, "opening": e.opening} for e in s.events],
         "segments": [{"kind": g.kind, "start": g.start, "end": g.end, "functional": g.functional,
                       "holding": g.holding} for g in s.segments],
@@ -224,6 +229,8 @@ def from_dict(doc: dict, where: str = "skill") -> Skill:
             joint_names=list(_get(body, "joint_names", list, w)),
             times=_arr(tr.get("times"), w + "trajectory.times", 1),
             positions=_arr(tr.get("positions"), w + "trajectory.positions", 2),
+            velocities=None if tr.get("velocities") is None else _arr(tr.get("velocities"),
+                                                                         w + "trajectory.velocities", 2),
             events=_events(body.get("events"), w + "events"),
             T_base_grasp=_T(fr.get("T_base_grasp"), w + "frames.T_base_grasp"),
             T_base_target=_T(fr.get("T_base_target"), w + "frames.T_base_target"),
