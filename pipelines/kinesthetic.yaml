@@ -70,7 +70,8 @@ nodes:
     type: local_replanner
     inputs: {plan: master/plan, trajectory: master/trajectory, hole: hole_estimator/hole}
     params:
-      lookahead_s: 0.1                    # s: the tail starts this long after the observation
+      lookahead_s: 0.4                    # s: the tail starts this long after the observation (it reaches the
+                                          # robot through the master; unpaced, 0.1 s was in the past on 2 loaded cores)
       replan_threshold: 0.002             # m: splice again when the goal moves more than this
     restart: on-failure
   master:

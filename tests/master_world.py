@@ -104,7 +104,7 @@ class World:
     ``hole_jump_at`` (s) / ``hole_jump`` (m): the hole moves then (the disk settling); ``replan_fails``: bool;
     ``reject_trajectory_after`` (s): the robot refuses trajectories from then on; ``hole_not_found``: the
     estimator never finds the hole; ``grasp_fails``: bool;
-    ``planner_silent``: the planner never answers. ``hole_error``: estimate minus truth (m, base)."""
+    ``planner_silent`` / ``replanner_silent``: the global / local planner never answers. ``hole_error``: estimate minus truth (m, base)."""
 
     def __init__(self, machine, hole_error=(0.0003, -0.0002, 0.0), grasp_offset=(0.0012, -0.0008, 0.052),
                  disk_shift=(0.004, 0.003, 0.0), **fail):
@@ -221,7 +221,7 @@ class World:
     def _local_replanner(self, est: HoleEstimate):
         """As nodes/local_replanner.py: while the running trajectory ends at the plan's transport goal (or a tail
         near it), a found estimate whose goal moved past 2 mm gives a tail from 0.1 s after the observation."""
-        if self.plan is None or self.running is None or not est.found:
+        if self.plan is None or self.running is None or not est.found or self.fail.get("replanner_silent"):
             return
         tr = self.plan.trajectories[self.plan.segment_kinds.index("transport")]
         T_goal_old = fk(tr.positions[-1])

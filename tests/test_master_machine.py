@@ -187,6 +187,15 @@ def test_silent_planner_times_out():
     assert "timed out" in w.states[-1].reason and "optimise" in w.states[-1].reason
 
 
+def test_silent_local_replanner_is_asked_again_then_stops_the_robot():
+    w = taught(World(machine(), replanner_silent=True), auto=True)
+    w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)
+    assert w.m.state == "failed" and "no spliced tail from the local replanner" in w.states[-1].reason
+    asked = [s for s in w.states if "asking it again" in s.reason]
+    assert len(asked) >= 2 and w.sent["plan"] == 1 + len(asked)  # the plan re-sent: the replanner starts afresh
+    assert w.sent["trajectory"] == 1 and w.stops and "align" not in w.visited()
+
+
 def test_unexpected_contact_fails_with_robot_reason():
     w = taught(World(machine(), robot_contact_at=3.0), auto=True)
     w.run_until(lambda: w.m.state in ("done", "failed"), 40.0)

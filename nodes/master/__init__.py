@@ -152,11 +152,14 @@ NODE = NodeSpec(
         "gripper_state": Input(GripperState, source="sim_robot/gripper_state", policy="latest"),
         "status": Input(RobotStatus, source="sim_robot/status", policy="all", timeout_s=1.0,
                         doc="command acks and refusals; stops the master did not ask for (unexpected contact)"),
-        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=2.0,
+        # the runtime's timeouts below are wall time: a net for a dead process; a late sensor is caught in sim time
+        # by the machine (MasterParams *_timeout_s). Perception nodes take up to ~1 s of wall time a frame on 2
+        # loaded cores, hence 5 s for theirs
+        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=5.0,
                              required=False, doc="camera heartbeat (needed only while the camera is on)"),
-        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=2.0, required=False,
+        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=5.0, required=False,
                       doc="hole estimate in base (Algorithm 1)"),
-        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=1.0,
+        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=5.0,
                              required=False, doc="in-hand pose of the sample (gripper frame)"),
         "demonstration": Input(_Demonstration, source="demonstration/demonstration", policy="all", required=False,
                                doc="pbd.Demonstration (demonstration branch)"),

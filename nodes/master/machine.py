@@ -73,7 +73,8 @@ class MasterParams:
                                                       "due", ge=0)
     plan_timeout_s: float = param(60.0, unit="s", doc="sim time an optimise / move request may take", gt=0)
     replan_timeout_s: float = param(0.5, unit="s", doc="sim time from a found hole estimate to the local "
-                                                      "replanner's first answer", gt=0)
+                                                      "replanner's answer; then it is asked afresh (the plan sent "
+                                                      "again) until hole_wait_s after the transport", gt=0)
     teach_timeout_s: float = param(900.0, unit="s", doc="sim time a demonstration may take", gt=0)
     # execution
     start_lead_s: float = param(0.05, unit="s", doc="a trajectory starts this long after it is sent (sim time)",
@@ -463,19 +464,24 @@ class TaskMachine:
             if r.spliced:
                 if self._at_rest_after(r.traj_end_ns) and self._fresh_obj() is not None:
                     self._start_align()
-            elif r.grasped and self._fresh_hole() is not None:
+            elif r.traj_end_ns and now > r.traj_end_ns + to_ns(p.hole_wait_s):
+                if r.t_observ_ns:
+                    self._fail(f"no spliced tail from the local replanner by {p.hole_wait_s:g} s after the "
+                               f"transport (replanner dead?): not going to the hole without one")
+                else:
+                    why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
+                           "no fresh hole estimate")
+                    self._fail(f"{why} before the insertion: not guessing the hole")
+            elif r.grasped and self._fresh_hole() is not None and self._hole.header.stamp_ns > r.t_observ_ns:
                 h = self._hole
                 r.t_observ_ns = h.header.stamp_ns
                 self._go("observe_hole", f"hole found ({h.message or h.reason or 'estimate'}, {h.views} view(s)): "
                                          f"the local replanner splices the tail")
-            elif r.traj_end_ns and now > r.traj_end_ns + to_ns(p.hole_wait_s):
-                why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
-                       "no fresh hole estimate")
-                self._fail(f"{why} before the insertion: not guessing the hole")
         elif s == "observe_hole":
-            if now > self._entered_ns + to_ns(p.replan_timeout_s):
-                self._fail(f"local replanner gave no tail within {p.replan_timeout_s:g} s of the hole estimate "
-                           f"(replanner dead?)")
+            if now > self._entered_ns + to_ns(p.replan_timeout_s):  # it answers only when the goal moved: ask anew
+                self._emit("plan", skill_plan(self.skill, now))
+                self._go("execute", f"no tail from the local replanner within {p.replan_timeout_s:g} s of the "
+                                    f"estimate: asking it again")
         elif s == "align":
             if self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
                 self._own_stop = "master: sample inside the hole, Z motion stopped"
@@ -694,6 +700,20 @@ class TaskMachine:
         if rid not in r.answers or rid not in r.tails:
             return
         res, tail = r.answers.pop(rid), r.tails.pop(rid)
+        if tail.start_ns < self.now_ns + to_ns(p.start_lead_s):  # late: the robot is past the splice point
+            v0 = np.zeros(1) if tail.velocities is None else np.abs(tail.velocities[0])
+            if self._at_rest_after(r.traj_end_ns) and np.max(np.abs(tail.positions[0] - self.q)) < 1e-3 \
+                    and v0.max() < 1e-6:  # a tail from where the robot rests can start at any time
+                tail = dataclasses.replace(tail, start_ns=self.now_ns + to_ns(p.start_lead_s))
+            else:
+                self._emit("plan", skill_plan(self.skill, self.now_ns))  # the replanner starts afresh
+                why = (f"tail for estimate {rid} arrived late (start {tail.start_ns * 1e-9:.3f} s, now "
+                       f"{self.now_ns * 1e-9:.3f} s): not spliced, asking the local replanner again")
+                if self.state == "observe_hole":
+                    self._go("execute", why)
+                else:
+                    self._say(why, transition=False)
+                return
         if r.replans >= p.max_replans:
             self._say(f"spliced tail for estimate {rid} not sent: {p.max_replans} tails this cycle already",
                       transition=False)
