@@ -82,6 +82,8 @@ nodes:
     params:
       skill_file: ""                      # a skill file to load at start and to write when taught ('' = neither)
       grasp_dwell_s: 1.0                  # s at rest at the grasp while the gripper closes
+      hole_wait_s: 5.0                    # s at rest above the taught hole after the transport, waiting for a
+                                          # found estimate and its spliced tail (then stop: never guess the hole)
       approach_speed: 0.02                # m/s, the straight approach from the tail's end to above the hole
       # Z alignment in the estimated hole plane (m, s): a +-3 mm search with a 0.6 mm light press (1.2 mm and
       # more trip the sim's 30 N contact stop); then release and verify the released sample (release_first)

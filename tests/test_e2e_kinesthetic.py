@@ -72,7 +72,7 @@ def test_the_master_runs_the_skill_through_the_real_nodes_and_ends_safely(run):
     # path accepted by the robot (its planned velocities within the sim's limits), the grasp confirmed
     angles = {round(m.value, 6) for m in msgs["sim_robot/truth/disk_angle"]}
     assert len(angles) == 2
-    assert len(msgs["master/plan"]) == 1 and "transport" in msgs["master/plan"][0].segment_kinds
+    assert msgs["master/plan"] and all("transport" in p.segment_kinds for p in msgs["master/plan"])
     target = msgs["master/hole_target"][0].pose.position
     st = msgs["sim_robot/status"]
     assert any(s.last_command == "trajectory" and s.accepted for s in st)
