@@ -21,7 +21,7 @@ pytestmark = pytest.mark.filterwarnings("ignore")
 
 import schemas  # noqa: F401  (registers the message types)
 from schemas import core
-from schemas.core import _REGISTRY, _TOP_DEC, F32, F64, I32, U8, Arr, SchemaError, decode, encode, message, type_name
+from schemas.core import _LEGACY, _REGISTRY, _TOP_DEC, F32, F64, I32, U8, Arr, SchemaError, decode, encode, message, type_name
 
 
 @pytest.fixture(autouse=True, scope="module", params=["ccodec", "python"])
@@ -123,14 +123,23 @@ def ref_decode(data: bytes | bytearray | memoryview, expected: type | None = Non
     cls = _REGISTRY.get(name)
     if cls is None:
         raise SchemaError(f"unknown message type {name!r}")
-    if ver != cls.__msg_version__:
-        raise SchemaError(f"unknown schema version {name}/{ver} (this build knows {type_name(cls)})")
-    if expected is not None and cls is not expected:
+    upgrade = None
+    if ver != cls.__msg_version__:  # an earlier version still read decodes as its legacy class, then upgrades
+        old = _LEGACY.get((name, ver))
+        if old is None:
+            known = ", ".join([type_name(cls)] + sorted(f"{name}/{v}" for (n, v) in _LEGACY if n == name))
+            newer = " (written by a newer pbd)" if ver > cls.__msg_version__ else ""
+            raise SchemaError(f"unknown schema version {name}/{ver}{newer}: this build reads {known}")
+        if expected is not None and cls is not expected and old[0] is not expected:
+            raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
+        cls, upgrade = old[0], (None if expected is old[0] else old[1])
+    elif expected is not None and cls is not expected:
         raise SchemaError(f"expected {type_name(expected)}, got {name}/{ver}")
     try:
-        return _dec_body(cls, body, {})
+        msg = _dec_body(cls, body, {})
     except _Err as e:
         _raise(f"{name}/{ver}", e)
+    return msg if upgrade is None else upgrade(msg)
 
 
 # ---------------------------------------------------------------- random values
@@ -213,6 +222,16 @@ def rand_msg(rng, cls):
         kw["frame"] = rng.choice(["tool", "base", "tool", "x"])
     if cls.__msg_name__ == "pbd.GripperCommand":
         kw["action"] = rng.choice(["open", "close", "position", "nope"])
+    if cls.__msg_name__ == "pbd.GripperEvent":
+        kw["action"] = rng.choice(["open", "close", "close", "nope"])
+    if cls.__msg_name__ == "pbd.Demonstration":
+        kw["method"] = rng.choice(["kinesthetic", "teleoperation", "pendant", "teleoperation", "x"])
+        q = kw["tcp_orientations"]
+        if isinstance(q, np.ndarray) and q.ndim == 2 and q.shape[1] == 4 and q.size and rng.random() < 0.8:
+            kw["tcp_orientations"] = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-9)
+        g, r = kw["grasp_time_s"], kw["release_time_s"]
+        if isinstance(g, float) and isinstance(r, float) and rng.random() < 0.8:
+            kw["grasp_time_s"], kw["release_time_s"] = min(g, r), max(g, r)
     return cls(**kw)
 
 
