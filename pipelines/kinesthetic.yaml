@@ -9,15 +9,18 @@
 #   local_replanner --trajectory (spliced tail), result--> master --trajectory, gripper, stop, cycle--> sim_robot
 #   master --enable--> depth_camera, hole_estimator, tracker (on only from the grasp to the end of the Z)
 #   master --hole_target--> hole_estimator (the taught hole: where Algorithm 1 crops)
-# Teaching: the kinesthetic teacher (demonstration node: an operator model moving the arm in free drive, with the
-# gripper trigger, publishing pbd.Demonstration on demonstration/demonstration) comes with the demonstration
-# branch and is not in this pipeline yet (the master's `demonstration` input is left unwired until it is); a skill
-# file taught elsewhere runs here (`skill_file`, or the run command's skill).
+# Teaching: the demonstration branch has the kinesthetic teacher as plain code (nodes.demonstration.teaching:
+# an operator model moving the arm in free drive) but no node that publishes pbd.Demonstration on the bus yet, so
+# the master's `demonstration` input is left unwired; a skill taught offline runs here (`skill_file`, or the run
+# command's skill; tests/master_skills.py teaches one).
 # Pacing: none yet (the pacing branch adds it); the sim runs at rtf <= 1.
 name: kinesthetic
 cell:
   name: kinesthetic
   seed: 0                       # disk angle of the demonstration; every cycle then asks the sim for a new one
+  # the teaching cell (nodes.demonstration.teaching.teach_cell_params): the machine's head raised 65 mm (m), a
+  # slimmer motor: in the default cell no hole can be reached with the tool vertical
+  overrides: {machine: {head_clearance: 0.20, head_motor_radius: 0.03}}
 router: {port: 0}
 nodes:
   sim_robot:

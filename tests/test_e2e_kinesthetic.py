@@ -1,7 +1,7 @@
-"""pipelines/kinesthetic.yaml end to end: separate processes over Zenoh, a skill taught once (a synthetic
-demonstration optimised by the real global planner: tests/master_skills.py; the kinesthetic teacher node comes
-with the demonstration branch) executed by the master on the MuJoCo cell, recorded; the run read back from its
-MCAP. Slow (a minute or more of wall time)."""
+"""pipelines/kinesthetic.yaml end to end: separate processes over Zenoh, a skill taught once offline (a synthetic
+subject's kinesthetic demonstration, optimised by the real global planner: tests/master_skills.py; no teacher
+node publishes demonstrations on the bus yet) executed by the master on the MuJoCo cell, recorded; the run read
+back from its MCAP. Slow (a minute or more of wall time)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pbd import bus
 from pbd.mcap_io import read_messages
 from schemas import Header, TaskCommand
 from tests.e2e import Launch, client
-from tests.master_skills import synthetic_skill
+from tests.master_skills import TEACH_OVERRIDES, taught_skill
 
 CELL = "kinesthetic"
 NODES = ["sim_robot", "depth_camera", "hole_estimator", "tracker", "global_planner", "local_replanner", "master"]
@@ -30,7 +30,7 @@ def _state(states, smp):
 def _run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("e2e_kinesthetic")
     skill_path = tmp / "peg.skill.json"
-    synthetic_skill({"name": CELL, "seed": 0}, skill_path)
+    taught_skill({"name": CELL, "seed": 0, "overrides": TEACH_OVERRIDES}, skill_path)
     states = []
     # rtf 0.5 and a longer start-up grace: nothing paces the sim on this branch, and 2 shared cores render and
     # register slower than real time; sim_robot seed 1: its first random disk angle differs from the cell's
@@ -44,7 +44,7 @@ def _run(tmp_path_factory):
         time.sleep(1.0)
         s.put(f"pbd/{CELL}/e2e/command", schemas.encode(TaskCommand(header=Header(), command="execute", id="e2e")),
               attachment=bus.pack_attachment("pbd.TaskCommand/1", 1, 0))
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 400
         while time.monotonic() < deadline and not any(m.state in ("done", "failed") for m in states):
             time.sleep(0.2)
         time.sleep(1.5)  # the stop and the robot at rest reach the recorder

@@ -79,6 +79,24 @@ def test_damaged_skill_refused(cell, skill, tmp_path):
     assert out[-1][1].state == "idle" and "run refused" in out[-1][1].reason and "sha256" in out[-1][1].reason
 
 
+def test_a_taught_demonstration_message_becomes_a_skill(tmp_path):
+    """A synthetic subject's kinesthetic demonstration (pbd.Demonstration, as the teacher records it) through the
+    master's demonstration input, optimised by the real global planner, saved and read back."""
+    from nodes.master import load
+    from tests.master_skills import TEACH_OVERRIDES, taught_skill
+
+    path = tmp_path / "peg.skill.json"
+    sk, msg = taught_skill({"name": "kinesthetic", "seed": 0, "overrides": TEACH_OVERRIDES}, path)
+    assert sk.method == "kinesthetic" and sk.demonstration.object == msg.object
+    assert sk.teach_time_s == msg.teach_time_s and sk.tcp_length < sk.demo_tcp_length
+    assert [g.kind for g in sk.segments][:5] == ["reach", "grasp_approach", "grasp_retreat", "transport",
+                                                 "alignment_insertion"]
+    close = next(e for e in msg.gripper_events if e.action == "close")
+    assert sk.t_close < sk.t_open and sk.demonstration.t_close == close.time_s
+    back = load(path)
+    assert np.array_equal(back.positions, sk.positions) and np.array_equal(back.velocities, sk.velocities)
+
+
 def _wire(m):
     import schemas
 

@@ -126,14 +126,14 @@ def plan_request(demo: DemoView, request_id: str, stamp_ns: int, seed: int = 0, 
     at the grasp and at the release (the target), the demonstrated hole (``demo.T_base_hole``, else the object's
     target pose), the held sample and its pose in the TCP."""
     T_hole = demo.T_base_hole if demo.T_base_hole is not None else demo.T_base_target
-    op, free = demo.opening_grasp, demo.opening_free
+    free = demo.opening_free  # the close event's opening is the commanded one, not the opening on the sample
     return PlanRequest(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=request_id,
                        planner=planner, seed=seed, joint_names=list(demo.joint_names), times=demo.times.copy(),
                        positions=demo.positions.copy(), t_close=demo.t_close, t_open=demo.t_open,
                        grasp_pose=Pose.from_matrix(demo.T_base_grasp),
                        target_pose=Pose.from_matrix(demo.T_base_release), hole_pose=Pose.from_matrix(T_hole),
                        held_object=demo.object, object_in_tcp=Pose.from_matrix(demo.T_tcp_object),
-                       **({"opening_grasp": op} if op > 0 else {}), **({"opening_free": free} if free > 0 else {}))
+                       **({"opening_free": free} if free > 0 else {}))
 
 
 def query_request(request_id: str, stamp_ns: int, q_start, q_goal, seed: int = 0) -> PlanRequest:
