@@ -92,9 +92,10 @@ def test_the_master_runs_the_skill_through_the_real_nodes_and_ends_safely(run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="in the sim the tracker sees no points of the held sample (mode no_points) "
-                                       "and the hole estimator finds no contour (no_contour) from the transport's "
-                                       "end, so the master stops before the Z (not guessing the hole)")
+@pytest.mark.xfail(strict=True, reason="the hole estimator finds no hole in the sim's views: empty_crop during the "
+                                       "transport, no_plane at rest above the taught hole (the tracker does track "
+                                       "the held sample: ICP fitness 0.8-1.0), so the master stops before the Z "
+                                       "(not guessing the hole)")
 def test_the_skill_inserts_the_sample_in_the_turned_disk(run):
     states, msgs = run
     assert [m.state for m in states if m.state in ("done", "failed")][:1] == ["done"], states[-1].reason

@@ -11,9 +11,9 @@ and what the master assumes of the planners and the demonstration node in :mod:`
 The planners' messages are the real ones: ``plan_request`` (pbd.PlanRequest) to the global planner, its
 ``result`` back; the skill's plan (pbd.PlanResult) on ``plan`` to the local replanner, whose spliced tail
 (``replan_trajectory``) the master relays to the robot when its ``replan_result`` says success (so the robot has
-one commander and the replanner sees the tail as the running trajectory). ``pbd.Demonstration`` comes with the
-demonstration branch: the shell finds it in the schema registry by name; without it the ``demonstration`` input
-takes raw samples and refuses them with a clear log. The demonstrated hole (the planner's ``hole_pose``, the hole
+one commander and the replanner sees the tail as the running trajectory). ``pbd.Demonstration`` is found in the
+schema registry by name (a build without it: the ``demonstration`` input takes raw samples and refuses them with
+a clear log). The demonstrated hole (the planner's ``hole_pose``, the hole
 estimator's target) is the cell description's hole nearest to the demonstrated object target (the disk stands at
 its described angle while teaching).
 """
@@ -44,7 +44,8 @@ _SOURCE_OF = {"joint_states": "robot", "status": "robot", "camera_info": "camera
 
 
 class MasterLogic(Logic):
-    """The shell around :class:`TaskMachine`: converts messages to the adapters and back, loads and saves skills."""
+    """The shell around :class:`TaskMachine`: hands it the messages (a demonstration with its taught hole), loads
+    and saves skills."""
 
     def __init__(self, params: MasterParams):
         super().__init__(params)

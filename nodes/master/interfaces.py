@@ -3,9 +3,9 @@
 The planners speak the real messages (``pbd.PlanRequest/1`` -> ``pbd.PlanResult/1`` from the global planner,
 ``pbd.ReplanResult/1`` plus a spliced ``JointTrajectory`` tail from the local replanner): the machine builds and
 reads them directly (:func:`plan_request`, :func:`query_request`, :func:`skill_plan`). A demonstration is held as a
-:class:`DemoView`, read from ``pbd.Demonstration/1`` by field name (:meth:`DemoView.from_message`), because that
-type comes with the demonstration branch; :class:`SegmentView` is a segment of the optimised trajectory as the
-skill keeps it (the planner's ``segment_kinds`` / ``segment_functional``, with sample indices).
+:class:`DemoView` (:meth:`DemoView.from_message` reads ``pbd.Demonstration/1``; the skill file keeps it, with the
+taught hole); :class:`SegmentView` is a segment of the optimised trajectory as the skill keeps it (the planner's
+``segment_kinds`` / ``segment_functional``, with sample indices).
 
 Frames: 4x4 transforms ``T_<to>_<from>`` in the base frame, m and rad; quaternions (w, x, y, z).
 """
