@@ -6,7 +6,8 @@ by stamp; the demonstrated ``target`` (pbd.PoseStamped, T_base_target, from the 
 Produces ``hole`` (pbd.HoleEstimate/2, base): per camera frame, the fusion of the views since the target was set
 (`nodes.perception.hole.HoleFusion`), or, while no view has found a candidate, the demonstrated target with the
 reason (empty crop, no plane, no contour within rho). A new target (moved by more than ``retarget_m``) restarts
-the fusion. The algorithm is `nodes.perception.hole.HoleEstimator`; this module is its shell.
+the fusion, and so does switching the node on (``enable``: the master's next observation phase). The algorithm
+is `nodes.perception.hole.HoleEstimator`; this module is its shell.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import math
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import GripperState, HoleEstimate, PointCloud, PoseStamped
+from nodes.switch import Switch
+from schemas import Enable, GripperState, HoleEstimate, PointCloud, PoseStamped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +41,8 @@ class HoleEstimatorParams:
     retarget_m: float = param(0.001, unit="m", doc="a target moved by more than this restarts the fusion", gt=0)
     object_radius: float = param(0.0, unit="m", doc="grasped object's radius (0: the cell's sample radius)", ge=0)
     seed: int = param(0, unit="1", doc="RANSAC seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class HoleEstimatorLogic(Logic):
@@ -62,6 +66,7 @@ class HoleEstimatorLogic(Logic):
         self.opening = self.cell.params.gripper.opening_range[1]
         self.object = ""
         self._estimators: dict[tuple[float, float], object] = {}
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _estimator(self):
         from nodes.perception.hole import HoleEstimator
@@ -89,11 +94,16 @@ class HoleEstimatorLogic(Logic):
         self.object = msg.object if msg.grasped else ""
         return None
 
+    def on_enable(self, msg: Enable):
+        if self.switch.update(msg) and self.switch.on:
+            self.fusion.reset()  # a new observation phase (the next cycle's hole): fuse its views only
+        return None
+
     def on_points(self, msg: PointCloud):
-        return self._frame(self.frames.add_points(msg))
+        return self._frame(self.frames.add_points(msg)) if self.switch.on else None
 
     def on_pose(self, msg: PoseStamped):
-        return self._frame(self.frames.add_pose(msg))
+        return self._frame(self.frames.add_pose(msg)) if self.switch.on else None
 
     def _frame(self, frame):
         from nodes.perception.convert import hole_estimate_msg
@@ -119,6 +129,8 @@ NODE = NodeSpec(
                         doc="the demonstrated target T_base_target"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
                          doc="opening and held object"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"hole": Output(HoleEstimate, tolerance=1e-6, doc="fused hole pose in base, candidates, reason")},
 )

@@ -15,7 +15,8 @@ from __future__ import annotations
 import dataclasses
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import CameraInfo, GripperState, ObjectPose, PointCloud
+from nodes.switch import Switch
+from schemas import CameraInfo, Enable, GripperState, ObjectPose, PointCloud
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,6 +28,8 @@ class TrackerNodeParams:
     icp_stride: int = param(1, unit="1", doc="ICP aligns to every n-th point of the model (1: all of it)", ge=1)
     model_spacing: float = param(0.001, unit="m", doc="point spacing of the cylinder model", gt=0)
     seed: int = param(0, unit="1", doc="Open3D RANSAC seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class TrackerLogic(Logic):
@@ -36,6 +39,7 @@ class TrackerLogic(Logic):
         self.object = ""
         self.focal_px = None
         self.tracker = None
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _make(self, name: str):
         from nodes.perception.tracker import InHandTracker, TrackerParams, cylinder_model
@@ -60,10 +64,14 @@ class TrackerLogic(Logic):
             self.tracker = self._make(name) if name else None
         return None
 
+    def on_enable(self, msg: Enable):
+        self.switch.update(msg)
+        return None
+
     def on_points(self, msg: PointCloud):
         from nodes.perception.convert import object_pose_msg
 
-        if self.tracker is None:
+        if self.tracker is None or not self.switch.on:
             return None
         r = self.tracker.update(msg.points, self.opening)
         return [("object_pose", object_pose_msg(r, msg.header.stamp_ns, self.object))]
@@ -77,6 +85,8 @@ NODE = NodeSpec(
                              doc="intrinsics (focal length)"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest",
                          doc="opening, held sample"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"object_pose": Output(ObjectPose, tolerance=1e-6, doc="held sample in tcp, fitness, RMSE")},
 )

@@ -10,12 +10,12 @@ import numpy as np
 import schemas
 from schemas.core import legacy_versions
 
-CHOICES = {"frame": "tool", "action": "position", "direction": "in"}
-SIZES = {"start": 6, "goal": 6}
+CHOICES = {"frame": "tool", "action": "position", "direction": "in", "command": "teach"}
+SIZES = {"start": 6, "goal": 6}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
 TYPE_CHOICES = {  # enumerated strings of one type that differ from the same field name elsewhere
     "pbd.GripperEvent": {"action": "close"},
     "pbd.Demonstration": {"method": "kinesthetic"},
-}  # joint vectors of the arm (pbd.PlanRequest): always 6 values
+}
 
 
 def all_types() -> list[type]:
