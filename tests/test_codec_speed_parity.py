@@ -222,6 +222,12 @@ def rand_msg(rng, cls):
         kw["frame"] = rng.choice(["tool", "base", "tool", "x"])
     if cls.__msg_name__ == "pbd.GripperCommand":
         kw["action"] = rng.choice(["open", "close", "position", "nope"])
+    if cls.__msg_name__ == "pbd.TaskCommand":
+        from schemas.messages import TASK_COMMANDS
+
+        kw["command"] = rng.choice([*TASK_COMMANDS, "nope"])
+        if isinstance(kw.get("cycles"), int) and rng.random() < 0.8:
+            kw["cycles"] = abs(kw["cycles"]) % 50 + 1
     if cls.__msg_name__ == "pbd.GripperEvent":
         kw["action"] = rng.choice(["open", "close", "close", "nope"])
     if cls.__msg_name__ == "pbd.Demonstration":
