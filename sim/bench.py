@@ -30,7 +30,8 @@ def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 
     """Step the full cell (no camera) for ``duration_s`` [s] of sim time while the robot executes a trajectory.
 
     Returns ``rtf`` (sim time / wall time of `SimRobot.step`), ``step_us`` (mean wall time per MuJoCo step incl.
-    the robot logic), ``mj_step_us`` (bare ``mj_step`` of the same scene), ``collision_check_us`` (mean wall time
+    the robot logic), ``mj_step_us`` (bare ``mj_step`` of the same scene), ``step_over_mj_step`` (their ratio, the
+    robot logic's overhead independent of the machine's speed), ``collision_check_us`` (mean wall time
     of `CollisionModel.in_collision` over random configurations), ``collision_batch_us`` (per configuration in
     `in_collision_batch`) and ``collision_fraction`` (share of those configurations in collision).
     """
@@ -62,6 +63,7 @@ def bench_sim(duration_s: float = 5.0, seed: int = 0, n_collision_checks: int = 
         "rtf": float(duration_s / wall),
         "step_us": float(wall / n * 1e6),
         "mj_step_us": float(bare * 1e6),
+        "step_over_mj_step": float((wall / n) / bare),
         "collision_check_us": float(single * 1e6),
         "collision_batch_us": float(batch * 1e6),
         "collision_fraction": float(np.mean(hits)),
@@ -76,7 +78,8 @@ if __name__ == "__main__":
 
 def bench_cell_camera(seconds: float = 2.0, seed: int = 0) -> dict:
     """The depth camera in the full cell, as the node runs it: pose the scene from the sim's qpos while the arm
-    moves, render, apply the D435 model, make the stride-2 point cloud. Frames per second per mode (one thread)."""
+    moves, render, apply the D435 model, make the stride-2 point cloud. Frames per second per mode (one thread),
+    and noise_points_over_render_<mode>_cell: median (D435 model + point cloud) time over median render time."""
     from sim.camera import D435Params, DepthRenderer, depth_to_points
 
     cell = build_cell(CellParams(), seed=seed)
@@ -94,12 +97,19 @@ def bench_cell_camera(seconds: float = 2.0, seed: int = 0) -> dict:
         intr = cam.intrinsics(mode)
         rng = np.random.default_rng(seed)
         n, t0 = 0, time.perf_counter()
+        stages = []  # (render, model + points) [s] per frame
         while time.perf_counter() - t0 < seconds:
             r.set_qpos(qs[n % len(qs)])
-            depth = r.render(rng)
+            ta = time.perf_counter()
+            true = r._render_into(r._depth)
+            tb = time.perf_counter()
+            depth = r._noise(true, rng, out=r._out)
             depth_to_points(depth, intr, stride=2)
+            stages.append((tb - ta, time.perf_counter() - tb))
             n += 1
         out[f"fps_{mode}_cell"] = n / (time.perf_counter() - t0)
+        s = np.array(stages)
+        out[f"noise_points_over_render_{mode}_cell"] = float(np.median(s[:, 1]) / np.median(s[:, 0]))
         out[f"valid_fraction_{mode}_cell"] = float((depth > 0).mean())
         r.close()
     return out

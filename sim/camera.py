@@ -190,27 +190,38 @@ class D435Params:
 class D435DepthModel:
     """The D435 error model for one mode, with its precomputed tables and scratch buffers.
 
-    Call it as ``model(depth_true_m, rng, out=None) -> uint16 (H, W)``. The steps, all vectorized:
+    Call it as ``model(depth_true_m, rng, out=None) -> uint16 (H, W)``. The steps, all vectorized or compiled:
 
     * disparity d = fx * baseline / z [px] (z = +inf, no surface, gives d = 0).
     * Stereo occlusion, exact for the rectified pair: a left pixel at column u appears in the right image at
       r(u) = u - d(u) in the same row. It is hidden from the right imager iff some pixel to its right maps at or
       left of it, min_{u' > u} r(u') <= r(u) (the nearer surface at u' lies on its right ray; this is the z-buffer
       test of the right view with the depth map treated as a continuous surface along the row, so it leaves no
-      splatting holes). A sliding-window minimum per row, built by doubling, does it. Pixels with r(u) < -0.5
-      fall outside the right image (the left invalid band of a D400 frame). The projector is not modelled: the
-      D435 also measures without its pattern, so its shadow is not an invalid region of its own.
+      splatting holes). One pass finds where r fails to increase along a row; only around those places a
+      sliding-window minimum runs, built by doubling over bands of rows small enough to stay in the CPU cache.
+      Pixels with r(u) < -0.5 fall outside the right image (the left invalid band of a D400 frame). The
+      projector is not modelled: the D435 also measures without its pattern, so its shadow is not an invalid
+      region of its own.
     * Depth discontinuities: invalid if max(z)/min(z) - 1 > edge_rel_jump in the (2r+1)^2 neighbourhood, computed
-      as max(d) > (1 + edge_rel_jump) min(d) with separable running max/min filters.
+      as max(d) max(z) > (1 + edge_rel_jump) fb (min(d) = fb / max(z)); both maxima are Open3D's compiled
+      morphological dilation (`open3d.t.geometry.Image.dilate`, exact, border pixels use the pixels present).
     * Range: invalid if z < Min-Z of the mode or z > max_range_m (also every pixel without a surface).
-    * Noise: z + N(0, sigma_z(z)^2), sigma_z(z) = z^2 subpixel / (fx baseline), from `rng` (float32 uniforms
-      through Box-Muller), then rounded to the depth unit. Per-pixel independent (the real error is spatially
-      correlated over the stereo matching window; the RMS is what the datasheet specifies).
+    * Noise: z + sigma_z(z) g, sigma_z(z) = z^2 subpixel / (fx baseline), then rounded to the depth unit. g is a
+      window of H*W consecutive values, at a random offset and with a random sign, of a table of independent
+      N(0, 1) float32 samples drawn once (4 H*W long, shared by every model of that size): within a frame the
+      g are independent standard normals, and a pixel's g in two frames are different table entries, so the
+      statistics are those of fresh draws (per-pixel RMS, mean, independence across pixels and over time at a
+      pixel) at the cost of one random integer instead of H*W normals. What differs from fresh draws: the noise
+      field of one frame is, up to sign, a shifted copy of another's (scaled by each pixel's sigma_z). Per-pixel
+      independent like the datasheet's RMS (the real error is spatially correlated over the matching window).
     * Dropout: Binomial(N, dropout_fraction) pixel indices drawn uniformly with replacement.
 
-    The random draws are, in order: H*W (rounded up to even) float32 uniforms, one binomial, that many
+    The random draws are, in order: the table offset and the sign (two integers), one binomial, that many
     integers; so a seeded `np.random.Generator` gives the same frame for the same input.
     """
+
+    #: Rows per band of the stereo test (keeps its scratch buffers in the L2 cache).
+    STEREO_BAND_ROWS = 48
 
     def __init__(self, params: D435Params = D435Params(), mode: str = "848x480") -> None:
         self.params = params
@@ -229,51 +240,58 @@ class D435DepthModel:
         self._disp, self._a, self._b, self._c = f32(), f32(), f32(), f32()
         self._invalid, self._tmpb = b8(), b8()
         self._n = h * w
-        self._uni = np.empty(2 * ((self._n + 1) // 2), np.float32)  # Box-Muller needs an even count
-        self._gauss = np.empty_like(self._uni)
+        self._table = _normal_table(4 * self._n)
 
     # -- the pieces (each writes into `self._invalid` or returns a view of a scratch buffer) ------------------
     def _stereo_invalid(self, disp: np.ndarray, invalid: np.ndarray) -> None:
         r = np.subtract(self._u, disp, out=self._a)  # right-image column of every left pixel
-        # Only u' with u' - u <= d(u') - d(u) <= max(d) - min(d) can satisfy r(u') <= r(u), so a window minimum
-        # over the next L >= max(d) - min(d) columns is exact; build it by doubling (log2 L vectorized passes)
-        # rather than with a sequential running minimum (np.minimum.accumulate is ~4x slower here).
-        span = float(disp.max()) - float(disp.min())
-        w = r.shape[1]
-        cur, nxt = r, self._b
-        k = 1
-        while k < min(span + 1.0, w):  # invariant: cur[:, u] = min(r[:, u:u+k]); +1 px covers float rounding
-            np.minimum(cur[:, :-k], cur[:, k:], out=nxt[:, :-k])
-            nxt[:, -k:] = cur[:, -k:]
-            cur, nxt = nxt, (self._c if nxt is self._b else self._b)
-            k *= 2
+        h, w = r.shape
         occl = self._tmpb
         occl[:, -1] = False
-        np.less_equal(cur[:, 1:], r[:, :-1], out=occl[:, :-1])
+        # The window of one column: u is hidden by u + 1. Where r increases strictly along a row from u to the
+        # row's end, nothing right of u maps at or left of r(u), so every hidden pixel lies at or left of a
+        # column s with r(s + 1) <= r(s) (a "step"); bands of rows without steps are done after this one pass.
+        steps = np.less_equal(r[:, 1:], r[:, :-1], out=occl[:, :-1])
+        band = self.STEREO_BAND_ROWS
+        for v0 in range(0, h, band):
+            sb = steps[v0 : v0 + band]
+            cols = np.flatnonzero(sb.any(axis=0))
+            if cols.size == 0:
+                continue
+            # Only u' with u' - u <= d(u') - d(u) <= max(d) - min(d) can satisfy r(u') <= r(u), so a window
+            # minimum over the next L >= max(d) - min(d) columns is exact (+1 px covers float rounding). Hidden
+            # pixels u satisfy s - L <= u <= s for a step s, so only columns [s_min - L, s_max + L] are needed.
+            db = disp[v0 : v0 + band]
+            L = min(int(math.ceil(float(db.max()) - float(db.min()) + 1.0)), w)
+            lo, hi = max(0, int(cols[0]) - L), int(cols[-1]) + 1  # the pixels to decide: [lo, hi)
+            end = min(w, hi + L)
+            rb = r[v0 : v0 + band, lo:end]
+            spare = (self._b[v0 : v0 + band, lo:end], self._c[v0 : v0 + band, lo:end])
+            # Window minimum by doubling (log2 L vectorized passes over a band that stays in the cache), rather
+            # than a sequential running minimum (np.minimum.accumulate is ~3x slower, scipy's minimum_filter1d ~4x).
+            cur, nxt = rb, spare[0]
+            k = 1
+            while k < L:  # invariant: cur[:, u] = min(r[:, u:u+k]) within the block
+                np.minimum(cur[:, :-k], cur[:, k:], out=nxt[:, :-k])
+                nxt[:, -k:] = cur[:, -k:]
+                cur, nxt = nxt, (spare[1] if nxt is spare[0] else spare[0])
+                k *= 2
+            n = min(hi, w - 1) - lo  # the last column of a row has nothing to its right
+            np.less_equal(cur[:, 1 : n + 1], rb[:, :n], out=occl[v0 : v0 + band, lo : lo + n])
         np.logical_or(invalid, occl, out=invalid)
         np.less(r, np.float32(-0.5), out=occl)
         np.logical_or(invalid, occl, out=invalid)
 
-    def _running_extreme(self, src: np.ndarray, tmp: np.ndarray, out: np.ndarray, fn) -> np.ndarray:
-        """Separable (2r+1)^2 max or min filter (fn = np.maximum / np.minimum); edges use the pixels present."""
-        r = self.params.edge_radius_px
-        np.copyto(tmp, src)
-        for k in range(1, r + 1):  # loop over the window radius, not over pixels
-            fn(tmp[:, k:], src[:, :-k], out=tmp[:, k:])
-            fn(tmp[:, :-k], src[:, k:], out=tmp[:, :-k])
-        np.copyto(out, tmp)
-        for k in range(1, r + 1):
-            fn(out[k:], tmp[:-k], out=out[k:])
-            fn(out[:-k], tmp[k:], out=out[:-k])
-        return out
-
-    def _edge_invalid(self, disp: np.ndarray, invalid: np.ndarray) -> None:
-        if self.params.edge_radius_px == 0:
+    def _edge_invalid(self, z: np.ndarray, disp: np.ndarray, invalid: np.ndarray) -> None:
+        rad = self.params.edge_radius_px
+        if rad == 0:
             return
-        dmax = self._running_extreme(disp, self._a, self._b, np.maximum)
-        dmin = self._running_extreme(disp, self._a, self._c, np.minimum)
-        np.multiply(dmin, self._jump, out=dmin)
-        np.greater(dmax, dmin, out=self._tmpb)
+        # max(d) > jump min(d) with min(d) = fb / max(z)  <=>  max(d) max(z) > jump fb. No surface anywhere in
+        # the window (max(d) = 0, max(z) = inf) gives NaN, which compares False, as 0 > 0 did.
+        prod = _dilate(disp, rad)
+        with np.errstate(invalid="ignore"):
+            np.multiply(prod, _dilate(z, rad), out=prod)
+        np.greater(prod, self._jump * self._fb, out=self._tmpb)
         np.logical_or(invalid, self._tmpb, out=invalid)
 
     def invalid_mask(self, depth_true_m: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -293,8 +311,8 @@ class D435DepthModel:
         z = np.asarray(depth_true_m)
         if z.shape != self.shape:
             raise ValueError(f"depth image shape {z.shape} != {self.shape} of mode {self.mode.name}")
-        if z.dtype != np.float32:
-            z = z.astype(np.float32)
+        if z.dtype != np.float32 or not z.flags.c_contiguous:
+            z = np.ascontiguousarray(z, dtype=np.float32)
         if not z.min() > 0.0:  # also rejects NaN
             raise ValueError("true depth must be > 0 everywhere (use +inf for no surface), and not NaN")
         return z
@@ -307,27 +325,13 @@ class D435DepthModel:
         disp = np.divide(self._fb, z, out=self._disp)
         if self.params.stereo_occlusion:
             self._stereo_invalid(disp, invalid)
-        self._edge_invalid(disp, invalid)
+        self._edge_invalid(z, disp, invalid)
 
-    def _standard_normal(self, rng: np.random.Generator) -> np.ndarray:
-        """(H, W) independent N(0, 1) float32 samples (a scratch view), by Box-Muller from float32 uniforms.
-
-        3.5x faster than Generator.standard_normal(dtype=float32) at 848x480 here. Exact up to float32 rounding;
-        the tails are cut at sqrt(2 ln 2^24) = 5.8 sigma (the uniforms are multiples of 2^-24).
-        """
-        uni, gauss, h = self._uni, self._gauss, self._uni.size // 2
-        rng.random(out=uni, dtype=np.float32)
-        rad, ang = uni[:h], uni[h:]
-        np.subtract(np.float32(1.0), rad, out=rad)  # (0, 1]
-        np.log(rad, out=rad)
-        rad *= np.float32(-2.0)
-        np.sqrt(rad, out=rad)
-        ang *= np.float32(2.0 * math.pi)
-        np.cos(ang, out=gauss[:h])
-        np.sin(ang, out=gauss[h:])
-        gauss[:h] *= rad
-        gauss[h:] *= rad
-        return gauss[: self._n].reshape(self.shape)
+    def _standard_normal(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """(g, sign): an (H, W) read-only view of H*W independent N(0, 1) float32 table values and a sign +-1."""
+        off = int(rng.integers(0, self._table.size - self._n + 1))
+        sign = 1.0 if int(rng.integers(0, 2)) else -1.0
+        return self._table[off : off + self._n].reshape(self.shape), sign
 
     def _dropout(self, rng: np.random.Generator) -> None:
         n = self._invalid.size
@@ -345,19 +349,38 @@ class D435DepthModel:
         elif out.shape != self.shape or out.dtype != np.uint16:
             raise ValueError(f"out must be uint16 {self.shape}")
         self._deterministic_invalid(z)
-        noisy = self._standard_normal(rng)  # draw 1: H*W uniforms
-        with np.errstate(invalid="ignore"):  # +inf (no surface) pixels give NaN here; they are invalid anyway
-            sig = np.multiply(z, z, out=self._a)
-            sig *= self._k_sigma
-            noisy *= sig
-            noisy += z
-        noisy *= self._inv_unit
-        self._dropout(rng)  # draws 2 and 3
+        g, sign = self._standard_normal(rng)  # draws 1 and 2
+        # counts = (z + k z^2 g) / unit = ((sign k / unit) z g + 1 / unit) z, in four in-place passes.
+        noisy = np.multiply(g, np.float32(sign * self._k_sigma * self._inv_unit), out=self._a)
+        with np.errstate(invalid="ignore"):  # +inf (no surface) pixels give inf/NaN here; they are invalid anyway
+            noisy *= z
+            noisy += self._inv_unit
+            noisy *= z
+        self._dropout(rng)  # draws 3 and 4
         # Invalid pixels (including +inf) become 0 before the cast; valid ones are in [Min-Z, max range].
         np.copyto(noisy, np.float32(0.0), where=self._invalid)
         np.rint(noisy, out=noisy)
         np.copyto(out, noisy, casting="unsafe")
         return out
+
+
+@lru_cache(maxsize=4)
+def _normal_table(n: int) -> np.ndarray:
+    """n independent N(0, 1) float32 samples from a fixed seed (read-only, shared by models of the same size)."""
+    t = np.random.default_rng(0x0D435).standard_normal(n, dtype=np.float32)
+    t.flags.writeable = False
+    return t
+
+
+def _dilate(img: np.ndarray, radius: int) -> np.ndarray:
+    """Max over the (2 radius + 1)^2 neighbourhood of each pixel of a float32 (H, W) image (Open3D, compiled).
+
+    Exact: border pixels take the maximum of the neighbours present (as with edge padding). A new array.
+    """
+    import open3d as o3d  # imported here: the renderer's process pays for it only when the edge test runs
+
+    t = o3d.core.Tensor.from_numpy(np.ascontiguousarray(img, dtype=np.float32))
+    return o3d.t.geometry.Image(t).dilate(2 * radius + 1).as_tensor().numpy().reshape(img.shape)
 
 
 def apply_d435_model(
@@ -383,16 +406,19 @@ def apply_d435_model(
 
 
 @lru_cache(maxsize=16)
-def _ray_tables(intrinsics: tuple, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """(x/z, y/z) of every pixel centre of the strided grid, as float32 (h, w) arrays (read-only)."""
+def _ray_table(intrinsics: tuple, stride: int) -> np.ndarray:
+    """(x/z, y/z, 1) of every pixel centre of the strided grid, row-major, as one read-only float32 (n, 3) array
+    viewed as n 12-byte records (so one boolean gather picks whole rays)."""
     fx, fy, cx, cy, w, h = intrinsics
     xs = ((np.arange(0, int(w), stride, dtype=np.float64) - cx) / fx).astype(np.float32)
     ys = ((np.arange(0, int(h), stride, dtype=np.float64) - cy) / fy).astype(np.float32)
-    rx = np.ascontiguousarray(np.broadcast_to(xs[None, :], (ys.size, xs.size)))
-    ry = np.ascontiguousarray(np.broadcast_to(ys[:, None], (ys.size, xs.size)))
-    rx.flags.writeable = False
-    ry.flags.writeable = False
-    return rx, ry
+    rays = np.empty((ys.size, xs.size, 3), np.float32)
+    rays[..., 0] = xs[None, :]
+    rays[..., 1] = ys[:, None]
+    rays[..., 2] = 1.0
+    records = rays.reshape(-1, 3).view(np.dtype((np.void, 12))).reshape(-1)
+    records.flags.writeable = False
+    return records
 
 
 def depth_to_points(
@@ -410,14 +436,16 @@ def depth_to_points(
     if stride < 1:
         raise ValueError("stride must be >= 1")
     key = (float(fx), float(fy), float(cx), float(cy), int(w), int(h))
-    rx, ry = _ray_tables(key, int(stride))
+    rays = _ray_table(key, int(stride))
     d = depth_u16[::stride, ::stride] if stride > 1 else depth_u16
-    valid = d != 0
-    pts = np.empty((int(np.count_nonzero(valid)), 3), np.float32)
-    z = pts[:, 2]
-    np.multiply(d[valid], np.float32(depth_unit), out=z, dtype=np.float32)
-    np.multiply(rx[valid], z, out=pts[:, 0])  # boolean masks beat flatnonzero + gathers by 3x here
-    np.multiply(ry[valid], z, out=pts[:, 1])
+    valid = (d != 0).reshape(-1)
+    z = np.multiply(d.reshape(-1)[valid], np.float32(depth_unit), dtype=np.float32)
+    # One gather of whole (x/z, y/z, 1) records beats three per-coordinate gathers (and a (N, 3) x (N, 1)
+    # broadcast multiply, whose inner loop is 3 long) by 1.3-4x here.
+    pts = rays[valid].view(np.float32).reshape(-1, 3)
+    pts[:, 0] *= z
+    pts[:, 1] *= z
+    pts[:, 2] = z
     return pts
 
 
@@ -720,9 +748,12 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
     """Throughput and noise of the camera model on one thread (wall time is only measured here, never used).
 
     fps_<mode>: full frames per second (render + D435 model + point cloud at stride 1) of the calibration scene
-    with a box 0.5 m in front of a wall at 1.0 m, each mode timed for about seconds/2. depth_rmse_mm_at_<z>m:
-    measured RMSE [mm] of the 848x480 depth against the true depth of a wall at z; model_sigma_mm_at_<z>m: the
-    datasheet formula's sigma at z. Also the per-stage mean times [ms] of the 848x480 frame.
+    with a box 0.5 m in front of a wall at 1.0 m, each mode timed for about seconds/2. ms_render_<mode>,
+    ms_noise_model_<mode>, ms_points_<mode>: the per-stage mean times [ms] of a frame.
+    noise_points_over_render_<mode>: median over frames of (D435 model + point cloud) time over the median render
+    time of the same frames, the machine-independent figure (target <= 1). depth_rmse_mm_at_<z>m: measured RMSE
+    [mm] of the 848x480 depth against the true depth of a wall at z; model_sigma_mm_at_<z>m: the datasheet
+    formula's sigma at z.
     """
     rng = np.random.default_rng(seed)
     model = mujoco.MjModel.from_xml_string(calibration_scene_xml(params))
@@ -732,7 +763,7 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
             r.set_qpos(np.array([1.0, 0.5]))
             for _ in range(3):  # warm-up
                 depth_to_points(r.render(rng), r.intrinsics)
-            n, t_render, t_model, t_points = 0, 0.0, 0.0, 0.0
+            times = []  # (render, model, points) [s] per frame
             t_end = time.perf_counter() + 0.5 * seconds
             while True:
                 t0 = time.perf_counter()
@@ -742,16 +773,14 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
                 t2 = time.perf_counter()
                 depth_to_points(d, r.intrinsics)
                 t3 = time.perf_counter()
-                n += 1
-                t_render += t1 - t0
-                t_model += t2 - t1
-                t_points += t3 - t2
+                times.append((t1 - t0, t2 - t1, t3 - t2))
                 if t3 >= t_end:
                     break
-            out[f"fps_{mode}"] = n / (t_render + t_model + t_points)
-            out[f"ms_render_{mode}"] = 1e3 * t_render / n
-            out[f"ms_noise_model_{mode}"] = 1e3 * t_model / n
-            out[f"ms_points_{mode}"] = 1e3 * t_points / n
+            t = np.array(times)
+            out[f"fps_{mode}"] = len(t) / float(t.sum())
+            out[f"ms_render_{mode}"], out[f"ms_noise_model_{mode}"], out[f"ms_points_{mode}"] = (
+                float(x) for x in 1e3 * t.mean(axis=0))
+            out[f"noise_points_over_render_{mode}"] = float(np.median(t[:, 1] + t[:, 2]) / np.median(t[:, 0]))
     with DepthRenderer(model, "d435", "848x480", params) as r:
         for z in (0.3, 1.0):
             out[f"depth_rmse_mm_at_{z}m"] = _plane_rmse_mm(r, z, rng, frames=3)

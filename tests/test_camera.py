@@ -127,6 +127,22 @@ def test_point_cloud_of_wall_lies_on_it_with_modelled_sigma(renderers, z):
     assert np.min(pts[:, 1]) / z == pytest.approx(-0.5 * 479 / r.intrinsics[1], rel=0.02)
 
 
+def test_noise_is_independent_between_pixels_and_frames():
+    """The table draw: within a frame neighbours are uncorrelated; at one pixel, frames are uncorrelated, so the
+    mean of K frames has RMS sigma / sqrt(K) (a frozen noise pattern would not average out)."""
+    z = 1.5
+    p = D435Params(dropout_fraction=0.0, stereo_occlusion=False, depth_unit_m=1e-4, max_range_m=6.0)  # 0.1 mm units
+    m = D435DepthModel(p, "424x240")
+    rng = np.random.default_rng(11)
+    frames = np.array([m(np.full((240, 424), z, np.float32), rng) * 1e-4 - z for _ in range(16)])
+    sigma = float(p.sigma_z_m(z, "424x240"))
+    assert np.sqrt(np.mean(frames**2)) == pytest.approx(sigma, rel=0.02)
+    a, b = frames[0].ravel(), frames[1].ravel()
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.02  # same pixel, two frames
+    assert abs(np.corrcoef(a[:-1], a[1:])[0, 1]) < 0.02  # neighbouring pixels
+    assert np.sqrt(np.mean(frames.mean(axis=0) ** 2)) == pytest.approx(sigma / 4, rel=0.05)
+
+
 def test_noise_grows_with_square_of_depth():
     p = D435Params(dropout_fraction=0.0, stereo_occlusion=False)
     rng = np.random.default_rng(0)
@@ -174,24 +190,61 @@ def test_edges_and_stereo_shadow_of_box_in_front_of_wall(calib_model):
     assert np.all(depth[:, math.ceil(band) : 300] != 0)
 
 
+def _brute_force_invalid(m: D435DepthModel, z: np.ndarray) -> np.ndarray:
+    """The model's deterministic invalid pixels straight from their definitions, O(W^2) per row."""
+    p = m.params
+    w = z.shape[1]
+    r = np.arange(w, dtype=np.float32) - m._fb / z
+    later = np.triu(np.ones((w, w), bool), 1)  # later[u, u'] = u' > u
+    occluded = np.any((r[:, None, :] <= r[:, :, None]) & later, axis=2)
+    return occluded | (r < -0.5) | (z < p.mode(m.mode.name).min_z_m) | (z > p.max_range_m)
+
+
 def test_stereo_occlusion_matches_brute_force_definition():
     """The windowed running minimum equals: occluded iff some u' > u has u' - d(u') <= u - d(u)."""
     rng = np.random.default_rng(3)
     p = D435Params(edge_radius_px=0, dropout_fraction=0.0, max_range_m=60.0)
     m = D435DepthModel(p, "424x240")
-    fb = m._fb
-    u = np.arange(424, dtype=np.float32)
     for _ in range(5):
         # Random piecewise-constant rows with near objects (large disparities) and far ones.
         z = np.repeat(rng.uniform(0.2, 50.0, size=(240, 53)).astype(np.float32), 8, axis=1)
         z[:, rng.integers(0, 424, 30)] = rng.uniform(0.11, 0.3, 30).astype(np.float32)
         z[rng.random(z.shape) < 0.01] = np.inf
-        got = m.invalid_mask(z).copy()
-        r = u - fb / z
-        later = np.triu(np.ones((424, 424), bool), 1)  # later[u, u'] = u' > u
-        occluded = np.any((r[:, None, :] <= r[:, :, None]) & later, axis=2)
-        expected = occluded | (r < -0.5) | (z < p.mode("424x240").min_z_m) | (z > p.max_range_m)
-        assert np.array_equal(got, expected)
+        assert np.array_equal(m.invalid_mask(z), _brute_force_invalid(m, z))
+
+
+def test_stereo_occlusion_exact_where_only_a_few_rows_and_columns_can_be_hidden():
+    """Smooth slanted surfaces (r strictly increasing: bands skipped) with a near box in one band and a narrow
+    near post at the right edge in another (column ranges restricted): still exactly the definition."""
+    p = D435Params(edge_radius_px=0, dropout_fraction=0.0)
+    m = D435DepthModel(p, "424x240")
+    v, u = np.mgrid[0:240, 0:424].astype(np.float32)
+    z = 1.0 + 0.002 * u + 0.001 * v  # a slanted plane: disparity falls slowly along each row
+    z[100:130, 200:260] = 0.35  # a box
+    z[10:20, 415:] = 0.25  # a post at the right edge of the image
+    z[200, 300] = 0.2  # one near pixel
+    z = z.astype(np.float32)
+    got = m.invalid_mask(z)
+    assert np.array_equal(got, _brute_force_invalid(m, z))
+    assert got[110, 150:199].any() and not got[50, 20:].any()  # box shadow; clean row
+
+
+def test_edge_test_matches_separable_filter_definition():
+    """max(d) > (1 + edge_rel_jump) min(d) over the (2r+1)^2 window (edge pixels use the pixels present)."""
+    rng = np.random.default_rng(4)
+    for rad in (1, 2):
+        p = D435Params(edge_radius_px=rad, dropout_fraction=0.0, stereo_occlusion=False)
+        m = D435DepthModel(p, "424x240")
+        z = np.repeat(np.repeat(rng.uniform(0.3, 5.0, (30, 53)), 8, 0), 8, 1).astype(np.float32)
+        z += rng.uniform(0.0, 0.01, z.shape).astype(np.float32)
+        z[rng.random(z.shape) < 0.002] = np.inf
+        d = m._fb / z
+        pad = lambda a: np.pad(a, rad, mode="edge")  # noqa: E731
+        win = [pad(d)[i : i + 240, j : j + 424] for i in range(2 * rad + 1) for j in range(2 * rad + 1)]
+        edges = np.max(win, axis=0) > m._jump * np.min(win, axis=0)
+        expected = edges | (z < p.mode("424x240").min_z_m) | (z > p.max_range_m)
+        got = m.invalid_mask(z)
+        assert 0.05 < edges.mean() < 0.8 and np.array_equal(got, expected)
 
 
 def test_min_and_max_range(renderers):
