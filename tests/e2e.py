@@ -110,6 +110,18 @@ class Launch:
         self.kill()
 
 
+def wait_until(cond, timeout: float = 30.0, poll: float = 0.02) -> bool:
+    """Poll until ``cond()`` holds; False after ``timeout`` s. A liveness bound for slow or loaded machines, never
+    a speed test: it returns as soon as the condition holds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if cond():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
+
+
 def alive(pid: int) -> bool:
     try:
         p = psutil.Process(pid)

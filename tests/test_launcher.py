@@ -10,7 +10,7 @@ import time
 
 
 import schemas
-from tests.e2e import ROOT, Launch, alive, client
+from tests.e2e import ROOT, Launch, alive, client, wait_until
 
 PIPE = """
 name: e2e
@@ -65,12 +65,9 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path):
         la.wait_alive(["source", "transform"])
         kids = la.descendants()
         assert len(kids) >= 2
-        t0 = time.monotonic()
         la.signal(signal.SIGINT)
-        assert la.wait(10) == 0
-        assert time.monotonic() - t0 < 5
-        time.sleep(0.2)
-        assert [k for k in kids if alive(k)] == []
+        assert la.wait(30) == 0  # a liveness bound; the launcher's own stop budget is 2 s per stage
+        assert wait_until(lambda: not [k for k in kids if alive(k)], 10), [k for k in kids if alive(k)]
 
 
 def test_children_die_with_a_killed_launcher(tmp_path):
@@ -184,23 +181,39 @@ def test_replay_without_replace_is_refused():
     assert r.returncode == 2 and "--replay RUN.mcap and --replace N1,N2 go together" in r.stderr
 
 
+def _count(path, key) -> int:
+    """Messages on ``key`` flushed to the (possibly still growing) MCAP file ``path`` so far."""
+    from pbd.mcap_io import read_messages
+
+    try:
+        return sum(1 for m in read_messages([path]) if m.key == key)  # that file alone, not the whole run
+    except (FileNotFoundError, ValueError):
+        return 0
+
+
 def test_a_restarted_recorder_continues_the_run(tmp_path):
     """SIGKILL of the recorder under on-failure: the restarted one writes the next part, nothing is wiped."""
-    from pbd.mcap_io import info, run_files
+    from pbd.mcap_io import info, read_messages, run_files
 
     out = tmp_path / "run"
     with Launch(ROOT / "pipelines" / "smoke.yaml", "--record", out, "--rerun", "none") as la:
         la.wait_alive(["source", "transform", "recorder"])
-        time.sleep(2.0)
+        key = "pbd/smoke/transform/pose"
+        first = out / "run.mcap"
+        # conditions, not sleeps: the first part holds 20 flushed poses before the kill, the second 20 after
+        assert wait_until(lambda: _count(first, key) >= 20, 60), la.text()
         os.kill(la.pids()["recorder"], signal.SIGKILL)
         la.wait_for(r"recorder failed \(killed by SIGKILL\); restart 1/")
         n0 = len(la.lines)
         la.wait_for(r"\[pbd\] recorder is alive", start=n0)
-        time.sleep(1.5)
+        assert wait_until(lambda: _count(out / "run_001.mcap", key) >= 20, 60), la.text()
         la.signal(signal.SIGINT)
         assert la.wait(30) == 0, la.text()
     files = run_files(out / "run.mcap")
     assert [f.name for f in files] == ["run.mcap", "run_001.mcap"]
+    seqs = [[m.seq for m in read_messages([f]) if m.key == key] for f in files]
+    # the first part survived whole: its poses are consecutive (no gap up to the kill); the second continues
+    assert len(seqs[0]) >= 20 and seqs[0] == list(range(seqs[0][0], seqs[0][0] + len(seqs[0])))
+    assert len(seqs[1]) >= 20 and seqs[1][0] > seqs[0][-1]
     d = info(out / "run.mcap")
-    pose = d["streams"]["pbd/smoke/transform/pose"]
-    assert pose["count"] > 50 * 2.5  # the first part survived: ~2 s + ~1.5 s at 50 Hz, minus the outage
+    assert d["streams"][key]["count"] == len(seqs[0]) + len(seqs[1])

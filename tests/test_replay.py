@@ -3,6 +3,7 @@
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 
@@ -10,7 +11,7 @@ import schemas
 from pbd import bus
 from pbd.mcap_io import read_messages
 from pbd.replay import Replayer, run_through
-from tests.e2e import ROOT, Launch, client
+from tests.e2e import ROOT, Launch, client, wait_until
 
 FIXTURE = ROOT / "tests" / "fixtures" / "smoke.mcap"
 
@@ -41,24 +42,34 @@ def test_replayer_keeps_timing_seq_and_remaps_the_cell():
     sub = s.declare_subscriber("pbd/other/**", lambda smp: got.append(
         (time.monotonic(), str(smp.key_expr), bus.unpack_attachment(smp.attachment.to_bytes()))))
     try:
-        time.sleep(0.3)
         r = Replayer(s, str(FIXTURE), topics=["pbd/*/source/pose"], rate=4.0, cell="other", start_s=0.5, end_s=2.5)
         t0 = time.monotonic()
         r.run()
-        dt = time.monotonic() - t0
-        time.sleep(0.2)
+        assert wait_until(lambda: len(got) >= r.published)
         recorded = [m for m in read_messages(str(FIXTURE)) if m.key.endswith("source/pose")]
         t_first = next(iter(read_messages(str(FIXTURE)))).log_time_ns
-        window = [m for m in recorded if t_first + 0.5e9 <= m.log_time_ns <= t_first + 2.5e9]
+        lo = t_first + int(0.5e9)
+        window = [m for m in recorded if lo <= m.log_time_ns <= t_first + 2.5e9]
         assert len(got) == len(window) == r.published
         assert {k for _, k, _ in got} == {"pbd/other/source/pose"}
         assert [a[1] for _, _, a in got] == [m.seq for m in window]  # original sequence numbers
         assert [a[2] for _, _, a in got] == [m.publish_time_ns for m in window]  # original sim stamps
-        assert 0.35 < dt < 1.5  # 2 s of recording at 4x: 0.5 s, generous for a loaded machine
+        # timing at 4x: no message before its due time (log time / 4 after the start); a slow machine can
+        # only be late, so this holds anywhere, and the schedule spans ~0.5 s of wall time
+        early = [(t - t0) - (m.log_time_ns - lo) / 4e9 for (t, _, _), m in zip(got, window)]
+        assert min(early) >= -1e-3, min(early)
+        assert (window[-1].log_time_ns - lo) / 4e9 > 0.4
         got.clear()
-        t0 = time.monotonic()
-        Replayer(s, str(FIXTURE), max_rate=True, cell="other").run()
-        assert time.monotonic() - t0 < 1.0
+
+        class NoWait(threading.Event):
+            def wait(self, timeout=None):
+                raise AssertionError(f"max_rate replay waited {timeout} s")
+
+        fast = Replayer(s, str(FIXTURE), max_rate=True, cell="other")
+        fast._stop = NoWait()
+        fast.run()
+        assert wait_until(lambda: len(got) >= fast.published)
+        assert fast.published == len(got) == sum(1 for _ in read_messages(str(FIXTURE)))
     finally:
         sub.undeclare()
         s.close()

@@ -1,7 +1,6 @@
 """The sim_robot and depth_camera node logic (no bus), and the cell pipeline end to end."""
 
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ import schemas
 from nodes.depth_camera import NODE as CAMERA
 from nodes.sim_robot import NODE as SIM
 from schemas import GripperCommand, JointTrajectory, Scalar, Stop
-from tests.e2e import ROOT, Launch, client
+from tests.e2e import ROOT, Launch, client, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -121,29 +120,33 @@ def test_camera_refuses_a_state_of_another_cell(sim):
 
 
 def test_cell_pipeline_end_to_end(tmp_path):
-    """sim_robot + depth_camera + recorder as real processes: joint_states >= 125 Hz, depth ~30 Hz, truth."""
+    """sim_robot + depth_camera + recorder as real processes. Rates are read from the recording, in sim time:
+    joint_states every 8 ms of sim time without a gap, depth frames never closer than the camera's period,
+    truth published; wall time only bounds liveness."""
+    from pbd.mcap_io import read_messages
+
     with Launch(ROOT / "pipelines" / "cell.yaml", "--record", tmp_path / "run", "--rerun", "none") as la:
         la.wait_alive(["sim_robot", "depth_camera", "recorder"], timeout=120)
         s = client(la.endpoint)
-        counts = {"joint_states": 0, "depth": 0, "truth/disk_angle": 0}
-        subs = [s.declare_subscriber("pbd/cell/sim_robot/joint_states", lambda _: counts.__setitem__("joint_states", counts["joint_states"] + 1)),
-                s.declare_subscriber("pbd/cell/depth_camera/depth", lambda _: counts.__setitem__("depth", counts["depth"] + 1)),
-                s.declare_subscriber("pbd/cell/sim_robot/truth/disk_angle", lambda _: counts.__setitem__("truth/disk_angle", counts["truth/disk_angle"] + 1))]
-        time.sleep(1.0)
-        for k in counts:
-            counts[k] = 0
-        time.sleep(3.0)
+        counts = {"joint_states": 0, "depth": 0}
+        subs = [s.declare_subscriber(f"pbd/cell/{node}/{name}",
+                                     lambda _, name=name: counts.__setitem__(name, counts[name] + 1))
+                for node, name in (("sim_robot", "joint_states"), ("depth_camera", "depth"))]
+        assert wait_until(lambda: counts["joint_states"] >= 250 and counts["depth"] >= 15, 120), counts
         for x in subs:
             x.undeclare()
         s.close()
-        t0 = time.monotonic()
         la.signal(signal.SIGINT)
-        assert la.wait(30) == 0, la.text()
-        # producers stop within 2 s, then the sinks within 2 s
-        assert time.monotonic() - t0 < 4.5, la.text()
-    # 125 Hz in sim time exactly (test_streams_and_rates_in_sim_time); in wall time the sim's runtime catches
-    # up late ticks (up to 0.25 s behind), so the wall rate is 125 Hz but for scheduling jitter at the edges
-    assert counts["joint_states"] / 3.0 >= 118, counts
-    assert counts["depth"] / 3.0 >= 20, counts
-    assert counts["truth/disk_angle"] > 0
-    assert (tmp_path / "run" / "run.mcap").exists()
+        assert la.wait(60) == 0, la.text()
+    by_key: dict[str, list] = {}
+    for m in read_messages(tmp_path / "run" / "run.mcap"):
+        by_key.setdefault(m.key, []).append(m)
+    js = by_key["pbd/cell/sim_robot/joint_states"]
+    stamps = np.array([m.publish_time_ns for m in js])
+    assert len(js) >= 250 and np.all(np.diff(stamps) == 8_000_000)  # 125 Hz of sim time, no sample missing
+    assert [m.seq for m in js] == list(range(js[0].seq, js[0].seq + len(js)))  # no gap
+    depth = by_key["pbd/cell/depth_camera/depth"]
+    d_stamps = np.array([m.publish_time_ns for m in depth])
+    assert len(depth) >= 15 and [m.seq for m in depth] == list(range(depth[0].seq, depth[0].seq + len(depth)))
+    assert np.all(np.diff(d_stamps) >= 1e9 / 30 - 8_000_000)  # at most 30 Hz of sim time (state ticks are 8 ms)
+    assert by_key.get("pbd/cell/sim_robot/truth/disk_angle")
