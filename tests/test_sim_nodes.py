@@ -148,5 +148,7 @@ def test_cell_pipeline_end_to_end(tmp_path):
     depth = by_key["pbd/cell/depth_camera/depth"]
     d_stamps = np.array([m.publish_time_ns for m in depth])
     assert len(depth) >= 15 and [m.seq for m in depth] == list(range(depth[0].seq, depth[0].seq + len(depth)))
-    assert np.all(np.diff(d_stamps) >= 1e9 / 30 - 8_000_000)  # at most 30 Hz of sim time (state ticks are 8 ms)
+    period = int(round(1e9 / 30))
+    # frames follow a 30 Hz schedule of sim time (each at the first state at or after its due time): never more
+    assert np.all(d_stamps - d_stamps[0] >= np.arange(len(depth)) * period)
     assert by_key.get("pbd/cell/sim_robot/truth/disk_angle")
