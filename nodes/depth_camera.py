@@ -98,10 +98,10 @@ NODE = NodeSpec(
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0,
                            doc="the sim's scene state (qpos + body poses), latest wins")},
     outputs={
-        "depth": Output(DepthImage, express=False, doc="uint16 depth, D435 noise model"),
-        "camera_info": Output(CameraInfo, doc="pinhole intrinsics of the mode"),
-        "points": Output(PointCloud, express=False, tolerance=1e-6,
+        "depth": Output(DepthImage, express=False, rate="fps", doc="uint16 depth, D435 noise model"),
+        "camera_info": Output(CameraInfo, rate="fps", doc="pinhole intrinsics of the mode"),
+        "points": Output(PointCloud, express=False, rate="fps", tolerance=1e-6,
                          doc="float32 XYZ (m) in d435_optical, every points_stride-th pixel"),
-        "pose": Output(PoseStamped, tolerance=1e-9, doc="T_base_d435_optical"),
+        "pose": Output(PoseStamped, rate="fps", tolerance=1e-9, doc="T_base_d435_optical"),
     },
 )

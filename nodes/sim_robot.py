@@ -1,7 +1,8 @@
 """sim_robot: the simulated cell (UR5 + adaptive gripper + D435 mount + polishing machine) in MuJoCo.
 
 The sim advances ``rtf / tick_hz`` seconds of sim time per tick (real time by default). With ``rtf: 0`` it
-advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible. Commands are never
+advances ``afap_step_s`` per tick; set ``tick_hz: -1`` too to tick as fast as possible (with the pipeline's
+``paced:`` nodes, as fast as they allow: rtf is then an upper bound, see pbd/pacing.py). Commands are never
 dropped; a refused command (NaN, outside joint limits, over velocity/acceleration limits, bad timing) leaves the
 robot as it was, is logged and is reported in ``status``. The robot stops on unexpected contact above the cell's
 force limit. Frames: ``base`` = MuJoCo world = UR5 base_link; quaternions (w, x, y, z). The scene state (true
@@ -188,6 +189,11 @@ class SimRobotLogic(Logic):
 
 _TRUTH = dict(truth=True, doc="ground truth, for evaluation and recording only")
 
+def _tick_rate(p: SimRobotParams) -> float:
+    """Ticks per second of sim time: tick_hz / rtf, or 1 / afap_step_s with rtf 0."""
+    return p.tick_hz / p.rtf if p.rtf > 0 and p.tick_hz > 0 else 1.0 / p.afap_step_s
+
+
 NODE = NodeSpec(
     name="sim_robot", logic=SimRobotLogic, params=SimRobotParams, needs_cell=True, tick_catch_up_s=0.25,
     inputs={
@@ -205,16 +211,17 @@ NODE = NodeSpec(
                            "(unit 'random')"),
     },
     outputs={
-        "joint_states": Output(JointState, doc="every tick"),
-        "ee_pose": Output(PoseStamped, doc="TCP in base"),
-        "flange_pose": Output(PoseStamped, doc="flange in base"),
-        "gripper_state": Output(GripperState),
-        "clock": Output(Scalar, doc="sim time, s"),
-        "state": Output(SceneState, privileged=True, doc="qpos + movable body poses, for renderers (state_hz)"),
+        "joint_states": Output(JointState, doc="every tick", rate=_tick_rate),
+        "ee_pose": Output(PoseStamped, doc="TCP in base", rate=_tick_rate),
+        "flange_pose": Output(PoseStamped, doc="flange in base", rate=_tick_rate),
+        "gripper_state": Output(GripperState, rate=_tick_rate),
+        "clock": Output(Scalar, doc="sim time, s", rate=_tick_rate),
+        "state": Output(SceneState, privileged=True, doc="qpos + movable body poses, for renderers (state_hz)",
+                        rate="state_hz"),
         "status": Output(RobotStatus, doc="on change and at 10 Hz"),
-        "truth/samples": Output(PoseArray, **_TRUTH),
-        "truth/holes": Output(PoseArray, **_TRUTH),
-        "truth/disk_angle": Output(Scalar, **_TRUTH),
-        "truth/contacts": Output(Contacts, **_TRUTH),
+        "truth/samples": Output(PoseArray, rate="truth_hz", **_TRUTH),
+        "truth/holes": Output(PoseArray, rate="truth_hz", **_TRUTH),
+        "truth/disk_angle": Output(Scalar, rate="truth_hz", **_TRUTH),
+        "truth/contacts": Output(Contacts, rate="truth_hz", **_TRUTH),
     },
 )

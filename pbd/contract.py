@@ -230,6 +230,8 @@ class Output:
 
     Quarantine (DESIGN rule 6): ``truth`` marks ground truth (only evaluators and sinks may read it),
     ``privileged`` marks state a real cell would not have, such as true poses of every body (renderers too).
+    ``rate``: the declared rate in sim time (Hz), for the honest-rate reports: a number, the name of a
+    parameter, or a function of the params; None: not declared.
     """
 
     schema: type
@@ -239,6 +241,7 @@ class Output:
     truth: bool = False
     privileged: bool = False
     doc: str = ""
+    rate: Any = None
 
 
 @dataclasses.dataclass

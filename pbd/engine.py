@@ -35,6 +35,7 @@ from schemas import Diagnostics, Header, Log, SchemaError, StreamStats
 
 from . import bus
 from .contract import FatalError, NodeSpec, OutputError, RawSample, output_error
+from .pacing import AckState, PaceConfig, PaceGate, ack_key
 
 log = logging.getLogger("pbd.engine")
 
@@ -107,6 +108,43 @@ class _Bell:
                 self._cv.wait(None if d is None else d - now)
 
 
+class RateMeter:
+    """Messages per second of sim time (from their stamps) and of wall time, since the first or since sim time
+    last went backwards (a restarted sim starts the count over)."""
+
+    __slots__ = ("n", "first_ns", "last_ns", "first_wall", "last_wall")
+
+    def __init__(self):
+        self.n = 0
+        self.first_ns = self.last_ns = 0
+        self.first_wall = self.last_wall = 0.0
+
+    def add(self, stamp_ns: int, wall: float) -> None:
+        if self.n == 0 or stamp_ns < self.last_ns:
+            self.n, self.first_ns, self.first_wall = 0, stamp_ns, wall
+        self.n += 1
+        self.last_ns, self.last_wall = stamp_ns, wall
+
+    def sim_hz(self) -> float:
+        span = (self.last_ns - self.first_ns) * 1e-9
+        return (self.n - 1) / span if self.n > 1 and span > 0 else 0.0
+
+    def wall_hz(self) -> float:
+        span = self.last_wall - self.first_wall
+        return (self.n - 1) / span if self.n > 1 and span > 0 else 0.0
+
+
+def _declared_hz(spec, params) -> float:
+    """An output's declared rate in sim time: ``Output(rate=...)`` a number (Hz), a parameter's name, or a
+    function of the params; 0 when none is declared or it does not apply."""
+    r = getattr(spec, "rate", None)
+    try:
+        v = r(params) if callable(r) else getattr(params, r) if isinstance(r, str) else r
+        return float(v) if v and v > 0 else 0.0
+    except Exception:
+        return 0.0
+
+
 class _InputState:
     def __init__(self, name: str, spec: Input, key: str):
         self.name, self.spec, self.key = name, spec, key
@@ -122,6 +160,7 @@ class _InputState:
         self.stale = False
         self.decode = schemas.decoder(spec.schema) if spec.schema is not None else None  # None: raw samples
         self.handle: Callable = None  # see NodeRunner._make_handle
+        self.rate = RateMeter()  # handled messages, by their stamps
 
 
 class _OutputState:
@@ -136,6 +175,7 @@ class _OutputState:
         self.encode = schemas.encoder(spec.schema)
         self.has_header = any(f == "header" for f, _ in spec.schema.__msg_fields__)
         self.pack_att = struct.Struct(bus.ATT_HEAD.format + f"{len(self.type_bytes)}s").pack  # head + type name
+        self.rate = RateMeter()
 
 
 class NodeRunner:
@@ -148,9 +188,12 @@ class NodeRunner:
     ALL_QUEUE = 1024  # messages a never-drop input queues (beyond one batch) before its receiver holds zenoh back
 
     def __init__(self, spec: NodeSpec, name: str, cell: str, params: dict | None = None,
-                 inputs: dict[str, str] | None = None, endpoint: str | None = None, cell_section=None):
+                 inputs: dict[str, str] | None = None, endpoint: str | None = None, cell_section=None,
+                 pace: dict | None = None):
         """``cell``: the cell's name (keys ``pbd/<cell>/...``); ``cell_section``: the pipeline's ``cell:``
-        section, from which the logic's cell is built when the spec needs it."""
+        section, from which the logic's cell is built when the spec needs it. ``pace`` (from the launcher):
+        ``{"role": "clock", **PaceConfig}`` for the node whose ticks advance sim time, ``{"role": "paced",
+        "inputs": [...]}`` for a node it must not outrun (pbd/pacing.py), None for the others."""
         import zenoh
 
         self.spec, self.name, self.cell = spec, name, cell
@@ -210,6 +253,8 @@ class NodeRunner:
         self._diag_pub = self.session.declare_publisher(k, congestion_control=block, allowed_destination=dest(k))
         k = bus.key(cell, name, "log")
         self._log_pub = self.session.declare_publisher(k, congestion_control=block, allowed_destination=dest(k))
+        k = bus.key(cell, name, "rates")
+        self._rates_pub = self.session.declare_publisher(k, congestion_control=block, allowed_destination=dest(k))
         lone = len(self.inputs) == 1 and next(iter(self.inputs.values())).spec.policy == "all"
         for st in self.inputs.values():
             sub = self.session.declare_subscriber(st.key, zenoh.handlers.FifoChannel(self.RX_CHANNEL))
@@ -225,6 +270,7 @@ class NodeRunner:
         self._input_list = list(self.inputs.values())
         self.logic = spec.make_logic(self.params, cell=cell_section if cell_section is not None else cell,
                                      node_name=name, cell_name=cell)
+        self._setup_pacing(pace)
         for st in self._input_list:
             st.handle = self._make_handle(st)
         for t in self._rx:
@@ -234,6 +280,64 @@ class NodeRunner:
         self._log_handler = _BusLogHandler(self)
         logging.getLogger().addHandler(self._log_handler)
         self.t0 = time.monotonic()
+
+    # -- pacing (pbd/pacing.py): the clock waits for acks; a paced node sends them
+    def _setup_pacing(self, pace: dict | None):
+        import zenoh
+
+        self.pace_gate: PaceGate | None = None
+        self._pace_ack: AckState | None = None
+        self._pace_streams: frozenset = frozenset()
+        self._pace_subs = []
+        self._pace_inputs: frozenset = frozenset()
+        self._stamp_now = 0  # stamp of the message published last (the clock's sim time after a tick)
+        role = (pace or {}).get("role")
+        if role == "paced":
+            self._pace_ack = AckState()
+            self._pace_inputs = frozenset(pace.get("inputs") or self.inputs)
+            self._ack_pub = self.session.declare_publisher(ack_key(self.cell, self.name), express=True,
+                                                           congestion_control=zenoh.CongestionControl.BLOCK)
+        elif role == "clock":
+            cfg = PaceConfig.from_json(pace)
+            self.pace_gate = gate = PaceGate(cfg, time.monotonic())
+            self._pace_streams = frozenset(cfg.streams)
+            ack_type = schemas.decoder(schemas.Ack)
+
+            def on_ack(sample):
+                try:
+                    a = ack_type(sample.payload.to_bytes())
+                except SchemaError:
+                    return
+                gate.on_ack(a.node, a.handled_ns, a.out_ns, time.monotonic())
+                self._wake()
+
+            def on_alive(sample):
+                parts = str(sample.key_expr).split("/")
+                if len(parts) == 4 and parts[3] == "alive" and parts[2] in gate.nodes:
+                    gate.on_alive(parts[2], sample.kind == zenoh.SampleKind.PUT, time.monotonic())
+                    self._wake()
+
+            self._pace_subs = [
+                self.session.declare_subscriber(f"pbd/{self.cell}/*/pace/ack", on_ack),
+                self.session.liveliness().declare_subscriber(f"pbd/{self.cell}/*/alive", on_alive, history=True),
+            ]
+
+    def _wake(self):
+        """Wake the worker (an ack or a liveliness change may let a paced tick go ahead)."""
+        if self._bell is not None:
+            self._bell.ring_now()
+        with self._cv:
+            self._cv.notify_all()
+
+    def _send_ack(self):
+        a = self._pace_ack.due()
+        if a is not None:
+            m = schemas.Ack(header=Header(stamp_ns=max(a[0], 0)), node=self.name, handled_ns=a[0], out_ns=a[1])
+            self._ack_pub.put(schemas.encode(m), attachment=bus.pack_attachment("pbd.Ack/1", 0, max(a[0], 0)))
+
+    def _pace_events(self):
+        for level, _node, text in self.pace_gate.events():
+            (log.warning if level == "warning" else log.info)("%s", text)
 
     # -- from zenoh to the input queues
     #
@@ -419,12 +523,21 @@ class NodeRunner:
             lone_q = lone.queue  # no lock: only this thread touches it (bounded queues need one, to count drops)
         else:
             lone = pull = enqueue = lone_q = None
+        gate = self.pace_gate
+        paced_wait = False  # the last due tick waits for the paced nodes
         try:
             while not stop_set():
                 now = mono()
                 ticked = False
-                if now >= next_tick:
+                if now >= next_tick and gate is not None:
+                    paced_wait = not gate.ready(self._stamp_now, now)
+                    self._pace_events()
+                if now >= next_tick and not paced_wait:
+                    if gate is not None and next_tick < now - self.tick_period:
+                        next_tick = now  # resumed after waiting for paced nodes: rtf is an upper bound, no burst
                     self._call(self.logic.on_tick)
+                    if gate is not None:
+                        gate.ticked(self._stamp_now)
                     ticked = True
                     next_tick += self.tick_period
                     if next_tick < now - self.spec.tick_catch_up_s:  # too far behind: skip, don't burst
@@ -437,7 +550,7 @@ class NodeRunner:
                     self._publish_diagnostics(now)
                     next_diag = now + self.DIAG_PERIOD_S
                 # handle what is queued, in arrival order, until a tick, stale check or diagnostics is due
-                due = min(next_tick, next_diag, next_stale_check)
+                due = min(mono() + 0.01 if paced_wait else next_tick, next_diag, next_stale_check)
                 while lone is not None:  # whole batches straight from the channel
                     if lone_q:  # what a batch cut short, the wait below or a closing channel left queued
                         items = list(lone_q)
@@ -470,7 +583,8 @@ class NodeRunner:
                 if ticked:
                     continue  # ticks and inputs interleave; never wait right after a tick
                 now = mono()
-                timeout = min(next_tick, next_diag, max(self._next_stale_deadline(now), next_stale_check)) - now
+                tick_at = now + 0.01 if paced_wait else next_tick  # an ack wakes us; 10 ms for the timeouts
+                timeout = min(tick_at, next_diag, max(self._next_stale_deadline(now), next_stale_check)) - now
                 if pull is not None:
                     if lone.queue or stop_set():
                         continue
@@ -529,6 +643,9 @@ class NodeRunner:
         decode is counted, logged (rate-limited) and dropped; a handler that raises is counted and logged."""
         name, dec, mono, stop_set = st.name, st.decode, time.monotonic, self._stop.is_set
         on_message, publish = self.logic.handler(name), self.publish  # on_<input>(msg), else on_message
+        ack = self._pace_ack if name in self._pace_inputs else None
+        rate = st.rate.add
+        has_header = st.spec.schema is not None and any(f == "header" for f, _ in st.spec.schema.__msg_fields__)
 
         def handle(items, due):
             lat, waited = self._latencies.append, self._queue_delays.append  # lists renewed by diagnostics
@@ -562,10 +679,17 @@ class NodeRunner:
                 except Exception as e:
                     self._handler_failed(on_message, e)
                 t1 = mono()
+                stamp = meta[2] if meta else msg.header.stamp_ns if has_header else None
+                if stamp is not None:
+                    rate(stamp, t1)
+                    if ack is not None:  # handled (even if the handler failed: a paced sim must not hang on it)
+                        ack.handled(stamp)
                 lat(t1 - t)
                 t = t1
                 if t >= due or stop_set():
                     break
+            if ack is not None:
+                self._send_ack()
             return n, t
 
         return handle
@@ -640,6 +764,12 @@ class NodeRunner:
                 stamp = hdr.stamp_ns
                 if stamp > self._last_stamp:
                     self._last_stamp = stamp
+                self._stamp_now = stamp
+                o.rate.add(stamp, time.monotonic())
+        if self.pace_gate is not None and output in self._pace_streams:
+            self.pace_gate.published(stamp)  # before the put: its ack may come back before put() returns
+        elif self._pace_ack is not None:
+            self._pace_ack.published(stamp)
         o.put(enc(msg), attachment=o.pack_att(_ATT_V1, seq, stamp, o.type_bytes))  # = bus.pack_attachment(...)
 
     def _publish_diagnostics(self, now):
@@ -661,6 +791,14 @@ class NodeRunner:
             level, notes = 2, notes + [f"{self._handler_errors} handler errors"]
         if self._defects:
             level, notes = 2, notes + [f"{self._defects} output defects"]
+        if self.pace_gate is not None:
+            ps = self.pace_gate.summary()
+            notes.append(f"paced: {ps['waits']} waits, {ps['wait_s']:.3f} s")
+            if ps["dropped_now"]:
+                notes.append("not waiting for " + ", ".join(f"{k} ({v})" for k, v in ps["dropped_now"].items()))
+            if ps["degraded"]:
+                level = max(level, 1)
+                notes.append("run degraded")
         self._diag_seq += 1
         d = Diagnostics(header=Header(stamp_ns=self._last_stamp, seq=self._diag_seq, frame_id=""),
                         node=self.name, level=level, message="; ".join(notes), uptime_s=now - self.t0,
@@ -670,6 +808,52 @@ class NodeRunner:
                         ticks_skipped=self._ticks_skipped)
         self._diag_pub.put(schemas.encode(d), attachment=bus.pack_attachment("pbd.Diagnostics/1", self._diag_seq,
                                                                               self._last_stamp))
+        r = self.rate_report(now)
+        self._rates_pub.put(schemas.encode(r), attachment=bus.pack_attachment("pbd.RateReport/1", self._diag_seq,
+                                                                              self._last_stamp))
+
+    #: an unpaced input that dropped more than this fraction of what it received is flagged short
+    DROP_THRESHOLD = 0.05
+
+    def rate_report(self, now: float) -> schemas.RateReport:
+        """Declared and achieved rates (sim time, wall time) of every stream, the node's rtf, shortfalls."""
+        paced_node = self._pace_ack is not None
+        streams, notes, lo, hi, w0, w1 = [], [], None, None, None, None
+        for o in self.outputs.values():
+            m = o.rate
+            declared = _declared_hz(o.spec, self.params)
+            paced = paced_node or o.name in self._pace_streams
+            sim_hz = m.sim_hz()
+            short = bool(paced and declared > 0 and m.n > 1 and sim_hz < 0.95 * declared)
+            if short:
+                notes.append(f"{o.name}: {sim_hz:.1f} Hz of sim time, declared {declared:g}")
+            streams.append(schemas.StreamRate(name=o.name, direction="out", key=o.key, declared_hz=declared,
+                                              sim_hz=sim_hz, wall_hz=m.wall_hz(), count=o.seq, paced=paced,
+                                              short=short))
+            if m.n:
+                lo, hi = min(lo, m.first_ns) if lo is not None else m.first_ns, max(hi or 0, m.last_ns)
+                w0 = min(w0, m.first_wall) if w0 is not None else m.first_wall
+                w1 = max(w1 or 0.0, m.last_wall)
+        with self._lock:
+            for st in self.inputs.values():
+                m = st.rate
+                paced = st.name in self._pace_inputs
+                frac = st.dropped / st.received if st.received else 0.0
+                short = bool(st.dropped > 0 if paced else frac > self.DROP_THRESHOLD)
+                if short:
+                    notes.append(f"{st.name}: dropped {st.dropped} of {st.received}")
+                streams.append(schemas.StreamRate(name=st.name, direction="in", key=st.key, sim_hz=m.sim_hz(),
+                                                  wall_hz=m.wall_hz(), count=st.received, dropped=st.dropped,
+                                                  paced=paced, short=short))
+        sim_s = (hi - lo) * 1e-9 if lo is not None else 0.0
+        wall_s = (w1 - w0) if w0 is not None else 0.0
+        degraded = bool(self.pace_gate is not None and self.pace_gate.degraded)
+        if degraded:
+            notes.append("paced node dropped: " + ", ".join(f"{k} ({v})" for k, v in self.pace_gate.dropped.items())
+                         if self.pace_gate.dropped else "a paced node was dropped for a while")
+        return schemas.RateReport(header=Header(stamp_ns=self._last_stamp), node=self.name, sim_s=sim_s,
+                                  wall_s=wall_s, rtf=sim_s / wall_s if wall_s > 0 else 0.0, streams=streams,
+                                  degraded=degraded or any(x.short for x in streams), notes="; ".join(notes))
 
     def publish_log(self, level: int, text: str):
         self._log_seq += 1
@@ -690,6 +874,11 @@ class NodeRunner:
 
     def shutdown(self):
         logging.getLogger().removeHandler(self._log_handler)
+        for s in getattr(self, "_pace_subs", ()):
+            try:
+                s.undeclare()
+            except Exception:
+                pass
         for s in self._subs:
             try:
                 s.undeclare()  # closes the input's channel: its receiver thread returns
@@ -746,7 +935,7 @@ def main(argv=None):
     signal.signal(signal.SIGINT, on_signal)
     spec = load_spec(cfg["type"])
     runner = NodeRunner(spec, cfg["name"], cfg["cell"], cfg.get("params"), cfg.get("inputs"),
-                        cell_section=cfg.get("cell_section"))
+                        cell_section=cfg.get("cell_section"), pace=cfg.get("pace"))
     if stop_requested.is_set():
         runner.stop()
     try:

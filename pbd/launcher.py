@@ -117,7 +117,8 @@ class Launcher:
         env.setdefault("MUJOCO_GL", "egl")
         env[engine.CONFIG_ENV] = json.dumps({"type": cfg.type, "name": cfg.name, "cell": self.p.cell,
                                                "cell_section": self.p.cell_section,
-                                               "params": cfg.params, "inputs": cfg.inputs})
+                                               "params": cfg.params, "inputs": cfg.inputs,
+                                               "pace": self._pace_role(cfg.name)})
         from .pipeline import repo_root
 
         root = repo_root()
@@ -131,6 +132,20 @@ class Launcher:
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
         child.reader.start()
         self.say(f"started {cfg.name} ({cfg.type}) pid {child.proc.pid}")
+
+    def _pace_role(self, name: str) -> dict | None:
+        """What node ``name`` does for pacing: the clock gets the whole PaceConfig, a paced node the inputs it
+        acknowledges (pbd/pacing.py); None for the others."""
+        from .pipeline import paced_inputs
+
+        pc = self.p.pacing
+        if pc is None:
+            return None
+        if name == pc.clock:
+            return {"role": "clock", **pc.to_json()}
+        if name in pc.nodes:
+            return {"role": "paced", "clock": pc.clock, "inputs": paced_inputs(self.p, name)}
+        return None
 
     def _on_liveliness(self, sample):
         import zenoh

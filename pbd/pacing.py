@@ -21,10 +21,10 @@ The protocol
   message per handled input and a dictionary lookup per tick. When it does not, the tick waits (the engine
   sleeps on its condition variable until an ack arrives), so sim time runs slower than real time: ``rtf`` is
   an upper bound, and the clock does not burst to catch up afterwards.
-* A paced node whose liveliness token goes, or which leaves the clock waiting for ``timeout_s`` of wall time,
-  is dropped from the wait set: the gate says so (:meth:`PaceGate.events`, :attr:`PaceGate.dropped`), the
+* A paced node whose liveliness token goes, or which leaves the clock waiting for ``timeout_s`` of wall time
+  (``start_timeout_s`` for its first message, which may build a renderer), is dropped from the wait set: the gate says so (:meth:`PaceGate.events`, :attr:`PaceGate.dropped`), the
   clock's diagnostics warn and the run is marked degraded. A node that was never alive is waited for at most
-  ``timeout_s`` from the gate's start. When a dropped node comes back (liveliness again, or a fresh ack after
+  ``start_timeout_s`` from the gate's start. When a dropped node comes back (liveliness again, or a fresh ack after
   silence) it rejoins: it is due only what is published from then on, and pacing resumes.
 * Stamps that go back (the sim restarted) are handled on both sides: an ack stamped later than anything the
   gate published is from a previous run of the clock and is ignored; an :class:`AckState` whose input stamps
@@ -54,17 +54,20 @@ class PaceConfig:
     """What the launcher tells the clock node: ``nodes`` maps each paced node to its upstreams (the clock's own
     name, or other paced nodes), ``streams`` are the clock's outputs the paced nodes read, ``timeout_s`` the
     wall time a paced node may leave the clock waiting (or take to come alive) before it is dropped, ``lag_s``
-    the sim-time slack (None: one tick of the clock, learned from its stamps)."""
+    the sim-time slack (None: one tick of the clock, learned from its stamps), ``start_timeout_s`` how long the
+    clock waits, before its first tick, for a paced node to come alive."""
 
     clock: str
     nodes: dict[str, tuple[str, ...]]
     streams: tuple[str, ...] = ()
     timeout_s: float = 5.0
     lag_s: float | None = None
+    start_timeout_s: float = 60.0
 
     def __post_init__(self):
-        if not self.timeout_s > 0:
-            raise ValueError(f"pacing timeout_s must be > 0 s, got {self.timeout_s!r}")
+        if not self.timeout_s > 0 or not self.start_timeout_s > 0:
+            raise ValueError(f"pacing timeout_s and start_timeout_s must be > 0 s, got {self.timeout_s!r}, "
+                             f"{self.start_timeout_s!r}")
         if self.lag_s is not None and not self.lag_s >= 0:
             raise ValueError(f"pacing lag_s must be >= 0 s, got {self.lag_s!r}")
         for n, ups in self.nodes.items():
@@ -76,13 +79,14 @@ class PaceConfig:
 
     def to_json(self) -> dict:
         return {"clock": self.clock, "nodes": {k: list(v) for k, v in self.nodes.items()},
-                "streams": list(self.streams), "timeout_s": self.timeout_s, "lag_s": self.lag_s}
+                "streams": list(self.streams), "timeout_s": self.timeout_s, "lag_s": self.lag_s,
+                "start_timeout_s": self.start_timeout_s}
 
     @classmethod
     def from_json(cls, d: dict) -> "PaceConfig":
         return cls(clock=d["clock"], nodes={k: tuple(v) for k, v in d["nodes"].items()},
                    streams=tuple(d.get("streams", ())), timeout_s=float(d.get("timeout_s", 5.0)),
-                   lag_s=d.get("lag_s"))
+                   lag_s=d.get("lag_s"), start_timeout_s=float(d.get("start_timeout_s", 60.0)))
 
 
 @dataclass
@@ -183,10 +187,16 @@ class PaceGate:
                 if self._blocked_since is None:
                     self._blocked_since = now
                     self.waits += 1
-                elif now - self._blocked_since > self.timeout_s:
-                    for p in waiting:
-                        self._drop(p, f"silent: no acknowledgement for {now - self._blocked_since:.1f} s")
-                    waiting = self._waiting_for(t_ns, now)
+                else:
+                    # silent too long: timeout_s, or start_timeout_s before its first ack (its first message
+                    # may build a renderer); one that never came alive has start_timeout_s from the start
+                    blocked = now - self._blocked_since
+                    silent = [p for p in waiting if p.live and blocked > (
+                        self.timeout_s if p.acked_ns >= 0 or p.drops else self.cfg.start_timeout_s)]
+                    for p in silent:
+                        self._drop(p, f"silent: no acknowledgement for {blocked:.1f} s")
+                    if silent:
+                        waiting = self._waiting_for(t_ns, now)
             if not waiting and self._blocked_since is not None:
                 self.wait_s += now - self._blocked_since
                 self._blocked_since = None
@@ -245,10 +255,10 @@ class PaceGate:
         for p in self.nodes.values():
             if not p.live:
                 if not p.ever_alive and not p.dropped_reason:
-                    if now - self._t_start <= self.timeout_s:
+                    if now - self._t_start <= self.cfg.start_timeout_s:
                         out.append(p)  # not up yet: the sim does not start without it...
                     else:  # ...for long
-                        self._drop(p, f"never came alive within {self.timeout_s:g} s")
+                        self._drop(p, f"never came alive within {self.cfg.start_timeout_s:g} s")
                 continue
             due = self._due(p, limit)
             if due >= 0 and p.acked_ns < due:

@@ -17,6 +17,8 @@ A pipeline YAML::
       transform:
         type: smoke:TRANSFORM
         inputs: {pose: source/pose}   # input -> node/stream
+    paced: [transform]          # nodes the clock (their upstream, here source) never outruns (pbd/pacing.py);
+                                # or {nodes: [...], clock: source, timeout_s: 5.0, lag_s: null}
 
 Every error names the file, the node and the key.
 """
@@ -87,6 +89,25 @@ PIPELINE_SCHEMA = {
             ],
         },
         "description": {"type": "string"},
+        "paced": {
+            "description": "nodes the sim never outruns (DESIGN rule 10): a list of node names, or a mapping",
+            "oneOf": [
+                {"type": "array", "items": {"type": "string", "pattern": NAME_RE}, "uniqueItems": True},
+                {"type": "object", "additionalProperties": False, "required": ["nodes"],
+                 "properties": {
+                     "nodes": {"type": "array", "items": {"type": "string", "pattern": NAME_RE},
+                               "uniqueItems": True},
+                     "clock": {"type": "string", "pattern": NAME_RE,
+                               "description": "the node whose ticks advance sim time; default: the one "
+                                              "upstream of the paced nodes that is not paced itself"},
+                     "timeout_s": {"type": "number", "exclusiveMinimum": 0,
+                                   "description": "wall time a paced node may keep the clock waiting (or take "
+                                                  "to come alive) before it is dropped and the run degraded"},
+                     "lag_s": {"type": ["number", "null"], "minimum": 0,
+                               "description": "sim-time slack; null: one tick of the clock"},
+                 }},
+            ],
+        },
         "router": {
             "type": "object", "additionalProperties": False,
             "properties": {
@@ -154,6 +175,7 @@ class Pipeline:
     cell_section: dict | None = None  # the cell's description (name, seed, overrides); None: only a name
     port: int = 0
     extra_listen: list = dataclasses.field(default_factory=list)
+    pacing: "object | None" = None  # pbd.pacing.PaceConfig when the file names paced nodes
 
     def graph(self) -> dict:
         """Nodes with their input and output key expressions and schema names."""
@@ -318,6 +340,10 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
                     errors.append(f"{path}: node '{n.name}': key 'inputs.{iname}': {src!r} carries "
                                   f"{have.__msg_name__} but the input wants {want.__msg_name__}")
     errors += quarantine_errors(path, nodes, raw_cell_name(raw))
+    pacing = None
+    if raw.get("paced") and not only:
+        pacing, perr = pace_config(path, raw["paced"], nodes)
+        errors += perr
     if errors:
         raise PipelineError(errors)
     cell = raw.get("cell", raw["name"])
@@ -325,9 +351,65 @@ def load(path: str, overrides: list[str] | None = None, only: list[str] | None =
     if section is not None:
         section["name"] = raw_cell_name(raw)
     return Pipeline(path=path, name=raw["name"], cell=raw_cell_name(raw), text=text, raw=raw,
-                    nodes=nodes, cell_section=section,
+                    nodes=nodes, cell_section=section, pacing=pacing,
                     port=(raw.get("router") or {}).get("port", 0),
                     extra_listen=(raw.get("router") or {}).get("extra_listen", []))
+
+
+def pace_config(path: str, paced, nodes: dict[str, NodeConfig]):
+    """(PaceConfig or None, errors) from the ``paced:`` key: each paced node's upstreams are the nodes its inputs
+    come from that are the clock or paced; the clock is named, or the one unpaced upstream of the paced nodes;
+    its paced streams are its outputs the paced nodes read."""
+    from .pacing import PaceConfig
+
+    spec = {"nodes": list(paced)} if isinstance(paced, list) else dict(paced)
+    names = spec["nodes"]
+    errors = [f"{path}: key 'paced': no node '{n}' in the pipeline" for n in names if n not in nodes]
+    if errors or not names:
+        return None, errors
+
+    def sources(n):  # (input, upstream node, stream) of n's node/stream inputs
+        for iname, src in nodes[n].inputs.items():
+            if src and "*" not in src and not src.startswith("pbd/") and "/" in src:
+                sn, ss = src.split("/", 1)
+                yield iname, sn, ss
+
+    clock = spec.get("clock")
+    if clock is None:
+        ups = sorted({sn for n in names for _, sn, _ in sources(n) if sn not in names and sn in nodes})
+        if len(ups) != 1:
+            return None, [f"{path}: key 'paced': cannot tell the clock (the unpaced node the paced nodes read): "
+                          f"{'candidates ' + ', '.join(ups) if ups else 'they read no other node'}; "
+                          f"name it with paced: {{nodes: [...], clock: NODE}}"]
+        clock = ups[0]
+    elif clock not in nodes:
+        return None, [f"{path}: key 'paced.clock': no node '{clock}' in the pipeline"]
+    graph, streams = {}, set()
+    for n in names:
+        ups = tuple(sorted({sn for _, sn, _ in sources(n) if sn == clock or sn in names}))
+        if not ups:
+            errors.append(f"{path}: key 'paced': node '{n}' reads neither the clock '{clock}' nor a paced node")
+        graph[n] = ups
+        streams |= {ss for _, sn, ss in sources(n) if sn == clock}
+    if errors:
+        return None, errors
+    try:
+        cfg = PaceConfig(clock=clock, nodes=graph, streams=tuple(sorted(streams)),
+                         timeout_s=float(spec.get("timeout_s", 5.0)), lag_s=spec.get("lag_s"),
+                         start_timeout_s=max(nodes[n].startup_timeout_s for n in names))
+    except ValueError as e:
+        return None, [f"{path}: key 'paced': {e}"]
+    return cfg, []
+
+
+def paced_inputs(p: "Pipeline", node: str) -> list[str]:
+    """The inputs of paced node ``node`` that come from the clock or another paced node (what it acks)."""
+    cfg = p.pacing
+    if cfg is None or node not in cfg.nodes:
+        return []
+    ups = set(cfg.nodes[node])
+    return sorted(i for i, src in p.nodes[node].inputs.items()
+                  if src and "/" in src and not src.startswith("pbd/") and src.split("/", 1)[0] in ups)
 
 
 def quarantine_errors(path: str, nodes: dict[str, NodeConfig], cell: str = "") -> list[str]:

@@ -8,6 +8,11 @@ cell:
   seed: 0           # disk stop angle, sample heights, tray jitter
   overrides: {}     # e.g. {machine: {...}} : fields of sim.cell.CellParams that differ from the defaults
 router: {port: 0}
+# sim_robot never outruns the camera: each frame due at sim time t is rendered before the sim moves past
+# t + one tick; rtf is then an upper bound (a slow machine runs slower, never differently). See pbd/pacing.py.
+paced:
+  nodes: [depth_camera]
+  timeout_s: 5.0    # a paced node silent this long (or without liveliness) is dropped: the run is degraded
 nodes:
   sim_robot:
     type: sim_robot

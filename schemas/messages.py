@@ -445,6 +445,54 @@ class Diagnostics:
     ticks_skipped: int = 0
 
 
+@message("pbd.Ack", 1)
+class Ack:
+    """Pacing (pbd/pacing.py): paced node ``node`` has handled its paced inputs up to sim time ``handled_ns``
+    (outputs published) and published up to ``out_ns`` (-1: nothing yet); ``header.stamp_ns`` = handled_ns.
+    Sent by the engine on ``pbd/<cell>/<node>/pace/ack`` after a handled batch, never by node logic."""
+
+    header: Header = _h()
+    node: str = ""
+    handled_ns: int = -1
+    out_ns: int = -1
+
+
+@message("pbd.StreamRate", 1)
+class StreamRate:
+    """Rates of one stream of a node since it started: ``declared_hz`` (0: none declared), achieved
+    ``sim_hz`` (messages per second of sim time, from the stamps) and ``wall_hz``; ``count``, ``dropped``
+    (inputs: by a `latest` queue); ``paced`` (an output a paced node reads, or a paced node's input);
+    ``short``: a paced stream below 95 % of its declared rate in sim time, or an unpaced input that dropped
+    more than the threshold."""
+
+    name: str = ""
+    direction: str = "out"
+    key: str = ""
+    declared_hz: float = 0.0
+    sim_hz: float = 0.0
+    wall_hz: float = 0.0
+    count: int = 0
+    dropped: int = 0
+    paced: bool = False
+    short: bool = False
+
+
+@message("pbd.RateReport", 1)
+class RateReport:
+    """A node's honest rates (published with its diagnostics on ``pbd/<cell>/<node>/rates``): its streams,
+    the sim time and wall time it has seen (``sim_s``, ``wall_s``) and their ratio ``rtf``; ``degraded``: the
+    run fell short (a paced node dropped from the wait set, a short stream); ``notes`` says why."""
+
+    header: Header = _h()
+    node: str = ""
+    sim_s: float = 0.0
+    wall_s: float = 0.0
+    rtf: float = 0.0
+    streams: list[StreamRate] = _dc.field(default_factory=list)
+    degraded: bool = False
+    notes: str = ""
+
+
 @message("pbd.Log", 1)
 class Log:
     """A log line: level 10 debug, 20 info, 30 warning, 40 error."""

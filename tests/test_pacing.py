@@ -10,9 +10,9 @@ MS = 1_000_000
 DT = 8 * MS  # one control period of the sim
 
 
-def gate(nodes=None, timeout_s=5.0, lag_s=None, alive=True):
+def gate(nodes=None, timeout_s=5.0, lag_s=None, alive=True, start_timeout_s=60.0):
     g = PaceGate(PaceConfig(clock="sim", nodes=nodes or {"cam": ("sim",)}, streams=("state",),
-                            timeout_s=timeout_s, lag_s=lag_s), now=0.0)
+                            timeout_s=timeout_s, lag_s=lag_s, start_timeout_s=start_timeout_s), now=0.0)
     if alive:
         for n in g.nodes:
             g.on_alive(n, True, 0.0)
@@ -58,7 +58,7 @@ def test_a_newer_ack_covers_older_stamps_and_unrelated_publications_do_not_block
 
 
 def test_sim_waits_for_paced_nodes_to_come_alive_then_gives_up_and_says_so():
-    g = gate(timeout_s=2.0, alive=False)
+    g = gate(timeout_s=1.0, alive=False, start_timeout_s=2.0)
     assert not g.ready(0, 0.5)  # the camera is not up: no tick yet (it would miss the first frames)
     assert not g.ready(0, 1.9)
     assert g.ready(0, 2.1)
@@ -93,17 +93,21 @@ def test_liveliness_loss_stops_the_wait_and_a_restarted_node_rejoins():
 
 
 def test_a_silent_node_is_dropped_after_the_timeout_and_rejoins_when_it_acks_again():
-    g = gate(lag_s=0.0, timeout_s=1.0)
+    g = gate(lag_s=0.0, timeout_s=1.0, start_timeout_s=3.0)
+    g.published(5)
+    assert not g.ready(5, 0.0) and not g.ready(5, 2.0)  # its first message may take long (start_timeout_s)...
+    g.on_ack("cam", 5, 5, 2.5)
+    assert g.ready(5, 2.5)
     g.published(10)
-    assert not g.ready(10, 0.0)
-    assert not g.ready(10, 0.9)
-    assert g.ready(10, 1.2)  # hung (alive but silent): dropped
+    assert not g.ready(10, 3.0)
+    assert not g.ready(10, 3.9)
+    assert g.ready(10, 4.2)  # hung (alive but silent): dropped
     assert g.dropped["cam"].startswith("silent") and g.degraded
     g.published(20)
-    g.on_ack("cam", 10, 10, 1.5)  # it wakes up: rejoins, due what comes from now on
-    assert g.dropped == {} and g.ready(20, 1.5)
+    g.on_ack("cam", 10, 10, 4.5)  # it wakes up: rejoins, due what comes from now on
+    assert g.dropped == {} and g.ready(20, 4.5)
     g.published(30)
-    assert not g.ready(30, 1.6)
+    assert not g.ready(30, 4.6)
 
 
 def test_a_paced_node_reading_another_paced_node_is_waited_for_too():
