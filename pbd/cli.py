@@ -75,8 +75,51 @@ def cmd_info(args):
     from .mcap_io import format_info, info
 
     d = info(args.run)
-    print(json.dumps(d, indent=2, default=str) if args.json else format_info(d))
+    run_rates = _run_rates(d["path"])
+    if args.json:
+        print(json.dumps({**d, **run_rates}, indent=2, default=str))
+    else:
+        print(format_info(d))
+        if run_rates:
+            print(format_rates(run_rates))
     return 0
+
+
+def _run_rates(first_file: str) -> dict:
+    """The ``run`` and ``rates`` sections of the summary.json next to a run's files (written by the launcher)."""
+    from pathlib import Path
+
+    p = Path(first_file).parent / "summary.json"
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: data[k] for k in ("run", "rates") if k in data}
+
+
+def format_rates(d: dict) -> str:
+    """Text of a run's honest rates: the run's rtf and shortfall, then per node and stream the declared rate
+    and the achieved rates in sim time and wall time."""
+    run = d.get("run", {})
+    lines = [f"run:      rtf {run.get('rtf', 0):.3f}"
+             + (f", paced: {', '.join(run['paced'])} (clock {run.get('clock')})" if run.get("paced") else "")
+             + (f"; DEGRADED: {run.get('notes')}" if run.get("degraded") else "; not degraded")]
+    rows = []
+    for node, r in d.get("rates", {}).items():
+        for name, x in r["streams"].items():
+            if x["count"] == 0:
+                continue
+            flag = "SHORT" if x["short"] else ("paced" if x["paced"] else "")
+            rows.append((f"{node}/{name}", f"{x['declared_hz']:g}" if x["declared_hz"] else "-",
+                         f"{x['sim_hz']:.2f}", f"{x['wall_hz']:.2f}", str(x["count"]), str(x["dropped"]), flag))
+    head = ("stream", "declared Hz", "sim Hz", "wall Hz", "count", "dropped", "")
+    if rows:
+        lines.append("rates:")
+        widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+        for r in [head] + rows:
+            lines.append("  " + "  ".join(c.ljust(w) if i in (0, 6) else c.rjust(w)
+                                          for i, (c, w) in enumerate(zip(r, widths))))
+    return "\n".join(lines)
 
 
 def cmd_rerun(args):

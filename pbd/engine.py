@@ -602,6 +602,10 @@ class NodeRunner:
             pass  # shut down under us
         try:
             self._drain(time.monotonic() + self.DRAIN_S)
+            try:
+                self._publish_diagnostics(time.monotonic())  # the final figures, while the sinks still run
+            except Exception:
+                pass
             out = self.logic.close()  # a failing close (file not finished) must fail the process
             for oname, msg in out or []:
                 self.publish(oname, msg)
@@ -849,8 +853,7 @@ class NodeRunner:
         wall_s = (w1 - w0) if w0 is not None else 0.0
         degraded = bool(self.pace_gate is not None and self.pace_gate.degraded)
         if degraded:
-            notes.append("paced node dropped: " + ", ".join(f"{k} ({v})" for k, v in self.pace_gate.dropped.items())
-                         if self.pace_gate.dropped else "a paced node was dropped for a while")
+            notes.append("pacing: " + self.pace_gate.drop_notes())
         return schemas.RateReport(header=Header(stamp_ns=self._last_stamp), node=self.name, sim_s=sim_s,
                                   wall_s=wall_s, rtf=sim_s / wall_s if wall_s > 0 else 0.0, streams=streams,
                                   degraded=degraded or any(x.short for x in streams), notes="; ".join(notes))

@@ -58,6 +58,7 @@ class Launcher:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.alive: set[str] = set()
+        self.rates: dict[str, object] = {}  # node -> its latest pbd.RateReport
         self.exit_code = 0
         self.reason = ""
         nodes = dict(pipeline.nodes)
@@ -160,11 +161,55 @@ class Launcher:
             else:
                 self.alive.discard(parts[2])
 
+    def _on_rates(self, sample):
+        import schemas
+
+        try:
+            r = schemas.decode(sample.payload.to_bytes(), schemas.RateReport)
+        except schemas.SchemaError:
+            return
+        with self._lock:
+            self.rates[r.node] = r
+
+    def run_figures(self) -> dict:
+        """The run's honest rates (``summary.json`` keys ``run`` and ``rates``): per node its streams' declared
+        and achieved rates in sim and wall time, the clock's real-time factor, and whether the run fell short."""
+        with self._lock:
+            reports = dict(self.rates)
+        rates = {n: {"rtf": round(r.rtf, 4), "sim_s": round(r.sim_s, 3), "wall_s": round(r.wall_s, 3),
+                     "degraded": r.degraded, "notes": r.notes,
+                     "streams": {f"{x.direction}:{x.name}": {
+                         "declared_hz": x.declared_hz, "sim_hz": round(x.sim_hz, 3), "wall_hz": round(x.wall_hz, 3),
+                         "count": x.count, "dropped": x.dropped, "paced": x.paced, "short": x.short}
+                         for x in r.streams}}
+                 for n, r in sorted(reports.items())}
+        clock = self.p.pacing.clock if self.p.pacing is not None else None
+        rtf_src = reports.get(clock) or next((reports[n] for n in sorted(reports) if reports[n].sim_s > 0), None)
+        notes = [f"{n}: {r.notes}" for n, r in sorted(reports.items()) if r.degraded and r.notes]
+        run = {"rtf": round(rtf_src.rtf, 4) if rtf_src else 0.0, "clock": clock,
+               "paced": sorted(self.p.pacing.nodes) if self.p.pacing is not None else [],
+               "degraded": any(r.degraded for r in reports.values()), "notes": "; ".join(notes)}
+        return {"run": run, "rates": rates}
+
+    def _write_figures(self):
+        from pathlib import Path
+
+        from .recorder import write_summary
+
+        figs = self.run_figures()
+        run = figs["run"]
+        self.say(f"rtf {run['rtf']:.3f}" + (f"; run DEGRADED: {run['notes']}" if run["degraded"] else ""))
+        d = Path(self.run_dir) if self.run_dir else None
+        if d is not None and d.is_dir() and self.rates:
+            write_summary(d / "summary.json", "run", run)
+            write_summary(d / "summary.json", "rates", figs["rates"])
+
     def start(self):
         self.router = bus.Router(port=self.p.port, extra_listen=self.p.extra_listen)
         self.say(f"router listening on {self.router.endpoint} (cell '{self.p.cell}')")
         self._live_sub = self.router.session.liveliness().declare_subscriber(
             f"pbd/{self.p.cell}/*/alive", self._on_liveliness, history=True)
+        self._rates_sub = self.router.session.declare_subscriber(f"pbd/{self.p.cell}/*/rates", self._on_rates)
         # sinks first, and alive (subscribed) before anything else starts, so they see every first message
         sinks = [c for c in self.children.values() if c.cfg.spec.sink]
         for c in sinks:
@@ -307,8 +352,13 @@ class Launcher:
                 c.done = True
         try:
             self._live_sub.undeclare()
+            self._rates_sub.undeclare()
         except Exception:
             pass
+        try:
+            self._write_figures()
+        except Exception as e:  # the figures must not turn a clean stop into a failure
+            self.say(f"cannot write the run's rates: {e}")
         if self.router is not None:
             self.router.close()
             self.router = None

@@ -101,6 +101,7 @@ class PacedNode:
     out_ns: int = -1  # newest stamp it published
     joined_ns: int = -1  # it is due only what was published after this stamp
     dropped_reason: str = ""
+    last_reason: str = ""  # why it was last dropped (kept after it rejoins)
     drops: int = 0
     outs: deque = field(default_factory=lambda: deque(maxlen=64))  # its published stamps, for downstream nodes
 
@@ -219,6 +220,12 @@ class PaceGate:
         with self._lock:
             return {p.name: p.dropped_reason for p in self.nodes.values() if not p.live and p.dropped_reason}
 
+    def drop_notes(self) -> str:
+        """Every paced node dropped so far: how often, why (last), and whether it is back."""
+        with self._lock:
+            return "; ".join(f"{p.name} dropped {p.drops}x (last: {p.last_reason}; "
+                             f"{'back' if p.live else 'still out'})" for p in self.nodes.values() if p.drops)
+
     def summary(self) -> dict:
         """JSON figures: waits, wall time waited, drops per node, degraded."""
         with self._lock:
@@ -275,7 +282,7 @@ class PaceGate:
 
     def _drop(self, p: PacedNode, reason: str) -> None:
         p.live = False
-        p.dropped_reason = reason
+        p.dropped_reason = p.last_reason = reason
         p.drops += 1
         self.degraded = True
         self._events.append(("warning", p.name, f"pacing: stopped waiting for {p.name} ({reason}); run degraded"))

@@ -133,9 +133,11 @@ def test_camera_refuses_a_state_of_another_cell(sim):
 
 
 def test_cell_pipeline_end_to_end(tmp_path):
-    """sim_robot + depth_camera + recorder as real processes. Rates are read from the recording, in sim time:
-    joint_states every 8 ms of sim time without a gap, depth frames never closer than the camera's period,
-    truth published; wall time only bounds liveness."""
+    """sim_robot + depth_camera (paced) + recorder as real processes. Rates are read from the recording, in sim
+    time: joint_states every 8 ms of sim time without a gap; depth_camera is paced, so every scene state its
+    30 Hz schedule makes due is rendered (none dropped, however slow the machine); truth published. Wall time
+    only bounds liveness."""
+    from pbd.contract import RateGate
     from pbd.mcap_io import read_messages
 
     with Launch(ROOT / "pipelines" / "cell.yaml", "--record", tmp_path / "run", "--rerun", "none") as la:
@@ -159,9 +161,10 @@ def test_cell_pipeline_end_to_end(tmp_path):
     assert len(js) >= 250 and np.all(np.diff(stamps) == 8_000_000)  # 125 Hz of sim time, no sample missing
     assert [m.seq for m in js] == list(range(js[0].seq, js[0].seq + len(js)))  # no gap
     depth = by_key["pbd/cell/depth_camera/depth"]
-    d_stamps = np.array([m.publish_time_ns for m in depth])
     assert len(depth) >= 15 and [m.seq for m in depth] == list(range(depth[0].seq, depth[0].seq + len(depth)))
-    period = int(round(1e9 / 30))
-    # frames follow a 30 Hz schedule of sim time (each at the first state at or after its due time): never more
-    assert np.all(d_stamps - d_stamps[0] >= np.arange(len(depth)) * period)
+    # paced: the frames are exactly those the camera's 30 Hz sim-time schedule makes due among the states
+    gate = RateGate(30.0)
+    due = [m.publish_time_ns for m in by_key["pbd/cell/sim_robot/state"] if gate.due(m.publish_time_ns)]
+    got = [m.publish_time_ns for m in depth]
+    assert got == due[: len(got)] and len(due) - len(got) <= 1, (got[:5], due[:5])
     assert by_key.get("pbd/cell/sim_robot/truth/disk_angle")
