@@ -15,6 +15,8 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from bench.pacing import CpuBurners  # noqa: E402,F401  (one busy process per core, for loaded runs)
+
 
 class Launch:
     """``pbd launch ARGS`` in its own process group, its output collected."""
@@ -120,29 +122,6 @@ def wait_until(cond, timeout: float = 30.0, poll: float = 0.02) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(poll)
-
-
-class CpuBurners:
-    """``n`` busy-looping processes (default: one per core) for as long as the ``with`` block runs: a loaded
-    machine, started and stopped by the test itself (each ended by its own pid)."""
-
-    def __init__(self, n: int | None = None):
-        self.n = n or os.cpu_count() or 2
-        self.procs: list[subprocess.Popen] = []
-
-    def __enter__(self):
-        code = "while True:\n    pass\n"
-        self.procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                      for _ in range(self.n)]
-        return self
-
-    def __exit__(self, *exc):
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-        for p in self.procs:
-            p.wait(10)
 
 
 def alive(pid: int) -> bool:

@@ -191,3 +191,27 @@ def test_lockstep_run_sees_every_frame_whatever_the_consumer_delays(seed):
     assert lead < DT and g.waits > 0 and not g.degraded  # never stepped on from s + DT with s unhandled
     _, handled_u, dropped_u, lead_u, _ = _event_run(seed, paced=False)
     assert dropped_u and lead_u > DT
+
+
+def test_pipeline_paced_key_builds_the_config_and_bad_ones_are_named():
+    from pbd.pipeline import PipelineError, load, paced_inputs
+
+    base = """
+name: p
+cell: {name: p, seed: 0}
+nodes:
+  sim_robot: {type: sim_robot}
+  depth_camera: {type: depth_camera, inputs: {state: sim_robot/state}}
+"""
+    p = load("p.yaml", text=base + "paced: [depth_camera]\n")
+    assert p.pacing.clock == "sim_robot" and p.pacing.nodes == {"depth_camera": ("sim_robot",)}
+    assert p.pacing.streams == ("state",) and paced_inputs(p, "depth_camera") == ["state"]
+    p = load("p.yaml", text=base + "paced: {nodes: [depth_camera], timeout_s: 2.5, lag_s: 0.0}\n")
+    assert p.pacing.timeout_s == 2.5 and p.pacing.lag_s == 0.0
+    for bad, msg in (("paced: [ghost]\n", "no node 'ghost'"),
+                     ("paced: [sim_robot]\n", "cannot tell the clock"),
+                     ("paced: {nodes: [depth_camera], clock: nope}\n", "no node 'nope'"),
+                     ("paced: {nodes: [depth_camera], timeout_s: 0}\n", "timeout_s")):
+        with pytest.raises(PipelineError, match=msg):
+            load("p.yaml", text=base + bad)
+    assert load("p.yaml", text=base).pacing is None  # no paced: key, no pacing
