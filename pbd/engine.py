@@ -155,6 +155,7 @@ class _InputState:
         maxlen = spec.queue if spec.policy == "latest" and self.per_key is None else None
         self.queue: collections.deque = collections.deque(maxlen=maxlen)
         self.received = self.dropped = self.rejected = self.gaps = 0
+        self.left_at_stop = 0  # `latest` samples still queued when the node stopped (not handled, not dropped)
         self.last_seq: dict[str, int] = {}
         self.last_arrival = time.monotonic()
         self.stale = False
@@ -631,10 +632,12 @@ class NodeRunner:
         with self._lock:
             for st in self.inputs.values():
                 if st.queue:
-                    st.dropped += len(st.queue)
                     if st.spec.policy == "all":
+                        st.dropped += len(st.queue)
                         log.error("stopping: %d queued messages on never-drop input %s not handled within %.1f s",
                                   len(st.queue), st.name, self.DRAIN_S)
+                    else:  # the newest samples of a `latest` input, left when the node stopped: not a drop of
+                        st.left_at_stop += len(st.queue)  # the run (a paced sim publishes one ahead of the ack)
                     st.queue.clear()
                     if st.per_key is not None:
                         st.per_key.clear()

@@ -47,7 +47,9 @@ def _run(out, frames: int) -> dict[str, list]:
         c.close()
         la.signal(signal.SIGINT)
         assert la.wait(60) == 0, la.text()
-    return _by_key(out / "run.mcap")
+    run = _by_key(out / "run.mcap")
+    run["launcher output"] = la.lines
+    return run
 
 
 @pytest.mark.slow
@@ -74,7 +76,8 @@ def test_same_seed_same_run_idle_and_with_both_cores_busy(tmp_path):
         depth = next(s for s in rep.streams if s.name == "depth")
         assert depth.declared_hz == 30.0 and not depth.short, depth
         state_in = next(s for s in rep.streams if s.name == "state")
-        assert state_in.dropped == 0
+        said = [x for x in run["launcher output"] if "pacing" in x or "stale" in x]
+        assert state_in.dropped == 0, (state_in, said)
 
 
 def test_killed_paced_camera_sim_stops_waiting_restart_and_pacing_resumes(tmp_path):
