@@ -126,6 +126,7 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
             out[f"ms_render_{mode}"], out[f"ms_noise_model_{mode}"], out[f"ms_points_{mode}"] = (
                 float(x) for x in 1e3 * t.mean(axis=0))
             out[f"noise_points_over_render_{mode}"] = float(np.median(t[:, 1] + t[:, 2]) / np.median(t[:, 0]))
+    out["noise_points_over_render"] = out["noise_points_over_render_848x480"]  # the headline figure
     with DepthRenderer(model, "d435", "848x480", params) as r:
         for z in (0.3, 1.0):
             out[f"depth_rmse_mm_at_{z}m"] = _plane_rmse_mm(r, z, rng, frames=3)

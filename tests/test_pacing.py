@@ -215,3 +215,20 @@ nodes:
         with pytest.raises(PipelineError, match=msg):
             load("p.yaml", text=base + bad)
     assert load("p.yaml", text=base).pacing is None  # no paced: key, no pacing
+
+
+def test_rate_meter_counts_in_sim_and_wall_time_and_restarts_when_time_goes_back():
+    from pbd.engine import RateMeter, _declared_hz
+
+    m = RateMeter()
+    for i in range(31):
+        m.add(i * 33_333_333, 10.0 + 0.1 * i)  # 30 Hz of sim time, 10 Hz of wall time (rtf 1/3)
+    assert m.sim_hz() == pytest.approx(30.0, rel=1e-6) and m.wall_hz() == pytest.approx(10.0)
+    m.add(0, 20.0)  # the sim restarted
+    assert m.n == 1 and m.sim_hz() == 0.0
+    from nodes.sim_robot import NODE as SIM, SimRobotParams
+
+    assert _declared_hz(SIM.outputs["joint_states"], SimRobotParams()) == 125.0
+    assert _declared_hz(SIM.outputs["joint_states"], SimRobotParams(rtf=0.0, afap_step_s=0.004)) == 250.0
+    assert _declared_hz(SIM.outputs["state"], SimRobotParams(state_hz=30.0)) == 30.0
+    assert _declared_hz(SIM.outputs["status"], SimRobotParams()) == 0.0  # none declared

@@ -168,3 +168,18 @@ def test_cell_pipeline_end_to_end(tmp_path):
     got = [m.publish_time_ns for m in depth]
     assert got == due[: len(got)] and len(due) - len(got) <= 1, (got[:5], due[:5])
     assert by_key.get("pbd/cell/sim_robot/truth/disk_angle")
+    # honest rates: declared and achieved in sim time (and wall time), in summary.json and pbd info
+    import json
+    import subprocess
+    import sys
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    d = summary["rates"]["depth_camera"]["streams"]["out:depth"]
+    assert d["declared_hz"] == 30.0 and d["paced"] and not d["short"] and abs(d["sim_hz"] - 30.0) < 1.5, d
+    j = summary["rates"]["sim_robot"]["streams"]["out:joint_states"]
+    assert j["declared_hz"] == 125.0 and j["sim_hz"] == pytest.approx(125.0, rel=1e-6) and j["wall_hz"] > 0
+    assert summary["run"]["rtf"] > 0 and summary["run"]["paced"] == ["depth_camera"]
+    assert summary["run"]["degraded"] is False, summary["run"]
+    text = subprocess.run([sys.executable, "-m", "pbd.cli", "info", str(tmp_path / "run")], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120).stdout
+    assert "run:      rtf" in text and "depth_camera/out:depth" in text and "not degraded" in text
