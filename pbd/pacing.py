@@ -22,10 +22,14 @@ The protocol
   sleeps on its condition variable until an ack arrives), so sim time runs slower than real time: ``rtf`` is
   an upper bound, and the clock does not burst to catch up afterwards.
 * A paced node whose liveliness token goes, or which leaves the clock waiting for ``timeout_s`` of wall time
-  (``start_timeout_s`` for its first message, which may build a renderer), is dropped from the wait set: the gate says so (:meth:`PaceGate.events`, :attr:`PaceGate.dropped`), the
-  clock's diagnostics warn and the run is marked degraded. A node that was never alive is waited for at most
-  ``start_timeout_s`` from the gate's start. When a dropped node comes back (liveliness again, or a fresh ack after
-  silence) it rejoins: it is due only what is published from then on, and pacing resumes.
+  (``start_timeout_s`` for its first message, which may build a renderer), is dropped from the wait set: the
+  gate says so (:meth:`PaceGate.events`, :attr:`PaceGate.dropped`), the clock's diagnostics warn and the run is
+  marked degraded. A node that was never alive is waited for at most ``start_timeout_s`` from the gate's start.
+  When a dropped node comes back (liveliness again, or a fresh ack after silence) it rejoins: it is due only
+  what is published from then on, and pacing resumes.
+* The clock publishes a paced stream's message only after the gate let its tick go, so a paced `latest` input
+  of one slot never drops while its node is in the wait set (the test of that in tests/test_pacing.py replays
+  a loaded machine event by event).
 * Stamps that go back (the sim restarted) are handled on both sides: an ack stamped later than anything the
   gate published is from a previous run of the clock and is ignored; an :class:`AckState` whose input stamps
   go back starts over.
