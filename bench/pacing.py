@@ -94,7 +94,7 @@ def run_cell(seconds: float, paced: bool = True, sets: list[str] | None = None) 
 def bench_pace(seconds: float = 10.0) -> dict:
     """``pbd bench pace --seconds S``: the paced cell idle and with a CPU burner per core, the unpaced cell idle,
     and ``pacing_cost`` = 1 - rtf(paced, idle) / rtf(unpaced, idle) (0: pacing costs nothing when the machine
-    keeps up). Each run's figures are those of :func:`run_cell`; ``cpus`` and ``load_before`` (1-minute load
+    keeps up; ``machine_keeps_up`` says whether it did: the unpaced camera reached 95 % of its 30 Hz). Each run's figures are those of :func:`run_cell`; ``cpus`` and ``load_before`` (1-minute load
     average when the bench started) say what machine and load the figures were taken under."""
     out = {"cpus": os.cpu_count(), "load_before": round(os.getloadavg()[0], 2), "seconds": seconds}
     out["paced_idle"] = run_cell(seconds, paced=True)
@@ -103,4 +103,7 @@ def bench_pace(seconds: float = 10.0) -> dict:
         out["paced_busy"] = run_cell(seconds, paced=True)
     a, b = out["paced_idle"]["rtf"], out["unpaced_idle"]["rtf"]
     out["pacing_cost"] = round(1.0 - a / b, 4) if b > 0 else None
+    # pacing_cost is the price of pacing only where the unpaced camera keeps its 30 Hz of sim time; below that
+    # it is the slowdown the machine forces (unpaced, those frames are dropped instead)
+    out["machine_keeps_up"] = bool(out["unpaced_idle"]["depth_hz_sim"] >= 0.95 * 30.0)
     return out
