@@ -143,7 +143,12 @@ class Launcher:
         if pc is None:
             return None
         if name == pc.clock:
-            return {"role": "clock", **pc.to_json()}
+            # only the paced nodes this launch runs (--replace, --only leave some out): never wait for absent ones
+            run = {n: tuple(u for u in ups if u == pc.clock or u in self.children)
+                   for n, ups in pc.nodes.items() if n in self.children}
+            if not run:
+                return None
+            return {"role": "clock", **pc.to_json(), "nodes": {n: list(u) for n, u in run.items()}}
         if name in pc.nodes:
             return {"role": "paced", "clock": pc.clock, "inputs": paced_inputs(self.p, name)}
         return None

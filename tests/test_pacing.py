@@ -232,3 +232,20 @@ def test_rate_meter_counts_in_sim_and_wall_time_and_restarts_when_time_goes_back
     assert _declared_hz(SIM.outputs["joint_states"], SimRobotParams(rtf=0.0, afap_step_s=0.004)) == 250.0
     assert _declared_hz(SIM.outputs["state"], SimRobotParams(state_hz=30.0)) == 30.0
     assert _declared_hz(SIM.outputs["status"], SimRobotParams()) == 0.0  # none declared
+
+
+def test_launcher_paces_only_the_paced_nodes_it_runs():
+    """--replace depth_camera (a recording stands in): the sim must not wait for a camera that never comes."""
+    from pbd.launcher import Launcher
+    from pbd.pipeline import load
+
+    from tests.e2e import ROOT
+
+    p = load(str(ROOT / "pipelines" / "cell.yaml"))
+    la = Launcher(p, record=False, rerun="none", quiet=True)
+    clock = la._pace_role("sim_robot")
+    assert clock["role"] == "clock" and clock["nodes"] == {"depth_camera": ["sim_robot"]}
+    assert la._pace_role("depth_camera") == {"role": "paced", "clock": "sim_robot", "inputs": ["state"]}
+    assert la._pace_role("recorder") is None
+    la = Launcher(p, record=False, rerun="none", quiet=True, replace=["depth_camera"])
+    assert la._pace_role("sim_robot") is None
