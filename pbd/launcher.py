@@ -332,8 +332,13 @@ class Launcher:
         self._stop.set()
         if self._replayer is not None:
             self._replayer.stop()
-        waves = [[c for c in self.children.values() if not c.cfg.spec.sink],
+        # the pacing clock first: a paced node that stopped before it would read, to its gate, as a node lost
+        # (a degraded run and a drop, at every stop)
+        clock = self.p.pacing.clock if self.p.pacing is not None else None
+        waves = [[c for c in self.children.values() if c.cfg.name == clock],
+                 [c for c in self.children.values() if not c.cfg.spec.sink and c.cfg.name != clock],
                  [c for c in self.children.values() if c.cfg.spec.sink]]
+        waves = [w for w in waves if w]
         for wave in waves:
             for c in wave:
                 self._kill(c, signal.SIGTERM)
