@@ -111,10 +111,10 @@ NODE = NodeSpec(
             "enable": Input(Enable, policy="all", required=False,
                             doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)")},
     outputs={
-        "depth": Output(DepthImage, express=False, doc="uint16 depth, D435 noise model"),
-        "camera_info": Output(CameraInfo, doc="pinhole intrinsics of the mode"),
-        "points": Output(PointCloud, express=False, tolerance=1e-6,
+        "depth": Output(DepthImage, express=False, rate="fps", doc="uint16 depth, D435 noise model"),
+        "camera_info": Output(CameraInfo, rate="fps", doc="pinhole intrinsics of the mode"),
+        "points": Output(PointCloud, express=False, rate="fps", tolerance=1e-6,
                          doc="float32 XYZ (m) in d435_optical, every points_stride-th pixel"),
-        "pose": Output(PoseStamped, tolerance=1e-9, doc="T_base_d435_optical"),
+        "pose": Output(PoseStamped, rate="fps", tolerance=1e-9, doc="T_base_d435_optical"),
     },
 )

@@ -64,6 +64,7 @@ class Launcher:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.alive: set[str] = set()
+        self.rates: dict[str, object] = {}  # node -> its latest pbd.RateReport
         self.exit_code = 0
         self.reason = ""
         switches = dict(switches or {})
@@ -114,7 +115,7 @@ class Launcher:
         """What node ``name``'s process is told (``$PBD_NODE_CONFIG``, read by :func:`pbd.engine.main`)."""
         cfg = self.children[name].cfg
         return {"type": cfg.type, "name": cfg.name, "cell": self.p.cell, "cell_section": self.p.cell_section,
-                "params": cfg.params, "inputs": cfg.inputs, "run": self.runs[name]}
+                "params": cfg.params, "inputs": cfg.inputs, "run": self.runs[name], "pace": self._pace_role(name)}
 
     def _spawn(self, child: _Child):
         cfg = child.cfg
@@ -138,6 +139,25 @@ class Launcher:
         child.reader.start()
         self.say(f"started {cfg.name} ({cfg.type}) pid {child.proc.pid}")
 
+    def _pace_role(self, name: str) -> dict | None:
+        """What node ``name`` does for pacing: the clock gets the whole PaceConfig, a paced node the inputs it
+        acknowledges (pbd/pacing.py); None for the others."""
+        from .pipeline import paced_inputs
+
+        pc = self.p.pacing
+        if pc is None:
+            return None
+        if name == pc.clock:
+            # only the paced nodes this launch runs (--replace, --only leave some out): never wait for absent ones
+            run = {n: tuple(u for u in ups if u == pc.clock or u in self.children)
+                   for n, ups in pc.nodes.items() if n in self.children}
+            if not run:
+                return None
+            return {"role": "clock", **pc.to_json(), "nodes": {n: list(u) for n, u in run.items()}}
+        if name in pc.nodes:
+            return {"role": "paced", "clock": pc.clock, "inputs": paced_inputs(self.p, name)}
+        return None
+
     def _on_liveliness(self, sample):
         import zenoh
 
@@ -151,11 +171,55 @@ class Launcher:
             else:
                 self.alive.discard(parts[2])
 
+    def _on_rates(self, sample):
+        import schemas
+
+        try:
+            r = schemas.decode(sample.payload.to_bytes(), schemas.RateReport)
+        except schemas.SchemaError:
+            return
+        with self._lock:
+            self.rates[r.node] = r
+
+    def run_figures(self) -> dict:
+        """The run's honest rates (``summary.json`` keys ``run`` and ``rates``): per node its streams' declared
+        and achieved rates in sim and wall time, the clock's real-time factor, and whether the run fell short."""
+        with self._lock:
+            reports = dict(self.rates)
+        rates = {n: {"rtf": round(r.rtf, 4), "sim_s": round(r.sim_s, 3), "wall_s": round(r.wall_s, 3),
+                     "degraded": r.degraded, "notes": r.notes,
+                     "streams": {f"{x.direction}:{x.name}": {
+                         "declared_hz": x.declared_hz, "sim_hz": round(x.sim_hz, 3), "wall_hz": round(x.wall_hz, 3),
+                         "count": x.count, "dropped": x.dropped, "paced": x.paced, "short": x.short}
+                         for x in r.streams}}
+                 for n, r in sorted(reports.items())}
+        clock = self.p.pacing.clock if self.p.pacing is not None else None
+        rtf_src = reports.get(clock) or next((reports[n] for n in sorted(reports) if reports[n].sim_s > 0), None)
+        notes = [f"{n}: {r.notes}" for n, r in sorted(reports.items()) if r.degraded and r.notes]
+        run = {"rtf": round(rtf_src.rtf, 4) if rtf_src else 0.0, "clock": clock,
+               "paced": sorted(self.p.pacing.nodes) if self.p.pacing is not None else [],
+               "degraded": any(r.degraded for r in reports.values()), "notes": "; ".join(notes)}
+        return {"run": run, "rates": rates}
+
+    def _write_figures(self):
+        from pathlib import Path
+
+        from .recorder import write_summary
+
+        figs = self.run_figures()
+        run = figs["run"]
+        self.say(f"rtf {run['rtf']:.3f}" + (f"; run DEGRADED: {run['notes']}" if run["degraded"] else ""))
+        d = Path(self.run_dir) if self.run_dir else None
+        if d is not None and d.is_dir() and self.rates:
+            write_summary(d / "summary.json", "run", run)
+            write_summary(d / "summary.json", "rates", figs["rates"])
+
     def start(self):
         self.router = bus.Router(port=self.p.port, extra_listen=self.p.extra_listen)
         self.say(f"router listening on {self.router.endpoint} (cell '{self.p.cell}')")
         self._live_sub = self.router.session.liveliness().declare_subscriber(
             f"pbd/{self.p.cell}/*/alive", self._on_liveliness, history=True)
+        self._rates_sub = self.router.session.declare_subscriber(f"pbd/{self.p.cell}/*/rates", self._on_rates)
         # sinks first, and alive (subscribed) before anything else starts, so they see every first message
         sinks = [c for c in self.children.values() if c.cfg.spec.sink]
         for c in sinks:
@@ -276,8 +340,13 @@ class Launcher:
         self._stop.set()
         if self._replayer is not None:
             self._replayer.stop()
-        waves = [[c for c in self.children.values() if not c.cfg.spec.sink],
+        # the pacing clock first: a paced node that stopped before it would read, to its gate, as a node lost
+        # (a degraded run and a drop, at every stop)
+        clock = self.p.pacing.clock if self.p.pacing is not None else None
+        waves = [[c for c in self.children.values() if c.cfg.name == clock],
+                 [c for c in self.children.values() if not c.cfg.spec.sink and c.cfg.name != clock],
                  [c for c in self.children.values() if c.cfg.spec.sink]]
+        waves = [w for w in waves if w]
         for wave in waves:
             for c in wave:
                 self._kill(c, signal.SIGTERM)
@@ -301,8 +370,13 @@ class Launcher:
                 c.done = True
         try:
             self._live_sub.undeclare()
+            self._rates_sub.undeclare()
         except Exception:
             pass
+        try:
+            self._write_figures()
+        except Exception as e:  # the figures must not turn a clean stop into a failure
+            self.say(f"cannot write the run's rates: {e}")
         if self.router is not None:
             self.router.close()
             self.router = None

@@ -33,7 +33,8 @@ def bench_sim(seconds: float = 5.0, seed: int = 0, n_collision_checks: int = 500
     """Step the full cell (no camera) for ``seconds`` [s] of sim time while the robot executes a trajectory.
 
     Returns ``rtf`` (sim time / wall time of `SimRobot.step`), ``step_us`` (mean wall time per MuJoCo step incl.
-    the robot logic), ``mj_step_us`` (bare ``mj_step`` of the same scene), ``collision_check_us`` (mean wall time
+    the robot logic), ``mj_step_us`` (bare ``mj_step`` of the same scene), ``step_over_mj_step`` (their ratio, the
+    robot logic's overhead independent of the machine's speed), ``collision_check_us`` (mean wall time
     of `CollisionModel.in_collision` over random configurations), ``collision_batch_us`` (per configuration in
     `in_collision_batch`) and ``collision_fraction`` (share of those configurations in collision).
     """
@@ -65,6 +66,7 @@ def bench_sim(seconds: float = 5.0, seed: int = 0, n_collision_checks: int = 500
         "rtf": float(seconds / wall),
         "step_us": float(wall / n * 1e6),
         "mj_step_us": float(bare * 1e6),
+        "step_over_mj_step": float((wall / n) / bare),
         "collision_check_us": float(single * 1e6),
         "collision_batch_us": float(batch * 1e6),
         "collision_fraction": float(np.mean(hits)),
@@ -91,9 +93,12 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
     """Throughput and noise of the camera model on one thread (wall time is only measured here, never used).
 
     fps_<mode>: full frames per second (render + D435 model + point cloud at stride 1) of the calibration scene
-    with a box 0.5 m in front of a wall at 1.0 m, each mode timed for about seconds/2. depth_rmse_mm_at_<z>m:
-    measured RMSE [mm] of the 848x480 depth against the true depth of a wall at z; model_sigma_mm_at_<z>m: the
-    datasheet formula's sigma at z. Also the per-stage mean times [ms] of the 848x480 frame.
+    with a box 0.5 m in front of a wall at 1.0 m, each mode timed for about seconds/2. ms_render_<mode>,
+    ms_noise_model_<mode>, ms_points_<mode>: the per-stage mean times [ms] of a frame.
+    noise_points_over_render_<mode>: median over frames of (D435 model + point cloud) time over the median render
+    time of the same frames, the machine-independent figure (target <= 1). depth_rmse_mm_at_<z>m: measured RMSE
+    [mm] of the 848x480 depth against the true depth of a wall at z; model_sigma_mm_at_<z>m: the datasheet
+    formula's sigma at z.
     """
     rng = np.random.default_rng(seed)
     model = mujoco.MjModel.from_xml_string(calibration_scene_xml(params))
@@ -103,7 +108,7 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
             r.set_qpos(np.array([1.0, 0.5]))
             for _ in range(3):  # warm-up
                 depth_to_points(r.render(rng), r.intrinsics)
-            n, t_render, t_model, t_points = 0, 0.0, 0.0, 0.0
+            times = []  # (render, model, points) [s] per frame
             t_end = time.perf_counter() + 0.5 * seconds
             while True:
                 t0 = time.perf_counter()
@@ -113,16 +118,15 @@ def bench_camera(seconds: float = 3.0, seed: int = 0, params: D435Params = D435P
                 t2 = time.perf_counter()
                 depth_to_points(d, r.intrinsics)
                 t3 = time.perf_counter()
-                n += 1
-                t_render += t1 - t0
-                t_model += t2 - t1
-                t_points += t3 - t2
+                times.append((t1 - t0, t2 - t1, t3 - t2))
                 if t3 >= t_end:
                     break
-            out[f"fps_{mode}"] = n / (t_render + t_model + t_points)
-            out[f"ms_render_{mode}"] = 1e3 * t_render / n
-            out[f"ms_noise_model_{mode}"] = 1e3 * t_model / n
-            out[f"ms_points_{mode}"] = 1e3 * t_points / n
+            t = np.array(times)
+            out[f"fps_{mode}"] = len(t) / float(t.sum())
+            out[f"ms_render_{mode}"], out[f"ms_noise_model_{mode}"], out[f"ms_points_{mode}"] = (
+                float(x) for x in 1e3 * t.mean(axis=0))
+            out[f"noise_points_over_render_{mode}"] = float(np.median(t[:, 1] + t[:, 2]) / np.median(t[:, 0]))
+    out["noise_points_over_render"] = out["noise_points_over_render_848x480"]  # the headline figure
     with DepthRenderer(model, "d435", "848x480", params) as r:
         for z in (0.3, 1.0):
             out[f"depth_rmse_mm_at_{z}m"] = _plane_rmse_mm(r, z, rng, frames=3)
@@ -137,10 +141,10 @@ def bench_camera_all(seconds: float = 3.0) -> dict:
     return out
 
 
-
 def bench_cell_camera(seconds: float = 2.0, seed: int = 0) -> dict:
     """The depth camera in the full cell, as the node runs it: pose the scene from the sim's qpos while the arm
-    moves, render, apply the D435 model, make the stride-2 point cloud. Frames per second per mode (one thread)."""
+    moves, render, apply the D435 model, make the stride-2 point cloud. Frames per second per mode (one thread),
+    and noise_points_over_render_<mode>_cell: median (D435 model + point cloud) time over median render time."""
     cell = build_cell(CellParams(), seed=seed)
     robot = SimRobot(cell, seed=seed)
     ts, P = _bench_trajectory(robot, 4.0)
@@ -156,12 +160,19 @@ def bench_cell_camera(seconds: float = 2.0, seed: int = 0) -> dict:
         intr = cam.intrinsics(mode)
         rng = np.random.default_rng(seed)
         n, t0 = 0, time.perf_counter()
+        stages = []  # (render, model + points) [s] per frame
         while time.perf_counter() - t0 < seconds:
             r.set_qpos(qs[n % len(qs)])
-            depth = r.render(rng)
+            ta = time.perf_counter()
+            true = r._render_into(r._depth)
+            tb = time.perf_counter()
+            depth = r._noise(true, rng, out=r._out)
             depth_to_points(depth, intr, stride=2)
+            stages.append((tb - ta, time.perf_counter() - tb))
             n += 1
         out[f"fps_{mode}_cell"] = n / (time.perf_counter() - t0)
+        s = np.array(stages)
+        out[f"noise_points_over_render_{mode}_cell"] = float(np.median(s[:, 1]) / np.median(s[:, 0]))
         out[f"valid_fraction_{mode}_cell"] = float((depth > 0).mean())
         r.close()
     return out

@@ -15,6 +15,8 @@ import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from bench.pacing import CpuBurners  # noqa: E402,F401  (one busy process per core, for loaded runs)
+
 
 class Launch:
     """``pbd launch ARGS`` in its own process group, its output collected."""
@@ -108,6 +110,18 @@ class Launch:
             except subprocess.TimeoutExpired:
                 pass
         self.kill()
+
+
+def wait_until(cond, timeout: float = 30.0, poll: float = 0.02) -> bool:
+    """Poll until ``cond()`` holds; False after ``timeout`` s. A liveness bound for slow or loaded machines, never
+    a speed test: it returns as soon as the condition holds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if cond():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
 
 
 def alive(pid: int) -> bool:
