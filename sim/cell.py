@@ -10,8 +10,9 @@ z = -TableParams.height. Quaternions are (w, x, y, z). Transforms are ``T_<to>_<
 
 Layout in the base frame (defaults): the Rana-3 replica stands in front-right of the robot (carrier disk centre at
 ``MachineParams.center_xy``), the sample tray front-left (``TrayParams.center_xy``). The machine's cantilevered
-head (column behind the housing, arm over the disk centre, spindle down to the disk hub) overhangs the disk, so
-holes under or near the arm can only be reached from the side: the "heavily constrained" approach of the paper.
+head (column behind the housing, arm over the disk centre, lifted to its loading position: spindle coupling
+0.30 m above the disk) overhangs the disk: the robot's wrist works in the gap under it, the "heavily constrained"
+space of the paper, where a vertical insertion into every hole is feasible (`sim.reach`).
 
 Seeded quantities (``numpy.random.default_rng(seed)``, drawn in this order): the carrier disk stop angle, uniform in
 [0, 2 pi) rad; the sample heights, uniform in ``TrayParams.sample_height_range``; the samples' xy jitter on the
@@ -206,9 +207,18 @@ class MachineParams:
     hole; hole_cell_margin: radial wall beyond the hole inside its disk cell [m]; disk_stations_per_sector:
     polyline segments of the hub/rim arcs per hole sector.
     guard_*: splash guard ring (radius [m], thickness [m], height above the disk top [m], box count).
-    column_size (x, y, z) [m], column_gap [m] behind the housing; head_clearance: gap between disk top and the
+    column_size (x, y, z) [m] (z: at least up to the arm's top face), column_gap [m] behind the housing; head_clearance: gap between disk top and the
     cantilever arm's underside [m]; head_arm_thickness, head_arm_width [m]; head_overhang: how far the arm reaches
-    past the disk axis towards the robot [m]; head_motor_radius/height [m]; spindle_radius [m].
+    past the disk axis towards the robot [m]; head_motor_radius/height [m]; spindle_radius [m]; spindle_length:
+    the spindle (with its coupling) below the arm [m], in (0, head_clearance - 0.5 mm].
+
+    The head is in its loading position: lifted off the carrier disk at the end of a cycle (the disk stays on the
+    platen, held by its drive), the spindle's coupling ``head_clearance - spindle_length`` (0.30 m) above the
+    disk. The defaults are sized so that the task is feasible in the default cell (tests/test_sim_reach.py): for
+    every hole at any disk angle a vertical insertion of a held sample clears the head by >= 10 mm at some tool
+    yaw (the UR5's wrist passes under the arm, its forearm under the coupling when it reaches across the disk
+    centre), and the hole is seen by both D435 imagers from above. A lower head (the earlier 0.135 m, spindle
+    down to the disk) left no hole reachable with the tool vertical.
     """
 
     center_xy: tuple[float, float] = (0.50, -0.22)
@@ -232,15 +242,16 @@ class MachineParams:
     guard_thickness: float = 0.006
     guard_height_above_disk: float = 0.02
     guard_segments: int = 24
-    column_size: tuple[float, float, float] = (0.06, 0.08, 0.42)
+    column_size: tuple[float, float, float] = (0.06, 0.08, 0.62)
     column_gap: float = 0.0
-    head_clearance: float = 0.135
+    head_clearance: float = 0.35
     head_arm_thickness: float = 0.05
     head_arm_width: float = 0.08
     head_overhang: float = 0.03
     head_motor_radius: float = 0.05
     head_motor_height: float = 0.06
     spindle_radius: float = 0.03
+    spindle_length: float = 0.05
 
 
 @dataclass(frozen=True)

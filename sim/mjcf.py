@@ -486,19 +486,22 @@ def build_mjcf(params, urdf: UrdfRobot, sample_heights: np.ndarray, sample_xy: n
         w(f'<geom name="machine_guard_{k}" class="env" type="box" pos="{_f(c)}" quat="{_q(rot_z(a))}" '
           f'size="{mp.guard_thickness / 2:.9g} {chord / 2:.9g} {(gz1 - gz0) / 2:.9g}" rgba="0.8 0.8 0.78 1"/>')
     # column behind the housing and the cantilevered head over the disk centre
-    cs = mp.column_size
+    az0 = z_disk_top + mp.head_clearance
+    at = mp.head_arm_thickness
+    # the column reaches at least the arm's top face (a raised head never floats above its column)
+    cs = (mp.column_size[0], mp.column_size[1], max(mp.column_size[2], az0 + at))
     col_x = hs[0] / 2 + cs[0] / 2 + mp.column_gap
     w(f'<geom name="machine_column" class="env" type="box" pos="{col_x:.9g} 0 {cs[2] / 2:.9g}" '
       f'size="{_f(np.array(cs) / 2)}" rgba="0.85 0.85 0.8 1"/>')
-    az0 = z_disk_top + mp.head_clearance
-    at = mp.head_arm_thickness
     arm_x0 = -mp.head_overhang
     arm_x1 = col_x + cs[0] / 2
     w(f'<geom name="machine_arm" class="env" type="box" pos="{(arm_x0 + arm_x1) / 2:.9g} 0 {az0 + at / 2:.9g}" '
       f'size="{(arm_x1 - arm_x0) / 2:.9g} {mp.head_arm_width / 2:.9g} {at / 2:.9g}" rgba="0.85 0.85 0.8 1"/>')
     w(f'<geom name="machine_motor" class="env" type="cylinder" pos="0 0 {az0 + at + mp.head_motor_height / 2:.9g}" '
       f'size="{mp.head_motor_radius:.9g} {mp.head_motor_height / 2:.9g}" rgba="0.3 0.3 0.35 1"/>')
-    sp_z0 = z_disk_top + 0.0005
+    if not 0 < mp.spindle_length <= mp.head_clearance - 0.0005:
+        raise ValueError(f"MachineParams.spindle_length must be in (0, head_clearance - 0.5 mm], got {mp.spindle_length}")
+    sp_z0 = az0 - mp.spindle_length
     w(f'<geom name="machine_spindle" class="env" type="cylinder" pos="0 0 {(sp_z0 + az0) / 2:.9g}" '
       f'size="{mp.spindle_radius:.9g} {(az0 - sp_z0) / 2:.9g}" rgba="0.6 0.6 0.65 1"/>')
     w("</body>")
