@@ -3,13 +3,10 @@
 # time); fusion_ik corrects the IMU hand with the fingertip sensors (Eq. 1-3) and maps the hand onto the UR5
 # (relative translation, absolute rotation, pinch -> gripper) as servo targets; a stale glove stream stops the robot.
 #   pbd launch pipelines/teleop.yaml --duration 90 --rerun save
-# The head of the polishing machine is raised (head_clearance 0.20 m, motor radius 0.03 m): with the default head
-# no hole can be reached with the tool vertical (nodes/demonstration/teaching.py, teach_cell_params).
 name: teleop
 cell:
   name: teleop
   seed: 0
-  overrides: {machine: {head_clearance: 0.20, head_motor_radius: 0.03}}
 router: {port: 0}
 nodes:
   sim_robot:

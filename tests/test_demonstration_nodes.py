@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from nodes.demonstration.fusion import FusionIK
-from nodes.demonstration.teaching import teach_cell_params
 from nodes.fusion_ik import NODE as FUSION
 from nodes.glove import NODE as GLOVE
 from schemas import GloveImu, Header, JointState, Scalar, TrackerFrame, encode
@@ -19,7 +18,7 @@ MS = 1_000_000
 
 @pytest.fixture(scope="module")
 def cell():
-    return build_cell(teach_cell_params(), seed=0)
+    return build_cell(seed=0)
 
 
 @pytest.fixture(scope="module")

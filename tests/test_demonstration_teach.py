@@ -8,7 +8,7 @@ import pytest
 
 from nodes.demonstration.operator import SUBJECTS, OperatorModel, PendantOperator, TaskGeometry, min_jerk
 from nodes.demonstration.teaching import (DemonstrationRecorder, KinestheticParams, KinestheticTeacher,
-                                          run_demonstration, teach_cell_params)
+                                          run_demonstration)
 from schemas import Demonstration, decode, encode
 from schemas.geometry import make_T, rot_z
 from sim.cell import build_cell
@@ -16,7 +16,7 @@ from sim.cell import build_cell
 
 @pytest.fixture(scope="module")
 def cell():
-    return build_cell(teach_cell_params(), seed=0)
+    return build_cell(seed=0)
 
 
 @pytest.fixture(scope="module")

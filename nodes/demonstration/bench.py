@@ -122,7 +122,7 @@ def summarize_teach(rows: list) -> dict:
 def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic", "teleoperation", "pendant"),
                 replay_demos: bool = True, cell_seed: int = 0) -> dict:
     """Each of ``subjects`` synthetic subjects (`operator.SUBJECTS`, cycled with new seeds beyond five) teaches
-    the task with each method on the sim (`teaching.run_demonstration`, cell `teaching.teach_cell_params`,
+    the task with each method on the sim (`teaching.run_demonstration`, the default cell,
     seed ``cell_seed``); successful demonstrations (the sample ended in the hole) are replayed directly
     (`teaching.replay`, the sample placed anew within the tray's tolerance).
 
@@ -132,10 +132,10 @@ def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic
     from sim.cell import build_cell
 
     from .operator import SUBJECTS
-    from .teaching import replay, run_demonstration, teach_cell_params
+    from .teaching import replay, run_demonstration
 
     t_wall = time.perf_counter()
-    cell = build_cell(teach_cell_params(), seed=cell_seed)
+    cell = build_cell(seed=cell_seed)
     out: dict = {"subjects": int(subjects), "seed": int(seed), "methods": {}, "per_subject": []}
     for method in methods:
         rows = []

@@ -30,20 +30,6 @@ from schemas.geometry import inv_T, log_SO3, make_T, rot_z
 from .operator import R_DOWN, SUBJECTS, OperatorModel, Subject, TaskGeometry
 
 
-def teach_cell_params():
-    """The cell the teaching benchmark runs on: the default cell with the polishing machine's head raised by
-    65 mm (``head_clearance`` 0.20 m) and a slimmer motor (``head_motor_radius`` 0.03 m, the spindle's).
-
-    Why: in the default cell no hole can be reached with the tool vertical. Measured on seed 0 (IK from home at 24
-    yaws and four wrist branches per hole, TCP at the release height, MuJoCo contacts): every hole's insertion
-    pose puts the UR5's wrist_2_link (or wrist_3 / forearm) into the head's motor or arm, 8.5 mm deep at best;
-    the kinesthetic demonstrations stopped on that contact. With this head the nearest-to-robot holes are
-    reachable and still crowded by the head (a few mm)."""
-    from sim.cell import CellParams, MachineParams
-
-    return CellParams(machine=MachineParams(head_clearance=0.20, head_motor_radius=0.03))
-
-
 @dataclass(frozen=True)
 class KinestheticParams:
     """The operator's hand on the robot: stiffness [N/m], damping [N s/m] (on the velocity error),
