@@ -207,8 +207,8 @@ class MachineParams:
     hole; hole_cell_margin: radial wall beyond the hole inside its disk cell [m]; disk_stations_per_sector:
     polyline segments of the hub/rim arcs per hole sector.
     guard_*: splash guard ring (radius [m], thickness [m], height above the disk top [m], box count).
-    column_size (x, y, z) [m] (z: at least up to the arm's top face), column_gap [m] behind the housing; head_clearance: gap between disk top and the
-    cantilever arm's underside [m]; head_arm_thickness, head_arm_width [m]; head_overhang: how far the arm reaches
+    column_size (x, y, z) [m] (z: at least up to the arm's top face), column_gap [m] behind the housing;
+    head_clearance: gap between disk top and the cantilever arm's underside [m]; head_arm_thickness, head_arm_width [m]; head_overhang: how far the arm reaches
     past the disk axis towards the robot [m]; head_motor_radius/height [m]; spindle_radius [m]; spindle_length:
     the spindle (with its coupling) below the arm [m], in (0, head_clearance - 0.5 mm].
 

@@ -500,7 +500,8 @@ def build_mjcf(params, urdf: UrdfRobot, sample_heights: np.ndarray, sample_xy: n
     w(f'<geom name="machine_motor" class="env" type="cylinder" pos="0 0 {az0 + at + mp.head_motor_height / 2:.9g}" '
       f'size="{mp.head_motor_radius:.9g} {mp.head_motor_height / 2:.9g}" rgba="0.3 0.3 0.35 1"/>')
     if not 0 < mp.spindle_length <= mp.head_clearance - 0.0005:
-        raise ValueError(f"MachineParams.spindle_length must be in (0, head_clearance - 0.5 mm], got {mp.spindle_length}")
+        raise ValueError(f"MachineParams.spindle_length must be in (0, head_clearance - 0.5 mm], "
+                         f"got {mp.spindle_length} (head_clearance {mp.head_clearance})")
     sp_z0 = az0 - mp.spindle_length
     w(f'<geom name="machine_spindle" class="env" type="cylinder" pos="0 0 {(sp_z0 + az0) / 2:.9g}" '
       f'size="{mp.spindle_radius:.9g} {(az0 - sp_z0) / 2:.9g}" rgba="0.6 0.6 0.65 1"/>')
