@@ -17,7 +17,9 @@ from sim.reach import InsertionChecker, R_DOWN
 
 MARGIN = 0.010  # [m] required distance from the machine head
 ANGLES = np.linspace(0.0, 2 * np.pi / 6, 4, endpoint=False)  # one hole pitch covers every disk angle (6 holes)
-DISTANCES = (0.35, 0.25)  # [m] along the line of sight to the hole, far to near
+DISTANCES = (0.35, 0.25)  # [m] along the line of sight to the hole, far to near. From 0.45 m (the perception
+# bench's farthest view) the UR5 cannot put the camera over the far-side holes with the tool vertical (IK fails at
+# every yaw, whatever the head), so that distance is not part of the cell's requirement.
 
 
 @pytest.fixture(scope="module")
