@@ -2,6 +2,8 @@
 # Teleoperated teaching: a synthetic operator wears the data glove (Cobra IMUs + Liberty tracker, emulated in sim
 # time); fusion_ik corrects the IMU hand with the fingertip sensors (Eq. 1-3) and maps the hand onto the UR5
 # (relative translation, absolute rotation, pinch -> gripper) as servo targets; a stale glove stream stops the robot.
+# demo_recorder publishes the one pbd.Demonstration (from fusion_ik's gripper commands and the robot's joints) when
+# the sample has been released; the recorder writes it to the MCAP.
 #   pbd launch pipelines/teleop.yaml --duration 90 --rerun save
 # The head of the polishing machine is raised (head_clearance 0.20 m, motor radius 0.03 m): with the default head
 # no hole can be reached with the tool vertical (nodes/demonstration/teaching.py, teach_cell_params).
@@ -26,6 +28,11 @@ nodes:
     type: fusion_ik
     inputs: {imu: glove/imu, liberty: glove/liberty, joint_states: sim_robot/joint_states}
     params: {w_x: 0.97, w_r: 0.02, w_s: 0.01, stale_s: 0.1}
+    restart: on-failure
+  demo_recorder:
+    type: demo_recorder
+    inputs: {joint_states: sim_robot/joint_states, gripper: fusion_ik/gripper}
+    params: {method: teleoperation, subject: s1_steady, sample: 4}
     restart: on-failure
   recorder:
     type: recorder

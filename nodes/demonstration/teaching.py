@@ -78,6 +78,52 @@ class KinestheticTeacher:
         return np.concatenate([f, tau])
 
 
+class KinestheticSession:
+    """The kinesthetic operator over a demonstration, shared by `run_demonstration` and the ``teacher`` node: the
+    intended path ``ip`` (`operator.IntendedPath`, time [s] from the operator's start) and the hand
+    (`KinestheticTeacher`). `due_events(t)` pops the gripper trigger presses due by ``t`` [s] ("close" / "open"),
+    `wrench(t, T_tcp, v, w)` is the hand's wrench (base axes, at the TCP) towards the intended pose at ``t``;
+    the demonstration is over at ``end_s`` [s] (1 s after the path's end)."""
+
+    def __init__(self, ip, params: KinestheticParams = KinestheticParams()):
+        self.ip, self.params = ip, params
+        self.hand = KinestheticTeacher(params)
+        self._events = list(ip.events)
+        self._vel = np.gradient(ip.p, ip.t, axis=0)
+        self.end_s = float(ip.t[-1]) + 1.0
+
+    def due_events(self, t: float) -> list[str]:
+        out = []
+        while self._events and self._events[0][0] <= t:
+            out.append(self._events.pop(0)[1])
+        return out
+
+    def wrench(self, t: float, T_tcp, v_tcp, w_tcp) -> np.ndarray:
+        ip = self.ip
+        p_goal, yaw = ip.at(t)
+        v_goal = np.array([np.interp(t, ip.t, self._vel[:, k]) for k in range(3)])
+        return self.hand.wrench(make_T(R_DOWN @ rot_z(yaw), p_goal), v_goal, T_tcp, v_tcp, w_tcp)
+
+
+def pendant_decide(po, t: float, T_base_tcp) -> tuple | None:
+    """`PendantOperator.decide` at sim time ``t`` [s] seeing the TCP at ``T_base_tcp`` (its yaw about the downward
+    tool axis read from the rotation); shared by `run_demonstration` and the ``teacher`` node."""
+    T = np.asarray(T_base_tcp, float)
+    R_rel = R_DOWN.T @ T[:3, :3]  # = rot_z(yaw)
+    return po.decide(t, T[:3, 3], float(np.arctan2(R_rel[1, 0], R_rel[0, 0])))
+
+
+def gripper_event_opening(cell, action: str) -> float:
+    """The opening [m] a gripper "close" / "open" command asks for (the ends of the gripper's range)."""
+    return float(cell.params.gripper.opening_range[0 if action == "close" else 1])
+
+
+def tcp_twist(kinematics, q, qd) -> tuple[np.ndarray, np.ndarray]:
+    """The TCP's linear [m/s] and angular [rad/s] velocity in base axes at joints ``q``, ``qd``."""
+    v = kinematics.jacobian(q, "tcp", reference="base") @ np.asarray(qd, float)
+    return v[:3], v[3:]
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # the record
 # ---------------------------------------------------------------------------------------------------------------
@@ -101,6 +147,21 @@ class DemonstrationRecorder:
     q: list = field(default_factory=list)
     T: list = field(default_factory=list)
     events: list = field(default_factory=list)
+
+    @classmethod
+    def for_task(cls, method: str, subject: str, cell, task: TaskGeometry) -> "DemonstrationRecorder":
+        """The recorder of a demonstration of ``task`` (`operator.TaskGeometry`) on ``cell``: the nominal grasp
+        offset, the sample's resting place, the sample's and the hole's names."""
+        return cls(method, subject, tuple(cell.arm_joint_names), _T_tcp_object(task), task.T_grasp[:3, 3].copy(),
+                   object=task.sample, target=task.hole)
+
+    @property
+    def release_time(self) -> float | None:
+        """Time [s] of the first "open" after the first "close" (the release), or None before it."""
+        tg = next((e[0] for e in self.events if e[1] == "close"), None)
+        if tg is None:
+            return None
+        return next((e[0] for e in self.events if e[1] == "open" and e[0] >= tg), None)
 
     def sample(self, time: float, q, T_base_tcp) -> None:
         if self.t and time <= self.t[-1]:
@@ -168,8 +229,14 @@ def sample_in_hole(robot, cell, task: TaskGeometry, sample_index: int) -> bool:
     """Ground truth (evaluation only): the sample's axis is inside the hole's rim and its bottom below the disk's
     top face."""
     tr = robot.truth()
-    ps = tr.sample_poses[sample_index, :3]
-    hole = task.hole_T[:3, 3]
+    return in_hole(cell, tr.sample_poses[sample_index, :3], task.hole_T[:3, 3], sample_index)
+
+
+def in_hole(cell, sample_position, hole_position, sample_index: int) -> bool:
+    """The sample ``sample_index`` whose centre is at ``sample_position`` [m] sits in the hole at
+    ``hole_position`` [m]: its axis inside the hole's rim and its bottom 4 mm below the disk's top face
+    (positions from ground truth: evaluation only)."""
+    ps, hole = np.asarray(sample_position, float), np.asarray(hole_position, float)
     r_hole = cell.params.machine.hole_diameter / 2
     bottom = ps[2] - cell.sample_heights[sample_index] / 2
     return bool(np.hypot(*(ps[:2] - hole[:2])) < r_hole and bottom < cell.disk_top_z - 0.004)
@@ -181,12 +248,6 @@ def _T_tcp_object(task: TaskGeometry) -> np.ndarray:
     # the TCP is (h - min(12 mm, h - 16.5 mm)) above the sample's bottom; the centre is h/2 above the bottom
     below = h - min(0.012, h - 0.0165)
     return make_T(None, (0.0, 0.0, -(h / 2 - below)))  # TCP z points down
-
-
-def _twist(robot, q, qd):
-    J = robot.kinematics.jacobian(q, "tcp", reference="base")
-    v = J @ qd
-    return v[:3], v[3:]
 
 
 def teleop_hand_motion(ip, tp=None, seed: int = 0, model=None, hand_offset=(0.38, -0.10, -0.12)):
@@ -235,8 +296,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
     robot.step(25)  # the samples settle
     task = TaskGeometry.from_cell(cell, sample=sample)
     op = OperatorModel(subject, method, seed=seed)
-    rec = DemonstrationRecorder(method, subject.name, cell.arm_joint_names, _T_tcp_object(task),
-                                task.T_grasp[:3, 3].copy(), object=task.sample, target=task.hole)
+    rec = DemonstrationRecorder.for_task(method, subject.name, cell, task)
     every = max(1, int(round(1.0 / (record_rate * robot.dt))))
     t_start = robot.time
     kin = robot.kinematics
@@ -248,25 +308,18 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         rec.sample(robot.time - t_start, robot.q(), kin.T_base_tcp(robot.q()))
 
     if method == "kinesthetic":
-        ip = op.intended_path(task)
-        hand = KinestheticTeacher(kinesthetic)
+        ses = KinestheticSession(op.intended_path(task), kinesthetic)
         ctrl_every = max(1, int(round(1.0 / (kinesthetic.control_rate * robot.dt))))
-        ev = list(ip.events)
         robot.freedrive(True)
-        vel = np.gradient(ip.p, ip.t, axis=0)
-        while robot.time - t_start < ip.t[-1] + 1.0:
+        while robot.time - t_start < ses.end_s:
             t = robot.time - t_start
-            while ev and ev[0][0] <= t:
-                _, a = ev.pop(0)
+            for a in ses.due_events(t):
                 robot.gripper(a)
-                rec.gripper(t, a, cell.params.gripper.opening_range[0 if a == "close" else 1])
+                rec.gripper(t, a, gripper_event_opening(cell, a))
             if step_i % ctrl_every == 0:
                 q, qd = robot.q(), robot.qd()
-                p_goal, yaw = ip.at(t)
-                v_goal = np.array([np.interp(t, ip.t, vel[:, k]) for k in range(3)])
-                v, w = _twist(robot, q, qd)
-                wr = hand.wrench(make_T(R_DOWN @ rot_z(yaw), p_goal), v_goal, kin.T_base_tcp(q), v, w)
-                robot.apply_wrench(wr, frame="base")
+                v, w = tcp_twist(kin, q, qd)
+                robot.apply_wrench(ses.wrench(t, kin.T_base_tcp(q), v, w), frame="base")
             if step_i % every == 0:
                 record()
             robot.step()
@@ -355,9 +408,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
         while not done and robot.time - t_start < max_time:
             t = robot.time - t_start
             if t >= po.t_next:
-                T_now = kin.T_base_tcp(robot.reference()[0])
-                R_rel = R_DOWN.T @ T_now[:3, :3]  # = rot_z(yaw)
-                cmd = po.decide(t, T_now[:3, 3], float(np.arctan2(R_rel[1, 0], R_rel[0, 0])))
+                cmd = pendant_decide(po, t, kin.T_base_tcp(robot.reference()[0]))
                 if cmd is not None:
                     if cmd[0] == "jog":
                         tw = np.zeros(6)
@@ -369,7 +420,7 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
                             break
                     elif cmd[0] == "gripper":
                         robot.gripper(cmd[1])
-                        rec.gripper(t, cmd[1], cell.params.gripper.opening_range[0 if cmd[1] == "close" else 1])
+                        rec.gripper(t, cmd[1], gripper_event_opening(cell, cmd[1]))
                     else:
                         done = True
             if step_i % every == 0:
@@ -435,5 +486,6 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
             "sample_offset_m": float(np.hypot(*off))}
 
 
-__all__ = ["KinestheticParams", "KinestheticTeacher", "DemonstrationRecorder", "TeachResult", "run_demonstration",
+__all__ = ["KinestheticParams", "KinestheticTeacher", "KinestheticSession", "pendant_decide", "tcp_twist",
+           "gripper_event_opening", "in_hole", "DemonstrationRecorder", "TeachResult", "run_demonstration",
            "replay", "sample_in_hole", "SUBJECTS"]
