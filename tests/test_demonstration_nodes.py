@@ -47,31 +47,66 @@ def test_glove_publishes_both_devices_at_their_rates_in_stamp_order(glove_frames
     assert lib[0].header.frame_id == "liberty_tx" and lib[0].valid is not None
 
 
+def _feed(node, cell, glove_frames, js_every=4, js_lag=0):
+    """glove frames in order, a joint_states sample stamped like every ``js_every``-th frame, arriving
+    ``js_lag`` samples late; outputs by name."""
+    outs, pending = {}, []
+    for k, (stream, msg) in enumerate(glove_frames):
+        if k % js_every == 0:
+            pending.append(_js(cell, msg.header.stamp_ns))
+        if len(pending) > js_lag:
+            for name, m in node.handle("joint_states", pending.pop(0)):
+                outs.setdefault(name, []).append(m)
+        for name, m in node.handle(stream, msg):
+            outs.setdefault(name, []).append(m)
+    for js in pending:
+        for name, m in node.handle("joint_states", js):
+            outs.setdefault(name, []).append(m)
+    return outs
+
+
 def test_fusion_ik_node_reproduces_the_logic_and_stops_on_a_stale_stream(cell, glove_frames):
     node = FUSION.make_logic({}, cell=cell)
     ref = FusionIK()
-    outs = {}
-    last = 0
-    for k, (stream, msg) in enumerate(glove_frames):
-        if k % 4 == 0:
-            outs.setdefault("stop", []).extend(m for _, m in node.handle("joint_states", _js(cell, msg.header.stamp_ns)))
-        got = node.handle(stream, msg)
-        want = ref.on_imu(msg) if stream == "imu" else ref.on_liberty(msg)
-        if want is not None:
-            assert [encode(m) for _, m in got[:2]] == [encode(m) for _, m in want]
-        for name, m in got:
-            outs.setdefault(name, []).append(m)
-        last = msg.header.stamp_ns
-    assert outs["stop"] == []  # the stream was fresh throughout (a device dropout shorter than stale_s)
+    want = []
+    for stream, msg in glove_frames:
+        want += (ref.on_imu(msg) if stream == "imu" else ref.on_liberty(msg)) or []
+    outs = _feed(node, cell, glove_frames)
+    last = glove_frames[-1][1].header.stamp_ns
+    tail = node.handle("joint_states", _js(cell, last + 50 * MS))  # releases what waited for the robot's state
+    for name, m in tail:
+        outs.setdefault(name, []).append(m)
+    got = [(n, m) for n, m in sum(([(n, m) for m in ms] for n, ms in outs.items() if n in ("hand_joints",
+                                                                                         "fingertips")), [])]
+    assert sorted(encode(m) for _, m in got) == sorted(encode(m) for _, m in want)  # the pure logic's outputs
+    assert outs.get("stop", []) == []  # the stream was fresh throughout (a device dropout shorter than stale_s)
     assert len(outs["hand_joints"]) > 600 and len(outs["fingertips"]) == len(outs["hand_joints"])
     assert len(outs["servo"]) > 600 and len(outs["gripper"]) >= 1
     q = np.array([m.position for m in outs["servo"]])
     assert np.all(q >= cell.joint_position_lower) and np.all(q <= cell.joint_position_upper)
-    # the glove goes quiet: the next joint_states past stale_s stops the robot, once
-    assert node.handle("joint_states", _js(cell, last + 50 * MS)) == []
-    stop = node.handle("joint_states", _js(cell, last + 150 * MS))
+    # the glove goes quiet: the joint_states past stale_s stops the robot, once, handled reorder_s later (it
+    # waited for the glove to catch up)
+    assert node.handle("joint_states", _js(cell, last + 150 * MS)) == []
+    stop = node.handle("joint_states", _js(cell, last + 175 * MS))
     assert [n for n, _ in stop] == ["stop"] and "stale" in stop[0][1].reason
+    assert stop[0][1].header.stamp_ns == last + 150 * MS
     assert node.handle("joint_states", _js(cell, last + 250 * MS)) == []
+
+
+def test_fusion_ik_outputs_do_not_depend_on_the_arrival_order(cell, glove_frames):
+    """The same streams arriving interleaved otherwise (each IMU frame after the Liberty frame of its stamp, the
+    robot's state one sample, about 10 ms of sim time, late) give the same outputs: inputs are handled in stamp order."""
+    frames = list(glove_frames)
+    for k in range(len(frames) - 1):
+        a, b = frames[k], frames[k + 1]
+        if a[0] == "imu" and b[0] == "liberty" and a[1].header.stamp_ns == b[1].header.stamp_ns:
+            frames[k], frames[k + 1] = b, a
+    assert frames != list(glove_frames)
+    one = _feed(FUSION.make_logic({}, cell=cell), cell, glove_frames)
+    two = _feed(FUSION.make_logic({}, cell=cell), cell, frames, js_lag=1)
+    assert one.keys() == two.keys()
+    for name in one:
+        assert [encode(m) for m in one[name]] == [encode(m) for m in two[name]], name
 
 
 def test_fusion_ik_params_check_the_weights():
