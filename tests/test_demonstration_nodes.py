@@ -95,7 +95,8 @@ def test_fusion_ik_node_reproduces_the_logic_and_stops_on_a_stale_stream(cell, g
 
 def test_fusion_ik_outputs_do_not_depend_on_the_arrival_order(cell, glove_frames):
     """The same streams arriving interleaved otherwise (each IMU frame after the Liberty frame of its stamp, the
-    robot's state one sample, about 10 ms of sim time, late) give the same outputs: inputs are handled in stamp order."""
+    robot's state one sample, about 10 ms of sim time, late) give the same outputs: inputs are handled in stamp
+    order."""
     frames = list(glove_frames)
     for k in range(len(frames) - 1):
         a, b = frames[k], frames[k + 1]
