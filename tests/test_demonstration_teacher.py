@@ -116,3 +116,30 @@ def test_pendant_nodes_put_the_sample_in_the_hole_and_publish_one_demonstration(
     assert sim.rejected == 0, sim.last
     d = _check_demo(cell, sim, demos, "pendant")
     assert d.teach_time_s > 10.0
+
+
+def test_demo_recorder_publishes_one_record_end_after_s_past_the_release(cell):
+    """fusion_ik-style "position" commands (a change across the middle of the range is one event), joint_states at
+    500 Hz sampled at record_hz: one Demonstration, end_after_s after the release, then nothing."""
+    rec = RECORDER.make_logic({"method": "teleoperation", "subject": "s", "record_hz": 100.0, "end_after_s": 1.0},
+                              cell=cell)
+    q0 = np.array(cell.params.robot.home_q)
+    out = []
+    for k in range(0, 6000, 2):  # 6 s
+        ns = (1000 + k) * MS
+        q = q0 + np.array([0.1, -0.05, 0.05, 0.0, 0.0, 0.2]) * np.sin(k / 3000 * np.pi)
+        out += rec.handle("joint_states", _js(cell, ns, q, np.zeros(6)))
+        if k in (1000, 1100, 3000, 3100):  # 0.085 -> 0.03 (close), 0.025, 0.08 (open), 0.088: two events
+            pos = {1000: 0.085, 1100: 0.03, 3000: 0.025, 3100: 0.08}[k]
+            out += rec.handle("gripper", GripperCommand(header=Header(stamp_ns=ns), action="position", position=pos))
+    assert len(out) == 1 and out[0][0] == "demonstration"
+    d = out[0][1]
+    assert d.header.stamp_ns == 1000 * MS and d.method == "teleoperation"
+    assert [(e.action, round(e.opening, 3)) for e in d.gripper_events] == [("close", 0.03), ("open", 0.08)]
+    assert d.grasp_time_s == pytest.approx(1.1) and d.teach_time_s == pytest.approx(2.0)
+    assert d.times[-1] == pytest.approx(4.1, abs=0.011)  # published 1 s after the release
+    assert np.all(np.diff(d.times) > 0) and 0.0095 < np.median(np.diff(d.times)) < 0.0105  # 100 Hz
+    assert d.object_path_length > 0.01
+    quiet = RECORDER.make_logic({"method": "pendant"}, cell=cell)
+    assert sum((quiet.handle("joint_states", _js(cell, k * 4 * MS, q0, np.zeros(6))) for k in range(500)), []) == []
+    assert quiet.handle_close() == []
