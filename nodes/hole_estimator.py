@@ -6,7 +6,8 @@ by stamp; the demonstrated ``target`` (pbd.PoseStamped, T_base_target, from the 
 Produces ``hole`` (pbd.HoleEstimate/2, base): per camera frame, the fusion of the views since the target was set
 (`nodes.perception.hole.HoleFusion`), or, while no view has found a candidate, the demonstrated target with the
 reason (empty crop, no plane, no contour within rho). A new target (moved by more than ``retarget_m``) restarts
-the fusion. The algorithm is `nodes.perception.hole.HoleEstimator`; this module is its shell.
+the fusion, and so does switching the node on (``enable``: the master's next observation phase). The algorithm
+is `nodes.perception.hole.HoleEstimator`; this module is its shell.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import math
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import GripperState, HoleEstimate, PointCloud, PoseStamped
+from nodes.switch import Switch
+from schemas import Enable, GripperState, HoleEstimate, PointCloud, PoseStamped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,12 +32,17 @@ class HoleEstimatorParams:
     ransac_iterations: int = param(200, unit="1", doc="RANSAC plane hypotheses", ge=1)
     max_plane_tilt_deg: float = param(30.0, unit="deg", doc="max angle of the plane normal from the target's z",
                                       gt=0, le=90)
+    hull: str = param("raster", unit="", doc="concave hull: 'raster' (alpha-closed raster, candidate regions traced "
+                      "by the alpha shape) or 'delaunay' (alpha shape of all points, slower)",
+                      choices=("raster", "delaunay"))
     refine_circle: bool = param(True, unit="", doc="refine the centre by a robust circle fit")
     fuse: bool = param(True, unit="", doc="publish the fusion of the views since the target was set")
     gate_chi2: float = param(16.27, unit="1", doc="fusion outlier gate (Mahalanobis^2)", gt=0)
     retarget_m: float = param(0.001, unit="m", doc="a target moved by more than this restarts the fusion", gt=0)
     object_radius: float = param(0.0, unit="m", doc="grasped object's radius (0: the cell's sample radius)", ge=0)
     seed: int = param(0, unit="1", doc="RANSAC seed", ge=0)
+    start_enabled: bool = param(True, doc="work before the first pbd.Enable for this node (the master switches "
+                                          "it per phase; True: a pipeline without a master works as before)")
 
 
 class HoleEstimatorLogic(Logic):
@@ -51,7 +58,7 @@ class HoleEstimatorLogic(Logic):
                                       hole_clearance=max(0.0, (m.hole_diameter - tr.sample_diameter) / 2),
                                       plane_distance=p.plane_distance, ransac_iterations=p.ransac_iterations,
                                       max_plane_tilt=math.radians(p.max_plane_tilt_deg),
-                                      refine_circle=p.refine_circle, seed=p.seed)
+                                      refine_circle=p.refine_circle, hull=p.hull, seed=p.seed)
         self.fusion = HoleFusion(FusionParams(gate_chi2=p.gate_chi2))
         self.frames = FramePairer()
         self.filter = GripperFilter(self.cell)
@@ -59,6 +66,7 @@ class HoleEstimatorLogic(Logic):
         self.opening = self.cell.params.gripper.opening_range[1]
         self.object = ""
         self._estimators: dict[tuple[float, float], object] = {}
+        self.switch = Switch(self.node_name, params.start_enabled)
 
     def _estimator(self):
         from nodes.perception.hole import HoleEstimator
@@ -86,11 +94,16 @@ class HoleEstimatorLogic(Logic):
         self.object = msg.object if msg.grasped else ""
         return None
 
+    def on_enable(self, msg: Enable):
+        if self.switch.update(msg) and self.switch.on:
+            self.fusion.reset()  # a new observation phase (the next cycle's hole): fuse its views only
+        return None
+
     def on_points(self, msg: PointCloud):
-        return self._frame(self.frames.add_points(msg))
+        return self._frame(self.frames.add_points(msg)) if self.switch.on else None
 
     def on_pose(self, msg: PoseStamped):
-        return self._frame(self.frames.add_pose(msg))
+        return self._frame(self.frames.add_pose(msg)) if self.switch.on else None
 
     def _frame(self, frame):
         from nodes.perception.convert import hole_estimate_msg
@@ -116,6 +129,8 @@ NODE = NodeSpec(
                         doc="the demonstrated target T_base_target"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
                          doc="opening and held object"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)"),
     },
     outputs={"hole": Output(HoleEstimate, tolerance=1e-6, doc="fused hole pose in base, candidates, reason")},
 )

@@ -18,8 +18,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sim.cell import Cell
-from sim.collision import CollisionModel, HeldObject, contact_counts, unexpected_contacts
-from schemas.geometry import pose_from_T
+from nodes.planning.fastcheck import FastChecker
+from sim.collision import CollisionModel, HeldObject
 from sim.kinematics import Kinematics
 
 
@@ -33,6 +33,15 @@ class SceneParams:
         than about this much [m] between two checked states (joint steps weighted by `lever_arms`).
     densify_safety: factor on the measured point motion when sampling a path for the re-check (see
         `PlanningScene.densify`).
+    fast_filter: clear states first with the conservative sphere filter (`nodes.planning.fastcheck`), which
+        never calls a colliding state free (tests/test_planning_fastcheck.py); only the states it cannot clear go
+        to the exact `CollisionModel` (so every answer equals the exact one). False (default): the exact model for
+        all; the filter clears about 70 % of the free states but its numpy cost per call (about 0.5-1 ms for one
+        state, 100 us per state in batches) still exceeds MuJoCo's exact check (50-80 us per state) here.
+    recheck_filter: the fine re-check (`check_path`) uses the filter too (its verdicts are the exact model's, as
+        above); False: MuJoCo on every re-checked state (batched).
+    check_threads: threads of the batched exact checks (`PlanningScene.valid_batch`; MuJoCo releases the GIL,
+        each thread has its own MjData, results identical) [count].
     planning_clearance: while searching, states closer than this [m] to the cell count as invalid (MuJoCo
         contact margins on the robot and held sample), so that paths keep room for the re-check's finer sampling,
         for the spline of the time parameterisation and for local deformations; the re-check itself is exact
@@ -44,6 +53,9 @@ class SceneParams:
     fine_resolution: float = 0.003
     planning_clearance: float = 0.01
     densify_safety: float = 1.5
+    check_threads: int = 1
+    fast_filter: bool = False
+    recheck_filter: bool = True
 
 
 def lever_arms(kin: Kinematics, q: np.ndarray, floor: float = 0.08) -> np.ndarray:
@@ -125,13 +137,15 @@ class PlanningScene:
                  kinematics: Kinematics | None = None):
         self.cell = cell
         self.params = params
-        self.cm = collision if collision is not None else CollisionModel(cell)
+        self.cm = collision if collision is not None else CollisionModel(cell, n_threads=params.check_threads)
         self.kin = kinematics if kinematics is not None else Kinematics(cell)
         self.lower = np.array(cell.joint_position_lower, dtype=float)
         self.upper = np.array(cell.joint_position_upper, dtype=float)
         self.gripper_opening: float | None = None
         self.held: HeldObject | None = None
         self.checks = 0
+        self.exact_checks = 0  # states the exact model decided (the filter could not clear them)
+        self.fast = FastChecker(self.cm) if params.fast_filter else None
         m = self.cm.model
         robot_geoms = np.nonzero(self.cm.sets["robot"] & (m.geom_contype + m.geom_conaffinity > 0))[0]
         robot_geoms = robot_geoms[m.geom_bodyid[robot_geoms] != m.body("base_link").id]
@@ -167,11 +181,11 @@ class PlanningScene:
         self.gripper_opening = None if gripper_opening is None else float(gripper_opening)
         self.held = held
         self._held_pts = None
-        self.cm._enable_held(held)  # the held sample's geoms collide (conaffinity), as CollisionModel does per query
-        self._held_index = -1
+        if self.fast is not None:
+            self.fast.set_attachment(self.gripper_opening, held)
         if held is not None:
-            self._held_index = self.cell.sample_body_names.index(held.name)
-            self._held_qadr = self.cm._free_qadr[held.name]
+            if held.name not in self.cell.sample_body_names:
+                raise ValueError(f"unknown held object {held.name!r}; samples are {self.cell.sample_body_names}")
             i = self.cell.sample_body_names.index(held.name)
             h = float(self.cell.sample_heights[i])
             r = self.cell.params.tray.sample_diameter / 2
@@ -187,16 +201,9 @@ class PlanningScene:
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
     def planning_clearance(self, on: bool) -> None:
-        """Switch the search clearance (``SceneParams.planning_clearance``) on or off: MuJoCo contact margins on
-        the robot's and samples' geoms of this scene's (private) collision model copy; the contact rule then counts
-        contacts closer than the clearance. Off: exact, as `CollisionModel.in_collision`."""
-        on = bool(on) and self.params.planning_clearance > 0
-        if on == self._clearance_on:
-            return
-        m = self.cm.model
-        movable = self.cm.sets["robot"] | self.cm.sets["sample"]
-        m.geom_margin[movable] = self.params.planning_clearance if on else 0.0
-        self._clearance_on = on
+        """Switch the search clearance (``SceneParams.planning_clearance``) on or off: `CollisionModel.in_collision`
+        with ``clearance`` (contacts with the world closer than it count). Off: exact."""
+        self._clearance_on = bool(on) and self.params.planning_clearance > 0
 
     def valid(self, q: np.ndarray, check_limits: bool = True) -> bool:
         """True if ``q`` [rad] is within the joint limits (unless ``check_limits`` is False: the caller's states
@@ -207,63 +214,70 @@ class PlanningScene:
             return False
         if self._collides(q):
             return False
-        return self._tree is None or not self._hits_voxels()
+        return self._tree is None or not self._hits_voxels(q)
+
+    def _clearance(self) -> float:
+        return self.params.planning_clearance if self._clearance_on else 0.0
 
     def _collides(self, q: np.ndarray) -> bool:
-        """`CollisionModel.in_collision` for the current attachment, without its per-call set-up: the same model,
-        scene and contact rule (`sim.collision.contact_counts`); the held sample placed with pinocchio's TCP pose
-        (the same URDF; tests/test_planning_scene.py holds the two to agree)."""
-        cm = self.cm
-        m, d = cm.model, cm.data
-        d.qpos[:] = cm._scene_qpos
-        d.qpos[cm._arm_qadr] = q
-        if self.gripper_opening is not None:
-            d.qpos[cm._finger_qadr] = self.gripper_opening / 2.0
-        d.qpos[cm._pad_qadr] = 0.0
-        if self.held is not None:
-            a = self._held_qadr
-            d.qpos[a:a + 7] = pose_from_T(self.kin.T_base_tcp(q) @ self.held.T_tcp_object)
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-        n = d.ncon
-        if n == 0:
+        """`CollisionModel.in_collision` for the current attachment (public API only): exact, or with the search
+        clearance from the world while `planning_clearance` is on; states the sphere filter clears skip it."""
+        if self.fast is not None and self.fast.check(q[None], self._clearance()).cell_free[0]:
             return False
-        c = d.contact
-        g1, g2, dist = c.geom1[:n], c.geom2[:n], c.dist[:n]
-        if not self._clearance_on:
-            return bool(np.any(contact_counts(g1, g2, dist, cm.sets, self._held_index, cm.penetration_tolerance)))
-        # clearance: only against the world (not robot self-contacts, which sit within it by design)
-        u = unexpected_contacts(g1, g2, cm.sets, self._held_index)
-        mine = cm.sets["robot"] | (cm.sets["sample_index"] == self._held_index)
-        world = ~mine[g1] | ~mine[g2]
-        return bool(np.any(u & ((dist < -cm.penetration_tolerance)
-                                | (world & (dist < self.params.planning_clearance)))))
+        self.exact_checks += 1
+        return self.cm.in_collision(q, self.gripper_opening, self.held, clearance=self._clearance())
 
-    def _points_now(self) -> np.ndarray:
-        """The robot's (and held sample's) surface points [m] for the pose the collision model just computed."""
-        d = self.cm.data
-        g = self._pts_geom
-        P = np.einsum("nij,nj->ni", d.geom_xmat[g].reshape(-1, 3, 3), self._pts_local) + d.geom_xpos[g]
-        if self._held_pts is not None:
-            s = self.cm._tcp_site
-            P = np.vstack([P, self._held_pts @ d.site_xmat[s].reshape(3, 3).T + d.site_xpos[s]])
-        return P
+    def collides_batch(self, Q: np.ndarray) -> np.ndarray:
+        """`_collides` for every row of ``Q`` (N, 6): one filter call, the exact model for the rest in one batch."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        out = np.zeros(len(Q), dtype=bool)
+        todo = np.arange(len(Q))
+        if self.fast is not None and len(Q):
+            todo = np.nonzero(~self.fast.check(Q, self._clearance()).cell_free)[0]
+        if len(todo):
+            self.exact_checks += len(todo)
+            out[todo] = self.cm.in_collision_batch(Q[todo], self.gripper_opening, self.held,
+                                                   clearance=self._clearance())
+        return out
 
     def robot_points(self, q: np.ndarray) -> np.ndarray:
         """Surface points (P, 3) [m] of the robot and the held sample at ``q``, as the voxel test uses them."""
-        self._collides(np.asarray(q, dtype=float))
-        return self._points_now()
+        xpos, xmat = self.cm.geom_poses(np.asarray(q, dtype=float), self.gripper_opening, self.held)
+        g = self._pts_geom
+        P = np.einsum("nij,nj->ni", xmat[g], self._pts_local) + xpos[g]
+        if self._held_pts is not None:
+            T = self.kin.T_base_tcp(q)
+            P = np.vstack([P, self._held_pts @ T[:3, :3].T + T[:3, 3]])
+        return P
 
-    def _hits_voxels(self) -> bool:
-        """Voxel test for the pose the collision model just computed (its MjData holds the kinematics)."""
-        dist, _ = self._tree.query(self._points_now(), k=1, distance_upper_bound=self._voxel_thr)
+    def _hits_voxels(self, q: np.ndarray) -> bool:
+        """Voxel test at ``q``: a surface point within the threshold of an occupied voxel centre."""
+        dist, _ = self._tree.query(self.robot_points(q), k=1, distance_upper_bound=self._voxel_thr)
         return bool(np.any(np.isfinite(dist)))
 
-    def first_invalid(self, Q: np.ndarray) -> int:
-        """Index of the first invalid row of ``Q`` (N, 6), or -1 if all are valid."""
-        for i, q in enumerate(np.atleast_2d(Q)):
-            if not self.valid(q):
-                return i
+    def valid_batch(self, Q: np.ndarray) -> np.ndarray:
+        """`valid` for every row of ``Q`` (N, 6) [rad], batched: joint limits vectorized, the cell through one
+        `collides_batch` (the sphere filter, then the exact model for what it cannot clear; ``check_threads``
+        threads), the obstacle map per state. Returns a bool array (N,)."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        self.checks += len(Q)
+        ok = np.all((Q >= self.lower) & (Q <= self.upper), axis=1)
+        idx = np.nonzero(ok)[0]
+        if len(idx):
+            ok[idx] = ~self.collides_batch(Q[idx])
+        if self._tree is not None:
+            for i in np.nonzero(ok)[0]:
+                ok[i] = not self._hits_voxels(Q[i])
+        return ok
+
+    def first_invalid(self, Q: np.ndarray, chunk: int = 48) -> int:
+        """Index of the first invalid row of ``Q`` (N, 6), or -1 if all are valid (checked in batches of
+        ``chunk`` states, stopping after the first batch with an invalid state)."""
+        Q = np.atleast_2d(Q)
+        for a in range(0, len(Q), chunk):
+            ok = self.valid_batch(Q[a:a + chunk])
+            if not ok.all():
+                return a + int(np.argmin(ok))
         return -1
 
     def key_points(self, q: np.ndarray) -> np.ndarray:
@@ -307,10 +321,15 @@ class PlanningScene:
     def check_path(self, path: np.ndarray, resolution: float | None = None) -> tuple[bool, str]:
         """Re-check the polyline ``path`` (K, 6) at fine resolution (see `densify`). Returns (ok, reason)."""
         D = self.densify(path, resolution)
-        on = self._clearance_on
+        on, fast = self._clearance_on, self.fast
         self.planning_clearance(False)
-        i = self.first_invalid(D)
-        self.planning_clearance(on)
+        if not self.params.recheck_filter:
+            self.fast = None
+        try:
+            i = self.first_invalid(D)
+        finally:
+            self.planning_clearance(on)
+            self.fast = fast
         if i < 0:
             return True, ""
         return False, self.describe_invalid(D[i], f"state {i} of {len(D)} (fine re-check)")
