@@ -8,6 +8,10 @@ the operator's ``gripper`` commands (pbd.GripperCommand from the teacher or from
 from grasp to release as in Table I), stamped with the first sample's time. The object path is the TCP path
 through the nominal grasp offset while the gripper is closed (no ground truth is read). The recorder writes it to
 the MCAP like any stream. A run that ends before the release publishes nothing (logged at close).
+
+With an ``enable`` input (pbd.Enable from ``master/enable``, for this instance name; `nodes.switch`) the master
+says when a demonstration is taught: switching on starts a fresh record (``Enable.mode`` names the method, "" =
+the ``method`` parameter), switching off drops an unfinished one. ``start_enabled`` records from the start.
 Logic: `nodes.demonstration.teaching.DemonstrationRecorder`.
 """
 
@@ -19,9 +23,10 @@ import logging
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, param
-from schemas import Demonstration, GripperCommand, JointState
+from schemas import Demonstration, Enable, GripperCommand, JointState
 
 from nodes.demonstration.operator import METHODS
+from nodes.switch import Switch
 
 log = logging.getLogger("demo_recorder")
 
@@ -34,31 +39,52 @@ class DemoRecorderParams:
     record_hz: float = param(125.0, unit="Hz", doc="sampling rate of the paths (sim time)", gt=0)
     end_after_s: float = param(2.0, unit="s", doc="sim time after the release at which the record is published",
                                ge=0)
+    start_enabled: bool = param(True, doc="record from the start, before any pbd.Enable for this node")
 
 
 class DemoRecorderLogic(Logic):
     def __init__(self, params: DemoRecorderParams):
         super().__init__(params)
         from nodes.demonstration.operator import TaskGeometry
-        from nodes.demonstration.teaching import DemonstrationRecorder
         from sim.kinematics import Kinematics
 
         p = params
         if p.sample >= len(self.cell.sample_body_names):
             raise ValueError(f"sample {p.sample}: the cell has {len(self.cell.sample_body_names)} samples")
-        task = TaskGeometry.from_cell(self.cell, sample=p.sample)
-        self.rec = DemonstrationRecorder.for_task(p.method, p.subject, self.cell, task)
+        self.task = TaskGeometry.from_cell(self.cell, sample=p.sample)
         self.kin = Kinematics(self.cell)
-        self.gate = RateGate(p.record_hz)
         self._names = list(self.cell.arm_joint_names)
         lo, hi = self.cell.params.gripper.opening_range
         self._mid = 0.5 * (lo + hi)
+        self.switch = Switch(self.node_name, p.start_enabled)
+        self._new_record(p.method)
+
+    def _new_record(self, method: str) -> None:
+        from nodes.demonstration.teaching import DemonstrationRecorder
+
+        self.rec = DemonstrationRecorder.for_task(method, self.params.subject, self.cell, self.task)
+        self.gate = RateGate(self.params.record_hz)
         self.closed = False
         self.first_ns: int | None = None
         self.published = False
 
+    def on_enable(self, msg: Enable):
+        was = self.switch.on
+        if not self.switch.update(msg):
+            return None
+        if self.switch.on:
+            mode = msg.mode or self.params.method
+            if mode not in METHODS:
+                log.warning("enable: mode %r is not a teaching method (%s); recording as %s", mode,
+                            ", ".join(METHODS), self.params.method)
+                mode = self.params.method
+            self._new_record(mode)
+        elif was and not self.published and self.rec.t:
+            log.warning("switched off before the release: the unfinished demonstration is dropped (%s)", msg.reason)
+        return None
+
     def on_joint_states(self, msg: JointState):
-        if self.published:
+        if self.published or not self.switch.on:
             return None
         ns = int(msg.header.stamp_ns)
         names = list(msg.name)
@@ -78,7 +104,7 @@ class DemoRecorderLogic(Logic):
         return [("demonstration", self.rec.build(stamp_ns=self.first_ns))]
 
     def on_gripper(self, msg: GripperCommand):
-        if self.published:
+        if self.published or not self.switch.on:
             return None
         if msg.action == "position":
             closed = msg.position < self._mid
@@ -92,7 +118,7 @@ class DemoRecorderLogic(Logic):
         return None
 
     def close(self):
-        if not self.published:
+        if not self.published and self.switch.on:
             log.warning("no Demonstration published: %s", "no release seen" if self.rec.t else "no joint_states")
         return None
 
@@ -102,6 +128,8 @@ NODE = NodeSpec(
     inputs={"joint_states": Input(JointState, source="sim_robot/joint_states", policy="all",
                                   doc="the robot's joints and the sim clock"),
             "gripper": Input(GripperCommand, source="teacher/gripper", policy="all",
-                             doc="the operator's gripper commands (teacher or fusion_ik)")},
+                             doc="the operator's gripper commands (teacher or fusion_ik)"),
+            "enable": Input(Enable, policy="all", required=False,
+                            doc="wire to master/enable: teach now (mode: the method) / stop (nodes.switch)")},
     outputs={"demonstration": Output(Demonstration, doc="one record when the demonstration ends")},
 )

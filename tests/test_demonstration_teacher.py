@@ -143,3 +143,35 @@ def test_demo_recorder_publishes_one_record_end_after_s_past_the_release(cell):
     quiet = RECORDER.make_logic({"method": "pendant"}, cell=cell)
     assert sum((quiet.handle("joint_states", _js(cell, k * 4 * MS, q0, np.zeros(6))) for k in range(500)), []) == []
     assert quiet.handle_close() == []
+
+
+def test_demo_recorder_records_while_the_master_enables_it(cell):
+    """start_enabled false: nothing is recorded before the Enable; the Enable's mode names the method; an Enable
+    for another node changes nothing; switching off drops the unfinished record."""
+    from schemas import Enable
+
+    q0 = np.array(cell.params.robot.home_q)
+    rec = RECORDER.make_logic({"start_enabled": False, "end_after_s": 0.5}, cell=cell, node_name="demonstration")
+
+    def feed(k0, k1, close_at=None, open_at=None):
+        out = []
+        for k in range(k0, k1, 4):
+            out += rec.handle("joint_states", _js(cell, k * MS, q0 + 1e-4 * k, np.zeros(6)))
+            for at, a in ((close_at, "close"), (open_at, "open")):
+                if at == k:
+                    out += rec.handle("gripper", GripperCommand(header=Header(stamp_ns=k * MS), action=a))
+        return out
+
+    assert feed(0, 1000, close_at=200, open_at=600) == []  # off: nothing
+    rec.handle("enable", Enable(node="someone_else", enabled=True))
+    assert feed(1000, 2000, close_at=1200, open_at=1600) == []
+    rec.handle("enable", Enable(node="demonstration", enabled=True, mode="pendant"))
+    assert feed(2000, 2400, close_at=2200) == []
+    rec.handle("enable", Enable(node="demonstration", enabled=False, reason="teach cancelled"))
+    assert feed(2400, 3000, open_at=2600) == []  # off again: the record without its release is dropped
+    rec.handle("enable", Enable(node="demonstration", enabled=True, mode="pendant"))
+    out = feed(3000, 5000, close_at=3200, open_at=4000)
+    assert len(out) == 1
+    d = out[0][1]
+    assert d.method == "pendant" and d.header.stamp_ns == 3000 * MS
+    assert d.grasp_time_s == pytest.approx(0.2) and d.teach_time_s == pytest.approx(0.8)
