@@ -129,7 +129,13 @@ class CollisionModel:
         # geoms only test robot geoms, samples only robot geoms; the held sample is re-enabled per query.
         env = ~self.sets["robot"] & ~self.sets["sample"]
         m.geom_conaffinity[env] = 1
-        m.geom_conaffinity[self.sets["sample"]] = 1
+        # Fingers and pads get their own bit (contype 8): the held sample (4, 7 while held) then never meets them,
+        # so MuJoCo does not compute the grasp's contacts (always allowed) on every query; free samples (4, 9)
+        # and the environment (2, 1) still meet them, and so does the rest of the robot (1, 7).
+        grip = self.sets["grip"]
+        m.geom_contype[grip] = 8
+        m.geom_conaffinity[grip] = 1 | 2 | 8
+        m.geom_conaffinity[self.sets["sample"]] = 1 | 8
         self._sample_geoms = {s: np.nonzero(self.sets["sample_index"] == i)[0]
                               for i, s in enumerate(cell.sample_body_names)}
         self._aff_default = m.geom_conaffinity.copy()
@@ -138,6 +144,8 @@ class CollisionModel:
         self._pool = None
         self._clearance = 0.0
         self._movable = self.sets["robot"] | self.sets["sample"]
+        self._sample_names = tuple(cell.sample_body_names)  # (a property that builds the tuple on every call)
+        self._rules: dict[int, np.ndarray] = {}
 
     # ---------------------------------------------------------------- scene the planner believes in
     def set_scene_qpos(self, qpos: np.ndarray) -> None:
@@ -191,7 +199,7 @@ class CollisionModel:
             quat = np.empty(4)  # per call: the batch's threads share this model
             mujoco.mju_mat2Quat(quat, (R_tcp @ T[:3, :3]).ravel())
             data.qpos[a + 3:a + 7] = quat
-            held_index = self.cell.sample_body_names.index(held.name)
+            held_index = self._sample_names.index(held.name)
         mujoco.mj_kinematics(m, data)
         mujoco.mj_collision(m, data)
         return held_index
@@ -217,6 +225,33 @@ class CollisionModel:
         return contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
                               self.penetration_tolerance, self._clearance)
 
+    def _any_counted(self, data: mujoco.MjData, held_index: int) -> bool:
+        """``np.any(self._counted(data, held_index))`` without the rule's array work when no contact is deep
+        enough to count (the common case of a free state): without a clearance only contacts penetrating by more
+        than the tolerance can count, so the rule runs on those alone."""
+        n = data.ncon
+        if n == 0:
+            return False
+        c = data.contact
+        if self._clearance > 0:
+            return bool(np.any(contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
+                                              self.penetration_tolerance, self._clearance)))
+        deep = np.flatnonzero(c.dist[:n] < -self.penetration_tolerance)
+        if not len(deep):
+            return False
+        return bool(self._rule(held_index)[c.geom1[deep], c.geom2[deep]].any())
+
+    def _rule(self, held_index: int) -> np.ndarray:
+        """`unexpected_contacts` for every geom pair (ngeom, ngeom) given the held sample index, cached: one
+        table look-up per contact instead of the rule's array expressions on a handful of contacts."""
+        tab = self._rules.get(held_index)
+        if tab is None:
+            g = np.arange(self.model.ngeom)
+            G1, G2 = np.meshgrid(g, g, indexing="ij")
+            tab = unexpected_contacts(G1.ravel(), G2.ravel(), self.sets, held_index).reshape(G1.shape)
+            self._rules[held_index] = tab
+        return tab
+
     def in_collision(self, q, gripper_opening: float | None = None, held_object=None,
                      clearance: float = 0.0) -> bool:
         """True if the robot at ``q`` [rad] (gripper ``gripper_opening`` [m], default: as in the scene; holding
@@ -227,7 +262,7 @@ class CollisionModel:
         self._enable_held(held)
         self._set_clearance(clearance)
         hi = self._pose(self.data, q, gripper_opening, held)
-        return bool(np.any(self._counted(self.data, hi)))
+        return self._any_counted(self.data, hi)
 
     def geom_poses(self, q=None, gripper_opening: float | None = None,
                    held_object=None) -> tuple[np.ndarray, np.ndarray]:
@@ -281,7 +316,7 @@ class CollisionModel:
         def run(data: mujoco.MjData, rows: np.ndarray) -> None:
             for r in rows:
                 hi = self._pose(data, Q[r], gripper_opening, held)
-                out[r] = bool(np.any(self._counted(data, hi)))
+                out[r] = self._any_counted(data, hi)
 
         if self.n_threads == 1 or len(Q) < 2 * self.n_threads:
             run(self.data, np.arange(len(Q)))
