@@ -181,3 +181,26 @@ def test_clearance_and_geom_poses_are_public_and_consistent(cell):
     robot_geoms = cm.sets["robot"]
     np.testing.assert_allclose(xpos[robot_geoms], d.geom_xpos[robot_geoms], atol=1e-12)
     np.testing.assert_allclose(xmat[robot_geoms], d.geom_xmat.reshape(-1, 3, 3)[robot_geoms], atol=1e-12)
+
+
+def test_holding_agrees_with_full_mujoco_near_contact(cell):
+    """While holding a sample (pads closed on it: the grasp's contacts are always allowed and the model does not
+    even generate them), every counted contact of the full MuJoCo reference is found and nothing else, over
+    states around home where the held sample, fingers and arm meet the world and each other."""
+    cm = CollisionModel(cell)
+    name = cell.sample_body_names[1]
+    held = HeldObject(name, make_T(np.diag([1.0, -1.0, -1.0]), (0.0, 0.0, 0.02)))
+    opening = 2 * (cell.params.tray.sample_diameter / 2) / np.sin(cell.params.gripper.pad_half_angle) - 0.001
+    rng = np.random.default_rng(11)
+    home = np.array(cell.params.robot.home_q)
+    Q = home + rng.uniform(-1.2, 1.2, size=(160, 6))
+    got = cm.in_collision_batch(Q, opening, held)
+    kinds = set()
+    for q, g in zip(Q, got):
+        ref = _reference_collisions(cell, q, opening, held)
+        assert g == bool(ref), (q, ref)
+        assert {tuple(sorted((c.body1, c.body2))) for c in cm.contacts(q, opening, held)} == ref
+        kinds |= {"held" if name in p else "robot" for p in ref}
+    assert kinds == {"held", "robot"}, kinds  # the held sample's own collisions are exercised
+    assert 20 < int(got.sum()) < 150, int(got.sum())
+    np.testing.assert_array_equal(np.array([cm.in_collision(q, opening, held) for q in Q]), got)
