@@ -120,6 +120,8 @@ class CollisionModel:
         m = self.model
         self.sets = geom_sets(m, cell)
         self._arm_qadr = np.array([m.joint(j).qposadr[0] for j in cell.arm_joint_names])
+        if np.array_equal(self._arm_qadr, np.arange(self._arm_qadr[0], self._arm_qadr[0] + 6)):
+            self._arm_qadr = slice(int(self._arm_qadr[0]), int(self._arm_qadr[0]) + 6)  # a view, not a gather
         self._finger_qadr = np.array([m.joint(j).qposadr[0] for j in cell.finger_joint_names])
         self._pad_qadr = np.array([m.joint(j).qposadr[0] for j in cell.pad_joint_names])
         self._free_qadr = {s: m.joint(f"{s}_free").qposadr[0] for s in cell.sample_body_names}
@@ -184,21 +186,22 @@ class CollisionModel:
     def _pose(self, data: mujoco.MjData, q, gripper_opening, held: HeldObject | None) -> int:
         """Write the query into ``data`` and run kinematics + collision; returns the held sample index or -1."""
         m = self.model
-        data.qpos[:] = self._scene_qpos
-        data.qpos[self._arm_qadr] = q
+        qpos = data.qpos  # one view of the buffer (each attribute access makes a new one)
+        qpos[:] = self._scene_qpos
+        qpos[self._arm_qadr] = q
         if gripper_opening is not None:
-            data.qpos[self._finger_qadr] = float(gripper_opening) / 2.0
-        data.qpos[self._pad_qadr] = 0.0
+            qpos[self._finger_qadr] = float(gripper_opening) / 2.0
+        qpos[self._pad_qadr] = 0.0
         held_index = -1
         if held is not None:
             mujoco.mj_kinematics(m, data)
             R_tcp = data.site_xmat[self._tcp_site].reshape(3, 3)
             T = held.T_tcp_object
             a = self._free_qadr[held.name]
-            data.qpos[a:a + 3] = R_tcp @ T[:3, 3] + data.site_xpos[self._tcp_site]
+            qpos[a:a + 3] = R_tcp @ T[:3, 3] + data.site_xpos[self._tcp_site]
             quat = np.empty(4)  # per call: the batch's threads share this model
             mujoco.mju_mat2Quat(quat, (R_tcp @ T[:3, :3]).ravel())
-            data.qpos[a + 3:a + 7] = quat
+            qpos[a + 3:a + 7] = quat
             held_index = self._sample_names.index(held.name)
         mujoco.mj_kinematics(m, data)
         mujoco.mj_collision(m, data)
