@@ -16,6 +16,11 @@ the sim's protective stop in `sim.robot.SimRobot`, so that the planner and the s
 * pairs MuJoCo never generates (parent/child links, bodies welded together, the ``<exclude>`` pairs of the MJCF)
   cannot count.
 
+This model's private copy does not even generate the pairs that can never count (environment and free samples
+among themselves; fingers/pads against the held sample: collision bits set in `CollisionModel.__init__`), and it
+applies the rule only to contacts deep enough to count (a cached table over geom pairs): a query costs MuJoCo's
+kinematics and narrowphase plus little Python.
+
 What an unexpected contact *is* then differs only in the measure each user has: the collision model counts one
 when it penetrates by more than ``penetration_tolerance`` [m] (touching is not colliding, `contact_counts`); the
 sim stops the robot when its normal force exceeds ``RobotParams.contact_force_threshold`` [N] (light touches,
