@@ -16,6 +16,11 @@ the sim's protective stop in `sim.robot.SimRobot`, so that the planner and the s
 * pairs MuJoCo never generates (parent/child links, bodies welded together, the ``<exclude>`` pairs of the MJCF)
   cannot count.
 
+This model's private copy does not even generate the pairs that can never count (environment and free samples
+among themselves; fingers/pads against the held sample: collision bits set in `CollisionModel.__init__`), and it
+applies the rule only to contacts deep enough to count (a cached table over geom pairs): a query costs MuJoCo's
+kinematics and narrowphase plus little Python.
+
 What an unexpected contact *is* then differs only in the measure each user has: the collision model counts one
 when it penetrates by more than ``penetration_tolerance`` [m] (touching is not colliding, `contact_counts`); the
 sim stops the robot when its normal force exceeds ``RobotParams.contact_force_threshold`` [N] (light touches,
@@ -120,6 +125,8 @@ class CollisionModel:
         m = self.model
         self.sets = geom_sets(m, cell)
         self._arm_qadr = np.array([m.joint(j).qposadr[0] for j in cell.arm_joint_names])
+        if np.array_equal(self._arm_qadr, np.arange(self._arm_qadr[0], self._arm_qadr[0] + 6)):
+            self._arm_qadr = slice(int(self._arm_qadr[0]), int(self._arm_qadr[0]) + 6)  # a view, not a gather
         self._finger_qadr = np.array([m.joint(j).qposadr[0] for j in cell.finger_joint_names])
         self._pad_qadr = np.array([m.joint(j).qposadr[0] for j in cell.pad_joint_names])
         self._free_qadr = {s: m.joint(f"{s}_free").qposadr[0] for s in cell.sample_body_names}
@@ -129,7 +136,13 @@ class CollisionModel:
         # geoms only test robot geoms, samples only robot geoms; the held sample is re-enabled per query.
         env = ~self.sets["robot"] & ~self.sets["sample"]
         m.geom_conaffinity[env] = 1
-        m.geom_conaffinity[self.sets["sample"]] = 1
+        # Fingers and pads get their own bit (contype 8): the held sample (4, 7 while held) then never meets them,
+        # so MuJoCo does not compute the grasp's contacts (always allowed) on every query; free samples (4, 9)
+        # and the environment (2, 1) still meet them, and so does the rest of the robot (1, 7).
+        grip = self.sets["grip"]
+        m.geom_contype[grip] = 8
+        m.geom_conaffinity[grip] = 1 | 2 | 8
+        m.geom_conaffinity[self.sets["sample"]] = 1 | 8
         self._sample_geoms = {s: np.nonzero(self.sets["sample_index"] == i)[0]
                               for i, s in enumerate(cell.sample_body_names)}
         self._aff_default = m.geom_conaffinity.copy()
@@ -138,6 +151,8 @@ class CollisionModel:
         self._pool = None
         self._clearance = 0.0
         self._movable = self.sets["robot"] | self.sets["sample"]
+        self._sample_names = tuple(cell.sample_body_names)  # (a property that builds the tuple on every call)
+        self._rules: dict[int, np.ndarray] = {}
 
     # ---------------------------------------------------------------- scene the planner believes in
     def set_scene_qpos(self, qpos: np.ndarray) -> None:
@@ -176,22 +191,23 @@ class CollisionModel:
     def _pose(self, data: mujoco.MjData, q, gripper_opening, held: HeldObject | None) -> int:
         """Write the query into ``data`` and run kinematics + collision; returns the held sample index or -1."""
         m = self.model
-        data.qpos[:] = self._scene_qpos
-        data.qpos[self._arm_qadr] = q
+        qpos = data.qpos  # one view of the buffer (each attribute access makes a new one)
+        qpos[:] = self._scene_qpos
+        qpos[self._arm_qadr] = q
         if gripper_opening is not None:
-            data.qpos[self._finger_qadr] = float(gripper_opening) / 2.0
-        data.qpos[self._pad_qadr] = 0.0
+            qpos[self._finger_qadr] = float(gripper_opening) / 2.0
+        qpos[self._pad_qadr] = 0.0
         held_index = -1
         if held is not None:
             mujoco.mj_kinematics(m, data)
             R_tcp = data.site_xmat[self._tcp_site].reshape(3, 3)
             T = held.T_tcp_object
             a = self._free_qadr[held.name]
-            data.qpos[a:a + 3] = R_tcp @ T[:3, 3] + data.site_xpos[self._tcp_site]
+            qpos[a:a + 3] = R_tcp @ T[:3, 3] + data.site_xpos[self._tcp_site]
             quat = np.empty(4)  # per call: the batch's threads share this model
             mujoco.mju_mat2Quat(quat, (R_tcp @ T[:3, :3]).ravel())
-            data.qpos[a + 3:a + 7] = quat
-            held_index = self.cell.sample_body_names.index(held.name)
+            qpos[a + 3:a + 7] = quat
+            held_index = self._sample_names.index(held.name)
         mujoco.mj_kinematics(m, data)
         mujoco.mj_collision(m, data)
         return held_index
@@ -217,6 +233,33 @@ class CollisionModel:
         return contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
                               self.penetration_tolerance, self._clearance)
 
+    def _any_counted(self, data: mujoco.MjData, held_index: int) -> bool:
+        """``np.any(self._counted(data, held_index))`` without the rule's array work when no contact is deep
+        enough to count (the common case of a free state): without a clearance only contacts penetrating by more
+        than the tolerance can count, so the rule runs on those alone."""
+        n = data.ncon
+        if n == 0:
+            return False
+        c = data.contact
+        if self._clearance > 0:
+            return bool(np.any(contact_counts(c.geom1[:n], c.geom2[:n], c.dist[:n], self.sets, held_index,
+                                              self.penetration_tolerance, self._clearance)))
+        deep = np.flatnonzero(c.dist[:n] < -self.penetration_tolerance)
+        if not len(deep):
+            return False
+        return bool(self._rule(held_index)[c.geom1[deep], c.geom2[deep]].any())
+
+    def _rule(self, held_index: int) -> np.ndarray:
+        """`unexpected_contacts` for every geom pair (ngeom, ngeom) given the held sample index, cached: one
+        table look-up per contact instead of the rule's array expressions on a handful of contacts."""
+        tab = self._rules.get(held_index)
+        if tab is None:
+            g = np.arange(self.model.ngeom)
+            G1, G2 = np.meshgrid(g, g, indexing="ij")
+            tab = unexpected_contacts(G1.ravel(), G2.ravel(), self.sets, held_index).reshape(G1.shape)
+            self._rules[held_index] = tab
+        return tab
+
     def in_collision(self, q, gripper_opening: float | None = None, held_object=None,
                      clearance: float = 0.0) -> bool:
         """True if the robot at ``q`` [rad] (gripper ``gripper_opening`` [m], default: as in the scene; holding
@@ -227,7 +270,7 @@ class CollisionModel:
         self._enable_held(held)
         self._set_clearance(clearance)
         hi = self._pose(self.data, q, gripper_opening, held)
-        return bool(np.any(self._counted(self.data, hi)))
+        return self._any_counted(self.data, hi)
 
     def geom_poses(self, q=None, gripper_opening: float | None = None,
                    held_object=None) -> tuple[np.ndarray, np.ndarray]:
@@ -281,7 +324,7 @@ class CollisionModel:
         def run(data: mujoco.MjData, rows: np.ndarray) -> None:
             for r in rows:
                 hi = self._pose(data, Q[r], gripper_opening, held)
-                out[r] = bool(np.any(self._counted(data, hi)))
+                out[r] = self._any_counted(data, hi)
 
         if self.n_threads == 1 or len(Q) < 2 * self.n_threads:
             run(self.data, np.arange(len(Q)))
