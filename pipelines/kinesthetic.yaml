@@ -18,9 +18,7 @@ name: kinesthetic
 cell:
   name: kinesthetic
   seed: 0                       # disk angle of the demonstration; every cycle then asks the sim for a new one
-  # the teaching cell (nodes.demonstration.teaching.teach_cell_params): the machine's head raised 65 mm (m), a
-  # slimmer motor: in the default cell no hole can be reached with the tool vertical
-  overrides: {machine: {head_clearance: 0.20, head_motor_radius: 0.03}}
+  overrides: {}                 # the default cell: every hole is reachable with the tool vertical (tests/test_sim_reach.py)
 router: {port: 0}
 nodes:
   sim_robot:

@@ -11,7 +11,7 @@ name: teach_kinesthetic
 cell:
   name: teach
   seed: 0
-  overrides: {machine: {head_clearance: 0.20, head_motor_radius: 0.03}}
+  overrides: {}   # the default cell
 router: {port: 0}
 nodes:
   sim_robot:

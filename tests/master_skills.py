@@ -10,9 +10,8 @@ import schemas
 from pbd.contract import header
 from schemas import JointState, TaskCommand
 
-# the teaching cell (nodes.demonstration.teaching.teach_cell_params): the machine's head raised so that a hole
-# can be reached with the tool vertical
-TEACH_OVERRIDES = {"machine": {"head_clearance": 0.20, "head_motor_radius": 0.03}}
+# the default cell: every hole is reachable with the tool vertical (tests/test_sim_reach.py)
+TEACH_OVERRIDES: dict = {}
 
 
 def taught_skill(section: dict, path, subject: int = 0, seed: int = 0):

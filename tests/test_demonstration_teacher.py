@@ -10,7 +10,7 @@ import pytest
 
 from nodes.demo_recorder import NODE as RECORDER
 from nodes.demonstration.operator import TaskGeometry
-from nodes.demonstration.teaching import in_hole, teach_cell_params
+from nodes.demonstration.teaching import in_hole
 from nodes.sim_robot import NODE as SIM
 from nodes.teacher import NODE as TEACHER
 from schemas import Demonstration, FreeDrive, GripperCommand, Header, Jog, JointState, decode, encode
@@ -21,7 +21,7 @@ MS = 1_000_000
 
 @pytest.fixture(scope="module")
 def cell():
-    return build_cell(teach_cell_params(), seed=0)
+    return build_cell(seed=0)
 
 
 def run_nodes(cell, method: str, subject="s2_fast", seed=2, max_sim_s=120.0, tick_hz=250.0):

@@ -311,6 +311,14 @@ def test_hole_estimate_candidates_ring_and_kept_target(offline):
     rgba = [((c >> 24) & 255, (c >> 16) & 255) for c in colors]  # (red, green) per candidate
     assert rgba[0][1] > rgba[0][0] and rgba[1][0] > rgba[1][1]  # ratio 0.97 green, 0.4 reddish
     assert texts(batches["/cell/hole_estimator/hole/message"]) == ["no hole in view: demonstrated target kept"]
+    # the found estimate's uncertainty: its 3-sigma ellipsoid (sigmas 0.2, 0.1, 0.05 mm), none for the kept target
+    unc = "/cell/hole_estimator/hole/uncertainty"
+    half = np.sort(np.asarray(column_rows(batches[unc], "Ellipsoids3D:half_sizes")[-1][0]))
+    assert np.allclose(half, [0.15e-3, 0.3e-3, 0.6e-3], rtol=1e-5)
+    centre = np.asarray(column_rows(batches[unc], "Ellipsoids3D:centers")[-1][0])
+    assert np.allclose(centre, [0.58, -0.22, 0.19], atol=1e-6)
+    first_found = min(times(batches[unc], having="Ellipsoids3D:half_sizes"))
+    assert first_found >= 300_000_000  # found after 0.3 s: nothing drawn for the demonstrated target before
 
 
 def test_object_pose_is_drawn_against_the_gripper(offline):

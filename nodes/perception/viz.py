@@ -7,11 +7,12 @@ gripper frame to the object. Poses are given in their header's frame; one the mi
 (the TCP's ``ee_pose``, the camera's ``pose``: :meth:`pbd.rerun_mirror.Mirror.set_frame`) is drawn in the base
 frame, at the latest pose of that frame.
 
-Not drawn: the estimate's uncertainty, which :class:`schemas.HoleEstimate` does not carry (only the candidates'
-spread shows it).
+The estimate's uncertainty (``HoleEstimate.covariance``, m^2, in the message's frame) is drawn as its 3-sigma
+ellipsoid at ``.../uncertainty`` when the estimate was found (a kept target states no covariance).
 
 ===================================  ==========================================================
 HoleEstimate                         ``.../pose`` Transform3D + axes + ring (LineStrips3D) + one label;
+                                     ``.../uncertainty`` Ellipsoids3D (3 sigma of the position covariance);
                                      ``.../candidates`` Points3D; Scalars ``.../found``, ``.../inliers``;
                                      a line at ``.../message`` when the estimator's message changes
 ObjectPose                           Transform3D + axes + label (the object), ``.../link`` line from the
@@ -47,6 +48,22 @@ def ratio_colors(ratios) -> np.ndarray:
     return ((1 - r) * [230, 60, 60] + r * [60, 220, 90]).astype(np.uint8)
 
 
+SIGMAS = 3.0  # the uncertainty ellipsoid's half sizes, in standard deviations
+
+
+def covariance_ellipsoid(cov: np.ndarray, R_base_frame: np.ndarray, sigmas: float = SIGMAS):
+    """(half_sizes (3,), quaternion xyzw (4,)) of the ``sigmas`` ellipsoid of a 3x3 position covariance given in a
+    frame rotated by ``R_base_frame`` from base: the covariance's principal axes and their standard deviations."""
+    c = R_base_frame @ (0.5 * (cov + cov.T)) @ R_base_frame.T
+    w, V = np.linalg.eigh(c)
+    if np.linalg.det(V) < 0:
+        V[:, 0] = -V[:, 0]
+    from schemas.geometry import mat_to_quat  # (w, x, y, z)
+
+    q = mat_to_quat(V)
+    return sigmas * np.sqrt(np.clip(w, 0.0, None)), np.array([q[1], q[2], q[3], q[0]])
+
+
 def matrix_transform(T: np.ndarray) -> rr.Transform3D:
     return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
 
@@ -73,6 +90,12 @@ def _hole(m: Mirror, ent, msg: HoleEstimate):
           rr.LineStrips3D([ring(HOLE_RADIUS_M)], radii=0.0015, colors=rgb),
           rr.Points3D([[0.0, 0.0, 0.0]], radii=0.002, colors=rgb, show_labels=True,
                       labels=["hole" if msg.found else "hole (demonstrated)"]))
+    if msg.found and msg.views > 0:
+        Tf = m.to_base(frame, np.eye(4)) if frame not in ("", "base", "world") else np.eye(4)
+        half, q = covariance_ellipsoid(msg.covariance, (np.eye(4) if Tf is None else Tf)[:3, :3])
+        m.log(child(ent, "uncertainty"), rr.Ellipsoids3D(
+            centers=[T[:3, 3]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=q)], colors=rgb,
+            fill_mode=rr.components.FillMode.MajorWireframe, labels=[f"3 sigma: {1e3 * half.max():.2f} mm"], show_labels=False))
     if len(msg.candidates):
         pts = msg.candidates
         if frame not in ("", "base", "world"):
