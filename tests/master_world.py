@@ -12,6 +12,8 @@ estimator (true hole + an error) and tracker answer in sim time. Failures are in
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from nodes.master.interfaces import DemoView, GripperEventView
@@ -176,6 +178,8 @@ class World:
             self.rejected += 1
             self.status_dirty = True
             return
+        if tr.start_ns == 0:  # as the sim: 0 = start on arrival
+            tr = dataclasses.replace(tr, start_ns=self.t_ns)
         self.last_cmd = ("trajectory", True, "trajectory")
         self.accepted += 1
         self.status_dirty = True

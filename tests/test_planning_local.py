@@ -177,3 +177,20 @@ def test_toppra_respects_the_limits_and_the_start_velocity():
     assert check_limits(tp2, vmax, amax) == ""
     msg = to_joint_trajectory(tp2, cell.arm_joint_names, start_ns=5)
     assert msg.start_ns == 5 and msg.positions.shape == (len(tp2.times), 6)
+
+
+def test_x_start_loc_stays_inside_the_running_trajectory(setup):
+    """Seen near the end of the transport: x_start_loc is end_margin_s before the running trajectory's end (a
+    splice exactly at its end would not be inside it, and the sim refuses a future start from a moving set
+    point); seen later than that, a clear failure, no tail."""
+    cell, scene, demo, running, q_goal_old, T_goal_old, t_obs = setup
+    p = LocalParams()
+    lr = LocalReplanner(scene)
+    t_end = float(running.t[-1])
+    late = t_end - p.end_margin_s - 0.5 * p.lookahead_s
+    res = lr.replan(running, late, _goal(T_goal_old, 0.004, 0.0), q_goal_old, seed=0)
+    assert res.t_start == pytest.approx(t_end - p.end_margin_s)
+    assert res.t_start < t_end
+    too_late = LocalReplanner(scene).replan(running, t_end - 0.5 * p.end_margin_s, _goal(T_goal_old, 0.004, 0.0),
+                                            q_goal_old, seed=0)
+    assert not too_late.success and "before the running trajectory ends" in too_late.reason

@@ -683,9 +683,10 @@ class TaskMachine:
             self._fail(f"Z motion: {e}")
             return
         times = np.r_[ta, zm.times + ta[-1] + 1.0 / p.z_rate_hz]
+        # start_ns 0: on arrival. The robot rests at the tail's end, so no splice time is needed, and the IK above
+        # may take longer than start_lead_s of sim time on a loaded machine (a start in the past is refused)
         tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(self.joint_names),
-                             start_ns=self.now_ns + to_ns(p.start_lead_s), times=times,
-                             positions=np.vstack([self.q, q]))
+                             start_ns=0, times=times, positions=np.vstack([self.q, q]))
         lat = np.linalg.norm((obj[2][:3, 3] - T_base_hole[:3, 3])[:2])
         self._go("align", f"approach {ta[-1]:.2f} s to above the hole (sample {lat * 1e3:.1f} mm off its axis), "
                           f"then the Z in the hole plane: +-{p.z_amplitude * 1e3:.1f} mm over "
@@ -823,8 +824,8 @@ class TaskMachine:
         if tr is None or len(tr.times) < 2:
             self._fail(f"{what}: no trajectory to send")
             return False
-        start = tr.start_ns or self.now_ns
-        t = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(tr.joint_names), start_ns=start,
+        start = tr.start_ns or self.now_ns  # 0: the robot starts it on arrival (at or after now)
+        t = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(tr.joint_names), start_ns=tr.start_ns,
                             times=np.asarray(tr.times, float), positions=np.asarray(tr.positions, float),
                             velocities=tr.velocities)
         self.run.traj, self.run.traj_end_ns = t, start + to_ns(float(t.times[-1]))

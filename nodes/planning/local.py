@@ -41,9 +41,12 @@ class LocalParams:
     turn from the running direction is gentle; the result is re-checked). recheck_replans: when no tail passes the
     re-check, search again this many times with 4x finer motion checks. deformed_tail: when the searched path
     cannot be executed from the running velocity, try the running tail bent smoothly onto the new goal (tangent at
-    x_start_loc, inside the ball, re-checked) before searching again."""
+    x_start_loc, inside the ball, re-checked) before searching again. end_margin_s: x_start_loc stays at least this
+    far [s] before the running trajectory's end, so the tail splices into it (the sim takes a future start only
+    inside a running trajectory, or from rest)."""
 
     lookahead_s: float = 0.1
+    end_margin_s: float = 0.02
     widen_factor: float = 1.5
     widen_steps: int = 2
     connect_checks: int = 200
@@ -117,7 +120,14 @@ class LocalReplanner:
         """Replan the tail of ``running`` (absolute sim times [s]) towards ``T_goal_tcp`` (4x4, base frame)."""
         w0 = time.perf_counter()
         p, sc = self.params, self.scene
-        t_loc = min(float(t_observ) + p.lookahead_s, float(running.t[-1]))
+        t_end = float(running.t[-1])
+        t_loc = min(float(t_observ) + p.lookahead_s, t_end - p.end_margin_s)
+        if t_loc < float(t_observ):  # seen too late: no time left inside the running trajectory to splice
+            q_end, v_end, _ = running.evaluate(t_end)
+            res = LocalResult(False, t_start=t_end, q_start_loc=q_end, v_start_loc=v_end)
+            res.reason = (f"hole seen {t_end - float(t_observ):.3f} s before the running trajectory ends: less than "
+                          f"end_margin_s ({p.end_margin_s} s) left to splice a tail into it")
+            return self._done(res, w0)
         q_loc, v_loc, _ = running.evaluate(t_loc)
         res = LocalResult(False, t_start=t_loc, q_start_loc=q_loc, v_start_loc=v_loc)
         ik = sc.kin.ik(T_goal_tcp, q_goal_old)
