@@ -44,11 +44,17 @@ def test_splice_is_continuous_and_the_sim_accepts_it(setup):
     lr = LocalReplanner(scene)
     res = lr.replan(running, t_obs, _goal(T_goal_old, 0.012, -0.008), q_goal_old, seed=0)
     assert res.success, res.reason
-    assert res.t_start == pytest.approx(t_obs + LocalParams().lookahead_s)
+    assert res.info["searches"] == ["skipped: shifted running tail free"]  # the direct tail, no search
+    # x_start_loc at least lookahead_s after x_observ, inside the running trajectory
+    assert t_obs + LocalParams().lookahead_s <= res.t_start <= running.t[-1] - LocalParams().end_margin_s
     p_run, v_run, _ = running.evaluate(res.t_start)
     np.testing.assert_array_equal(res.tail.positions[0], p_run)
     np.testing.assert_allclose(res.tail.velocities[0], v_run, atol=1e-9)
-    assert np.linalg.norm(v_run) > 0.5  # spliced at speed, not at rest
+    assert np.linalg.norm(v_run) > 0.05  # spliced at speed, not at rest
+    c, r = res.ball  # Fig. 5's ball of this x_start_loc; the executed tail stays inside it
+    np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)
+    assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))
+    assert np.all(np.linalg.norm(scene.densify_trajectory(res.tail.hermite()) - c, axis=1) <= r * (1 + 1e-9))
     assert check_limits(res.tail, cell.joint_velocity_limit, cell.joint_acceleration_limit) == ""
     # it ends at the IK goal for the new TCP pose, at rest
     np.testing.assert_allclose(scene.kin.T_base_tcp(res.tail.positions[-1])[:3, 3], T_goal_old[:3, 3]
@@ -80,16 +86,18 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     T_new = _goal(T_goal_old, 0.01, 0.01)
     res0 = lr.replan(running, t_obs, T_new, q_goal_old, seed=1)
     assert res0.success, res0.reason
-    # block the straight segment with an obstacle voxel next to its middle, clear of both ends
-    q_loc, q_goal = res0.q_start_loc, res0.q_goal
+    # block the direct tails (the shifted running tail, the straight segment) with obstacle voxels next to their
+    # middles, clear of both ends: Fig. 5's search must run
+    q_loc, q_goal = running.evaluate(t_obs + LocalParams().lookahead_s)[0], res0.q_goal
     from scipy.spatial import cKDTree
-    cand = scene.robot_points((q_loc + q_goal) / 2)
+    mids = [(q_loc + q_goal) / 2, res0.tail.positions[len(res0.tail.positions) // 2]]
+    cand = np.vstack([scene.robot_points(q) for q in mids])
     ends = np.vstack([scene.robot_points(q_loc), scene.robot_points(q_goal)])
     scene.set_obstacles(cand[:1], 0.01)
     d, _ = cKDTree(ends).query(cand)
     vox = cand[d > scene._voxel_thr + 0.01]
     assert len(vox)
-    scene.set_obstacles(vox[:: max(1, len(vox) // 3)], 0.01)
+    scene.set_obstacles(vox[:: max(1, len(vox) // 6)], 0.01)
     seen, searching = [], [False]
     orig_valid, orig_ball = scene.valid, lr._ball_plan
 
@@ -114,7 +122,7 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     c, r = res.ball
     np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)  # O = (x_start_loc + x_goal_final) / 2
     assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))  # r = ||x_start_loc - x_goal_final||
-    assert res.info["searches"][0] != "skipped: straight segment free"  # the ball search ran
+    assert not any(x.startswith("skipped") for x in res.info["searches"])  # no direct tail: the ball search ran
     assert "global fallback" not in res.info["searches"]
     S = np.array(seen)
     assert len(S) > 20

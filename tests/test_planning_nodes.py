@@ -93,7 +93,8 @@ def test_local_replanner_splices_on_a_moved_hole_and_respects_the_threshold(cell
     res, tail = out["result"], out["trajectory"]
     assert res.success, res.reason
     assert res.request_id == str(t_obs_ns)
-    assert tail.start_ns == res.start_ns == t_obs_ns + int(round(0.1 * 1e9))
+    assert tail.start_ns == res.start_ns  # x_start_loc: at least lookahead_s after x_observ, before the end
+    assert t_obs_ns + int(round(0.1 * 1e9)) <= tail.start_ns < running.start_ns + int(running.times[-1] * 1e9)
     from sim.motion import from_message
     run = from_message(running, running.start_ns * 1e-9)
     p, v, _ = run.evaluate(tail.start_ns * 1e-9)

@@ -146,8 +146,9 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
     holes = cell.hole_poses()
     cx, cy = cell.params.machine.center_xy
     lr = LocalReplanner(scene, params)
-    total, plan, jumps = [], [], []
+    total, plan, jumps, cpu = [], [], [], []
     ok = fallbacks = infeasible = ball_searches = deformed = 0
+    kinds: dict[str, int] = {}
     reasons = []
     for n in range(trials):
         d, path, running = cases[n % len(cases)]
@@ -166,12 +167,17 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
             infeasible += 1
             continue
         lr.last_goal_tcp = None
+        c0 = time.process_time()
         r = lr.replan(running, t_obs, T_goal, path[-1], seed=seed * 1000 + n)
+        cpu.append((time.process_time() - c0) * 1e3)
         total.append(r.total_s * 1e3)
         plan.append(r.plan_s * 1e3)
         fallbacks += int(r.fallback) + int("timing_fallback" in r.info)
         searches = r.info.get("searches", [])
-        ball_searches += int(bool(searches) and searches[0] != "skipped: straight segment free")
+        direct = [x for x in searches if x.startswith("skipped: ")]
+        ball_searches += int(not direct)
+        for x in direct:
+            kinds[x] = kinds.get(x, 0) + 1
         deformed += int("deformed running tail" in r.info.get("rrtstar", ""))
         if r.success:
             ok += 1
@@ -181,10 +187,12 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
             reasons.append(r.reason)
     feasible = trials - infeasible
     return {"trials": trials, "seed": seed, "demos": demos, "feasible_goals": feasible,
-            "ms_p50": _pct(total, 50), "ms_p99": _pct(total, 99), "plan_ms_p50": _pct(plan, 50),
+            "ms_p50": _pct(total, 50), "ms_p99": _pct(total, 99), "cpu_ms_p50": _pct(cpu, 50),
+            "cpu_ms_p99": _pct(cpu, 99), "plan_ms_p50": _pct(plan, 50),
             "plan_ms_p99": _pct(plan, 99), "success_rate": ok / feasible if feasible else float("nan"),
             "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
             "ball_searches": ball_searches, "deformed_tails": deformed,
+            "direct_tails": {k.removeprefix("skipped: "): v for k, v in sorted(kinds.items())},
             "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
 
 

@@ -6,11 +6,18 @@ turned into a joint goal x_goal_final by IK seeded with the old goal. x_start_lo
 is restricted to the ball of centre O = (x_start_loc + x_goal_final) / 2 and radius
 r = ||x_start_loc - x_goal_final|| (joint space, or the weighted joint metric if weights are given) minus the
 obstacles: the bounds are the ball's box and the validity test rejects every state outside the ball before any
-collision check. First a quick RRT-Connect inside the ball checks that start and goal connect there; if not, the
-ball is widened (``widen_factor``, ``widen_steps`` times) and then the global planner takes over (a fallback,
-counted). Then RRT* runs in the ball (skipped when the connection found is the straight segment: in the ball's
-Euclidean metric nothing is shorter). The tail is re-checked at fine resolution, time-parameterised from the
-running velocity at x_start_loc and spliced there: position and velocity continuous (the sim's preemption).
+collision check.
+
+Direct tails first (``LocalParams.direct``), each only if it stays in its ball, is near-optimal (at most
+``direct_max_ratio`` times the straight distance) and passes the fine re-check: the *shifted* running tail
+(`shifted_tail`: the running trajectory with its own timing plus a smootherstep offset onto the new goal; no search
+and no time parameterisation; it bends only the running trajectory's last few tenths of a second when the limits
+allow, so x_start_loc comes later on the running path and the ball is smaller, `shift_starts`), then the straight
+joint segment timed from the running velocity. When they are blocked, Fig. 5's search: a quick RRT-Connect inside
+the ball checks that start and goal connect there; if not, the ball is widened (``widen_factor``, ``widen_steps``
+times) and then the global planner takes over (a fallback, counted). Then RRT* runs in the ball. The tail is
+time-parameterised from the running velocity at x_start_loc, its executed curve re-checked at fine resolution
+(`PlanningScene.check_trajectory`), and spliced there: position and velocity continuous (the sim's preemption).
 """
 
 from __future__ import annotations
@@ -23,8 +30,8 @@ import numpy as np
 from ompl import util as ou
 
 from nodes.planning.plan import JointSpaceProblem, PlannerParams, plan_between
-from nodes.planning.scene import PlanningScene
-from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
+from nodes.planning.scene import PlanningScene, joint_length
+from nodes.planning.timing import TimedPath, TimingParams, check_limits, concatenate, time_parameterize
 from schemas.geometry import inv_T
 from sim.motion import HermiteTrajectory
 
@@ -43,7 +50,17 @@ class LocalParams:
     cannot be executed from the running velocity, try the running tail bent smoothly onto the new goal (tangent at
     x_start_loc, inside the ball, re-checked) before searching again. end_margin_s: x_start_loc stays at least this
     far [s] before the running trajectory's end, so the tail splices into it (the sim takes a future start only
-    inside a running trajectory, or from rest)."""
+    inside a running trajectory, or from rest).
+    direct: direct tails tried inside the ball before any search, in order (the search runs when all are
+    blocked): "shifted" (`shifted_tail`: the running tail with its timing, moved smoothly onto the new goal),
+    "straight" (the straight joint segment, timed from the running velocity). direct_max_ratio: a direct tail
+    is used only if its length in the ball's metric is at most this times the straight distance (near-optimal).
+    shift_knot_dt: largest knot spacing [s] of the shifted tail. shift_share / shift_min_window_s: the shifted tail
+    first bends only the running trajectory's last T seconds, T the shortest time (at least
+    ``shift_min_window_s`` [s]) in which the bend adds at most ``shift_share`` of the velocity and acceleration
+    limits (x_start_loc later than ``lookahead_s`` after x_observ: the robot follows the verified global path
+    longer, Fig. 5's dotted line; a smaller ball, a shorter tail to re-check); when that breaks the limits or is
+    blocked, 2T, 4T, ... and last from ``lookahead_s`` after x_observ (`shift_starts`)."""
 
     lookahead_s: float = 0.1
     end_margin_s: float = 0.02
@@ -61,6 +78,11 @@ class LocalParams:
     splice_knot_spacings: tuple[float, ...] = (0.3, 1.0, 0.1, 0.03)
     recheck_replans: int = 1
     deformed_tail: bool = True
+    direct: tuple[str, ...] = ("shifted", "straight")
+    direct_max_ratio: float = 1.5
+    shift_knot_dt: float = 0.05
+    shift_share: float = 0.25
+    shift_min_window_s: float = 0.1
 
 
 @dataclass
@@ -142,13 +164,30 @@ class LocalReplanner:
             return self._done(res, w0)
         info = {"widenings": 0, "checks": 0, "outside_ball": 0, "rrtstar": "", "replans": 0, "searches": [],
                 "balls": []}
+        w = np.asarray(p.rrtstar.weights if p.rrtstar.weights is not None else np.ones(6), dtype=float)
+        res.ball = ((q_loc + q_goal) / 2, float(np.linalg.norm((q_loc - q_goal) * w)))  # Fig. 5's ball
+        if not self._direct(running, t_loc, q_loc, v_loc, q_goal, w, res, info):
+            if not self._search_tail(running, t_loc, q_loc, v_loc, q_goal, seed, res, info, w0):
+                res.info = info
+                return self._done(res, w0)
+        res.success = True
+        res.info = info
+        self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
+        return self._done(res, w0)
+
+    def _search_tail(self, running: HermiteTrajectory, t_loc: float, q_loc: np.ndarray, v_loc: np.ndarray,
+                     q_goal: np.ndarray, seed: int, res: LocalResult, info: dict, w0: float) -> bool:
+        """Fig. 5's ball search (`_ball_plan`), the tail timed from the running velocity and re-checked; failing
+        that, the deformed running tail, a finer search, and last the stop-and-go tail from the old goal. Sets
+        res.path / res.tail, or res.reason and returns False."""
+        p = self.params
+        try_straight = "straight" not in p.direct  # else tried (and blocked) as a direct tail
         rp = p.rrtstar
         why = ""
         for attempt in range(p.recheck_replans + 1):
-            path = self._ball_plan(q_loc, q_goal, seed + attempt, res, info, rp)
+            path = self._ball_plan(q_loc, q_goal, seed + attempt, res, info, rp, try_straight)
             if path is None:
-                res.info = info
-                return self._done(res, w0)
+                return False
             if attempt == 0:
                 res.plan_s = time.perf_counter() - w0
             tail, why = self._time_and_check(path, v_loc)
@@ -180,14 +219,10 @@ class LocalReplanner:
             last, why2 = (None, "no path from the old goal") if path2 is None else self._time_and_check(path2, None)
             if last is None:
                 res.reason = f"no checked tail: {why}; from the old goal: {why2}"
-                res.info = info
-                return self._done(res, w0)
+                return False
             res.tail = concatenate([old, last])
             res.path = np.vstack([old.positions, path2[1:]])
-        res.success = True
-        res.info = info
-        self.last_goal_tcp = np.array(T_goal_tcp, dtype=float)
-        return self._done(res, w0)
+        return True
 
     def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None,
                         spacings: tuple[float, ...] | None = None) -> tuple[TimedPath | None, str]:
@@ -208,17 +243,83 @@ class LocalReplanner:
                 why = f"time parameterisation: {exc}"
                 continue
             c0 = sc.checks
-            ok, why_c = sc.check_path(tail.positions, p.verify_resolution)
+            ok, why_c = sc.check_trajectory(tail.hermite(), p.verify_resolution)
             self.verify_checks += sc.checks - c0
             if ok:
                 return tail, ""
             why = f"time-parameterised tail failed the fine re-check: {why_c}"
         return None, why
 
+    def _direct(self, running: HermiteTrajectory, t_loc: float, q_loc: np.ndarray, v_loc: np.ndarray,
+                q_goal: np.ndarray, w: np.ndarray, res: LocalResult, info: dict) -> bool:
+        """The direct tails of ``params.direct`` in order (module docstring): the first that stays in its Fig. 5
+        ball, is at most ``direct_max_ratio`` times that ball's straight distance long (weights ``w``), keeps the
+        limits and passes the fine re-check becomes res.tail (True; a shifted tail may move x_start_loc later:
+        res.t_start, q_start_loc, v_start_loc and ball follow it); False when every one is blocked."""
+        p, sc = self.params, self.scene
+        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
+        t_end = float(running.t[-1])
+        for kind in p.direct:
+            if kind == "shifted":
+                starts = shift_starts(running, t_loc, q_goal, vmax, amax, p.shift_share, p.shift_min_window_s)
+                for t_b in starts:
+                    why = self._try_shifted(running, t_b, q_goal, w, res, info)
+                    if not why:
+                        return True
+                    info["searches"].append(f"shifted tail from {t_b - t_loc:.3f} s after x_start_loc blocked: {why}")
+            elif kind == "straight":
+                c, r = res.ball
+                path = np.vstack([q_loc, q_goal])
+                tail, why = self._time_and_check(path, v_loc, p.splice_knot_spacings[:1])
+                if tail is not None and not np.all(np.linalg.norm((tail.positions - c) * w, axis=1) <= r * (1 + 1e-9)):
+                    tail, why = None, "its spline leaves the ball"
+                if tail is not None:
+                    res.path, res.tail = path, tail
+                    info["rrtstar"] = "skipped: straight segment free"
+                    info["searches"].append(info["rrtstar"])
+                    return True
+                info["searches"].append(f"straight tail blocked: {why}")
+            else:
+                raise ValueError(f"unknown direct tail {kind!r}; choose from ('shifted', 'straight')")
+        return False
+
+    def _try_shifted(self, running: HermiteTrajectory, t_b: float, q_goal: np.ndarray, w: np.ndarray,
+                     res: LocalResult, info: dict) -> str:
+        """`shifted_tail` from ``t_b``: "" and res filled when it passes (limits, length, ball, fine re-check),
+        else why not."""
+        p, sc = self.params, self.scene
+        tail = shifted_tail(running, t_b, q_goal, p.shift_knot_dt)
+        if tail is None:
+            return "the running trajectory does not end at rest"
+        why = check_limits(tail, sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit)
+        if why:
+            return why
+        q_b = tail.positions[0]
+        c, r = (q_b + q_goal) / 2, float(np.linalg.norm((q_b - q_goal) * w))
+        length = joint_length(tail.positions, w)
+        if length > p.direct_max_ratio * r + 1e-12:
+            return f"{length / r:.2f} times the straight distance"
+        D = sc.densify_trajectory(tail.hermite(), p.verify_resolution)
+        if not np.all(np.linalg.norm((D - c) * w, axis=1) <= r * (1 + 1e-9)):
+            return "leaves its ball"
+        c0 = sc.checks
+        ok, why = sc.check_states(D, "fine re-check of the shifted tail")
+        self.verify_checks += sc.checks - c0
+        if not ok:
+            return why
+        res.t_start, res.q_start_loc, res.v_start_loc = float(t_b), q_b, tail.velocities[0]
+        res.ball = (c, r)
+        res.path, res.tail = tail.positions, tail
+        info["rrtstar"] = "skipped: shifted running tail free"
+        info["searches"].append(info["rrtstar"])
+        info["checked_states"] = len(D)
+        return ""
+
     def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult, info: dict,
-                   rp: PlannerParams) -> np.ndarray | None:
-        """Fig. 5's search from q_loc to q_goal with the RRT* settings ``rp``: the path or None (then
-        res.reason says why); sets res.ball and res.fallback, counts into ``info``."""
+                   rp: PlannerParams, try_straight: bool = True) -> np.ndarray | None:
+        """Fig. 5's search from q_loc to q_goal with the RRT* settings ``rp`` (first the straight segment, if
+        ``try_straight``): the path or None (then res.reason says why); sets res.ball and res.fallback, counts
+        into ``info``."""
         p, sc = self.params, self.scene
         ou.RNG.setSeed(int(seed) + 1)
         w = np.asarray(rp.weights if rp.weights is not None else np.ones(6), dtype=float)
@@ -235,7 +336,7 @@ class LocalReplanner:
             info["balls"].append((ball[0].copy(), float(ball[1])))
             prob = JointSpaceProblem(sc, q_loc, q_goal, dataclasses.replace(rp, planner="rrtconnect"), ball=ball)
             c0 = sc.checks
-            straight = prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))  # exact (no clearance)
+            straight = try_straight and prob.si.checkMotion(prob.state(q_loc), prob.state(q_goal))  # exact
             info["checks"] += sc.checks - c0
             if straight:  # start and goal connect by the straight segment: the optimum of the ball's metric
                 info["rrtstar"] = "skipped: straight segment free"
@@ -295,6 +396,47 @@ def deformed_tail(running: HermiteTrajectory, t_start: float, q_goal: np.ndarray
     out = P + a[:, None] * (np.asarray(q_goal) - P[-1])
     out[0], out[-1] = q0, q_goal
     return out
+
+
+def shifted_tail(running: HermiteTrajectory, t_start: float, q_goal: np.ndarray, knot_dt: float = 0.01
+                 ) -> TimedPath | None:
+    """The running trajectory after ``t_start`` with its own timing, plus the offset ``s(u) (q_goal - old goal)``
+    where ``s(u) = 10u^3 - 15u^4 + 6u^5`` of the normalised time ``u`` (0 at ``t_start``, 1 at the end): it starts
+    with the running state (position, velocity and acceleration: s, s' and s'' are 0 at u = 0) and ends at rest on
+    ``q_goal``. Knots: equally spaced, at most ``knot_dt`` [s] apart (their cubic Hermite is what runs and what
+    the caller checks); times relative to ``t_start``. None if
+    the running trajectory does not end at rest (or ``t_start`` is not before its end)."""
+    t_end = float(running.t[-1])
+    T = t_end - float(t_start)
+    if T <= 0 or np.any(np.abs(running.v[-1]) > 1e-9):
+        return None
+    t = np.linspace(float(t_start), t_end, max(2, int(np.ceil(T / knot_dt)) + 1))
+    P, V, _ = running.sample(t)
+    q0, v0, _ = running.evaluate(t_start)
+    u = (t - t_start) / T
+    d = np.asarray(q_goal, dtype=float) - running.p[-1]
+    P = P + (u**3 * (10 - 15 * u + 6 * u**2))[:, None] * d
+    V = V + (30 * u**2 * (1 - u) ** 2 / T)[:, None] * d
+    P[0], V[0] = q0, v0
+    P[-1], V[-1] = q_goal, 0.0
+    return TimedPath(t - t_start, P, V)
+
+
+def shift_starts(running: HermiteTrajectory, t_loc: float, q_goal: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
+                 share: float = 0.25, min_window_s: float = 0.1) -> list[float]:
+    """Start times [s] to try for `shifted_tail`, latest first: ``t_end - T``, ``t_end - 2T``, ... and ``t_loc``
+    (none before it), where T is the shortest window (at least ``min_window_s``) in which the offset
+    ``d = q_goal - old goal`` of the smootherstep adds at most ``share`` of the limits: its peak velocity
+    ``1.875 |d_j| / T`` <= share * vmax_j and peak acceleration ``5.774 |d_j| / T^2`` <= share * amax_j."""
+    t_end = float(running.t[-1])
+    d = np.abs(np.asarray(q_goal, dtype=float) - running.p[-1])
+    T = max(min_window_s, float(np.max(1.875 * d / (share * vmax))),
+            float(np.sqrt(np.max(10 / np.sqrt(3) * d / (share * amax)))))
+    out = []
+    while t_end - T > t_loc:
+        out.append(t_end - T)
+        T *= 2
+    return out + [t_loc]
 
 
 def splice(running: HermiteTrajectory, res: LocalResult) -> HermiteTrajectory:

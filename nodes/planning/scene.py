@@ -295,21 +295,25 @@ class PlanningScene:
             pts.extend((T_tcp[:3, :3] @ self._held_box.T).T + T_tcp[:3, 3])
         return np.array(pts)
 
+    def _steps(self, path: np.ndarray, res: float) -> np.ndarray:
+        """Per segment of the polyline ``path`` (K, 6) (K >= 2): into how many steps to split it so that no
+        `key_points` point moves more than ``res`` / ``densify_safety`` per step (measured at each waypoint pair:
+        for short joint steps the points move almost linearly; a joint step can swing a point along an arc whose
+        chord is short, so also bounded by the lever arms)."""
+        P = np.array([self.key_points(q) for q in path])
+        seg = np.max(np.linalg.norm(np.diff(P, axis=0), axis=2), axis=1)
+        L = conservative_lever_arms(self.kin, path, extra=0.0)
+        seg = np.maximum(seg, np.max(np.abs(np.diff(path, axis=0)) * L, axis=1))
+        return np.maximum(1, np.ceil(seg * self.params.densify_safety / res).astype(int))
+
     def densify(self, path: np.ndarray, resolution: float | None = None) -> np.ndarray:
         """The polyline ``path`` (K, 6) sampled so that no `key_points` point moves more than ``resolution`` [m]
-        (default ``fine_resolution``) divided by ``densify_safety`` between consecutive states (measured at each
-        waypoint pair: for the short joint steps of a fine sampling the points move almost linearly). Keeps every
-        original waypoint (bit for bit)."""
+        (default ``fine_resolution``) divided by ``densify_safety`` between consecutive states (`_steps`). Keeps
+        every original waypoint (bit for bit)."""
         path = np.atleast_2d(np.asarray(path, dtype=float))
         if len(path) < 2:
             return path.copy()
-        res = self.params.fine_resolution if resolution is None else resolution
-        P = np.array([self.key_points(q) for q in path])
-        seg = np.max(np.linalg.norm(np.diff(P, axis=0), axis=2), axis=1)
-        # a joint step can swing a point along an arc whose chord is short: also bound by the lever arms
-        L = conservative_lever_arms(self.kin, path, extra=0.0)
-        seg = np.maximum(seg, np.max(np.abs(np.diff(path, axis=0)) * L, axis=1))
-        n = np.maximum(1, np.ceil(seg * self.params.densify_safety / res).astype(int))
+        n = self._steps(path, self.params.fine_resolution if resolution is None else resolution)
         out = [path[:1]]
         for k in range(len(path) - 1):
             s = (np.arange(1, n[k] + 1) / n[k])[:, None]
@@ -320,7 +324,10 @@ class PlanningScene:
 
     def check_path(self, path: np.ndarray, resolution: float | None = None) -> tuple[bool, str]:
         """Re-check the polyline ``path`` (K, 6) at fine resolution (see `densify`). Returns (ok, reason)."""
-        D = self.densify(path, resolution)
+        return self.check_states(self.densify(path, resolution), "fine re-check")
+
+    def check_states(self, D: np.ndarray, what: str = "re-check") -> tuple[bool, str]:
+        """The states ``D`` checked exactly (no search clearance; the sphere filter only if ``recheck_filter``)."""
         on, fast = self._clearance_on, self.fast
         self.planning_clearance(False)
         if not self.params.recheck_filter:
@@ -332,7 +339,25 @@ class PlanningScene:
             self.fast = fast
         if i < 0:
             return True, ""
-        return False, self.describe_invalid(D[i], f"state {i} of {len(D)} (fine re-check)")
+        return False, self.describe_invalid(D[i], f"state {i} of {len(D)} ({what})")
+
+    def densify_trajectory(self, traj, resolution: float | None = None) -> np.ndarray:
+        """States (N, 6) on the executed curve of ``traj`` (a `sim.motion.HermiteTrajectory`: the cubic Hermite
+        between its knots, as the sim interpolates it): each knot segment split as `densify` splits the knots'
+        polyline (`_steps`: no key point moves more than ``resolution`` [m], default ``fine_resolution``, divided
+        by ``densify_safety``), the states taken on the curve at equal time steps. Every knot is among them, bit
+        for bit."""
+        t = np.asarray(traj.t, dtype=float)
+        if len(t) < 2:
+            return np.atleast_2d(np.asarray(traj.p, dtype=float)).copy()
+        n = self._steps(traj.p, self.params.fine_resolution if resolution is None else resolution)
+        P, _, _ = traj.sample(subdivide(t, n))
+        P[np.concatenate([[0], np.cumsum(n)])] = traj.p
+        return P
+
+    def check_trajectory(self, traj, resolution: float | None = None) -> tuple[bool, str]:
+        """Re-check the executed curve of ``traj`` (`densify_trajectory`) exactly. Returns (ok, reason)."""
+        return self.check_states(self.densify_trajectory(traj, resolution), "fine re-check of the trajectory")
 
     def describe_invalid(self, q: np.ndarray, where: str) -> str:
         """Why ``q`` is invalid, in words."""
@@ -356,6 +381,19 @@ class PlanningScene:
         return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
 
 
+def subdivide(t: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The increasing values ``t`` (K,) with interval k split into ``n[k]`` (K-1,) equal parts (vectorized):
+    ``t[0]``, then ``n[k]`` values ending at ``t[k+1]`` for each k; the originals stay at the ends bit for bit."""
+    t, n = np.asarray(t, dtype=float), np.asarray(n, dtype=int)
+    h = np.diff(t)
+    seg = np.repeat(np.arange(len(h)), n)
+    ends = np.cumsum(n)
+    frac = (np.arange(ends[-1] if len(ends) else 0) - np.repeat(ends - n, n) + 1) / np.repeat(n, n)
+    out = np.concatenate([t[:1], t[seg] + frac * h[seg]])
+    out[np.concatenate([[0], ends])] = t
+    return out
+
+
 def joint_length(path: np.ndarray, weights: np.ndarray | None = None) -> float:
     """Length of the polyline ``path`` (K, 6) in joint space [rad] (weighted: sum of |w * dq|)."""
     d = np.diff(np.atleast_2d(path), axis=0)
@@ -364,4 +402,4 @@ def joint_length(path: np.ndarray, weights: np.ndarray | None = None) -> float:
     return float(np.sum(np.linalg.norm(d, axis=1)))
 
 
-__all__ = ["SceneParams", "PlanningScene", "lever_arms", "conservative_lever_arms", "joint_length"]
+__all__ = ["SceneParams", "PlanningScene", "lever_arms", "conservative_lever_arms", "joint_length", "subdivide"]
