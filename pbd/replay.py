@@ -158,6 +158,12 @@ def recording_problems(path) -> list[str]:
     return out
 
 
+WALL_CLOCK_FIELDS = ("planning_time_s", "plan_time_s")
+"""Message fields holding wall-clock figures (how long a computation took: `pbd.Path.planning_time_s`,
+`pbd.ReplanResult.plan_time_s`): different on every run by design (logic reads the wall clock only to report such
+figures), so `run_through` does not compare them, as it does not compare sequence numbers."""
+
+
 def run_through(path: str, node: str, params: dict | None = None) -> ThroughReport:
     """Feed ``node``'s recorded inputs to a fresh instance of its logic and compare
     its outputs with the recorded ones (matched per stream by sim stamp and order);
@@ -251,7 +257,8 @@ def run_through(path: str, node: str, params: dict | None = None) -> ThroughRepo
                 continue
             m = cands.pop(0)
             report.compared += 1
-            report.diffs += [f"{oname} @ {stamp} ns: {d}" for d in schemas.fields_equal(r, m, atol=tol)]
+            report.diffs += [f"{oname} @ {stamp} ns: {d}"
+                             for d in schemas.fields_equal(r, m, atol=tol, skip=("seq",) + WALL_CLOCK_FIELDS)]
         if recs:  # fresh outputs the run did not produce (within the recorded span: the recorder saw that part)
             lo, hi = min(map(stamp_of, recs)), max(map(stamp_of, recs))
             extra = sorted(st for st, ms in pool.items() for _ in ms if lo <= st <= hi)
