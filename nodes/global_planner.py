@@ -36,6 +36,9 @@ class GlobalPlannerParams:
     tcp_shortcut: bool = param(True, doc="straighten planned parts in the TCP's space (Table I's measure)")
     functional_speed: float = param(0.2, unit="1", doc="fraction of the joint limits for functional parts",
                                     gt=0, le=1)
+    simplify_steps: int = param(0, unit="1", ge=0,
+                                doc="0: OMPL's full path simplification (wall-clock capped); > 0: this many "
+                                    "vertex-reduction and shortcut attempts (reproducible on any machine and load)")
 
 
 def _held(msg: PlanRequest) -> HeldObject | None:
@@ -65,7 +68,8 @@ class GlobalPlanner(Logic):
         if planner not in PLANNERS:
             out.reason = f"unknown planner {planner!r}; choose one of {PLANNERS}"
             return out
-        pp = PlannerParams(planner=planner, check_budget=p.check_budget, time_budget_s=p.time_budget_s)
+        pp = PlannerParams(planner=planner, check_budget=p.check_budget, time_budget_s=p.time_budget_s,
+                           simplify_steps=p.simplify_steps)
         self.scene.set_obstacles(np.asarray(msg.obstacles, dtype=float) if len(msg.obstacles) else None,
                                  msg.voxel_size)
         if len(msg.times) == 0:
