@@ -3,6 +3,8 @@ trajectory preemption), failures, the replan threshold; toppra timing under the 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -82,22 +84,27 @@ def test_splice_is_continuous_and_the_sim_accepts_it(setup):
 
 def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     _, scene, _, running, q_goal_old, T_goal_old, t_obs = setup
-    lr = LocalReplanner(scene, LocalParams(deformed_tail=False))
+    # the direct tail tried is the straight segment (the shifted running tail would go around the voxels below)
+    # budgets in collision checks only (the voxel test is slow: a wall-clock cap would make this load-dependent)
+    lp = LocalParams()
+    lr = LocalReplanner(scene, LocalParams(deformed_tail=False, direct=("straight",), connect_checks=600,
+                                           rrtstar=dataclasses.replace(lp.rrtstar, time_budget_s=10.0),
+                                           fallback=dataclasses.replace(lp.fallback, time_budget_s=10.0)))
     T_new = _goal(T_goal_old, 0.01, 0.01)
     res0 = lr.replan(running, t_obs, T_new, q_goal_old, seed=1)
     assert res0.success, res0.reason
-    # block the direct tails (the shifted running tail, the straight segment) with obstacle voxels next to their
-    # middles, clear of both ends: Fig. 5's search must run
-    q_loc, q_goal = running.evaluate(t_obs + LocalParams().lookahead_s)[0], res0.q_goal
+    assert res0.info["searches"] == ["skipped: straight segment free"]
+    # block the straight segment with an obstacle voxel next to its middle, clear of both ends: Fig. 5's search
+    # must run
+    q_loc, q_goal = res0.q_start_loc, res0.q_goal
     from scipy.spatial import cKDTree
-    mids = [(q_loc + q_goal) / 2, res0.tail.positions[len(res0.tail.positions) // 2]]
-    cand = np.vstack([scene.robot_points(q) for q in mids])
+    cand = scene.robot_points((q_loc + q_goal) / 2)
     ends = np.vstack([scene.robot_points(q_loc), scene.robot_points(q_goal)])
     scene.set_obstacles(cand[:1], 0.01)
     d, _ = cKDTree(ends).query(cand)
     vox = cand[d > scene._voxel_thr + 0.01]
     assert len(vox)
-    scene.set_obstacles(vox[:: max(1, len(vox) // 6)], 0.01)
+    scene.set_obstacles(vox[1::len(vox) // 2], 0.01)  # two of them
     seen, searching = [], [False]
     orig_valid, orig_ball = scene.valid, lr._ball_plan
 
@@ -122,7 +129,8 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     c, r = res.ball
     np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)  # O = (x_start_loc + x_goal_final) / 2
     assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))  # r = ||x_start_loc - x_goal_final||
-    assert not any(x.startswith("skipped") for x in res.info["searches"])  # no direct tail: the ball search ran
+    assert res.info["searches"][0].startswith("straight tail blocked")  # no direct tail: the ball search ran
+    assert not any(x.startswith("skipped") for x in res.info["searches"])
     assert "global fallback" not in res.info["searches"]
     S = np.array(seen)
     assert len(S) > 20

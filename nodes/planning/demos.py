@@ -2,7 +2,8 @@
 
 One demonstration: from the home pose, reach over a detour to above a tray sample, descend, grasp (close event),
 lift, transport over another detour to above a machine hole, descend into it (alignment with a little hesitation),
-release (open event), lift. The TCP points down; the operator's hand adds smooth jitter (a few mm, a few degrees)
+release (open event), lift. The TCP points down (the tool vertical, as in the paper's demonstrations; tilted a
+little only where no vertical pose fits); the operator's hand adds smooth jitter (a few mm, a few degrees)
 and hesitations (short back-and-forth pauses) to the non-functional parts, and the detour via points are drawn
 from ``rng``. Joint positions come from IK along the TCP path (seeded with the previous sample); a demonstration
 that collides with the cell is drawn again. Units: m, rad, s.
@@ -33,8 +34,9 @@ class DemoParams:
     hesitations: number of back-and-forth pauses per non-functional part; hesitation_size [m].
     step: TCP distance between samples [m]; speed: TCP speed for the time stamps [m/s].
     insert_depth: how far the sample's bottom goes below the disk top [m].
-    tilts: tool tilts [rad] about the closing axis to try (the machine's head leaves no room for a vertical
-        wrist over the holes: the sample is held at this angle to the tool axis, and stays upright).
+    tilts: tool tilts [rad] from vertical about the closing axis to try, in order (the sample is held at this
+        angle to the tool axis and stays upright). The paper's demonstrations keep the tool roughly vertical
+        while carrying the peg: vertical first, small tilts only where the vertical tool finds no pose.
     yaws: number of tool headings about the vertical to try at the tray and at the hole.
     opening_free / opening_grasp: gripper opening [m] before the grasp / on the sample.
     """
@@ -49,7 +51,7 @@ class DemoParams:
     step: float = 0.005
     speed: float = 0.15
     insert_depth: float = 0.004
-    tilts: tuple[float, ...] = (0.9, 0.75, 0.6)
+    tilts: tuple[float, ...] = (0.0, 0.15, 0.3)
     yaws: int = 16
     opening_free: float = 0.05
     opening_grasp: float = 0.0341
