@@ -210,3 +210,46 @@ def test_x_start_loc_stays_inside_the_running_trajectory(setup):
     too_late = LocalReplanner(scene).replan(running, t_end - 0.5 * p.end_margin_s, _goal(T_goal_old, 0.004, 0.0),
                                             q_goal_old, seed=0)
     assert not too_late.success and "before the running trajectory ends" in too_late.reason
+
+
+def test_shifted_tail_keeps_the_running_state_and_ends_on_the_new_goal(setup):
+    cell, scene, _, running, q_goal_old, _, t_obs = setup
+    from nodes.planning.local import shift_starts, shifted_tail
+    q_new = q_goal_old + np.array([0.02, -0.01, 0.015, 0.0, 0.01, -0.02])
+    vmax, amax = cell.joint_velocity_limit, cell.joint_acceleration_limit
+    starts = shift_starts(running, t_obs, q_new, vmax, amax)
+    assert starts == sorted(starts, reverse=True) and starts[-1] == t_obs and all(t >= t_obs for t in starts)
+    T = running.t[-1] - starts[0]  # the first window: the bend adds at most a quarter of the limits
+    d = np.abs(q_new - running.p[-1])
+    assert np.all(1.875 * d / T <= 0.25 * vmax + 1e-12) and np.all(5.774 * d / T**2 <= 0.25 * amax * (1 + 1e-3))
+    for t_b in starts:
+        tail = shifted_tail(running, t_b, q_new, knot_dt=0.05)
+        p0, v0, _ = running.evaluate(t_b)
+        np.testing.assert_array_equal(tail.positions[0], p0)  # the splice: same position and velocity
+        np.testing.assert_array_equal(tail.velocities[0], v0)
+        np.testing.assert_array_equal(tail.positions[-1], q_new)
+        assert np.all(tail.velocities[-1] == 0) and np.all(np.diff(tail.times) <= 0.05 + 1e-12)
+        assert tail.times[0] == 0 and tail.times[-1] == pytest.approx(running.t[-1] - t_b)
+        # half way the offset is half done (smootherstep(1/2) = 1/2), on top of the running trajectory
+        h = tail.hermite(t_b)
+        tm = (t_b + running.t[-1]) / 2
+        np.testing.assert_allclose(h.evaluate(tm)[0], running.evaluate(tm)[0] + 0.5 * (q_new - running.p[-1]),
+                                   atol=2e-3)
+    assert check_limits(shifted_tail(running, starts[0], q_new), vmax, amax) == ""
+
+
+def test_the_fine_recheck_follows_the_executed_curve(setup):
+    """`densify_trajectory` samples the Hermite between the knots (what the sim runs), not their polyline: a
+    curve that bulges between two knots is checked where it goes, and every key point moves less than the
+    resolution between checked states."""
+    _, scene, _, running, _, _, _ = setup
+    from sim.motion import HermiteTrajectory
+    q0, q1 = running.p[0], running.p[0] + 0.05
+    bulge = HermiteTrajectory(np.array([0.0, 1.0]), np.vstack([q0, q1]), np.vstack([np.full(6, 1.0), np.full(6, -1.0)]))
+    D = scene.densify_trajectory(bulge, 0.005)
+    np.testing.assert_array_equal(D[0], q0)
+    np.testing.assert_array_equal(D[-1], q1)
+    assert np.max(D[:, 0]) > q1[0] + 0.05  # off the straight chord: the curve's overshoot is sampled
+    np.testing.assert_allclose(D, bulge.sample(np.linspace(0, 1, len(D)))[0], atol=1e-12)
+    moved = np.linalg.norm(np.diff([scene.key_points(q) for q in D], axis=0), axis=2).max()
+    assert moved <= 0.005  # the resolution (the safety factor covers the uneven speed along a segment)

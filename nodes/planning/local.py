@@ -143,7 +143,8 @@ class LocalReplanner:
         w0 = time.perf_counter()
         p, sc = self.params, self.scene
         t_end = float(running.t[-1])
-        t_loc = min(float(t_observ) + p.lookahead_s, t_end - p.end_margin_s)
+        # on the running trajectory (it may be a tail that starts later than the observation)
+        t_loc = min(max(float(t_observ) + p.lookahead_s, float(running.t[0])), t_end - p.end_margin_s)
         if t_loc < float(t_observ):  # seen too late: no time left inside the running trajectory to splice
             q_end, v_end, _ = running.evaluate(t_end)
             res = LocalResult(False, t_start=t_end, q_start_loc=q_end, v_start_loc=v_end)

@@ -295,16 +295,19 @@ class PlanningScene:
             pts.extend((T_tcp[:3, :3] @ self._held_box.T).T + T_tcp[:3, 3])
         return np.array(pts)
 
-    def _steps(self, path: np.ndarray, res: float) -> np.ndarray:
-        """Per segment of the polyline ``path`` (K, 6) (K >= 2): into how many steps to split it so that no
-        `key_points` point moves more than ``res`` / ``densify_safety`` per step (measured at each waypoint pair:
-        for short joint steps the points move almost linearly; a joint step can swing a point along an arc whose
-        chord is short, so also bounded by the lever arms)."""
+    def _motion(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per segment of the polyline ``path`` (K, 6) (K >= 2): how far [m] the `key_points` move (measured at
+        each waypoint pair: for short joint steps the points move almost linearly; a joint step can swing a point
+        along an arc whose chord is short, so also bounded by the lever arms); and the lever arms used [m/rad]."""
         P = np.array([self.key_points(q) for q in path])
         seg = np.max(np.linalg.norm(np.diff(P, axis=0), axis=2), axis=1)
         L = conservative_lever_arms(self.kin, path, extra=0.0)
-        seg = np.maximum(seg, np.max(np.abs(np.diff(path, axis=0)) * L, axis=1))
-        return np.maximum(1, np.ceil(seg * self.params.densify_safety / res).astype(int))
+        return np.maximum(seg, np.max(np.abs(np.diff(path, axis=0)) * L, axis=1)), L
+
+    def _steps(self, motion: np.ndarray, res: float) -> np.ndarray:
+        """Into how many steps to split segments whose points move ``motion`` [m] so that they move at most
+        ``res`` / ``densify_safety`` [m] per step."""
+        return np.maximum(1, np.ceil(motion * self.params.densify_safety / res).astype(int))
 
     def densify(self, path: np.ndarray, resolution: float | None = None) -> np.ndarray:
         """The polyline ``path`` (K, 6) sampled so that no `key_points` point moves more than ``resolution`` [m]
@@ -313,7 +316,7 @@ class PlanningScene:
         path = np.atleast_2d(np.asarray(path, dtype=float))
         if len(path) < 2:
             return path.copy()
-        n = self._steps(path, self.params.fine_resolution if resolution is None else resolution)
+        n = self._steps(self._motion(path)[0], self.params.fine_resolution if resolution is None else resolution)
         out = [path[:1]]
         for k in range(len(path) - 1):
             s = (np.arange(1, n[k] + 1) / n[k])[:, None]
@@ -343,14 +346,20 @@ class PlanningScene:
 
     def densify_trajectory(self, traj, resolution: float | None = None) -> np.ndarray:
         """States (N, 6) on the executed curve of ``traj`` (a `sim.motion.HermiteTrajectory`: the cubic Hermite
-        between its knots, as the sim interpolates it): each knot segment split as `densify` splits the knots'
-        polyline (`_steps`: no key point moves more than ``resolution`` [m], default ``fine_resolution``, divided
-        by ``densify_safety``), the states taken on the curve at equal time steps. Every knot is among them, bit
-        for bit."""
+        between its knots, as the sim interpolates it), at equal time steps per knot segment, so many that the
+        key points move about ``resolution`` [m] (default ``fine_resolution``) divided by ``densify_safety``
+        between them (the factor covers uneven speed within a segment): a segment's motion is the knots' (as
+        `densify` measures its polyline) plus twice the curve's largest departure from the chord,
+        ``h/4 max(|v0 - c|, |v1 - c|)`` per joint (c: the chord's velocity; a bound for a cubic Hermite) times
+        the lever arms. Every knot is among them, bit for bit."""
         t = np.asarray(traj.t, dtype=float)
         if len(t) < 2:
             return np.atleast_2d(np.asarray(traj.p, dtype=float)).copy()
-        n = self._steps(traj.p, self.params.fine_resolution if resolution is None else resolution)
+        motion, L = self._motion(traj.p)
+        h = np.diff(t)[:, None]
+        c = np.diff(traj.p, axis=0) / h
+        dev = h / 4 * np.maximum(np.abs(traj.v[:-1] - c), np.abs(traj.v[1:] - c))
+        n = self._steps(motion + 2 * (dev @ L), self.params.fine_resolution if resolution is None else resolution)
         P, _, _ = traj.sample(subdivide(t, n))
         P[np.concatenate([[0], np.cumsum(n)])] = traj.p
         return P
