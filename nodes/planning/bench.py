@@ -9,11 +9,14 @@ found no path in its budget, so the demonstrated part was kept and only TCP-shor
 
 bench_replan: Fig. 5 replans of the transport's tail of one optimised demonstration, towards random final goals:
 the demonstrated hole turned about the carrier disk axis by up to ``max_turn`` (the hole circle), observed when the
-TCP comes within ``observe_distance`` of the goal. ms_p50 / ms_p99 of the whole replan (IK, ball search, fine
-re-check, toppra), plan_ms_p50 / p99 without the time parameterisation, success_rate over the goals whose pose is
-collision free, fallbacks (global planner or stop-and-go tail), splice_vel_jump (largest |v_new - v_running| at
-the seam, rad/s), ball_searches (replans whose straight segment was blocked, so RRT-Connect / RRT* searched the
-ball), deformed_tails (the searched path was not executable from the running velocity; the bent running tail was).
+TCP comes within ``observe_distance`` of the goal. ms_p50 / ms_p99 of the whole replan (IK, direct tails or ball
+search, toppra, fine re-check; wall clock), cpu_ms_p50 / p99 the same in this process's CPU time (on a loaded
+machine the better guide to the idle figure), plan_ms_p50 / p99 without the time parameterisation of a searched
+path, success_rate over the goals whose pose is collision free, fallbacks (global planner or stop-and-go tail),
+splice_vel_jump (largest |v_new - v_running| at the seam, rad/s), direct_tails (which direct tail was used),
+ball_searches (replans where none was, so RRT-Connect / RRT* searched the ball), deformed_tails (the searched path
+was not executable from the running velocity; the bent running tail was). "search": the same figures for a
+subset of the goals replanned with the direct tails off (as when they are blocked).
 
 Wall-clock times are figures only; the machine's load at the time is the caller's to report.
 """
@@ -126,11 +129,13 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
 
 def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe_distance: tuple = (0.15, 0.35),
                  demos: int = 3, cell_seed: int = 0, params: LocalParams = LocalParams(),
-                 fast_filter: bool = False) -> dict:
+                 fast_filter: bool = False, search_every: int = 4) -> dict:
     """Fig. 5 local replans towards ``trials`` random final goals (module docstring), spread over ``demos``
     optimised demonstrations; each trial observes the hole when the TCP is within a random distance in
     ``observe_distance`` [m] of the old goal and turns the hole about the disk axis by up to ``max_turn`` [rad].
-    ``fast_filter``: `SceneParams.fast_filter` (the sphere filter before the exact checks)."""
+    ``fast_filter``: `SceneParams.fast_filter` (the sphere filter before the exact checks). ``search_every``:
+    every k-th feasible goal is replanned a second time with the direct tails off, as if they were blocked
+    (Fig. 5's ball search, or the straight segment it tries first): its figures under "search" (0: not run)."""
     cell = build_cell(seed=cell_seed)
     scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
     rng = np.random.default_rng(seed)
@@ -146,10 +151,9 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
     holes = cell.hole_poses()
     cx, cy = cell.params.machine.center_xy
     lr = LocalReplanner(scene, params)
-    total, plan, jumps, cpu = [], [], [], []
-    ok = fallbacks = infeasible = ball_searches = deformed = 0
-    kinds: dict[str, int] = {}
-    reasons = []
+    lr_search = LocalReplanner(scene, dataclasses.replace(params, direct=()))
+    main, search = _ReplanStats(), _ReplanStats()
+    infeasible = 0
     for n in range(trials):
         d, path, running = cases[n % len(cases)]
         scene.set_attachment(d.opening_grasp, d.held)
@@ -166,34 +170,55 @@ def bench_replan(trials: int = 50, seed: int = 0, max_turn: float = 0.4, observe
         if not ik.success or not scene.valid(ik.q):
             infeasible += 1
             continue
-        lr.last_goal_tcp = None
-        c0 = time.process_time()
-        r = lr.replan(running, t_obs, T_goal, path[-1], seed=seed * 1000 + n)
-        cpu.append((time.process_time() - c0) * 1e3)
-        total.append(r.total_s * 1e3)
-        plan.append(r.plan_s * 1e3)
-        fallbacks += int(r.fallback) + int("timing_fallback" in r.info)
-        searches = r.info.get("searches", [])
-        direct = [x for x in searches if x.startswith("skipped: ")]
-        ball_searches += int(not direct)
+        runs = [(lr, main)] + ([(lr_search, search)] if search_every and (n - infeasible) % search_every == 0 else [])
+        for planner, stats in runs:
+            planner.last_goal_tcp = None
+            c0 = time.process_time()
+            r = planner.replan(running, t_obs, T_goal, path[-1], seed=seed * 1000 + n)
+            stats.add(r, running, (time.process_time() - c0) * 1e3)
+    out = {"trials": trials, "seed": seed, "demos": demos, "feasible_goals": trials - infeasible}
+    out.update(main.figures())
+    out["lookahead_s"] = params.lookahead_s
+    if search_every:
+        out["search"] = search.figures()
+    return out
+
+
+class _ReplanStats:
+    """Figures of a series of replans (`bench_replan`)."""
+
+    def __init__(self):
+        self.total, self.plan, self.cpu, self.jumps, self.reasons = [], [], [], [], []
+        self.n = self.ok = self.fallbacks = self.ball_searches = self.deformed = 0
+        self.kinds: dict[str, int] = {}
+
+    def add(self, r, running, cpu_ms: float) -> None:
+        self.n += 1
+        self.cpu.append(cpu_ms)
+        self.total.append(r.total_s * 1e3)
+        self.plan.append(r.plan_s * 1e3)
+        self.fallbacks += int(r.fallback) + int("timing_fallback" in r.info)
+        direct = [x for x in r.info.get("searches", []) if x.startswith("skipped: ")]
+        self.ball_searches += int(not direct)
         for x in direct:
-            kinds[x] = kinds.get(x, 0) + 1
-        deformed += int("deformed running tail" in r.info.get("rrtstar", ""))
+            self.kinds[x] = self.kinds.get(x, 0) + 1
+        self.deformed += int("deformed running tail" in r.info.get("rrtstar", ""))
         if r.success:
-            ok += 1
+            self.ok += 1
             _, v_run, _ = running.evaluate(r.t_start)
-            jumps.append(float(np.max(np.abs(r.tail.velocities[0] - v_run))))
+            self.jumps.append(float(np.max(np.abs(r.tail.velocities[0] - v_run))))
         else:
-            reasons.append(r.reason)
-    feasible = trials - infeasible
-    return {"trials": trials, "seed": seed, "demos": demos, "feasible_goals": feasible,
-            "ms_p50": _pct(total, 50), "ms_p99": _pct(total, 99), "cpu_ms_p50": _pct(cpu, 50),
-            "cpu_ms_p99": _pct(cpu, 99), "plan_ms_p50": _pct(plan, 50),
-            "plan_ms_p99": _pct(plan, 99), "success_rate": ok / feasible if feasible else float("nan"),
-            "fallbacks": fallbacks, "splice_vel_jump": max(jumps) if jumps else float("nan"),
-            "ball_searches": ball_searches, "deformed_tails": deformed,
-            "direct_tails": {k.removeprefix("skipped: "): v for k, v in sorted(kinds.items())},
-            "lookahead_s": params.lookahead_s, "failures": reasons[:3]}
+            self.reasons.append(r.reason)
+
+    def figures(self) -> dict:
+        return {"replans": self.n, "ms_p50": _pct(self.total, 50), "ms_p99": _pct(self.total, 99),
+                "cpu_ms_p50": _pct(self.cpu, 50), "cpu_ms_p99": _pct(self.cpu, 99),
+                "plan_ms_p50": _pct(self.plan, 50), "plan_ms_p99": _pct(self.plan, 99),
+                "success_rate": self.ok / self.n if self.n else float("nan"), "fallbacks": self.fallbacks,
+                "splice_vel_jump": max(self.jumps) if self.jumps else float("nan"),
+                "ball_searches": self.ball_searches, "deformed_tails": self.deformed,
+                "direct_tails": {k.removeprefix("skipped: "): v for k, v in sorted(self.kinds.items())},
+                "failures": self.reasons[:3]}
 
 
 def bench_fastcheck(samples: int = 2000, seed: int = 0, cell_seed: int = 0, clearance: float = 0.0,
