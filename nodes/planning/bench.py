@@ -4,6 +4,8 @@ bench_plan: N synthetic sub-optimal demonstrations (`nodes.planning.demos`) opti
 the means of demo_len_m / opt_len_m / reduction_pct (Table I's TCP path length), gap_to_best_pct (to the shortest
 path any planner found with ``best_factor`` x the budget), plan_s_p50, exec_time_s (toppra) and collision_free
 (fraction of results whose planned parts pass an independent fine re-check through `CollisionModel`),
+bound_reduction_pct (the mean reduction if every non-functional part were the straight TCP line: what no planner
+can beat on these demonstrations),
 success_rate (optimisations that returned a result) and planner_failures (non-functional parts where the planner
 found no path in its budget, so the demonstrated part was kept and only TCP-shortcut).
 
@@ -84,6 +86,7 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
            for p in planners}
     best = np.full(demos, np.inf)
     lower = [_lower_bound(scene, d) for d in ds]
+    demo_len = [float(np.sum(np.linalg.norm(np.diff(scene.tcp_positions(d.q), axis=0), axis=1))) for d in ds]
     for i, d in enumerate(ds):
         for p in planners:
             pp = PlannerParams(planner=p, check_budget=check_budget)
@@ -107,7 +110,9 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
                 if rb.success:
                     best[i] = min(best[i], rb.tcp_length)
     out = {"demos": demos, "seed": seed, "check_budget": check_budget, "best_factor": best_factor,
-           "tcp_shortcut": tcp_shortcut, "lower_bound_len_m": float(np.mean(lower)), "planners": {}}
+           "tcp_shortcut": tcp_shortcut, "lower_bound_len_m": float(np.mean(lower)),
+           "bound_reduction_pct": float(np.mean([100 * (1 - lo / dl) for lo, dl in zip(lower, demo_len)])),
+           "planners": {}}
     for p in planners:
         v = per[p]
         idx = np.array(v.get("idx", []), dtype=int)
