@@ -4,8 +4,8 @@ Consumes ``plan`` pbd.PlanResult (the global plan: its transport's end is the ol
 held sample), ``trajectory`` pbd.JointTrajectory (what the robot is executing, as sent to the sim: ``start_ns``, or
 the header stamp when 0, is when it started) and ``hole`` pbd.HoleEstimate (the hole in base; its stamp is when it
 was observed: x_observ; one that found no hole is ignored). Produces ``trajectory`` pbd.JointTrajectory: the new tail, to start at sim time
-``start_ns`` (x_start_loc, ``lookahead_s`` after the observation) with the running trajectory's position and
-velocity there (the sim's preemption replaces the running tail from then on); and ``result`` pbd.ReplanResult for
+``start_ns`` (x_start_loc, at least ``lookahead_s`` after the observation) with the running trajectory's position
+and velocity there (the sim's preemption replaces the running tail from then on); and ``result`` pbd.ReplanResult for
 every estimate acted on (``request_id``: the estimate's stamp), saying why when it failed (then the robot keeps
 the running path and nothing is sent). A new estimate is acted on when the goal moved by more than
 ``replan_threshold``. The algorithm is `nodes.planning.local` (plain code).
@@ -33,6 +33,11 @@ class LocalReplannerParams:
     connect_checks: int = param(200, unit="1", doc="collision checks of the connectivity test in the ball", ge=1)
     rrtstar_checks: int = param(150, unit="1", doc="collision checks of the RRT* in the ball", ge=1)
     fallback: bool = param(True, doc="use the global planner when the (widened) ball does not connect")
+    shifted_tail: bool = param(True, doc="try the running tail shifted onto the new goal (its own timing) before "
+                                         "the straight segment and Fig. 5's ball search")
+    shift_share: float = param(0.25, unit="1", gt=0, le=1,
+                               doc="share of the joint limits the shifted tail's bend may add (a shorter bend, a "
+                                   "later x_start_loc, when it is larger)")
     seed: int = param(0, unit="1", doc="seed of the searches (with the estimate's stamp)", ge=0)
 
 
@@ -45,6 +50,8 @@ class LocalReplannerLogic(Logic):
         self.local_params = dataclasses.replace(
             lp, lookahead_s=params.lookahead_s, replan_threshold=params.replan_threshold,
             connect_checks=params.connect_checks, fallback_enabled=params.fallback,
+            direct=lp.direct if params.shifted_tail else tuple(k for k in lp.direct if k != "shifted"),
+            shift_share=params.shift_share,
             rrtstar=dataclasses.replace(lp.rrtstar, check_budget=params.rrtstar_checks))
         self.scene = PlanningScene(self.cell)
         self.replanner = LocalReplanner(self.scene, self.local_params)
