@@ -3,10 +3,10 @@
 Consumes ``plan`` pbd.PlanResult (the global plan: its transport's end is the old goal; the demonstrated hole, the
 held sample), ``trajectory`` pbd.JointTrajectory (what the robot is executing, as sent to the sim: ``start_ns``, or
 the header stamp when 0, is when it started) and ``hole`` pbd.HoleEstimate (the hole in base; its stamp is when it
-was observed: x_observ; one that found no hole is ignored). Produces ``trajectory`` pbd.JointTrajectory: the new tail, to start at sim time
-``start_ns`` (x_start_loc, at least ``lookahead_s`` after the observation) with the running trajectory's position
-and velocity there (the sim's preemption replaces the running tail from then on); and ``result`` pbd.ReplanResult for
-every estimate acted on (``request_id``: the estimate's stamp), saying why when it failed (then the robot keeps
+was observed: x_observ; one that found no hole is ignored). Produces ``trajectory`` pbd.JointTrajectory: the new
+tail, to start at sim time ``start_ns`` (x_start_loc, at least ``lookahead_s`` after the observation) with the
+running trajectory's position and velocity there (the sim's preemption replaces the running tail from then on); and
+``result`` pbd.ReplanResult for every estimate acted on (``request_id``: the estimate's stamp), saying why when it failed (then the robot keeps
 the running path and nothing is sent). A new estimate is acted on when the goal moved by more than
 ``replan_threshold``. The algorithm is `nodes.planning.local` (plain code).
 """
