@@ -272,26 +272,6 @@ class CollisionModel:
         hi = self._pose(self.data, q, gripper_opening, held)
         return self._any_counted(self.data, hi)
 
-    def margin_contacts(self, q, gripper_opening: float | None = None, held_object=None,
-                        margin: float = 0.0) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, mujoco.MjData]:
-        """The query of `in_collision` with contacts reported up to ``margin`` [m] apart (MuJoCo contact margins
-        on the robot's and the samples' geoms, as for a clearance): ``(collides, geom1, geom2, dist, data)``:
-        ``collides`` is `in_collision`'s exact verdict (clearance 0); geom1, geom2 (int arrays) and dist [m]
-        (signed distance, negative = penetration) are the contacts the rule counts as unexpected (pairs farther
-        apart than their margin are not reported); ``data`` is this model's MjData after the query (geom and
-        joint poses), valid until the next query. For clearance-based checkers that read distances."""
-        q = self._check_q(q)
-        held = self._held(held_object)
-        self._enable_held(held)
-        self._set_clearance(margin)
-        hi = self._pose(self.data, q, gripper_opening, held)
-        n = self.data.ncon
-        c = self.data.contact
-        g1, g2, dist = c.geom1[:n].copy(), c.geom2[:n].copy(), c.dist[:n].copy()
-        keep = self._rule(hi)[g1, g2]
-        g1, g2, dist = g1[keep], g2[keep], dist[keep]
-        return bool(np.any(dist < -self.penetration_tolerance)), g1, g2, dist, self.data
-
     def geom_poses(self, q=None, gripper_opening: float | None = None,
                    held_object=None) -> tuple[np.ndarray, np.ndarray]:
         """World (= base) poses of every geom of the model in the scene the model believes in, with the robot at
