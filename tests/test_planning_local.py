@@ -84,10 +84,10 @@ def test_splice_is_continuous_and_the_sim_accepts_it(setup):
 
 def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     _, scene, _, running, q_goal_old, T_goal_old, t_obs = setup
-    # the direct tail tried is the straight segment (the shifted running tail would go around the voxels below)
+    # no direct tails (they would go around the voxels below): the search's own straight-segment test first;
     # budgets in collision checks only (the voxel test is slow: a wall-clock cap would make this load-dependent)
     lp = LocalParams()
-    lr = LocalReplanner(scene, LocalParams(deformed_tail=False, direct=("straight",), connect_checks=600,
+    lr = LocalReplanner(scene, LocalParams(deformed_tail=False, direct=(), connect_checks=600,
                                            rrtstar=dataclasses.replace(lp.rrtstar, time_budget_s=10.0),
                                            fallback=dataclasses.replace(lp.fallback, time_budget_s=10.0)))
     T_new = _goal(T_goal_old, 0.01, 0.01)
@@ -129,8 +129,7 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     c, r = res.ball
     np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)  # O = (x_start_loc + x_goal_final) / 2
     assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))  # r = ||x_start_loc - x_goal_final||
-    assert res.info["searches"][0].startswith("straight tail blocked")  # no direct tail: the ball search ran
-    assert not any(x.startswith("skipped") for x in res.info["searches"])
+    assert not any(x.startswith("skipped") for x in res.info["searches"])  # the straight segment blocked: searched
     assert "global fallback" not in res.info["searches"]
     S = np.array(seen)
     assert len(S) > 20

@@ -13,9 +13,10 @@ Direct tails first (``LocalParams.direct``), each only if it stays in its ball, 
 (`shifted_tail`: the running trajectory with its own timing plus a smootherstep offset onto the new goal; no search
 and no time parameterisation; it bends only the running trajectory's last few tenths of a second when the limits
 allow, so x_start_loc comes later on the running path and the ball is smaller, `shift_starts`), then the straight
-joint segment timed from the running velocity. When they are blocked, Fig. 5's search: a quick RRT-Connect inside
-the ball checks that start and goal connect there; if not, the ball is widened (``widen_factor``, ``widen_steps``
-times) and then the global planner takes over (a fallback, counted). Then RRT* runs in the ball. The tail is
+joint segment timed from the running velocity (from the same later x_start_loc first). When they are blocked,
+Fig. 5's search from ``lookahead_s`` after x_observ: a quick RRT-Connect inside the ball checks that start and goal
+connect there; if not, the ball is widened (``widen_factor``, ``widen_steps`` times) and then the global planner
+takes over (a fallback, counted). Then RRT* runs in the ball. The tail is
 time-parameterised from the running velocity at x_start_loc, its executed curve re-checked at fine resolution
 (`PlanningScene.check_trajectory`), and spliced there: position and velocity continuous (the sim's preemption).
 """
@@ -167,7 +168,7 @@ class LocalReplanner:
                 "balls": []}
         w = np.asarray(p.rrtstar.weights if p.rrtstar.weights is not None else np.ones(6), dtype=float)
         res.ball = ((q_loc + q_goal) / 2, float(np.linalg.norm((q_loc - q_goal) * w)))  # Fig. 5's ball
-        if not self._direct(running, t_loc, q_loc, v_loc, q_goal, w, res, info):
+        if not self._direct(running, t_loc, q_goal, w, res, info):
             if not self._search_tail(running, t_loc, q_loc, v_loc, q_goal, seed, res, info, w0):
                 res.info = info
                 return self._done(res, w0)
@@ -251,38 +252,52 @@ class LocalReplanner:
             why = f"time-parameterised tail failed the fine re-check: {why_c}"
         return None, why
 
-    def _direct(self, running: HermiteTrajectory, t_loc: float, q_loc: np.ndarray, v_loc: np.ndarray,
-                q_goal: np.ndarray, w: np.ndarray, res: LocalResult, info: dict) -> bool:
+    def _direct(self, running: HermiteTrajectory, t_loc: float, q_goal: np.ndarray, w: np.ndarray, res: LocalResult,
+                info: dict) -> bool:
         """The direct tails of ``params.direct`` in order (module docstring): the first that stays in its Fig. 5
         ball, is at most ``direct_max_ratio`` times that ball's straight distance long (weights ``w``), keeps the
-        limits and passes the fine re-check becomes res.tail (True; a shifted tail may move x_start_loc later:
-        res.t_start, q_start_loc, v_start_loc and ball follow it); False when every one is blocked."""
+        limits and passes the fine re-check becomes res.tail (True; it may start later than ``t_loc``, the
+        shortest bend `shift_starts` allows first: res.t_start, q_start_loc, v_start_loc and ball follow it);
+        False when every one is blocked."""
         p, sc = self.params, self.scene
         vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
         t_end = float(running.t[-1])
+        starts = shift_starts(running, t_loc, q_goal, vmax, amax, p.shift_share, p.shift_min_window_s)
         for kind in p.direct:
             if kind == "shifted":
-                starts = shift_starts(running, t_loc, q_goal, vmax, amax, p.shift_share, p.shift_min_window_s)
                 for t_b in starts:
                     why = self._try_shifted(running, t_b, q_goal, w, res, info)
                     if not why:
                         return True
                     info["searches"].append(f"shifted tail from {t_b - t_loc:.3f} s after x_start_loc blocked: {why}")
             elif kind == "straight":
-                c, r = res.ball
-                path = np.vstack([q_loc, q_goal])
-                tail, why = self._time_and_check(path, v_loc, p.splice_knot_spacings[:1])
-                if tail is not None and not np.all(np.linalg.norm((tail.positions - c) * w, axis=1) <= r * (1 + 1e-9)):
-                    tail, why = None, "its spline leaves the ball"
-                if tail is not None:
-                    res.path, res.tail = path, tail
-                    info["rrtstar"] = "skipped: straight segment free"
-                    info["searches"].append(info["rrtstar"])
-                    return True
-                info["searches"].append(f"straight tail blocked: {why}")
+                for t_b in sorted({starts[0], t_loc}, reverse=True):  # the shortest bend first, as above
+                    why = self._try_straight(running, t_b, q_goal, w, res, info)
+                    if not why:
+                        return True
+                    info["searches"].append(f"straight tail from {t_b - t_loc:.3f} s after x_start_loc blocked: "
+                                            f"{why}")
             else:
                 raise ValueError(f"unknown direct tail {kind!r}; choose from ('shifted', 'straight')")
         return False
+
+    def _try_straight(self, running: HermiteTrajectory, t_b: float, q_goal: np.ndarray, w: np.ndarray,
+                      res: LocalResult, info: dict) -> str:
+        """The straight joint segment from the running state at ``t_b`` to ``q_goal``, timed from the running
+        velocity there: "" and res filled when it passes (its ball, the fine re-check), else why not."""
+        q_b, v_b, _ = running.evaluate(t_b)
+        c, r = (q_b + q_goal) / 2, float(np.linalg.norm((q_b - q_goal) * w))
+        path = np.vstack([q_b, q_goal])
+        tail, why = self._time_and_check(path, v_b, self.params.splice_knot_spacings[:1])
+        if tail is None:
+            return why
+        if not np.all(np.linalg.norm((tail.positions - c) * w, axis=1) <= r * (1 + 1e-9)):
+            return "its spline leaves the ball"
+        res.t_start, res.q_start_loc, res.v_start_loc, res.ball = float(t_b), q_b, v_b, (c, r)
+        res.path, res.tail = path, tail
+        info["rrtstar"] = "skipped: straight segment free"
+        info["searches"].append(info["rrtstar"])
+        return ""
 
     def _try_shifted(self, running: HermiteTrajectory, t_b: float, q_goal: np.ndarray, w: np.ndarray,
                      res: LocalResult, info: dict) -> str:
