@@ -6,6 +6,11 @@ the real-time factor, and a restarted sim (time going backwards) is rendered aga
 along the optical axis (0 = invalid) with the D435 error model (RMS growing with z^2, edges, stereo shadows,
 min range, dropouts); points are float32 XYZ in the optical frame ``d435_optical`` (z forward, x right, y down).
 Noise is seeded from ``seed`` and the rendered state's stamp: same inputs and seed give the same frames.
+The master may switch the mode per phase: a ``pbd.Enable`` for this node with ``mode`` "848x480" or "424x240"
+(optionally "/<stride>", e.g. "848x480/2", for the points' decimation; without it, the stride that keeps the
+parameters' point density: ``points_stride`` x the width ratio) renders in that mode from the next frame on (its
+camera_info says so); ``mode`` "" goes back to the parameters' mode and stride. A mode the camera does
+not have is refused with an error in the log and the current mode kept.
 ``pbd describe depth_camera`` lists the streams and parameters.
 """
 
@@ -42,6 +47,7 @@ class DepthCameraLogic(Logic):
         from sim.camera import D435Params
 
         self.cam = D435Params()
+        self.mode, self.stride = params.mode, params.points_stride
         self.intr = self.cam.intrinsics(params.mode)
         self.gate = RateGate(params.fps)
         self.renderer = None  # made on first use, on the thread that renders (OpenGL contexts are per thread)
@@ -53,14 +59,43 @@ class DepthCameraLogic(Logic):
         if self.renderer is None:
             from sim.camera import DepthRenderer
 
-            self.renderer = DepthRenderer(self.cell.model(), self.cell.camera_name, mode=self.params.mode,
+            self.renderer = DepthRenderer(self.cell.model(), self.cell.camera_name, mode=self.mode,
                                           params=self.cam)
         return self.renderer
 
     def on_enable(self, msg: Enable):
+        if msg.node == self.node_name and msg.enabled:
+            self.set_mode(msg.mode)
         if self.switch.update(msg) and self.switch.on:
             self.gate = RateGate(self.params.fps)  # render at once when switched on
         return None
+
+    def set_mode(self, mode: str) -> bool:
+        """Render in ``mode`` ("WxH" or "WxH/stride"; "" = the parameters' mode and stride) from the next frame on;
+        False (logged, the current mode kept) for a mode the D435 model does not have or a bad stride."""
+        text = (mode or "").strip()
+        if not text:
+            new, stride = self.params.mode, self.params.points_stride
+        else:
+            name, _, st = text.partition("/")
+            new = name
+            known = {m.name: m.width for m in self.cam.modes}
+            try:
+                stride = int(st) if st else max(1, round(self.params.points_stride * known.get(new, 0)
+                                                         / known[self.params.mode]))
+            except ValueError:
+                stride = 0
+            if new not in known or stride < 1:
+                log.error("depth camera mode %r refused (modes %s, optionally '/<stride>' with stride >= 1): "
+                          "keeping %s/%d", mode, [m.name for m in self.cam.modes], self.mode, self.stride)
+                return False
+        if new != self.mode:
+            if self.renderer is not None:  # enable is handled on the rendering thread (inputs share one thread)
+                self.renderer.close()
+                self.renderer = None
+            self.mode, self.intr = new, self.cam.intrinsics(new)
+        self.stride = stride
+        return True
 
     def on_state(self, msg: SceneState):
         if not self.switch.on:
@@ -89,7 +124,7 @@ class DepthCameraLogic(Logic):
         T = r.camera_pose()
         fx, fy, cx, cy, w, h = self.intr
         optical = header(msg, OPTICAL_FRAME)
-        pts = depth_to_points(depth, self.intr, stride=self.params.points_stride, depth_unit=self.cam.depth_unit_m)
+        pts = depth_to_points(depth, self.intr, stride=self.stride, depth_unit=self.cam.depth_unit_m)
         return [
             ("depth", DepthImage(header=optical, depth_unit=self.cam.depth_unit_m, data=depth)),
             ("camera_info", CameraInfo(header=header(msg, OPTICAL_FRAME), width=w, height=h, fx=fx, fy=fy, cx=cx,
@@ -109,7 +144,8 @@ NODE = NodeSpec(
     inputs={"state": Input(SceneState, source="sim_robot/state", policy="latest", queue=1, timeout_s=2.0,
                            doc="the sim's scene state (qpos + body poses), latest wins"),
             "enable": Input(Enable, policy="all", required=False,
-                            doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; nodes.switch)")},
+                            doc="on/off per phase: wire to master/enable (pbd.Enable for this instance name; "
+                                "nodes.switch); its mode, when set, switches the camera mode (module docstring)")},
     outputs={
         "depth": Output(DepthImage, express=False, rate="fps", doc="uint16 depth, D435 noise model"),
         "camera_info": Output(CameraInfo, rate="fps", doc="pinhole intrinsics of the mode"),

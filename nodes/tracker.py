@@ -53,7 +53,10 @@ class TrackerLogic(Logic):
         return InHandTracker(c, mp, mn, tp)
 
     def on_camera_info(self, msg: CameraInfo):
-        self.focal_px = float(msg.fx)
+        fx = float(msg.fx)
+        if self.tracker is not None and fx != self.focal_px:  # the camera switched mode: keep the track, new focal
+            self.tracker.params = dataclasses.replace(self.tracker.params, focal_px=fx)
+        self.focal_px = fx
         return None
 
     def on_gripper(self, msg: GripperState):

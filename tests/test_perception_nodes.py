@@ -175,3 +175,51 @@ def test_the_master_switches_camera_and_perception_by_instance_name(cell):
     assert hole.handle("points", points) + hole.handle("pose", pose) == []
     hole.handle("enable", Enable(node="hole_estimator", enabled=True))
     assert [n for n, _ in hole.handle("points", points) + hole.handle("pose", pose)] == ["hole"]
+
+
+def test_the_depth_camera_switches_mode_when_the_master_asks_and_the_tracker_follows(cell, caplog):
+    """pbd.Enable.mode switches the camera's mode from the next frame (camera_info and the points say so); without
+    a stride it keeps the parameters' point density; an unknown mode is refused and the mode kept; "" goes back to
+    the parameters. The tracker takes the new focal length from camera_info without losing its track."""
+    from schemas import Enable
+
+    sv = SimViews(cell, mode="424x240", stride=1)
+    name, h = cell.sample_body_names[0], float(cell.sample_heights[0])
+    T_ts = held_pose(np.random.default_rng(5), z_range=(0.03 - h / 2, 0.031 - h / 2))  # grasped near its top
+    q = sv.ik_optical(optical_pose_looking_at(cell, np.array([0.3, 0.15, 0.0]), 0.4, tool_down_R(0.4)))
+    qpos = sv.scene_qpos(q, OPENING, held=(name, T_ts))
+    sv.close()
+    cam = CAMERA.make_logic({"mode": "424x240", "points_stride": 1}, cell=cell)
+    tracker = TRACKER.make_logic({}, cell=cell)
+    tracker.handle("gripper", GripperState(opening=OPENING, grasped=True, object=name))
+    stamp = iter(range(1, 100))
+
+    def frame():
+        out = dict(cam.handle("state", SceneState(header=Header(stamp_ns=next(stamp) * 10**9), cell=cell.id,
+                                                  qpos=qpos)))
+        return out["camera_info"], out["points"], out["depth"]
+
+    info, pts, depth = frame()
+    assert (info.width, info.height, depth.data.shape) == (424, 240, (240, 424))
+    tracker.handle("camera_info", _wire(info))
+    assert dict(tracker.handle("points", _wire(pts)))["object_pose"].tracking
+    n424 = len(pts.points)
+    cam.handle("enable", Enable(node="depth_camera", enabled=True, mode="848x480"))
+    info, pts, depth = frame()
+    assert (info.width, info.height, depth.data.shape) == (848, 480, (480, 848))
+    assert info.fx == pytest.approx(2 * 216.4857, rel=1e-4)
+    assert abs(len(pts.points) - n424) < 0.3 * n424  # stride 2: the density of 424x240 at stride 1
+    tracker.handle("camera_info", _wire(info))
+    assert tracker.tracker.params.focal_px == info.fx
+    cam.handle("enable", Enable(node="depth_camera", enabled=True, mode="848x480/1"))
+    assert len(frame()[1].points) > 3 * n424
+    with caplog.at_level("ERROR"):
+        cam.handle("enable", Enable(node="depth_camera", enabled=True, mode="1280x720"))
+    assert "refused" in caplog.text
+    assert frame()[0].width == 848  # kept
+    cam.handle("enable", Enable(node="other", enabled=True, mode="424x240"))  # not its name
+    assert frame()[0].width == 848
+    cam.handle("enable", Enable(node="depth_camera", enabled=True, mode=""))
+    info, pts, _ = frame()
+    assert info.width == 424 and abs(len(pts.points) - n424) < 0.01 * n424  # (dropouts differ per frame)
+    cam.close()
