@@ -2,10 +2,19 @@
 
 Consumes the depth camera's ``points`` (pbd.PointCloud, d435_optical) and ``pose`` (T_base_d435_optical), paired
 by stamp; the demonstrated ``target`` (pbd.PoseStamped, T_base_target, from the master); the ``gripper`` state
-(opening, for the gripper filter; the held sample, for the object model's height).
+(opening, for the gripper filter; the held sample, for the object model's height); ``camera_info`` (the image's
+footprint on the disk).
 Produces ``hole`` (pbd.HoleEstimate/2, base): per camera frame, the fusion of the views since the target was set
 (`nodes.perception.hole.HoleFusion`), or, while no view has found a candidate, the demonstrated target with the
-reason (empty crop, no plane, no contour within rho). A new target (moved by more than ``retarget_m``) restarts
+reason (``empty_crop``, ``no_plane``, ``no_contour`` within rho, ``occluded``: the hole's far rim hidden by the
+fingers or the held sample, ``out_of_view``: at the image's edge) and, in ``message``, what was seen and from
+where (camera distance to the target and angle off its axis), with the viewpoint that would do.
+
+Viewpoints (`pbd bench hole`, viewpoint classes): the camera sits 64 mm to the side of the tool axis and 78 mm
+above the TCP, looking 15 deg back towards the axis, so the held sample hides the disk below and behind the
+tool. With the tool vertical, the hole is seen when the TCP is above it at >= 0.12 m (the camera >= 0.2 m from
+it), or when the TCP is 30-60 mm off the hole towards the camera's side (from 0.05 m above the disk at
+424x240); 848x480 sees nothing nearer than 0.195 m (TCP >= 0.12 m above the disk). A new target (moved by more than ``retarget_m``) restarts
 the fusion, and so does switching the node on (``enable``: the master's next observation phase). The algorithm
 is `nodes.perception.hole.HoleEstimator`; this module is its shell.
 """
@@ -19,12 +28,17 @@ import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
 from nodes.switch import Switch
-from schemas import Enable, GripperState, HoleEstimate, PointCloud, PoseStamped
+from schemas import CameraInfo, Enable, GripperState, HoleEstimate, PointCloud, PoseStamped
 
 
 @dataclasses.dataclass(frozen=True)
 class HoleEstimatorParams:
-    crop_side: float = param(0.08, unit="m", doc="side l of the crop cube around the target (Algorithm 1)", gt=0)
+    crop_side: float = param(0.13, unit="m", doc="side l of the crop around the target in its x, y (Algorithm 1): "
+                             "max_offset + the hole radius + a margin, so the hole the disk brought is inside", gt=0)
+    crop_height: float = param(0.012, unit="m", doc="extent of the crop along the target's z: a slab about the top "
+                               "face (walls and the platen out of the plane fit)", gt=0)
+    max_offset: float = param(0.045, unit="m", doc="a hole farther than this from the target is not a candidate "
+                              "(the nearest hole is at most 41 mm away after any disk turn in the default cell)", gt=0)
     alpha: float = param(0.003, unit="m", doc="alpha-shape radius (at least 2.5 x the point spacing)", gt=0)
     area_ratio_min: float = param(0.6, unit="1", doc="rho: min(A, A_obj) / max(A, A_obj) of a candidate",
                                   gt=0, lt=1)
@@ -51,10 +65,12 @@ class HoleEstimatorLogic(Logic):
         from nodes.perception.camera_frames import FramePairer
         from nodes.perception.gripper_filter import GripperFilter
         from nodes.perception.hole import FusionParams, HoleFusion, HoleParams
+        from sim.camera import D435Params
 
         p = params
         m, tr = self.cell.params.machine, self.cell.params.tray
-        self.hole_params = HoleParams(crop_side=p.crop_side, alpha=p.alpha, area_ratio_min=p.area_ratio_min,
+        self.hole_params = HoleParams(crop_side=p.crop_side, crop_height=p.crop_height, max_offset=p.max_offset,
+                                      alpha=p.alpha, area_ratio_min=p.area_ratio_min,
                                       hole_clearance=max(0.0, (m.hole_diameter - tr.sample_diameter) / 2),
                                       plane_distance=p.plane_distance, ransac_iterations=p.ransac_iterations,
                                       max_plane_tilt=math.radians(p.max_plane_tilt_deg),
@@ -65,6 +81,8 @@ class HoleEstimatorLogic(Logic):
         self.T_base_target: np.ndarray | None = None
         self.opening = self.cell.params.gripper.opening_range[1]
         self.object = ""
+        self.intrinsics = None
+        self.baseline = D435Params().baseline_m
         self._estimators: dict[tuple[float, float], object] = {}
         self.switch = Switch(self.node_name, params.start_enabled)
 
@@ -94,6 +112,10 @@ class HoleEstimatorLogic(Logic):
         self.object = msg.object if msg.grasped else ""
         return None
 
+    def on_camera_info(self, msg: CameraInfo):
+        self.intrinsics = (msg.fx, msg.fy, msg.cx, msg.cy, msg.width, msg.height)
+        return None
+
     def on_enable(self, msg: Enable):
         if self.switch.update(msg) and self.switch.on:
             self.fusion.reset()  # a new observation phase (the next cycle's hole): fuse its views only
@@ -112,7 +134,13 @@ class HoleEstimatorLogic(Logic):
             return None
         pts, T_bo, stamp = frame
         kept = self.filter(pts, self.opening)
-        res = self._estimator().estimate(kept, self.T_base_target, T_bo, T_bo[:3, 3])
+        cam = T_bo[:3, 3]
+        # what hides the disk (optical frame): the fingers, pads and held sample, seen from both imagers (a valid
+        # pixel needs both)
+        res = self._estimator().estimate(kept, self.T_base_target, T_bo, cam,
+                                         occluders=self.filter.occluders(self.opening),
+                                         viewpoints=[cam, cam + self.baseline * T_bo[:3, 0]],
+                                         intrinsics=self.intrinsics)
         if self.params.fuse:
             self.fusion.update(res)
             return [("hole", hole_estimate_msg(res, stamp, self.fusion))]
@@ -127,6 +155,9 @@ NODE = NodeSpec(
         "pose": Input(PoseStamped, source="depth_camera/pose", policy="latest", queue=2, doc="T_base_d435_optical"),
         "target": Input(PoseStamped, source="master/hole_target", policy="latest", required=False,
                         doc="the demonstrated target T_base_target"),
+        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", required=False,
+                             doc="intrinsics: the plane outside the image is treated as unseen (a hole at the "
+                                 "image's edge is reported out_of_view, not missing)"),
         "gripper": Input(GripperState, source="sim_robot/gripper_state", policy="latest", required=False,
                          doc="opening and held object"),
         "enable": Input(Enable, policy="all", required=False,

@@ -18,7 +18,8 @@ def hole_estimate_msg(result: HoleResult, stamp_ns: int, fusion: HoleFusion | No
     T = fusion.T_base_hole if fused else result.T_base_hole
     cov = fusion.covariance if fused else result.covariance
     views = fusion.views if fused else int(result.found)
-    text = "found" if result.found else f"no candidate ({result.reason}): the demonstrated target stands"
+    text = (result.detail or "found") if result.found else (
+        f"no candidate ({result.reason}): {result.detail + '; ' if result.detail else ''}the demonstrated target stands")
     return HoleEstimate(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), found=bool(result.found or fused),
                         pose=Pose.from_matrix(T), candidates=cands, area_ratios=ratios, inliers=int(result.n_inliers),
                         message=text, reason=result.reason, covariance=np.asarray(cov, float), views=int(views),

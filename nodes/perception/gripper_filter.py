@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.cell import Cell
+from sim.kinematics import inv_T
 from sim.mjcf import gripper_geometry
 
 
@@ -124,6 +125,27 @@ def primitive_corners(prims: list) -> np.ndarray:
     return np.vstack(out)
 
 
+def primitive_vertices(prims: list, margin: float = 0.0, ring: int = 16) -> list[np.ndarray]:
+    """The vertices (k, 3) of each primitive's convex hull in the flange frame, inflated by margin [m]: a box's 8
+    corners; a cylinder's two end rings of ``ring`` points, on a polygon circumscribing its (inflated) circle."""
+    out = []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    for pr in prims:
+        if isinstance(pr, Box):
+            out.append(pr.center + (signs * (pr.half + margin)) @ pr.R.T)
+        else:
+            a = pr.axis / np.linalg.norm(pr.axis)
+            u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            v = np.cross(a, u)
+            t = 2 * np.pi * np.arange(ring) / ring
+            r = (pr.radius + margin) / np.cos(np.pi / ring)
+            circ = r * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v))
+            L = pr.half_length + margin
+            out.append(np.vstack([pr.center + circ + L * a, pr.center + circ - L * a]))
+    return out
+
+
 def inside_primitives(points_flange: np.ndarray, prims: list, margin: float) -> np.ndarray:
     """Boolean mask of the points (N, 3) in the flange frame within ``margin`` [m] of any primitive."""
     P = np.asarray(points_flange, dtype=np.float32)
@@ -172,6 +194,16 @@ class GripperFilter:
             Pf = P[near] @ self._R.T + self._t
             out[near] = inside_primitives(Pf, prims, self.params.margin)
         return out
+
+    def occluders(self, opening: float, T_tcp_object: np.ndarray | None = None, object_height: float | None = None,
+                  margin: float = 0.001) -> list[np.ndarray]:
+        """What of the gripper can hide the scene from the camera: the hull vertices (k, 3) of each finger, pad and
+        the held object (at T_tcp_object, or the conservative box) in the optical frame [m], inflated by margin
+        (for `nodes.perception.hole.HoleEstimator.estimate`'s shadows). The flange, housing and camera mount
+        lie behind the lens and are left out."""
+        prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)[4:]
+        T = inv_T(self.T_flange_optical)
+        return [V @ T[:3, :3].T + T[:3, 3] for V in primitive_vertices(prims, margin)]
 
     def mask(self, points_optical: np.ndarray, opening: float, T_tcp_object: np.ndarray | None = None,
              object_height: float | None = None) -> np.ndarray:

@@ -39,13 +39,23 @@ from sim.kinematics import inv_T
 EMPTY_CROP = "empty_crop"
 NO_PLANE = "no_plane"
 NO_CONTOUR = "no_contour"
+OCCLUDED = "occluded"  # the hole's far rim lies in the shadow of the gripper / held sample (`shadow_on_plane`)
+OUT_OF_VIEW = "out_of_view"  # the hole's far rim lies outside the image (`outside_footprint`)
 
 
 @dataclass(frozen=True)
 class HoleParams:
     """Parameters of the hole estimator (units in brackets).
 
-    crop_side: l, side of the search cube centred on the demonstrated target [m].
+    crop_side: l, side of the search volume centred on the demonstrated target, in the target's x and y [m]. It
+        holds the hole where the disk may have brought it: max_offset plus the hole's radius and a margin.
+    crop_height: its extent along the target's z (the hole axis) [m]: a slab about the demonstrated top face,
+        so the hole's walls, the platen under it and what stands on the disk do not outvote the top face in the
+        plane fit (Algorithm 1's cube is crop_height = crop_side).
+    max_offset: a candidate's centre must lie within this of the demonstrated target [m] (Algorithm 1 uses l):
+        a disk turned by half the hole spacing brings the nearest hole 41 mm away (default cell), and a hole
+        farther than that is a neighbour of the nearest one.
+    inner_only: only inner contours (an empty region enclosed by the surface) are candidates: a hole is one.
     alpha: alpha-shape radius: Delaunay triangles whose circumradius exceeds it are cut away [m]; the value used
         is max(alpha, alpha_spacing_factor x the median Delaunay edge length), so that a sparse (far or decimated)
         cloud does not break into islands.
@@ -84,9 +94,25 @@ class HoleParams:
         (plus two cells) of its raster cells [1]; 2 makes it provably the full alpha shape's (see
         `traced_contour`); 1 (about half the points) gave the same contours as 2 on all 130 frames of
         `bench_hole` seeds 0 and 1.
+    occluded_min_arc_deg: given the occluders (`HoleEstimator.estimate`), a contour that borders their shadow on
+        the plane (the hole partly hidden by the held sample or the fingers) is a candidate when its visible rim
+        (the vertices off the shadow) covers at least this arc about the fitted centre (the sum of the angles
+        between successive vertices, where they are less than 20 deg apart) [deg], the radius fixed to
+        the hole's (object radius + hole_clearance) ...
+    occluded_rms_max: ... the fit's residual RMS is at most this [m] ...
+    occluded_max_hidden: ... at most this share of the fitted hole's area is in the shadow [1], and the contour's
+        area passes rho against the fitted hole's visible area (the circle less the shadow).
+    thin_cell: a cloud denser than this spacing (a near view) keeps one point per cell of this side [m] inside
+        the surface and every point of the cells at its edges (`thin_interior`): the contours stay those of all
+        the points, at the cost of a far view (0 = keep all).
+    shadow_buffer_alphas: a contour vertex within this many (effective) alphas of the shadow is on its edge, not
+        on the rim [1] (the D435 also loses the pixels next to an occluder's silhouette: edge filter, stereo).
     """
 
-    crop_side: float = 0.08
+    crop_side: float = 0.13
+    crop_height: float = 0.012
+    max_offset: float = 0.045
+    inner_only: bool = True
     alpha: float = 0.003
     alpha_spacing_factor: float = 2.5
     area_ratio_min: float = 0.6
@@ -109,9 +135,14 @@ class HoleParams:
     raster_cells_per_alpha: float = 3.0
     raster_ratio_slack: float = 0.7
     trace_margin_alphas: float = 1.0
+    occluded_min_arc_deg: float = 90.0
+    occluded_rms_max: float = 0.0006
+    occluded_max_hidden: float = 0.6
+    shadow_buffer_alphas: float = 1.0
+    thin_cell: float = 0.001
 
     def __post_init__(self) -> None:
-        for name in ("crop_side", "alpha", "plane_distance", "circle_loss_scale"):
+        for name in ("crop_side", "crop_height", "max_offset", "alpha", "plane_distance", "circle_loss_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"HoleParams.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 < self.area_ratio_min < 1.0:
@@ -142,10 +173,11 @@ def transform_cloud(points_base: np.ndarray, T_base_target: np.ndarray) -> np.nd
     return transform_points(inv_T(np.asarray(T_base_target, float)), points_base)
 
 
-def crop_cube(points_target: np.ndarray, side: float) -> np.ndarray:
+def crop_cube(points_target: np.ndarray, side: float, height: float | None = None) -> np.ndarray:
     """Step 3, CropCloud: boolean mask of the points inside the axis-aligned cube of ``side`` [m] centred on the
-    target origin."""
-    return np.all(np.abs(points_target) <= side / 2.0, axis=1)
+    target origin (with ``height``, a box of that extent along z [m])."""
+    h = np.array([side, side, side if height is None else height]) / 2.0
+    return np.all(np.abs(points_target) <= h, axis=1)
 
 
 def box_precut(points: np.ndarray, T_points_box: np.ndarray, lo, hi) -> np.ndarray:
@@ -475,6 +507,107 @@ def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | N
     return x[:2].copy(), float(x[2]), rms
 
 
+def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.ndarray, R_frame_plane: np.ndarray,
+                    half_extent: float):
+    """The shadow on the plane of convex occluders seen from viewpoints, in plane coordinates (a shapely
+    geometry, or None when nothing falls on the plane): for each viewpoint C above the plane and each occluder
+    (its hull's vertices (k, 3), all in the plane's frame [m]) between C and the plane, the convex hull of its
+    vertices projected from C onto the plane (a convex body's shadow is the hull of its vertices' shadows).
+    Vertices below the plane are taken on it; an occluder reaching above C (behind the lens) is skipped.
+    Clipped to the square of half_extent [m] about the origin."""
+    import shapely
+
+    n, d = plane.normal, plane.d
+    polys = []
+    for C in viewpoints:
+        hc = float(n @ C + d)
+        if hc <= 0:
+            continue
+        for O in occluders:
+            ho = np.maximum(O @ n + d, 0.0)
+            if len(O) < 3 or ho.max() >= 0.95 * hc:
+                continue
+            t = hc / (hc - ho)
+            X = C + t[:, None] * (O - C)
+            polys.append(shapely.convex_hull(shapely.multipoints((X - origin) @ R_frame_plane[:, :2])))
+    if not polys:
+        return None
+    box = shapely.box(-half_extent, -half_extent, half_extent, half_extent)
+    s = shapely.union_all(polys).intersection(box)
+    return None if s.is_empty or s.area <= 0 else s
+
+
+def outside_footprint(intrinsics, T_plane_optical: np.ndarray, plane: Plane, origin: np.ndarray,
+                      R_frame_plane: np.ndarray, half_extent: float, inset_px: float = 1.0):
+    """The part of the square of half_extent [m] about the origin (plane coordinates) that lies outside the image
+    of a pinhole camera (intrinsics (fx, fy, cx, cy, width, height) [px], optical frame T_plane_optical in the
+    plane's frame), ``inset_px`` inside its border; None when all of it is in view. Corner rays that miss the plane
+    are cut to a far point along the plane (a camera tilted towards the horizon)."""
+    import shapely
+
+    fx, fy, cx, cy, w, h = intrinsics
+    u = np.array([inset_px, w - 1 - inset_px, w - 1 - inset_px, inset_px])
+    v = np.array([inset_px, inset_px, h - 1 - inset_px, h - 1 - inset_px])
+    # the image border sampled densely enough that its projection stays a polygon
+    t = np.linspace(0.0, 1.0, 9)[:-1]
+    uu = np.concatenate([u[i] + t * (u[(i + 1) % 4] - u[i]) for i in range(4)])
+    vv = np.concatenate([v[i] + t * (v[(i + 1) % 4] - v[i]) for i in range(4)])
+    rays = np.column_stack([(uu - cx) / fx, (vv - cy) / fy, np.ones_like(uu)]) @ T_plane_optical[:3, :3].T
+    C = T_plane_optical[:3, 3]
+    n, d = plane.normal, plane.d
+    hc = float(n @ C + d)
+    den = rays @ n
+    far = 100.0 * half_extent
+    tt = np.where(den < -1e-9, -hc / np.where(den < -1e-9, den, -1.0), far / np.maximum(np.linalg.norm(rays, axis=1), 1e-9))
+    X = C + tt[:, None] * rays
+    X = X - np.outer(X @ n + d, n)  # onto the plane (exact for the hits)
+    fp = shapely.Polygon((X - origin) @ R_frame_plane[:, :2])
+    if not fp.is_valid:
+        fp = fp.buffer(0)
+    box = shapely.box(-half_extent, -half_extent, half_extent, half_extent)
+    rest = box.difference(fp)
+    return None if rest.is_empty or rest.area <= 1e-9 else rest
+
+
+def thin_interior(uv: np.ndarray, cell: float) -> np.ndarray:
+    """2-D points (M, 2) thinned on a grid of ``cell`` [m]: every point of a cell with an empty cell among its
+    8 neighbours (the edges, where the contours run), one point of every other cell."""
+    from scipy import ndimage
+
+    uv = np.asarray(uv, float)
+    if len(uv) == 0:
+        return uv
+    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64) + 1
+    occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
+    occ[ij[:, 0], ij[:, 1]] = True
+    inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool))[ij[:, 0], ij[:, 1]]
+    idx = np.nonzero(inside)[0]
+    _, first = np.unique(ij[idx, 0] * occ.shape[1] + ij[idx, 1], return_index=True)
+    keep = ~inside
+    keep[idx[first]] = True
+    return uv[keep]
+
+
+def fill_polygon(geom, spacing: float, half_extent: float) -> np.ndarray:
+    """Points (k, 2) on a square grid of ``spacing`` [m] inside a shapely geometry (the shadow filled in as
+    surface for the concave hull), within the square of half_extent [m]."""
+    if geom is None or spacing <= 0:
+        return np.zeros((0, 2))
+    x0, y0, x1, y1 = geom.bounds
+    x0, y0, x1, y1 = max(x0, -half_extent), max(y0, -half_extent), min(x1, half_extent), min(y1, half_extent)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 2))
+    gx, gy = np.meshgrid(np.arange(x0, x1 + spacing, spacing), np.arange(y0, y1 + spacing, spacing))
+    g = np.column_stack([gx.ravel(), gy.ravel()])
+    return g[_contains(geom, g)]
+
+
+def _contains(geom, xy: np.ndarray) -> np.ndarray:
+    import shapely
+
+    return shapely.contains_xy(geom, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(geom.boundary, xy[:, 0], xy[:, 1])
+
+
 @dataclass(frozen=True)
 class Candidate:
     """A contour considered: centroid in base [m], area [m^2], area ratio, whether it passed rho, inner ring."""
@@ -492,13 +625,18 @@ class HoleResult:
 
     found: a candidate replaced the demonstrated target. T_base_hole: the estimate (the demonstrated target when
     not found): origin at the hole centre on the plane, +z the plane normal, +x the target's x projected.
-    reason: "" when found, else EMPTY_CROP | NO_PLANE | NO_CONTOUR. candidates: every contour considered
+    reason: "" when found, else EMPTY_CROP | NO_PLANE | NO_CONTOUR | OCCLUDED | OUT_OF_VIEW. candidates: every contour considered
     (with hull "raster", the regions too far from the object's area to be traced come last, with their raster
     area, never accepted).
     n_crop, n_inliers: point counts. plane: the plane in the target frame (or None). chosen: index into
     candidates or -1. centre_source: "circle" or "centroid". circle_radius, circle_rms [m] (nan if not fitted).
     n_edge: edge points of the chosen contour. covariance: 3x3 position covariance [m^2] in base (a view model:
     see `view_covariance`), identity x 1 m^2 when not found.
+    detail: what was seen and from where, and when not found why and which viewpoint would do (the node's
+    message). hidden_fraction: share of the hole's area at the target unseen (shadow or outside the image; nan
+    without occluders or intrinsics). view_distance [m], view_angle_deg [deg]: the camera's distance to the
+    target and its angle from the target's axis. target_pixel: (u, v [px], depth [m]) of the target in the image
+    (with intrinsics), image_size (w, h) [px].
     """
 
     found: bool
@@ -514,6 +652,12 @@ class HoleResult:
     circle_rms: float = float("nan")
     n_edge: int = 0
     covariance: np.ndarray = field(default_factory=lambda: np.eye(3))
+    detail: str = ""
+    hidden_fraction: float = float("nan")
+    view_distance: float = float("nan")
+    view_angle_deg: float = float("nan")
+    target_pixel: tuple | None = None
+    image_size: tuple = (0, 0)
 
     @property
     def position(self) -> np.ndarray:
@@ -563,12 +707,22 @@ class HoleEstimator:
         self.object_radius = math.sqrt(self.object_area / math.pi)
 
     def estimate(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None,
-                 camera_position: np.ndarray | None = None) -> HoleResult:
+                 camera_position: np.ndarray | None = None, occluders: list | None = None,
+                 viewpoints: list | None = None, intrinsics=None) -> HoleResult:
         """One view. points: (N, 3) [m] in base, or in the frame T_base_points (e.g. the optical frame, with the
         camera pose), gripper points already filtered. T_base_target: the demonstrated target (4x4).
         camera_position: the camera's optical centre in base [m]; given, the circle fit leaves out the rim's near
         side (as seen from the camera), where the D435 drops the disk-top pixels next to the depth jump into the
-        hole (see `refine_centre`)."""
+        hole (see `refine_centre`).
+        occluders: convex bodies between the camera and the disk (the gripper's fingers and pads, the held
+        sample: `GripperFilter.occluders`), each the (k, 3) vertices of its hull in the points' frame [m];
+        viewpoints: the centres they are seen from in base (default [camera_position]; the D435's right imager
+        too, whose view a valid pixel also needs). Their shadows on the plane (`shadow_on_plane`) are where the
+        disk cannot be seen: filled in as surface, so a hole partly hidden by the held sample stays an enclosed
+        contour, judged by its visible rim (`occluded_candidate`); a hole hidden behind them is reported as
+        OCCLUDED, not as missing. intrinsics: (fx, fy, cx, cy, width, height) [px] of the camera whose optical
+        frame T_base_points is: the plane outside the image's footprint is treated as shadow too (a hole at the
+        image's edge)."""
         p = self.params
         T_bt = np.asarray(T_base_target, float)
         if T_bt.shape != (4, 4) or not np.all(np.isfinite(T_bt)):
@@ -577,14 +731,28 @@ class HoleEstimator:
         if P.ndim != 2 or P.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {P.shape}")
         res = HoleResult(found=False, T_base_hole=T_bt.copy(), reason=EMPTY_CROP)
-        T_tp = inv_T(T_bt) if T_base_points is None else inv_T(T_bt) @ np.asarray(T_base_points, float)
-        h = p.crop_side / 2.0
-        P = P[box_precut(P, inv_T(T_tp), (-h, -h, -h), (h, h, h))]  # few points left to transform
+        T_tb = inv_T(T_bt)
+        T_tp = T_tb if T_base_points is None else T_tb @ np.asarray(T_base_points, float)
+        cam_t = None
+        if camera_position is not None:
+            cam_t = transform_points(T_tb, np.asarray(camera_position, float)[None])[0]
+            rng_, ang = float(np.linalg.norm(cam_t)), math.degrees(math.atan2(np.hypot(*cam_t[:2]), cam_t[2]))
+            res.view_distance, res.view_angle_deg = rng_, ang
+        if intrinsics is not None and T_base_points is not None:  # where the target is in the image
+            q = transform_points(inv_T(T_tp), np.zeros((1, 3)))[0]
+            fx, fy, cx, cy, w, hgt = intrinsics
+            res.target_pixel = (float(fx * q[0] / q[2] + cx), float(fy * q[1] / q[2] + cy), float(q[2])) \
+                if q[2] > 1e-6 else (float("nan"), float("nan"), float(q[2]))
+            res.image_size = (int(w), int(hgt))
+        h, hz = p.crop_side / 2.0, p.crop_height / 2.0
+        P = P[box_precut(P, inv_T(T_tp), (-h, -h, -hz), (h, h, hz))]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
-        Pt = Pt[crop_cube(Pt, p.crop_side)]  # step 3
+        Pt = Pt[crop_cube(Pt, p.crop_side, p.crop_height)]  # step 3
         Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
         res.n_crop = len(Pt)
         if len(Pt) < max(p.min_crop_points, p.ransac_n):  # step 4
+            res.detail = (f"{len(Pt)} points in the crop: the target is out of the camera's view, or nearer than "
+                          "its minimum range" + self._where(res))
             return res
         plane = segment_plane(Pt, p.plane_distance, p.ransac_n, p.ransac_iterations, p.seed,  # step 5
                               max_points=p.ransac_points)
@@ -592,31 +760,98 @@ class HoleEstimator:
         tilt = math.acos(min(1.0, abs(float(plane.normal[2]))))
         if len(plane.inliers) < p.min_plane_inliers or tilt > p.max_plane_tilt:
             res.reason = NO_PLANE
+            res.detail = (f"best plane {len(plane.inliers)} of {len(Pt)} points, tilted {math.degrees(tilt):.0f} "
+                          f"deg: too little of the top face is seen" + self._where(res))
             return res
         res.plane = plane
         _, uv, R_tp = project_inliers(Pt, plane)  # step 6
         origin = -plane.d * plane.normal  # the target origin's foot on the plane = (0, 0) in uv
-        contours, untraced = self.contours(uv)  # step 7
-        best, ratios = select_candidate(contours, self.object_area, p.area_ratio_min, p.crop_side)  # steps 8-14
+        cam_uvh = None if cam_t is None else (cam_t - origin) @ R_tp  # in-plane coordinates, height above it
+        shadow = None
+        if occluders:
+            views = [np.asarray(v, float) for v in (viewpoints if viewpoints else
+                                                    ([] if camera_position is None else [camera_position]))]
+            occ_t = [transform_points(T_tp, np.asarray(o, float)) for o in occluders]
+            shadow = shadow_on_plane(occ_t, [transform_points(T_tb, v[None])[0] for v in views], plane, origin,
+                                     R_tp, h)
+        grip_shadow, out_of_view = shadow, None
+        if intrinsics is not None and T_base_points is not None:
+            out_of_view = outside_footprint(intrinsics, T_tp, plane, origin, R_tp, h)
+            if out_of_view is not None:
+                shadow = out_of_view if shadow is None else shadow.union(out_of_view)
+        spacing = point_spacing(uv) if len(uv) >= 3 else p.alpha
+        if p.thin_cell > 0 and spacing < p.thin_cell:  # a near view: thin the surface's inside, keep its edges
+            uv = thin_interior(uv, p.thin_cell)
+        if shadow is not None:
+            uv = np.vstack([uv, fill_polygon(shadow, max(spacing, p.thin_cell), h)])
+        contours, untraced = self.contours(uv, spacing)  # step 7
+        a_eff = max(p.alpha, p.alpha_spacing_factor * spacing)
+        shade = None if shadow is None else shadow.buffer(p.shadow_buffer_alphas * a_eff)
+        ratios, ok, centres, fits = [], [], [], []
+        for c in contours:  # steps 8-14, with the shadow
+            virtual = (np.zeros(len(c.vertices), bool) if shade is None else
+                       _contains(shade, c.vertices))
+            fit = None
+            if p.inner_only and not c.inner:
+                r, good, cen = area_ratio(c.area, self.object_area), False, c.centroid
+            elif virtual.any():
+                fit = self.occluded_candidate(c, virtual, shadow, cam_uvh)
+                r, good, cen = fit["ratio"], fit["ok"], fit["centre"]
+            else:
+                r = area_ratio(c.area, self.object_area)
+                good, cen = r > p.area_ratio_min and len(c.vertices) >= 3, c.centroid
+            good = bool(good and np.linalg.norm(cen) < p.max_offset)
+            ratios.append(r), ok.append(good), centres.append(cen), fits.append(fit)
+        best = -1
+        if any(ok):
+            d = [np.linalg.norm(cen) if g else np.inf for g, cen in zip(ok, centres)]
+            best = int(np.argmin(d))
 
         def to_base(uv2):
             return transform_points(T_bt, (origin + R_tp[:, :2] @ uv2)[None])[0]
 
-        res.candidates = [Candidate(to_base(c.centroid), c.area, float(r), bool(r > p.area_ratio_min), c.inner)
-                          for c, r in zip(contours, ratios)]
+        res.candidates = [Candidate(to_base(cen), c.area, float(r), bool(g), c.inner)
+                          for c, r, g, cen in zip(contours, ratios, ok, centres)]
         res.candidates += [Candidate(to_base(g.centroid), g.area, area_ratio(g.area, self.object_area), False,
                                      g.inner) for g in untraced]
+        r_hole = self.object_radius + p.hole_clearance
+        hid_grip = hid_view = 0.0
+        if shadow is not None:
+            import shapely
+
+            disk = shapely.Point(0.0, 0.0).buffer(r_hole, 32)
+            res.hidden_fraction = float(disk.intersection(shadow).area / disk.area)
+            hid_grip = 0.0 if grip_shadow is None else float(disk.intersection(grip_shadow).area / disk.area)
+            hid_view = 0.0 if out_of_view is None else float(disk.intersection(out_of_view).area / disk.area)
         if best < 0:
-            res.reason = NO_CONTOUR
+            shaded = [f for f, c in zip(fits, contours) if f is not None and c.inner
+                      and np.linalg.norm(f["centre"]) < p.max_offset]
+            if max(hid_grip, hid_view) >= 0.5 or shaded:
+                seen = (f"; the hole's contour borders it, its visible far rim spans "
+                        f"{max(f['arc_deg'] for f in shaded):.0f} deg (needs {p.occluded_min_arc_deg:.0f})"
+                        if shaded else "")
+                if hid_grip >= hid_view:
+                    res.reason = OCCLUDED
+                    res.detail = (f"{100 * hid_grip:.0f}% of the hole at the target lies in the shadow of the "
+                                  f"gripper / held sample{seen}: see it with the hole on the camera's side of the "
+                                  "tool (the TCP moved towards the camera), or from higher" + self._where(res))
+                else:
+                    res.reason = OUT_OF_VIEW
+                    res.detail = (f"{100 * hid_view:.0f}% of the hole at the target lies outside the image{seen}: "
+                                  "aim the camera closer to the target" + self._where(res))
+            else:
+                res.reason = NO_CONTOUR
+                res.detail = (f"{len(contours)} contour(s), none a hole within {1e3 * p.max_offset:.0f} mm "
+                              f"(area ratios {', '.join(f'{x:.2f}' for x in ratios[:6])})" + self._where(res))
             return res
         c = contours[best]
-        cam_uvh = None
-        if camera_position is not None:
-            q = transform_points(inv_T(T_bt), np.asarray(camera_position, float)[None])[0]
-            cam_uvh = (q - origin) @ R_tp  # in-plane coordinates and height above the plane
-        centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uvh)
+        if fits[best] is not None:
+            f = fits[best]
+            centre, src, rms, n_edge, radius = f["centre"], "circle_visible", f["rms"], f["n_edge"], f["radius"]
+        else:
+            centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uvh)
         res.centre_source, res.n_edge = src, n_edge
-        if src == "circle":
+        if src.startswith("circle"):
             res.circle_radius, res.circle_rms = radius, rms
         R_base_plane = T_bt[:3, :3] @ R_tp
         T = np.eye(4)
@@ -624,23 +859,79 @@ class HoleEstimator:
         T[:3, 3] = to_base(centre)
         res.T_base_hole = T
         res.found, res.reason, res.chosen = True, "", best
+        res.detail = "found" + self._where(res)
         res.covariance = view_covariance(rms, n_edge, p.plane_distance / 2.0, R_base_plane)
         return res
 
-    def contours(self, uv: np.ndarray) -> tuple[list[Contour], list[RasterRegion]]:
+    @staticmethod
+    def _where(res: HoleResult) -> str:
+        if not np.isfinite(res.view_distance):
+            return ""
+        px = ""
+        if res.target_pixel is not None:
+            u, v, z = res.target_pixel
+            w, h = res.image_size
+            px = (f", the target at pixel ({u:.0f}, {v:.0f}) of {w}x{h}, {z:.3f} m deep"
+                  if np.isfinite(u) and 0 <= u < w and 0 <= v < h else ", the target outside the image")
+        return f" (camera {res.view_distance:.3f} m from the target, {res.view_angle_deg:.0f} deg off its axis{px})"
+
+    def occluded_candidate(self, c: Contour, virtual: np.ndarray, shadow, cam_uvh: np.ndarray | None = None) -> dict:
+        """A contour bordering the occluders' shadow (``virtual``: its vertices on the shadow's edge): the circle
+        of the hole's radius (object radius + hole_clearance) fitted to the visible rim, accepted (``ok``)
+        when it spans occluded_min_arc_deg, fits within occluded_rms_max, a free-radius fit agrees within
+        circle_radius_tolerance, at most occluded_max_hidden of the circle is in the shadow and the contour's area
+        passes rho against the circle's visible area (``ratio``). With the camera known (cam_uvh, as in
+        `refine_centre`) and more than steep_view_deg from the hole's axis, the visible rim is its far side only
+        (outward more than near_side_deg from the camera):
+        the near side lies a pixel outside the rim (the D435's edge filter) and, the far side hidden, would pull
+        the centre towards the camera by a millimetre at 0.2 m. Keys: ok, centre (2,), radius, rms, n_edge,
+        arc_deg, hidden, ratio."""
+        import shapely
+
+        p = self.params
+        V = c.vertices[~virtual]
+        r_h = self.object_radius + p.hole_clearance
+        if cam_uvh is not None and len(V) >= 3:
+            c0 = fit_circle(V, p.circle_loss_scale, r_h)[0]
+            to_cam = np.asarray(cam_uvh[:2], float) - c0
+            steep = math.degrees(math.atan2(np.linalg.norm(to_cam), max(float(cam_uvh[2]), 1e-9)))
+            if steep > p.steep_view_deg and np.linalg.norm(to_cam) > 1e-6:
+                out_dir = V - c0
+                cosang = (out_dir @ (to_cam / np.linalg.norm(to_cam))) / np.maximum(
+                    np.linalg.norm(out_dir, axis=1), 1e-12)
+                V = V[cosang <= math.cos(math.radians(p.near_side_deg))]
+        out = {"ok": False, "centre": c.centroid, "radius": float("nan"), "rms": float("nan"), "n_edge": len(V),
+               "arc_deg": 0.0, "hidden": 1.0, "ratio": 0.0}
+        if len(V) < max(6, p.min_contour_vertices // 2):
+            return out
+        cc, _, rms = fit_circle(V, p.circle_loss_scale, r_h)
+        _, r_free, _ = fit_circle(c.vertices[~virtual], p.circle_loss_scale)
+        a = np.sort(np.arctan2(V[:, 1] - cc[1], V[:, 0] - cc[0]))
+        gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+        arc = math.degrees(float(gaps[gaps <= math.radians(20.0)].sum()))  # the rim's arc seen (gaps < 20 deg)
+        disk = shapely.Point(*cc).buffer(r_h, 64)
+        hidden = float(disk.intersection(shadow).area / disk.area)
+        ratio = area_ratio(c.area, disk.area * (1.0 - hidden))
+        ok = (arc >= p.occluded_min_arc_deg and rms <= p.occluded_rms_max and hidden <= p.occluded_max_hidden
+              and abs(r_free - r_h) <= p.circle_radius_tolerance * r_h and ratio > p.area_ratio_min)
+        out.update(ok=bool(ok), centre=cc, radius=r_h, rms=rms, arc_deg=arc, hidden=hidden, ratio=ratio)
+        return out
+
+    def contours(self, uv: np.ndarray, spacing: float | None = None) -> tuple[list[Contour], list[RasterRegion]]:
         """Step 7 on the projected inliers (M, 2): (the closed contours with at least min_contour_vertices
         vertices, the raster regions not traced). hull "delaunay": every contour of the alpha shape of all the
         points. hull "raster": the regions of `raster_regions` at the effective alpha (max(alpha,
         alpha_spacing_factor x `point_spacing`)); those whose raster area ratio exceeds rho x raster_ratio_slack
         are traced by `traced_contour` (the exact alpha-shape contour) and returned as contours, the others
-        (far from the object's area: never candidates) are returned as regions, for the record."""
+        (far from the object's area: never candidates) are returned as regions, for the record. spacing: the
+        points' `point_spacing` [m] when known."""
         p = self.params
         if p.hull == "delaunay":
             return [c for c in concave_hull(uv, p.alpha, p.alpha_spacing_factor)
                     if len(c.vertices) >= p.min_contour_vertices], []
         if len(uv) < 3:
             return [], []
-        a = max(p.alpha, p.alpha_spacing_factor * point_spacing(uv))
+        a = max(p.alpha, p.alpha_spacing_factor * (point_spacing(uv) if spacing is None else spacing))
         cell = a / p.raster_cells_per_alpha
         out, untraced = [], []
         for g in raster_regions(uv, a, cell):
