@@ -14,7 +14,8 @@ import numpy as np
 
 from nodes.perception.gripper_filter import GripperFilter
 from nodes.perception.hole import HoleEstimator, HoleFusion
-from nodes.perception.scenes import SimViews, draw_approach, held_pose, optical_pose_looking_at, tool_down_R
+from nodes.perception.scenes import (SimViews, draw_approach, held_pose, optical_pose_looking_at, tool_down_R,
+                                     tool_vertical_q, turned_target)
 from nodes.perception.tracker import InHandTracker, TrackerParams, cylinder_model, pose_errors
 from sim.cell import build_cell
 from sim.kinematics import make_T, rot_x
@@ -41,19 +42,77 @@ def sample_model(radius: float, height: float, n: int = 2000, seed: int = 0) -> 
     return np.column_stack([radius * np.cos(a), radius * np.sin(a), rng.uniform(-height / 2, height / 2, n)])
 
 
-def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848x480", stride: int = 2) -> dict:
+# the master's observation poses, tool vertical above the taught target (`scenes.tool_vertical_q`): the TCP's
+# offset against the tool's x axis [m] (+: the camera, 64 mm along x from the tool axis, towards the target).
+# over_target: the TCP above the target (the master's rest above the taught hole); camera_over_target: the camera
+# above it; behind_target: the target beyond the tool as seen from the camera (the taught skill's transport end:
+# the TCP about 40 mm short of the hole)
+LIVE_CLASSES = {"over_target": 0.0, "camera_over_target": 0.064, "behind_target": -0.04}
+LIVE_HEIGHTS = (0.055, 0.08, 0.11, 0.14, 0.17)  # TCP above the disk top [m]
+
+
+def _estimate(est: HoleEstimator, gf: GripperFilter, f, target: np.ndarray, opening: float, intrinsics):
+    """The hole estimator node's steps on one frame: (result, filter ms, estimator ms)."""
+    T_bo = f.T_base_optical
+    cam = T_bo[:3, 3]
+    t0 = time.perf_counter()
+    pts = gf(f.points, opening)
+    t1 = time.perf_counter()
+    res = est.estimate(pts, target, T_bo, cam, occluders=gf.occluders(opening),
+                       viewpoints=[cam, cam + 0.05 * T_bo[:3, 0]], intrinsics=intrinsics)
+    return res, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+
+
+def _judge(res, holes: np.ndarray, hole: int) -> tuple[bool, float, float]:
+    """(wrong hole, position error [mm], normal error [deg]) of a found estimate against the truth."""
+    d = np.linalg.norm(holes[:, :3, 3] - res.position, axis=1)
+    nerr = math.degrees(math.acos(min(1.0, abs(float(res.normal @ holes[hole][:3, 2])))))
+    return int(np.argmin(d)) != hole, 1e3 * float(d[hole]), nerr
+
+
+def _figures(rows: list) -> dict:
+    """Figures of frames (found, wrong, err_mm, reason, ms, camera distance, angle)."""
+    found = [r[0] for r in rows]
+    errs = [r[2] for r in rows if r[0]]
+    reasons: dict = {}
+    for r in rows:
+        if not r[0]:
+            reasons[r[3]] = reasons.get(r[3], 0) + 1
+    ok = [r for r in rows if r[0]]
+    return {"frames": len(rows), "found_rate": float(np.mean(found)) if rows else float("nan"),
+            "wrong_hole_rate": float(np.mean([r[1] for r in ok])) if ok else 0.0,
+            "err_mm_p50": _pct(errs, 50), "err_mm_p95": _pct(errs, 95), "err_mm_max": _pct(errs, 100),
+            "ms_p50": _pct([r[4] for r in rows], 50),
+            "camera_distance_m": [_pct([r[5] for r in rows], 0), _pct([r[5] for r in rows], 100)],
+            "camera_angle_deg": [_pct([r[6] for r in rows], 0), _pct([r[6] for r in rows], 100)],
+            "not_found_reasons": reasons}
+
+
+def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848x480", stride: int = 2,
+               live: bool = True, max_turn_deg: float = 25.0) -> dict:
     """Hole estimation over `scenes` cells (cell seed = seed * 1000 + i: disk angle, sample heights), one approach
     each toward a random hole with `views` views from 0.45 to 0.25 m (see `scenes.draw_approach`), holding a
-    sample; the D435 `mode` with the depth camera node's `stride`.
+    sample; the D435 `mode` with the depth camera node's `stride`. The estimator runs as the node runs it:
+    gripper filter, the occluders' shadows seen from both imagers, the image's footprint.
 
     Per frame: err_mm_p50/p95 (|estimated - true hole centre|), normal_err_deg_p95, found_rate, wrong_hole_rate
     (found, but nearer another hole than the true one), ms_p50/ms_p99 (estimator) and filter_ms_p50 (gripper
     filter); fused_*: the same errors of the fused estimate after the approach's last view. approaches_redrawn:
     approaches drawn again because the truth said the hole was occluded or IK failed (not counted as frames).
+
+    live (the master's viewpoints, not redrawn when the hole is hidden): per scene the disk stops up to
+    max_turn_deg [deg] from the demonstration (the true hole that far from the taught target: 25 deg, 35 mm,
+    keeps it the nearest hole; a turn of 30 deg makes two holes equally near) and the tool is put vertical above
+    the target at each of LIVE_HEIGHTS for each of LIVE_CLASSES. ``viewpoints``: figures per class (all heights)
+    and per class and height (found_rate, err, wrong_hole_rate, reasons, the camera's distance to the target and
+    angle from its axis); ``live_fused``: the fused error per class of a descent through the heights (highest
+    first).
     """
     _warm_up()
     rng = np.random.default_rng(seed)
     errs, nerrs, ms, fms, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], {}
+    live_rows: dict = {}
+    live_fused: dict = {}
     redrawn, skipped = 0, 0
     for i in range(scenes):
         cell = build_cell(seed=seed * 1000 + i)
@@ -75,25 +134,24 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
             opening = 2 * r_s / math.sin(cell.params.gripper.pad_half_angle)
             for T_bo, q in ap.views:
                 f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-                t0 = time.perf_counter()
-                pts = gf(f.points, opening)
-                t1 = time.perf_counter()
-                res = est.estimate(pts, ap.T_base_target, f.T_base_optical, f.T_base_optical[:3, 3])
-                t2 = time.perf_counter()
-                fms.append(1e3 * (t1 - t0))
-                ms.append(1e3 * (t2 - t1))
+                res, f_ms, e_ms = _estimate(est, gf, f, ap.T_base_target, opening, sv.intrinsics)
+                fms.append(f_ms)
+                ms.append(e_ms)
                 found.append(res.found)
                 if not res.found:
                     reasons[res.reason] = reasons.get(res.reason, 0) + 1
                     continue
-                d = np.linalg.norm(holes[:, :3, 3] - res.position, axis=1)
-                wrong.append(int(np.argmin(d)) != hole)
-                errs.append(1e3 * d[hole])
-                nerrs.append(math.degrees(math.acos(min(1.0, abs(float(res.normal @ holes[hole][:3, 2]))))))
+                w, e, ne = _judge(res, holes, hole)
+                wrong.append(w)
+                errs.append(e)
+                nerrs.append(ne)
                 fus.update(res)
             if fus.views:
                 ferrs.append(1e3 * float(np.linalg.norm(fus.position - holes[hole][:3, 3])))
                 fnerrs.append(math.degrees(math.acos(min(1.0, abs(float(fus.normal @ holes[hole][:3, 2]))))))
+            if live:
+                _live_views(sv, est, gf, np.random.default_rng([seed, i, 17]), holes, opening, name, max_turn_deg,
+                            live_rows, live_fused)
         finally:
             sv.close()
     n = len(found)
@@ -107,7 +165,40 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
         "fused_err_mm_p50": _pct(ferrs, 50), "fused_err_mm_p95": _pct(ferrs, 95), "fused_err_mm_max": _pct(ferrs, 100),
         "fused_normal_err_deg_p95": _pct(fnerrs, 95),
         "not_found_reasons": reasons, "approaches_redrawn": redrawn, "scenes_without_approach": skipped,
+        **({"viewpoints": {c: {"all": _figures([r for (k, _), rows in live_rows.items() if k == c for r in rows]),
+                               **{f"tcp_{hh:.3f}m": _figures(live_rows.get((c, hh), [])) for hh in LIVE_HEIGHTS}}
+                           for c in LIVE_CLASSES},
+            "live_fused": {c: {"fused_err_mm_p50": _pct(v, 50), "fused_err_mm_p95": _pct(v, 95),
+                               "fused_err_mm_max": _pct(v, 100), "descents_found": int(np.isfinite(v).sum()),
+                               "descents": len(v)} for c, v in live_fused.items()}} if live else {}),
     }
+
+
+def _live_views(sv: SimViews, est: HoleEstimator, gf: GripperFilter, rng: np.random.Generator, holes: np.ndarray,
+                opening: float, name: str, max_turn_deg: float, rows: dict, fused: dict) -> None:
+    """The master's viewpoints (`bench_hole`, live) of one scene, appended to rows[(class, height)] as
+    (found, wrong, err_mm, reason, ms, camera distance, angle) and the fused error of each descent to fused[class]."""
+    cell = sv.cell
+    h = float(cell.sample_heights[0])
+    hole = int(rng.integers(len(holes)))
+    target = turned_target(cell, holes[hole], math.radians(rng.uniform(-max_turn_deg, max_turn_deg)),
+                           rng.normal(0.0, 0.001, 2))
+    T_ts = held_pose(rng, z_range=(0.027 - h / 2, 0.035 - h / 2))  # grasped near its top, for an insertion
+    for cls, off in LIVE_CLASSES.items():
+        yaw, q, fus = rng.uniform(-np.pi, np.pi), None, HoleFusion()
+        for hh in sorted(LIVE_HEIGHTS, reverse=True):
+            sol = tool_vertical_q(sv, target, hh, off, yaw, q)
+            if sol is None:
+                continue
+            q = sol[0]
+            f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
+            res, _, e_ms = _estimate(est, gf, f, target, opening, sv.intrinsics)
+            w, e = (False, float("nan")) if not res.found else _judge(res, holes, hole)[:2]
+            rows.setdefault((cls, hh), []).append((res.found, w, e, res.reason, e_ms, res.view_distance,
+                                                   res.view_angle_deg))
+            fus.update(res)
+        fused.setdefault(cls, []).append(1e3 * float(np.linalg.norm(fus.position - holes[hole][:3, 3]))
+                                         if fus.views else float("nan"))
 
 
 def bench_track(scenes: int = 10, seed: int = 0, frames: int = 8, mode: str = "424x240", stride: int = 1) -> dict:

@@ -105,6 +105,12 @@ class HoleParams:
     thin_cell: a cloud denser than this spacing (a near view) keeps one point per cell of this side [m] inside
         the surface and every point of the cells at its edges (`thin_interior`): the contours stay those of all
         the points, at the cost of a far view (0 = keep all).
+    edge_model: with the camera's intrinsics given, fit the rim with the D435's edge filter modelled
+        (`edge_offsets`, `HoleEstimator.refine_centre`) instead of the far-side / steep-view rule.
+    edge_near_px: the filter's neighbourhood radius: how many pixels it takes off the disk top next to a depth
+        jump [px] (`sim.camera.D435Params.edge_radius_px`).
+    edge_rel_jump: the depth camera's edge filter threshold (relative depth jump in a 3x3 neighbourhood) [1]
+        (`sim.camera.D435Params.edge_rel_jump`).
     shadow_buffer_alphas: a contour vertex within this many (effective) alphas of the shadow is on its edge, not
         on the rim [1] (the D435 also loses the pixels next to an occluder's silhouette: edge filter, stereo).
     """
@@ -135,10 +141,13 @@ class HoleParams:
     raster_cells_per_alpha: float = 3.0
     raster_ratio_slack: float = 0.7
     trace_margin_alphas: float = 1.0
-    occluded_min_arc_deg: float = 90.0
+    occluded_min_arc_deg: float = 150.0
     occluded_rms_max: float = 0.0006
     occluded_max_hidden: float = 0.6
     shadow_buffer_alphas: float = 1.0
+    edge_model: bool = True
+    edge_rel_jump: float = 0.03
+    edge_near_px: float = 1.0
     thin_cell: float = 0.001
 
     def __post_init__(self) -> None:
@@ -608,6 +617,73 @@ def _contains(geom, xy: np.ndarray) -> np.ndarray:
     return shapely.contains_xy(geom, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(geom.boundary, xy[:, 0], xy[:, 1])
 
 
+def edge_offsets(V: np.ndarray, centre: np.ndarray, cam_uvh: np.ndarray, focal_px: float, rel_jump: float,
+                 spacing: float, near_px: float = 1.0, ramp: tuple = (1.2, 0.5)) -> np.ndarray:
+    """How far [m] outside the rim the contour of a depth-camera hole lies at each rim vertex (k, 2) (plane
+    coordinates [m], rim about ``centre``; camera at cam_uvh: in-plane position and height [m]).
+
+    Across the rim the ray one pixel further in drops into the hole. On the far side (the rim's outward direction
+    u along the ray's horizontal direction d) it meets the hole's wall after falling about px / (t u.d), t the
+    ray's slope there, px = z / focal_px the pixel's footprint; on the near side it falls to the bottom. The
+    D435's edge filter drops a pixel whose 3x3 neighbourhood spans more than ``rel_jump`` of its depth, so the
+    disk top's last valid pixel lies near_px pixels (its radius) plus half the points' spacing (``spacing`` [m]:
+    the cloud's decimation, stride s = spacing / px) outside the rim where x = t u.d rel_jump focal_px <= 0, and
+    on the rim (the wall's top points are plane inliers) for x >= x1 = ramp[0] + ramp[1] s, linearly between.
+    Calibrated against the simulator's D435 model (cells 100-111, approach and master viewpoints, 424x240 at
+    stride 1: 1.55 px out at x <= 0, on the rim from x = 1.7; 848x480 at stride 2: 1.9 px, from about 2.3)."""
+    C = np.asarray(cam_uvh, float)
+    hv = V - C[:2]
+    dist_h = np.maximum(np.linalg.norm(hv, axis=1), 1e-12)
+    t = dist_h / max(float(C[2]), 1e-9)
+    out = V - np.asarray(centre, float)
+    u = out / np.maximum(np.linalg.norm(out, axis=1), 1e-12)[:, None]
+    ud = np.einsum("ij,ij->i", u, hv / dist_h[:, None])
+    px = np.hypot(dist_h, float(C[2])) / focal_px
+    stride = max(1.0, round(float(spacing) / float(np.median(px))))
+    x = t * ud * rel_jump * focal_px
+    x1 = ramp[0] + ramp[1] * stride
+    return px * (near_px + 0.5 * stride) * np.clip(1.0 - x / x1, 0.0, 1.0)
+
+
+def fit_circle_offsets(V: np.ndarray, radii: np.ndarray, loss_scale: float = 0.0005, centre0=None,
+                       max_iterations: int = 30, tol: float = 1e-9) -> tuple[np.ndarray, float, float]:
+    """Centre of a circle from points (k, 2) expected at known distances ``radii`` (k,) [m] from it, give or
+    take one common offset e (fitted: the model's error in the radius): residuals |v - c| - radii - e, soft-L1
+    by reweighted Gauss-Newton as in `fit_circle`. Returns (centre (2,), e [m], RMS of the inliers [m])."""
+    V = np.asarray(V, float)
+    R = np.asarray(radii, float)
+    x = np.array([*(V.mean(axis=0) if centre0 is None else centre0), 0.0])
+    for _ in range(max_iterations):
+        D = V - x[:2]
+        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
+        e = dist - R - x[2]
+        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
+        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(V))])
+        JW = J * w[:, None]
+        try:
+            dx = np.linalg.solve(JW.T @ J + 1e-15 * np.eye(3), -(JW.T @ e))
+        except np.linalg.LinAlgError:
+            break
+        x += dx
+        if float(np.abs(dx[:2]).max()) < tol:
+            break
+    D = V - x[:2]
+    e = np.hypot(D[:, 0], D[:, 1]) - R - x[2]
+    inl = np.abs(e) < 3 * loss_scale
+    rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
+    return x[:2].copy(), float(x[2]), rms
+
+
+def arc_covered(V: np.ndarray, centre: np.ndarray, max_gap_deg: float = 20.0) -> float:
+    """The arc [deg] of a circle about ``centre`` that vertices (k, 2) cover: the sum of the angles between
+    successive vertices where they are less than max_gap_deg apart."""
+    if len(V) < 2:
+        return 0.0
+    a = np.sort(np.arctan2(V[:, 1] - centre[1], V[:, 0] - centre[0]))
+    gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+    return math.degrees(float(gaps[gaps <= math.radians(max_gap_deg)].sum()))
+
+
 @dataclass(frozen=True)
 class Candidate:
     """A contour considered: centroid in base [m], area [m^2], area ratio, whether it passed rho, inner ring."""
@@ -767,6 +843,7 @@ class HoleEstimator:
         _, uv, R_tp = project_inliers(Pt, plane)  # step 6
         origin = -plane.d * plane.normal  # the target origin's foot on the plane = (0, 0) in uv
         cam_uvh = None if cam_t is None else (cam_t - origin) @ R_tp  # in-plane coordinates, height above it
+        focal = None if intrinsics is None else float(intrinsics[0])
         shadow = None
         if occluders:
             views = [np.asarray(v, float) for v in (viewpoints if viewpoints else
@@ -795,7 +872,7 @@ class HoleEstimator:
             if p.inner_only and not c.inner:
                 r, good, cen = area_ratio(c.area, self.object_area), False, c.centroid
             elif virtual.any():
-                fit = self.occluded_candidate(c, virtual, shadow, cam_uvh)
+                fit = self.occluded_candidate(c, virtual, shadow, cam_uvh, focal, spacing)
                 r, good, cen = fit["ratio"], fit["ok"], fit["centre"]
             else:
                 r = area_ratio(c.area, self.object_area)
@@ -827,7 +904,7 @@ class HoleEstimator:
             shaded = [f for f, c in zip(fits, contours) if f is not None and c.inner
                       and np.linalg.norm(f["centre"]) < p.max_offset]
             if max(hid_grip, hid_view) >= 0.5 or shaded:
-                seen = (f"; the hole's contour borders it, its visible far rim spans "
+                seen = (f"; the hole's contour borders it, its visible rim covers "
                         f"{max(f['arc_deg'] for f in shaded):.0f} deg (needs {p.occluded_min_arc_deg:.0f})"
                         if shaded else "")
                 if hid_grip >= hid_view:
@@ -849,7 +926,7 @@ class HoleEstimator:
             f = fits[best]
             centre, src, rms, n_edge, radius = f["centre"], "circle_visible", f["rms"], f["n_edge"], f["radius"]
         else:
-            centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uvh)
+            centre, src, rms, n_edge, radius = self.refine_centre(c, cam_uvh, focal, spacing=spacing)
         res.centre_source, res.n_edge = src, n_edge
         if src.startswith("circle"):
             res.circle_radius, res.circle_rms = radius, rms
@@ -875,46 +952,52 @@ class HoleEstimator:
                   if np.isfinite(u) and 0 <= u < w and 0 <= v < h else ", the target outside the image")
         return f" (camera {res.view_distance:.3f} m from the target, {res.view_angle_deg:.0f} deg off its axis{px})"
 
-    def occluded_candidate(self, c: Contour, virtual: np.ndarray, shadow, cam_uvh: np.ndarray | None = None) -> dict:
+    def occluded_candidate(self, c: Contour, virtual: np.ndarray, shadow, cam_uvh: np.ndarray | None = None,
+                           focal_px: float | None = None, spacing: float | None = None) -> dict:
         """A contour bordering the occluders' shadow (``virtual``: its vertices on the shadow's edge): the circle
         of the hole's radius (object radius + hole_clearance) fitted to the visible rim, accepted (``ok``)
-        when it spans occluded_min_arc_deg, fits within occluded_rms_max, a free-radius fit agrees within
-        circle_radius_tolerance, at most occluded_max_hidden of the circle is in the shadow and the contour's area
-        passes rho against the circle's visible area (``ratio``). With the camera known (cam_uvh, as in
-        `refine_centre`) and more than steep_view_deg from the hole's axis, the visible rim is its far side only
-        (outward more than near_side_deg from the camera):
-        the near side lies a pixel outside the rim (the D435's edge filter) and, the far side hidden, would pull
-        the centre towards the camera by a millimetre at 0.2 m. Keys: ok, centre (2,), radius, rms, n_edge,
-        arc_deg, hidden, ratio."""
+        when it covers occluded_min_arc_deg (`arc_covered`), fits within occluded_rms_max, a free-radius fit
+        agrees within circle_radius_tolerance, at most occluded_max_hidden of the circle is in the shadow and the
+        contour's area passes rho against the circle's visible area (``ratio``). The visible rim is fitted with
+        the D435's edge filter modelled (`edge_offsets`, with the camera and its focal length known and
+        edge_model on); else, seen more than steep_view_deg from the hole's axis, on its far side only (outward
+        more than near_side_deg from the camera: the near side lies a pixel outside the rim and, the far side
+        hidden, would pull the centre towards the camera). Keys: ok, centre (2,), radius, rms, n_edge, arc_deg,
+        hidden, ratio."""
         import shapely
 
         p = self.params
         V = c.vertices[~virtual]
         r_h = self.object_radius + p.hole_clearance
-        if cam_uvh is not None and len(V) >= 3:
-            c0 = fit_circle(V, p.circle_loss_scale, r_h)[0]
-            to_cam = np.asarray(cam_uvh[:2], float) - c0
-            steep = math.degrees(math.atan2(np.linalg.norm(to_cam), max(float(cam_uvh[2]), 1e-9)))
-            if steep > p.steep_view_deg and np.linalg.norm(to_cam) > 1e-6:
-                out_dir = V - c0
-                cosang = (out_dir @ (to_cam / np.linalg.norm(to_cam))) / np.maximum(
-                    np.linalg.norm(out_dir, axis=1), 1e-12)
-                V = V[cosang <= math.cos(math.radians(p.near_side_deg))]
         out = {"ok": False, "centre": c.centroid, "radius": float("nan"), "rms": float("nan"), "n_edge": len(V),
                "arc_deg": 0.0, "hidden": 1.0, "ratio": 0.0}
         if len(V) < max(6, p.min_contour_vertices // 2):
             return out
         cc, _, rms = fit_circle(V, p.circle_loss_scale, r_h)
-        _, r_free, _ = fit_circle(c.vertices[~virtual], p.circle_loss_scale)
-        a = np.sort(np.arctan2(V[:, 1] - cc[1], V[:, 0] - cc[0]))
-        gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
-        arc = math.degrees(float(gaps[gaps <= math.radians(20.0)].sum()))  # the rim's arc seen (gaps < 20 deg)
+        _, r_free, _ = fit_circle(V, p.circle_loss_scale)
+        if cam_uvh is not None and focal_px and p.edge_model:
+            for _ in range(3):
+                off = edge_offsets(V, cc, cam_uvh, focal_px, p.edge_rel_jump, spacing or 0.0, p.edge_near_px)
+                cc, _, rms = fit_circle_offsets(V, r_h + off, p.circle_loss_scale, cc)
+        elif cam_uvh is not None:
+            to_cam = np.asarray(cam_uvh[:2], float) - cc
+            steep = math.degrees(math.atan2(np.linalg.norm(to_cam), max(float(cam_uvh[2]), 1e-9)))
+            if steep > p.steep_view_deg and np.linalg.norm(to_cam) > 1e-6:
+                out_dir = V - cc
+                cosang = (out_dir @ (to_cam / np.linalg.norm(to_cam))) / np.maximum(
+                    np.linalg.norm(out_dir, axis=1), 1e-12)
+                V = V[cosang <= math.cos(math.radians(p.near_side_deg))]
+                if len(V) < 6:
+                    return out
+                cc, _, rms = fit_circle(V, p.circle_loss_scale, r_h)
+        arc = arc_covered(V, cc)
         disk = shapely.Point(*cc).buffer(r_h, 64)
         hidden = float(disk.intersection(shadow).area / disk.area)
         ratio = area_ratio(c.area, disk.area * (1.0 - hidden))
         ok = (arc >= p.occluded_min_arc_deg and rms <= p.occluded_rms_max and hidden <= p.occluded_max_hidden
               and abs(r_free - r_h) <= p.circle_radius_tolerance * r_h and ratio > p.area_ratio_min)
-        out.update(ok=bool(ok), centre=cc, radius=r_h, rms=rms, arc_deg=arc, hidden=hidden, ratio=ratio)
+        out.update(ok=bool(ok), centre=cc, radius=r_h, rms=rms, n_edge=len(V), arc_deg=arc, hidden=hidden,
+                   ratio=ratio)
         return out
 
     def contours(self, uv: np.ndarray, spacing: float | None = None) -> tuple[list[Contour], list[RasterRegion]]:
@@ -944,8 +1027,16 @@ class HoleEstimator:
                 untraced.append(g)
         return out, untraced
 
-    def refine_centre(self, c: Contour, cam_uvh: np.ndarray | None = None):
-        """(centre (2,), source "circle" | "centroid", residual RMS [m], edge points used, radius [m]).
+    def refine_centre(self, c: Contour, cam_uvh: np.ndarray | None = None, focal_px: float | None = None,
+                      keep: np.ndarray | None = None, spacing: float | None = None):
+        """(centre (2,), source "circle_edge" | "circle" | "centroid", residual RMS [m], edge points used,
+        radius [m]).
+
+        With the camera's position and focal length known (and hole_clearance > 0) and edge_model on: the circle
+        of the hole's radius fitted to every vertex, each expected where the D435's edge filter leaves the
+        contour (`edge_offsets`: up to a pixel and a half outside the rim on the near side, on it on the far
+        side), give or take a common offset (`fit_circle_offsets`; "circle_edge"). ``keep``: the vertices that
+        may be used (the others border a shadow); spacing: the points' spacing [m] (their decimation). Otherwise:
 
         The robust circle fit of the contour's vertices replaces the polygon centroid when its radius is within
         circle_radius_tolerance of the object's. Knowing the camera's position in the plane frame (cam_uvh: in-plane
@@ -963,8 +1054,18 @@ class HoleEstimator:
         coarse = (c.centroid, "centroid", r_obj * 0.05, len(c.vertices), float("nan"))
         if not p.refine_circle or len(c.vertices) < 5:
             return coarse
-        V = c.vertices
+        V = c.vertices if keep is None else c.vertices[keep]
+        if len(V) < 5:
+            return coarse
         cc, rr, rms = fit_circle(V, p.circle_loss_scale)
+        if p.edge_model and cam_uvh is not None and focal_px and p.hole_clearance > 0:
+            if abs(rr - r_obj) > p.circle_radius_tolerance * r_obj or np.linalg.norm(cc - c.centroid) > r_obj:
+                return coarse
+            r_h = r_obj + p.hole_clearance
+            for _ in range(3):  # the offsets depend on the centre: refit from the refined one
+                off = edge_offsets(V, cc, cam_uvh, focal_px, p.edge_rel_jump, spacing or 0.0, p.edge_near_px)
+                cc, _, rms = fit_circle_offsets(V, r_h + off, p.circle_loss_scale, cc)
+            return cc, "circle_edge", rms, len(V), r_h
         if cam_uvh is not None:
             to_cam = np.asarray(cam_uvh[:2], float) - cc
             nrm = np.linalg.norm(to_cam)

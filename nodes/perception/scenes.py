@@ -235,3 +235,37 @@ def held_pose(rng: np.random.Generator, z_range=(-0.004, 0.006), tilt_deg: float
     R = rot_x(t[0]) @ rot_y(t[1]) @ rot_z(rng.uniform(-np.pi, np.pi))
     p = np.array([*rng.normal(0, xy_sigma, 2), rng.uniform(*z_range)])
     return make_T(R, p)
+
+
+def tool_vertical_q(sv: SimViews, T_base_target: np.ndarray, height: float, offset: float, yaw: float,
+                    q0=None):
+    """Arm joints with the tool vertical (pointing down, turned by yaw about base z [rad]) and the TCP ``height``
+    [m] above the target's origin, moved ``offset`` [m] against the tool's x axis (+: the camera, which sits
+    64 mm along it, towards the target: 0.064 puts the camera over the target); (q, T_base_tcp), or None if IK fails. The
+    master's observation poses above the taught hole are of this kind."""
+    cell = sv.cell
+    R = tool_down_R(yaw) @ cell.T_flange_tcp[:3, :3]
+    p = np.asarray(T_base_target, float)[:3, 3] - offset * R[:, 0]
+    p[2] = T_base_target[2, 3] + height
+    T = make_T(R, p)
+    home = np.array(cell.params.robot.home_q)
+    starts = ([] if q0 is None else [np.asarray(q0, float)]) + [
+        home + np.array([0, 0, 0, 0, 0, k * np.pi / 2 - np.pi / 2]) for k in range(4)]
+    for s in starts:
+        r = sv.kin.ik(T, s, frame="tcp", max_iterations=300)
+        if r.success:
+            return r.q, T
+    return None
+
+
+def turned_target(cell: Cell, T_base_hole: np.ndarray, angle: float, xy_noise=(0.0, 0.0)) -> np.ndarray:
+    """The hole pose turned by ``angle`` [rad] about the disk axis, shifted by xy_noise [m] in base xy: a taught
+    target when the disk has stopped ``-angle`` away from the demonstration's."""
+    cx, cy = cell.params.machine.center_xy
+    c = np.array([cx, cy, cell.disk_top_z])
+    Rz = rot_z(angle)
+    T = np.eye(4)
+    T[:3, :3] = Rz @ T_base_hole[:3, :3]
+    T[:3, 3] = c + Rz @ (T_base_hole[:3, 3] - c)
+    T[:2, 3] += np.asarray(xy_noise, float)
+    return T
