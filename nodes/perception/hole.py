@@ -5,7 +5,8 @@ Algorithm 1 (HoleEstimate(P_base, T_base_target, l, alpha, P_obj, rho)), one fun
 
 1. the demonstrated target stands as the estimate until a candidate replaces it;
 2. `transform_cloud`: the cloud into the demonstrated target frame;
-3. `crop_cube`: the points inside the cube of side l centred on the target;
+3. `crop_cube`: the points inside the search volume centred on the target (side l in x, y; beyond the paper, a
+   slab of crop_height along the hole axis, so the hole's walls and the platen do not win the plane fit);
 4. (empty crop: the target stands, reason "empty_crop");
 5. `segment_plane`: RANSAC plane (Open3D ``segment_plane``), inliers and model (a, b, c, d);
 6. `project_inliers`: inliers onto the plane, with 2-D coordinates in a plane basis;
@@ -15,11 +16,22 @@ Algorithm 1 (HoleEstimate(P_base, T_base_target, l, alpha, P_obj, rho)), one fun
    points around them, `traced_contour`: the same contours at a fraction of the cost);
 8-14. `area_ratio` of each contour against `object_projected_area` (the grasped object's model projected along
    the plane normal); of the contours with ratio > rho the one whose centroid is nearest the target (and nearer
-   than l) is the hole (`select_candidate`).
+   than max_offset) is the hole (`select_candidate`).
 
-Beyond the paper: `fit_circle` refines the chosen contour's centre by a robust (soft-L1) circle fit of its edge
-points, and `HoleFusion` fuses the per-view estimates (a running mean with its covariance; a view whose estimate
-is farther than a chi-square gate from the running one is rejected as an outlier).
+Beyond the paper:
+
+* what hides the disk from the camera is known: the fingers, pads and held sample (`GripperFilter.occluders`),
+  whose shadows on the plane seen from both imagers (`shadow_on_plane`), and the plane outside the image
+  (`outside_footprint`), are filled in as surface (`fill_polygon`) before the hull, so a hole partly hidden by
+  the held sample stays an enclosed contour; one that borders them is judged by its visible rim
+  (`HoleEstimator.occluded_candidate`), and a hole at the target that cannot be seen is reported "occluded" or
+  "out_of_view", with what was seen and from where (`HoleResult.detail`), not as missing;
+* `refine_centre` fits the chosen contour's rim by a robust circle fit with the D435's edge filter modelled
+  (`edge_offsets`, `fit_circle_offsets`: the near side lies up to a pixel and a half outside the rim, the far
+  side on it), which removes the pull towards the camera that a plain circle fit has;
+* `HoleFusion` fuses the per-view estimates (a running mean with its covariance; a view whose estimate is
+  farther than a chi-square gate from the running one is rejected as an outlier);
+* near views are thinned inside the surface (`thin_interior`), their edges kept.
 
 Frames: ``base`` (robot base), ``target`` (the demonstrated target: origin at the hole centre on the hole's top
 face as demonstrated, +z out of the surface along the hole axis). Units: m, rad. No wall clock, no ground truth:
@@ -744,18 +756,16 @@ class HoleResult:
         return self.T_base_hole[:3, 2].copy()
 
 
-def select_candidate(contours: list[Contour], object_area: float, rho: float, max_distance: float,
-                     target_uv=(0.0, 0.0)) -> tuple[int, np.ndarray]:
-    """Steps 8-14: (index of the contour with area ratio > rho whose centroid is nearest target_uv and nearer
-    than max_distance, or -1; the ratios)."""
-    ratios = np.array([area_ratio(c.area, object_area) for c in contours])
+def select_candidate(centres: list, accepted: list, max_distance: float, target_uv=(0.0, 0.0)) -> int:
+    """Steps 11-14: the index of the accepted candidate (area ratio > rho, or a partly hidden hole's visible rim
+    passing `HoleEstimator.occluded_candidate`) whose centre (2,) is nearest target_uv and nearer than
+    max_distance [m], or -1."""
     best, dmin = -1, float(max_distance)
-    for i, c in enumerate(contours):
-        if ratios[i] > rho and len(c.vertices) >= 3:
-            d = float(np.linalg.norm(c.centroid - np.asarray(target_uv)))
-            if d < dmin:
-                best, dmin = i, d
-    return best, ratios
+    for i, (c, ok) in enumerate(zip(centres, accepted)):
+        d = float(np.linalg.norm(np.asarray(c) - np.asarray(target_uv)))
+        if ok and d < dmin:
+            best, dmin = i, d
+    return best
 
 
 def view_covariance(rms: float, n_edge: int, distance_sigma: float, R_base_plane: np.ndarray,
@@ -879,10 +889,7 @@ class HoleEstimator:
                 good, cen = r > p.area_ratio_min and len(c.vertices) >= 3, c.centroid
             good = bool(good and np.linalg.norm(cen) < p.max_offset)
             ratios.append(r), ok.append(good), centres.append(cen), fits.append(fit)
-        best = -1
-        if any(ok):
-            d = [np.linalg.norm(cen) if g else np.inf for g, cen in zip(ok, centres)]
-            best = int(np.argmin(d))
+        best = select_candidate(centres, ok, p.max_offset)
 
         def to_base(uv2):
             return transform_points(T_bt, (origin + R_tp[:, :2] @ uv2)[None])[0]
