@@ -63,7 +63,6 @@ class HoleEstimatorLogic(Logic):
     def __init__(self, params: HoleEstimatorParams):
         super().__init__(params)
         from nodes.perception.camera_frames import FramePairer
-        from nodes.perception.gripper_filter import GripperFilter
         from nodes.perception.hole import FusionParams, HoleFusion, HoleParams
         from sim.camera import D435Params
 
@@ -77,7 +76,7 @@ class HoleEstimatorLogic(Logic):
                                       refine_circle=p.refine_circle, hull=p.hull, seed=p.seed)
         self.fusion = HoleFusion(FusionParams(gate_chi2=p.gate_chi2))
         self.frames = FramePairer()
-        self.filter = GripperFilter(self.cell)
+        self._filters: dict = {}
         self.T_base_target: np.ndarray | None = None
         self.opening = self.cell.params.gripper.opening_range[1]
         self.object = ""
@@ -99,6 +98,14 @@ class HoleEstimatorLogic(Logic):
         if key not in self._estimators:  # the projection along the axis only needs the radius; keep it per model
             self._estimators[key] = HoleEstimator(cylinder_model(r, h, 0.002)[0], self.hole_params)
         return self._estimators[key]
+
+    def _filter(self):
+        """The gripper filter for the held sample (`held_sample_filter`), one per sample."""
+        from nodes.perception.gripper_filter import held_sample_filter
+
+        if self.object not in self._filters:
+            self._filters[self.object] = held_sample_filter(self.cell, self.object)
+        return self._filters[self.object]
 
     def on_target(self, msg: PoseStamped):
         T = msg.pose.matrix()
@@ -133,12 +140,13 @@ class HoleEstimatorLogic(Logic):
         if frame is None or self.T_base_target is None:
             return None
         pts, T_bo, stamp = frame
-        kept = self.filter(pts, self.opening)
+        gf = self._filter()
+        kept = gf(pts, self.opening)
         cam = T_bo[:3, 3]
         # what hides the disk (optical frame): the fingers, pads and held sample, seen from both imagers (a valid
         # pixel needs both)
         res = self._estimator().estimate(kept, self.T_base_target, T_bo, cam,
-                                         occluders=self.filter.occluders(self.opening),
+                                         occluders=gf.occluders(self.opening),
                                          viewpoints=[cam, cam + self.baseline * T_bo[:3, 0]],
                                          intrinsics=self.intrinsics)
         if self.params.fuse:

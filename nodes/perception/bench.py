@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from nodes.perception.gripper_filter import GripperFilter
+from nodes.perception.gripper_filter import GripperFilter, held_sample_filter
 from nodes.perception.hole import HoleEstimator, HoleFusion
 from nodes.perception.scenes import (SimViews, draw_approach, held_pose, optical_pose_looking_at, tool_down_R,
                                      tool_vertical_q, turned_target)
@@ -118,9 +118,9 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
         cell = build_cell(seed=seed * 1000 + i)
         sv = SimViews(cell, mode=mode, stride=stride)
         try:
-            gf = GripperFilter(cell)
-            r_s = cell.params.tray.sample_diameter / 2
             name = cell.sample_body_names[0]
+            gf = held_sample_filter(cell, name)  # as the hole_estimator node filters
+            r_s = cell.params.tray.sample_diameter / 2
             est = HoleEstimator(sample_model(r_s, float(cell.sample_heights[0]), seed=i))
             holes = cell.hole_poses()
             hole = int(rng.integers(len(holes)))

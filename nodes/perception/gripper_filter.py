@@ -162,6 +162,16 @@ def inside_primitives(points_flange: np.ndarray, prims: list, margin: float) -> 
     return hit
 
 
+def held_sample_filter(cell: Cell, sample: str = "") -> "GripperFilter":
+    """The gripper filter for a held sample of the cell (its name, "" if unknown): the conservative held box
+    reaches the sample's height below the TCP (held at its very top), not the longest sample's, so the TCP may
+    come nearer the disk than the longest sample allows."""
+    names = cell.sample_body_names
+    if sample in names:
+        return GripperFilter(cell, FilterParams(held_below=float(cell.sample_heights[names.index(sample)])))
+    return GripperFilter(cell)
+
+
 class GripperFilter:
     """Removes the gripper (and held object) points of clouds in the optical frame of this cell's camera.
 
