@@ -38,7 +38,7 @@ def test_replay_through_hole_estimator_and_tracker_reproduces_the_recording():
         assert rep.compared == 3
     r = subprocess.run([sys.executable, "-m", "pbd.cli", "replay", str(FIXTURE), "--through", "hole_estimator"],
                        capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0 and "hole_estimator: fed 8 inputs, compared 3 outputs: match" in r.stdout, r.stderr
+    assert r.returncode == 0 and "hole_estimator: fed 11 inputs, compared 3 outputs: match" in r.stdout, r.stderr
 
 
 def test_replay_through_a_changed_node_reports_the_differences():
