@@ -123,6 +123,9 @@ class HoleParams:
         jump [px] (`sim.camera.D435Params.edge_radius_px`).
     edge_rel_jump: the depth camera's edge filter threshold (relative depth jump in a 3x3 neighbourhood) [1]
         (`sim.camera.D435Params.edge_rel_jump`).
+    hidden_reason: with no candidate, the reason is OCCLUDED (or OUT_OF_VIEW) rather than NO_CONTOUR when at
+        least this share of the hole's area at the target, or of the search area (max_offset about it), is
+        unseen, or a hole's contour bordered the unseen part [1].
     shadow_buffer_alphas: a contour vertex within this many (effective) alphas of the shadow is on its edge, not
         on the rim [1] (the D435 also loses the pixels next to an occluder's silhouette: edge filter, stereo).
     """
@@ -157,6 +160,7 @@ class HoleParams:
     occluded_rms_max: float = 0.0006
     occluded_max_hidden: float = 0.6
     shadow_buffer_alphas: float = 1.0
+    hidden_reason: float = 0.25
     edge_model: bool = True
     edge_rel_jump: float = 0.03
     edge_near_px: float = 1.0
@@ -899,29 +903,37 @@ class HoleEstimator:
         res.candidates += [Candidate(to_base(g.centroid), g.area, area_ratio(g.area, self.object_area), False,
                                      g.inner) for g in untraced]
         r_hole = self.object_radius + p.hole_clearance
-        hid_grip = hid_view = 0.0
+        hid_grip = hid_view = search_grip = search_view = 0.0
         if shadow is not None:
             import shapely
 
             disk = shapely.Point(0.0, 0.0).buffer(r_hole, 32)
+            search = shapely.Point(0.0, 0.0).buffer(p.max_offset, 32)  # where the hole's centre may be
             res.hidden_fraction = float(disk.intersection(shadow).area / disk.area)
-            hid_grip = 0.0 if grip_shadow is None else float(disk.intersection(grip_shadow).area / disk.area)
-            hid_view = 0.0 if out_of_view is None else float(disk.intersection(out_of_view).area / disk.area)
+            if grip_shadow is not None:
+                hid_grip = float(disk.intersection(grip_shadow).area / disk.area)
+                search_grip = float(search.intersection(grip_shadow).area / search.area)
+            if out_of_view is not None:
+                hid_view = float(disk.intersection(out_of_view).area / disk.area)
+                search_view = float(search.intersection(out_of_view).area / search.area)
         if best < 0:
             shaded = [f for f, c in zip(fits, contours) if f is not None and c.inner
                       and np.linalg.norm(f["centre"]) < p.max_offset]
-            if max(hid_grip, hid_view) >= 0.5 or shaded:
+            hid_grip, hid_view = max(hid_grip, search_grip), max(hid_view, search_view)
+            if max(hid_grip, hid_view) >= p.hidden_reason or shaded:
                 seen = (f"; the hole's contour borders it, its visible rim covers "
                         f"{max(f['arc_deg'] for f in shaded):.0f} deg (needs {p.occluded_min_arc_deg:.0f})"
                         if shaded else "")
                 if hid_grip >= hid_view:
                     res.reason = OCCLUDED
-                    res.detail = (f"{100 * hid_grip:.0f}% of the hole at the target lies in the shadow of the "
+                    res.detail = (f"{100 * hid_grip:.0f}% of the hole at the target or of the search area "
+                                  f"({1e3 * p.max_offset:.0f} mm about it) lies in the shadow of the "
                                   f"gripper / held sample{seen}: see it with the hole on the camera's side of the "
                                   "tool (the TCP moved towards the camera), or from higher" + self._where(res))
                 else:
                     res.reason = OUT_OF_VIEW
-                    res.detail = (f"{100 * hid_view:.0f}% of the hole at the target lies outside the image{seen}: "
+                    res.detail = (f"{100 * hid_view:.0f}% of the hole at the target or of the search area lies "
+                                  f"outside the image{seen}: "
                                   "aim the camera closer to the target" + self._where(res))
             else:
                 res.reason = NO_CONTOUR
