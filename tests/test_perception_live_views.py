@@ -216,3 +216,37 @@ def test_thinning_the_inside_keeps_the_contours():
     inner = [[c for c in H.concave_hull(p, 0.003) if c.inner][0] for p in (uv, thin)]
     assert inner[1].area == pytest.approx(inner[0].area, rel=0.01)
     assert np.linalg.norm(inner[1].centroid - inner[0].centroid) < 5e-5
+
+
+def test_observation_tcp_puts_the_camera_over_the_taught_hole_and_it_is_found(live):
+    """`nodes.perception.viewpoint.observation_tcp`: the optical centre lands camera_height straight above the
+    target with the tool vertical; from there (IK by the arm's kinematics) the hole is found at 424x240."""
+    from nodes.perception.viewpoint import observation_tcp
+
+    cell, T_true, target, opening, _, views = live
+    sv = views["424x240"]
+    T = observation_tcp(cell, target, 0.2, yaw=0.7)
+    T_opt = T @ np.linalg.inv(cell.T_flange_tcp) @ cell.T_flange_optical
+    assert np.allclose(T_opt[:3, 3], target[:3, 3] + [0, 0, 0.2], atol=1e-9)
+    assert T[:3, 2] @ np.array([0.0, 0.0, -1.0]) == pytest.approx(1.0)
+    r = None
+    for k in range(4):
+        r = sv.kin.ik(T, np.array(cell.params.robot.home_q) + [0, 0, 0, 0, 0, k * np.pi / 2 - np.pi / 2], frame="tcp",
+                      max_iterations=300)
+        if r.success:
+            break
+    assert r.success
+    f = sv.render(sv.scene_qpos(r.q, opening, held=(cell.sample_body_names[0], _grasp())),
+                  np.random.default_rng(1))
+    res = _estimate(H.HoleEstimator(sample_model(R_S, 0.03)), GripperFilter(cell), f, target, opening,
+                    sv.intrinsics)[0]
+    assert res.found and _err_mm(res, T_true) < 0.3
+    with pytest.raises(ValueError):
+        observation_tcp(cell, target, 0.0)
+
+
+def _grasp():
+    """T_tcp_sample of a sample grasped near its top (its centre 7 mm below the TCP, as in the taught skill)."""
+    T = np.eye(4)
+    T[2, 3] = 0.007
+    return T
