@@ -385,7 +385,7 @@ def point_spacing(uv: np.ndarray, stride: int = 11) -> float:
     from scipy.spatial import cKDTree
 
     k = min(7, len(uv))
-    d, _ = cKDTree(uv).query(uv[::stride], k=k)
+    d, _ = cKDTree(uv, balanced_tree=False, compact_nodes=False).query(uv[::stride], k=k)  # same tree, built faster
     return float(np.median(d[:, 1:])) if k > 1 else 0.0
 
 
