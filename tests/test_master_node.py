@@ -157,13 +157,23 @@ def test_master_drives_the_real_planners_through_their_messages(cell):
     master.handle("joint_states", _js(t_grasp, sk.positions[sk.segments[1].end]))
     out = master.handle("gripper_state", GripperState(header=header(t_grasp), opening=0.034, grasped=True,
                                                       object=d.held.name))
-    assert {m.node for n, m in out if n == "enable" and m.enabled} == {"depth_camera", "hole_estimator", "tracker"}
-    t_obs = tr.start_ns + int((sk.times[sk.segments[k].start] + 0.4 * (sk.times[sk.segments[k].end] -
-                                                                          sk.times[sk.segments[k].start])) * 1e9)
+    assert not [m for n, m in out if n == "enable"]  # nothing to see yet: the camera stays off
+    # after the transport the robot goes to the observation pose (the sample over the hole would hide it), rests
+    # there and comes back to the transport's end: camera and perception on from the transport's end
+    kt = sk.segments[k].end
+    assert np.array_equal(tr.positions[kt], sk.positions[kt]) and len(tr.times) > kt + 10
+    j = kt + int(np.argmax(np.abs(tr.positions[kt:] - tr.positions[kt]).max(axis=1)))
+    T_obs = scene.kin.frame_pose(tr.positions[j], "camera_optical")
     hole = o["hole_target"].pose.matrix()
+    sight = np.linalg.norm(hole[:3, 3] - T_obs[:3, 3])
+    assert 0.17 < sight < 0.32 and (T_obs[:3, :3].T @ (hole[:3, 3] - T_obs[:3, 3]))[2] > 0.15  # in front, beyond Min-Z
+    t_look = tr.start_ns + int(round(tr.times[kt] * 1e9))
+    out = master.handle("joint_states", _js(t_look + 1_000_000, sk.positions[kt]))
+    assert {m.node for n, m in out if n == "enable" and m.enabled} == {"depth_camera", "hole_estimator", "tracker"}
+    t_obs = tr.start_ns + int(round(tr.times[j] * 1e9)) + 200_000_000  # in the dwell
     hole[:2, 3] += [0.006, -0.004]
     est = HoleEstimate(header=header(t_obs, "base"), found=True, pose=Pose.from_matrix(hole), views=1)
-    master.handle("joint_states", _js(t_obs, sk.positions[sk.segments[k].start]))
+    master.handle("joint_states", _js(t_obs, tr.positions[j]))
     master.handle("hole", est)
     assert master.m.state == "observe_hole"
     rep = dict(replanner.handle("hole", _wire(est)))

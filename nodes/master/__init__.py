@@ -53,7 +53,7 @@ class MasterLogic(Logic):
         skill = None
         if params.skill_file and os.path.exists(params.skill_file):
             skill = load(params.skill_file)  # a bad file: SkillError at start, naming the file and the key
-        self.m = TaskMachine(params, ik=ik, skill=skill)
+        self.m = TaskMachine(params, ik=ik, skill=skill, observer=_observer(self.cell, params))
 
     def _publish(self, items: list) -> list:
         out = []
@@ -133,6 +133,21 @@ class MasterLogic(Logic):
     def on_stale(self, input: str):
         src = _SOURCE_OF.get(input)
         return self._publish(self.m.on_stale(src)) if src else None
+
+
+def _observer(cell, p: MasterParams):
+    """The observation legs over the described cell (None without a cell or with ``observe`` off)."""
+    if cell is None or not p.observe:
+        return None
+    from sim.camera import D435Params
+
+    from .viewpoint import Observer, ViewSpec
+
+    fx, fy, cx, cy, w, h = D435Params().intrinsics(p.camera_mode)
+    d0 = ViewSpec()
+    spec = ViewSpec(distances=tuple(dict.fromkeys((p.observe_distance, *d0.distances))),
+                    v_fracs=tuple(dict.fromkeys((p.observe_row, *d0.v_fracs))), width=w, height=h, fy=fy, cy=cy)
+    return Observer(cell, spec, max_speed=p.observe_speed)
 
 
 def _kinematics(cell):

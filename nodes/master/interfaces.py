@@ -177,19 +177,24 @@ def chain(res: PlanResult, dwell_s: dict[str, float]) -> tuple[np.ndarray, np.nd
     return np.concatenate(ts), np.vstack(ps), None if np.isnan(vel).any() else vel, segs, ends
 
 
-def skill_plan(skill, stamp_ns: int) -> PlanResult:
+def skill_plan(skill, stamp_ns: int, transport_extra=None) -> PlanResult:
     """The plan of a skill as the local replanner takes it (``plan`` input): its transport (whose end is the old
     goal), the taught hole, the held sample; rebuilt from the skill's segments (a skill loaded from a file has
-    no planner answer to resend)."""
+    no planner answer to resend). ``transport_extra``: ``(times (k,) s after the transport's end, positions (k, n)
+    rad, velocities (k, n) rad/s)`` appended to the transport (the master's observation legs, ending where the
+    transport ends)."""
     segs = skill.segments
     trs = []
     for g in segs:
         t = skill.times[g.start:g.end + 1]
+        t, P = t - t[0], skill.positions[g.start:g.end + 1].copy()
+        V = None if skill.velocities is None else skill.velocities[g.start:g.end + 1].copy()
+        if g.kind == "transport" and transport_extra is not None:
+            te, Pe, Ve = transport_extra
+            t, P = np.r_[t, t[-1] + np.asarray(te, float)], np.vstack([P, Pe])
+            V = None if V is None else np.vstack([V, Ve])
         trs.append(JointTrajectory(header=Header(stamp_ns=int(stamp_ns), frame_id="base"),
-                                   joint_names=list(skill.joint_names), times=t - t[0],
-                                   positions=skill.positions[g.start:g.end + 1].copy(),
-                                   velocities=None if skill.velocities is None else
-                                   skill.velocities[g.start:g.end + 1].copy()))
+                                   joint_names=list(skill.joint_names), times=t, positions=P, velocities=V))
     d = skill.demonstration
     T_hole = skill.T_base_hole_taught if skill.T_base_hole_taught is not None else skill.T_base_target
     return PlanResult(header=Header(stamp_ns=int(stamp_ns), frame_id="base"), request_id=f"skill:{skill.name}",

@@ -51,6 +51,11 @@ from .interfaces import DemoView, GripperEventView, chain, plan_request, query_r
 from .skill import Skill
 from .zmotion import ZMotionSpec, check_insertion, straight_line, z_motion
 
+Observer = Callable[..., tuple]
+"""``observer(q_ref, T_base_hole, held, T_tcp_object, opening) -> (viewpoint, times, positions, velocities)``: the
+move from the transport's end to an observation pose that sees the hole (`nodes.master.viewpoint.Observer`);
+raises ValueError saying why there is none."""
+
 STATES = ("idle", "teach", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
           "release", "done", "failed")
 PHASE = {"idle": "idle", "teach": "teaching", "optimise": "optimising", "ready": "idle",
@@ -87,6 +92,22 @@ class MasterParams:
     hole_wait_s: float = param(2.0, unit="s", doc="no found hole estimate by this long after the transport "
                                                   "ended (the robot resting above the taught hole, the camera "
                                                   "looking): stop, never guess the hole", ge=0)
+    observe: bool = param(True, doc="after the transport, move to an observation pose that sees the taught hole "
+                                    "(the sample over the hole hides it from the wrist camera), dwell there, then "
+                                    "back; the local replanner splices the tail from there (False: observe from the "
+                                    "transport's end)")
+    observe_distance: float = param(0.22, unit="m", doc="camera to the taught hole along the line of sight at the "
+                                                        "observation pose (tried first; then 0.26, 0.18, 0.30). "
+                                                        "More than the D435's Min-Z (0.105 m at 424x240)", gt=0.11)
+    observe_row: float = param(0.3, unit="1", doc="image row of the taught hole at the observation pose, as a "
+                                                  "fraction of the height from the top (the fingers and the "
+                                                  "sample fill the lower part)", gt=0, lt=1)
+    camera_mode: str = param("424x240", doc="the depth camera's mode (its rows and intrinsics place the hole in the "
+                                            "image at the observation pose)", choices=("424x240", "848x480"))
+    observe_dwell_s: float = param(1.5, unit="s", doc="rest at the observation pose while the hole estimator "
+                                                      "fuses its views", gt=0)
+    observe_speed: float = param(1.0, unit="rad/s", doc="peak joint speed of the moves to and from the "
+                                                        "observation pose", gt=0)
     max_replans: int = param(3, unit="1", doc="spliced tails relayed per cycle at most (the local replanner "
                                               "splices again when the estimate moves past its threshold)", ge=1)
     grasp_dwell_s: float = param(1.0, unit="s", doc="rest at the grasp while the gripper closes (inserted after "
@@ -188,6 +209,8 @@ class _Run:
     close_at_ns: int = 0
     close_sent: bool = False
     grasped: bool = False
+    look_at_ns: int = 0  # camera, hole estimator and tracker on from then (the observation leg's start; 0: grasp)
+    looking: bool = False  # they are on
     spliced: bool = False
     replans: int = 0
     t_observ_ns: int = 0
@@ -217,9 +240,12 @@ class TaskMachine:
     executed cycle (success, reason, cycle_s, replan_ms, lateral_m, depth_m)."""
 
     def __init__(self, params: MasterParams = MasterParams(), ik: IK | None = None, skill: Skill | None = None,
-                 name: str | None = None):
+                 name: str | None = None, observer: Observer | None = None):
         self.p = params
         self.ik = ik
+        self.observer = observer
+        self._obs_cache: tuple | None = None  # (skill, observation leg or None, why)
+        self._extra = None  # this cycle's observation legs appended to the transport (times from its end, P, V)
         self.state = "idle"
         self.reason = ""
         self.skill: Skill | None = skill
@@ -472,14 +498,14 @@ class TaskMachine:
                     why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
                            "no fresh hole estimate")
                     self._fail(f"{why} before the insertion: not guessing the hole")
-            elif r.grasped and self._fresh_hole() is not None and self._hole.header.stamp_ns > r.t_observ_ns:
+            elif r.looking and self._fresh_hole() is not None and self._hole.header.stamp_ns > r.t_observ_ns:
                 h = self._hole
                 r.t_observ_ns = h.header.stamp_ns
                 self._go("observe_hole", f"hole found ({h.message or h.reason or 'estimate'}, {h.views} view(s)): "
                                          f"the local replanner splices the tail")
         elif s == "observe_hole":
             if now > self._entered_ns + to_ns(p.replan_timeout_s):  # it answers only when the goal moved: ask anew
-                self._emit("plan", skill_plan(self.skill, now))
+                self._emit("plan", self._plan())
                 self._go("execute", f"no tail from the local replanner within {p.replan_timeout_s:g} s of the "
                                     f"estimate: asking it again")
         elif s == "align":
@@ -535,23 +561,30 @@ class TaskMachine:
             g = self._gripper
             if g is not None and g.grasped and g.header.stamp_ns >= r.close_at_ns:
                 r.grasped = True
-                self._enable("camera", True, "", "observing the hole")
-                self._enable("hole", True, "", "observing the hole")
-                self._enable("tracker", True, "", "sample grasped: tracking it in hand")
                 self._say(f"grasped {g.object or 'the sample'}", transition=False)
+                if not r.look_at_ns:
+                    self._look("sample grasped")
             elif now > r.close_at_ns + to_ns(self.p.grasp_timeout_s):
                 self._fail("grasp failed: the gripper reports no object held")
                 return False
+        if r.grasped and not r.looking and r.look_at_ns and now >= r.look_at_ns:
+            self._look("transport done: moving to the observation pose")
         return True
+
+    def _look(self, why: str) -> None:
+        self.run.looking = True
+        self._enable("camera", True, "", f"{why}: observing the hole")
+        self._enable("hole", True, "", f"{why}: observing the hole")
+        self._enable("tracker", True, "", f"{why}: tracking the sample in hand")
 
     # ================================================================ supervision
     def _required(self) -> set[str]:
         s, r, req = self.state, self.run, set()
         if s in _MOVING or s == "teach":
             req.add("robot")
-        if s in ("execute", "observe_hole", "replan") and r.grasped and not (r.spliced or r.returning):
+        if s in ("execute", "observe_hole", "replan") and r.looking and not (r.spliced or r.returning):
             req |= {"camera", "hole"}
-        if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.grasped):
+        if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.looking):
             req |= {"camera", "tracker"}
         return req
 
@@ -641,19 +674,55 @@ class TaskMachine:
         h = header(self.now_ns, "base")
         if self.p.turn_disk:
             self._emit("cycle", Scalar(header=h, value=0.0, unit="random"))
-        self._emit("plan", skill_plan(sk, self.now_ns))
         T_hole = sk.T_base_hole_taught if sk.T_base_hole_taught is not None else sk.T_base_target
-        self._emit("hole_target", PoseStamped(header=h, child_frame_id="hole", pose=Pose.from_matrix(T_hole)))
         k = next(g.end for g in sk.segments if g.kind == "transport") + 1
+        times, positions = sk.times[:k].copy(), sk.positions[:k].copy()
+        velocities = None if sk.velocities is None else sk.velocities[:k].copy()
+        self._extra, how = self._observation_legs(positions[-1], T_hole)
         start = self.now_ns + to_ns(self.p.start_lead_s)
+        if self._extra is not None:
+            te, Pe, Ve = self._extra
+            self.run.look_at_ns = start + to_ns(float(times[-1]))
+            times, positions = np.r_[times, times[-1] + te], np.vstack([positions, Pe])
+            velocities = None if velocities is None else np.vstack([velocities, Ve])
+        self._emit("plan", self._plan())
+        self._emit("hole_target", PoseStamped(header=h, child_frame_id="hole", pose=Pose.from_matrix(T_hole)))
         tr = JointTrajectory(header=h, joint_names=list(sk.joint_names), start_ns=start,
-                             times=sk.times[:k].copy(), positions=sk.positions[:k].copy(),
-                             velocities=None if sk.velocities is None else sk.velocities[:k].copy())
-        self._go("execute", why)
+                             times=times, positions=positions, velocities=velocities)
+        self._go("execute", f"{why}; {how}")
         free = sk.demonstration.opening_free or self.p.free_opening
         self._emit("gripper", GripperCommand(header=h, action="position", position=free))  # as planned
         if self._send_motion(tr, "optimised path"):
             self.run.close_at_ns = start + to_ns(sk.t_close)
+
+    def _plan(self) -> PlanResult:
+        """The skill's plan for the local replanner, its transport ending with this cycle's observation legs."""
+        return skill_plan(self.skill, self.now_ns, self._extra)
+
+    def _observation_legs(self, q_end: np.ndarray, T_hole: np.ndarray):
+        """``((times from the transport's end (k,) s, positions (k, n), velocities (k, n)), why)``: to the
+        observation pose, the dwell, and back to the transport's end (the local replanner's old goal; it splices
+        the tail to the observed hole from the dwell on); ``(None, why)`` without an observer or a pose."""
+        sk, p = self.skill, self.p
+        if not p.observe or self.observer is None:
+            return None, "observing the hole from the transport's end"
+        if self._obs_cache is None or self._obs_cache[0] is not sk:
+            d = sk.demonstration
+            try:
+                leg = self.observer(q_end, T_hole, d.object, d.T_tcp_object, d.opening_grasp)
+                self._obs_cache = (sk, leg, "")
+            except ValueError as e:
+                self._obs_cache = (sk, None, str(e))
+        _, leg, err = self._obs_cache
+        if leg is None:
+            return None, f"observing the hole from the transport's end ({err})"
+        vp, t, P, V = leg
+        t1 = t[-1] + p.observe_dwell_s
+        te = np.r_[t[1:], t1, t1 + t[1:]]
+        Pe = np.vstack([P[1:], P[-1:], P[::-1][1:]])
+        Ve = np.vstack([V[1:], np.zeros_like(V[:1]), -V[::-1][1:]])
+        return (te, Pe, Ve), (f"observing the hole from {vp.distance:.2f} m (image row {vp.v_frac:.2f}) after "
+                              f"the transport: {t[-1]:.2f} s there, {p.observe_dwell_s:g} s dwell")
 
     def _start_align(self) -> None:
         """The goal corrected by the in-hand pose: a straight approach from the tail's end to the Z's first pose
@@ -707,7 +776,7 @@ class TaskMachine:
                     and v0.max() < 1e-6:  # a tail from where the robot rests can start at any time
                 tail = dataclasses.replace(tail, start_ns=self.now_ns + to_ns(p.start_lead_s))
             else:
-                self._emit("plan", skill_plan(self.skill, self.now_ns))  # the replanner starts afresh
+                self._emit("plan", self._plan())  # the replanner starts afresh
                 why = (f"tail for estimate {rid} arrived late (start {tail.start_ns * 1e-9:.3f} s, now "
                        f"{self.now_ns * 1e-9:.3f} s): not spliced, asking the local replanner again")
                 if self.state == "observe_hole":
