@@ -40,6 +40,8 @@ class DemoRecorderParams:
     end_after_s: float = param(2.0, unit="s", doc="sim time after the release at which the record is published",
                                ge=0)
     start_enabled: bool = param(True, doc="record from the start, before any pbd.Enable for this node")
+    follow: str = param("", doc="instance name whose pbd.Enable this recorder follows ('' = its own; e.g. "
+                                "'teacher': it records what the master asks the teacher to teach)")
 
 
 class DemoRecorderLogic(Logic):
@@ -56,7 +58,7 @@ class DemoRecorderLogic(Logic):
         self._names = list(self.cell.arm_joint_names)
         lo, hi = self.cell.params.gripper.opening_range
         self._mid = 0.5 * (lo + hi)
-        self.switch = Switch(self.node_name, p.start_enabled)
+        self.switch = Switch(p.follow or self.node_name, p.start_enabled)
         self._new_record(p.method)
 
     def _new_record(self, method: str) -> None:

@@ -14,6 +14,11 @@ sim_robot commands a person at the cell would cause:
   0.01 m/s and incremental steps 5 / 1 / 0.2 mm near the goal, 0.5 / 0.05 rad/s about z) whenever the operator
   has looked at the tool again, and ``gripper`` close / open from the pendant's buttons.
 
+With an ``enable`` input (pbd.Enable from ``master/enable`` for this instance name, `nodes.switch`) the master says
+when to teach: switching on starts the operator ``start_s`` after the next ``joint_states`` (``Enable.mode``
+names the method, "" = the ``method`` parameter), switching off ends the session (kinesthetic: free-drive off, the
+robot holds). ``start_enabled`` (the teaching-only pipelines) starts at the first ``joint_states`` as before.
+
 Logic: `nodes.demonstration.teaching.KinestheticSession` / `pendant_decide` over `operator.PendantOperator`, the
 same code `teaching.run_demonstration` runs offline. The ``demo_recorder`` node makes the Demonstration record.
 """
@@ -21,20 +26,25 @@ same code `teaching.run_demonstration` runs offline. The ``demo_recorder`` node 
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, RateGate, header, param
-from schemas import FreeDrive, GripperCommand, Jog, JointState
+from schemas import Enable, FreeDrive, GripperCommand, Jog, JointState
 
 from nodes.demonstration.operator import SUBJECTS
+from nodes.switch import Switch
 
+log = logging.getLogger("teacher")
 _SUBJECT_NAMES = tuple(s.name for s in SUBJECTS)
+_METHODS = ("kinesthetic", "pendant")
 
 
 @dataclasses.dataclass(frozen=True)
 class TeacherParams:
-    method: str = param("kinesthetic", doc="how the operator teaches", choices=("kinesthetic", "pendant"))
+    method: str = param("kinesthetic", doc="how the operator teaches (an Enable's mode overrides it)",
+                        choices=_METHODS)
     subject: str = param("s1_steady", doc="the synthetic operator (nodes.demonstration.operator.SUBJECTS)",
                          choices=_SUBJECT_NAMES)
     seed: int = param(0, unit="1", doc="seed of the operator's motion and decisions", ge=0)
@@ -49,13 +59,14 @@ class TeacherParams:
     control_hz: float = param(250.0, unit="Hz", doc="kinesthetic: update rate of the hand's wrench (sim time; "
                                                     "at most the joint_states rate)", gt=0)
     grip_force: float = param(25.0, unit="N", doc="force limit of the gripper commands", gt=0)
+    start_enabled: bool = param(False, doc="teach from the first joint_states, before any pbd.Enable for this node "
+                                           "(the teaching-only pipelines); False: wait for the master's enable")
 
 
 class TeacherLogic(Logic):
     def __init__(self, params: TeacherParams):
         super().__init__(params)
-        from nodes.demonstration.operator import OperatorModel, TaskGeometry
-        from nodes.demonstration.teaching import KinestheticParams, KinestheticSession
+        from nodes.demonstration.operator import TaskGeometry
         from sim.kinematics import Kinematics
 
         p = params
@@ -63,8 +74,20 @@ class TeacherLogic(Logic):
             raise ValueError(f"sample {p.sample}: the cell has {len(self.cell.sample_body_names)} samples")
         self.kin = Kinematics(self.cell)
         self.task = TaskGeometry.from_cell(self.cell, sample=p.sample)
-        op = OperatorModel(SUBJECTS[_SUBJECT_NAMES.index(p.subject)], p.method, seed=p.seed)
-        if p.method == "kinesthetic":
+        self._names = list(self.cell.arm_joint_names)
+        self._start_ns = int(round(p.start_s * 1e9))
+        self.switch = Switch(self.node_name, p.start_enabled)
+        self._session(p.method)
+
+    def _session(self, method: str) -> None:
+        """A fresh operator teaching by ``method`` (starts at the next joint_states)."""
+        from nodes.demonstration.operator import OperatorModel
+        from nodes.demonstration.teaching import KinestheticParams, KinestheticSession
+
+        p = self.params
+        self.method = method
+        op = OperatorModel(SUBJECTS[_SUBJECT_NAMES.index(p.subject)], method, seed=p.seed)
+        if method == "kinesthetic":
             kp = KinestheticParams(stiffness=p.stiffness, damping=p.damping, rot_stiffness=p.rot_stiffness,
                                    rot_damping=p.rot_damping, max_force=p.max_force, max_torque=p.max_torque,
                                    control_rate=p.control_hz)
@@ -72,15 +95,35 @@ class TeacherLogic(Logic):
             self.gate = RateGate(p.control_hz)
         else:
             self.pendant = op.pendant(self.task)
-        self._names = list(self.cell.arm_joint_names)
-        self._start_ns = int(round(p.start_s * 1e9))
         self.t0_ns: int | None = None  # the operator's start (sim time)
         self.done = False  # the demonstration is over: nothing more is published
+
+    def on_enable(self, msg: Enable):
+        was = self.switch.on
+        if not self.switch.update(msg):
+            return None
+        if self.switch.on:
+            mode = msg.mode or self.params.method
+            if mode not in _METHODS:
+                log.warning("enable: mode %r is not a method of this teacher (%s); teaching by %s", mode,
+                            ", ".join(_METHODS), self.params.method)
+                mode = self.params.method
+            self._session(mode)
+            log.info("teaching by %s (%s)", mode, msg.reason)
+            return None
+        if was and self.method == "kinesthetic" and not self.done:  # the robot holds where the hand left it
+            self.done = True
+            return [("freedrive", FreeDrive(header=header(msg.header.stamp_ns, "base"), enabled=False,
+                                            wrench=np.zeros(6)))]
+        self.done = True
+        return None
 
     def _gripper(self, ns: int, action: str) -> tuple:
         return ("gripper", GripperCommand(header=header(ns), action=action, force=self.params.grip_force))
 
     def on_joint_states(self, msg: JointState):
+        if not self.switch.on:
+            return None
         ns = int(msg.header.stamp_ns)
         if self.t0_ns is None:
             self.t0_ns = ns + self._start_ns
@@ -92,7 +135,7 @@ class TeacherLogic(Logic):
         idx = [names.index(n) for n in self._names]
         q = np.asarray(msg.position, float)[idx]
         t = (ns - self.t0_ns) * 1e-9
-        if self.params.method == "kinesthetic":
+        if self.method == "kinesthetic":
             return self._kinesthetic(ns, t, q, np.asarray(msg.velocity, float)[idx])
         return self._pendant(ns, t, q)
 
@@ -132,7 +175,9 @@ class TeacherLogic(Logic):
 NODE = NodeSpec(
     name="teacher", logic=TeacherLogic, params=TeacherParams, needs_cell=True,
     inputs={"joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", queue=1,
-                                  doc="the robot's joints and joint velocities, and the sim clock")},
+                                  doc="the robot's joints and joint velocities, and the sim clock"),
+            "enable": Input(Enable, policy="all", required=False,
+                            doc="wire to master/enable: teach now (mode: the method) / stop (nodes.switch)")},
     outputs={"freedrive": Output(FreeDrive, doc="kinesthetic: free-drive on, the hand's wrench at the TCP (base)"),
              "jog": Output(Jog, doc="pendant: a Cartesian jog along one base axis"),
              "gripper": Output(GripperCommand, doc="the external trigger / the pendant's gripper buttons")},

@@ -22,7 +22,7 @@ nodes:
   teacher:
     type: teacher
     inputs: {joint_states: sim_robot/joint_states}
-    params: {method: pendant, subject: s2_fast, seed: 2, sample: 4}
+    params: {method: pendant, subject: s2_fast, seed: 2, sample: 4, start_enabled: true}
     restart: on-failure
   demo_recorder:
     type: demo_recorder
