@@ -29,7 +29,8 @@ def run_nodes(cell, method: str, subject="s2_fast", seed=2, max_sim_s=120.0, tic
     pipelines/teach_<method>.yaml; returns (commands, demonstrations, sim logic)."""
     sim = SIM.make_logic({"rtf": 0.0, "afap_step_s": 1.0 / tick_hz, "tick_hz": tick_hz, "truth_hz": 0.0},
                          cell=cell)
-    teacher = TEACHER.make_logic({"method": method, "subject": subject, "seed": seed}, cell=cell)
+    teacher = TEACHER.make_logic({"method": method, "subject": subject, "seed": seed, "start_enabled": True},
+                                 cell=cell)
     rec = RECORDER.make_logic({"method": method, "subject": subject}, cell=cell)
     pending, commands, demos = [], [], []
     while sim.robot.time < max_sim_s and not demos:
@@ -57,7 +58,7 @@ def test_teacher_fed_synthetic_streams_sends_bounded_commands(cell):
     q0 = np.array(cell.params.robot.home_q)
     rng = np.random.default_rng(0)
     for method in ("kinesthetic", "pendant"):
-        t = TEACHER.make_logic({"method": method, "start_s": 0.1}, cell=cell)
+        t = TEACHER.make_logic({"method": method, "start_s": 0.1, "start_enabled": True}, cell=cell)
         p = t.params
         out = []
         for k in range(0, 60_000, 4):  # 60 s at 250 Hz, a little joint noise
