@@ -36,6 +36,9 @@ class SimRobotParams:
     afap_step_s: float = param(0.008, unit="s", doc="sim time per tick when rtf is 0", gt=0)
     seed: int = param(0, unit="1", doc="seed of the next cycles' disk angles", ge=0)
     state_hz: float = param(60.0, unit="Hz", doc="rate of the scene state for renderers (sim time)", gt=0)
+    reload_tray: bool = param(False, doc="at each cycle command, every sample not held goes back to its place on the "
+                                         "tray (the operator reloads it: a skill then grasps the same place every "
+                                         "cycle)")
     truth_hz: float = param(10.0, unit="Hz", doc="rate of the ground-truth streams (sim time); 0: off", ge=0)
 
     def __post_init__(self):
@@ -125,7 +128,8 @@ class SimRobotLogic(Logic):
 
     def on_cycle(self, msg: Scalar):
         def do():
-            angle = self.robot.next_cycle(None if msg.unit == "random" else msg.value)
+            angle = self.robot.next_cycle(None if msg.unit == "random" else msg.value,
+                                          reload_tray=self.params.reload_tray)
             return f"cycle: disk stops at {angle:.4f} rad"
         return self._command("cycle", do)
 

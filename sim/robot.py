@@ -224,6 +224,9 @@ class SimRobot:
         self._hole_sites = np.array([m.site(s).id for s in cell.hole_site_names])
         self._apply_ctrl(self._cmd.q_hold, np.zeros(6))
         self._synced_time = self.data.time
+        self._sample_adr = [(m.joint(f"{s}_free").qposadr[0], m.joint(f"{s}_free").dofadr[0])
+                            for s in cell.sample_body_names]
+        self._sample_qpos0 = [self.data.qpos[a:a + 7].copy() for a, _ in self._sample_adr]  # their tray places
 
     # ---------------------------------------------------------------- basics
     @property
@@ -682,9 +685,11 @@ class SimRobot:
         """Stop: clear any trajectory/servo/freedrive and hold the measured position; records ``reason``."""
         self._halt(reason)
 
-    def next_cycle(self, angle: float | None = None) -> float:
+    def next_cycle(self, angle: float | None = None, reload_tray: bool = False) -> float:
         """Start a new polishing cycle: the carrier disk stops at ``angle`` [rad] (default: drawn uniformly in
-        [0, 2 pi) from this robot's seeded generator), carrying samples that sit in its holes. Returns the angle.
+        [0, 2 pi) from this robot's seeded generator), carrying samples that sit in its holes. With
+        ``reload_tray`` every sample not held goes back to its initial place on the tray first (the operator
+        unloaded the machine and reloaded the tray). Returns the angle.
         Raises `CommandRejected` for a non-finite angle or one beyond ``MAX_DISK_ANGLE``."""
         if angle is not None:
             try:
@@ -695,6 +700,12 @@ class SimRobot:
                 raise CommandRejected(f"cycle: disk angle {angle} rad outside [-{MAX_DISK_ANGLE:g}, {MAX_DISK_ANGLE:g}] "
                                       "rad (the sim cannot take it safely)")
         a = float(self.rng.uniform(0.0, 2 * np.pi)) if angle is None else angle
+        if reload_tray:
+            held = self._grasped_index()
+            for i, ((qa, da), q0) in enumerate(zip(self._sample_adr, self._sample_qpos0)):
+                if i != held:
+                    self.data.qpos[qa:qa + 7] = q0
+                    self.data.qvel[da:da + 6] = 0.0
         set_disk_angle(self.model, self.data, self.cell, a)
         return a
 
