@@ -776,7 +776,7 @@ class NodeRunner:
                 self._stamp_now = stamp
                 o.rate.add(stamp, time.monotonic())
         if self.pace_gate is not None and output in self._pace_streams:
-            self.pace_gate.published(stamp)  # before the put: its ack may come back before put() returns
+            self.pace_gate.published(stamp, output)  # before the put: its ack may come back before put() returns
         elif self._pace_ack is not None:
             self._pace_ack.published(stamp)
         o.put(enc(msg), attachment=o.pack_att(_ATT_V1, seq, stamp, o.type_bytes))  # = bus.pack_attachment(...)

@@ -67,6 +67,9 @@ class PaceConfig:
     timeout_s: float = 5.0
     lag_s: float | None = None
     start_timeout_s: float = 60.0
+    reads: dict[str, tuple[str, ...]] = field(default_factory=dict)  # node -> the clock's streams it reads (none
+    # listed: all of them). A node is due only the stamps of what it reads: a camera reading the scene state at
+    # 60 Hz is not due the 250 Hz joint_states a teacher reads
 
     def __post_init__(self):
         if not self.timeout_s > 0 or not self.start_timeout_s > 0:
@@ -84,13 +87,14 @@ class PaceConfig:
     def to_json(self) -> dict:
         return {"clock": self.clock, "nodes": {k: list(v) for k, v in self.nodes.items()},
                 "streams": list(self.streams), "timeout_s": self.timeout_s, "lag_s": self.lag_s,
-                "start_timeout_s": self.start_timeout_s}
+                "start_timeout_s": self.start_timeout_s, "reads": {k: list(v) for k, v in self.reads.items()}}
 
     @classmethod
     def from_json(cls, d: dict) -> "PaceConfig":
         return cls(clock=d["clock"], nodes={k: tuple(v) for k, v in d["nodes"].items()},
                    streams=tuple(d.get("streams", ())), timeout_s=float(d.get("timeout_s", 5.0)),
-                   lag_s=d.get("lag_s"), start_timeout_s=float(d.get("start_timeout_s", 60.0)))
+                   lag_s=d.get("lag_s"), start_timeout_s=float(d.get("start_timeout_s", 60.0)),
+                   reads={k: tuple(v) for k, v in d.get("reads", {}).items()})
 
 
 @dataclass
@@ -121,6 +125,7 @@ class PaceGate:
         self._lock = threading.Lock()
         self.nodes = {n: PacedNode(n, ups) for n, ups in cfg.nodes.items()}
         self._pubs: deque = deque(maxlen=256)  # stamps of the clock's paced publications, increasing
+        self._pubs_by: dict[str, deque] = {}  # the same per stream (when the clock names it)
         self._published_max = -1
         self._t_start = now
         self._blocked_since: float | None = None
@@ -131,13 +136,20 @@ class PaceGate:
         self.degraded = False
 
     # -- what the engine feeds in
-    def published(self, stamp_ns: int) -> None:
-        """The clock published a message on a paced stream, stamped ``stamp_ns``."""
+    def published(self, stamp_ns: int, stream: str | None = None) -> None:
+        """The clock published a message on a paced stream (``stream``: its name, None: not said), stamped
+        ``stamp_ns``."""
         with self._lock:
             if self._pubs and stamp_ns < self._pubs[-1]:  # restarted within this gate: start the record over
                 self._pubs.clear()
+                for q in self._pubs_by.values():
+                    q.clear()
             if not self._pubs or stamp_ns > self._pubs[-1]:
                 self._pubs.append(stamp_ns)
+            if stream is not None:
+                q = self._pubs_by.setdefault(stream, deque(maxlen=256))
+                if not q or stamp_ns > q[-1]:
+                    q.append(stamp_ns)
             self._published_max = max(self._published_max, stamp_ns)
 
     def ticked(self, stamp_ns: int) -> None:
@@ -252,12 +264,17 @@ class PaceGate:
         """The newest stamp due to ``p`` at or before ``limit_ns`` and after it joined; -1 if none."""
         due = -1
         for u in p.upstreams:
-            stamps = self._pubs if u == self.cfg.clock else self.nodes[u].outs if u in self.nodes else ()
-            for s in reversed(stamps):
-                if s <= limit_ns:
-                    if s > p.joined_ns:
-                        due = max(due, s)
-                    break
+            if u == self.cfg.clock:
+                reads = self.cfg.reads.get(p.name)
+                lists = [self._pubs_by.get(r, ()) for r in reads] if reads and self._pubs_by else [self._pubs]
+            else:
+                lists = [self.nodes[u].outs if u in self.nodes else ()]
+            for stamps in lists:
+                for s in reversed(stamps):
+                    if s <= limit_ns:
+                        if s > p.joined_ns:
+                            due = max(due, s)
+                        break
         return due
 
     def _waiting_for(self, t_ns: int, now: float) -> list[PacedNode]:

@@ -395,7 +395,8 @@ def pace_config(path: str, paced, nodes: dict[str, NodeConfig]):
     if errors:
         return None, errors
     try:
-        cfg = PaceConfig(clock=clock, nodes=graph, streams=tuple(sorted(streams)),
+        reads = {n: tuple(sorted({ss for _, sn, ss in sources(n) if sn == clock})) for n in names}
+        cfg = PaceConfig(clock=clock, nodes=graph, streams=tuple(sorted(streams)), reads=reads,
                          timeout_s=float(spec.get("timeout_s", 5.0)), lag_s=spec.get("lag_s"),
                          start_timeout_s=max(nodes[n].startup_timeout_s for n in names))
     except ValueError as e:
