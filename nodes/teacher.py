@@ -108,7 +108,8 @@ class TeacherLogic(Logic):
                 log.warning("enable: mode %r is not a method of this teacher (%s); teaching by %s", mode,
                             ", ".join(_METHODS), self.params.method)
                 mode = self.params.method
-            self._session(mode)
+            if mode != self.method or self.t0_ns is not None:  # the one built at start is still fresh otherwise
+                self._session(mode)
             log.info("teaching by %s (%s)", mode, msg.reason)
             return None
         if was and self.method == "kinesthetic" and not self.done:  # the robot holds where the hand left it

@@ -130,3 +130,22 @@ def test_straight_line_approach_rests_at_both_ends_within_its_speeds():
     d = (p - p[0]) @ (p[-1] - p[0]) / np.sum((p[-1] - p[0]) ** 2)
     assert np.allclose(p, p[0] + d[:, None] * (p[-1] - p[0]), atol=1e-12)
     assert t[-1] == pytest.approx(1.875 * np.linalg.norm(p[-1] - p[0]) / 0.02)
+
+
+def test_an_object_frame_pointing_down_its_axis_puts_the_bottom_at_the_lower_end():
+    # the demonstrated object frame is TCP-aligned: its z points along the tool, down into the hole. The bottom
+    # is still the lower end: the Z keeps it above the plane until the descent, and the check measures it
+    from sim.kinematics import rot_x
+
+    spec = ZMotionSpec(amplitude=0.003, approach_height=0.01, press_depth=0.0006)
+    T_hole = np.eye(4)
+    T_hole[:3, 3] = [0.5, -0.2, 0.197]
+    h = 0.038
+    for R in (np.eye(3), rot_x(np.pi)):  # axis up / axis down: the same cylinder
+        zm = z_motion(spec, T_hole, R, np.eye(4), sample_height=h)
+        assert np.allclose(zm.T_hole_obj[0, :3, 3], [0.0, 0.0, 0.01 + h / 2])  # centre h/2 above the bottom
+        T_obj = T_hole.copy()
+        T_obj[:3, :3] = R
+        T_obj[:3, 3] += [0.0, 0.0, h / 2 - 0.005]  # bottom 5 mm deep in the hole
+        c = check_insertion(T_obj, T_hole, 0.0151, 0.01475, h, min_depth=0.003)
+        assert c.inside and abs(c.depth - 0.005) < 1e-9, c.text

@@ -54,6 +54,8 @@ class MasterLogic(Logic):
         if params.skill_file and os.path.exists(params.skill_file):
             skill = load(params.skill_file)  # a bad file: SkillError at start, naming the file and the key
         self.m = TaskMachine(params, ik=ik, skill=skill, observer=_observer(self.cell, params))
+        if self.cell is not None:  # the samples' seeded heights are part of the cell description
+            self.m.sample_heights = dict(zip(self.cell.sample_body_names, map(float, self.cell.sample_heights)))
 
     def _publish(self, items: list) -> list:
         out = []
@@ -161,21 +163,24 @@ NODE = NodeSpec(
     inputs={
         "command": Input(TaskCommand, source="operator/command", policy="all", required=False,
                          doc="teach / optimise / execute / run / abort / status / reset"),
-        "joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", timeout_s=1.0,
+        # joint_states and status: a wall-time net for a dead sim, longer than a pipeline's pacing timeout (a paced
+        # pipeline's sim may rightly wait that long for a slow paced node); a late robot in sim time is caught by
+        # the machine (robot_timeout_s)
+        "joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", timeout_s=12.0,
                               doc="the master's clock (sim time) and the robot's liveliness"),
         "ee_pose": Input(PoseStamped, source="sim_robot/ee_pose", policy="latest", queue=8,
                          doc="TCP in base, to put the in-hand pose in base"),
         "gripper_state": Input(GripperState, source="sim_robot/gripper_state", policy="latest"),
-        "status": Input(RobotStatus, source="sim_robot/status", policy="all", timeout_s=1.0,
+        "status": Input(RobotStatus, source="sim_robot/status", policy="all", timeout_s=12.0,
                         doc="command acks and refusals; stops the master did not ask for (unexpected contact)"),
-        # the runtime's timeouts below are wall time: a net for a dead process; a late sensor is caught in sim time
-        # by the machine (MasterParams *_timeout_s). Perception nodes take up to ~1 s of wall time a frame on 2
-        # loaded cores, hence 5 s for theirs
-        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=5.0,
+        # the runtime's timeouts below are wall time: a net for a dead process, longer than a pipeline's pacing
+        # timeout (a paced sim may rightly stand still that long waiting for a slow paced node, and then nothing
+        # is published); a late sensor is caught in sim time by the machine (MasterParams *_timeout_s)
+        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=12.0,
                              required=False, doc="camera heartbeat (needed only while the camera is on)"),
-        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=5.0, required=False,
+        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=12.0, required=False,
                       doc="hole estimate in base (Algorithm 1)"),
-        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=5.0,
+        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=12.0,
                              required=False, doc="in-hand pose of the sample (gripper frame)"),
         "demonstration": Input(_Demonstration, source="demonstration/demonstration", policy="all", required=False,
                                doc="pbd.Demonstration (demonstration branch)"),

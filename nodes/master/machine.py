@@ -139,7 +139,8 @@ class MasterParams:
     # verification
     hole_radius: float = param(0.0151, unit="m", doc="hole radius (object model of the disk)", gt=0)
     sample_radius: float = param(0.01475, unit="m", doc="sample radius (object model)", gt=0)
-    sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre)",
+    sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre) when "
+                                                     "the cell does not describe the held sample's",
                                  gt=0)
     lateral_margin: float = param(0.0005, unit="m", doc="tracker accuracy added to the hole clearance", ge=0)
     min_insert_depth: float = param(0.0004, unit="m", doc="a held sample whose bottom is this far below the hole "
@@ -244,6 +245,7 @@ class TaskMachine:
         self.p = params
         self.ik = ik
         self.observer = observer
+        self.sample_heights: dict[str, float] = {}  # object name -> height [m] (the cell description's samples)
         self._obs_cache: tuple | None = None  # (skill, observation leg or None, why)
         self._extra = None  # this cycle's observation legs appended to the transport (times from its end, P, V)
         self.state = "idle"
@@ -742,7 +744,7 @@ class TaskMachine:
         try:
             if self.ik is None:
                 raise ValueError("no inverse kinematics given to the master")
-            zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, p.sample_height)
+            zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, self._sample_height())
             T_now = self._ee[-1][1] if self._ee else None
             if T_now is None:
                 raise ValueError("no TCP pose from the robot")
@@ -907,6 +909,11 @@ class TaskMachine:
         return bool(end_ns and self.now_ns >= end_ns and self.qd is not None
                     and np.max(np.abs(self.qd)) < self.p.settle_speed)
 
+    def _sample_height(self) -> float:
+        """The held sample's height [m]: the cell description's for the skill's object, else ``sample_height``."""
+        obj = self.skill.demonstration.object if self.skill is not None else ""
+        return float(self.sample_heights.get(obj, self.p.sample_height))
+
     def _fresh_hole(self) -> HoleEstimate | None:
         h = self._hole
         if h is None or not h.found or self.now_ns - h.header.stamp_ns > to_ns(self.p.hole_max_age_s):
@@ -932,7 +939,7 @@ class TaskMachine:
         if o is None or r.T_base_hole is None or o[0] < r.verify_from_ns or \
                 (r.checks and r.checks[-1].stamp_ns >= o[0]):
             return False
-        c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, p.sample_height, p.lateral_margin,
+        c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, self._sample_height(), p.lateral_margin,
                             min_depth, search_radius=p.z_amplitude * np.sqrt(2.0))
         r.checks.append(_Check(o[0], c.inside, c.lateral, c.depth, c.text))
         r.inside_count = r.inside_count + 1 if c.inside else 0

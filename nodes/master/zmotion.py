@@ -97,13 +97,20 @@ def z_bottom_path(spec: ZMotionSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(segs_t), np.vstack(segs_p)
 
 
+def up_axis(R_hole_obj: np.ndarray) -> np.ndarray:
+    """The sample's axis (the object frame's z, either way: a cylinder's frame may point along the tool, i.e.
+    down) turned to point out of the hole (non-negative z in the hole frame)."""
+    z = np.asarray(R_hole_obj, float)[:, 2]
+    return z if z[2] >= 0 else -z
+
+
 def z_motion(spec: ZMotionSpec, T_base_hole: np.ndarray, R_hole_obj: np.ndarray, T_tcp_obj: np.ndarray,
              sample_height: float) -> ZMotion:
     """The Z at the hole ``T_base_hole`` for an object held at ``T_tcp_obj`` (the tracker's in-hand pose) with
     orientation ``R_hole_obj`` (3x3) relative to the hole, of height ``sample_height`` [m]."""
     times, bottom = z_bottom_path(spec)
     R = np.asarray(R_hole_obj, float)
-    centre = bottom + R[:, 2] * (sample_height / 2.0)  # object origin = bottom centre + h/2 along its axis
+    centre = bottom + up_axis(R) * (sample_height / 2.0)  # object origin = bottom centre + h/2 up its axis
     k = len(times)
     T_hole_obj = np.tile(np.eye(4), (k, 1, 1))
     T_hole_obj[:, :3, :3] = R
@@ -119,7 +126,7 @@ def approach_pose(spec: ZMotionSpec, T_base_hole: np.ndarray, R_hole_obj: np.nda
     replanner's final goal, corrected by the measured grasp."""
     T_hole_obj = np.eye(4)
     T_hole_obj[:3, :3] = R_hole_obj
-    T_hole_obj[:3, 3] = np.array([0.0, 0.0, spec.approach_height]) + np.asarray(R_hole_obj)[:, 2] * sample_height / 2
+    T_hole_obj[:3, 3] = np.array([0.0, 0.0, spec.approach_height]) + up_axis(R_hole_obj) * sample_height / 2
     return np.asarray(T_base_hole, float) @ T_hole_obj @ inv_T(np.asarray(T_tcp_obj, float))
 
 
@@ -167,7 +174,7 @@ def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius
     the clearance, widened by the tracker's accuracy and by how far the Z search reaches from the estimate (the
     hole found may lie that far from where it was estimated: the search compensates exactly that error)."""
     T_hole_obj = inv_T(np.asarray(T_base_hole, float)) @ np.asarray(T_base_obj, float)
-    b = T_hole_obj[:3, 3] - T_hole_obj[:3, 2] * (sample_height / 2.0)
+    b = T_hole_obj[:3, 3] - up_axis(T_hole_obj[:3, :3]) * (sample_height / 2.0)
     lateral = float(np.hypot(b[0], b[1]))
     depth = float(-b[2])
     tol = float(hole_radius - sample_radius + lateral_margin + search_radius)
