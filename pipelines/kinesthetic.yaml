@@ -1,25 +1,33 @@
 # yaml-language-server: $schema=pipeline.schema.json
-# Peg-in-hole by kinesthetic teaching: the whole cell, taught once, then optimised and executed every cycle.
+# Peg-in-hole by kinesthetic teaching: the whole cell, taught once in the pipeline, optimised, then executed
+# every cycle with the carrier disk at a new angle.
 #   pbd launch pipelines/kinesthetic.yaml          # then send pbd.TaskCommand on pbd/kinesthetic/<you>/command:
-#                                                  # teach (method kinesthetic), optimise, execute / run SKILL
+#                                                  # teach (method kinesthetic, auto: optimise + execute after it),
+#                                                  # optimise, execute / run (cycles, skill)
 # What flows (see each node's `pbd describe TYPE`):
-#   sim_robot --state--> depth_camera --points, pose--> hole_estimator, tracker, obstacle_map
-#   master --plan_request--> global_planner --result--> master (the skill)
-#   master --plan (the skill's plan), trajectory--> local_replanner <--hole-- hole_estimator
-#   local_replanner --trajectory (spliced tail), result--> master --trajectory, gripper, stop, cycle--> sim_robot
-#   master --enable--> depth_camera, hole_estimator, tracker (on only from the grasp to the end of the Z)
+#   master --enable (teacher, mode kinesthetic)--> teacher --freedrive, gripper--> sim_robot
+#   sim_robot --joint_states--> demo_recorder --demonstration--> master --plan_request--> global_planner
+#   global_planner --result--> master (the skill: segmented, non-functional parts re-planned)
+#   master --trajectory, gripper, stop, cycle--> sim_robot --state--> depth_camera --points, pose--> hole_estimator,
+#   tracker, obstacle_map;  master --plan (the skill's plan), trajectory--> local_replanner <--hole-- hole_estimator
+#   local_replanner --trajectory (spliced tail), result--> master --trajectory (relayed)--> sim_robot
+#   master --enable--> depth_camera, hole_estimator, tracker: on only from the transport's end (the move to the
+#   observation pose that sees the taught hole) to the end of the Z
 #   master --hole_target--> hole_estimator (the taught hole: where Algorithm 1 crops)
-# Teaching: the demonstration branch has the kinesthetic teacher as plain code (nodes.demonstration.teaching:
-# an operator model moving the arm in free drive) but no node that publishes pbd.Demonstration on the bus yet, so
-# the master's `demonstration` input is left unwired; a skill taught offline runs here (`skill_file`, or the run
-# command's skill; tests/master_skills.py teaches one).
-# Pacing: none yet (the pacing branch adds it); the sim runs at rtf <= 1.
+# Pacing: the sim never outruns the camera, the perception nodes and the teacher (DESIGN rule 10); rtf 1 is an
+# upper bound (a loaded machine runs slower, never differently). The master and the planners are not paced (they
+# read each other and the paced nodes read the master's enable), so rtf stays > 0: a planner answer within X s
+# of wall time comes within X s of sim time.
 name: kinesthetic
 cell:
   name: kinesthetic
   seed: 0                       # disk angle of the demonstration; every cycle then asks the sim for a new one
   overrides: {}                 # the default cell: every hole is reachable with the tool vertical (tests/test_sim_reach.py)
 router: {port: 0}
+paced:
+  nodes: [depth_camera, hole_estimator, tracker, teacher]
+  clock: sim_robot
+  timeout_s: 10.0               # s of wall time a paced node may hold the sim back before it is dropped (degraded)
 nodes:
   sim_robot:
     type: sim_robot
@@ -27,16 +35,28 @@ nodes:
       trajectory: master/trajectory       # the master alone moves the robot (it relays the replanner's tail)
       stop: master/stop                   # hold in place, with the reason
       cycle: master/cycle                 # a new disk angle at each cycle's start
-      gripper: master/gripper
+      gripper: "*/gripper"                # the master's, and the teacher's trigger while teaching
       servo: ""
       jog: ""
-      freedrive: ""                       # the kinesthetic teacher's (demonstration branch)
-    params: {rtf: 1.0, tick_hz: 125.0, seed: 0}   # seed: the cycles' disk angles
+      freedrive: teacher/freedrive        # the operator's hand while teaching
+    # 4 ms of sim time a tick; seed: the cycles' disk angles; reload_tray: each cycle's sample on the tray again
+    params: {rtf: 1.0, tick_hz: 250.0, seed: 0, reload_tray: true}
     restart: never                        # a dead robot is a failed run (the master stops on stale joint_states)
+  teacher:
+    type: teacher                         # a synthetic operator: s2_fast, a quick steady subject
+    inputs: {joint_states: sim_robot/joint_states, enable: master/enable}
+    params: {method: kinesthetic, subject: s2_fast, seed: 2, sample: 4, start_enabled: false}
+    restart: on-failure
+  demo_recorder:
+    type: demo_recorder
+    inputs: {joint_states: sim_robot/joint_states, gripper: teacher/gripper, enable: master/enable}
+    params: {method: kinesthetic, subject: s2_fast, sample: 4, follow: teacher, start_enabled: false,
+             end_after_s: 2.5}            # s of sim time after the release (the operator's retreat): published
+    restart: on-failure
   depth_camera:
     type: depth_camera
     inputs: {state: sim_robot/state, enable: master/enable}
-    # 424x240: at 848x480 the D435's Min-Z (195 mm) hides the held sample; 15 Hz keeps the pipeline on 2 cores
+    # 424x240: at 848x480 the D435's Min-Z (195 mm) hides the held sample; 15 Hz (sim time) keeps it on 2 cores
     params: {mode: "424x240", fps: 15.0, points_stride: 1, start_enabled: false}
     restart: on-failure
   hole_estimator:
@@ -44,7 +64,9 @@ nodes:
     inputs: {points: depth_camera/points, pose: depth_camera/pose, gripper: sim_robot/gripper_state,
              target: master/hole_target, enable: master/enable}
     params:
-      crop_side: 0.08                     # l of Algorithm 1 (m): holds the nearest hole after a disk turn
+      crop_side: 0.12                     # l of Algorithm 1 (m): after a disk turn the nearest hole is up to 41 mm
+                                          # (half the 60 deg pitch on the 80 mm ring) from the taught one, its rim
+                                          # 15 mm farther: +-60 mm holds it
       area_ratio_min: 0.6                 # rho
       start_enabled: false
     restart: on-failure
@@ -71,21 +93,32 @@ nodes:
     type: local_replanner
     inputs: {plan: master/plan, trajectory: master/trajectory, hole: hole_estimator/hole}
     params:
-      lookahead_s: 0.4                    # s: the tail starts this long after the observation (it reaches the
-                                          # robot through the master; unpaced, 0.1 s was in the past on 2 loaded cores)
+      lookahead_s: 1.0                    # s of sim time: the tail starts this long after the observation, inside
+                                          # the master's dwell at the observation pose (observe_dwell_s)
       replan_threshold: 0.002             # m: splice again when the goal moves more than this
     restart: on-failure
   master:
     type: master
     inputs:
       command: pbd/kinesthetic/*/command  # whoever commands from outside the pipeline (pbd demo / pbd run)
-      demonstration: ""                   # demonstration/demonstration once the teacher node is in (see above)
+      demonstration: demo_recorder/demonstration
     params:
+      demo_node: teacher                  # the node the master enables to teach (mode: the method)
       skill_file: ""                      # a skill file to load at start and to write when taught ('' = neither)
+      start_lead_s: 0.2                   # s of sim time between sending a trajectory and its start (the master
+                                          # is not paced: its messages reach the sim a little later)
       grasp_dwell_s: 1.0                  # s at rest at the grasp while the gripper closes
-      hole_wait_s: 5.0                    # s at rest above the taught hole after the transport, waiting for a
-                                          # found estimate and its spliced tail (then stop: never guess the hole)
-      approach_speed: 0.02                # m/s, the straight approach from the tail's end to above the hole
+      # the hole seen from an observation pose after the transport (the sample over the hole hides it): the
+      # tool vertical, the taught hole at observe_row of the image height, observe_distance away (m)
+      observe: true
+      camera_mode: "424x240"
+      observe_distance: 0.22              # m, camera to the taught hole (Min-Z at 424x240: 0.105 m)
+      observe_row: 0.3                    # 1, from the top of the image
+      observe_dwell_s: 1.5                # s of rest there while the hole estimator fuses views
+      observe_speed: 1.0                  # rad/s, peak joint speed of the moves there and back
+      hole_wait_s: 3.0                    # s after the trajectory's end without a found estimate and its spliced
+                                          # tail: stop, never guess the hole
+      approach_speed: 0.03                # m/s, the straight approach from the tail's end to above the hole
       # Z alignment in the estimated hole plane (m, s): a +-3 mm search with a 0.6 mm light press (1.2 mm and
       # more trip the sim's 30 N contact stop); then release and verify the released sample (release_first)
       z_amplitude: 0.003
@@ -93,17 +126,25 @@ nodes:
       z_descent_s: 2.0
       z_pattern_s: 6.0
       release_first: true
-      released_min_depth: 0.003           # m: a released sample this far below the disk top is in the hole
-      # object model of the insertion check (m): 29.5 mm samples in 30.2 mm holes
+      release_after_descent: true         # release in the hole's mouth after the descent at the estimated centre
+                                          # (the sim's firm grip keeps a held sample from dropping in; the strokes
+                                          # rub it on the disk top past the 30 N contact stop)
+      verify_lift: 0.05                   # m: after the release the open gripper rises, then the camera's points
+                                          # verify the released sample (top face lower than on the disk, within
+                                          # the hole's edges; the tracker follows only a held sample)
+      # object model of the insertion check (m): 29.5 mm samples in 30.2 mm holes (sample_height: when the cell
+      # does not describe the held sample's)
       sample_radius: 0.01475
       hole_radius: 0.0151
       sample_height: 0.03
       lateral_margin: 0.0005              # m, tracker accuracy added to the 0.35 mm clearance
-      # supervision, sim time (s)
+      # supervision, sim time (s): the camera and perception are paced, so their gaps are sim-time gaps
       camera_timeout_s: 1.0
       tracker_timeout_s: 1.0
+      hole_timeout_s: 1.5
       replan_timeout_s: 0.5
-      plan_timeout_s: 60.0
+      plan_timeout_s: 60.0                # s of sim time (<= wall time at rtf <= 1) for the global planner
+      teach_timeout_s: 600.0              # s of sim time for the demonstration (the pendant is slow: ~90 s)
     restart: never                        # the master is the supervisor: if it dies the run has failed
   recorder:
     type: recorder

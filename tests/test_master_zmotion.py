@@ -149,3 +149,26 @@ def test_an_object_frame_pointing_down_its_axis_puts_the_bottom_at_the_lower_end
         T_obj[:3, 3] += [0.0, 0.0, h / 2 - 0.005]  # bottom 5 mm deep in the hole
         c = check_insertion(T_obj, T_hole, 0.0151, 0.01475, h, min_depth=0.003)
         assert c.inside and abs(c.depth - 0.005) < 1e-9, c.text
+
+
+def _scene(top_z: float, offset_xy=(0.0, 0.0), r_s: float = 0.01475, r_h: float = 0.0151):
+    """Points (hole frame = base here) of the disk top around a hole and of a sample's top face at ``top_z``."""
+    g = np.mgrid[-0.04:0.04:0.001, -0.04:0.04:0.001].reshape(2, -1).T
+    disk = g[np.hypot(*g.T) > r_h]
+    face = g[np.hypot(g[:, 0] - offset_xy[0], g[:, 1] - offset_xy[1]) < r_s]
+    return np.vstack([np.c_[disk, np.zeros(len(disk))], np.c_[face, np.full(len(face), top_z)]])
+
+
+def test_a_released_sample_is_in_the_hole_when_its_top_face_stands_lower_than_on_the_disk():
+    from nodes.master.zmotion import released_in_hole
+
+    h = 0.038
+    T = np.eye(4)
+    inside = released_in_hole(_scene(h - 0.016), T, 0.0151, 0.01475, h)  # sunk 16 mm into the hole
+    assert inside.inside and abs(inside.depth - 0.016) < 1e-3, inside.text
+    on_top = released_in_hole(_scene(h, (0.008, 0.0)), T, 0.0151, 0.01475, h)  # stands on the disk beside it
+    assert not on_top.inside and "on the disk" in on_top.text
+    askew = released_in_hole(_scene(h - 0.016, (0.002, 0.0)), T, 0.0151, 0.01475, h)
+    assert not askew.inside and "off the hole axis" in askew.text
+    empty = released_in_hole(_scene(-1.0), T, 0.0151, 0.01475, h)  # nothing above the plane
+    assert not empty.inside and "nothing seen" in empty.text

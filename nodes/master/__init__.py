@@ -27,7 +27,7 @@ import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, RawSample
 from schemas import (CameraInfo, Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory,
-                     ObjectPose, PlanRequest, PlanResult, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop,
+                     ObjectPose, PlanRequest, PlanResult, PointCloud, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop,
                      TaskCommand, TaskState, registry)
 
 from .interfaces import DemoView
@@ -54,6 +54,8 @@ class MasterLogic(Logic):
         if params.skill_file and os.path.exists(params.skill_file):
             skill = load(params.skill_file)  # a bad file: SkillError at start, naming the file and the key
         self.m = TaskMachine(params, ik=ik, skill=skill, observer=_observer(self.cell, params))
+        self._camera_poses: dict[int, np.ndarray] = {}  # stamp -> T_base_d435_optical (to put points in base)
+        self._pending_points = None
         if self.cell is not None:  # the samples' seeded heights are part of the cell description
             self.m.sample_heights = dict(zip(self.cell.sample_body_names, map(float, self.cell.sample_heights)))
 
@@ -101,6 +103,27 @@ class MasterLogic(Logic):
 
     def on_camera_info(self, msg: CameraInfo):
         return self._publish(self.m.on_camera(msg.header.stamp_ns))
+
+    def on_points(self, msg: PointCloud):
+        if not self.m.wants_points():
+            return None
+        T = self._camera_poses.get(int(msg.header.stamp_ns))
+        if T is None:
+            self._pending_points = msg
+            return None
+        P = np.asarray(msg.points, float) @ T[:3, :3].T + T[:3, 3]
+        return self._publish(self.m.on_points(msg.header.stamp_ns, P))
+
+    def on_camera_pose(self, msg: PoseStamped):
+        st = int(msg.header.stamp_ns)
+        self._camera_poses[st] = msg.pose.matrix()
+        for old in sorted(self._camera_poses)[:-8]:
+            del self._camera_poses[old]
+        pend = self._pending_points
+        if pend is not None and int(pend.header.stamp_ns) == st:
+            self._pending_points = None
+            return self.on_points(pend)
+        return None
 
     def on_hole(self, msg: HoleEstimate):
         return self._publish(self.m.on_hole(msg))
@@ -182,6 +205,10 @@ NODE = NodeSpec(
                       doc="hole estimate in base (Algorithm 1)"),
         "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=12.0,
                              required=False, doc="in-hand pose of the sample (gripper frame)"),
+        "points": Input(PointCloud, source="depth_camera/points", policy="latest", queue=1, required=False,
+                        doc="camera points (d435_optical): the released sample verified in the hole (verify_lift)"),
+        "camera_pose": Input(PoseStamped, source="depth_camera/pose", policy="latest", queue=4, required=False,
+                             doc="T_base_d435_optical, paired with points by stamp"),
         "demonstration": Input(_Demonstration, source="demonstration/demonstration", policy="all", required=False,
                                doc="pbd.Demonstration (demonstration branch)"),
         "plan_result": Input(PlanResult, source="global_planner/result", policy="all", required=False,

@@ -49,7 +49,7 @@ from sim.kinematics import inv_T
 
 from .interfaces import DemoView, GripperEventView, chain, plan_request, query_request, skill_plan
 from .skill import Skill
-from .zmotion import ZMotionSpec, check_insertion, straight_line, z_motion
+from .zmotion import ZMotionSpec, check_insertion, released_in_hole, straight_line, z_motion
 
 Observer = Callable[..., tuple]
 """``observer(q_ref, T_base_hole, held, T_tcp_object, opening) -> (viewpoint, times, positions, velocities)``: the
@@ -149,6 +149,14 @@ class MasterParams:
     release_first: bool = param(True, doc="release at the end of the Z (or when the sample drops in) and verify "
                                           "the released sample; False: the paper's order (verify the held sample, "
                                           "then release). The sim's grip is firm: a held sample does not drop in")
+    release_after_descent: bool = param(False, doc="with release_first: release at the end of the Z's descent at "
+                                                  "the estimated hole centre (the held sample rests in the hole's "
+                                                  "mouth when the estimate is good), before the lateral strokes; "
+                                                  "the released sample is verified as always")
+    verify_lift: float = param(0.0, unit="m", doc="after the release the open gripper rises this far and the "
+                                                "released sample is verified from the camera's points (its top "
+                                                "face lower than on the disk, within the hole's edges); 0: from "
+                                                "the tracker's object poses", ge=0)
     released_min_depth: float = param(0.003, unit="m", doc="a released sample's bottom at least this far below the "
                                                            "hole plane is in the hole", ge=0)
     release_settle_s: float = param(0.3, unit="s", doc="after the gripper opened, in-hand poses older than this "
@@ -219,6 +227,7 @@ class _Run:
     T_tcp_obj: np.ndarray | None = None
     R_hole_obj: np.ndarray | None = None
     z_end_ns: int = 0
+    descent_end_ns: int = 0  # the Z's descent at the estimated hole centre ends (release_after_descent)
     inside_count: int = 0
     release_ns: int = 0
     released: bool = False  # the gripper opened on the sample
@@ -282,6 +291,7 @@ class TaskMachine:
         self._hole: HoleEstimate | None = None
         self._obj: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, T_tcp_obj, T_base_obj)
         self._gripper: GripperState | None = None
+        self._points: tuple | None = None  # (stamp_ns, (N, 3) points in base) from the camera, while verifying
         if skill is not None:
             self.state = "ready"
 
@@ -511,7 +521,12 @@ class TaskMachine:
                 self._go("execute", f"no tail from the local replanner within {p.replan_timeout_s:g} s of the "
                                     f"estimate: asking it again")
         elif s == "align":
-            if self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
+            if p.release_first and p.release_after_descent and r.descent_end_ns and now >= r.descent_end_ns:
+                self._own_stop = "master: descent done, releasing over the estimated hole"
+                self._emit("stop", Stop(header=header(now), reason=self._own_stop))
+                r.z_end_ns = now
+                self._release("descent at the estimated hole centre done: releasing the sample there")
+            elif self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
                 self._own_stop = "master: sample inside the hole, Z motion stopped"
                 self._emit("stop", Stop(header=header(now), reason=self._own_stop))
                 r.z_end_ns = now
@@ -533,15 +548,68 @@ class TaskMachine:
                 if r.verified:
                     self._cycle_done()
                 else:
-                    r.released, r.verify_from_ns, r.inside_count = True, now + to_ns(p.release_settle_s), 0
-                    self._go("verify", "released: verifying the sample in the hole")
+                    r.released, r.inside_count = True, 0
+                    r.verify_from_ns = now + to_ns(p.release_settle_s)
+                    lift = self._lift() if p.verify_lift > 0 else None
+                    if lift is False:
+                        return
+                    if lift is not None:
+                        r.verify_from_ns = max(r.verify_from_ns, r.traj_end_ns + to_ns(p.release_settle_s))
+                    self._go("verify", "released: verifying the sample in the hole"
+                             + (f" (gripper {p.verify_lift * 1e3:.0f} mm up first, the camera looking)"
+                                if lift is not None else ""))
             elif now > r.release_ns + to_ns(p.release_timeout_s):
                 self._fail("gripper did not open to release the sample")
 
+    def _lift(self):
+        """After the release: the open gripper straight up by ``verify_lift`` (the camera then sees the released
+        sample beyond its Min-Z). The trajectory sent (True-ish), or False when it failed (failed already)."""
+        p, T_now = self.p, (self._ee[-1][1] if self._ee else None)
+        try:
+            if self.ik is None or T_now is None:
+                raise ValueError("no inverse kinematics or no TCP pose")
+            T_up = T_now.copy()
+            T_up[2, 3] += p.verify_lift
+            t, T = straight_line(T_now, T_up, p.approach_speed, p.z_rate_hz)
+            q = self.ik(T[1:], self.q)
+        except ValueError as e:
+            self._fail(f"lift after the release: {e}")
+            return False
+        tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(self.joint_names), start_ns=0,
+                             times=t, positions=np.vstack([self.q, q]))
+        return True if self._send_motion(tr, "lift after the release") else False
+
+    def on_points(self, stamp_ns: int, points_base) -> list:
+        """The camera's points in base (stamp ``stamp_ns``): used to verify a released sample (see
+        :meth:`wants_points`)."""
+        self._begin(stamp_ns)
+        self._points = (int(stamp_ns), points_base)
+        self._step()
+        return self._out
+
+    def wants_points(self) -> bool:
+        """Whether camera points are of use now (verifying a released sample)."""
+        return self.state == "verify" and self.run.released
+
+    def _released_now(self) -> bool:
+        """Check the newest camera points (not before ``verify_from_ns``) around the hole, once per frame."""
+        r, p, pts = self.run, self.p, self._points
+        if pts is None or r.T_base_hole is None or pts[0] < r.verify_from_ns or \
+                (r.checks and r.checks[-1].stamp_ns >= pts[0]):
+            return False
+        c = released_in_hole(pts[1], r.T_base_hole, p.hole_radius, p.sample_radius, self._sample_height(),
+                             p.lateral_margin)
+        r.checks.append(_Check(pts[0], c.inside, c.lateral, c.depth, c.text))
+        r.inside_count = r.inside_count + 1 if c.inside else 0
+        return c.inside
+
     def _verify(self) -> None:
         r, p = self.run, self.p
-        if self._inside_now(p.released_min_depth if r.released else p.min_insert_depth) \
-                and r.inside_count >= p.verify_samples:
+        if r.released and p.verify_lift > 0:
+            ok = self._released_now()
+        else:
+            ok = self._inside_now(p.released_min_depth if r.released else p.min_insert_depth)
+        if ok and r.inside_count >= p.verify_samples:
             if r.released:
                 self._cycle_done()
             else:
@@ -588,6 +656,8 @@ class TaskMachine:
             req |= {"camera", "hole"}
         if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.looking):
             req |= {"camera", "tracker"}
+            if r.released and self.p.verify_lift > 0:  # the points verify; the tracker follows only a held sample
+                req.discard("tracker")
         return req
 
     def _timeout_ns(self, src: str) -> int:
@@ -764,6 +834,7 @@ class TaskMachine:
                           f"{zm.times[-1]:.2f} s")
         if self._send_motion(tr, "Z motion"):
             r.z_end_ns = r.traj_end_ns
+            r.descent_end_ns = self.now_ns + to_ns(float(ta[-1]) + 1.0 / p.z_rate_hz + p.z_descent_s + 0.2)
 
     def _relay(self, rid: str) -> None:
         """Send the local replanner's tail for hole estimate ``rid`` to the robot once both its answer and its

@@ -186,3 +186,36 @@ def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius
                                                           f"(< {min_depth * 1e3:.2f} mm): not in the hole")
     return InsertionCheck(True, lateral, depth, tol, f"sample in the hole: {lateral * 1e3:.2f} mm off axis, "
                                                      f"{depth * 1e3:.2f} mm deep")
+
+
+def released_in_hole(points_base: np.ndarray, T_base_hole: np.ndarray, hole_radius: float, sample_radius: float,
+                     sample_height: float, margin: float = 0.0005, min_points: int = 30,
+                     above: float = 0.002, below_top: float = 0.003) -> InsertionCheck:
+    """Is the released sample in the hole, from the camera's points (base frame) around the estimated hole?
+
+    The points above the hole plane (by more than ``above`` [m]) within ``hole_radius + 5 mm`` of the hole axis
+    are the sample standing out of the hole (the disk top is the plane itself). Inside when there are at least
+    ``min_points`` of them, their top (the 95th percentile of their height) is at least ``below_top`` [m] lower
+    than a sample of ``sample_height`` resting on the disk top would stand (it went into the hole), and the
+    centroid of its top face (the points within 2 mm of the top) is within the clearance ``hole_radius -
+    sample_radius + margin`` [m] of the axis. ``depth`` in the result: how far the sample sank in [m]."""
+    T_hole_base = inv_T(np.asarray(T_base_hole, float))
+    P = np.asarray(points_base, float) @ T_hole_base[:3, :3].T + T_hole_base[:3, 3]
+    r = np.hypot(P[:, 0], P[:, 1])
+    near = P[(r < hole_radius + 0.005) & (P[:, 2] > above)]
+    tol = float(hole_radius - sample_radius + margin)
+    if len(near) < min_points:
+        return InsertionCheck(False, float("nan"), float("nan"), tol,
+                              f"{len(near)} points of a sample above the hole (< {min_points}): nothing seen there")
+    top = float(np.percentile(near[:, 2], 95))
+    face = near[near[:, 2] > top - 0.002]
+    lateral = float(np.hypot(*face[:, :2].mean(axis=0)))
+    depth = float(sample_height - top)
+    if depth < below_top:
+        return InsertionCheck(False, lateral, depth, tol, f"sample top {top * 1e3:.1f} mm above the disk: it stands "
+                                                          f"on the disk, not in the hole")
+    if lateral >= tol:
+        return InsertionCheck(False, lateral, depth, tol, f"sample top face {lateral * 1e3:.2f} mm off the hole axis "
+                                                          f"(>= {tol * 1e3:.2f} mm)")
+    return InsertionCheck(True, lateral, depth, tol, f"released sample in the hole: {depth * 1e3:.1f} mm in, top "
+                                                     f"face {lateral * 1e3:.2f} mm off axis ({len(face)} points)")
