@@ -168,7 +168,7 @@ def test_a_released_sample_is_in_the_hole_when_its_top_face_stands_lower_than_on
     assert inside.inside and abs(inside.depth - 0.016) < 1e-3, inside.text
     on_top = released_in_hole(_scene(h, (0.008, 0.0)), T, 0.0151, 0.01475, h)  # stands on the disk beside it
     assert not on_top.inside and "on the disk" in on_top.text
-    askew = released_in_hole(_scene(h - 0.016, (0.002, 0.0)), T, 0.0151, 0.01475, h)
+    askew = released_in_hole(_scene(h - 0.016, (0.006, 0.0)), T, 0.0151, 0.01475, h)  # beyond the face margin
     assert not askew.inside and "off the hole axis" in askew.text
     empty = released_in_hole(_scene(-1.0), T, 0.0151, 0.01475, h)  # nothing above the plane
     assert not empty.inside and "nothing seen" in empty.text

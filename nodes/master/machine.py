@@ -8,14 +8,19 @@ States (``TaskState.state``) and what moves them::
           the demonstration and re-plans its non-functional parts) --pbd.PlanResult--> ready (skill)
     ready --execute / run(cycles)--> execute          (disk turned to a new angle; the plan and the taught hole
                                                         sent to the local replanner and the hole estimator; the
-                                                        optimised path up to the transport's end sent, the grasp
-                                                        timed; once grasped: camera, hole estimator, tracker on)
+                                                        optimised path up to the transport's end sent, then the
+                                                        observation legs (`nodes.master.viewpoint`: to a pose whose
+                                                        camera sees the taught hole, a dwell, back), the grasp
+                                                        timed; from the transport's end: camera, hole estimator,
+                                                        tracker on)
     execute --fresh hole estimate found--> observe_hole --the local replanner's pbd.ReplanResult and tail-->
     replan (the tail relayed to the robot) --> execute (spliced; the replanner may splice again, max_replans)
     execute --tail done, fresh in-hand pose--> align (a straight approach to above the estimated hole corrected
           by the tracker's in-hand pose, then the Z in the estimated hole plane)
-    align --Z done, or the sample dropped into the hole--> release --gripper open--> verify --the released
-          sample within the hole's edges--> done                 (release_first, the default; see MasterParams)
+    align --Z done, the sample dropped into the hole, or (release_after_descent) the descent at the estimated
+          centre done--> release --gripper open (then, with verify_lift, the open gripper up)--> verify --the
+          released sample within the hole's edges (tracker, or with verify_lift the camera's points)--> done
+                                                                  (release_first, the default; see MasterParams)
     align --the held sample within the hole's edges--> verify --confirmed--> release --open--> done  (paper order)
     done --cycles left--> execute (next cycle: the disk turned to a new angle, path back to the start)
     any --abort / a failure--> failed                 (robot stopped in place, with the reason)

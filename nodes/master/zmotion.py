@@ -190,7 +190,7 @@ def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius
 
 def released_in_hole(points_base: np.ndarray, T_base_hole: np.ndarray, hole_radius: float, sample_radius: float,
                      sample_height: float, margin: float = 0.0005, min_points: int = 30,
-                     above: float = 0.002, below_top: float = 0.003) -> InsertionCheck:
+                     above: float = 0.002, below_top: float = 0.003, face_margin: float = 0.003) -> InsertionCheck:
     """Is the released sample in the hole, from the camera's points (base frame) around the estimated hole?
 
     The points above the hole plane (by more than ``above`` [m]) within ``hole_radius + 5 mm`` of the hole axis
@@ -198,12 +198,15 @@ def released_in_hole(points_base: np.ndarray, T_base_hole: np.ndarray, hole_radi
     ``min_points`` of them, their top (the 95th percentile of their height) is at least ``below_top`` [m] lower
     than a sample of ``sample_height`` resting on the disk top would stand (it went into the hole), and the
     centroid of its top face (the points within 2 mm of the top) is within the clearance ``hole_radius -
-    sample_radius + margin`` [m] of the axis. ``depth`` in the result: how far the sample sank in [m]."""
+    sample_radius + margin`` [m] of the axis, widened by ``face_margin`` [m]: seen obliquely, part of the face
+    hides behind its near rim and the stereo drops its edge pixels, so the centroid of what is seen drifts
+    towards the camera by up to a few mm (a sample sunk into the disk is in a hole anyway: the bound tells this
+    hole from its neighbours, 80 mm away). ``depth`` in the result: how far the sample sank in [m]."""
     T_hole_base = inv_T(np.asarray(T_base_hole, float))
     P = np.asarray(points_base, float) @ T_hole_base[:3, :3].T + T_hole_base[:3, 3]
     r = np.hypot(P[:, 0], P[:, 1])
     near = P[(r < hole_radius + 0.005) & (P[:, 2] > above)]
-    tol = float(hole_radius - sample_radius + margin)
+    tol = float(hole_radius - sample_radius + margin + face_margin)
     if len(near) < min_points:
         return InsertionCheck(False, float("nan"), float("nan"), tol,
                               f"{len(near)} points of a sample above the hole (< {min_points}): nothing seen there")
