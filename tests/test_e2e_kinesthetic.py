@@ -82,14 +82,18 @@ def taught(tmp_path_factory):
 
 
 def _sample_in_hole(msgs, name, at_ns) -> tuple[float, float]:
-    """(lateral m, height of the sample centre below the disk top m) of sample ``name`` from the truth nearest
-    after ``at_ns``, against the nearest true hole."""
+    """(lateral m, depth of the sample's bottom below the disk top m) of sample ``name`` from the truth nearest
+    after ``at_ns``, against the nearest true hole (the sample's height from the cell description)."""
+    from sim.cell import cell_from_section
+
+    cell = cell_from_section({"name": CELL, "seed": 0, "overrides": {}})
+    h = float(cell.sample_heights[cell.sample_body_names.index(name)])
     samples = [m for m in msgs["sim_robot/truth/samples"] if m.header.stamp_ns >= at_ns][0]
     holes = [m for m in msgs["sim_robot/truth/holes"] if m.header.stamp_ns >= at_ns][0]
     p = samples.positions[samples.names.index(name)]
     d = np.linalg.norm(holes.positions[:, :2] - p[:2], axis=1)
     j = int(np.argmin(d))
-    return float(d[j]), float(holes.positions[j, 2] - p[2])
+    return float(d[j]), float(holes.positions[j, 2] - (p[2] - h / 2))
 
 
 @pytest.mark.slow
@@ -113,7 +117,7 @@ def test_taught_in_the_pipeline_then_inserted_in_the_turned_disk_every_cycle(tau
     name = msgs["master/plan"][0].held_object
     for d in done:
         lat, depth = _sample_in_hole(msgs, name, d.header.stamp_ns)
-        assert lat < 0.0007 and depth > 0.0, (lat, depth)
+        assert lat < 0.0007 and depth > 0.01, (lat, depth)  # sunk into the hole, centred within the clearance
     # the estimate the master used (the last found before the Z) against the true hole
     holes = msgs["sim_robot/truth/holes"][-1].positions
     found = [h for h in msgs["hole_estimator/hole"] if h.found]
