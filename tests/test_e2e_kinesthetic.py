@@ -32,10 +32,12 @@ class Watch:
 
     def __init__(self, la: Launch):
         self.s = client(la.endpoint)
-        self.states, self.enables = [], []
+        self.states, self.enables, self.frames = [], [], []
         self.subs = [self.s.declare_subscriber(f"pbd/{CELL}/master/task_state", self._state),
                      self.s.declare_subscriber(f"pbd/{CELL}/master/enable",
-                                               lambda smp: self.enables.append(schemas.decode(smp.payload.to_bytes())))]
+                                               lambda smp: self.enables.append(schemas.decode(smp.payload.to_bytes()))),
+                     self.s.declare_subscriber(f"pbd/{CELL}/depth_camera/camera_info",
+                                               lambda smp: self.frames.append(1))]
 
     def _state(self, smp):
         m = schemas.decode(smp.payload.to_bytes())
@@ -131,19 +133,21 @@ def test_taught_in_the_pipeline_then_inserted_in_the_turned_disk_every_cycle(tau
 
 
 def _run_skill_and(tmp, skill, act, *extra):
-    """Launch with the saved skill, execute it, call ``act(launch, watch)`` once the camera is switched on, wait
-    for the end; returns (states, messages)."""
+    """Launch with the saved skill, execute it, call ``act(launch, watch)`` once the camera switched on has sent
+    a few frames, wait for the end; returns (states, messages)."""
     with Launch(PIPE, "--record", tmp / "run", "--rerun", "none", "--set", f"master.skill_file={skill}",
                 "--set", "sim_robot.seed=2", *extra) as la:
         la.wait_alive(NODES, timeout=240)
         w = Watch(la)
         time.sleep(1.0)
         w.command(command="execute", cycles=1)
-        assert wait_until(lambda: any(e.node == "depth_camera" and e.enabled for e in w.enables) or w.finished(),
-                          timeout=400, poll=0.05)
-        time.sleep(1.0)  # the camera renders, the robot moves to the observation pose
-        act(la, w)
+        # the camera switched on and rendering (the robot on its way to the observation pose)
+        assert wait_until(lambda: len(w.frames) >= 3 or w.finished(), timeout=400, poll=0.02)
+        assert not w.finished(), [(m.state, m.reason) for m in w.states]
+        undo = act(la, w)
         wait_until(w.finished, timeout=300, poll=0.2)
+        if undo:
+            undo()
         time.sleep(2.0)  # the stop and the robot at rest reach the recorder
         w.close()
         return w.states, _messages(tmp / "run")
@@ -173,17 +177,11 @@ def test_a_killed_camera_mid_execution_stops_the_robot_with_the_reason(taught, t
 
 @pytest.mark.slow
 def test_a_frozen_camera_blocks_the_hole_step_rather_than_guessing(taught, tmp_path):
-    frozen = []
-
-    def freeze(la, w):  # alive (its liveliness stays) but silent: a stale sensor
+    def freeze(la, w):  # alive (its liveliness stays) but silent: a stale sensor; resumed once the master ended
         pid = la.pids()["depth_camera"]
         os.kill(pid, signal.SIGSTOP)
-        frozen.append(pid)
+        return lambda: os.kill(pid, signal.SIGCONT)
 
-    try:
-        states, msgs = _run_skill_and(tmp_path, taught[2], freeze)
-    finally:
-        for pid in frozen:
-            os.kill(pid, signal.SIGCONT)
+    states, msgs = _run_skill_and(tmp_path, taught[2], freeze)
     _stopped_safely(states, msgs, "stale")
     assert not msgs.get("local_replanner/trajectory")  # no tail to a hole nobody saw
