@@ -13,6 +13,12 @@ cell:
   seed: 0
   overrides: {}   # the default cell
 router: {port: 0}
+# the sim never outruns the operator (DESIGN rule 10): each joint_states sample is answered before the sim moves
+# past it plus one tick, so a loaded machine teaches slower, never differently
+paced:
+  nodes: [teacher]
+  clock: sim_robot
+  timeout_s: 10.0   # s of wall time the teacher may hold the sim back before it is dropped (degraded)
 nodes:
   sim_robot:
     type: sim_robot
