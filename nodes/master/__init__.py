@@ -27,7 +27,7 @@ import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, RawSample
 from schemas import (CameraInfo, Enable, GripperCommand, GripperState, HoleEstimate, JointState, JointTrajectory,
-                     ObjectPose, PlanRequest, PlanResult, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop,
+                     ObjectPose, PlanRequest, PlanResult, PointCloud, PoseStamped, ReplanResult, RobotStatus, Scalar, Stop,
                      TaskCommand, TaskState, registry)
 
 from .interfaces import DemoView
@@ -53,7 +53,11 @@ class MasterLogic(Logic):
         skill = None
         if params.skill_file and os.path.exists(params.skill_file):
             skill = load(params.skill_file)  # a bad file: SkillError at start, naming the file and the key
-        self.m = TaskMachine(params, ik=ik, skill=skill)
+        self.m = TaskMachine(params, ik=ik, skill=skill, observer=_observer(self.cell, params))
+        self._camera_poses: dict[int, np.ndarray] = {}  # stamp -> T_base_d435_optical (to put points in base)
+        self._pending_points = None
+        if self.cell is not None:  # the samples' seeded heights are part of the cell description
+            self.m.sample_heights = dict(zip(self.cell.sample_body_names, map(float, self.cell.sample_heights)))
 
     def _publish(self, items: list) -> list:
         out = []
@@ -100,6 +104,27 @@ class MasterLogic(Logic):
     def on_camera_info(self, msg: CameraInfo):
         return self._publish(self.m.on_camera(msg.header.stamp_ns))
 
+    def on_points(self, msg: PointCloud):
+        if not self.m.wants_points():
+            return None
+        T = self._camera_poses.get(int(msg.header.stamp_ns))
+        if T is None:
+            self._pending_points = msg
+            return None
+        P = np.asarray(msg.points, float) @ T[:3, :3].T + T[:3, 3]
+        return self._publish(self.m.on_points(msg.header.stamp_ns, P))
+
+    def on_camera_pose(self, msg: PoseStamped):
+        st = int(msg.header.stamp_ns)
+        self._camera_poses[st] = msg.pose.matrix()
+        for old in sorted(self._camera_poses)[:-8]:
+            del self._camera_poses[old]
+        pend = self._pending_points
+        if pend is not None and int(pend.header.stamp_ns) == st:
+            self._pending_points = None
+            return self.on_points(pend)
+        return None
+
     def on_hole(self, msg: HoleEstimate):
         return self._publish(self.m.on_hole(msg))
 
@@ -135,6 +160,21 @@ class MasterLogic(Logic):
         return self._publish(self.m.on_stale(src)) if src else None
 
 
+def _observer(cell, p: MasterParams):
+    """The observation legs over the described cell (None without a cell or with ``observe`` off)."""
+    if cell is None or not p.observe:
+        return None
+    from sim.camera import D435Params
+
+    from .viewpoint import Observer, ViewSpec
+
+    fx, fy, cx, cy, w, h = D435Params().intrinsics(p.camera_mode)
+    d0 = ViewSpec()
+    spec = ViewSpec(distances=tuple(dict.fromkeys((p.observe_distance, *d0.distances))),
+                    v_fracs=tuple(dict.fromkeys((p.observe_row, *d0.v_fracs))), width=w, height=h, fy=fy, cy=cy)
+    return Observer(cell, spec, max_speed=p.observe_speed)
+
+
 def _kinematics(cell):
     from sim.kinematics import Kinematics
 
@@ -146,22 +186,29 @@ NODE = NodeSpec(
     inputs={
         "command": Input(TaskCommand, source="operator/command", policy="all", required=False,
                          doc="teach / optimise / execute / run / abort / status / reset"),
-        "joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", timeout_s=1.0,
+        # joint_states and status: a wall-time net for a dead sim, longer than a pipeline's pacing timeout (a paced
+        # pipeline's sim may rightly wait that long for a slow paced node); a late robot in sim time is caught by
+        # the machine (robot_timeout_s)
+        "joint_states": Input(JointState, source="sim_robot/joint_states", policy="latest", timeout_s=12.0,
                               doc="the master's clock (sim time) and the robot's liveliness"),
         "ee_pose": Input(PoseStamped, source="sim_robot/ee_pose", policy="latest", queue=8,
                          doc="TCP in base, to put the in-hand pose in base"),
         "gripper_state": Input(GripperState, source="sim_robot/gripper_state", policy="latest"),
-        "status": Input(RobotStatus, source="sim_robot/status", policy="all", timeout_s=1.0,
+        "status": Input(RobotStatus, source="sim_robot/status", policy="all", timeout_s=12.0,
                         doc="command acks and refusals; stops the master did not ask for (unexpected contact)"),
-        # the runtime's timeouts below are wall time: a net for a dead process; a late sensor is caught in sim time
-        # by the machine (MasterParams *_timeout_s). Perception nodes take up to ~1 s of wall time a frame on 2
-        # loaded cores, hence 5 s for theirs
-        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=5.0,
+        # the runtime's timeouts below are wall time: a net for a dead process, longer than a pipeline's pacing
+        # timeout (a paced sim may rightly stand still that long waiting for a slow paced node, and then nothing
+        # is published); a late sensor is caught in sim time by the machine (MasterParams *_timeout_s)
+        "camera_info": Input(CameraInfo, source="depth_camera/camera_info", policy="latest", timeout_s=12.0,
                              required=False, doc="camera heartbeat (needed only while the camera is on)"),
-        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=5.0, required=False,
+        "hole": Input(HoleEstimate, source="hole_estimator/hole", policy="latest", timeout_s=12.0, required=False,
                       doc="hole estimate in base (Algorithm 1)"),
-        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=5.0,
+        "object_pose": Input(ObjectPose, source="tracker/object_pose", policy="latest", timeout_s=12.0,
                              required=False, doc="in-hand pose of the sample (gripper frame)"),
+        "points": Input(PointCloud, source="depth_camera/points", policy="latest", queue=1, required=False,
+                        doc="camera points (d435_optical): the released sample verified in the hole (verify_lift)"),
+        "camera_pose": Input(PoseStamped, source="depth_camera/pose", policy="latest", queue=4, required=False,
+                             doc="T_base_d435_optical, paired with points by stamp"),
         "demonstration": Input(_Demonstration, source="demonstration/demonstration", policy="all", required=False,
                                doc="pbd.Demonstration (demonstration branch)"),
         "plan_result": Input(PlanResult, source="global_planner/result", policy="all", required=False,

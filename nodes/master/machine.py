@@ -8,14 +8,19 @@ States (``TaskState.state``) and what moves them::
           the demonstration and re-plans its non-functional parts) --pbd.PlanResult--> ready (skill)
     ready --execute / run(cycles)--> execute          (disk turned to a new angle; the plan and the taught hole
                                                         sent to the local replanner and the hole estimator; the
-                                                        optimised path up to the transport's end sent, the grasp
-                                                        timed; once grasped: camera, hole estimator, tracker on)
+                                                        optimised path up to the transport's end sent, then the
+                                                        observation legs (`nodes.master.viewpoint`: to a pose whose
+                                                        camera sees the taught hole, a dwell, back), the grasp
+                                                        timed; from the transport's end: camera, hole estimator,
+                                                        tracker on)
     execute --fresh hole estimate found--> observe_hole --the local replanner's pbd.ReplanResult and tail-->
     replan (the tail relayed to the robot) --> execute (spliced; the replanner may splice again, max_replans)
     execute --tail done, fresh in-hand pose--> align (a straight approach to above the estimated hole corrected
           by the tracker's in-hand pose, then the Z in the estimated hole plane)
-    align --Z done, or the sample dropped into the hole--> release --gripper open--> verify --the released
-          sample within the hole's edges--> done                 (release_first, the default; see MasterParams)
+    align --Z done, the sample dropped into the hole, or (release_after_descent) the descent at the estimated
+          centre done--> release --gripper open (then, with verify_lift, the open gripper up)--> verify --the
+          released sample within the hole's edges (tracker, or with verify_lift the camera's points)--> done
+                                                                  (release_first, the default; see MasterParams)
     align --the held sample within the hole's edges--> verify --confirmed--> release --open--> done  (paper order)
     done --cycles left--> execute (next cycle: the disk turned to a new angle, path back to the start)
     any --abort / a failure--> failed                 (robot stopped in place, with the reason)
@@ -49,7 +54,12 @@ from sim.kinematics import inv_T
 
 from .interfaces import DemoView, GripperEventView, chain, plan_request, query_request, skill_plan
 from .skill import Skill
-from .zmotion import ZMotionSpec, check_insertion, straight_line, z_motion
+from .zmotion import ZMotionSpec, check_insertion, released_in_hole, straight_line, z_motion
+
+Observer = Callable[..., tuple]
+"""``observer(q_ref, T_base_hole, held, T_tcp_object, opening) -> (viewpoint, times, positions, velocities)``: the
+move from the transport's end to an observation pose that sees the hole (`nodes.master.viewpoint.Observer`);
+raises ValueError saying why there is none."""
 
 STATES = ("idle", "teach", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
           "release", "done", "failed")
@@ -87,6 +97,22 @@ class MasterParams:
     hole_wait_s: float = param(2.0, unit="s", doc="no found hole estimate by this long after the transport "
                                                   "ended (the robot resting above the taught hole, the camera "
                                                   "looking): stop, never guess the hole", ge=0)
+    observe: bool = param(True, doc="after the transport, move to an observation pose that sees the taught hole "
+                                    "(the sample over the hole hides it from the wrist camera), dwell there, then "
+                                    "back; the local replanner splices the tail from there (False: observe from the "
+                                    "transport's end)")
+    observe_distance: float = param(0.22, unit="m", doc="camera to the taught hole along the line of sight at the "
+                                                        "observation pose (tried first; then 0.26, 0.18, 0.30). "
+                                                        "More than the D435's Min-Z (0.105 m at 424x240)", gt=0.11)
+    observe_row: float = param(0.3, unit="1", doc="image row of the taught hole at the observation pose, as a "
+                                                  "fraction of the height from the top (the fingers and the "
+                                                  "sample fill the lower part)", gt=0, lt=1)
+    camera_mode: str = param("424x240", doc="the depth camera's mode (its rows and intrinsics place the hole in the "
+                                            "image at the observation pose)", choices=("424x240", "848x480"))
+    observe_dwell_s: float = param(1.5, unit="s", doc="rest at the observation pose while the hole estimator "
+                                                      "fuses its views", gt=0)
+    observe_speed: float = param(1.0, unit="rad/s", doc="peak joint speed of the moves to and from the "
+                                                        "observation pose", gt=0)
     max_replans: int = param(3, unit="1", doc="spliced tails relayed per cycle at most (the local replanner "
                                               "splices again when the estimate moves past its threshold)", ge=1)
     grasp_dwell_s: float = param(1.0, unit="s", doc="rest at the grasp while the gripper closes (inserted after "
@@ -118,7 +144,8 @@ class MasterParams:
     # verification
     hole_radius: float = param(0.0151, unit="m", doc="hole radius (object model of the disk)", gt=0)
     sample_radius: float = param(0.01475, unit="m", doc="sample radius (object model)", gt=0)
-    sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre)",
+    sample_height: float = param(0.03, unit="m", doc="sample height (object model; object frame at its centre) when "
+                                                     "the cell does not describe the held sample's",
                                  gt=0)
     lateral_margin: float = param(0.0005, unit="m", doc="tracker accuracy added to the hole clearance", ge=0)
     min_insert_depth: float = param(0.0004, unit="m", doc="a held sample whose bottom is this far below the hole "
@@ -127,6 +154,14 @@ class MasterParams:
     release_first: bool = param(True, doc="release at the end of the Z (or when the sample drops in) and verify "
                                           "the released sample; False: the paper's order (verify the held sample, "
                                           "then release). The sim's grip is firm: a held sample does not drop in")
+    release_after_descent: bool = param(False, doc="with release_first: release at the end of the Z's descent at "
+                                                  "the estimated hole centre (the held sample rests in the hole's "
+                                                  "mouth when the estimate is good), before the lateral strokes; "
+                                                  "the released sample is verified as always")
+    verify_lift: float = param(0.0, unit="m", doc="after the release the open gripper rises this far and the "
+                                                "released sample is verified from the camera's points (its top "
+                                                "face lower than on the disk, within the hole's edges); 0: from "
+                                                "the tracker's object poses", ge=0)
     released_min_depth: float = param(0.003, unit="m", doc="a released sample's bottom at least this far below the "
                                                            "hole plane is in the hole", ge=0)
     release_settle_s: float = param(0.3, unit="s", doc="after the gripper opened, in-hand poses older than this "
@@ -188,6 +223,8 @@ class _Run:
     close_at_ns: int = 0
     close_sent: bool = False
     grasped: bool = False
+    look_at_ns: int = 0  # camera, hole estimator and tracker on from then (the observation leg's start; 0: grasp)
+    looking: bool = False  # they are on
     spliced: bool = False
     replans: int = 0
     t_observ_ns: int = 0
@@ -195,6 +232,7 @@ class _Run:
     T_tcp_obj: np.ndarray | None = None
     R_hole_obj: np.ndarray | None = None
     z_end_ns: int = 0
+    descent_end_ns: int = 0  # the Z's descent at the estimated hole centre ends (release_after_descent)
     inside_count: int = 0
     release_ns: int = 0
     released: bool = False  # the gripper opened on the sample
@@ -217,9 +255,13 @@ class TaskMachine:
     executed cycle (success, reason, cycle_s, replan_ms, lateral_m, depth_m)."""
 
     def __init__(self, params: MasterParams = MasterParams(), ik: IK | None = None, skill: Skill | None = None,
-                 name: str | None = None):
+                 name: str | None = None, observer: Observer | None = None):
         self.p = params
         self.ik = ik
+        self.observer = observer
+        self.sample_heights: dict[str, float] = {}  # object name -> height [m] (the cell description's samples)
+        self._obs_cache: tuple | None = None  # (skill, observation leg or None, why)
+        self._extra = None  # this cycle's observation legs appended to the transport (times from its end, P, V)
         self.state = "idle"
         self.reason = ""
         self.skill: Skill | None = skill
@@ -254,6 +296,7 @@ class TaskMachine:
         self._hole: HoleEstimate | None = None
         self._obj: tuple[int, np.ndarray, np.ndarray] | None = None  # (stamp, T_tcp_obj, T_base_obj)
         self._gripper: GripperState | None = None
+        self._points: tuple | None = None  # (stamp_ns, (N, 3) points in base) from the camera, while verifying
         if skill is not None:
             self.state = "ready"
 
@@ -472,18 +515,23 @@ class TaskMachine:
                     why = ("hole estimator found no hole" if self._hole is not None and not self._hole.found else
                            "no fresh hole estimate")
                     self._fail(f"{why} before the insertion: not guessing the hole")
-            elif r.grasped and self._fresh_hole() is not None and self._hole.header.stamp_ns > r.t_observ_ns:
+            elif r.looking and self._fresh_hole() is not None and self._hole.header.stamp_ns > r.t_observ_ns:
                 h = self._hole
                 r.t_observ_ns = h.header.stamp_ns
                 self._go("observe_hole", f"hole found ({h.message or h.reason or 'estimate'}, {h.views} view(s)): "
                                          f"the local replanner splices the tail")
         elif s == "observe_hole":
             if now > self._entered_ns + to_ns(p.replan_timeout_s):  # it answers only when the goal moved: ask anew
-                self._emit("plan", skill_plan(self.skill, now))
+                self._emit("plan", self._plan())
                 self._go("execute", f"no tail from the local replanner within {p.replan_timeout_s:g} s of the "
                                     f"estimate: asking it again")
         elif s == "align":
-            if self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
+            if p.release_first and p.release_after_descent and r.descent_end_ns and now >= r.descent_end_ns:
+                self._own_stop = "master: descent done, releasing over the estimated hole"
+                self._emit("stop", Stop(header=header(now), reason=self._own_stop))
+                r.z_end_ns = now
+                self._release("descent at the estimated hole centre done: releasing the sample there")
+            elif self._inside_now(p.min_insert_depth):  # the held sample dropped into the hole: stop the search
                 self._own_stop = "master: sample inside the hole, Z motion stopped"
                 self._emit("stop", Stop(header=header(now), reason=self._own_stop))
                 r.z_end_ns = now
@@ -505,15 +553,68 @@ class TaskMachine:
                 if r.verified:
                     self._cycle_done()
                 else:
-                    r.released, r.verify_from_ns, r.inside_count = True, now + to_ns(p.release_settle_s), 0
-                    self._go("verify", "released: verifying the sample in the hole")
+                    r.released, r.inside_count = True, 0
+                    r.verify_from_ns = now + to_ns(p.release_settle_s)
+                    lift = self._lift() if p.verify_lift > 0 else None
+                    if lift is False:
+                        return
+                    if lift is not None:
+                        r.verify_from_ns = max(r.verify_from_ns, r.traj_end_ns + to_ns(p.release_settle_s))
+                    self._go("verify", "released: verifying the sample in the hole"
+                             + (f" (gripper {p.verify_lift * 1e3:.0f} mm up first, the camera looking)"
+                                if lift is not None else ""))
             elif now > r.release_ns + to_ns(p.release_timeout_s):
                 self._fail("gripper did not open to release the sample")
 
+    def _lift(self):
+        """After the release: the open gripper straight up by ``verify_lift`` (the camera then sees the released
+        sample beyond its Min-Z). The trajectory sent (True-ish), or False when it failed (failed already)."""
+        p, T_now = self.p, (self._ee[-1][1] if self._ee else None)
+        try:
+            if self.ik is None or T_now is None:
+                raise ValueError("no inverse kinematics or no TCP pose")
+            T_up = T_now.copy()
+            T_up[2, 3] += p.verify_lift
+            t, T = straight_line(T_now, T_up, p.approach_speed, p.z_rate_hz)
+            q = self.ik(T[1:], self.q)
+        except ValueError as e:
+            self._fail(f"lift after the release: {e}")
+            return False
+        tr = JointTrajectory(header=header(self.now_ns, "base"), joint_names=list(self.joint_names), start_ns=0,
+                             times=t, positions=np.vstack([self.q, q]))
+        return True if self._send_motion(tr, "lift after the release") else False
+
+    def on_points(self, stamp_ns: int, points_base) -> list:
+        """The camera's points in base (stamp ``stamp_ns``): used to verify a released sample (see
+        :meth:`wants_points`)."""
+        self._begin(stamp_ns)
+        self._points = (int(stamp_ns), points_base)
+        self._step()
+        return self._out
+
+    def wants_points(self) -> bool:
+        """Whether camera points are of use now (verifying a released sample)."""
+        return self.state == "verify" and self.run.released
+
+    def _released_now(self) -> bool:
+        """Check the newest camera points (not before ``verify_from_ns``) around the hole, once per frame."""
+        r, p, pts = self.run, self.p, self._points
+        if pts is None or r.T_base_hole is None or pts[0] < r.verify_from_ns or \
+                (r.checks and r.checks[-1].stamp_ns >= pts[0]):
+            return False
+        c = released_in_hole(pts[1], r.T_base_hole, p.hole_radius, p.sample_radius, self._sample_height(),
+                             p.lateral_margin)
+        r.checks.append(_Check(pts[0], c.inside, c.lateral, c.depth, c.text))
+        r.inside_count = r.inside_count + 1 if c.inside else 0
+        return c.inside
+
     def _verify(self) -> None:
         r, p = self.run, self.p
-        if self._inside_now(p.released_min_depth if r.released else p.min_insert_depth) \
-                and r.inside_count >= p.verify_samples:
+        if r.released and p.verify_lift > 0:
+            ok = self._released_now()
+        else:
+            ok = self._inside_now(p.released_min_depth if r.released else p.min_insert_depth)
+        if ok and r.inside_count >= p.verify_samples:
             if r.released:
                 self._cycle_done()
             else:
@@ -535,24 +636,33 @@ class TaskMachine:
             g = self._gripper
             if g is not None and g.grasped and g.header.stamp_ns >= r.close_at_ns:
                 r.grasped = True
-                self._enable("camera", True, "", "observing the hole")
-                self._enable("hole", True, "", "observing the hole")
-                self._enable("tracker", True, "", "sample grasped: tracking it in hand")
                 self._say(f"grasped {g.object or 'the sample'}", transition=False)
+                if not r.look_at_ns:
+                    self._look("sample grasped")
             elif now > r.close_at_ns + to_ns(self.p.grasp_timeout_s):
                 self._fail("grasp failed: the gripper reports no object held")
                 return False
+        if r.grasped and not r.looking and r.look_at_ns and now >= r.look_at_ns:
+            self._look("transport done: moving to the observation pose")
         return True
+
+    def _look(self, why: str) -> None:
+        self.run.looking = True
+        self._enable("camera", True, "", f"{why}: observing the hole")
+        self._enable("hole", True, "", f"{why}: observing the hole")
+        self._enable("tracker", True, "", f"{why}: tracking the sample in hand")
 
     # ================================================================ supervision
     def _required(self) -> set[str]:
         s, r, req = self.state, self.run, set()
         if s in _MOVING or s == "teach":
             req.add("robot")
-        if s in ("execute", "observe_hole", "replan") and r.grasped and not (r.spliced or r.returning):
+        if s in ("execute", "observe_hole", "replan") and r.looking and not (r.spliced or r.returning):
             req |= {"camera", "hole"}
-        if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.grasped):
+        if s in ("observe_hole", "replan", "align", "verify") or (s == "execute" and r.looking):
             req |= {"camera", "tracker"}
+            if r.released and self.p.verify_lift > 0:  # the points verify; the tracker follows only a held sample
+                req.discard("tracker")
         return req
 
     def _timeout_ns(self, src: str) -> int:
@@ -641,19 +751,55 @@ class TaskMachine:
         h = header(self.now_ns, "base")
         if self.p.turn_disk:
             self._emit("cycle", Scalar(header=h, value=0.0, unit="random"))
-        self._emit("plan", skill_plan(sk, self.now_ns))
         T_hole = sk.T_base_hole_taught if sk.T_base_hole_taught is not None else sk.T_base_target
-        self._emit("hole_target", PoseStamped(header=h, child_frame_id="hole", pose=Pose.from_matrix(T_hole)))
         k = next(g.end for g in sk.segments if g.kind == "transport") + 1
+        times, positions = sk.times[:k].copy(), sk.positions[:k].copy()
+        velocities = None if sk.velocities is None else sk.velocities[:k].copy()
+        self._extra, how = self._observation_legs(positions[-1], T_hole)
         start = self.now_ns + to_ns(self.p.start_lead_s)
+        if self._extra is not None:
+            te, Pe, Ve = self._extra
+            self.run.look_at_ns = start + to_ns(float(times[-1]))
+            times, positions = np.r_[times, times[-1] + te], np.vstack([positions, Pe])
+            velocities = None if velocities is None else np.vstack([velocities, Ve])
+        self._emit("plan", self._plan())
+        self._emit("hole_target", PoseStamped(header=h, child_frame_id="hole", pose=Pose.from_matrix(T_hole)))
         tr = JointTrajectory(header=h, joint_names=list(sk.joint_names), start_ns=start,
-                             times=sk.times[:k].copy(), positions=sk.positions[:k].copy(),
-                             velocities=None if sk.velocities is None else sk.velocities[:k].copy())
-        self._go("execute", why)
+                             times=times, positions=positions, velocities=velocities)
+        self._go("execute", f"{why}; {how}")
         free = sk.demonstration.opening_free or self.p.free_opening
         self._emit("gripper", GripperCommand(header=h, action="position", position=free))  # as planned
         if self._send_motion(tr, "optimised path"):
             self.run.close_at_ns = start + to_ns(sk.t_close)
+
+    def _plan(self) -> PlanResult:
+        """The skill's plan for the local replanner, its transport ending with this cycle's observation legs."""
+        return skill_plan(self.skill, self.now_ns, self._extra)
+
+    def _observation_legs(self, q_end: np.ndarray, T_hole: np.ndarray):
+        """``((times from the transport's end (k,) s, positions (k, n), velocities (k, n)), why)``: to the
+        observation pose, the dwell, and back to the transport's end (the local replanner's old goal; it splices
+        the tail to the observed hole from the dwell on); ``(None, why)`` without an observer or a pose."""
+        sk, p = self.skill, self.p
+        if not p.observe or self.observer is None:
+            return None, "observing the hole from the transport's end"
+        if self._obs_cache is None or self._obs_cache[0] is not sk:
+            d = sk.demonstration
+            try:
+                leg = self.observer(q_end, T_hole, d.object, d.T_tcp_object, d.opening_grasp)
+                self._obs_cache = (sk, leg, "")
+            except ValueError as e:
+                self._obs_cache = (sk, None, str(e))
+        _, leg, err = self._obs_cache
+        if leg is None:
+            return None, f"observing the hole from the transport's end ({err})"
+        vp, t, P, V = leg
+        t1 = t[-1] + p.observe_dwell_s
+        te = np.r_[t[1:], t1, t1 + t[1:]]
+        Pe = np.vstack([P[1:], P[-1:], P[::-1][1:]])
+        Ve = np.vstack([V[1:], np.zeros_like(V[:1]), -V[::-1][1:]])
+        return (te, Pe, Ve), (f"observing the hole from {vp.distance:.2f} m (image row {vp.v_frac:.2f}) after "
+                              f"the transport: {t[-1]:.2f} s there, {p.observe_dwell_s:g} s dwell")
 
     def _start_align(self) -> None:
         """The goal corrected by the in-hand pose: a straight approach from the tail's end to the Z's first pose
@@ -673,7 +819,7 @@ class TaskMachine:
         try:
             if self.ik is None:
                 raise ValueError("no inverse kinematics given to the master")
-            zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, p.sample_height)
+            zm = z_motion(p.zspec, r.T_base_hole, r.R_hole_obj, r.T_tcp_obj, self._sample_height())
             T_now = self._ee[-1][1] if self._ee else None
             if T_now is None:
                 raise ValueError("no TCP pose from the robot")
@@ -693,6 +839,7 @@ class TaskMachine:
                           f"{zm.times[-1]:.2f} s")
         if self._send_motion(tr, "Z motion"):
             r.z_end_ns = r.traj_end_ns
+            r.descent_end_ns = self.now_ns + to_ns(float(ta[-1]) + 1.0 / p.z_rate_hz + p.z_descent_s + 0.2)
 
     def _relay(self, rid: str) -> None:
         """Send the local replanner's tail for hole estimate ``rid`` to the robot once both its answer and its
@@ -707,7 +854,7 @@ class TaskMachine:
                     and v0.max() < 1e-6:  # a tail from where the robot rests can start at any time
                 tail = dataclasses.replace(tail, start_ns=self.now_ns + to_ns(p.start_lead_s))
             else:
-                self._emit("plan", skill_plan(self.skill, self.now_ns))  # the replanner starts afresh
+                self._emit("plan", self._plan())  # the replanner starts afresh
                 why = (f"tail for estimate {rid} arrived late (start {tail.start_ns * 1e-9:.3f} s, now "
                        f"{self.now_ns * 1e-9:.3f} s): not spliced, asking the local replanner again")
                 if self.state == "observe_hole":
@@ -838,6 +985,11 @@ class TaskMachine:
         return bool(end_ns and self.now_ns >= end_ns and self.qd is not None
                     and np.max(np.abs(self.qd)) < self.p.settle_speed)
 
+    def _sample_height(self) -> float:
+        """The held sample's height [m]: the cell description's for the skill's object, else ``sample_height``."""
+        obj = self.skill.demonstration.object if self.skill is not None else ""
+        return float(self.sample_heights.get(obj, self.p.sample_height))
+
     def _fresh_hole(self) -> HoleEstimate | None:
         h = self._hole
         if h is None or not h.found or self.now_ns - h.header.stamp_ns > to_ns(self.p.hole_max_age_s):
@@ -863,7 +1015,7 @@ class TaskMachine:
         if o is None or r.T_base_hole is None or o[0] < r.verify_from_ns or \
                 (r.checks and r.checks[-1].stamp_ns >= o[0]):
             return False
-        c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, p.sample_height, p.lateral_margin,
+        c = check_insertion(o[2], r.T_base_hole, p.hole_radius, p.sample_radius, self._sample_height(), p.lateral_margin,
                             min_depth, search_radius=p.z_amplitude * np.sqrt(2.0))
         r.checks.append(_Check(o[0], c.inside, c.lateral, c.depth, c.text))
         r.inside_count = r.inside_count + 1 if c.inside else 0

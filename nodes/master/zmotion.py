@@ -97,13 +97,20 @@ def z_bottom_path(spec: ZMotionSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(segs_t), np.vstack(segs_p)
 
 
+def up_axis(R_hole_obj: np.ndarray) -> np.ndarray:
+    """The sample's axis (the object frame's z, either way: a cylinder's frame may point along the tool, i.e.
+    down) turned to point out of the hole (non-negative z in the hole frame)."""
+    z = np.asarray(R_hole_obj, float)[:, 2]
+    return z if z[2] >= 0 else -z
+
+
 def z_motion(spec: ZMotionSpec, T_base_hole: np.ndarray, R_hole_obj: np.ndarray, T_tcp_obj: np.ndarray,
              sample_height: float) -> ZMotion:
     """The Z at the hole ``T_base_hole`` for an object held at ``T_tcp_obj`` (the tracker's in-hand pose) with
     orientation ``R_hole_obj`` (3x3) relative to the hole, of height ``sample_height`` [m]."""
     times, bottom = z_bottom_path(spec)
     R = np.asarray(R_hole_obj, float)
-    centre = bottom + R[:, 2] * (sample_height / 2.0)  # object origin = bottom centre + h/2 along its axis
+    centre = bottom + up_axis(R) * (sample_height / 2.0)  # object origin = bottom centre + h/2 up its axis
     k = len(times)
     T_hole_obj = np.tile(np.eye(4), (k, 1, 1))
     T_hole_obj[:, :3, :3] = R
@@ -119,7 +126,7 @@ def approach_pose(spec: ZMotionSpec, T_base_hole: np.ndarray, R_hole_obj: np.nda
     replanner's final goal, corrected by the measured grasp."""
     T_hole_obj = np.eye(4)
     T_hole_obj[:3, :3] = R_hole_obj
-    T_hole_obj[:3, 3] = np.array([0.0, 0.0, spec.approach_height]) + np.asarray(R_hole_obj)[:, 2] * sample_height / 2
+    T_hole_obj[:3, 3] = np.array([0.0, 0.0, spec.approach_height]) + up_axis(R_hole_obj) * sample_height / 2
     return np.asarray(T_base_hole, float) @ T_hole_obj @ inv_T(np.asarray(T_tcp_obj, float))
 
 
@@ -167,7 +174,7 @@ def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius
     the clearance, widened by the tracker's accuracy and by how far the Z search reaches from the estimate (the
     hole found may lie that far from where it was estimated: the search compensates exactly that error)."""
     T_hole_obj = inv_T(np.asarray(T_base_hole, float)) @ np.asarray(T_base_obj, float)
-    b = T_hole_obj[:3, 3] - T_hole_obj[:3, 2] * (sample_height / 2.0)
+    b = T_hole_obj[:3, 3] - up_axis(T_hole_obj[:3, :3]) * (sample_height / 2.0)
     lateral = float(np.hypot(b[0], b[1]))
     depth = float(-b[2])
     tol = float(hole_radius - sample_radius + lateral_margin + search_radius)
@@ -179,3 +186,39 @@ def check_insertion(T_base_obj: np.ndarray, T_base_hole: np.ndarray, hole_radius
                                                           f"(< {min_depth * 1e3:.2f} mm): not in the hole")
     return InsertionCheck(True, lateral, depth, tol, f"sample in the hole: {lateral * 1e3:.2f} mm off axis, "
                                                      f"{depth * 1e3:.2f} mm deep")
+
+
+def released_in_hole(points_base: np.ndarray, T_base_hole: np.ndarray, hole_radius: float, sample_radius: float,
+                     sample_height: float, margin: float = 0.0005, min_points: int = 30,
+                     above: float = 0.002, below_top: float = 0.003, face_margin: float = 0.003) -> InsertionCheck:
+    """Is the released sample in the hole, from the camera's points (base frame) around the estimated hole?
+
+    The points above the hole plane (by more than ``above`` [m]) within ``hole_radius + 5 mm`` of the hole axis
+    are the sample standing out of the hole (the disk top is the plane itself). Inside when there are at least
+    ``min_points`` of them, their top (the 95th percentile of their height) is at least ``below_top`` [m] lower
+    than a sample of ``sample_height`` resting on the disk top would stand (it went into the hole), and the
+    centroid of its top face (the points within 2 mm of the top) is within the clearance ``hole_radius -
+    sample_radius + margin`` [m] of the axis, widened by ``face_margin`` [m]: seen obliquely, part of the face
+    hides behind its near rim and the stereo drops its edge pixels, so the centroid of what is seen drifts
+    towards the camera by up to a few mm (a sample sunk into the disk is in a hole anyway: the bound tells this
+    hole from its neighbours, 80 mm away). ``depth`` in the result: how far the sample sank in [m]."""
+    T_hole_base = inv_T(np.asarray(T_base_hole, float))
+    P = np.asarray(points_base, float) @ T_hole_base[:3, :3].T + T_hole_base[:3, 3]
+    r = np.hypot(P[:, 0], P[:, 1])
+    near = P[(r < hole_radius + 0.005) & (P[:, 2] > above)]
+    tol = float(hole_radius - sample_radius + margin + face_margin)
+    if len(near) < min_points:
+        return InsertionCheck(False, float("nan"), float("nan"), tol,
+                              f"{len(near)} points of a sample above the hole (< {min_points}): nothing seen there")
+    top = float(np.percentile(near[:, 2], 95))
+    face = near[near[:, 2] > top - 0.002]
+    lateral = float(np.hypot(*face[:, :2].mean(axis=0)))
+    depth = float(sample_height - top)
+    if depth < below_top:
+        return InsertionCheck(False, lateral, depth, tol, f"sample top {top * 1e3:.1f} mm above the disk: it stands "
+                                                          f"on the disk, not in the hole")
+    if lateral >= tol:
+        return InsertionCheck(False, lateral, depth, tol, f"sample top face {lateral * 1e3:.2f} mm off the hole axis "
+                                                          f"(>= {tol * 1e3:.2f} mm)")
+    return InsertionCheck(True, lateral, depth, tol, f"released sample in the hole: {depth * 1e3:.1f} mm in, top "
+                                                     f"face {lateral * 1e3:.2f} mm off axis ({len(face)} points)")
