@@ -158,12 +158,14 @@ class SimRobot:
     jog_max_linear [m/s] / jog_max_angular [rad/s]: largest accepted jog twist. jog_linear_acceleration [m/s^2] /
     jog_angular_acceleration [rad/s^2]: how fast a jog's TCP twist ramps in, out and between streamed jog
     commands (the joint acceleration limits apply as well). max_wrench_force [N] / max_wrench_torque [N m]:
-    largest accepted external wrench.
+    largest accepted external wrench. sleep: let MuJoCo put bodies at rest to sleep (``mjENBL_SLEEP``: an island
+    whose every dof stays below ``opt.sleep_tolerance`` is not integrated, and its contacts with static geoms are
+    not computed, until something awake touches it); a resting cell (the tray's other samples) then costs a tenth.
     """
 
     def __init__(self, cell: Cell, seed: int = 0, *, jog_max_linear: float = 0.25, jog_max_angular: float = 1.0,
                  jog_linear_acceleration: float = 1.0, jog_angular_acceleration: float = 5.0,
-                 max_wrench_force: float = 200.0, max_wrench_torque: float = 30.0):
+                 max_wrench_force: float = 200.0, max_wrench_torque: float = 30.0, sleep: bool = False):
         ts, tc = float(cell.params.timestep), float(cell.params.contact.solref[0])
         if not (np.isfinite(ts) and ts > 0 and (tc <= 0 or 2 * ts <= tc + 1e-15)):
             raise ValueError(f"CellParams.timestep {ts} s: must be > 0 and <= ContactParams.solref[0] / 2 = "
@@ -177,6 +179,8 @@ class SimRobot:
         self.model = cell.model()
         if not np.isclose(self.model.opt.timestep, ts, rtol=1e-8, atol=0.0):
             raise ValueError(f"the cell's model has timestep {self.model.opt.timestep} s, CellParams.timestep {ts} s")
+        if sleep:
+            self.model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
         self.data = mujoco.MjData(self.model)
         cell.reset_data(self.model, self.data)
         m = self.model
@@ -222,6 +226,7 @@ class SimRobot:
         self._movable_names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in movable)
         self._sample_bodies = np.array([m.body(s).id for s in cell.sample_body_names])
         self._hole_sites = np.array([m.site(s).id for s in cell.hole_site_names])
+        self._touch = self.sets["robot"] | self.sets["grip"]  # a contact without these is no robot's business
         self._apply_ctrl(self._cmd.q_hold, np.zeros(6))
         self._synced_time = self.data.time
 
@@ -339,6 +344,36 @@ class SimRobot:
         if sum(warn[i].number for i in _UNSTABLE) != bad0:
             self._unstable(d.time)
 
+    def at_rest(self, tol: float = 1e-3) -> bool:
+        """Nothing moves and nothing is driven to: mode hold or stopped, or a servo whose set point has arrived at
+        its target; the gripper's set point at its target; no external wrench; every dof (arm, fingers, samples,
+        disk) slower than ``tol`` [rad/s or m/s]."""
+        c = self._cmd
+        if c.mode == "servo":
+            sv = c.servo
+            if sv is None or np.any(sv.v) or not np.array_equal(sv.q, sv.target):
+                return False
+        elif c.mode not in ("hold", "stopped"):
+            return False
+        return (abs(self._grip_ctrl - self._grip_target) < 1e-12 and not np.any(self._wrench)
+                and float(np.max(np.abs(self.data.qvel))) < tol)
+
+    def rest(self, duration: float, tol: float = 1e-3, settle_steps: int = 10) -> int:
+        """Let ``duration`` [s] of sim time pass (whole steps, as `step`). Once the cell has stayed `at_rest`
+        (``tol``) for ``settle_steps`` consecutive steps it is a static equilibrium: the rest of the time passes
+        without integrating (the clock advances, the state would not change; any command ends it as usual).
+        Returns the number of steps skipped that way."""
+        n = int(round(float(duration) / self.dt))
+        still = 0
+        while n > 0:
+            if still >= settle_steps:
+                self.data.time += n * self.dt
+                return n
+            self.step()
+            n -= 1
+            still = still + 1 if self.at_rest(tol) else 0
+        return 0
+
     def _unstable(self, t: float) -> None:
         names = [mujoco.mjtWarning(i).name for i in _UNSTABLE if self.data.warning[i].number]
         for i in _UNSTABLE:  # MuJoCo sets, not adds, the count at its reset: clear it so the next one shows
@@ -404,6 +439,8 @@ class SimRobot:
         if n == 0:
             return {}
         g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+        if not (np.any(self._touch[g1]) or np.any(self._touch[g2])):
+            return {}  # nothing touches the robot, so no sample is held either: none is unexpected
         idx = np.nonzero(unexpected_contacts(g1, g2, self.sets, self._grasped_index()))[0]
         out: dict[tuple[int, int], float] = {}
         f6 = np.zeros(6)
