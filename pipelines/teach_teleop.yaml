@@ -4,8 +4,10 @@
 # (relative translation, absolute rotation, pinch -> gripper) as servo targets; a stale glove stream stops the robot.
 # demo_recorder publishes the one pbd.Demonstration (from fusion_ik's gripper commands and the robot's joints) when
 # the sample has been released; the recorder writes it to the MCAP.
-#   pbd launch pipelines/teleop.yaml --duration 90 --rerun save
-name: teleop
+# The glove starts at once (start_enabled); it sees the scene (sim_robot/state) as the operator's eyes do.
+# The full task (teach, optimise, execute) is pipelines/teleop.yaml.
+#   pbd launch pipelines/teach_teleop.yaml --duration 90 --rerun save
+name: teach_teleop
 cell:
   name: teleop
   seed: 0
@@ -18,8 +20,8 @@ nodes:
     restart: on-failure
   glove:
     type: glove
-    inputs: {clock: sim_robot/clock}
-    params: {subject: s1_steady, seed: 1, start_s: 0.5}
+    inputs: {clock: sim_robot/clock, scene: sim_robot/state, enable: ""}
+    params: {subject: s1_steady, seed: 1, start_s: 0.5, start_enabled: true}
     restart: on-failure
   fusion_ik:
     type: fusion_ik

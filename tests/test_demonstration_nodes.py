@@ -23,7 +23,7 @@ def cell():
 
 @pytest.fixture(scope="module")
 def glove_frames(cell):
-    glove = GLOVE.make_logic({"seed": 3, "max_duration_s": 3.0}, cell=cell)
+    glove = GLOVE.make_logic({"seed": 3, "max_duration_s": 3.0, "start_enabled": True}, cell=cell)
     frames = []
     for k in range(0, 1600):  # 2 ms clock ticks, 3.2 s
         frames += glove.handle("clock", Scalar(header=Header(stamp_ns=k * 2 * MS), value=k * 0.002, unit="s"))
@@ -112,3 +112,66 @@ def test_fusion_ik_outputs_do_not_depend_on_the_arrival_order(cell, glove_frames
 def test_fusion_ik_params_check_the_weights():
     with pytest.raises(ValueError, match="must be 1"):
         FUSION.make_params({"w_x": 0.5, "w_r": 0.2, "w_s": 0.2})
+
+
+def test_glove_waits_for_the_masters_enable_and_stops_when_switched_off(cell):
+    from schemas import Enable
+
+    glove = GLOVE.make_logic({"seed": 3, "max_duration_s": 3.0, "start_s": 0.1}, cell=cell, node_name="glove")
+
+    def clock(k):
+        return glove.handle("clock", Scalar(header=Header(stamp_ns=k * 2 * MS), value=k * 0.002, unit="s"))
+
+    def enable(k, on, node="glove"):
+        return glove.handle("enable", Enable(header=Header(stamp_ns=k * 2 * MS), node=node, enabled=on,
+                                             mode="teleoperation", reason="test"))
+
+    assert sum(len(clock(k)) for k in range(200)) == 0  # start_enabled false: the operator waits
+    assert enable(200, True, node="teacher") == [] and clock(200) == []  # meant for another node
+    enable(250, True)
+    out = [f for k in range(250, 750) for f in clock(k)]
+    stamps = [m.header.stamp_ns for _, m in out]
+    assert out and min(stamps) >= (250 * 2 + 100) * MS  # starts start_s after the enable
+    assert {s for s, _ in out} == {"imu", "liberty"}
+    enable(750, False)
+    assert sum(len(clock(k)) for k in range(750, 900)) == 0  # off: the stream stops (fusion_ik stops the robot)
+    enable(900, True)  # a new demonstration from the start, stamped from the new enable
+    again = [f for k in range(900, 1000) for f in clock(k)]
+    assert again and again[0][1].header.stamp_ns >= (900 * 2 + 100) * MS
+    first = [m for s, m in out if s == "liberty"][0]
+    np.testing.assert_allclose([m for s, m in again if s == "liberty"][0].positions, first.positions)
+
+
+def test_glove_eyes_shift_the_hand_towards_the_sample_seen_in_the_scene(cell):
+    """With the scene in view, near the grasp the operator moves their hand so the tool meets the sample: a tool
+    seen 5 mm beyond the intended grasp (base x) shifts the hand (every Liberty sensor) towards -x, gradually."""
+    from nodes.demonstration.operator import TaskGeometry
+    from nodes.demonstration.teleop import TeleopParams
+    from schemas import SceneState
+    from sim.robot import SimRobot
+
+    glove = GLOVE.make_logic({"seed": 3, "start_enabled": True}, cell=cell, node_name="glove")
+    ip = glove.intended
+    task = TaskGeometry.from_cell(cell)
+    robot = SimRobot(cell, seed=0)
+    st = robot.state()
+    # a robot whose tool stands 5 mm beyond the intended grasp in x
+    T = task.T_grasp.copy()
+    T[0, 3] += 0.005
+    q = robot.kinematics.ik(T, robot.q(), max_iterations=100).q
+    qpos = st.qpos.copy()
+    m = cell.model()
+    for j, name in enumerate(cell.arm_joint_names):
+        qpos[m.joint(name).qposadr[0]] = q[j]
+    scene = SceneState(header=st.header, cell=st.cell, qpos=qpos, body_names=st.body_names, positions=st.positions,
+                       orientations=st.orientations)
+    k0 = int(round((ip.t_grasp - 1.0) / 0.002))
+    glove.handle("clock", Scalar(header=Header(stamp_ns=0), value=0.0, unit="s"))
+    glove.handle("scene", scene)
+    before = glove.emulator.hand_shift.copy()
+    for k in range(k0, int((ip.t_grasp - 0.01) / 0.002), 5):  # the last second before the grasp, 10 ms clocks
+        glove.handle("clock", Scalar(header=Header(stamp_ns=k * 2 * MS), value=k * 0.002, unit="s"))
+    shift_base = TeleopParams().T_base_tx[:3, :3] @ glove.emulator.hand_shift
+    assert np.allclose(before, 0.0)
+    # 7-8 corrections of gain x period = 0.15 of the seen 5 mm each (the scene does not follow them here)
+    assert -0.01 < shift_base[0] < -0.003 and abs(shift_base[1]) < 0.0025

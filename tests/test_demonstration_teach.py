@@ -136,3 +136,78 @@ def test_kinesthetic_demonstration_on_the_sim_puts_the_sample_in_the_hole(cell, 
     assert direct < d.object_path_length < 3 * direct
     assert np.linalg.norm(d.release_pose.position[:2] - task.hole_T[:2, 3]) < 2e-3
     assert np.all(d.positions >= cell.joint_position_lower) and np.all(d.positions <= cell.joint_position_upper)
+
+
+def test_rest_passes_time_without_integrating_only_while_the_cell_is_static(cell):
+    from sim.robot import SimRobot
+
+    a, b = SimRobot(cell, seed=0, sleep=True), SimRobot(cell, seed=0, sleep=True)
+    for r in (a, b):
+        r.step(300)  # the samples settle, the arm holds
+    assert a.at_rest()
+    skipped = a.rest(1.0)
+    b.step(500)
+    assert skipped > 450 and a.time == pytest.approx(b.time, abs=1e-9)
+    assert np.abs(a.q() - b.q()).max() < 1e-5  # what 1 s of integration would have done to a static cell
+    assert np.abs(a.truth().sample_poses[:, :3] - b.truth().sample_poses[:, :3]).max() < 1e-5
+    # a jog moves the arm: rest integrates through it, skipping nothing, and ends where stepping ends
+    for r in (a, b):
+        r.jog([0.0, 0.0, 0.02, 0.0, 0.0, 0.0], frame="base", dt=0.3)
+    assert not a.at_rest()
+    q0 = a.q()
+    assert a.rest(0.2) == 0
+    b.step(100)
+    assert np.linalg.norm(a.q() - q0) > 1e-3 and np.abs(a.q() - b.q()).max() < 1e-9
+    # the gripper closing is motion too, though the arm stands still
+    a.rest(0.5)
+    a.gripper("close")
+    assert not a.at_rest()
+
+
+def test_closed_form_rotations_match_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from nodes.demonstration.fusion import _R_to_quat_wxyz
+    from nodes.demonstration.hand_model import euler_yxz, euler_yzx, euler_zyx
+    from nodes.demonstration.teleop import exp_so3
+
+    R = Rotation.random(500, random_state=3)
+    M = R.as_matrix()
+    for f, seq in ((euler_zyx, "ZYX"), (euler_yxz, "YXZ"), (euler_yzx, "YZX")):
+        np.testing.assert_allclose(f(M), R.as_euler(seq), atol=1e-9)
+    x = R.as_quat()
+    q = np.concatenate([x[:, 3:], x[:, :3]], axis=1) * np.where(x[:, 3:] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(_R_to_quat_wxyz(M), q, atol=1e-12)
+    for rv in R.as_rotvec()[:20]:
+        np.testing.assert_allclose(exp_so3(rv), Rotation.from_rotvec(rv).as_matrix(), atol=1e-12)
+
+
+def test_operator_eyes_put_the_sample_over_the_hole_and_never_push_it_sideways_in_it(task):
+    from nodes.demonstration.operator import OperatorEyes
+
+    ip = OperatorModel(SUBJECTS[0], "teleoperation", seed=0).intended_path(task)
+    eyes = OperatorEyes(ip, task, gain=1.5, delay=0.25, period=0.1)
+    grip_offset = np.array([0.0, 0.0004, 0.0])  # the sample sits 0.4 mm off the tool axis in the fingers
+    bias = np.array([0.003, -0.002, 0.001])  # where the mapping puts the tool against the operator's intent
+    corr, t = np.zeros(3), 0.0
+    hist = []
+    while t < ip.t_release + 1.0:
+        p_int, _ = ip.at(t)
+        tcp = p_int + bias + corr  # their hand correction moves the tool
+        c = eyes.look(t, tcp, tcp - np.array([0, 0, 0.01]) + grip_offset)
+        if c is not None:
+            corr = c
+        hist.append((t, p_int.copy(), tcp.copy(), corr.copy()))
+        t += 0.02
+    # just before the release the sample (not the tool) is over the hole: the grip offset is corrected too
+    t_hover = max(h[0] for h in hist if h[0] < ip.t_release and h[1][2] > task.T_release[2, 3] + 0.02)
+    hover = [h for h in hist if t_hover - 1.0 <= h[0] <= t_hover]
+    err = np.mean([h[2] + grip_offset - h[1] for h in hover], axis=0)  # seen sample (x, y), tool z vs intended
+    assert np.abs(err[:2]).max() < 2e-4 and abs(err[2]) < 5e-4, err
+    # while the sample goes down into the hole the sideways correction is frozen
+    r = task.T_release[:3, 3]
+    low = [h for h in hist if ip.t_grasp < h[0] < ip.t_release and h[1][2] < r[2] + 0.01
+           and np.hypot(*(h[1][:2] - r[:2])) < 0.005]
+    assert low and np.ptp([h[3][:2] for h in low], axis=0).max() == 0.0
+    # after the release nothing changes
+    assert all(np.array_equal(h[3], hist[-1][3]) for h in hist if h[0] > ip.t_release + 0.3)

@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy.spatial.transform import Rotation
-
 from schemas import GloveImu, HandJoints, Header, PoseArray, TrackerFrame
+from schemas.geometry import quat_to_mat
 
 from .hand_model import FINGERS, IMU_SEGMENTS, LIBERTY_SENSORS, ArmHandModel, shared_model
 
@@ -159,13 +158,26 @@ class FingerIK:
 
 
 def _quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, float)
-    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1)).as_matrix()
+    return quat_to_mat(q)
 
 
 def _R_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
-    x = Rotation.from_matrix(R).as_quat()
-    q = np.concatenate([x[..., 3:], x[..., :3]], axis=-1)
+    """Unit quaternions (..., 4) (w, x, y, z), w >= 0, of rotation matrices (..., 3, 3): Shepperd's method,
+    vectorized (each matrix takes the branch of its largest of trace, R00, R11, R22)."""
+    R = np.asarray(R, float)
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    a, b = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0]
+    c, xy, xz, yz = R[..., 1, 0] - R[..., 0, 1], R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0], \
+        R[..., 1, 2] + R[..., 2, 1]
+    diag = np.stack([r00 + r11 + r22, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11], -1)
+    s = 2.0 * np.sqrt(np.maximum(1.0 + diag, 1e-12))
+    cand = np.stack([np.stack([s[..., 0] / 4, a / s[..., 0], b / s[..., 0], c / s[..., 0]], -1),
+                     np.stack([a / s[..., 1], s[..., 1] / 4, xy / s[..., 1], xz / s[..., 1]], -1),
+                     np.stack([b / s[..., 2], xy / s[..., 2], s[..., 2] / 4, yz / s[..., 2]], -1),
+                     np.stack([c / s[..., 3], xz / s[..., 3], yz / s[..., 3], s[..., 3] / 4], -1)], -2)
+    k = np.argmax(diag, axis=-1)[..., None, None]
+    q = np.take_along_axis(cand, np.broadcast_to(k, k.shape[:-1] + (4,)), axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
@@ -206,6 +218,14 @@ class FusionIK:
         return None
 
     def on_liberty(self, msg: TrackerFrame):
+        q_f = self.track(msg)
+        if q_f is None:
+            return None
+        return self._outputs(msg.header.stamp_ns, msg.header.frame_id, q_f)
+
+    def track(self, msg: TrackerFrame) -> np.ndarray | None:
+        """`on_liberty` without building the messages: updates the state (``T_tx_hand``, ``q``) and returns the
+        fused finger joints (20,), or None before the first IMU frame (`fingertips_tx` gives their tips)."""
         if self.q_imu is None:
             return None  # no IMU angles yet: nothing to correct
         idx = self._index(msg.sensor_names, LIBERTY_SENSORS, "liberty")
@@ -223,7 +243,7 @@ class FusionIK:
         q_imu_f = self.q_imu[7:]
         q_f = self.fuse(p_goal, R_goal, q_imu_f, valid[1:])
         self.q = np.concatenate([self.q_imu[:7], q_f])
-        return self._outputs(msg.header.stamp_ns, msg.header.frame_id, q_f)
+        return q_f
 
     def fuse(self, p_goal, R_goal, q_imu_f, tip_valid) -> np.ndarray:
         """Fused finger joints (20,): Eq. (3) for fingers with a valid tip, the bridge for the others; a finger

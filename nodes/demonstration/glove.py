@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas import GloveImu, Header, TrackerFrame
+from schemas.geometry import rot_z
 
 from .hand_model import FINGERS, IMU_SEGMENTS, LIBERTY_SENSORS, ArmHandModel, shared_model
 
@@ -118,7 +119,7 @@ class HandMotion:
         import pinocchio as pin
 
         yaw = 0.0 if self.torso_yaw is None else float(self.torso_yaw[i])
-        return pin.SE3(Rotation.from_rotvec([0.0, 0.0, yaw]).as_matrix(), self.shoulder[i].copy())
+        return pin.SE3(rot_z(yaw), self.shoulder[i].copy())
 
     @staticmethod
     def from_hand_poses(t, T_tx_hand, pinch, seed: int = 0, model: ArmHandModel | None = None,
@@ -308,6 +309,12 @@ class GloveEmulator:
     def frames(self) -> list:
         """All frames of the recording (poll to the end)."""
         return self.poll(self.stamp_ns(len(self.motion.t) - 1))
+
+    def restart(self, t0_ns: int) -> None:
+        """Start the recording over, its first frame stamped ``t0_ns`` (a new demonstration by the same operator)."""
+        self.t0_ns = int(t0_ns)
+        self._next_lib = self._next_imu = 0
+        self.hand_shift = np.zeros(3)
 
     @property
     def finished(self) -> bool:

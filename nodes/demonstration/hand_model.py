@@ -232,14 +232,14 @@ class ArmHandModel:
         ua, fa, hd = R[0], R[1], R[2]
         ph = R[3:].reshape(5, 3, 3, 3)  # finger, phalanx, 3x3
         q = np.empty(27)
-        q[0:3] = Rotation.from_matrix(ua).as_euler("ZYX")
-        e = Rotation.from_matrix(ua.T @ fa).as_euler("YXZ")  # ua^T fa = R_y(-e) R_x(p)
+        q[0:3] = euler_zyx(ua)
+        e = euler_yxz(ua.T @ fa)  # ua^T fa = R_y(-e) R_x(p)
         q[3], q[4] = -e[0], e[1]
-        w = Rotation.from_matrix(fa.T @ hd).as_euler("YZX")
+        w = euler_yzx(fa.T @ hd)
         q[5], q[6] = w[0], w[1]
         # MCP/CMC: hand^T p1 = R_base Rz(abd) Ry(flex)
         rel = self._R_base.transpose(0, 2, 1) @ hd.T @ ph[:, 0]  # R_base^T hand^T p1
-        mcp = Rotation.from_matrix(rel).as_euler("ZYX")
+        mcp = euler_zyx(rel)
         # PIP / DIP: p_k^T p_{k+1} = Ry(angle)
         r12 = np.einsum("fji,fjk->fik", ph[:, 0], ph[:, 1])
         r23 = np.einsum("fji,fjk->fik", ph[:, 1], ph[:, 2])
@@ -263,6 +263,31 @@ class ArmHandModel:
             dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), err)
             q[:7] = np.clip(q[:7] + dq, self.lower[:7], self.upper[:7])
         return q
+
+
+def euler_zyx(R: np.ndarray) -> np.ndarray:
+    """Intrinsic Z-Y-X angles (..., 3) [rad] of R = Rz(a) Ry(b) Rx(c), (..., 3, 3) (scipy's ``as_euler("ZYX")``
+    away from gimbal lock, in closed form)."""
+    R = np.asarray(R, float)
+    return np.stack([np.arctan2(R[..., 1, 0], R[..., 0, 0]),
+                     np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0])),
+                     np.arctan2(R[..., 2, 1], R[..., 2, 2])], -1)
+
+
+def euler_yxz(R: np.ndarray) -> np.ndarray:
+    """Intrinsic Y-X-Z angles (..., 3) [rad] of R = Ry(a) Rx(b) Rz(c) (scipy's ``as_euler("YXZ")``)."""
+    R = np.asarray(R, float)
+    return np.stack([np.arctan2(R[..., 0, 2], R[..., 2, 2]),
+                     np.arctan2(-R[..., 1, 2], np.hypot(R[..., 1, 0], R[..., 1, 1])),
+                     np.arctan2(R[..., 1, 0], R[..., 1, 1])], -1)
+
+
+def euler_yzx(R: np.ndarray) -> np.ndarray:
+    """Intrinsic Y-Z-X angles (..., 3) [rad] of R = Ry(a) Rz(b) Rx(c) (scipy's ``as_euler("YZX")``)."""
+    R = np.asarray(R, float)
+    return np.stack([np.arctan2(-R[..., 2, 0], R[..., 0, 0]),
+                     np.arctan2(R[..., 1, 0], np.hypot(R[..., 1, 1], R[..., 1, 2])),
+                     np.arctan2(-R[..., 1, 2], R[..., 1, 1])], -1)
 
 
 @lru_cache(maxsize=4)

@@ -61,10 +61,14 @@ SUBJECTS = (
             corrections=3.5, precision=0.004, reaction=0.40),
 )
 
-# how the method changes the habits: reach duration, detours, corrections, hesitation, first-placement error
+# how the method changes the habits: reach duration, detours, corrections, hesitation, first-placement error,
+# and how far above the task's release pose [m] they let go
 _METHOD_FACTORS = {
     "kinesthetic": dict(duration=1.0, detour=1.0, corrections=1.0, hesitation=1.0, precision=1.0),
-    "teleoperation": dict(duration=1.7, detour=1.35, corrections=2.6, hesitation=2.2, precision=2.0),
+    # teleoperated, the operator has no feel for the disk: they release the sample 3 mm higher (the pads clear of
+    # the disk by 5 mm, the sample still deep in the hole)
+    "teleoperation": dict(duration=1.7, detour=1.35, corrections=2.6, hesitation=2.2, precision=2.0,
+                          release_clearance=0.003),
     "pendant": dict(duration=1.0, detour=0.0, corrections=1.0, hesitation=1.0, precision=1.0),
 }
 
@@ -74,8 +78,9 @@ class TaskGeometry:
     """The task in the base frame [m]: TCP start, grasp TCP pose (T_base_tcp at the grasp), release TCP pose
     (sample in the hole, its bottom ``release_height`` above the platen), transport height of the TCP, the sample
     and hole names, the hole's pose, the sample's height [m], the tool yaw [rad] at the grasp (the start's) and at
-    the release (T_base_tcp = make_T(R_DOWN @ rot_z(yaw), p)), and the via point [m] outside the splash guard
-    (at transport height) from which the tool descends over the hole without meeting the machine's head."""
+    the release (T_base_tcp = make_T(R_DOWN @ rot_z(yaw), p)), the via point [m] outside the splash guard
+    (at transport height) from which the tool descends over the hole without meeting the machine's head, and the
+    machine's centre (x, y) [m] (a transport's detour bends away from it: people do not swing into the machine)."""
 
     T_start: np.ndarray
     T_grasp: np.ndarray
@@ -88,6 +93,7 @@ class TaskGeometry:
     yaw: float = 0.0
     yaw_release: float = 0.0
     via_hole: np.ndarray | None = None
+    machine_xy: np.ndarray | None = None
 
     @staticmethod
     def from_cell(cell, sample: int = 4, hole: int | None = None, release_height: float = 0.004,
@@ -129,7 +135,7 @@ class TaskGeometry:
         via = np.array([*(H[:2, 3] + u / np.linalg.norm(u) * (mp.guard_radius + 0.05 - mp.hole_ring_radius)),
                         transport_z])
         return TaskGeometry(T_start=T_start, T_grasp=make_T(R_DOWN @ rot_z(yaw), (xy[0], xy[1], z_grasp)),
-                            yaw=yaw, yaw_release=yaw_h, via_hole=via,
+                            yaw=yaw, yaw_release=yaw_h, via_hole=via, machine_xy=c.copy(),
                             T_release=make_T(R_DOWN @ rot_z(yaw_h), H[:3, 3] + np.array([0, 0, z_release - H[2, 3]])),
                             transport_z=float(transport_z), sample=cell.sample_body_names[sample],
                             hole=cell.hole_site_names[hole], hole_T=H, sample_height=h)
@@ -184,9 +190,10 @@ class OperatorModel:
         base = 0.45 + 1.6 * np.log2(1.0 + dist / 0.02) * 0.42
         return float(base * self.f["duration"] / self.subject.speed * self.rng.uniform(0.85, 1.15))
 
-    def _segment(self, p0, p1, duration, detour: float, overshoot: float):
+    def _segment(self, p0, p1, duration, detour: float, overshoot: float, away=None):
         """Positions of a reach p0 -> p1 over ``duration`` [s]: min-jerk along the line, a sideways (horizontal,
-        else vertical) bump of ``detour`` x length, overshooting by ``overshoot`` x length and returning."""
+        else vertical) bump of ``detour`` x length (to a random side, or away from the point ``away`` (x, y) [m]),
+        overshooting by ``overshoot`` x length and returning."""
         n = max(2, int(round(duration * self.rate)))
         s = np.arange(1, n + 1) / n
         d = p1 - p0
@@ -201,7 +208,10 @@ class OperatorModel:
         b = min_jerk(s)
         # overshoot: the profile goes to 1 + o and back (o decays in the last quarter)
         o = overshoot * np.exp(-((s - 0.8) / 0.12) ** 2) * (s > 0.5)
-        bump = detour * L * np.sin(np.pi * b) * self.rng.choice([-1.0, 1.0])
+        sign = self.rng.choice([-1.0, 1.0])
+        if away is not None:
+            sign = 1.0 if float(np.dot(side[:2], 0.5 * (p0 + p1)[:2] - np.asarray(away, float)[:2])) >= 0 else -1.0
+        bump = detour * L * np.sin(np.pi * b) * sign
         return p0 + np.outer(b + o, d) + np.outer(bump, side)
 
     def _tremor(self, n: int) -> np.ndarray:
@@ -227,7 +237,7 @@ class OperatorModel:
             raise ValueError("the pendant operator jogs: use pendant_jogs")
         sj, f, rng = self.subject, self.f, self.rng
         hes = sj.hesitation * f["hesitation"]
-        g, r = task.T_grasp[:3, 3], task.T_release[:3, 3]
+        g, r = task.T_grasp[:3, 3], task.T_release[:3, 3] + np.array([0.0, 0.0, f.get("release_clearance", 0.0)])
         above_g = np.array([g[0], g[1], task.transport_z])
         above_h = task.via_hole
         pre_h = np.array([r[0], r[1], r[2] + 0.035])
@@ -235,21 +245,23 @@ class OperatorModel:
         cur = parts[0][-1]
         events, marks = [], {}
 
-        def reach(p1, detour=0.0, overshoot=0.0, dur=None):
+        def reach(p1, detour=0.0, overshoot=0.0, dur=None, away=None):
             nonlocal cur
             p1 = np.asarray(p1, float)
-            seg = self._segment(cur, p1, dur or self._reach_time(float(np.linalg.norm(p1 - cur))), detour, overshoot)
+            seg = self._segment(cur, p1, dur or self._reach_time(float(np.linalg.norm(p1 - cur))), detour, overshoot,
+                                away)
             parts.append(seg)
             cur = seg[-1]
 
         def pause(mean):
             parts.append(self._pause(cur, mean))
 
-        def fine(goal, err0):
-            """corrective sub-movements towards ``goal``, each leaving a smaller error, with hesitations."""
+        def fine(goal, err0, lateral=1.0):
+            """corrective sub-movements towards ``goal``, each leaving a smaller error, with hesitations; a
+            ``lateral`` of 0 keeps them vertical (the sample is in the hole: its rim allows no sideways move)."""
             k = 1 + rng.poisson(max(sj.corrections * f["corrections"] - 1.0, 0.0))
             for i in range(k):
-                e = rng.normal(0, err0 * 0.55**i, 3) * np.array([1.0, 1.0, 0.4])
+                e = rng.normal(0, err0 * 0.55**i, 3) * np.array([lateral, lateral, 0.4])
                 pause(hes * 0.6)
                 reach(goal + e, dur=self._reach_time(float(np.linalg.norm(goal + e - cur))) * 0.6)
             pause(hes * 0.5)
@@ -268,14 +280,15 @@ class OperatorModel:
         pause(0.9)  # the gripper closes
         reach(above_g + np.array([0, 0, 0.01]) + rng.normal(0, 0.01, 3))
         marks["transport"] = now()
-        reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"], overshoot=sj.overshoot)
+        reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"], overshoot=sj.overshoot,
+              away=task.machine_xy)
         marks["transported"] = now()
         pause(hes)
         reach(pre_h + rng.normal(0, sj.precision * f["precision"], 3))
         fine(pre_h, sj.precision * f["precision"])
         pause(hes * 0.5)
         reach(r + np.array([0, 0, 0.004]), dur=1.6 * f["duration"] / sj.speed)
-        fine(r, sj.precision * f["precision"] * 0.25)
+        fine(r, sj.precision * f["precision"] * 0.25, lateral=0.0)
         pause(0.3)
         marks["release"] = now()
         events.append((now(), "open"))
@@ -297,6 +310,55 @@ class OperatorModel:
         if self.method != "pendant":
             raise ValueError("pendant() is for the pendant method")
         return PendantOperator(self.subject, task, self.rng, **kw)
+
+
+class OperatorEyes:
+    """The teleoperating operator's visual loop (they watch the robot from the safety distance and correct by hand).
+
+    ``look(t, tcp, sample)`` at demonstration time ``t`` [s] with what is in view now: the tool point ``tcp`` (3,) [m]
+    and the held sample's centre ``sample`` (3,) [m] (None: not known). What they act on is what they saw
+    ``delay`` [s] ago: before the grasp the tool, after it the sample's axis (its x, y with the tool's z: they put
+    the sample, not the tool, over the hole). Every ``period`` [s], while the intended point at that time is within
+    ``zone`` [m] of the grasp or the release and the release is not yet done, they move their whole hand by
+    ``gain`` [1/s] x ``period`` x (intended - seen), the sum limited to ``limit`` [m] per axis; once the intended
+    tool is over the hole, less than ``insert_depth`` [m] above the release, they correct only its height. Returns the
+    correction (3,) [m, base axes] when it changed, else None. All times are the operator's (from the start of the
+    demonstration); nothing here reads a clock."""
+
+    def __init__(self, ip: IntendedPath, task: TaskGeometry, gain: float = 1.5, delay: float = 0.25,
+                 period: float = 0.1, zone: float = 0.06, limit: float = 0.02, insert_depth: float = 0.015):
+        self.insert_depth = float(insert_depth)
+        if not (gain >= 0 and delay >= 0 and period > 0 and zone >= 0 and limit >= 0):
+            raise ValueError("OperatorEyes: gain, delay, zone, limit must be >= 0 and period > 0")
+        self.ip, self.gain, self.delay, self.period, self.zone, self.limit = ip, gain, delay, period, zone, limit
+        self.goals = (task.T_grasp[:3, 3].copy(), task.T_release[:3, 3].copy())
+        self.corr = np.zeros(3)
+        self._seen: list = []
+        self.t_next = 0.0
+
+    def look(self, t: float, tcp, sample=None) -> np.ndarray | None:
+        if t < self.t_next - 1e-9:
+            return None
+        self.t_next = t + self.period
+        ip = self.ip
+        p = np.asarray(tcp, float).copy()
+        if sample is not None and t >= ip.t_grasp:
+            p[:2] = np.asarray(sample, float)[:2]
+        self._seen.append((t, p))
+        t_seen = t - self.delay
+        if self._seen[0][0] > t_seen or t >= ip.t_release:
+            return None
+        while len(self._seen) > 1 and self._seen[1][0] <= t_seen:
+            self._seen.pop(0)
+        p_int, _ = ip.at(t_seen)
+        if min(np.linalg.norm(p_int - g) for g in self.goals) >= self.zone:
+            return None
+        err = p_int - self._seen[0][1]
+        r = self.goals[1]
+        if t_seen >= ip.t_grasp and p_int[2] < r[2] + self.insert_depth and np.hypot(*(p_int[:2] - r[:2])) < 0.01:
+            err[:2] = 0.0  # lowering the sample into the hole: its rim guides it, sideways pushes would jam it
+        self.corr = np.clip(self.corr + self.gain * self.period * err, -self.limit, self.limit)
+        return self.corr.copy()
 
 
 class PendantOperator:

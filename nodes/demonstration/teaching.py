@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from schemas import Demonstration, GripperEvent, Header, Pose
 from schemas.geometry import inv_T, log_SO3, make_T, rot_z
 
-from .operator import R_DOWN, SUBJECTS, OperatorModel, Subject, TaskGeometry
+from .operator import R_DOWN, SUBJECTS, OperatorEyes, OperatorModel, Subject, TaskGeometry
 
 
 @dataclass(frozen=True)
@@ -267,188 +267,279 @@ def teleop_hand_motion(ip, tp=None, seed: int = 0, model=None, hand_offset=(0.38
     return HandMotion.from_hand_poses(ip.t, T_tx_hand, pinch, seed=seed, model=m)
 
 
+def teaching_sim(cell, seed: int = 0):
+    """The `SimRobot` a demonstration runs on offline: the cell's, with MuJoCo's sleeping islands on (bodies at
+    rest, like the tray's other samples, cost nothing until touched), the samples settled (50 ms)."""
+    from sim.robot import SimRobot
+
+    robot = SimRobot(cell, seed=seed, sleep=True)
+    robot.step(25)  # the samples settle
+    return robot
+
+
+class _Sampler:
+    """Records the robot into ``rec`` on the ``record_rate`` grid of sim time since ``t_start``; after a rest
+    (`SimRobot.rest`) the skipped grid points get the resting pose."""
+
+    def __init__(self, robot, rec, t_start: float, record_rate: float):
+        self.robot, self.rec, self.t_start = robot, rec, float(t_start)
+        self.period = 1.0 / float(record_rate)
+        self.next = 0.0
+        self.kin = robot.kinematics
+
+    def __call__(self, force: bool = False) -> None:
+        t = self.robot.time - self.t_start
+        if not force and t < self.next - 1e-9:
+            return
+        q = self.robot.q()
+        T = self.kin.T_base_tcp(q)
+        while self.next < t - self.period + 1e-9:  # grid points passed while resting: the pose did not change
+            self.rec.sample(self.next, q, T)
+            self.next += self.period
+        self.rec.sample(t, q, T)
+        self.next = max(self.next + self.period, t + 1e-9) if not force else self.next
+
+
+def _kinesthetic(robot, cell, rec, sampler, op, task, params: KinestheticParams, t_start: float) -> str:
+    """The operator's hand pushes the arm in free drive along the intended path (wrench every control period,
+    ``params.control_rate``); returns the robot's stop reason ('' if none)."""
+    ses = KinestheticSession(op.intended_path(task), params)
+    kin = robot.kinematics
+    chunk = max(1, int(round(1.0 / (params.control_rate * robot.dt))))
+    reason = ""
+    robot.freedrive(True)
+    while robot.time - t_start < ses.end_s:
+        t = robot.time - t_start
+        for a in ses.due_events(t):
+            robot.gripper(a)
+            rec.gripper(t, a, gripper_event_opening(cell, a))
+        q, qd = robot.q(), robot.qd()
+        v, w = tcp_twist(kin, q, qd)
+        robot.apply_wrench(ses.wrench(t, kin.T_base_tcp(q), v, w), frame="base")
+        sampler()
+        robot.step(chunk)
+        st = robot.status()
+        if st.stopped:
+            reason = st.reason
+            break
+    robot.apply_wrench(np.zeros(6))
+    robot.freedrive(False)
+    return reason
+
+
+def _pendant(robot, cell, rec, sampler, op, task, t_start: float, max_time: float, tick: int) -> str:
+    """The operator jogs with the pendant (`operator.PendantOperator`); between their decisions a robot at rest
+    rests (`SimRobot.rest`: the time passes without integrating a static cell). Returns the stop reason."""
+    from sim.robot import CommandRejected
+
+    po = op.pendant(task)
+    kin = robot.kinematics
+    reason = ""
+    while robot.time - t_start < max_time:
+        t = robot.time - t_start
+        if t >= po.t_next - 1e-9:
+            cmd = pendant_decide(po, t, kin.T_base_tcp(robot.reference()[0]))
+            if cmd is not None:
+                if cmd[0] == "jog":
+                    tw = np.zeros(6)
+                    tw[cmd[1]] = cmd[2]
+                    try:
+                        robot.jog(tw, frame="base", dt=cmd[3])
+                    except CommandRejected as e:
+                        reason = e.reason
+                        break
+                elif cmd[0] == "gripper":
+                    robot.gripper(cmd[1])
+                    rec.gripper(t, cmd[1], gripper_event_opening(cell, cmd[1]))
+                else:
+                    break
+        sampler()
+        wait = po.t_next - (robot.time - t_start)
+        if wait > 4 * tick * robot.dt and robot.at_rest():
+            robot.rest(np.floor(wait / robot.dt) * robot.dt)
+        else:
+            robot.step(tick)
+        st = robot.status()
+        if st.stopped:
+            reason = st.reason
+            break
+    return reason
+
+
+def _teleoperation(robot, cell, rec, sampler, op, task, sample: int, seed: int, t_start: float, max_time: float, tick: int,
+                   teleop_params, glove_params, fusion_params, visual_gain: float, visual_delay: float,
+                   visual_period: float, visual_zone: float) -> tuple[str, dict]:
+    """Glove emulator -> FusionIK -> TeleopMapping -> servo / gripper, the sim advanced ``tick`` steps at a time
+    (the sim_robot node's tick: commands take effect at its boundaries), the operator closing a slow visual loop
+    near the grasp and the release. Returns (stop reason, counters)."""
+    from sim.robot import CommandRejected
+
+    from .fusion import FusionIK, FusionParams
+    from .glove import GloveEmulator, GloveParams
+    from .hand_model import shared_model
+    from .teleop import TeleopMapping, TeleopParams
+
+    kin = robot.kinematics
+    tp = teleop_params or TeleopParams()
+    ip = op.intended_path(task)
+    mapping = TeleopMapping(cell, tp, kinematics=kin)
+    m = shared_model()
+    motion = teleop_hand_motion(ip, tp, seed=seed, model=m)
+    glove = GloveEmulator(motion, glove_params or GloveParams(), seed=seed + 1, t0_ns=int(round(t_start * 1e9)),
+                          model=m)
+    fus = FusionIK(fusion_params or FusionParams(), m)
+    closed, stops, reason = False, 0, ""
+    # the operator watches the robot (the sim's truth stands for their eyes) and corrects near the grasp and the release
+    eyes = OperatorEyes(ip, task, gain=visual_gain, delay=visual_delay, period=visual_period, zone=visual_zone)
+    R_tx_base = tp.T_base_tx[:3, :3].T
+    o_close = 0.5 * (tp.opening_range[0] + tp.opening_range[1])
+    k = 0
+    while not glove.finished or robot.time - t_start < ip.t[-1] + 1.0:
+        now_ns = int(round(robot.time * 1e9))
+        q = robot.q()
+        mapping.on_joint_states(q, now_ns)
+        t_rel = robot.time - t_start
+        if t_rel >= eyes.t_next - 1e-9:
+            corr = eyes.look(t_rel, kin.T_base_tcp(q)[:3, 3], robot.truth().sample_poses[sample, :3])
+            if corr is not None:
+                glove.hand_shift = R_tx_base @ corr / tp.translation_scale
+        # the frames due this tick: the robot takes the last servo target of a tick, so only the newest Liberty
+        # frame (with the newest IMU frame before it) drives it; fusion and mapping run once a tick
+        frames = glove.poll(now_ns)
+        last = next((i for i in range(len(frames) - 1, -1, -1) if frames[i][0] == "liberty"), None)
+        if last is None:
+            frames_imu = [f for f in frames if f[0] == "imu"]
+            if frames_imu:
+                fus.on_imu(frames_imu[-1][1])
+            frames = []
+        else:
+            imu = next((frames[i][1] for i in range(last - 1, -1, -1) if frames[i][0] == "imu"), None)
+            if imu is not None:
+                fus.on_imu(imu)
+            later = [f[1] for f in frames[last + 1:] if f[0] == "imu"]
+            frames = [frames[last]]
+        for _, msg in frames:
+            q_f = fus.track(msg)
+            if q_f is None:
+                continue
+            tips = fus.fingertips_tx(q_f)[:, :3, 3]
+            for name, cmd in mapping.on_hand(msg.header.stamp_ns, fus.T_tx_hand, tips[0], tips[1]):
+                try:
+                    if name == "servo":
+                        robot.servo(cmd.position)
+                    elif name == "gripper":
+                        robot.gripper(cmd.position, force=cmd.force)
+                        if (cmd.position < o_close) != closed:
+                            closed = not closed
+                            rec.gripper(robot.time - t_start, "close" if closed else "open", cmd.position)
+                except CommandRejected:
+                    pass
+        if last is not None and later:
+            fus.on_imu(later[-1])
+        for name, cmd in mapping.on_clock(now_ns):
+            robot.stop(cmd.reason)
+            stops += 1
+        sampler()
+        robot.step(tick)
+        k += 1
+        st = robot.status()
+        if st.stopped and "contact" in st.reason:
+            reason = st.reason
+            break
+        if robot.time - t_start > max_time:
+            break
+    return reason, {"ik_rejected": mapping.rejected, "workspace_clamped": mapping.clamped,
+                    "bridged_frames": fus.bridged_frames, "stops": stops}
+
+
 def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample: int = 4,
                       record_rate: float = 125.0, kinesthetic: KinestheticParams = KinestheticParams(),
                       teleop_params=None, glove_params=None, fusion_params=None,
                       max_time: float = 240.0, visual_gain: float = 1.5, visual_delay: float = 0.25,
-                      visual_period: float = 0.1, visual_zone: float = 0.06) -> TeachResult:
-    """One demonstration of ``subject`` teaching ``method`` on a fresh `SimRobot` of ``cell``; deterministic in
-    ``seed``. Teleoperation closes the operator's visual loop near the grasp and the release (within
-    ``visual_zone`` [m] of them): every ``visual_period`` [s] they add ``visual_gain`` [1/s] x period x the tool's
-    position error seen ``visual_delay`` [s] ago to their hand's position (up to 20 mm)."""
-    from sim.robot import CommandRejected, SimRobot
-
-    robot = SimRobot(cell, seed=seed)
-    robot.step(25)  # the samples settle
+                      visual_period: float = 0.1, visual_zone: float = 0.06, tick_s: float = 0.008) -> TeachResult:
+    """One demonstration of ``subject`` teaching ``method`` on a fresh `teaching_sim` of ``cell``; deterministic in
+    ``seed``. Teleoperation and the pendant drive the sim ``tick_s`` [s] at a time (the sim_robot node's 125 Hz
+    tick), the kinesthetic hand at its ``control_rate``. Teleoperation closes the operator's visual loop near the
+    grasp and the release (within ``visual_zone`` [m] of them): every ``visual_period`` [s] they add
+    ``visual_gain`` [1/s] x period x the tool's position error seen ``visual_delay`` [s] ago to their hand's
+    position (up to 20 mm)."""
+    if method not in ("kinesthetic", "teleoperation", "pendant"):
+        raise ValueError(f"unknown method {method!r}")
+    robot = teaching_sim(cell, seed=seed)
     task = TaskGeometry.from_cell(cell, sample=sample)
     op = OperatorModel(subject, method, seed=seed)
     rec = DemonstrationRecorder.for_task(method, subject.name, cell, task)
-    every = max(1, int(round(1.0 / (record_rate * robot.dt))))
     t_start = robot.time
-    kin = robot.kinematics
-    step_i = 0
-    stopped_reason = ""
+    sampler = _Sampler(robot, rec, t_start, record_rate)
+    tick = max(1, int(round(tick_s / robot.dt)))
     info: dict = {}
-
-    def record():
-        rec.sample(robot.time - t_start, robot.q(), kin.T_base_tcp(robot.q()))
-
     if method == "kinesthetic":
-        ses = KinestheticSession(op.intended_path(task), kinesthetic)
-        ctrl_every = max(1, int(round(1.0 / (kinesthetic.control_rate * robot.dt))))
-        robot.freedrive(True)
-        while robot.time - t_start < ses.end_s:
-            t = robot.time - t_start
-            for a in ses.due_events(t):
-                robot.gripper(a)
-                rec.gripper(t, a, gripper_event_opening(cell, a))
-            if step_i % ctrl_every == 0:
-                q, qd = robot.q(), robot.qd()
-                v, w = tcp_twist(kin, q, qd)
-                robot.apply_wrench(ses.wrench(t, kin.T_base_tcp(q), v, w), frame="base")
-            if step_i % every == 0:
-                record()
-            robot.step()
-            step_i += 1
-            if robot.status().stopped:
-                stopped_reason = robot.status().reason
-                break
-        robot.apply_wrench(np.zeros(6))
-        robot.freedrive(False)
-    elif method == "teleoperation":
-        from .fusion import FusionIK, FusionParams
-        from .glove import GloveEmulator, GloveParams
-        from .teleop import TeleopMapping, TeleopParams
-
-        tp = teleop_params or TeleopParams()
-        ip = op.intended_path(task)
-        mapping = TeleopMapping(cell, tp, kinematics=kin)
-        from .hand_model import shared_model
-
-        m = shared_model()
-        motion = teleop_hand_motion(ip, tp, seed=seed, model=m)
-        t0_ns = int(round(t_start * 1e9))
-        glove = GloveEmulator(motion, glove_params or GloveParams(), seed=seed + 1, t0_ns=t0_ns, model=m)
-        fus = FusionIK(fusion_params or FusionParams(), m)
-        closed = False
-        stops = 0
-        # the operator watches the robot: near the grasp and the release they correct, with a visual delay, for
-        # where the tool is against where they want it (a slow integral of the seen error, moving the whole hand)
-        look_every = max(1, int(round(visual_period / robot.dt)))
-        seen: list = []
-        corr = np.zeros(3)
-        goals = (task.T_grasp[:3, 3], task.T_release[:3, 3])
-        R_tx_base = tp.T_base_tx[:3, :3].T
-        o_close = 0.5 * (tp.opening_range[0] + tp.opening_range[1])
-        while not glove.finished or robot.time - t_start < ip.t[-1] + 1.0:
-            now_ns = int(round(robot.time * 1e9))
-            if step_i % every == 0:
-                mapping.on_joint_states(robot.q(), now_ns)
-            if step_i % look_every == 0:
-                t_rel = robot.time - t_start
-                seen.append((t_rel, kin.T_base_tcp(robot.q())[:3, 3]))
-                t_seen = t_rel - visual_delay
-                if seen[0][0] <= t_seen and t_rel < ip.t_release:
-                    while len(seen) > 1 and seen[1][0] <= t_seen:
-                        seen.pop(0)
-                    p_int, _ = ip.at(t_seen)
-                    if min(np.linalg.norm(p_int - g) for g in goals) < visual_zone:
-                        corr = np.clip(corr + visual_gain * visual_period * (p_int - seen[0][1]), -0.02, 0.02)
-                        glove.hand_shift = R_tx_base @ corr / tp.translation_scale
-            for stream, msg in glove.poll(now_ns):
-                if stream == "imu":
-                    fus.on_imu(msg)
-                    continue
-                out = fus.on_liberty(msg)
-                if out is None:
-                    continue
-                tips = out[1][1].positions
-                for name, cmd in mapping.on_hand(msg.header.stamp_ns, fus.T_tx_hand, tips[0], tips[1]):
-                    try:
-                        if name == "servo":
-                            robot.servo(cmd.position)
-                        elif name == "gripper":
-                            robot.gripper(cmd.position, force=cmd.force)
-                            if (cmd.position < o_close) != closed:
-                                closed = not closed
-                                rec.gripper(robot.time - t_start, "close" if closed else "open", cmd.position)
-                    except CommandRejected:
-                        pass
-            for name, cmd in mapping.on_clock(now_ns):
-                robot.stop(cmd.reason)
-                stops += 1
-            if step_i % every == 0:
-                record()
-            robot.step()
-            step_i += 1
-            if robot.status().stopped and "contact" in robot.status().reason:
-                stopped_reason = robot.status().reason
-                break
-            if robot.time - t_start > max_time:
-                break
-        info = {"ik_rejected": mapping.rejected, "workspace_clamped": mapping.clamped,
-                "bridged_frames": fus.bridged_frames, "stops": stops}
+        reason = _kinesthetic(robot, cell, rec, sampler, op, task, kinesthetic, t_start)
     elif method == "pendant":
-        po = op.pendant(task)
-        done = False
-        while not done and robot.time - t_start < max_time:
-            t = robot.time - t_start
-            if t >= po.t_next:
-                cmd = pendant_decide(po, t, kin.T_base_tcp(robot.reference()[0]))
-                if cmd is not None:
-                    if cmd[0] == "jog":
-                        tw = np.zeros(6)
-                        tw[cmd[1]] = cmd[2]
-                        try:
-                            robot.jog(tw, frame="base", dt=cmd[3])
-                        except CommandRejected as e:
-                            stopped_reason = e.reason
-                            break
-                    elif cmd[0] == "gripper":
-                        robot.gripper(cmd[1])
-                        rec.gripper(t, cmd[1], gripper_event_opening(cell, cmd[1]))
-                    else:
-                        done = True
-            if step_i % every == 0:
-                record()
-            robot.step()
-            step_i += 1
-            if robot.status().stopped:
-                stopped_reason = robot.status().reason
-                break
-        robot.step(250)
+        reason = _pendant(robot, cell, rec, sampler, op, task, t_start, max_time, tick)
     else:
-        raise ValueError(f"unknown method {method!r}")
-    record()
-    robot.step(250)
+        reason, info = _teleoperation(robot, cell, rec, sampler, op, task, sample, seed, t_start, max_time, tick,
+                                      teleop_params, glove_params, fusion_params, visual_gain, visual_delay,
+                                      visual_period, visual_zone)
+    sampler(force=True)
+    robot.rest(0.5)
     demo = rec.build(stamp_ns=int(round(t_start * 1e9)))
-    completed = not stopped_reason and any(e.action == "open" for e in demo.gripper_events)
+    completed = not reason and any(e.action == "open" for e in demo.gripper_events)
     return TeachResult(demo=demo, completed=completed, in_hole=sample_in_hole(robot, cell, task, sample),
-                       reason=stopped_reason, sim_time_s=robot.time, info=info)
+                       reason=reason, sim_time_s=robot.time, info=info)
 
 
-def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None) -> dict:
+def teach_once(cell, method: str, subject, seed: int = 0, sample: int = 4, **kw) -> TeachResult:
+    """One demonstration for a study: ``cell`` a `sim.cell.Cell` or a pipeline's ``cell:`` section (a dict, as
+    `sim.cell.cell_from_section` takes it), ``method`` "kinesthetic" | "teleoperation" (or "teleop") | "pendant",
+    ``subject`` a `operator.Subject`, its name (``SUBJECTS``) or an index into ``SUBJECTS`` (cycled), ``seed`` the
+    operator's and the sim's seed; the other keywords go to `run_demonstration`. Returns the `TeachResult`:
+    ``.demo`` is the `pbd.Demonstration` (``teach_time_s`` grasp to release [s], ``object_path_length`` [m], joint
+    path and gripper events for replay), ``.in_hole`` the sim's truth at its end."""
+    if isinstance(cell, dict):
+        from sim.cell import cell_from_section
+
+        cell = cell_from_section(cell)
+    if method == "teleop":
+        method = "teleoperation"
+    if isinstance(subject, str):
+        names = [s.name for s in SUBJECTS]
+        if subject not in names:
+            raise ValueError(f"unknown subject {subject!r}: one of {names}")
+        subject = SUBJECTS[names.index(subject)]
+    elif isinstance(subject, (int, np.integer)):
+        subject = SUBJECTS[int(subject) % len(SUBJECTS)]
+    return run_demonstration(cell, subject, method, seed=int(seed), sample=sample, **kw)
+
+
+def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None,
+           tick_s: float = 0.008) -> dict:
     """Direct replay of ``demo`` on a fresh sim of ``cell``: the recorded joint positions streamed as servo
-    targets at their recorded times, the gripper events at theirs. The sample stands where the tray's placement
-    tolerance puts it this time: moved by a seeded offset of up to ``jitter`` [m] (default the tray's
-    ``position_jitter``) in x and y. Returns {"in_hole", "stopped", "reason", "sample_offset_m"}."""
+    targets at their recorded times (``tick_s`` [s] at a time, as the sim_robot node ticks), the gripper events
+    at theirs; while the record stands still and the robot is at rest, it rests (`SimRobot.rest`). The sample
+    stands where the tray's placement tolerance puts it this time: moved by a seeded offset of up to ``jitter``
+    [m] (default the tray's ``position_jitter``) in x and y. Returns {"in_hole", "stopped", "reason",
+    "sample_offset_m"}."""
+    import mujoco
+
     from sim.robot import CommandRejected, SimRobot
 
     rng = np.random.default_rng(seed)
     jitter = cell.params.tray.position_jitter if jitter is None else float(jitter)
-    robot = SimRobot(cell, seed=seed)
+    robot = SimRobot(cell, seed=seed, sleep=True)
     m, d = robot.model, robot.data
     fj = m.joint(f"{cell.sample_body_names[sample]}_free")
     off = rng.uniform(-jitter, jitter, 2)
     d.qpos[fj.qposadr[0]:fj.qposadr[0] + 2] += off
-    import mujoco
-
     mujoco.mj_forward(m, d)
     robot.step(25)
     task = TaskGeometry.from_cell(cell, sample=sample)
     t_start = robot.time
     times, Q = np.asarray(demo.times), np.asarray(demo.positions)
+    # the record's next change after each sample (a resting arm's record moves by far less than 1e-6 rad)
+    moves = np.nonzero(np.any(np.abs(np.diff(Q, axis=0)) > 1e-6, axis=1))[0] + 1
     ev = sorted(((e.time_s, e.action) for e in demo.gripper_events))
+    tick = max(1, int(round(tick_s / robot.dt)))
     k = 0
     reason = ""
     try:
@@ -461,17 +552,22 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
             if kk > k:
                 k = kk
                 robot.servo(Q[k])
-            robot.step()
+            j = int(np.searchsorted(moves, k, side="right"))
+            t_next = min(times[moves[j]] if j < len(moves) else times[-1] + 0.5, ev[0][0] if ev else np.inf)
+            if t_next - t > 4 * tick * robot.dt and robot.at_rest():
+                robot.rest(np.floor((t_next - t) / robot.dt) * robot.dt)
+            else:
+                robot.step(tick)
             if robot.status().stopped:
                 reason = robot.status().reason
                 break
     except CommandRejected as e:
         reason = e.reason
-    robot.step(250)
+    robot.rest(0.5)
     return {"in_hole": sample_in_hole(robot, cell, task, sample), "stopped": bool(reason), "reason": reason,
             "sample_offset_m": float(np.hypot(*off))}
 
 
-__all__ = ["KinestheticParams", "KinestheticTeacher", "KinestheticSession", "pendant_decide", "tcp_twist",
+__all__ = ["teach_once", "teaching_sim", "KinestheticParams", "KinestheticTeacher", "KinestheticSession", "pendant_decide", "tcp_twist",
            "gripper_event_opening", "in_hole", "DemonstrationRecorder", "TeachResult", "run_demonstration",
            "replay", "sample_in_hole", "SUBJECTS"]

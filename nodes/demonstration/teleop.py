@@ -27,6 +27,18 @@ from schemas import EndEffectorTarget, GripperCommand, Header, JointServo, Pose,
 from schemas.geometry import make_T
 from sim.kinematics import Kinematics
 
+from .fusion import log_so3
+
+
+def exp_so3(rv) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector ``rv`` [rad] (Rodrigues)."""
+    rv = np.asarray(rv, float)
+    th = float(np.linalg.norm(rv))
+    K = np.array([[0.0, -rv[2], rv[1]], [rv[2], 0.0, -rv[0]], [-rv[1], rv[0], 0.0]])
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / th**2) * (K @ K)
+
 
 def aperture_to_opening(distance, d_min: float, d_max: float, o_min: float, o_max: float):
     """Gripper opening [m] for a thumb-index fingertip distance [m]: linear from (d_min, o_min) to (d_max, o_max),
@@ -154,8 +166,8 @@ class TeleopMapping:
         a = 1.0 - np.exp(-2.0 * np.pi * self.p.smoothing_hz * dt)
         Tf = self._T_f
         Tf[:3, 3] += a * (T[:3, 3] - Tf[:3, 3])
-        rv = Rotation.from_matrix(Tf[:3, :3].T @ T[:3, :3]).as_rotvec()
-        Tf[:3, :3] = Tf[:3, :3] @ Rotation.from_rotvec(a * rv).as_matrix()
+        rv = log_so3(Tf[:3, :3].T @ T[:3, :3])
+        Tf[:3, :3] = Tf[:3, :3] @ exp_so3(a * rv)
         return Tf
 
     def on_hand(self, stamp_ns: int, T_tx_hand: np.ndarray, thumb_tip, index_tip) -> list:
