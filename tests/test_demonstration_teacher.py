@@ -87,10 +87,10 @@ def test_teacher_fed_synthetic_streams_sends_bounded_commands(cell):
                                             velocity=np.zeros(1), effort=np.zeros(1)))
 
 
-def _check_demo(cell, sim, demos, method):
+def _check_demo(cell, sim, demos, method, subject="s2_fast"):
     assert len(demos) == 1
     d = demos[0]
-    assert isinstance(d, Demonstration) and d.method == method and d.subject == "s2_fast"
+    assert isinstance(d, Demonstration) and d.method == method and d.subject == subject
     assert decode(encode(d)).teach_time_s == d.teach_time_s
     assert [e.action for e in d.gripper_events] == ["close", "open"]
     task = TaskGeometry.from_cell(cell)
@@ -175,3 +175,47 @@ def test_demo_recorder_records_while_the_master_enables_it(cell):
     d = out[0][1]
     assert d.method == "pendant" and d.header.stamp_ns == 3000 * MS
     assert d.grasp_time_s == pytest.approx(0.2) and d.teach_time_s == pytest.approx(0.8)
+
+
+def run_teleop_nodes(cell, subject="s1_steady", seed=1, max_sim_s=200.0, tick_hz=125.0):
+    """sim_robot (rtf 0, 1 / tick_hz of sim time per tick, the scene state at 20 Hz), glove (the operator's eyes
+    on the scene), fusion_ik and demo_recorder wired as in pipelines/teach_teleop.yaml, every message one tick
+    late as over the bus; returns (demonstrations, sim logic, fusion_ik logic)."""
+    from nodes.fusion_ik import NODE as FUSION
+    from nodes.glove import NODE as GLOVE
+
+    sim = SIM.make_logic({"rtf": 0.0, "afap_step_s": 1.0 / tick_hz, "tick_hz": tick_hz, "truth_hz": 0.0,
+                          "state_hz": 20.0}, cell=cell)
+    glove = GLOVE.make_logic({"subject": subject, "seed": seed, "start_s": 0.5, "start_enabled": True}, cell=cell)
+    fus = FUSION.make_logic({}, cell=cell)
+    rec = RECORDER.make_logic({"method": "teleoperation", "subject": subject}, cell=cell)
+    to_sim, to_fus, demos = [], [], []
+    while sim.robot.time < max_sim_s and not demos:
+        for name, msg in to_sim:
+            sim.handle(name, msg)
+            if name == "gripper":
+                rec.handle("gripper", msg)
+        to_sim = []
+        for name, msg in to_fus:
+            to_sim += fus.handle(name, msg)
+        to_fus = []
+        for name, msg in sim.handle_tick():
+            if name == "joint_states":
+                to_fus.append(("joint_states", msg))
+                demos += [m for _, m in rec.handle("joint_states", msg)]
+            elif name == "clock":
+                to_fus += glove.handle("clock", msg)
+            elif name == "state":
+                glove.handle("scene", msg)
+        to_sim = [(n, m) for n, m in to_sim if n in ("servo", "gripper", "stop")]
+    return demos, sim, fus
+
+
+@pytest.mark.slow
+def test_teleop_nodes_put_the_sample_in_the_hole_and_publish_one_demonstration(cell):
+    demos, sim, fus = run_teleop_nodes(cell)
+    st = sim.robot.status()
+    assert "contact" not in st.reason, st.reason
+    d = _check_demo(cell, sim, demos, "teleoperation", subject="s1_steady")
+    assert 10.0 < d.teach_time_s < 150.0
+    assert fus.mapping.rejected < 50

@@ -4,5 +4,6 @@ tracker), the fusion IK of Eq. (1)-(3), the teleoperation mapping of IV.A, kines
 
 Modules: `hand_model` (pinocchio model shared by emulator and fusion), `operator` (subjects and their intended
 paths), `glove` (device emulator), `fusion` (Eq. 1-3), `teleop` (mapping + robot IK + guards), `teaching`
-(kinesthetic / pendant / teleoperation runs in the sim and the record), `bench`.
+(kinesthetic / pendant / teleoperation runs in the sim and the record; `teaching.teach_once(cell, method,
+subject, seed)` is the one demonstration a study asks for), `bench`.
 """

@@ -7,6 +7,7 @@ replay success per teaching method over synthetic subjects.
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -106,35 +107,49 @@ def bench_fusion(seconds: float = 120.0, seed: int = 0) -> dict:
 def summarize_teach(rows: list) -> dict:
     """Per-method figures from `bench_teach`'s per-subject rows (teach_time_s [s], user_len_m [m], in_hole,
     replay_in_hole): means over the successful demonstrations (all of them if none succeeded), std, the same over
-    all, and the success rates."""
+    all, the success rates (``success_rate``: direct replays that put the sample in the hole over all the
+    demonstrations), the demonstrations the robot stopped in, and the wall time a demonstration took."""
     ok = [r for r in rows if r["in_hole"]]
     use = ok or rows
     rep = [r["replay_in_hole"] for r in ok if "replay_in_hole" in r]
     tt = np.array([r["teach_time_s"] for r in use])
-    return {"teach_time_s": float(tt.mean()), "teach_time_s_std": float(tt.std()),
-            "user_len_m": float(np.mean([r["user_len_m"] for r in use])),
-            "teach_time_s_all": float(np.mean([r["teach_time_s"] for r in rows])),
-            "user_len_m_all": float(np.mean([r["user_len_m"] for r in rows])),
-            "demo_success_rate": len(ok) / len(rows),
-            "replay_success_rate": (float(np.mean(rep)) if rep else None), "n": len(rows)}
+    out = {"teach_time_s": float(tt.mean()), "teach_time_s_std": float(tt.std()),
+           "user_len_m": float(np.mean([r["user_len_m"] for r in use])),
+           "teach_time_s_all": float(np.mean([r["teach_time_s"] for r in rows])),
+           "user_len_m_all": float(np.mean([r["user_len_m"] for r in rows])),
+           "demo_success_rate": len(ok) / len(rows),
+           "replay_success_rate": (float(np.mean(rep)) if rep else None),
+           # direct replay over every demonstration (a demonstration that failed is a failed replay)
+           "success_rate": (float(np.sum(rep)) / len(rows)) if any("replay_in_hole" in r for r in rows) else None,
+           "stopped_demos": int(sum(bool(r.get("reason")) for r in rows)), "n": len(rows)}
+    if all("wall_s" in r and "cpu_s" in r for r in rows):
+        out["teach_wall_s_mean"] = float(np.mean([r["wall_s"] for r in rows]))
+        out["teach_wall_s_max"] = float(np.max([r["wall_s"] for r in rows]))
+        out["teach_cpu_s_mean"] = float(np.mean([r["cpu_s"] for r in rows]))
+    return out
 
 
 def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic", "teleoperation", "pendant"),
                 replay_demos: bool = True, cell_seed: int = 0) -> dict:
     """Each of ``subjects`` synthetic subjects (`operator.SUBJECTS`, cycled with new seeds beyond five) teaches
-    the task with each method on the sim (`teaching.run_demonstration`, the default cell,
+    the task with each method on the sim (`teaching.teach_once`, the default cell,
     seed ``cell_seed``); successful demonstrations (the sample ended in the hole) are replayed directly
     (`teaching.replay`, the sample placed anew within the tray's tolerance).
 
     Per method (`summarize_teach`): teach_time_s and user_len_m over the successful demonstrations (as Table I
     counts only those), their _all versions over every one, demo_success_rate, replay_success_rate (over the
-    successful demonstrations; None if none), n; plus per_subject rows and the wall time (wall_s)."""
+    successful demonstrations; None if none), success_rate (over all), n, teach_wall_s_mean / _max,
+    teach_cpu_s_mean; plus
+    per_subject rows (with sim_s, wall_s, cpu_s, replay_wall_s), the wall time (wall_s), this process's CPU time
+    (cpu_s) and the 1-min load average at
+    the start and the end (load_1min) with the CPU count."""
     from sim.cell import build_cell
 
     from .operator import SUBJECTS
-    from .teaching import replay, run_demonstration
+    from .teaching import replay, teach_once
 
-    t_wall = time.perf_counter()
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    load0 = os.getloadavg()[0]
     cell = build_cell(seed=cell_seed)
     out: dict = {"subjects": int(subjects), "seed": int(seed), "methods": {}, "per_subject": []}
     for method in methods:
@@ -142,15 +157,22 @@ def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic
         for k in range(subjects):
             sj = SUBJECTS[k % len(SUBJECTS)]
             s = seed * 1000 + k
-            r = run_demonstration(cell, sj, method, seed=s)
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = teach_once(cell, method, sj, seed=s)
             row = {"method": method, "subject": sj.name, "seed": s, "teach_time_s": r.demo.teach_time_s,
-                   "user_len_m": r.demo.object_path_length, "in_hole": r.in_hole, "reason": r.reason}
+                   "user_len_m": r.demo.object_path_length, "in_hole": r.in_hole, "reason": r.reason,
+                   "sim_s": r.sim_time_s, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
             if replay_demos and r.in_hole:
+                t1 = time.perf_counter()
                 rp = replay(cell, r.demo, seed=s + 1)
                 row["replay_in_hole"] = rp["in_hole"]
                 row["replay_reason"] = rp["reason"]
+                row["replay_wall_s"] = time.perf_counter() - t1
             rows.append(row)
         out["methods"][method] = summarize_teach(rows)
         out["per_subject"] += rows
     out["wall_s"] = time.perf_counter() - t_wall
+    out["cpu_s"] = time.process_time() - t_cpu  # this process's CPU time: what the wall time is on an idle core
+    out["load_1min"] = [float(load0), float(os.getloadavg()[0])]  # the machine's load at the start and the end
+    out["cpus"] = os.cpu_count()
     return out

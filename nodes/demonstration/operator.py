@@ -256,12 +256,23 @@ class OperatorModel:
         def pause(mean):
             parts.append(self._pause(cur, mean))
 
-        def fine(goal, err0, lateral=1.0):
+        def wary(e, goal):
+            """a placement error ``e`` near the machine with its part towards the machine's centre (its head)
+            limited to 2 mm: they err on the open side, away from what the arm could hit"""
+            if task.machine_xy is None:
+                return e
+            u = np.asarray(task.machine_xy, float) - goal[:2]
+            u /= max(float(np.linalg.norm(u)), 1e-9)
+            a = float(np.dot(e[:2], u))
+            return e - np.concatenate([u * (a - 0.002), [0.0]]) if a > 0.002 else e
+
+        def fine(goal, err0, lateral=1.0, near_machine=False):
             """corrective sub-movements towards ``goal``, each leaving a smaller error, with hesitations; a
             ``lateral`` of 0 keeps them vertical (the sample is in the hole: its rim allows no sideways move)."""
             k = 1 + rng.poisson(max(sj.corrections * f["corrections"] - 1.0, 0.0))
             for i in range(k):
                 e = rng.normal(0, err0 * 0.55**i, 3) * np.array([lateral, lateral, 0.4])
+                e = wary(e, goal) if near_machine else e
                 pause(hes * 0.6)
                 reach(goal + e, dur=self._reach_time(float(np.linalg.norm(goal + e - cur))) * 0.6)
             pause(hes * 0.5)
@@ -284,8 +295,8 @@ class OperatorModel:
               away=task.machine_xy)
         marks["transported"] = now()
         pause(hes)
-        reach(pre_h + rng.normal(0, sj.precision * f["precision"], 3))
-        fine(pre_h, sj.precision * f["precision"])
+        reach(pre_h + wary(rng.normal(0, sj.precision * f["precision"], 3), pre_h))
+        fine(pre_h, sj.precision * f["precision"], near_machine=True)
         pause(hes * 0.5)
         reach(r + np.array([0, 0, 0.004]), dur=1.6 * f["duration"] / sj.speed)
         fine(r, sj.precision * f["precision"] * 0.25, lateral=0.0)

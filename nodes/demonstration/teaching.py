@@ -366,7 +366,8 @@ def _pendant(robot, cell, rec, sampler, op, task, t_start: float, max_time: floa
     return reason
 
 
-def _teleoperation(robot, cell, rec, sampler, op, task, sample: int, seed: int, t_start: float, max_time: float, tick: int,
+def _teleoperation(robot, cell, rec, sampler, op, task, sample: int, seed: int, t_start: float, max_time: float,
+                   tick: int,
                    teleop_params, glove_params, fusion_params, visual_gain: float, visual_delay: float,
                    visual_period: float, visual_zone: float) -> tuple[str, dict]:
     """Glove emulator -> FusionIK -> TeleopMapping -> servo / gripper, the sim advanced ``tick`` steps at a time
@@ -568,6 +569,7 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
             "sample_offset_m": float(np.hypot(*off))}
 
 
-__all__ = ["teach_once", "teaching_sim", "KinestheticParams", "KinestheticTeacher", "KinestheticSession", "pendant_decide", "tcp_twist",
+__all__ = ["teach_once", "teaching_sim", "KinestheticParams", "KinestheticTeacher", "KinestheticSession",
+           "pendant_decide", "tcp_twist",
            "gripper_event_opening", "in_hole", "DemonstrationRecorder", "TeachResult", "run_demonstration",
            "replay", "sample_in_hole", "SUBJECTS"]
