@@ -148,6 +148,8 @@ def bench_teach(subjects: int = 5, seed: int = 0, methods: tuple = ("kinesthetic
     from .operator import SUBJECTS
     from .teaching import replay, teach_once
 
+    if isinstance(methods, str):  # from the command line: --methods kinesthetic,pendant
+        methods = tuple(m.strip() for m in methods.split(",") if m.strip())
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     load0 = os.getloadavg()[0]
     cell = build_cell(seed=cell_seed)
