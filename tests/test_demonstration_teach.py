@@ -211,3 +211,12 @@ def test_operator_eyes_put_the_sample_over_the_hole_and_never_push_it_sideways_i
     assert low and np.ptp([h[3][:2] for h in low], axis=0).max() == 0.0
     # after the release nothing changes
     assert all(np.array_equal(h[3], hist[-1][3]) for h in hist if h[0] > ip.t_release + 0.3)
+
+
+def test_teach_once_names_what_it_cannot_do(cell):
+    from nodes.demonstration.teaching import teach_once
+
+    with pytest.raises(ValueError, match="unknown subject 'nobody'"):
+        teach_once(cell, "kinesthetic", "nobody")
+    with pytest.raises(ValueError, match="unknown method 'telepathy'"):
+        teach_once({"seed": 0, "overrides": {}}, "telepathy", 7)  # a cell section is built; subjects cycle
