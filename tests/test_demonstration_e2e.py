@@ -72,6 +72,7 @@ def test_teach_kinesthetic_pipeline_records_one_demonstration_with_the_sample_in
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_teach_teleop_pipeline_records_one_demonstration_with_the_sample_in_the_hole(tmp_path):
     """The glove's operator (seeing the scene) teleoperates at rtf 1: about 90 s of sim time."""
     d, cell, last_s, last_h = _teach_over_processes(tmp_path, "teach_teleop.yaml", 240)

@@ -212,6 +212,7 @@ def run_teleop_nodes(cell, subject="s1_steady", seed=1, max_sim_s=200.0, tick_hz
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_teleop_nodes_put_the_sample_in_the_hole_and_publish_one_demonstration(cell):
     demos, sim, fus = run_teleop_nodes(cell)
     st = sim.robot.status()
