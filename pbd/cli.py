@@ -1,4 +1,4 @@
-"""The ``pbd`` command line: launch, check, graph, describe, info, rerun, replay, bench, schema."""
+"""The ``pbd`` command line: launch, check, graph, describe, info, rerun, replay, bench, demo, schema."""
 
 from __future__ import annotations
 
@@ -247,6 +247,24 @@ def cmd_bench(args):
     return 0
 
 
+def cmd_demo(args):
+    """The task's main job lives with the nodes (the runtime knows no node type): ``<node package>.demo_cli``."""
+    import importlib
+
+    from .contract import node_packages
+
+    for pkg in node_packages():
+        try:
+            mod = importlib.import_module(f"{pkg}.demo_cli")
+        except ModuleNotFoundError as e:
+            if e.name in (pkg, f"{pkg}.demo_cli"):
+                continue
+            raise
+        return mod.main(args)
+    print(f"pbd demo: no node package of {', '.join(node_packages())} has a demo_cli module", file=sys.stderr)
+    return 2
+
+
 def cmd_schema(args):
     from .pipeline import PIPELINE_SCHEMA
 
@@ -339,6 +357,26 @@ def _main(argv=None):
     a.add_argument("options", nargs=argparse.REMAINDER,
                    help="--OPTION VALUE pairs, keywords of the benchmark (e.g. --seconds 3, --scenes 30 --seed 1)")
     a.set_defaults(fn=cmd_bench)
+
+    a = sub.add_parser("demo", help="the whole task once: teach, optimise, execute, verify; then a table of figures",
+                       description="Launch pipelines/METHOD.yaml, teach with the method, let the master optimise "
+                                   "and execute once (the disk at a new angle), with a live line per phase; record "
+                                   "MCAP and rerun; then a table from the run evaluator (truth read only after the "
+                                   "run). Exit 0 only on a verified insertion.")
+    a.add_argument("--method", choices=["teleop", "kinesthetic", "pendant"], default="teleop",
+                   help="teaching method and pipeline (default %(default)s)")
+    a.add_argument("--seed", type=int, metavar="S", help="the cell seeded S, every node's seed S+1 "
+                                                         "(default: the pipeline's seeds as written)")
+    a.add_argument("--no-rerun", action="store_true", help="no rerun recording (the MCAP is written regardless)")
+    a.add_argument("--json", action="store_true", help="the report as JSON on stdout (progress on stderr)")
+    a.add_argument("--record", metavar="DIR", help="run directory (default recordings/<pipeline>/<timestamp>)")
+    a.add_argument("--timeout", type=float, default=900.0, metavar="S",
+                   help="wall time from the first command to the end, then abort (default %(default)g s)")
+    a.add_argument("--startup-timeout", type=float, default=180.0, metavar="S",
+                   help="wall time for every node to come alive (default %(default)g s)")
+    a.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE", help="as pbd launch --set")
+    a.add_argument("--pipeline", metavar="FILE", help="another pipeline file (default pipelines/METHOD.yaml)")
+    a.set_defaults(fn=cmd_demo)
 
     a = sub.add_parser("schema", help="print the pipeline file JSON schema (for editors)")
     a.add_argument("-o", "--output")
