@@ -66,7 +66,8 @@ def records_from_mcap(path: str | os.PathLike) -> Iterator[Record]:
         except Exception:  # noqa: BLE001 -- an unknown or damaged sample is not a figure
             bad += 1
             continue
-        yield m.key, int(m.pub_ns or getattr(getattr(msg, "header", None), "stamp_ns", 0) or 0), msg
+        hdr = getattr(msg, "header", None)
+        yield m.key, int(hdr.stamp_ns if hdr is not None else m.publish_time_ns or 0), msg
     if bad:
         log.warning("%s: %d samples not decoded (unknown type or damaged)", path, bad)
 
@@ -93,9 +94,11 @@ class _Cycle:
     hole_ns: int = 0
 
 
-def evaluate_run(records: Iterable[Record], cell_section: dict | None) -> dict:
+def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_paths: bool = False) -> dict:
     """The figures of one run (see the module docstring). ``cell_section``: the pipeline's ``cell:`` section
-    (the cell's sample heights, hole size and disk height decide what "in the hole" means)."""
+    (the cell's sample heights, hole size and disk height decide what "in the hole" means). ``keep_paths``: also
+    ``paths`` (m, base frame): ``demo`` the demonstrated object path and ``executed`` the executed one (grasp to
+    release), ``replan_start`` the object where the first spliced tail began (Fig. 6's point B)."""
     from pbd.contract import cell_section as full_section
 
     demo = plan = None
@@ -105,6 +108,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None) -> dict:
     truth_samples: list = []
     truth_holes: list = []
     replan_ms: list[float] = []
+    replan_starts: list[int] = []
     cycles: list[_Cycle] = []
     last_hole = None
     last_ns = 0
@@ -141,6 +145,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None) -> dict:
         elif s == "local_replanner/result":
             if msg.success:
                 replan_ms.append(float(msg.plan_time_s) * 1e3)
+                replan_starts.append(int(msg.start_ns))
         elif s.endswith("demonstration") and type(msg).__name__ == "Demonstration":
             demo = msg
     cell = _cell(full_section(cell_section))
@@ -160,13 +165,20 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None) -> dict:
                            "truth_ok": truth_ok, "cycle_s": ((c.end_ns or last_ns) - c.start_ns) * 1e-9,
                            "reason": c.reason or "not finished", "hole_err_mm": err})
     opt_len = None
+    paths: dict = {}
     pick = next((c for c, o in zip(cycles, out_cycles) if o["success"]), cycles[0] if cycles else None)
     if pick is not None and pick.close_ns is not None and obj_in_tcp is not None and len(ee_t_a):
         end = pick.open_ns if pick.open_ns is not None else pick.end_ns or last_ns
         sel = (ee_t_a >= pick.close_ns) & (ee_t_a <= end)
         if sel.sum() > 1:
-            T = np.asarray(ee_p)[sel] @ obj_in_tcp
-            opt_len = _path_length(T[:, :3, 3])
+            P = (np.asarray(ee_p)[sel] @ obj_in_tcp)[:, :3, 3]
+            opt_len = _path_length(P)
+            paths["executed"] = P.round(5).tolist()
+            b = [t for t in replan_starts if pick.close_ns <= t <= end]
+            if b:
+                paths["replan_start"] = P[int(np.searchsorted(ee_t_a[sel], b[0]).clip(0, len(P) - 1))].tolist()
+    if demo is not None and len(demo.object_positions):
+        paths["demo"] = np.asarray(demo.object_positions)[_grasp_to_release(demo)].round(5).tolist()
     if demo is not None:
         teach, user = float(demo.teach_time_s), float(demo.object_path_length)
     else:
@@ -185,6 +197,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None) -> dict:
         "phases": phases,
         "final_state": states[-1][1].state if states else "",
         "final_reason": states[-1][1].reason if states else "",
+        **({"paths": paths} if keep_paths else {}),
     }
 
 
@@ -267,7 +280,8 @@ def _cycle_summary(fig: dict) -> dict:
 
 def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, pipeline: str | None = None,
               record: str | None = None, overrides: Iterable[str] = (), on_state=None,
-              max_sim_s_per_cycle: float = 120.0, extra_records: Iterable[Record] = ()) -> dict:
+              max_sim_s_per_cycle: float = 120.0, extra_records: Iterable[Record] = (),
+              keep_paths: bool = False) -> dict:
     """Run the skill in ``skill_path`` for ``cycles`` polishing cycles (the disk at a new angle each, seeded by
     ``seed``), in process (:class:`pbd.inproc.InProcRun`) or as processes (``pbd launch``), and evaluate it.
 
@@ -320,7 +334,7 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
     else:
         sim_s, section = _run_processes(pipeline, over, cmd, cycles, record, keep, states,
                                         max_wall_s=max_sim_s_per_cycle * cycles * 4)
-    fig = evaluate_run(records, section)
+    fig = evaluate_run(records, section, keep_paths=keep_paths)
     fig.update(_cycle_summary(fig))
     fig.update(wall_s=time.perf_counter() - t0, sim_s=sim_s, pipeline=pipeline, seed=int(seed), **extra)
     return fig
@@ -378,3 +392,402 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
 
 
 __all__ = ["evaluate_run", "records_from_mcap", "wanted", "STREAMS", "run_skill", "skill_pipeline"]
+
+
+# ---------------------------------------------------------------- the Table I study on synthetic subjects (pbd eval)
+
+#: Table I of the paper (teaching time s, ease of use 0-10, user and optimised trajectory m; None: "/")
+PAPER = {"pendant": {"teach_time_s": 85.16, "ease": 5.80, "user_len_m": None, "opt_len_m": None},
+         "kinesthetic": {"teach_time_s": 22.15, "ease": 1.00, "user_len_m": 1.02, "opt_len_m": 0.81},
+         "teleoperation": {"teach_time_s": 49.75, "ease": 5.00, "user_len_m": 1.21, "opt_len_m": 0.86}}
+PAPER_REDUCTION = {"kinesthetic": 20.3, "teleoperation": 28.9, "all": 26.4}  # % shorter (text of section V)
+METHOD_NAMES = {"teleop": "teleoperation", "teleoperation": "teleoperation", "kinesthetic": "kinesthetic",
+                "pendant": "pendant"}
+#: the methods whose demonstrations are optimised and executed (the paper: teleoperation and kinesthetic)
+EXECUTED = ("kinesthetic", "teleoperation")
+
+
+def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
+    """A synthetic subject (``operator.SUBJECTS[subject]``) teaches ``method`` on the pipeline's cell (the disk as
+    described), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
+    at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason)."""
+    import schemas
+    from nodes.demonstration.operator import SUBJECTS
+    from nodes.demonstration.teaching import run_demonstration
+    from pbd.contract import header
+    from pbd.pipeline import load
+    from schemas import JointState, TaskCommand
+
+    p = load(pipeline)
+    cell = _cell(p.cell_section)
+    r = run_demonstration(cell, SUBJECTS[subject % len(SUBJECTS)], method, seed=seed)
+    demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
+    if not (r.completed and r.in_hole):
+        return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}"
+    mc, gc = p.nodes["master"], p.nodes["global_planner"]
+    master = mc.spec.make_logic({**mc.params, "skill_file": str(skill_path)}, cell=cell, node_name="master")
+    planner = gc.spec.make_logic(gc.params, cell=cell, node_name="global_planner")
+    n = len(cell.arm_joint_names)
+    master.handle("joint_states", JointState(header=header(1_000_000, "base"), name=list(cell.arm_joint_names),
+                                             position=demo.positions[0], velocity=np.zeros(n), effort=np.zeros(n)))
+    master.handle("command", TaskCommand(header=header(2_000_000), command="teach", method=method))
+    out = dict(master.handle("demonstration", demo))
+    if "plan_request" not in out:
+        return r, demo, None, f"the master refused the demonstration: {master.m.reason}"
+    res = dict(planner.handle("request", schemas.decode(schemas.encode(out["plan_request"])))).get("result")
+    if res is None or not res.success:
+        return r, demo, None, f"optimisation failed: {res.reason if res is not None else 'no answer'}"
+    master.handle("plan_result", schemas.decode(schemas.encode(res)))
+    if master.m.state != "ready":
+        return r, demo, None, f"no skill: {master.m.reason}"
+    return r, demo, master.m.skill, ""
+
+
+def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str | None = None,
+          keep_paths: bool = True) -> dict:
+    """One trial of the study: teach (subject ``subject``, seeded), optimise, execute the optimised + replanned
+    skill in process for one cycle with the disk at a new angle (``sim_robot.seed`` from the trial's seed), and
+    replay the demonstration directly to the moved hole (the same angle). Pendant demonstrations are only taught
+    (the paper optimises the other two). Returns a JSON-able row, with ``wall`` (s per stage)."""
+    import tempfile
+    import time
+
+    from nodes.demonstration.teaching import replay
+
+    method = METHOD_NAMES[method]
+    s = int(seed) * 10_000 + subject * 100 + trial_index  # the subject's motion and the disk's new angle
+    pipeline = pipeline or _pipeline_for(method)
+    row: dict = {"method": method, "subject": subject, "trial": trial_index, "seed": s, "wall": {}}
+    t = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="pbd-trial-") as tmp:
+        skill_path = os.path.join(tmp, "skill.json")
+        r, demo, skill, why = teach_skill(pipeline, method, subject, s, skill_path)
+        row["wall"]["teach_optimise"] = time.perf_counter() - t
+        row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
+                   demo_ok=bool(r.completed and r.in_hole), reason=why)
+        if keep_paths:
+            row["demo_path"] = np.asarray(demo.object_positions)[_grasp_to_release(demo)].round(5).tolist()
+        if method not in EXECUTED or skill is None:
+            row["wall"]["total"] = time.perf_counter() - t
+            return row
+        t1 = time.perf_counter()
+        from pbd.pipeline import load
+
+        cell = _cell(load(pipeline).cell_section)
+        sim_seed, angle = _moved_disk(cell, s)
+        rp = replay(cell, demo, seed=s, disk_angle=angle)
+        row["wall"]["replay"] = time.perf_counter() - t1
+        row.update(success_replay=bool(rp["in_hole"]), replay_reason=rp["reason"], disk_angle=angle,
+                   sim_seed=sim_seed)
+        t2 = time.perf_counter()
+        demo_key = f"pbd/{load(pipeline).cell}/demonstration/demonstration"
+        fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
+                        extra_records=[(demo_key, int(demo.header.stamp_ns), demo)])
+        row["wall"]["execute"] = time.perf_counter() - t2
+    row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], plan_len_m=fig["plan_len_m"],
+               replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
+               exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
+    if keep_paths:
+        row["exec_path"] = fig.get("paths", {}).get("executed")
+        row["replan_start"] = fig.get("paths", {}).get("replan_start")
+    row["wall"]["total"] = time.perf_counter() - t
+    return row
+
+
+def _moved_disk(cell, seed: int, min_shift_m: float = 0.002) -> tuple[int, float]:
+    """(sim_robot seed, the disk angle its first cycle draws) for a trial: the first seed from ``seed + 1`` on
+    whose angle moves every hole at least ``min_shift_m`` away from where the holes were at teaching time (the
+    cell's own seed draws the described angle: that seed would not move the disk at all)."""
+    from sim.robot import SimRobot
+
+    before = cell.hole_poses()[:, :3, 3]
+    k = seed + 1
+    while True:
+        angle = SimRobot(cell, seed=k).next_cycle()
+        after = cell.hole_poses(angle)[:, :3, 3]
+        if np.min(np.linalg.norm(after[:, None, :2] - before[None, :, :2], axis=2)) >= min_shift_m:
+            return k, angle
+        k += 7919
+
+
+def _pipeline_for(method: str) -> str:
+    """The in-process pipeline a method's trials execute in: the task pipeline of the method when it exists and
+    holds the master, else the kinesthetic one (the skill's execution does not depend on how it was taught)."""
+    from pbd.pipeline import repo_root
+
+    for name in (METHOD_PIPELINES.get(method), METHOD_PIPELINES["kinesthetic"]):
+        path = os.path.join(repo_root(), name)
+        if os.path.exists(path):
+            try:
+                with open(path) as f:
+                    if "type: master" in f.read():
+                        return path
+            except OSError:
+                pass
+    return os.path.join(repo_root(), METHOD_PIPELINES["kinesthetic"])
+
+
+def _grasp_to_release(demo) -> slice:
+    t = np.asarray(demo.times)
+    i0 = int(np.searchsorted(t, demo.grasp_time_s))
+    i1 = int(np.searchsorted(t, demo.release_time_s, side="right"))
+    return slice(i0, max(i1, i0 + 1))
+
+
+def _trial_job(args):
+    import logging as _logging
+
+    _logging.disable(_logging.WARNING)  # the workers' node logs would bury the progress bar
+    try:
+        return trial(*args)
+    except Exception as e:  # noqa: BLE001 -- a trial that breaks is a row that says why, not a lost study
+        method, subject, ti, seed = args[:4]
+        return {"method": METHOD_NAMES[method], "subject": subject, "trial": ti, "seed": seed,
+                "error": f"{type(e).__name__}: {e}", "wall": {}}
+
+
+def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant", "kinesthetic", "teleoperation"),
+          seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results") -> dict:
+    """The Table I study: every (method, subject, trial) combination (:func:`trial`) on a pool of ``jobs``
+    processes with a progress bar; per method the means (:func:`summarize`), and, with ``out_dir``, the table
+    (``table1.md``, ``table1.csv``), the rows (``study.json``) and Fig. 6-style plots written there."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import time
+
+    methods = [METHOD_NAMES[m] for m in methods]
+    jobs_list = [(m, k, t, seed) for m in methods for k in range(subjects) for t in range(trials)]
+    t0 = time.perf_counter()
+    rows: list = []
+    bar = _progress(len(jobs_list)) if progress else None
+    try:
+        if jobs <= 1:
+            for j in jobs_list:
+                rows.append(_trial_job(j))
+                if bar:
+                    bar.advance(rows[-1])
+        else:
+            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+                for fut in cf.as_completed([ex.submit(_trial_job, j) for j in jobs_list]):
+                    rows.append(fut.result())
+                    if bar:
+                        bar.advance(rows[-1])
+    finally:
+        if bar:
+            bar.close()
+    rows.sort(key=lambda r: (methods.index(r["method"]), r["subject"], r["trial"]))
+    wall = time.perf_counter() - t0
+    res = {"subjects": subjects, "trials": trials, "seed": seed, "jobs": jobs, "wall_s": wall,
+           "methods": {m: summarize([r for r in rows if r["method"] == m]) for m in methods},
+           "where_time_goes": where_time_goes(rows), "rows": rows}
+    for m in res["methods"].values():
+        m["wall_s"] = wall
+    if out_dir:
+        write_results(res, out_dir)
+    return res
+
+
+class _progress:
+    """A rich progress bar over the trials (on stderr), with the last trial's outcome."""
+
+    def __init__(self, total: int):
+        import sys
+
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.p = Progress(TextColumn("[bold]pbd eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          TextColumn("{task.description}"), console=Console(file=sys.stderr), transient=False)
+        self.task = self.p.add_task("", total=total)
+        self.p.start()
+
+    def advance(self, row: dict):
+        what = row.get("error") or (f"opt {'ok' if row.get('success_optimized') else 'FAIL'}"
+                                    if "success_optimized" in row else "taught")
+        self.p.update(self.task, advance=1,
+                      description=f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"[:70])
+
+    def close(self):
+        self.p.stop()
+
+
+def _mean(xs) -> float | None:
+    xs = [x for x in xs if _finite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def summarize(rows: list) -> dict:
+    """Per method: means over the successful demonstrations (as Table I counts only those) of teach_time_s,
+    user_len_m, opt_len_m; reduction_pct (mean opt / mean user); replan_ms_mean / _p99 over every local
+    replanning; success_replay / success_optimized (rates over the trials executed), n, errors."""
+    ok = [r for r in rows if r.get("demo_ok")]
+    ex = [r for r in ok if "success_optimized" in r]
+    user, opt = _mean(r["user_len_m"] for r in ok), _mean(r.get("opt_len_m") for r in ex)
+    user_ex = _mean(r["user_len_m"] for r in ex if _finite(r.get("opt_len_m")))
+    rep = [x for r in ex for x in (r.get("replan_ms") or [])]
+    herr = [x for r in ex for x in (r.get("hole_err_mm") or []) if _finite(x)]
+    return {"n": len(rows), "demos_ok": len(ok), "executed": len(ex),
+            "teach_time_s": _mean(r["teach_time_s"] for r in ok), "user_len_m": user, "opt_len_m": opt,
+            "reduction_pct": (100.0 * (1 - opt / user_ex) if opt is not None and user_ex else None),
+            "replan_ms_mean": float(np.mean(rep)) if rep else None,
+            "replan_ms_p99": float(np.percentile(rep, 99)) if rep else None,
+            "hole_err_mm_mean": float(np.mean(herr)) if herr else None,
+            "success_replay": (float(np.mean([r["success_replay"] for r in ex])) if ex else None),
+            "success_optimized": (float(np.mean([r["success_optimized"] for r in ex])) if ex else None),
+            "errors": [r["error"] for r in rows if "error" in r],
+            "failures": sorted({r.get("exec_reason", "")[:120] for r in ex if not r.get("success_optimized")})}
+
+
+def where_time_goes(rows: list) -> dict:
+    """Wall time summed over the trials per stage (teach_optimise, replay, execute) and per node of the
+    in-process executions (s), so a slow study says what to make faster."""
+    stages: dict = {}
+    nodes: dict = {}
+    for r in rows:
+        for k, v in (r.get("wall") or {}).items():
+            if k != "total":
+                stages[k] = stages.get(k, 0.0) + v
+        for k, v in (r.get("inproc_nodes_busy_s") or {}).items():
+            nodes[k] = nodes.get(k, 0.0) + v
+    return {"stages_s": {k: round(v, 2) for k, v in stages.items()},
+            "execute_nodes_s": {k: round(v, 2) for k, v in sorted(nodes.items(), key=lambda kv: -kv[1])},
+            "trials_s": round(sum((r.get("wall") or {}).get("total", 0.0) for r in rows), 2),
+            "exec_sim_s": round(sum(r.get("exec_sim_s") or 0.0 for r in rows), 2)}
+
+
+# ---------------------------------------------------------------- results: Table I, CSV, Fig. 6
+
+_COLS = ("teach_time_s", "user_len_m", "opt_len_m", "reduction_pct", "replan_ms_mean", "replan_ms_p99",
+         "success_replay", "success_optimized")
+
+
+def _fmt(x, nd=2) -> str:
+    if x is None:
+        return "/"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def table_rows(res: dict) -> list[dict]:
+    """One row per method: ours and the paper's figures side by side."""
+    out = []
+    for m, f in res["methods"].items():
+        pp = PAPER.get(m, {})
+        out.append({"method": m, "n": f["n"], "demos_ok": f["demos_ok"], "executed": f["executed"],
+                    "teach_time_s": f["teach_time_s"], "paper_teach_time_s": pp.get("teach_time_s"),
+                    "paper_ease_0_10": pp.get("ease"),
+                    "user_len_m": f["user_len_m"], "paper_user_len_m": pp.get("user_len_m"),
+                    "opt_len_m": f["opt_len_m"], "paper_opt_len_m": pp.get("opt_len_m"),
+                    "reduction_pct": f["reduction_pct"], "paper_reduction_pct": PAPER_REDUCTION.get(m),
+                    "replan_ms_mean": f["replan_ms_mean"], "replan_ms_p99": f["replan_ms_p99"],
+                    "hole_err_mm_mean": f["hole_err_mm_mean"],
+                    "success_replay": f["success_replay"], "success_optimized": f["success_optimized"]})
+    return out
+
+
+def write_results(res: dict, out_dir: str) -> list[str]:
+    """``table1.md``, ``table1.csv``, ``study.json`` and the Fig. 6 plots in ``out_dir``; returns the paths."""
+    import csv
+    import json
+
+    os.makedirs(out_dir, exist_ok=True)
+    rows = table_rows(res)
+    paths = [os.path.join(out_dir, n) for n in ("table1.md", "table1.csv", "study.json")]
+    with open(paths[1], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["method"])
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    cmd = (f"pbd eval --subjects {res['subjects']} --trials {res['trials']} --methods "
+           f"{','.join(res['methods'])} --seed {res['seed']} --jobs {res['jobs']}")
+    lines = [
+        "# Table I on synthetic subjects", "",
+        f"`{cmd}` ({res['wall_s']:.0f} s of wall time). Ours / the paper's (Gorjup et al., Table I and section V). "
+        "Teaching time and path lengths are means over the successful demonstrations; lengths are the held "
+        "object's path from grasp to release (the optimised one as executed: optimised, locally replanned, with "
+        "the final approach and Z); success rates are over the executed trials, the disk at a new angle each. "
+        "Ease of use is the paper's survey: a synthetic subject has no opinion.", "",
+        "| Method | n (ok) | Teaching time [s] | Ease [0-10] | User traj. [m] | Optimised traj. [m] | Reduction [%] "
+        "| Replan mean / p99 [ms] | Hole err. [mm] | Success replay | Success optimised |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['n']} ({r['demos_ok']}) | {_fmt(r['teach_time_s'])} / {_fmt(r['paper_teach_time_s'])} "
+            f"| - / {_fmt(r['paper_ease_0_10'])} | {_fmt(r['user_len_m'])} / {_fmt(r['paper_user_len_m'])} "
+            f"| {_fmt(r['opt_len_m'])} / {_fmt(r['paper_opt_len_m'])} "
+            f"| {_fmt(r['reduction_pct'], 1)} / {_fmt(r['paper_reduction_pct'], 1)} "
+            f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} (paper: < 100 mean) "
+            f"| {_fmt(r['hole_err_mm_mean'], 1)} | {_fmt(r['success_replay'])} | {_fmt(r['success_optimized'])} |")
+    wt = res["where_time_goes"]
+    lines += ["", "Where the wall time went (s, summed over trials): " +
+              ", ".join(f"{k} {v:.0f}" for k, v in wt["stages_s"].items()) +
+              "; in the executions, per node: " + ", ".join(f"{k} {v:.0f}" for k, v in wt["execute_nodes_s"].items()),
+              ""]
+    fails = {m: f["failures"] + f["errors"] for m, f in res["methods"].items() if f["failures"] or f["errors"]}
+    if fails:
+        lines += ["Why trials failed:", ""] + [f"- {m}: {x}" for m, xs in fails.items() for x in xs] + [""]
+    with open(paths[0], "w") as f:
+        f.write("\n".join(lines))
+    with open(paths[2], "w") as f:
+        json.dump(res, f, indent=1, default=str)
+    paths += plot_fig6(res["rows"], out_dir)
+    return paths
+
+
+def plot_fig6(rows: list, out_dir: str) -> list[str]:
+    """Fig. 6 in the paper's style: (a) demonstrated object paths of kinesthetic and teleoperated trials, (b) the
+    executed optimised ones, (c) one kinesthetic pair with A (grasp), B (local replanning start) and C (placement),
+    (d) its local replanning close up. PNG (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"kinesthetic": "tab:blue", "teleoperation": "tab:orange"}
+    ex = [r for r in rows if r.get("demo_path") and r["method"] in colours]
+    if not ex:
+        return []
+    fig = plt.figure(figsize=(13, 10))
+    for i, (key, title) in enumerate((("demo_path", "(a) user demonstrations"),
+                                      ("exec_path", "(b) optimised executions"))):
+        ax = fig.add_subplot(2, 2, i + 1, projection="3d")
+        for m, c in colours.items():
+            first = True
+            for r in ex:
+                if r["method"] == m and r.get(key):
+                    P = np.asarray(r[key])
+                    ax.plot(P[:, 0], P[:, 1], P[:, 2], color=c, lw=0.8, alpha=0.8, label=m if first else None)
+                    first = False
+        ax.set_title(title)
+        ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+        ax.legend(loc="upper left", fontsize=8)
+    pair = next((r for r in ex if r["method"] == "kinesthetic" and r.get("exec_path") and r.get("success_optimized")),
+                next((r for r in ex if r["method"] == "kinesthetic" and r.get("exec_path")), None))
+    if pair is not None:
+        D, E = np.asarray(pair["demo_path"]), np.asarray(pair["exec_path"])
+        B = np.asarray(pair["replan_start"]) if pair.get("replan_start") else None
+        for j, (title, zoom) in enumerate((("(c) one kinesthetic pair: grasp A, replanning start B, placement C",
+                                            False), ("(d) the local replanning, B to C", True))):
+            ax = fig.add_subplot(2, 2, 3 + j, projection="3d")
+            sel = slice(None)
+            if zoom and B is not None:
+                k = int(np.argmin(np.linalg.norm(E - B, axis=1)))
+                sel = slice(max(0, k - 20), None)
+            ax.plot(*D.T, color="tab:gray", lw=0.8, label="demonstrated") if not zoom else None
+            ax.plot(*E[sel].T, color="tab:green", lw=1.2, label="optimised + replanned")
+            pts = {"A": E[0], "C": E[-1]} if not zoom else {"C": E[-1]}
+            if B is not None:
+                pts["B"] = B
+            for name, p in pts.items():
+                ax.scatter(*p, color="k", s=15)
+                ax.text(*p, f" {name}", fontsize=10)
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+            ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(out_dir, "fig6.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
