@@ -427,11 +427,14 @@ def run_demonstration(cell, subject: Subject, method: str, seed: int = 0, sample
                        reason=stopped_reason, sim_time_s=robot.time, info=info)
 
 
-def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None) -> dict:
+def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None,
+           disk_angle: float | None = None) -> dict:
     """Direct replay of ``demo`` on a fresh sim of ``cell``: the recorded joint positions streamed as servo
     targets at their recorded times, the gripper events at theirs. The sample stands where the tray's placement
     tolerance puts it this time: moved by a seeded offset of up to ``jitter`` [m] (default the tray's
-    ``position_jitter``) in x and y. Returns {"in_hole", "stopped", "reason", "sample_offset_m"}."""
+    ``position_jitter``) in x and y. ``disk_angle`` [rad]: the carrier disk stopped there first (a new polishing
+    cycle; None: as described). Returns {"in_hole", "stopped", "reason", "sample_offset_m"}; with ``disk_angle``,
+    in_hole means in any of the disk's holes (ground truth)."""
     from sim.robot import CommandRejected, SimRobot
 
     rng = np.random.default_rng(seed)
@@ -444,8 +447,10 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
     import mujoco
 
     mujoco.mj_forward(m, d)
-    robot.step(25)
     task = TaskGeometry.from_cell(cell, sample=sample)
+    if disk_angle is not None:
+        robot.next_cycle(disk_angle)
+    robot.step(25)
     t_start = robot.time
     times, Q = np.asarray(demo.times), np.asarray(demo.positions)
     ev = sorted(((e.time_s, e.action) for e in demo.gripper_events))
@@ -468,8 +473,12 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
     except CommandRejected as e:
         reason = e.reason
     robot.step(250)
-    return {"in_hole": sample_in_hole(robot, cell, task, sample), "stopped": bool(reason), "reason": reason,
-            "sample_offset_m": float(np.hypot(*off))}
+    if disk_angle is None:
+        inside = sample_in_hole(robot, cell, task, sample)
+    else:
+        tr = robot.truth()
+        inside = any(in_hole(cell, tr.sample_poses[sample, :3], h[:3], sample) for h in tr.hole_poses)
+    return {"in_hole": inside, "stopped": bool(reason), "reason": reason, "sample_offset_m": float(np.hypot(*off))}
 
 
 __all__ = ["KinestheticParams", "KinestheticTeacher", "KinestheticSession", "pendant_decide", "tcp_twist",
