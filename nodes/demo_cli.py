@@ -175,14 +175,16 @@ def _num(v, fmt: str) -> str:
     return format(v, fmt)
 
 
-def replan_text(ms) -> str:
-    """The local replanning time(s) [ms] of the run: one value, or the mean with the count and the maximum."""
-    ms = [float(x) for x in (ms or []) if x is not None]
-    if not ms:
+def many_text(values, fmt: str = ".1f") -> str:
+    """One figure per cycle or per answer (a list, or one number): the value, or the mean with the count and the
+    maximum; "-" for none."""
+    vals = values if isinstance(values, (list, tuple)) else [values]
+    vals = [float(x) for x in vals if isinstance(x, (int, float)) and math.isfinite(x)]
+    if not vals:
         return "-"
-    if len(ms) == 1:
-        return f"{ms[0]:.1f}"
-    return f"{sum(ms) / len(ms):.1f} (mean of {len(ms)}, max {max(ms):.1f})"
+    if len(vals) == 1:
+        return format(vals[0], fmt)
+    return f"{format(sum(vals) / len(vals), fmt)} (mean of {len(vals)}, max {format(max(vals), fmt)})"
 
 
 def table_rows(figures: dict | None, method: str) -> list[tuple[str, str, str]]:
@@ -194,8 +196,8 @@ def table_rows(figures: dict | None, method: str) -> list[tuple[str, str, str]]:
         ("demonstrated path [m]", _num(f.get("user_len_m"), ".3f"), _num(p.get("user_len_m"), ".2f")),
         ("optimised path [m]", _num(f.get("opt_len_m"), ".3f"), _num(p.get("opt_len_m"), ".2f")),
         ("path reduction [%]", _num(f.get("reduction_pct"), ".1f"), _num(p.get("reduction_pct"), ".1f")),
-        ("local replanning [ms]", replan_text(f.get("replan_ms")), PAPER_REPLAN),
-        ("hole estimation error [mm]", _num(f.get("hole_err_mm"), ".2f"), "-"),
+        ("local replanning [ms]", many_text(f.get("replan_ms")), PAPER_REPLAN),
+        ("hole estimation error [mm]", many_text(f.get("hole_err_mm"), ".2f"), "-"),
         ("insertion (master + truth)", "-" if ok is None else ("verified" if ok else "NOT verified"), "-"),
     ]
 
@@ -389,7 +391,7 @@ def evaluate(run_dir: str, cell_section: dict | None, evaluator: Callable | None
         return None, f"no run evaluator in this build ({e})"
     try:
         return evaluate_run(records_from_mcap(str(mcap)), cell_section), ""
-    except (ValueError, KeyError, OSError) as e:
+    except Exception as e:  # noqa: BLE001 -- a run the evaluator cannot read is reported, never a traceback
         return None, f"{type(e).__name__}: {e}"
 
 

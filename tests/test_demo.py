@@ -4,6 +4,7 @@ processes is tests/test_demo_e2e.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -35,7 +36,7 @@ GOOD_RUN = [st("teach", "idle", "teaching by kinesthetic", t=1), st("optimise", 
             st("verify", "release", "released", t=46), st("done", "verify", "cycle 1/1: sample inserted", t=47)]
 
 FIGURES = {"teach_time_s": 22.84, "user_len_m": 1.0712, "opt_len_m": 0.7931, "reduction_pct": 25.96,
-           "replan_ms": [7.25], "hole_err_mm": 0.412, "success": True, "cycles": [{"success": True, "cycle_s": 20.0}],
+           "replan_ms": [7.25], "hole_err_mm": [0.412], "success": True, "cycles": [{"success": True, "cycle_s": 20.0}],
            "phases": {"teaching": 23.0, "optimising": 3.0, "executing": 9.0, "verifying": 11.0}}
 
 
@@ -214,7 +215,7 @@ def test_the_table_rows_show_the_run_beside_the_paper():
     assert rows["local replanning [ms]"] == ("7.2", "< 100")
     assert rows["hole estimation error [mm]"] == ("0.41", "-")
     assert rows["insertion (master + truth)"] == ("verified", "-")
-    pend = {q: (mine, paper) for q, mine, paper in dc.table_rows({"success": False, "hole_err_mm": None},
+    pend = {q: (mine, paper) for q, mine, paper in dc.table_rows({"success": False, "hole_err_mm": []},
                                                                   "pendant")}
     assert pend["teaching time [s]"] == ("-", "85.16") and pend["optimised path [m]"] == ("-", "-")
     assert pend["insertion (master + truth)"] == ("NOT verified", "-")
@@ -222,10 +223,10 @@ def test_the_table_rows_show_the_run_beside_the_paper():
     assert all(mine == "-" for _, mine, _ in dc.table_rows(None, "teleoperation"))
 
 
-@pytest.mark.parametrize("ms,text", [([], "-"), (None, "-"), ([12.0], "12.0"),
-                                     ([10.0, 20.0, 30.0], "20.0 (mean of 3, max 30.0)")])
-def test_replanning_time_is_one_value_or_a_mean_with_count_and_max(ms, text):
-    assert dc.replan_text(ms) == text
+@pytest.mark.parametrize("ms,text", [([], "-"), (None, "-"), ([12.0], "12.0"), (12.0, "12.0"), ([None], "-"),
+                                     ([float("nan"), 3.0], "3.0"), ([10.0, 20.0, 30.0], "20.0 (mean of 3, max 30.0)")])
+def test_per_answer_figures_are_one_value_or_a_mean_with_count_and_max(ms, text):
+    assert dc.many_text(ms) == text
 
 
 def test_the_printed_table_keeps_units_and_ends_with_the_verdict(tmp_path):
@@ -242,7 +243,7 @@ def test_the_printed_table_keeps_units_and_ends_with_the_verdict(tmp_path):
                    "wall time: 40.0 s"):
         assert needle in text, (needle, text)
     rep = dc.report(r, dc.DemoOptions(method="kinesthetic"), code, msg, {"total": 40.0})
-    assert json.loads(json.dumps(rep))["success"] is True and rep["figures"]["hole_err_mm"] == 0.412
+    assert json.loads(json.dumps(rep))["success"] is True and rep["figures"]["hole_err_mm"] == [0.412]
 
 
 def test_the_evaluator_reads_the_runs_mcap_and_a_missing_one_is_said(tmp_path):
@@ -282,3 +283,69 @@ def test_without_a_terminal_every_transition_is_one_plain_line():
     assert "teaching (kinesthetic): sim    1.0 s  teach: teaching by kinesthetic" in lines[1]
     assert lines[-1].endswith("done: cycle 1/1: sample inserted")
     assert set(v.phase_wall) == {"starting", "teaching", "optimising", "executing", "verifying"}
+
+
+# ---------------------------------------------------------------- a fake run through the real evaluator
+
+def _fake_run_mcap(run_dir: Path, section: dict, inserted: bool) -> None:
+    """One cycle as pipelines record it: the demonstration, the plan, GOOD_RUN's task states, the grasp and the
+    release, the TCP's path (0.5 m, held), a hole estimate 1 mm off the true hole, one local replan of 6 ms, and
+    the truth of the released sample (in the hole, or 3 cm higher: on the rim, not in it)."""
+    import numpy as np
+
+    import schemas
+    from pbd.contract import header
+    from pbd.mcap_io import McapRunWriter
+    from schemas import (Demonstration, GripperCommand, HoleEstimate, PlanResult, Pose, PoseArray, PoseStamped,
+                         ReplanResult)
+    from sim.cell import cell_from_section
+
+    cell, k, S = cell_from_section(section), f"pbd/{section['name']}", 1_000_000_000
+    holes = cell.hole_poses()[:, :3, 3]
+    names = list(cell.sample_body_names)
+    recs = [(f"{k}/demo_recorder/demonstration", S, Demonstration(header=header(S), teach_time_s=22.0,
+                                                                  object_path_length=1.0)),
+            (f"{k}/master/plan", 27 * S, PlanResult(header=header(27 * S), request_id="optimise-1", success=True,
+                                                    held_object=names[4], demo_tcp_length=1.1,
+                                                    object_in_tcp=Pose(position=np.zeros(3))))]
+    recs += [(f"{k}/master/task_state", m.header.stamp_ns, dataclasses.replace(m, cycle=1 if m.state not in (
+        "teach", "optimise", "ready") else 0, cycles=1)) for m in GOOD_RUN]
+    recs.append((f"{k}/master/gripper", 28 * S, GripperCommand(header=header(28 * S), action="close")))
+    for i in range(51):  # 0.5 m in x, held, from the grasp to the release
+        t = 28 * S + i * 300_000_000
+        recs.append((f"{k}/sim_robot/ee_pose", t, PoseStamped(header=header(t, "base"), child_frame_id="tcp",
+                                                              pose=Pose(position=np.array([0.01 * i, 0.0, 0.4])))))
+    recs.append((f"{k}/hole_estimator/hole", 33 * S, HoleEstimate(header=header(33 * S, "base"), found=True, views=2,
+                                                                 pose=Pose(position=holes[1] + [0.001, 0, 0]))))
+    recs.append((f"{k}/local_replanner/result", 33 * S, ReplanResult(header=header(33 * S), request_id=str(33 * S),
+                                                                     success=True, plan_time_s=0.006)))
+    recs.append((f"{k}/master/gripper", 43 * S, GripperCommand(header=header(43 * S), action="open")))
+    pos = np.array([[0.0, 0.0, 0.1 + 0.01 * i] for i in range(len(names))])
+    in_hole = np.r_[holes[1][:2], cell.disk_top_z - 0.006 + cell.sample_heights[4] / 2]
+    pos[4] = in_hole if inserted else in_hole + [0.0, 0.0, 0.03]
+    for t in (27 * S, 48 * S):
+        recs.append((f"{k}/sim_robot/truth/samples", t, PoseArray(header=header(t), names=names, positions=pos,
+                                                                  orientations=np.tile([1.0, 0, 0, 0], (len(names), 1)))))
+        recs.append((f"{k}/sim_robot/truth/holes", t, PoseArray(header=header(t), positions=holes,
+                                                                names=[f"hole_{i}" for i in range(len(holes))],
+                                                                orientations=np.tile([1.0, 0, 0, 0], (len(holes), 1)))))
+    recs.sort(key=lambda r: r[1])
+    with McapRunWriter(run_dir / "run.mcap", {"pipeline": "fake"}) as w:
+        for i, (key, t, m) in enumerate(recs):
+            w.write(key, schemas.type_name(type(m)), schemas.encode(m), i + 1, t, t)
+
+
+@pytest.mark.parametrize("inserted", [True, False])
+def test_a_recorded_run_through_the_real_evaluator_gives_the_table_and_the_exit_code(tmp_path, inserted):
+    section = {"name": "fakecell", "seed": 0, "overrides": {}}
+    _fake_run_mcap(tmp_path, section, inserted)
+    figs, err = dc.evaluate(str(tmp_path), section)
+    assert err == "" and figs["success"] is inserted
+    rows = {q: mine for q, mine, _ in dc.table_rows(figs, "kinesthetic")}
+    assert rows["teaching time [s]"] == "22.0" and rows["demonstrated path [m]"] == "1.000"
+    assert rows["optimised path [m]"] == "0.500" and rows["path reduction [%]"] == "50.0"
+    assert rows["local replanning [ms]"] == "6.0" and rows["hole estimation error [mm]"] == "1.00"
+    s, _ = drive(GOOD_RUN)
+    code, msg = dc.outcome(dc.RunResult(s, figures=figs, run_dir=str(tmp_path)))
+    assert code == (0 if inserted else 1)
+    assert ("verified insertion" if inserted else "truth does not confirm") in msg

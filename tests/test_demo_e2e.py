@@ -110,7 +110,7 @@ def test_pbd_demo_kinesthetic_teaches_optimises_and_inserts(tmp_path):
     f = rep["figures"]
     assert rep["success"] and f["success"] and rep["master_state"] == "done"
     assert f["teach_time_s"] > 0 and 0 < f["opt_len_m"] < f["user_len_m"]
-    assert f["replan_ms"] and f["hole_err_mm"] is not None and f["hole_err_mm"] >= 0
+    assert f["replan_ms"] and len(f["hole_err_mm"]) == 1 and 0 <= f["hole_err_mm"][0] < 5.0
     assert (tmp_path / "run" / "run.mcap").exists() and (tmp_path / "run" / "run.rrd").exists()
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["demo"]["exit_code"] == 0
