@@ -304,8 +304,13 @@ class View:
         self._progress = None
         if self.live:
             from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+            from rich.text import Text
 
-            self._progress = Progress(SpinnerColumn(finished_text="[green]✓"), TextColumn("{task.description:<31}"),
+            class Mark(SpinnerColumn):  # a spinner while the phase runs, then its mark (✓ or ✗)
+                def render(self, task):
+                    return Text.from_markup(task.fields.get("mark", "")) if task.finished else super().render(task)
+
+            self._progress = Progress(Mark(), TextColumn("{task.description:<31}"),
                                       BarColumn(bar_width=18), TimeElapsedColumn(),
                                       TextColumn("{task.fields[info]}", markup=False), console=console,
                                       transient=False, refresh_per_second=8)
@@ -321,7 +326,7 @@ class View:
         self._entered = time.monotonic()
         label = PHASE_LABEL.get(phase, phase) + (f" ({self.method})" if phase == "teaching" else "")
         if self.live:
-            self._task = self._progress.add_task(label, total=None, info=_short(info))
+            self._task = self._progress.add_task(label, total=None, info=_short(info), mark="")
         else:
             self._plain(f"{label}: {info}")
 
@@ -349,10 +354,7 @@ class View:
             self.phase_wall[self.phase] += time.monotonic() - self._entered
         if self.live and self._task is not None:
             t = self._task
-            if ok:
-                self._progress.update(t, total=1, completed=1)
-            else:
-                self._progress.update(t, description="[red]✗ " + self._progress.tasks[t].description)
+            self._progress.update(t, total=1, completed=1, mark="[green]✓" if ok else "[red]✗")
             self._progress.stop_task(t)
         self._task = None
         self.phase = ""
@@ -591,7 +593,8 @@ def print_table(out, r: RunResult, opts: DemoOptions, wall: dict, message: str, 
     phases = f.get("phases") or {}
     if phases:
         out.print("sim time per phase: " + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()
-                                                     if isinstance(v, (int, float))), highlight=False)
+                                                     if isinstance(v, (int, float)) and k not in ("finished", "idle")),
+                  highlight=False)
     out.print(f"wall time: {wall.get('total', 0):.1f} s (start-up {wall.get('startup', 0):.1f} s, task "
               f"{wall.get('task', 0):.1f} s, stop {wall.get('stop', 0):.1f} s, evaluation "
               f"{wall.get('evaluate', 0):.1f} s)", highlight=False)
