@@ -142,6 +142,7 @@ class RunResult:
     figures: dict | None = None  # evaluate_run(...) of the run
     eval_error: str = ""
     run_dir: str = ""
+    after_abort: TaskState | None = None  # the master's answer to pbd demo's abort (interrupt, timeout, failure)
 
 
 def outcome(r: RunResult) -> tuple[int, str]:
@@ -204,11 +205,11 @@ def table_rows(figures: dict | None, method: str) -> list[tuple[str, str, str]]:
 
 def report(r: RunResult, opts: DemoOptions, code: int, message: str, wall: dict) -> dict:
     """The JSON report (``--json``, and the ``demo`` section of the run's summary.json)."""
-    s = r.script
-    d = Path(r.run_dir) if r.run_dir else None
+    s, d = r.script, Path(r.run_dir) if r.run_dir else None
+    last = r.after_abort or s.last
     return {"method": opts.method, "seed": opts.seed, "exit_code": code, "message": message,
-            "success": code == EXIT_OK, "phase": s.phase, "master_state": s.last.state if s.last else "",
-            "master_reason": s.last.reason if s.last else "", "figures": r.figures, "eval_error": r.eval_error,
+            "success": code == EXIT_OK, "phase": s.phase, "master_state": last.state if last else "",
+            "master_reason": last.reason if last else "", "figures": r.figures, "eval_error": r.eval_error,
             "wall_s": wall, "run_dir": str(d) if d else "",
             "mcap": str(d / "run.mcap") if d else "", "rrd": str(d / "run.rrd") if d and opts.rerun else ""}
 
@@ -443,138 +444,171 @@ def run(opts: DemoOptions, console=None, evaluator: Callable | None = None) -> i
     """``pbd demo``: see the module docstring. Returns the exit code."""
     from rich.console import Console
 
-    from pbd.launcher import Launcher
-    from pbd.recorder import write_summary
-    from pbd.runs import resolve_run_dir
-
     out = console or Console(stderr=opts.json, highlight=False)
-    p, master = load_pipeline(opts)
-    cmd_key = command_key(p, master)
-    run_dir = resolve_run_dir(opts.record, p.name)
-    log = open(run_dir / "launch.log", "w", buffering=1)
-    switches = {} if opts.rerun else {"rerun": None}
-    la = Launcher(p, record_dir=str(run_dir), switches=switches, out=log)
-    script = Script(METHODS[opts.method])
-    result = RunResult(script, run_dir=str(run_dir))
-    view = View(out, opts.method)
-    wall: dict[str, float] = {}
-    stop_asked = threading.Event()
+    p, master = load_pipeline(opts)  # bad input: DemoError before anything starts or is written
+    return _Run(opts, p, master, out, evaluator).run()
 
-    def on_signal(signum, frame):
-        result.interrupted = True
-        stop_asked.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    t0 = time.monotonic()
-    def supervise():  # the launcher's start and supervision loop, beside the driver
+class _Run:
+    """One ``pbd demo``: the launcher's supervision on a thread, the driver (:class:`Script`) on this one."""
+
+    def __init__(self, opts: DemoOptions, p, master: str, out, evaluator):
+        from pbd.launcher import Launcher
+        from pbd.runs import resolve_run_dir
+
+        self.opts, self.p, self.master, self.out, self.evaluator = opts, p, master, out, evaluator
+        self.cmd_key = command_key(p, master)
+        self.run_dir = resolve_run_dir(opts.record, p.name)
+        self.log = open(self.run_dir / "launch.log", "w", buffering=1)  # every node's lines, and the launcher's
+        self.la = Launcher(p, record_dir=str(self.run_dir), switches={} if opts.rerun else {"rerun": None},
+                           out=self.log)
+        self.script = Script(METHODS[opts.method])
+        self.result = RunResult(self.script, run_dir=str(self.run_dir))
+        self.view = View(out, opts.method)
+        self.wall: dict[str, float] = {}
+        self.stop_asked = threading.Event()
+        self.hands: _Bus | None = None
+        self.thread = threading.Thread(target=self._supervise, name="pbd-demo-launcher", daemon=True)
+
+    def _supervise(self):  # the launcher's start and supervision loop, beside the driver
         try:
-            la.start()
-            la.run()
+            self.la.start()
+            self.la.run()
         except BaseException as e:  # noqa: BLE001 -- reported as the pipeline's failure
-            la.request_stop(f"the launcher failed: {type(e).__name__}: {e}")
+            self.la.request_stop(f"the launcher failed: {type(e).__name__}: {e}")
 
-    th = threading.Thread(target=supervise, name="pbd-demo-launcher", daemon=True)
-    hands = None
-    try:
-        n = len(la.children)
-        view.enter("starting", f"{n} processes, recording to {run_dir}")
-        th.start()
-        deadline = t0 + opts.startup_timeout_s
-        while not stop_asked.is_set():  # every node alive (the master subscribed) before the first command
+    def _on_signal(self, signum, frame):
+        self.result.interrupted = True
+        self.stop_asked.set()
+
+    def run(self) -> int:
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        t0 = time.monotonic()
+        try:
+            try:
+                if self._start(t0):
+                    self._drive()
+            finally:
+                self.view.stop(ok=self.script.done)
+                self._stop()
+                for s, h in old.items():  # from here a Ctrl-C interrupts (the evaluation) at once
+                    signal.signal(s, h)
+            if self.result.interrupted:
+                code, message = outcome(self.result)
+                self.out.print(f"pbd demo: {message}; the run so far: {self.run_dir}", style="red", markup=False,
+                               soft_wrap=True)
+                return code
+            t = time.monotonic()
+            with self.out.status("evaluating the run from its MCAP (truth included)"):
+                self.result.figures, self.result.eval_error = evaluate(str(self.run_dir), self.p.cell_section,
+                                                                       self.evaluator)
+            self.wall["evaluate"] = time.monotonic() - t
+            self.wall["total"] = time.monotonic() - t0
+            return self._report()
+        except KeyboardInterrupt:  # while evaluating
+            self.out.print(f"pbd demo: interrupted; the run so far: {self.run_dir}", style="red", markup=False,
+                           soft_wrap=True)
+            return EXIT_INTERRUPTED
+        finally:
+            self.log.close()
+
+    def _start(self, t0: float) -> bool:
+        """Start every node; True once each is alive (the master subscribed) or has ended (a node the pipeline
+        does not require); False (with the reason) when the pipeline failed, the wait timed out or Ctrl-C."""
+        la, n = self.la, len(self.la.children)
+        self.view.enter("starting", f"{n} processes, recording to {self.run_dir}")
+        self.thread.start()
+        deadline = t0 + self.opts.startup_timeout_s
+        waiting = sorted(la.children)
+        while not self.stop_asked.is_set() and not la._stop.is_set():
             with la._lock:
-                k = len(la.alive & set(la.children))
-            view.info(f"{k}/{n} processes alive")
-            if k == n or la._stop.is_set() or time.monotonic() > deadline:
+                alive = set(la.alive)
+            waiting = [k for k, c in la.children.items() if k not in alive and not c.done]
+            self.view.info(f"{n - len(waiting)}/{n} processes alive")
+            if not waiting or time.monotonic() > deadline:
                 break
             time.sleep(0.1)
-        if la._stop.is_set() or not th.is_alive():
-            result.pipeline_failure = la.reason or "the pipeline stopped while starting"
-        elif not stop_asked.is_set() and k < n:
-            with la._lock:
-                missing = sorted(set(la.children) - la.alive)
-            result.pipeline_failure = (f"{', '.join(missing)} not alive within {opts.startup_timeout_s:g} s "
-                                       f"(see {run_dir / 'launch.log'})")
-        wall["startup"] = time.monotonic() - t0
-        if not (result.pipeline_failure or stop_asked.is_set()):
-            hands = _Bus(la.router.session, p.cell, master, cmd_key)
-            view.enter("teaching", f"teach by {script.method}")
-            hands.send(script.first(hands.sim_ns))
-            t1 = time.monotonic()
-            while not (script.ended or stop_asked.is_set()):
-                try:
-                    st = hands.states.get(timeout=0.1)
-                except queue.Empty:
-                    if la._stop.is_set():
-                        result.pipeline_failure = la.reason or "the pipeline stopped"
-                        break
-                    if time.monotonic() - t1 > opts.timeout_s:
-                        result.timed_out = opts.timeout_s
-                        break
-                    if script.last is None or script.last.state == "teach":
-                        view.info(f"sim {hands.sim_ns * 1e-9:6.1f} s  "
-                                  f"{script.last.reason if script.last else 'teach sent'}")
-                    continue
-                cmd = script.on_state(st, hands.sim_ns)
-                view.transition(st)
-                if cmd is not None:
-                    hands.send(cmd)
-            wall["task"] = time.monotonic() - t1
-            if not script.ended:  # interrupted, timed out, or a node died: the master stops the robot first
-                hands.send(TaskCommand(header=Header(stamp_ns=hands.sim_ns), command="abort", id=script.tag,
-                                       reason="pbd demo: " + ("interrupted" if result.interrupted else
-                                                              "timeout" if result.timed_out else "pipeline failure")))
-                end = time.monotonic() + 2.0
-                while time.monotonic() < end:
-                    try:
-                        st = hands.states.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    view.transition(st)
-                    if st.state == "failed":
-                        break
-            else:
-                time.sleep(1.0)  # the last samples (the robot at rest, the released sample) reach the recorder
-        view.stop(ok=script.done)
-        if hands is not None:
-            hands.close()
-        t2 = time.monotonic()
-        la.request_stop("pbd demo: " + ("interrupted" if result.interrupted else "finished"))
-        th.join()
-        if la.router is not None:
-            la.stop()
-        wall["stop"] = time.monotonic() - t2
-        if result.interrupted:
-            code, message = outcome(result)
-            out.print(f"pbd demo: {message}; the run so far: {run_dir}", style="red", markup=False, soft_wrap=True)
-            return code
-        t3 = time.monotonic()
-        with out.status("evaluating the run from its MCAP (truth included)"):
-            result.figures, result.eval_error = evaluate(str(run_dir), p.cell_section, evaluator)
-        wall["evaluate"] = time.monotonic() - t3
-        wall["total"] = time.monotonic() - t0
-        code, message = outcome(result)
-        rep = report(result, opts, code, message, {k: round(v, 2) for k, v in wall.items()})
-        rep["phases_wall_s"] = {k: round(v, 2) for k, v in view.phase_wall.items()}
+        self.wall["startup"] = time.monotonic() - t0
+        if self.stop_asked.is_set():
+            return False
+        if la._stop.is_set() or not self.thread.is_alive():
+            self.result.pipeline_failure = la.reason or "the pipeline stopped while starting"
+            return False
+        if waiting:
+            self.result.pipeline_failure = (f"{', '.join(waiting)} not alive within "
+                                            f"{self.opts.startup_timeout_s:g} s (see {self.run_dir / 'launch.log'})")
+            return False
+        return True
+
+    def _drive(self) -> None:
+        """Teach, then execute, following the master's task_state, until it ends, Ctrl-C, the timeout or the
+        pipeline failing; then, if the task did not end, abort (the master stops the robot in place)."""
+        r, s, la = self.result, self.script, self.la
+        h = self.hands = _Bus(la.router.session, self.p.cell, self.master, self.cmd_key)
+        self.view.enter("teaching", f"teach by {s.method}")
+        h.send(s.first(h.sim_ns))
+        t1 = time.monotonic()
+        while not (s.ended or self.stop_asked.is_set()):
+            if la._stop.is_set():
+                r.pipeline_failure = la.reason or "the pipeline stopped"
+                break
+            if time.monotonic() - t1 > self.opts.timeout_s:
+                r.timed_out = self.opts.timeout_s
+                break
+            try:
+                st = h.states.get(timeout=0.1)
+            except queue.Empty:
+                if s.last is None or s.last.state == "teach":  # the sim clock ticks on while the operator teaches
+                    self.view.info(f"sim {h.sim_ns * 1e-9:6.1f} s  {s.last.reason if s.last else 'teach sent'}")
+                continue
+            cmd = s.on_state(st, h.sim_ns)
+            self.view.transition(st)
+            if cmd is not None:
+                h.send(cmd)
+        self.wall["task"] = time.monotonic() - t1
+        if s.ended:
+            time.sleep(1.0)  # the last samples (the robot at rest, the released sample) reach the recorder
+            return
+        why = "interrupted" if r.interrupted else "timeout" if r.timed_out else "pipeline failure"
+        h.send(TaskCommand(header=Header(stamp_ns=h.sim_ns), command="abort", id=s.tag, reason=f"pbd demo: {why}"))
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:  # the master's answer: failed, the robot stopped in place
+            try:
+                st = h.states.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.view.transition(st)
+            r.after_abort = st
+            if st.state == "failed":
+                break
+
+    def _stop(self) -> None:
+        """Every node stopped, producers first and the recorder last; the recording finalised."""
+        if self.hands is not None:
+            self.hands.close()
+        t = time.monotonic()
+        self.la.request_stop("pbd demo: " + ("interrupted" if self.result.interrupted else "finished"))
+        if self.thread.is_alive():
+            self.thread.join()
+        if self.la.router is not None:
+            self.la.stop()
+        self.wall["stop"] = time.monotonic() - t
+
+    def _report(self) -> int:
+        from pbd.recorder import write_summary
+
+        code, message = outcome(self.result)
+        rep = report(self.result, self.opts, code, message, {k: round(v, 2) for k, v in self.wall.items()})
+        rep["phases_wall_s"] = {k: round(v, 2) for k, v in self.view.phase_wall.items()}
         try:
-            write_summary(run_dir / "summary.json", "demo", rep)
-        except OSError:
-            pass
-        if opts.json:
+            write_summary(self.run_dir / "summary.json", "demo", rep)
+        except OSError as e:
+            self.out.print(f"pbd demo: cannot write {self.run_dir / 'summary.json'}: {e}", markup=False)
+        if self.opts.json:
             print(json.dumps(rep, indent=2, default=str))
         else:
-            print_table(out, result, opts, wall, message, code)
+            print_table(self.out, self.result, self.opts, self.wall, message, code)
         return code
-    except KeyboardInterrupt:  # a Ctrl-C before the handler was in place or while evaluating
-        la.request_stop("pbd demo: interrupted")
-        th.join(30) if th.is_alive() else None
-        if la.router is not None:
-            la.stop()
-        out.print(f"pbd demo: interrupted; the run so far: {run_dir}", style="red", markup=False, soft_wrap=True)
-        return EXIT_INTERRUPTED
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        log.close()
 
 
 def print_table(out, r: RunResult, opts: DemoOptions, wall: dict, message: str, code: int) -> None:

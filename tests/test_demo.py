@@ -195,8 +195,11 @@ def test_exit_0_only_when_the_master_and_the_truth_agree_on_the_insertion():
 def test_interrupt_timeout_and_a_dead_node_exit_non_zero_naming_the_phase():
     s, _ = drive(GOOD_RUN[:2])
     assert dc.outcome(dc.RunResult(s, interrupted=True))[0] == dc.EXIT_INTERRUPTED
-    code, msg = dc.outcome(dc.RunResult(s, timed_out=900.0))
+    r = dc.RunResult(s, timed_out=900.0, after_abort=st("failed", "optimise", "aborted by command: pbd demo: timeout"))
+    code, msg = dc.outcome(r)
     assert code == 1 and msg.startswith("failed in the optimising phase: no end within 900 s")
+    rep = dc.report(r, dc.DemoOptions(), code, msg, {})
+    assert (rep["master_state"], rep["phase"], rep["success"]) == ("failed", "optimising", False)
     assert "demonstration of 900 samples" in msg  # the master's last word
     code, msg = dc.outcome(dc.RunResult(s, pipeline_failure="required node master failed (exit code 1)"))
     assert (code, msg) == (1, "failed in the optimising phase: required node master failed (exit code 1)")
