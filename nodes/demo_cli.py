@@ -245,7 +245,8 @@ def pipeline_text(text: str, seed: int | None, path: str = "") -> str:
 
 
 def load_pipeline(opts: DemoOptions):
-    """The pipeline ``pbd demo`` runs (``opts.seed`` and ``opts.sets`` applied); DemoError when it is unusable."""
+    """``(pipeline, master node, notes)``: the pipeline ``pbd demo`` runs (``opts.seed`` and ``opts.sets``
+    applied), the name of its master, and warnings worth a line; DemoError when it is unusable."""
     from pbd.pipeline import PipelineError, load
 
     path = opts.pipeline or repo_pipeline(opts.method)
@@ -270,9 +271,14 @@ def load_pipeline(opts: DemoOptions):
     except PipelineError as e:
         raise DemoError("\n".join(e.errors)) from None
     masters = [n for n, c in p.nodes.items() if c.type == "master"]
+    sims = [n for n, c in p.nodes.items() if c.type == "sim_robot" and p.cell_section is not None
+            and c.spec.make_params(c.params).seed == p.cell_section.get("seed", 0)]
+    notes = [f"{n}.seed equals the cell's seed: the disk's first new angle is the one it was taught at "
+             f"(--seed S seeds them apart)" for n in sims]
     if len(masters) != 1:
-        raise DemoError(f"{path}: pbd demo needs exactly one node of type master, found {len(masters)}")
-    return p, masters[0]
+        raise DemoError(f"{path}: pbd demo needs exactly one node of type master, found {len(masters)} (a "
+                        f"teaching-only pipeline?)")
+    return p, masters[0], notes
 
 
 def command_key(p, master: str) -> str:
@@ -445,7 +451,9 @@ def run(opts: DemoOptions, console=None, evaluator: Callable | None = None) -> i
     from rich.console import Console
 
     out = console or Console(stderr=opts.json, highlight=False)
-    p, master = load_pipeline(opts)  # bad input: DemoError before anything starts or is written
+    p, master, notes = load_pipeline(opts)  # bad input: DemoError before anything starts or is written
+    for n in notes:
+        out.print(f"pbd demo: note: {n}", style="yellow", markup=False, soft_wrap=True)
     return _Run(opts, p, master, out, evaluator).run()
 
 

@@ -118,7 +118,7 @@ def test_a_pipeline_without_a_master_is_refused_with_the_reason(tmp_path):
 
 
 def test_the_commands_go_to_the_masters_command_input():
-    p, master = dc.load_pipeline(dc.DemoOptions(method="kinesthetic"))
+    p, master, _ = dc.load_pipeline(dc.DemoOptions(method="kinesthetic"))
     assert master == "master"
     src = p.nodes[master].inputs["command"]
     key = dc.command_key(p, master)
@@ -138,11 +138,15 @@ def test_seed_sets_the_cell_and_every_node_seed(tmp_path):
     assert raw["nodes"]["sim_robot"]["params"]["seed"] == 8  # the disk's later stops: never the taught one's stream
     f = tmp_path / "kinesthetic.yaml"
     f.write_text(text)
-    p, _ = dc.load_pipeline(dc.DemoOptions(method="kinesthetic", seed=7, pipeline=str(f)))
+    p, _, notes = dc.load_pipeline(dc.DemoOptions(method="kinesthetic", seed=7, pipeline=str(f)))
+    assert notes == []
     assert p.cell_section["seed"] == 7
     seeded = {n for n, c in p.nodes.items() if "seed" in c.spec.param_fields}
     assert seeded and all(p.nodes[n].params["seed"] == 8 for n in seeded)
     assert "--seed 7" in p.text  # the recording's pipeline text is the one that ran
+    _, _, notes = dc.load_pipeline(dc.DemoOptions(method="kinesthetic", pipeline=str(f),
+                                                  sets=("sim_robot.seed=0",)))
+    assert notes and "sim_robot.seed equals the cell's seed" in notes[0]
 
 
 # ---------------------------------------------------------------- the command sequence
