@@ -28,6 +28,7 @@ import dataclasses
 import logging
 import math
 import os
+import time
 from typing import Iterable, Iterator
 
 import numpy as np
@@ -53,14 +54,17 @@ def wanted(key: str) -> bool:
 _EXACT = frozenset(s for s in STREAMS if "*" not in s)
 
 
-def records_from_mcap(path: str | os.PathLike) -> Iterator[Record]:
+def records_from_mcap(path: str | os.PathLike, only=None) -> Iterator[Record]:
     """The decoded messages of a recorded run, ``(key, stamp_ns, msg)`` in the order they were recorded; samples
-    whose type this build does not know, or that fail to decode, are skipped (counted in the log)."""
+    whose type this build does not know, or that fail to decode, are skipped (counted in the log). ``only``: a
+    predicate on the key (e.g. :func:`wanted`): other samples are not even decoded."""
     import schemas
     from pbd.mcap_io import read_messages
 
     bad = 0
     for m in read_messages(path):
+        if only is not None and not only(m.key):
+            continue
         try:
             msg = schemas.decode(m.payload)
         except Exception:  # noqa: BLE001 -- an unknown or damaged sample is not a figure
@@ -290,7 +294,6 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
     ``extra_records``: records evaluated with the run's (the demonstration the skill came from).
     Returns :func:`evaluate_run`'s figures plus ``success_rate``, ``cycle_s_p50``, ``replan_ms_mean`` /
     ``_p99``, ``wall_s``, ``sim_s`` and, in process, ``inproc`` (where the wall time went)."""
-    import time
 
     from pbd.contract import header
     from pbd.pipeline import load
@@ -344,7 +347,6 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
     """``pbd launch`` the pipeline, send ``cmd`` to the master, wait until the run ends, stop, read the MCAP."""
     import tempfile
     import threading
-    import time
 
     import schemas
     from pbd import bus
@@ -383,7 +385,7 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
         if la.router is not None:
             la.stop()
     sim_s = 0.0
-    for key, stamp, msg in records_from_mcap(os.path.join(str(record), "run.mcap")):
+    for key, stamp, msg in records_from_mcap(os.path.join(str(record), "run.mcap"), only=wanted):
         keep(key, stamp, msg)
         sim_s = max(sim_s, stamp * 1e-9)
     if tmp is not None:
@@ -448,50 +450,66 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     """One trial of the study: teach (subject ``subject``, seeded), optimise, execute the optimised + replanned
     skill in process for one cycle with the disk at a new angle (``sim_robot.seed`` from the trial's seed), and
     replay the demonstration directly to the moved hole (the same angle). Pendant demonstrations are only taught
-    (the paper optimises the other two). Returns a JSON-able row, with ``wall`` (s per stage)."""
+    (the paper optimises the other two). Returns a JSON-able row, with ``wall`` and ``cpu`` (s per stage)."""
     import tempfile
-    import time
 
     from nodes.demonstration.teaching import replay
 
     method = METHOD_NAMES[method]
     s = int(seed) * 10_000 + subject * 100 + trial_index  # the subject's motion and the disk's new angle
     pipeline = pipeline or _pipeline_for(method)
-    row: dict = {"method": method, "subject": subject, "trial": trial_index, "seed": s, "wall": {}}
-    t = time.perf_counter()
+    row: dict = {"method": method, "subject": subject, "trial": trial_index, "seed": s, "wall": {}, "cpu": {}}
+    clock = _Stages(row)
     with tempfile.TemporaryDirectory(prefix="pbd-trial-") as tmp:
         skill_path = os.path.join(tmp, "skill.json")
         r, demo, skill, why = teach_skill(pipeline, method, subject, s, skill_path)
-        row["wall"]["teach_optimise"] = time.perf_counter() - t
+        clock.lap("teach_optimise")
         row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
                    demo_ok=bool(r.completed and r.in_hole), reason=why)
         if keep_paths:
             row["demo_path"] = np.asarray(demo.object_positions)[_grasp_to_release(demo)].round(5).tolist()
         if method not in EXECUTED or skill is None:
-            row["wall"]["total"] = time.perf_counter() - t
+            clock.total()
             return row
-        t1 = time.perf_counter()
         from pbd.pipeline import load
 
         cell = _cell(load(pipeline).cell_section)
         sim_seed, angle = _moved_disk(cell, s)
         rp = replay(cell, demo, seed=s, disk_angle=angle)
-        row["wall"]["replay"] = time.perf_counter() - t1
+        clock.lap("replay")
         row.update(success_replay=bool(rp["in_hole"]), replay_reason=rp["reason"], disk_angle=angle,
                    sim_seed=sim_seed)
-        t2 = time.perf_counter()
         demo_key = f"pbd/{load(pipeline).cell}/demonstration/demonstration"
         fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
                         extra_records=[(demo_key, int(demo.header.stamp_ns), demo)])
-        row["wall"]["execute"] = time.perf_counter() - t2
+        clock.lap("execute")
     row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], plan_len_m=fig["plan_len_m"],
                replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
                exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
     if keep_paths:
         row["exec_path"] = fig.get("paths", {}).get("executed")
         row["replan_start"] = fig.get("paths", {}).get("replan_start")
-    row["wall"]["total"] = time.perf_counter() - t
+    clock.total()
     return row
+
+
+class _Stages:
+    """Wall and CPU time (this process's) per stage of a trial, into ``row["wall"]`` / ``row["cpu"]`` (s): the
+    CPU figures hold on a loaded machine, where the wall ones stretch."""
+
+    def __init__(self, row: dict):
+
+        self.row, self.wall, self.cpu = row, time.perf_counter, time.process_time
+        self.w0 = self.w = self.wall()
+        self.c0 = self.c = self.cpu()
+
+    def lap(self, stage: str) -> None:
+        w, c = self.wall(), self.cpu()
+        self.row["wall"][stage], self.row["cpu"][stage] = w - self.w, c - self.c
+        self.w, self.c = w, c
+
+    def total(self) -> None:
+        self.row["wall"]["total"], self.row["cpu"]["total"] = self.wall() - self.w0, self.cpu() - self.c0
 
 
 def _moved_disk(cell, seed: int, min_shift_m: float = 0.002) -> tuple[int, float]:
@@ -553,7 +571,6 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
     (``table1.md``, ``table1.csv``), the rows (``study.json``) and Fig. 6-style plots written there."""
     import concurrent.futures as cf
     import multiprocessing as mp
-    import time
 
     methods = [METHOD_NAMES[m] for m in methods]
     jobs_list = [(m, k, t, seed) for m in methods for k in range(subjects) for t in range(trials)]
@@ -596,19 +613,32 @@ class _progress:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+        console = Console(file=sys.stderr)
         self.p = Progress(TextColumn("[bold]pbd eval"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          TextColumn("{task.description}"), console=Console(file=sys.stderr), transient=False)
+                          TextColumn("{task.description}"), console=console, transient=False)
+        self.lines = not console.is_terminal  # a log file: one line per trial instead of a live bar
+        self.n, self.total, self.t0 = 0, total, time.perf_counter()
         self.task = self.p.add_task("", total=total)
-        self.p.start()
+        if not self.lines:
+            self.p.start()
 
     def advance(self, row: dict):
-        what = row.get("error") or (f"opt {'ok' if row.get('success_optimized') else 'FAIL'}"
+        import sys
+
+        what = row.get("error") or (f"opt {'ok' if row.get('success_optimized') else 'FAIL'}, replay "
+                                    f"{'ok' if row.get('success_replay') else 'miss'}"
                                     if "success_optimized" in row else "taught")
-        self.p.update(self.task, advance=1,
-                      description=f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"[:70])
+        text = f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"
+        self.n += 1
+        if self.lines:
+            print(f"pbd eval {self.n}/{self.total} {time.perf_counter() - self.t0:6.0f} s  {text}", file=sys.stderr,
+                  flush=True)
+        else:
+            self.p.update(self.task, advance=1, description=text[:70])
 
     def close(self):
-        self.p.stop()
+        if not self.lines:
+            self.p.stop()
 
 
 def _mean(xs) -> float | None:
@@ -642,14 +672,20 @@ def where_time_goes(rows: list) -> dict:
     """Wall time summed over the trials per stage (teach_optimise, replay, execute) and per node of the
     in-process executions (s), so a slow study says what to make faster."""
     stages: dict = {}
+    cpu: dict = {}
     nodes: dict = {}
     for r in rows:
         for k, v in (r.get("wall") or {}).items():
             if k != "total":
                 stages[k] = stages.get(k, 0.0) + v
+        for k, v in (r.get("cpu") or {}).items():
+            if k != "total":
+                cpu[k] = cpu.get(k, 0.0) + v
         for k, v in (r.get("inproc_nodes_busy_s") or {}).items():
             nodes[k] = nodes.get(k, 0.0) + v
     return {"stages_s": {k: round(v, 2) for k, v in stages.items()},
+            "stages_cpu_s": {k: round(v, 2) for k, v in cpu.items()},
+            "trials_cpu_s": round(sum((r.get("cpu") or {}).get("total", 0.0) for r in rows), 2),
             "execute_nodes_s": {k: round(v, 2) for k, v in sorted(nodes.items(), key=lambda kv: -kv[1])},
             "trials_s": round(sum((r.get("wall") or {}).get("total", 0.0) for r in rows), 2),
             "exec_sim_s": round(sum(r.get("exec_sim_s") or 0.0 for r in rows), 2)}
@@ -721,8 +757,8 @@ def write_results(res: dict, out_dir: str) -> list[str]:
             f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} (paper: < 100 mean) "
             f"| {_fmt(r['hole_err_mm_mean'], 1)} | {_fmt(r['success_replay'])} | {_fmt(r['success_optimized'])} |")
     wt = res["where_time_goes"]
-    lines += ["", "Where the wall time went (s, summed over trials): " +
-              ", ".join(f"{k} {v:.0f}" for k, v in wt["stages_s"].items()) +
+    lines += ["", "Where the time went (s summed over trials, wall / CPU): " +
+              ", ".join(f"{k} {v:.0f} / {wt.get('stages_cpu_s', {}).get(k, 0):.0f}" for k, v in wt["stages_s"].items()) +
               "; in the executions, per node: " + ", ".join(f"{k} {v:.0f}" for k, v in wt["execute_nodes_s"].items()),
               ""]
     fails = {m: f["failures"] + f["errors"] for m, f in res["methods"].items() if f["failures"] or f["errors"]}
