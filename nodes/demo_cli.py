@@ -384,9 +384,10 @@ def _short(text: str, n: int = 110) -> str:
 # ================================================================ the run
 
 def _evaluator():
-    from nodes.evaluation import evaluate_run, records_from_mcap
+    """The run evaluator and a reader of a run's MCAP that decodes only the streams the evaluator reads."""
+    from nodes.evaluation import evaluate_run, records_from_mcap, wanted
 
-    return evaluate_run, records_from_mcap
+    return evaluate_run, lambda path: records_from_mcap(path, only=wanted)
 
 
 def evaluate(run_dir: str, cell_section: dict | None, evaluator: Callable | None = None) -> tuple[dict | None, str]:
