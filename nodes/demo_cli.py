@@ -637,10 +637,10 @@ def print_table(out, r: RunResult, opts: DemoOptions, wall: dict, message: str, 
     if phases:
         out.print("sim time per phase: " + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()
                                                      if isinstance(v, (int, float)) and k not in ("finished", "idle")),
-                  highlight=False)
+                  highlight=False, soft_wrap=True)
     out.print(f"wall time: {wall.get('total', 0):.1f} s (start-up {wall.get('startup', 0):.1f} s, task "
               f"{wall.get('task', 0):.1f} s, stop {wall.get('stop', 0):.1f} s, evaluation "
-              f"{wall.get('evaluate', 0):.1f} s)", highlight=False)
+              f"{wall.get('evaluate', 0):.1f} s)", highlight=False, soft_wrap=True)
     d = Path(r.run_dir)
     out.print(f"recording: {d / 'run.mcap'}" + (f"  rerun: {d / 'run.rrd'}" if opts.rerun else "")
               + f"  node logs: {d / 'launch.log'}", highlight=False, markup=False, soft_wrap=True)
