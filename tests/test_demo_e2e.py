@@ -106,8 +106,10 @@ def test_ctrl_c_aborts_the_task_and_stops_every_node(tmp_path):
 def test_pbd_demo_kinesthetic_teaches_optimises_and_inserts(tmp_path):
     """The README's main job on the kinesthetic pipeline: exit 0, a verified insertion by the master and by the
     truth (the evaluator), the figures of the table, and the run on disk."""
-    d = Demo("--method", "kinesthetic", "--json", "--record", tmp_path / "run")
-    code, out = d.finish(timeout=900)
+    # --timeout: a run takes about 2.5 min of wall time on this machine's 2 cores shared with other work (about a
+    # minute of sim time, paced); a liveness bound, not a speed test
+    d = Demo("--method", "kinesthetic", "--json", "--timeout", "400", "--record", tmp_path / "run")
+    code, out = d.finish(timeout=600)
     rep = json.loads(out) if out.strip().startswith("{") else {}
     assert code == 0, (rep.get("message"), "\n".join(d.lines()[-40:]))
     f = rep["figures"]
