@@ -570,7 +570,7 @@ class _Run:
                 if s.last is None or s.last.state == "teach":  # the sim clock ticks on while the operator teaches
                     self.view.info(f"sim {h.sim_ns * 1e-9:6.1f} s  {s.last.reason if s.last else 'teach sent'}")
                 continue
-            cmd = s.on_state(st, h.sim_ns)
+            cmd = s.on_state(st)  # stamped with the state it answers: never ahead of the master's clock
             self.view.transition(st)
             if cmd is not None:
                 h.send(cmd)

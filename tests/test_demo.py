@@ -44,7 +44,7 @@ def drive(states, method="kinesthetic"):
     s = dc.Script(method)
     sent = [s.first()]
     for m in states:
-        c = s.on_state(m, stamp_ns=m.header.stamp_ns)
+        c = s.on_state(m)
         if c is not None:
             sent.append(c)
     return s, sent
