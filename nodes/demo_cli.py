@@ -385,9 +385,28 @@ def _short(text: str, n: int = 110) -> str:
 
 def _evaluator():
     """The run evaluator and a reader of a run's MCAP that decodes only the streams the evaluator reads."""
-    from nodes.evaluation import evaluate_run, records_from_mcap, wanted
+    from nodes.evaluation import evaluate_run
 
-    return evaluate_run, lambda path: records_from_mcap(path, only=wanted)
+    return evaluate_run, wanted_records
+
+
+def wanted_records(path: str):
+    """The records :func:`nodes.evaluation.evaluate_run` reads, ``(key, stamp_ns, msg)`` as
+    :func:`nodes.evaluation.records_from_mcap` gives them, read through the MCAP's index by topic: only the
+    wanted streams' chunks are read (a minute's run holds ~60 MB of depth images and clouds the evaluator never
+    looks at: ~2 s instead of ~25 s on 2 loaded cores). A sample that does not decode is skipped, as there."""
+    import schemas
+    from nodes.evaluation import wanted
+    from pbd.mcap_io import info, read_messages
+
+    topics = sorted(e["topic"] for e in info(path)["streams"].values() if wanted(e["topic"]))
+    for m in read_messages(path, topics=topics) if topics else ():
+        try:
+            msg = schemas.decode(m.payload)
+        except schemas.SchemaError:
+            continue
+        hdr = getattr(msg, "header", None)
+        yield m.key, int(hdr.stamp_ns if hdr is not None else m.publish_time_ns or 0), msg
 
 
 def evaluate(run_dir: str, cell_section: dict | None, evaluator: Callable | None = None) -> tuple[dict | None, str]:

@@ -304,7 +304,7 @@ def _fake_run_mcap(run_dir: Path, section: dict, inserted: bool) -> None:
     from pbd.contract import header
     from pbd.mcap_io import McapRunWriter
     from schemas import (Demonstration, GripperCommand, HoleEstimate, PlanResult, Pose, PoseArray, PoseStamped,
-                         ReplanResult)
+                         ReplanResult, Scalar)
     from sim.cell import cell_from_section
 
     cell, k, S = cell_from_section(section), f"pbd/{section['name']}", 1_000_000_000
@@ -336,6 +336,8 @@ def _fake_run_mcap(run_dir: Path, section: dict, inserted: bool) -> None:
         recs.append((f"{k}/sim_robot/truth/holes", t, PoseArray(header=header(t), positions=holes,
                                                                 names=[f"hole_{i}" for i in range(len(holes))],
                                                                 orientations=np.tile([1.0, 0, 0, 0], (len(holes), 1)))))
+    recs += [(f"{k}/sim_robot/clock", t * S, Scalar(header=header(t * S), value=float(t), unit="s"))
+             for t in range(50)]  # a stream the evaluator does not read
     recs.sort(key=lambda r: r[1])
     with McapRunWriter(run_dir / "run.mcap", {"pipeline": "fake"}) as w:
         for i, (key, t, m) in enumerate(recs):
@@ -356,3 +358,19 @@ def test_a_recorded_run_through_the_real_evaluator_gives_the_table_and_the_exit_
     code, msg = dc.outcome(dc.RunResult(s, figures=figs, run_dir=str(tmp_path)))
     assert code == (0 if inserted else 1)
     assert ("verified insertion" if inserted else "truth does not confirm") in msg
+
+
+def test_the_wanted_records_are_those_the_evaluator_reads_from_the_whole_file(tmp_path):
+    """Reading only the evaluator's streams through the index gives the records records_from_mcap gives after
+    its filter (the fake run, plus a stream the evaluator does not read)."""
+    from nodes.evaluation import records_from_mcap, wanted
+
+    section = {"name": "fakecell", "seed": 0, "overrides": {}}
+    _fake_run_mcap(tmp_path, section, True)
+    mine = list(dc.wanted_records(str(tmp_path / "run.mcap")))
+    theirs = list(records_from_mcap(tmp_path / "run.mcap", only=wanted))
+    assert [(k, t) for k, t, _ in mine] == [(k, t) for k, t, _ in theirs] and len(mine) > 50
+    assert all(wanted(k) for k, _, _ in mine)
+    from pbd.mcap_io import read_messages
+
+    assert len(mine) == len(list(read_messages(tmp_path / "run.mcap"))) - 50  # the clock left out
