@@ -376,6 +376,15 @@ class View:
                      soft_wrap=True)
 
 
+def shown(path) -> str:
+    """``path`` as a user reads it: relative to the working directory when it lies below it."""
+    p = Path(path).absolute()
+    try:
+        return str(p.relative_to(Path.cwd()))
+    except ValueError:
+        return str(p)
+
+
 def _short(text: str, n: int = 110) -> str:
     text = " ".join(str(text).split())
     return text if len(text) <= n else text[: n - 1] + "…"
@@ -523,7 +532,7 @@ class _Run:
                     signal.signal(s, h)
             if self.result.interrupted:
                 code, message = outcome(self.result)
-                self.out.print(f"pbd demo: {message}; the run so far: {self.run_dir}", style="red", markup=False,
+                self.out.print(f"pbd demo: {message}; the run so far: {shown(self.run_dir)}", style="red", markup=False,
                                soft_wrap=True)
                 return code
             t = time.monotonic()
@@ -534,7 +543,7 @@ class _Run:
             self.wall["total"] = time.monotonic() - t0
             return self._report()
         except KeyboardInterrupt:  # while evaluating
-            self.out.print(f"pbd demo: interrupted; the run so far: {self.run_dir}", style="red", markup=False,
+            self.out.print(f"pbd demo: interrupted; the run so far: {shown(self.run_dir)}", style="red", markup=False,
                            soft_wrap=True)
             return EXIT_INTERRUPTED
         finally:
@@ -544,7 +553,7 @@ class _Run:
         """Start every node; True once each is alive (the master subscribed) or has ended (a node the pipeline
         does not require); False (with the reason) when the pipeline failed, the wait timed out or Ctrl-C."""
         la, n = self.la, len(self.la.children)
-        self.view.enter("starting", f"{n} processes, recording to {self.run_dir}")
+        self.view.enter("starting", f"{n} processes, recording to {shown(self.run_dir)}")
         self.thread.start()
         deadline = t0 + self.opts.startup_timeout_s
         waiting = sorted(la.children)
@@ -563,8 +572,9 @@ class _Run:
             self.result.pipeline_failure = la.reason or "the pipeline stopped while starting"
             return False
         if waiting:
+            log = shown(self.run_dir / "launch.log")
             self.result.pipeline_failure = (f"{', '.join(waiting)} not alive within "
-                                            f"{self.opts.startup_timeout_s:g} s (see {self.run_dir / 'launch.log'})")
+                                            f"{self.opts.startup_timeout_s:g} s (see {log})")
             return False
         return True
 
@@ -661,8 +671,8 @@ def print_table(out, r: RunResult, opts: DemoOptions, wall: dict, message: str, 
               f"{wall.get('task', 0):.1f} s, stop {wall.get('stop', 0):.1f} s, evaluation "
               f"{wall.get('evaluate', 0):.1f} s)", highlight=False, soft_wrap=True)
     d = Path(r.run_dir)
-    out.print(f"recording: {d / 'run.mcap'}" + (f"  rerun: {d / 'run.rrd'}" if opts.rerun else "")
-              + f"  node logs: {d / 'launch.log'}", highlight=False, markup=False, soft_wrap=True)
+    out.print(f"recording: {shown(d / 'run.mcap')}" + (f"  rerun: {shown(d / 'run.rrd')}" if opts.rerun else "")
+              + f"  node logs: {shown(d / 'launch.log')}", highlight=False, markup=False, soft_wrap=True)
     if r.eval_error:
         out.print(f"evaluation: {r.eval_error}", markup=False, soft_wrap=True)
     if code == EXIT_OK:

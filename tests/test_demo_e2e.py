@@ -97,12 +97,6 @@ def test_ctrl_c_aborts_the_task_and_stops_every_node(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="pipelines/kinesthetic.yaml on this branch wires no demonstration node to "
-                                       "the master (the task branch's teacher + demo_recorder wiring is not merged "
-                                       "yet), so teach waits for a pbd.Demonstration that never comes; with the task "
-                                       "branch's work in progress the same command teaches, optimises, finds the "
-                                       "moved hole and splices the tail, then the Z trips the sim's 30 N contact "
-                                       "stop (a finger on the disk rim)")
 def test_pbd_demo_kinesthetic_teaches_optimises_and_inserts(tmp_path):
     """The README's main job on the kinesthetic pipeline: exit 0, a verified insertion by the master and by the
     truth (the evaluator), the figures of the table, and the run on disk."""
