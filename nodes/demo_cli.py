@@ -51,7 +51,7 @@ PAPER = {"kinesthetic": {"teach_time_s": 22.15, "user_len_m": 1.02, "opt_len_m":
 PAPER_REPLAN = "< 100"
 
 PHASE_LABEL = {"starting": "starting the pipeline", "teaching": "teaching", "optimising": "optimising",
-               "executing": "executing", "verifying": "aligning, releasing, verifying", "evaluating": "evaluating"}
+               "executing": "executing", "verifying": "aligning, releasing, verifying"}
 
 
 class DemoError(ValueError):
@@ -102,8 +102,9 @@ class Script:
     def first(self, stamp_ns: int = 0) -> TaskCommand:
         return TaskCommand(header=Header(stamp_ns=int(stamp_ns)), command="teach", method=self.method, id=self.tag)
 
-    def on_state(self, st: TaskState, stamp_ns: int | None = None) -> TaskCommand | None:
-        """The master's state ``st``; returns the next command to send, if any."""
+    def on_state(self, st: TaskState) -> TaskCommand | None:
+        """The master's state ``st``; returns the next command to send, if any (stamped with ``st``'s time: a
+        command never moves the master's clock ahead of what it has seen)."""
         if self.ended:
             return None
         self.last = st
@@ -121,9 +122,7 @@ class Script:
         if self.step == "teach" and st.state == "ready" and st.previous == "optimise":
             self.step = "execute"
             self.phase = "executing"
-            return TaskCommand(header=Header(stamp_ns=int(stamp_ns if stamp_ns is not None
-                                                          else st.header.stamp_ns)),
-                               command="execute", cycles=1, id=self.tag)
+            return TaskCommand(header=Header(stamp_ns=st.header.stamp_ns), command="execute", cycles=1, id=self.tag)
         if self.step == "execute" and st.state == "done":
             self.ended = self.done = True
         return None
@@ -599,7 +598,7 @@ class _Run:
                 if s.last is None or s.last.state == "teach":  # the sim clock ticks on while the operator teaches
                     self.view.info(f"sim {h.sim_ns * 1e-9:6.1f} s  {s.last.reason if s.last else 'teach sent'}")
                 continue
-            cmd = s.on_state(st)  # stamped with the state it answers: never ahead of the master's clock
+            cmd = s.on_state(st)
             self.view.transition(st)
             if cmd is not None:
                 h.send(cmd)
