@@ -514,13 +514,14 @@ def teach_once(cell, method: str, subject, seed: int = 0, sample: int = 4, **kw)
 
 
 def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: float | None = None,
-           tick_s: float = 0.008) -> dict:
+           tick_s: float = 0.008, disk_angle: float | None = None) -> dict:
     """Direct replay of ``demo`` on a fresh sim of ``cell``: the recorded joint positions streamed as servo
     targets at their recorded times (``tick_s`` [s] at a time, as the sim_robot node ticks), the gripper events
     at theirs; while the record stands still and the robot is at rest, it rests (`SimRobot.rest`). The sample
     stands where the tray's placement tolerance puts it this time: moved by a seeded offset of up to ``jitter``
-    [m] (default the tray's ``position_jitter``) in x and y. Returns {"in_hole", "stopped", "reason",
-    "sample_offset_m"}."""
+    [m] (default the tray's ``position_jitter``) in x and y. ``disk_angle`` [rad]: the carrier disk stopped there
+    first (a new polishing cycle; None: as described). Returns {"in_hole", "stopped", "reason",
+    "sample_offset_m"}; with ``disk_angle``, in_hole means in any of the disk's holes (ground truth)."""
     import mujoco
 
     from sim.robot import CommandRejected, SimRobot
@@ -533,8 +534,10 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
     off = rng.uniform(-jitter, jitter, 2)
     d.qpos[fj.qposadr[0]:fj.qposadr[0] + 2] += off
     mujoco.mj_forward(m, d)
-    robot.step(25)
     task = TaskGeometry.from_cell(cell, sample=sample)
+    if disk_angle is not None:
+        robot.next_cycle(disk_angle)
+    robot.step(25)
     t_start = robot.time
     times, Q = np.asarray(demo.times), np.asarray(demo.positions)
     # the record's next change after each sample (a resting arm's record moves by far less than 1e-6 rad)
@@ -565,8 +568,12 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
     except CommandRejected as e:
         reason = e.reason
     robot.rest(0.5)
-    return {"in_hole": sample_in_hole(robot, cell, task, sample), "stopped": bool(reason), "reason": reason,
-            "sample_offset_m": float(np.hypot(*off))}
+    if disk_angle is None:
+        inside = sample_in_hole(robot, cell, task, sample)
+    else:
+        tr = robot.truth()
+        inside = any(in_hole(cell, tr.sample_poses[sample, :3], h[:3], sample) for h in tr.hole_poses)
+    return {"in_hole": inside, "stopped": bool(reason), "reason": reason, "sample_offset_m": float(np.hypot(*off))}
 
 
 __all__ = ["teach_once", "teaching_sim", "KinestheticParams", "KinestheticTeacher", "KinestheticSession",
