@@ -39,8 +39,8 @@ nodes:
       servo: ""
       jog: ""
       freedrive: teacher/freedrive        # the operator's hand while teaching
-    # 4 ms of sim time a tick; seed: the cycles' disk angles; reload_tray: each cycle's sample on the tray again
-    params: {rtf: 1.0, tick_hz: 250.0, seed: 0, reload_tray: true}
+    # 4 ms of sim time a tick; seed: the cycles' disk angles (not the cell's seed: its first would be the taught one); reload_tray: each cycle's sample on the tray again
+    params: {rtf: 1.0, tick_hz: 250.0, seed: 1, reload_tray: true}
     restart: never                        # a dead robot is a failed run (the master stops on stale joint_states)
   teacher:
     type: teacher                         # a synthetic operator: s2_fast, a quick steady subject
@@ -64,9 +64,8 @@ nodes:
     inputs: {points: depth_camera/points, pose: depth_camera/pose, gripper: sim_robot/gripper_state,
              target: master/hole_target, enable: master/enable}
     params:
-      crop_side: 0.12                     # l of Algorithm 1 (m): after a disk turn the nearest hole is up to 41 mm
-                                          # (half the 60 deg pitch on the 80 mm ring) from the taught one, its rim
-                                          # 15 mm farther: +-60 mm holds it
+      # crop: the default 0.13 m slab (crop_side x crop_side x crop_height) holds the hole a disk turn brought
+      # (<= 41 mm from the taught one, half the 60 deg pitch on the 80 mm ring)
       area_ratio_min: 0.6                 # rho
       start_enabled: false
     restart: on-failure
