@@ -568,30 +568,45 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
           seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results") -> dict:
     """The Table I study: every (method, subject, trial) combination (:func:`trial`) on a pool of ``jobs``
     processes with a progress bar; per method the means (:func:`summarize`), and, with ``out_dir``, the table
-    (``table1.md``, ``table1.csv``), the rows (``study.json``) and Fig. 6-style plots written there."""
+    (``table1.md``, ``table1.csv``), the rows (``study.json``; ``trials.jsonl`` as they finish) and Fig. 6-style
+    plots written there."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     methods = [METHOD_NAMES[m] for m in methods]
-    jobs_list = [(m, k, t, seed) for m in methods for k in range(subjects) for t in range(trials)]
+    # round robin over the methods (trial, subject, method): a study cut short has some of each
+    jobs_list = [(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods]
     t0 = time.perf_counter()
     rows: list = []
     bar = _progress(len(jobs_list)) if progress else None
+    stream = None
+    if out_dir:  # each trial's row as it finishes: a study cut short keeps what it did
+        os.makedirs(out_dir, exist_ok=True)
+        stream = open(os.path.join(out_dir, "trials.jsonl"), "w")
+
+    def done(row):
+        import json
+
+        rows.append(row)
+        if stream is not None:
+            stream.write(json.dumps(row, default=str) + "\n")
+            stream.flush()
+        if bar:
+            bar.advance(row)
+
     try:
         if jobs <= 1:
             for j in jobs_list:
-                rows.append(_trial_job(j))
-                if bar:
-                    bar.advance(rows[-1])
+                done(_trial_job(j))
         else:
             with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
                 for fut in cf.as_completed([ex.submit(_trial_job, j) for j in jobs_list]):
-                    rows.append(fut.result())
-                    if bar:
-                        bar.advance(rows[-1])
+                    done(fut.result())
     finally:
         if bar:
             bar.close()
+        if stream is not None:
+            stream.close()
     rows.sort(key=lambda r: (methods.index(r["method"]), r["subject"], r["trial"]))
     wall = time.perf_counter() - t0
     res = {"subjects": subjects, "trials": trials, "seed": seed, "jobs": jobs, "wall_s": wall,
@@ -628,7 +643,9 @@ class _progress:
         what = row.get("error") or (f"opt {'ok' if row.get('success_optimized') else 'FAIL'}, replay "
                                     f"{'ok' if row.get('success_replay') else 'miss'}"
                                     if "success_optimized" in row else "taught")
-        text = f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"
+        cpu = (row.get("cpu") or {}).get("total")
+        text = (f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"
+                + (f" ({cpu:.0f} s CPU)" if cpu is not None else ""))
         self.n += 1
         if self.lines:
             print(f"pbd eval {self.n}/{self.total} {time.perf_counter() - self.t0:6.0f} s  {text}", file=sys.stderr,
