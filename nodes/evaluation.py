@@ -311,12 +311,12 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
     records: list = list(extra_records)
     states: list = []
 
-    def keep(key, stamp, msg):
+    def keep(key, stamp, msg, live=True):
         if wanted(key):
             records.append((key, stamp, msg))
             if key.endswith("master/task_state"):
                 states.append(msg)
-                if on_state is not None:
+                if on_state is not None and live:
                     on_state(msg)
 
     cmd = TaskCommand(command="run", cycles=int(cycles), skill=skill_path, id=f"run-{seed}")
@@ -335,7 +335,7 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
         sim_s = run.now_ns * 1e-9
         section = p.cell_section
     else:
-        sim_s, section = _run_processes(pipeline, over, cmd, cycles, record, keep, states,
+        sim_s, section = _run_processes(pipeline, over, cmd, cycles, record, keep, on_state,
                                         max_wall_s=max_sim_s_per_cycle * cycles * 4)
     fig = evaluate_run(records, section, keep_paths=keep_paths)
     fig.update(_cycle_summary(fig))
@@ -343,8 +343,9 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
     return fig
 
 
-def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, states, max_wall_s: float):
-    """``pbd launch`` the pipeline, send ``cmd`` to the master, wait until the run ends, stop, read the MCAP."""
+def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, on_state, max_wall_s: float):
+    """``pbd launch`` the pipeline, send ``cmd`` to the master, wait until the run ends (``on_state`` given each
+    task state as it comes), stop, then hand the recorded messages to ``keep``."""
     import tempfile
     import threading
 
@@ -360,6 +361,13 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
         record = os.path.join(tmp.name, "run")
     la = Launcher(p, record_dir=str(record), switches={"rerun": None}, quiet=True, out=open(os.devnull, "w"))
     seen: list = []
+
+    def heard(smp):
+        m = schemas.decode(smp.payload.to_bytes())
+        seen.append(m)
+        if on_state is not None:
+            on_state(m)
+
     try:
         la.start()
         if not la.wait_alive(timeout=240):
@@ -367,8 +375,7 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
         th = threading.Thread(target=la.run, daemon=True)
         th.start()
         s = bus.open_client(la.router.endpoint)
-        sub = s.declare_subscriber(f"pbd/{p.cell}/master/task_state",
-                                   lambda smp: seen.append(schemas.decode(smp.payload.to_bytes())))
+        sub = s.declare_subscriber(f"pbd/{p.cell}/master/task_state", heard)
         time.sleep(1.0)
         cmd.header.stamp_ns = 0
         s.put(f"pbd/{p.cell}/operator/command", schemas.encode(cmd),
@@ -386,7 +393,7 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
             la.stop()
     sim_s = 0.0
     for key, stamp, msg in records_from_mcap(os.path.join(str(record), "run.mcap"), only=wanted):
-        keep(key, stamp, msg)
+        keep(key, stamp, msg, live=False)
         sim_s = max(sim_s, stamp * 1e-9)
     if tmp is not None:
         tmp.cleanup()
