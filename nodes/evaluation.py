@@ -417,19 +417,18 @@ EXECUTED = ("kinesthetic", "teleoperation")
 
 
 def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
-    """A synthetic subject (``operator.SUBJECTS[subject]``) teaches ``method`` on the pipeline's cell (the disk as
-    described), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
+    """A synthetic subject (``operator.SUBJECTS[subject]``, cycled) teaches ``method`` on the pipeline's cell (the
+    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
     at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason)."""
     import schemas
-    from nodes.demonstration.operator import SUBJECTS
-    from nodes.demonstration.teaching import run_demonstration
+    from nodes.demonstration.teaching import teach_once
     from pbd.contract import header
     from pbd.pipeline import load
     from schemas import JointState, TaskCommand
 
     p = load(pipeline)
     cell = _cell(p.cell_section)
-    r = run_demonstration(cell, SUBJECTS[subject % len(SUBJECTS)], method, seed=seed)
+    r = teach_once(cell, method, subject, seed=seed)
     demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
     if not (r.completed and r.in_hole):
         return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}"
