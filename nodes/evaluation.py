@@ -339,6 +339,9 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
                                         max_wall_s=max_sim_s_per_cycle * cycles * 4)
     fig = evaluate_run(records, section, keep_paths=keep_paths)
     fig.update(_cycle_summary(fig))
+    if not _finished(states, cycles):
+        fig["final_reason"] = (f"not finished within {max_sim_s_per_cycle * cycles:g} s of sim time (last state "
+                               f"{fig['final_state'] or 'none'}: {fig['final_reason']})")
     fig.update(wall_s=time.perf_counter() - t0, sim_s=sim_s, pipeline=pipeline, seed=int(seed), **extra)
     return fig
 
@@ -720,9 +723,9 @@ _COLS = ("teach_time_s", "user_len_m", "opt_len_m", "reduction_pct", "replan_ms_
          "success_replay", "success_optimized")
 
 
-def _fmt(x, nd=2) -> str:
+def _fmt(x, nd=2, none="-") -> str:
     if x is None:
-        return "/"
+        return none
     if isinstance(x, float):
         return f"{x:.{nd}f}"
     return str(x)
@@ -767,17 +770,22 @@ def write_results(res: dict, out_dir: str) -> list[str]:
         "object's path from grasp to release (the optimised one as executed: optimised, locally replanned, with "
         "the final approach and Z); success rates are over the executed trials, the disk at a new angle each. "
         "Ease of use is the paper's survey: a synthetic subject has no opinion.", "",
+        "Ours / paper: `-` we have no figure (pendant demonstrations are not optimised, as in the paper), `/` the "
+        "paper has none. The paper reports local replanning under 0.1 s on average and success only in words "
+        "(direct replay \"rarely\" inserts).", "",
         "| Method | n (ok) | Teaching time [s] | Ease [0-10] | User traj. [m] | Optimised traj. [m] | Reduction [%] "
         "| Replan mean / p99 [ms] | Hole err. [mm] | Success replay | Success optimised |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['n']} ({r['demos_ok']}) | {_fmt(r['teach_time_s'])} / {_fmt(r['paper_teach_time_s'])} "
-            f"| - / {_fmt(r['paper_ease_0_10'])} | {_fmt(r['user_len_m'])} / {_fmt(r['paper_user_len_m'])} "
-            f"| {_fmt(r['opt_len_m'])} / {_fmt(r['paper_opt_len_m'])} "
-            f"| {_fmt(r['reduction_pct'], 1)} / {_fmt(r['paper_reduction_pct'], 1)} "
-            f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} (paper: < 100 mean) "
+            f"| {r['method']} | {r['n']} ({r['demos_ok']}) "
+            f"| {_fmt(r['teach_time_s'])} / {_fmt(r['paper_teach_time_s'], none='/')} "
+            f"| - / {_fmt(r['paper_ease_0_10'], none='/')} "
+            f"| {_fmt(r['user_len_m'])} / {_fmt(r['paper_user_len_m'], none='/')} "
+            f"| {_fmt(r['opt_len_m'])} / {_fmt(r['paper_opt_len_m'], none='/')} "
+            f"| {_fmt(r['reduction_pct'], 1)} / {_fmt(r['paper_reduction_pct'], 1, none='/')} "
+            f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} "
             f"| {_fmt(r['hole_err_mm_mean'], 1)} | {_fmt(r['success_replay'])} | {_fmt(r['success_optimized'])} |")
     wt = res["where_time_goes"]
     lines += ["", "Where the time went (s summed over trials, wall / CPU): " +
