@@ -749,7 +749,8 @@ def table_rows(res: dict) -> list[dict]:
 
 
 def write_results(res: dict, out_dir: str) -> list[str]:
-    """``table1.md``, ``table1.csv``, ``study.json`` and the Fig. 6 plots in ``out_dir``; returns the paths."""
+    """``table1.md``, ``table1.csv``, ``study.json`` (the rows without their paths) and the Fig. 6 plots in
+    ``out_dir``; returns the paths."""
     import csv
     import json
 
@@ -797,8 +798,9 @@ def write_results(res: dict, out_dir: str) -> list[str]:
         lines += ["Why trials failed:", ""] + [f"- {m}: {x}" for m, xs in fails.items() for x in xs] + [""]
     with open(paths[0], "w") as f:
         f.write("\n".join(lines))
-    with open(paths[2], "w") as f:
-        json.dump(res, f, indent=1, default=str)
+    with open(paths[2], "w") as f:  # without the paths (trials.jsonl has them): the figures stay small
+        slim = [{k: v for k, v in r.items() if k not in ("demo_path", "exec_path")} for r in res["rows"]]
+        json.dump({**res, "rows": slim}, f, indent=1, default=str)
     paths += plot_fig6(res["rows"], out_dir)
     return paths
 
