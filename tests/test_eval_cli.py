@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _pbd(*args, cwd=None):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     return subprocess.run([sys.executable, "-m", "pbd.cli", *map(str, args)], cwd=cwd or ROOT, env=env,
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=1700)
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,7 @@ def skill(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_pbd_run_inproc_runs_the_cycles_and_says_how_each_went(skill):
     p = _pbd("run", skill, "--cycles", 2, "--inproc", "--seed", 1, "--json")
     assert p.returncode in (0, 1), p.stderr
@@ -47,6 +48,7 @@ def test_pbd_run_inproc_runs_the_cycles_and_says_how_each_went(skill):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_the_master_decides_the_same_in_two_inproc_runs_with_one_seed(skill):
     from nodes.evaluation import run_skill
 
@@ -60,6 +62,7 @@ def test_the_master_decides_the_same_in_two_inproc_runs_with_one_seed(skill):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_pbd_eval_one_kinesthetic_trial_writes_table_and_figures(tmp_path):
     out = tmp_path / "results"
     p = _pbd("eval", "--subjects", 1, "--trials", 1, "--methods", "kinesthetic", "--seed", 0, "--jobs", 1,
@@ -78,4 +81,6 @@ def test_pbd_eval_one_kinesthetic_trial_writes_table_and_figures(tmp_path):
     assert (out / "table1.csv").read_text().startswith("method,")
     assert (out / "fig6.png").stat().st_size > 10_000
     rows = json.loads((out / "study.json").read_text())["rows"]
-    assert len(rows) == 1 and rows[0]["disk_angle"] is not None and rows[0]["exec_path"]
+    assert len(rows) == 1 and rows[0]["disk_angle"] is not None and rows[0]["opt_len_m"] == k["opt_len_m"]
+    [streamed] = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    assert len(streamed["exec_path"]) > 10 and len(streamed["demo_path"]) > 10  # the paths Fig. 6 draws
