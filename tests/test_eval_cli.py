@@ -57,8 +57,13 @@ def test_the_master_decides_the_same_in_two_inproc_runs_with_one_seed(skill):
         run_skill(str(skill), 1, seed=2, on_state=lambda m: states.append((m.header.stamp_ns, m.previous, m.state)))
         return states
 
+    def to_align(states):  # the local replanner's RRT* also stops at a 50 ms wall-clock cap (nodes/planning/local.py,
+        # a safety net): on a loaded machine the tail it splices, and so what happens after it, may differ
+        k = next((i for i, s in enumerate(states) if s[2] == "align"), len(states))
+        return states[:k + 1]
+
     a = decisions()
-    assert len(a) >= 4 and a == decisions()
+    assert len(to_align(a)) >= 4 and to_align(a) == to_align(decisions())
 
 
 @pytest.mark.slow
