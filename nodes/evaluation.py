@@ -311,12 +311,12 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
     records: list = list(extra_records)
     states: list = []
 
-    def keep(key, stamp, msg):
+    def keep(key, stamp, msg, live=True):
         if wanted(key):
             records.append((key, stamp, msg))
             if key.endswith("master/task_state"):
                 states.append(msg)
-                if on_state is not None:
+                if on_state is not None and live:
                     on_state(msg)
 
     cmd = TaskCommand(command="run", cycles=int(cycles), skill=skill_path, id=f"run-{seed}")
@@ -335,16 +335,20 @@ def run_skill(skill_path: str, cycles: int, seed: int = 0, inproc: bool = True, 
         sim_s = run.now_ns * 1e-9
         section = p.cell_section
     else:
-        sim_s, section = _run_processes(pipeline, over, cmd, cycles, record, keep, states,
+        sim_s, section = _run_processes(pipeline, over, cmd, cycles, record, keep, on_state,
                                         max_wall_s=max_sim_s_per_cycle * cycles * 4)
     fig = evaluate_run(records, section, keep_paths=keep_paths)
     fig.update(_cycle_summary(fig))
+    if not _finished(states, cycles):
+        fig["final_reason"] = (f"not finished within {max_sim_s_per_cycle * cycles:g} s of sim time (last state "
+                               f"{fig['final_state'] or 'none'}: {fig['final_reason']})")
     fig.update(wall_s=time.perf_counter() - t0, sim_s=sim_s, pipeline=pipeline, seed=int(seed), **extra)
     return fig
 
 
-def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, states, max_wall_s: float):
-    """``pbd launch`` the pipeline, send ``cmd`` to the master, wait until the run ends, stop, read the MCAP."""
+def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, on_state, max_wall_s: float):
+    """``pbd launch`` the pipeline, send ``cmd`` to the master, wait until the run ends (``on_state`` given each
+    task state as it comes), stop, then hand the recorded messages to ``keep``."""
     import tempfile
     import threading
 
@@ -360,6 +364,13 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
         record = os.path.join(tmp.name, "run")
     la = Launcher(p, record_dir=str(record), switches={"rerun": None}, quiet=True, out=open(os.devnull, "w"))
     seen: list = []
+
+    def heard(smp):
+        m = schemas.decode(smp.payload.to_bytes())
+        seen.append(m)
+        if on_state is not None:
+            on_state(m)
+
     try:
         la.start()
         if not la.wait_alive(timeout=240):
@@ -367,8 +378,7 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
         th = threading.Thread(target=la.run, daemon=True)
         th.start()
         s = bus.open_client(la.router.endpoint)
-        sub = s.declare_subscriber(f"pbd/{p.cell}/master/task_state",
-                                   lambda smp: seen.append(schemas.decode(smp.payload.to_bytes())))
+        sub = s.declare_subscriber(f"pbd/{p.cell}/master/task_state", heard)
         time.sleep(1.0)
         cmd.header.stamp_ns = 0
         s.put(f"pbd/{p.cell}/operator/command", schemas.encode(cmd),
@@ -386,7 +396,7 @@ def _run_processes(pipeline: str, over: list, cmd, cycles: int, record, keep, st
             la.stop()
     sim_s = 0.0
     for key, stamp, msg in records_from_mcap(os.path.join(str(record), "run.mcap"), only=wanted):
-        keep(key, stamp, msg)
+        keep(key, stamp, msg, live=False)
         sim_s = max(sim_s, stamp * 1e-9)
     if tmp is not None:
         tmp.cleanup()
@@ -410,19 +420,18 @@ EXECUTED = ("kinesthetic", "teleoperation")
 
 
 def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
-    """A synthetic subject (``operator.SUBJECTS[subject]``) teaches ``method`` on the pipeline's cell (the disk as
-    described), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
+    """A synthetic subject (``operator.SUBJECTS[subject]``, cycled) teaches ``method`` on the pipeline's cell (the
+    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
     at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason)."""
     import schemas
-    from nodes.demonstration.operator import SUBJECTS
-    from nodes.demonstration.teaching import run_demonstration
+    from nodes.demonstration.teaching import teach_once
     from pbd.contract import header
     from pbd.pipeline import load
     from schemas import JointState, TaskCommand
 
     p = load(pipeline)
     cell = _cell(p.cell_section)
-    r = run_demonstration(cell, SUBJECTS[subject % len(SUBJECTS)], method, seed=seed)
+    r = teach_once(cell, method, subject, seed=seed)
     demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
     if not (r.completed and r.in_hole):
         return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}"
@@ -568,30 +577,45 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
           seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results") -> dict:
     """The Table I study: every (method, subject, trial) combination (:func:`trial`) on a pool of ``jobs``
     processes with a progress bar; per method the means (:func:`summarize`), and, with ``out_dir``, the table
-    (``table1.md``, ``table1.csv``), the rows (``study.json``) and Fig. 6-style plots written there."""
+    (``table1.md``, ``table1.csv``), the rows (``study.json``; ``trials.jsonl`` as they finish) and Fig. 6-style
+    plots written there."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     methods = [METHOD_NAMES[m] for m in methods]
-    jobs_list = [(m, k, t, seed) for m in methods for k in range(subjects) for t in range(trials)]
+    # round robin over the methods (trial, subject, method): a study cut short has some of each
+    jobs_list = [(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods]
     t0 = time.perf_counter()
     rows: list = []
     bar = _progress(len(jobs_list)) if progress else None
+    stream = None
+    if out_dir:  # each trial's row as it finishes: a study cut short keeps what it did
+        os.makedirs(out_dir, exist_ok=True)
+        stream = open(os.path.join(out_dir, "trials.jsonl"), "w")
+
+    def done(row):
+        import json
+
+        rows.append(row)
+        if stream is not None:
+            stream.write(json.dumps(row, default=str) + "\n")
+            stream.flush()
+        if bar:
+            bar.advance(row)
+
     try:
         if jobs <= 1:
             for j in jobs_list:
-                rows.append(_trial_job(j))
-                if bar:
-                    bar.advance(rows[-1])
+                done(_trial_job(j))
         else:
             with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
                 for fut in cf.as_completed([ex.submit(_trial_job, j) for j in jobs_list]):
-                    rows.append(fut.result())
-                    if bar:
-                        bar.advance(rows[-1])
+                    done(fut.result())
     finally:
         if bar:
             bar.close()
+        if stream is not None:
+            stream.close()
     rows.sort(key=lambda r: (methods.index(r["method"]), r["subject"], r["trial"]))
     wall = time.perf_counter() - t0
     res = {"subjects": subjects, "trials": trials, "seed": seed, "jobs": jobs, "wall_s": wall,
@@ -628,7 +652,9 @@ class _progress:
         what = row.get("error") or (f"opt {'ok' if row.get('success_optimized') else 'FAIL'}, replay "
                                     f"{'ok' if row.get('success_replay') else 'miss'}"
                                     if "success_optimized" in row else "taught")
-        text = f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"
+        cpu = (row.get("cpu") or {}).get("total")
+        text = (f"{row['method']} s{row['subject'] + 1} t{row['trial'] + 1}: {what}"
+                + (f" ({cpu:.0f} s CPU)" if cpu is not None else ""))
         self.n += 1
         if self.lines:
             print(f"pbd eval {self.n}/{self.total} {time.perf_counter() - self.t0:6.0f} s  {text}", file=sys.stderr,
@@ -697,9 +723,9 @@ _COLS = ("teach_time_s", "user_len_m", "opt_len_m", "reduction_pct", "replan_ms_
          "success_replay", "success_optimized")
 
 
-def _fmt(x, nd=2) -> str:
+def _fmt(x, nd=2, none="-") -> str:
     if x is None:
-        return "/"
+        return none
     if isinstance(x, float):
         return f"{x:.{nd}f}"
     return str(x)
@@ -723,7 +749,8 @@ def table_rows(res: dict) -> list[dict]:
 
 
 def write_results(res: dict, out_dir: str) -> list[str]:
-    """``table1.md``, ``table1.csv``, ``study.json`` and the Fig. 6 plots in ``out_dir``; returns the paths."""
+    """``table1.md``, ``table1.csv``, ``study.json`` (the rows without their paths) and the Fig. 6 plots in
+    ``out_dir``; returns the paths."""
     import csv
     import json
 
@@ -744,17 +771,22 @@ def write_results(res: dict, out_dir: str) -> list[str]:
         "object's path from grasp to release (the optimised one as executed: optimised, locally replanned, with "
         "the final approach and Z); success rates are over the executed trials, the disk at a new angle each. "
         "Ease of use is the paper's survey: a synthetic subject has no opinion.", "",
+        "Ours / paper: `-` we have no figure (pendant demonstrations are not optimised, as in the paper), `/` the "
+        "paper has none. The paper reports local replanning under 0.1 s on average and success only in words "
+        "(direct replay \"rarely\" inserts).", "",
         "| Method | n (ok) | Teaching time [s] | Ease [0-10] | User traj. [m] | Optimised traj. [m] | Reduction [%] "
         "| Replan mean / p99 [ms] | Hole err. [mm] | Success replay | Success optimised |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['n']} ({r['demos_ok']}) | {_fmt(r['teach_time_s'])} / {_fmt(r['paper_teach_time_s'])} "
-            f"| - / {_fmt(r['paper_ease_0_10'])} | {_fmt(r['user_len_m'])} / {_fmt(r['paper_user_len_m'])} "
-            f"| {_fmt(r['opt_len_m'])} / {_fmt(r['paper_opt_len_m'])} "
-            f"| {_fmt(r['reduction_pct'], 1)} / {_fmt(r['paper_reduction_pct'], 1)} "
-            f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} (paper: < 100 mean) "
+            f"| {r['method']} | {r['n']} ({r['demos_ok']}) "
+            f"| {_fmt(r['teach_time_s'])} / {_fmt(r['paper_teach_time_s'], none='/')} "
+            f"| - / {_fmt(r['paper_ease_0_10'], none='/')} "
+            f"| {_fmt(r['user_len_m'])} / {_fmt(r['paper_user_len_m'], none='/')} "
+            f"| {_fmt(r['opt_len_m'])} / {_fmt(r['paper_opt_len_m'], none='/')} "
+            f"| {_fmt(r['reduction_pct'], 1)} / {_fmt(r['paper_reduction_pct'], 1, none='/')} "
+            f"| {_fmt(r['replan_ms_mean'], 1)} / {_fmt(r['replan_ms_p99'], 1)} "
             f"| {_fmt(r['hole_err_mm_mean'], 1)} | {_fmt(r['success_replay'])} | {_fmt(r['success_optimized'])} |")
     wt = res["where_time_goes"]
     lines += ["", "Where the time went (s summed over trials, wall / CPU): " +
@@ -766,8 +798,9 @@ def write_results(res: dict, out_dir: str) -> list[str]:
         lines += ["Why trials failed:", ""] + [f"- {m}: {x}" for m, xs in fails.items() for x in xs] + [""]
     with open(paths[0], "w") as f:
         f.write("\n".join(lines))
-    with open(paths[2], "w") as f:
-        json.dump(res, f, indent=1, default=str)
+    with open(paths[2], "w") as f:  # without the paths (trials.jsonl has them): the figures stay small
+        slim = [{k: v for k, v in r.items() if k not in ("demo_path", "exec_path")} for r in res["rows"]]
+        json.dump({**res, "rows": slim}, f, indent=1, default=str)
     paths += plot_fig6(res["rows"], out_dir)
     return paths
 
