@@ -220,18 +220,20 @@ def _cell(section: dict):
 
 
 def _at(series: list, stamp_ns: int, after: bool = False):
-    """The message of ``series`` [(stamp, msg)] nearest to ``stamp_ns`` (with ``after``: the first at or after)."""
+    """The message of ``series`` [(stamp, msg)] nearest to ``stamp_ns`` (with ``after``: the first at or after, else
+    the last: a run may end on the stamp that decided it, before the next truth sample)."""
     if not series:
         return None
     ts = np.fromiter((t for t, _ in series), np.int64, len(series))
     if after:
         i = int(np.searchsorted(ts, stamp_ns))
-        return series[i][1] if i < len(series) else None
+        return series[min(i, len(series) - 1)][1]
     return series[int(np.argmin(np.abs(ts - stamp_ns)))][1]
 
 
 def _inserted(cell, samples: list, holes: list, held: str, stamp_ns: int) -> bool:
-    """Truth: at ``stamp_ns`` (the first truth sample at or after it) the sample ``held`` sits in a hole."""
+    """Truth: at ``stamp_ns`` (the first truth sample at or after it, else the last) the sample ``held`` sits in a
+    hole."""
     from nodes.demonstration.teaching import in_hole
 
     s, h = _at(samples, stamp_ns, after=True), _at(holes, stamp_ns, after=True)

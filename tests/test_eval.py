@@ -108,6 +108,16 @@ def test_the_master_saying_done_is_not_enough_the_truth_decides(cell):
     assert c2["master_ok"] and not c2["truth_ok"] and not c2["success"]
 
 
+def test_a_run_ending_on_its_done_stamp_is_judged_by_the_last_truth_before_it(cell):
+    """A run stops on the master's "done" (pbd run, the study): the 10 Hz truth has no sample after it."""
+    recs = _run(cell)
+    done = max(t for k, t, m in recs if k.endswith("task_state") and m.state == "done")
+    recs = sorted([(k, done - 1_000_000 if t > done and "truth" in k else t, m) for k, t, m in recs],
+                  key=lambda r: r[1])
+    f = evaluate_run(recs, CELL)
+    assert [c["truth_ok"] for c in f["cycles"]] == [True, True] and f["success"] is True
+
+
 def test_a_failed_cycle_keeps_its_reason(cell):
     recs = [r for r in _run(cell) if not (r[0].endswith("task_state") and r[2].state == "done" and r[2].cycle == 2)]
     recs.append(_state(30 * S, "failed", "align", 2, "finished", reason="robot stopped by itself: contact"))
