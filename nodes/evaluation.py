@@ -475,6 +475,7 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
         skill_path = os.path.join(tmp, "skill.json")
         r, demo, skill, why = teach_skill(pipeline, method, subject, s, skill_path)
         clock.lap("teach_optimise")
+        plan_obj_len = None
         row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
                    demo_ok=bool(r.completed and r.in_hole), reason=why)
         if keep_paths:
@@ -485,6 +486,7 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
         from pbd.pipeline import load
 
         cell = _cell(load(pipeline).cell_section)
+        plan_obj_len = skill_object_length(cell, skill)
         sim_seed, angle = _moved_disk(cell, s)
         rp = replay(cell, demo, seed=s, disk_angle=angle)
         clock.lap("replay")
@@ -494,7 +496,10 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
         fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
                         extra_records=[(demo_key, int(demo.header.stamp_ns), demo)])
         clock.lap("execute")
-    row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], plan_len_m=fig["plan_len_m"],
+    # Table I's optimised trajectory: the skill's, to the demonstrated target (as the user's); as executed it also
+    # holds the move to the observation pose and the replanned tail to the moved hole (exec_len_m)
+    row.update(success_optimized=bool(fig["success"]), opt_len_m=plan_obj_len, exec_len_m=fig["opt_len_m"],
+               plan_len_m=fig["plan_len_m"],
                replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
                exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
     if keep_paths:
@@ -554,6 +559,29 @@ def _pipeline_for(method: str) -> str:
             except OSError:
                 pass
     return os.path.join(repo_root(), METHOD_PIPELINES["kinesthetic"])
+
+
+def skill_object_length(cell, skill, per_knot: int = 8) -> float | None:
+    """The held object's path length [m] along a skill's optimised trajectory, from its close to its open event
+    (Table I's "optimised trajectory": to the demonstrated target, as the demonstration's own
+    ``object_path_length`` is; the local replanning and the observation pose come at execution). The joint path is
+    subdivided ``per_knot`` times between knots (linearly in joint space) before the forward kinematics."""
+    from sim.kinematics import Kinematics
+
+    t, Q = np.asarray(skill.times, float), np.asarray(skill.positions, float)
+    ev = sorted((e.time_s, e.action) for e in skill.events)
+    t_close = next((te for te, a in ev if a == "close"), None)
+    t_open = next((te for te, a in ev if a == "open" and t_close is not None and te > t_close), None)
+    if t_close is None or t_open is None or len(t) < 2:
+        return None
+    u = np.linspace(0.0, 1.0, per_knot, endpoint=False)
+    td = np.r_[(t[:-1, None] + u[None, :] * np.diff(t)[:, None]).ravel(), t[-1]]
+    td = np.unique(np.r_[td[(td > t_close) & (td < t_open)], t_close, t_open])
+    dense = np.column_stack([np.interp(td, t, Q[:, j]) for j in range(Q.shape[1])])
+    kin = Kinematics(cell)
+    T_tcp_obj = skill.demonstration.T_tcp_object
+    P = np.array([(kin.T_base_tcp(q) @ T_tcp_obj)[:3, 3] for q in dense])
+    return _path_length(P)
 
 
 def _grasp_to_release(demo) -> slice:
@@ -770,8 +798,9 @@ def write_results(res: dict, out_dir: str) -> list[str]:
         "# Table I on synthetic subjects", "",
         f"`{cmd}` ({res['wall_s']:.0f} s of wall time). Ours / the paper's (Gorjup et al., Table I and section V). "
         "Teaching time and path lengths are means over the successful demonstrations; lengths are the held "
-        "object's path from grasp to release (the optimised one as executed: optimised, locally replanned, with "
-        "the final approach and Z); success rates are over the executed trials, the disk at a new angle each. "
+        "object's path from grasp to release (the optimised one is the skill's, to the demonstrated target as the "
+        "user's is; executed, it also goes to the observation pose and takes the replanned tail: `exec_len_m` in "
+        "study.json); success rates are over the executed trials, the disk at a new angle each. "
         "Ease of use is the paper's survey: a synthetic subject has no opinion.", "",
         "Ours / paper: `-` we have no figure (pendant demonstrations are not optimised, as in the paper), `/` the "
         "paper has none. The paper reports local replanning under 0.1 s on average and success only in words "

@@ -175,3 +175,25 @@ def test_summary_counts_successful_demonstrations_and_writes_table_csv_and_plot(
     assert csv[0].startswith("method,n,demos_ok") and csv[1].startswith("kinesthetic,3,2,2,20.0,22.15")
     png = tmp_path / "fig6.png"
     assert str(png) in paths and png.stat().st_size > 10_000
+
+
+def test_skill_object_length_is_the_held_objects_arc_from_close_to_open(cell):
+    """Only the base joint turns between the close and the open: the object draws an arc of radius its distance
+    from the base axis; before the close and after the open the arm moves too, which must not count."""
+    from types import SimpleNamespace
+
+    from nodes.evaluation import skill_object_length
+    from sim.kinematics import Kinematics
+
+    q0 = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    turn = np.linspace(0.0, 0.6, 13)
+    Q = np.vstack([q0 + [0, 0.2, 0, 0, 0, 0], q0] + [q0 + [a, 0, 0, 0, 0, 0] for a in turn[1:]]
+                  + [q0 + [0.6, 0.3, 0, 0, 0, 0]])
+    t = np.arange(len(Q)) * 0.1
+    T_tcp_obj = np.eye(4)
+    T_tcp_obj[2, 3] = 0.01
+    skill = SimpleNamespace(times=t, positions=Q, demonstration=SimpleNamespace(T_tcp_object=T_tcp_obj),
+                            events=[SimpleNamespace(time_s=t[1], action="close"),
+                                    SimpleNamespace(time_s=t[-2], action="open")])
+    p = (Kinematics(cell).T_base_tcp(q0) @ T_tcp_obj)[:3, 3]
+    assert skill_object_length(cell, skill, per_knot=16) == pytest.approx(0.6 * np.hypot(p[0], p[1]), rel=1e-3)
