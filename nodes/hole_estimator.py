@@ -140,12 +140,14 @@ class HoleEstimatorLogic(Logic):
         if frame is None or self.T_base_target is None:
             return None
         pts, T_bo, stamp = frame
-        gf = self._filter()
-        kept = gf(pts, self.opening)
+        gf, est = self._filter(), self._estimator()
+        pts = np.asarray(pts)
+        pts = pts[est.precut(pts, self.T_base_target, T_bo)]  # only the points near the target: the filter's
+        kept = gf(pts, self.opening)                           # work, and the result the same (both point-wise)
         cam = T_bo[:3, 3]
         # what hides the disk (optical frame): the fingers, pads and held sample, seen from both imagers (a valid
         # pixel needs both)
-        res = self._estimator().estimate(kept, self.T_base_target, T_bo, cam,
+        res = est.estimate(kept, self.T_base_target, T_bo, cam,
                                          occluders=gf.occluders(self.opening),
                                          viewpoints=[cam, cam + self.baseline * T_bo[:3, 0]],
                                          intrinsics=self.intrinsics)

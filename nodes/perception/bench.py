@@ -52,15 +52,19 @@ LIVE_HEIGHTS = (0.055, 0.08, 0.11, 0.14, 0.17)  # TCP above the disk top [m]
 
 
 def _estimate(est: HoleEstimator, gf: GripperFilter, f, target: np.ndarray, opening: float, intrinsics):
-    """The hole estimator node's steps on one frame: (result, filter ms, estimator ms)."""
+    """The hole estimator node's steps on one frame (`nodes.hole_estimator`: the cloud cut to the crop's
+    bounding box, the gripper filter on what is left, the estimator): (result, filter ms, estimator ms, CPU ms of
+    the whole frame: this thread's CPU time, which other processes' load does not inflate as it does wall time)."""
     T_bo = f.T_base_optical
     cam = T_bo[:3, 3]
-    t0 = time.perf_counter()
-    pts = gf(f.points, opening)
+    c0, t0 = time.thread_time(), time.perf_counter()
+    pts = f.points[est.precut(f.points, target, T_bo)]
+    pts = gf(pts, opening)
     t1 = time.perf_counter()
     res = est.estimate(pts, target, T_bo, cam, occluders=gf.occluders(opening),
                        viewpoints=[cam, cam + 0.05 * T_bo[:3, 0]], intrinsics=intrinsics)
-    return res, 1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)
+    t2, c2 = time.perf_counter(), time.thread_time()
+    return res, 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (c2 - c0)
 
 
 def _judge(res, holes: np.ndarray, hole: int) -> tuple[bool, float, float]:
@@ -110,9 +114,10 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
     """
     _warm_up()
     rng = np.random.default_rng(seed)
-    errs, nerrs, ms, fms, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], {}
+    errs, nerrs, ms, fms, cpu, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], {}
     live_rows: dict = {}
     live_fused: dict = {}
+    live_cpu: list = []
     redrawn, skipped = 0, 0
     for i in range(scenes):
         cell = build_cell(seed=seed * 1000 + i)
@@ -134,8 +139,9 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
             opening = 2 * r_s / math.sin(cell.params.gripper.pad_half_angle)
             for T_bo, q in ap.views:
                 f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-                res, f_ms, e_ms = _estimate(est, gf, f, ap.T_base_target, opening, sv.intrinsics)
+                res, f_ms, e_ms, c_ms = _estimate(est, gf, f, ap.T_base_target, opening, sv.intrinsics)
                 fms.append(f_ms)
+                cpu.append(c_ms)
                 ms.append(e_ms)
                 found.append(res.found)
                 if not res.found:
@@ -151,7 +157,7 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
                 fnerrs.append(math.degrees(math.acos(min(1.0, abs(float(fus.normal @ holes[hole][:3, 2]))))))
             if live:
                 _live_views(sv, est, gf, np.random.default_rng([seed, i, 17]), holes, opening, name, max_turn_deg,
-                            live_rows, live_fused)
+                            live_rows, live_fused, live_cpu)
         finally:
             sv.close()
     n = len(found)
@@ -162,6 +168,8 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
         "found_rate": float(np.mean(found)) if n else float("nan"),
         "wrong_hole_rate": float(np.mean(wrong)) if wrong else 0.0,
         "ms_p50": _pct(ms, 50), "ms_p99": _pct(ms, 99), "filter_ms_p50": _pct(fms, 50),
+        "cpu_ms_p50": _pct(cpu, 50), "cpu_ms_p99": _pct(cpu, 99),
+        **({"live_cpu_ms_p50": _pct(live_cpu, 50), "live_cpu_ms_p99": _pct(live_cpu, 99)} if live else {}),
         "fused_err_mm_p50": _pct(ferrs, 50), "fused_err_mm_p95": _pct(ferrs, 95), "fused_err_mm_max": _pct(ferrs, 100),
         "fused_normal_err_deg_p95": _pct(fnerrs, 95),
         "not_found_reasons": reasons, "approaches_redrawn": redrawn, "scenes_without_approach": skipped,
@@ -175,9 +183,10 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
 
 
 def _live_views(sv: SimViews, est: HoleEstimator, gf: GripperFilter, rng: np.random.Generator, holes: np.ndarray,
-                opening: float, name: str, max_turn_deg: float, rows: dict, fused: dict) -> None:
+                opening: float, name: str, max_turn_deg: float, rows: dict, fused: dict, cpu: list) -> None:
     """The master's viewpoints (`bench_hole`, live) of one scene, appended to rows[(class, height)] as
-    (found, wrong, err_mm, reason, ms, camera distance, angle) and the fused error of each descent to fused[class]."""
+    (found, wrong, err_mm, reason, ms, camera distance, angle), the fused error of each descent to fused[class] and
+    each frame's CPU ms (filter and estimator) to cpu."""
     cell = sv.cell
     h = float(cell.sample_heights[0])
     hole = int(rng.integers(len(holes)))
@@ -192,7 +201,8 @@ def _live_views(sv: SimViews, est: HoleEstimator, gf: GripperFilter, rng: np.ran
                 continue
             q = sol[0]
             f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-            res, _, e_ms = _estimate(est, gf, f, target, opening, sv.intrinsics)
+            res, _, e_ms, c_ms = _estimate(est, gf, f, target, opening, sv.intrinsics)
+            cpu.append(c_ms)
             w, e = (False, float("nan")) if not res.found else _judge(res, holes, hole)[:2]
             rows.setdefault((cls, hh), []).append((res.found, w, e, res.reason, e_ms, res.view_distance,
                                                    res.view_angle_deg))

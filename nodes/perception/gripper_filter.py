@@ -185,6 +185,27 @@ class GripperFilter:
         self.T_flange_optical = np.asarray(cell.T_flange_optical, float)
         self._R = self.T_flange_optical[:3, :3].astype(np.float32)
         self._t = self.T_flange_optical[:3, 3].astype(np.float32)
+        self._cache: dict = {}  # per (what, opening, T_tcp_object, object_height, margin): the frames' constants
+
+    def _cached(self, what: str, opening: float, T_tcp_object, object_height, margin: float, make):
+        """The per-opening constants (primitives and their depth bound, occluders), made once per key (the
+        opening changes only when the gripper moves; a few keys are kept)."""
+        key = (what, float(opening), None if T_tcp_object is None else np.asarray(T_tcp_object, float).tobytes(),
+               object_height, float(margin))
+        v = self._cache.get(key)
+        if v is None:
+            if len(self._cache) > 32:
+                self._cache.clear()
+            v = self._cache[key] = make()
+        return v
+
+    def _primitives(self, opening: float, T_tcp_object, object_height):
+        """(primitives, z_max: the depth along the optical axis beyond which no primitive reaches [m])."""
+        def make():
+            prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)
+            corners = (primitive_corners(prims) - self.T_flange_optical[:3, 3]) @ self.T_flange_optical[:3, :3]
+            return prims, float(corners[:, 2].max()) + self.params.margin
+        return self._cached("prims", opening, T_tcp_object, object_height, 0.0, make)
 
     def removed(self, points_optical: np.ndarray, opening: float, T_tcp_object: np.ndarray | None = None,
                 object_height: float | None = None) -> np.ndarray:
@@ -194,10 +215,8 @@ class GripperFilter:
             raise ValueError(f"points must be (N, 3), got {P.shape}")
         if not np.isfinite(opening) or opening < 0:
             raise ValueError(f"gripper opening must be finite and >= 0, got {opening}")
-        prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)
         # every primitive lies nearer than z_max along the optical axis: only nearer points need the tests
-        corners_opt = (primitive_corners(prims) - self.T_flange_optical[:3, 3]) @ self.T_flange_optical[:3, :3]
-        z_max = float(corners_opt[:, 2].max()) + self.params.margin
+        prims, z_max = self._primitives(opening, T_tcp_object, object_height)
         near = np.nonzero(P[:, 2] <= z_max)[0]
         out = np.zeros(len(P), dtype=bool)
         if len(near):
@@ -211,9 +230,11 @@ class GripperFilter:
         the held object (at T_tcp_object, or the conservative box) in the optical frame [m], inflated by margin
         (for `nodes.perception.hole.HoleEstimator.estimate`'s shadows). The flange, housing and camera mount
         lie behind the lens and are left out."""
-        prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)[4:]
-        T = inv_T(self.T_flange_optical)
-        return [V @ T[:3, :3].T + T[:3, 3] for V in primitive_vertices(prims, margin)]
+        def make():
+            prims = gripper_primitives(self.cell, float(opening), T_tcp_object, object_height, self.params)[4:]
+            T = inv_T(self.T_flange_optical)
+            return [V @ T[:3, :3].T + T[:3, 3] for V in primitive_vertices(prims, margin)]
+        return [V.copy() for V in self._cached("occluders", opening, T_tcp_object, object_height, margin, make)]
 
     def mask(self, points_optical: np.ndarray, opening: float, T_tcp_object: np.ndarray | None = None,
              object_height: float | None = None) -> np.ndarray:

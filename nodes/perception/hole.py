@@ -213,10 +213,15 @@ def box_precut(points: np.ndarray, T_points_box: np.ndarray, lo, hi) -> np.ndarr
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     c = corners @ np.asarray(T_points_box, float)[:3, :3].T + np.asarray(T_points_box, float)[:3, 3]
-    a, b = c.min(axis=0), c.max(axis=0)
-    m = (points[:, 2] >= a[2]) & (points[:, 2] <= b[2])
+    a, b = c.min(axis=0).tolist(), c.max(axis=0).tolist()  # Python floats: float32 points stay float32
+    P = np.asarray(points)
+    z = P[:, 2]
+    idx = np.flatnonzero((z >= a[2]) & (z <= b[2]))  # depth first (the slab's), then x, y on what is left
     for k in (0, 1):
-        m &= (points[:, k] >= a[k]) & (points[:, k] <= b[k])
+        x = P[idx, k]
+        idx = idx[(x >= a[k]) & (x <= b[k])]
+    m = np.zeros(len(P), bool)
+    m[idx] = True
     return m
 
 
@@ -796,6 +801,19 @@ class HoleEstimator:
         self.object_area = object_projected_area(P, object_axis)
         self.object_radius = math.sqrt(self.object_area / math.pi)
 
+    def precut(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Mask of the points (N, 3) (in base, or in the frame T_base_points) that may lie in the crop
+        (`box_precut`: a superset, no transform). `estimate` cuts with it first; a caller may cut a camera
+        cloud with it before the gripper filter, so the filter only tests the points near the target (the
+        result is the same: both are point-wise)."""
+        p = self.params
+        T_pt = np.asarray(T_base_target, float)  # box (target) coordinates to the points' frame
+        if T_base_points is not None:
+            T_pt = inv_T(np.asarray(T_base_points, float)) @ T_pt
+        h, hz = p.crop_side / 2.0, p.crop_height / 2.0
+        return box_precut(np.asarray(points), T_pt, (-h, -h, -hz), (h, h, hz))
+
     def estimate(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None,
                  camera_position: np.ndarray | None = None, occluders: list | None = None,
                  viewpoints: list | None = None, intrinsics=None) -> HoleResult:
@@ -834,8 +852,8 @@ class HoleEstimator:
             res.target_pixel = (float(fx * q[0] / q[2] + cx), float(fy * q[1] / q[2] + cy), float(q[2])) \
                 if q[2] > 1e-6 else (float("nan"), float("nan"), float(q[2]))
             res.image_size = (int(w), int(hgt))
-        h, hz = p.crop_side / 2.0, p.crop_height / 2.0
-        P = P[box_precut(P, inv_T(T_tp), (-h, -h, -hz), (h, h, hz))]  # few points left to transform
+        h = p.crop_side / 2.0
+        P = P[self.precut(P, T_bt, T_base_points)]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
         Pt = Pt[crop_cube(Pt, p.crop_side, p.crop_height)]  # step 3
         Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
