@@ -271,7 +271,8 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
             break
         Q = P[inl]
         c = Q.mean(axis=0)
-        n = np.linalg.svd(Q - c, full_matrices=False)[2][2]
+        Qc = Q - c
+        n = np.linalg.eigh(Qc.T @ Qc)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
         d = -float(n @ c)
         new = np.nonzero(np.abs(P @ n + d) <= distance)[0]
         if np.array_equal(new, inl):
@@ -427,8 +428,11 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
     shape = tuple(ij.max(axis=0) + pad + 1)
     occ = np.zeros(shape, bool)
     occ[ij[:, 0], ij[:, 1]] = True
-    dil = ndimage.distance_transform_edt(~occ) <= r
-    closed = (ndimage.distance_transform_edt(dil) > r) | occ  # a closing holds the set
+    # the closing by the disk of r cells (the cell offsets (i, j) with i^2 + j^2 <= r^2): the same cells as
+    # thresholding distance transforms (EDT(~occ) <= r, then EDT(dil) > r), at half their cost
+    disk = _disk(r)
+    dil = ndimage.binary_dilation(occ, disk)
+    closed = ndimage.binary_erosion(dil, disk, border_value=1) | occ  # a closing holds the set
     out: list[RasterRegion] = []
     gi, gj = np.indices(shape)
     bg, _ = ndimage.label(~closed)
@@ -448,6 +452,13 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
             out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
     return out
+
+
+def _disk(r: float) -> np.ndarray:
+    """The structuring element of the raster cells within r cells of the centre cell (bool, odd side)."""
+    k = int(math.floor(r))
+    i, j = np.mgrid[-k:k + 1, -k:k + 1]
+    return i * i + j * j <= r * r
 
 
 def traced_contour(uv: np.ndarray, region: RasterRegion, alpha: float, margin: float) -> Contour | None:
@@ -516,25 +527,43 @@ def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | N
     b = (P**2).sum(1)
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
     x = np.array([sol[0], sol[1], math.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-12)) if radius is None else radius])
-    k = 3 if radius is None else 2
-    for _ in range(max_iterations):
-        D = P - x[:2]
-        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
-        e = dist - x[2]
-        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
-        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(P))])[:, :k]
-        JW = J * w[:, None]
-        try:
-            dx = np.linalg.solve(JW.T @ J + 1e-12 * np.eye(k), -(JW.T @ e))
-        except np.linalg.LinAlgError:
-            break
-        x[:k] += dx
-        if float(np.abs(dx).max()) < tol:
-            break
+    x = _irls_circle(P, np.zeros(len(P)), x, 3 if radius is None else 2, loss_scale, max_iterations, tol, 1e-12)
     e = np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2]
     inl = np.abs(e) < 3 * loss_scale
     rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
     return x[:2].copy(), float(x[2]), rms
+
+
+def _irls_circle(P: np.ndarray, radii: np.ndarray, x: np.ndarray, k: int, loss_scale: float, max_iterations: int,
+                 tol: float, damping: float, tol_k: int | None = None) -> np.ndarray:
+    """The reweighted Gauss-Newton of `fit_circle` / `fit_circle_offsets`: x = (cx, cy, s), residuals
+    |p_i - c| - radii_i - s, soft-L1 weights (1 + (r / f)^2)^-1/2; the first k of x are fitted; stops when the
+    step's largest of its first tol_k (default k) components is below tol [m]. The normal equations are built
+    from the (3, n) stack of the Jacobian's rows (two matrix products an iteration, no per-point Python)."""
+    x = np.array(x, float)
+    Px, Py = np.ascontiguousarray(P[:, 0]), np.ascontiguousarray(P[:, 1])
+    U = np.ones((3, len(P)))
+    reg = damping * np.eye(k)
+    f2 = 1.0 / (loss_scale * loss_scale)
+    tk = k if tol_k is None else tol_k
+    for _ in range(max_iterations):
+        dx, dy = Px - x[0], Py - x[1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        np.maximum(dist, 1e-12, out=dist)
+        e = dist - radii - x[2]
+        w = 1.0 / np.sqrt(1.0 + e * e * f2)
+        np.divide(dx, dist, out=U[0])
+        np.divide(dy, dist, out=U[1])
+        Uk = U[:k]
+        WU = Uk * w  # J = -U: J^T W J = U W U^T, -J^T W e = U W e
+        try:
+            step = np.linalg.solve(WU @ Uk.T + reg, WU @ e)
+        except np.linalg.LinAlgError:
+            break
+        x[:k] += step
+        if float(np.abs(step[:tk]).max()) < tol:
+            break
+    return x
 
 
 def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.ndarray, R_frame_plane: np.ndarray,
@@ -633,9 +662,18 @@ def fill_polygon(geom, spacing: float, half_extent: float) -> np.ndarray:
 
 
 def _contains(geom, xy: np.ndarray) -> np.ndarray:
+    """Points (k, 2) in a shapely geometry or on its boundary (both prepared for many points)."""
     import shapely
 
-    return shapely.contains_xy(geom, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(geom.boundary, xy[:, 0], xy[:, 1])
+    shapely.prepare(geom)
+    inside = shapely.contains_xy(geom, xy[:, 0], xy[:, 1])
+    if inside.all():
+        return inside
+    rest = ~inside
+    b = geom.boundary
+    shapely.prepare(b)
+    inside[rest] = shapely.intersects_xy(b, xy[rest, 0], xy[rest, 1])
+    return inside
 
 
 def edge_offsets(V: np.ndarray, centre: np.ndarray, cam_uvh: np.ndarray, focal_px: float, rel_jump: float,
@@ -674,20 +712,7 @@ def fit_circle_offsets(V: np.ndarray, radii: np.ndarray, loss_scale: float = 0.0
     V = np.asarray(V, float)
     R = np.asarray(radii, float)
     x = np.array([*(V.mean(axis=0) if centre0 is None else centre0), 0.0])
-    for _ in range(max_iterations):
-        D = V - x[:2]
-        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
-        e = dist - R - x[2]
-        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
-        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(V))])
-        JW = J * w[:, None]
-        try:
-            dx = np.linalg.solve(JW.T @ J + 1e-15 * np.eye(3), -(JW.T @ e))
-        except np.linalg.LinAlgError:
-            break
-        x += dx
-        if float(np.abs(dx[:2]).max()) < tol:
-            break
+    x = _irls_circle(V, R, x, 3, loss_scale, max_iterations, tol, 1e-15, tol_k=2)
     D = V - x[:2]
     e = np.hypot(D[:, 0], D[:, 1]) - R - x[2]
     inl = np.abs(e) < 3 * loss_scale
