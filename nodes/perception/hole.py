@@ -434,22 +434,18 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
     dil = ndimage.binary_dilation(occ, disk)
     closed = ndimage.binary_erosion(dil, disk, border_value=1) | occ  # a closing holds the set
     out: list[RasterRegion] = []
-    gi, gj = np.indices(shape)
     bg, _ = ndimage.label(~closed)
     edge = np.unique(np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]]))
     outside = np.isin(bg, edge[edge > 0])  # the background around everything
     for mask, inner in ((~closed & ~outside, True), (~outside, False)):
         # the hull's parts 8-connected, the background 4-connected (a diagonal step joins cells, never gaps)
         lab, n = ndimage.label(mask, None if inner else np.ones((3, 3), bool))
-        if n == 0:
-            continue
-        flat = lab.ravel()
-        cnt = np.bincount(flat, minlength=n + 1)
-        ci = np.bincount(flat, gi.ravel(), minlength=n + 1)
-        cj = np.bincount(flat, gj.ravel(), minlength=n + 1)
         for k, sl in enumerate(ndimage.find_objects(lab), start=1):
-            cen = lo + (np.array([ci[k], cj[k]]) / cnt[k] + 0.5) * cell
-            out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
+            cells = lab[sl] == k  # area and centroid from the region's own box, not the whole raster
+            ci, cj = np.nonzero(cells)
+            cnt = len(ci)
+            cen = lo + (np.array([ci.mean() + sl[0].start, cj.mean() + sl[1].start]) + 0.5) * cell
+            out.append(RasterRegion(inner, float(cnt) * cell * cell, cen, cells,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
     return out
 
