@@ -105,7 +105,8 @@ class HoleParams:
     trace_margin_alphas: a traced region's contour is the alpha shape of the points within this many alphas
         (plus two cells) of its raster cells [1]; 2 makes it provably the full alpha shape's (see
         `traced_contour`); 1 (about half the points) gave the same contours as 2 on all 130 frames of
-        `bench_hole` seeds 0 and 1.
+        `bench_hole` seeds 0 and 1, and 0.5 (the default: Delaunay on about 60% of 1's points, its cost) the
+        same estimates as 1 on 30 frames of the approach and camera-over-target classes.
     occluded_min_arc_deg: given the occluders (`HoleEstimator.estimate`), a contour that borders their shadow on
         the plane (the hole partly hidden by the held sample or the fingers) is a candidate when its visible rim
         (the vertices off the shadow) covers at least this arc about the fitted centre (the sum of the angles
@@ -155,7 +156,7 @@ class HoleParams:
     hull: str = "raster"
     raster_cells_per_alpha: float = 3.0
     raster_ratio_slack: float = 0.7
-    trace_margin_alphas: float = 1.0
+    trace_margin_alphas: float = 0.5
     occluded_min_arc_deg: float = 150.0
     occluded_rms_max: float = 0.0006
     occluded_max_hidden: float = 0.6
@@ -265,19 +266,31 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     n, d = m[:3] / s, m[3] / s
     # the inliers among all points (RANSAC saw a subset)
     inl = np.asarray(inl, dtype=np.int64) if step == 1 else np.nonzero(np.abs(P @ n + d) <= distance)[0]
-    # a few least-squares refits on the inliers: a better plane than any sample of 3
-    for _ in range(refine):
-        if len(inl) < 3:
-            break
-        Q = P[inl]
-        c = Q.mean(axis=0)
-        Qc = Q - c
-        n = np.linalg.eigh(Qc.T @ Qc)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
-        d = -float(n @ c)
-        new = np.nonzero(np.abs(P @ n + d) <= distance)[0]
-        if np.array_equal(new, inl):
-            break
-        inl = new
+    # a few least-squares refits on the inliers: a better plane than any sample of 3. Each from the inliers'
+    # first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...) columns
+    # (the points centred on their mean, so the moments do not cancel)
+    if refine > 0 and len(inl) >= 3:
+        o = P.mean(axis=0)
+        Pc = P - o
+        M = np.column_stack([Pc, Pc[:, [0, 0, 0, 1, 1, 2]] * Pc[:, [0, 1, 2, 1, 2, 2]]])
+        d = d + float(n @ o)  # the plane in the centred coordinates
+        mask = np.zeros(len(P), bool)
+        mask[inl] = True
+        for _ in range(refine):
+            cnt = int(np.count_nonzero(mask))
+            if cnt < 3:
+                break
+            m = mask.astype(np.float64) @ M / cnt
+            c = m[:3]
+            S = np.array([[m[3], m[4], m[5]], [m[4], m[6], m[7]], [m[5], m[7], m[8]]]) - np.outer(c, c)
+            n = np.linalg.eigh(S)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
+            d = -float(n @ c)
+            new = np.abs(Pc @ n + d) <= distance
+            if np.array_equal(new, mask):
+                break
+            mask = new
+        d = d - float(n @ o)
+        inl = np.flatnonzero(mask)
     if np.dot(n, up) < 0:
         n, d = -n, -d
     return Plane(n, float(d), inl)
