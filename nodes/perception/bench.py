@@ -24,6 +24,7 @@ from sim.kinematics import make_T, rot_x
 def _warm_up() -> None:
     """Import the libraries the algorithms load lazily, so the first timed frame does not pay for it."""
     import open3d  # noqa: F401
+    import scipy.ndimage  # noqa: F401
     import scipy.optimize  # noqa: F401
     import scipy.spatial  # noqa: F401
     import shapely  # noqa: F401
@@ -114,7 +115,7 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
     """
     _warm_up()
     rng = np.random.default_rng(seed)
-    errs, nerrs, ms, fms, cpu, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], {}
+    errs, nerrs, ms, fms, cpu, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], [], {}
     live_rows: dict = {}
     live_fused: dict = {}
     live_cpu: list = []

@@ -270,9 +270,13 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     # first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...) columns
     # (the points centred on their mean, so the moments do not cancel)
     if refine > 0 and len(inl) >= 3:
-        o = P.mean(axis=0)
-        Pc = P - o
-        M = np.column_stack([Pc, Pc[:, [0, 0, 0, 1, 1, 2]] * Pc[:, [0, 1, 2, 1, 2, 2]]])
+        Pt = np.ascontiguousarray(P.T)  # (3, N): row-wise reductions are the fast ones
+        o = Pt.mean(axis=1)
+        Pt -= o[:, None]
+        M = np.empty((9, len(P)))
+        M[:3] = Pt
+        for r, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), start=3):
+            np.multiply(Pt[i], Pt[j], out=M[r])
         d = d + float(n @ o)  # the plane in the centred coordinates
         mask = np.zeros(len(P), bool)
         mask[inl] = True
@@ -280,12 +284,12 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
             cnt = int(np.count_nonzero(mask))
             if cnt < 3:
                 break
-            m = mask.astype(np.float64) @ M / cnt
+            m = M @ mask.astype(np.float64) / cnt
             c = m[:3]
             S = np.array([[m[3], m[4], m[5]], [m[4], m[6], m[7]], [m[5], m[7], m[8]]]) - np.outer(c, c)
             n = np.linalg.eigh(S)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
             d = -float(n @ c)
-            new = np.abs(Pc @ n + d) <= distance
+            new = np.abs(n @ Pt + d) <= distance
             if np.array_equal(new, mask):
                 break
             mask = new
@@ -648,11 +652,13 @@ def thin_interior(uv: np.ndarray, cell: float) -> np.ndarray:
     ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64) + 1
     occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
     occ[ij[:, 0], ij[:, 1]] = True
-    inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool))[ij[:, 0], ij[:, 1]]
-    idx = np.nonzero(inside)[0]
-    _, first = np.unique(ij[idx, 0] * occ.shape[1] + ij[idx, 1], return_index=True)
+    cid = ij[:, 0] * occ.shape[1] + ij[:, 1]
+    inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool)).ravel()[cid]
+    idx = np.flatnonzero(inside)
+    first = np.full(occ.size, len(uv), np.int64)  # each inside cell's first point (in order), unsorted
+    np.minimum.at(first, cid[idx], idx)
     keep = ~inside
-    keep[idx[first]] = True
+    keep[first[first < len(uv)]] = True
     return uv[keep]
 
 
@@ -674,13 +680,16 @@ def _contains(geom, xy: np.ndarray) -> np.ndarray:
     """Points (k, 2) in a shapely geometry or on its boundary (both prepared for many points)."""
     import shapely
 
-    shapely.prepare(geom)
+    many = len(xy) > 256  # preparing pays for itself on many points only
+    if many:
+        shapely.prepare(geom)
     inside = shapely.contains_xy(geom, xy[:, 0], xy[:, 1])
     if inside.all():
         return inside
     rest = ~inside
     b = geom.boundary
-    shapely.prepare(b)
+    if many:
+        shapely.prepare(b)
     inside[rest] = shapely.intersects_xy(b, xy[rest, 0], xy[rest, 1])
     return inside
 
