@@ -590,20 +590,29 @@ def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.
     import shapely
 
     n, d = plane.normal, plane.d
-    polys = []
-    for C in viewpoints:
-        hc = float(n @ C + d)
-        if hc <= 0:
-            continue
-        for O in occluders:
-            ho = np.maximum(O @ n + d, 0.0)
-            if len(O) < 3 or ho.max() >= 0.95 * hc:
-                continue
-            t = hc / (hc - ho)
-            X = C + t[:, None] * (O - C)
-            polys.append(shapely.convex_hull(shapely.multipoints((X - origin) @ R_frame_plane[:, :2])))
-    if not polys:
+    occ = [np.asarray(O, float) for O in occluders if len(O) >= 3]
+    if not occ:
         return None
+    O = np.vstack(occ)  # every occluder's vertices, projected from each viewpoint at once
+    which = np.repeat(np.arange(len(occ)), [len(o) for o in occ])
+    ho = np.maximum(O @ n + d, 0.0)
+    top = np.maximum.reduceat(ho, np.r_[0, np.cumsum([len(o) for o in occ])[:-1]])
+    coords, ids = [], []
+    for k, C in enumerate(np.asarray(viewpoints, float).reshape(-1, 3)):
+        hc = float(n @ C + d)
+        use = top < 0.95 * hc  # occluders wholly below the lens (none when the viewpoint is under the plane)
+        if hc <= 0 or not use.any():
+            continue
+        m = use[which]
+        t = hc / (hc - ho[m])
+        X = C + t[:, None] * (O[m] - C)
+        coords.append((X - origin) @ R_frame_plane[:, :2])
+        ids.append(k * len(occ) + which[m])
+    if not coords:
+        return None
+    ids = np.concatenate(ids)
+    _, ids = np.unique(ids, return_inverse=True)  # the shadows in the loop's order (viewpoint, occluder)
+    polys = shapely.convex_hull(shapely.multipoints(np.vstack(coords), indices=ids))
     box = shapely.box(-half_extent, -half_extent, half_extent, half_extent)
     s = shapely.union_all(polys).intersection(box)
     return None if s.is_empty or s.area <= 0 else s
