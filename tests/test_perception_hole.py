@@ -281,3 +281,61 @@ def test_box_precut_keeps_every_point_of_the_box_and_drops_most_others():
     inside = np.all((Q >= lo) & (Q <= hi), axis=1)
     assert inside.sum() > 50 and np.all(m[inside])  # a superset of the box
     assert not m[:5].any() and m.sum() < 0.1 * len(P)
+
+
+def test_precut_then_filter_gives_the_estimate_of_filter_then_crop(scene):
+    """The node cuts the camera cloud to the crop's bounding box before the gripper filter
+    (`HoleEstimator.precut`): a superset of the crop, and the same estimate as filtering the whole cloud."""
+    cell, ap, frames = scene
+    sv = SimViews(cell, mode="848x480", stride=2)
+    rng = np.random.default_rng(11)
+    held = (cell.sample_body_names[0], held_pose(rng))
+    f = sv.render(sv.scene_qpos(ap.views[-1][1], 0.0341, held=held), rng)
+    sv.close()
+    gf = GripperFilter(cell)
+    est = H.HoleEstimator(sample_model(0.01475, 0.03))
+    T_bo = f.T_base_optical
+    pre = est.precut(f.points, ap.T_base_target, T_bo)
+    Pt = H.transform_points(inv_T(ap.T_base_target) @ T_bo, f.points)
+    p = est.params
+    assert np.all(pre[H.crop_cube(Pt, p.crop_side, p.crop_height)]) and pre.mean() < 0.5
+    kw = dict(occluders=gf.occluders(0.0341), viewpoints=[T_bo[:3, 3]], intrinsics=sv.intrinsics)
+    a = est.estimate(gf(f.points, 0.0341), ap.T_base_target, T_bo, T_bo[:3, 3], **kw)
+    b = est.estimate(gf(f.points[pre], 0.0341), ap.T_base_target, T_bo, T_bo[:3, 3], **kw)
+    assert a.found and b.found and np.array_equal(a.T_base_hole, b.T_base_hole) and a.n_crop == b.n_crop
+    pre_base = est.precut(H.transform_points(T_bo, f.points), ap.T_base_target)  # the points in base
+    assert np.all(pre_base[H.crop_cube(Pt, p.crop_side, p.crop_height)]) and pre_base.mean() < 0.5
+
+
+def test_the_fast_forms_equal_their_references():
+    """The vectorized forms `raster_regions`, `thin_interior` and `segment_plane` use: the closing by the disk
+    element is the distance-transform thresholding; the moment refit is the SVD one; the first point per cell."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    for r in (2.0, 3.0, 4.5):
+        occ = np.zeros((60, 50), bool)
+        occ[5:-5, 5:-5] = rng.random((50, 40)) < 0.3
+        dil = ndimage.distance_transform_edt(~occ) <= r
+        closed = (ndimage.distance_transform_edt(dil) > r) | occ
+        d2 = ndimage.binary_dilation(occ, H._disk(r))
+        assert np.array_equal(d2, dil)
+        assert np.array_equal(ndimage.binary_erosion(d2, H._disk(r), border_value=1) | occ, closed)
+    P = np.column_stack([rng.uniform(-0.05, 0.05, (4000, 2)), rng.normal(0.0, 0.0003, 4000)])
+    P[:, 2] += 0.01 * P[:, 0] + 0.02
+    P[:300, 2] += rng.uniform(0.003, 0.01, 300)  # outliers above
+    pl = H.segment_plane(P, 0.0015, seed=0)
+    Q = P[pl.inliers]
+    n = np.linalg.svd(Q - Q.mean(axis=0), full_matrices=False)[2][2]
+    assert abs(abs(n @ pl.normal) - 1.0) < 1e-12 and np.all(np.abs(P[pl.inliers] @ pl.normal + pl.d) <= 0.0015)
+    uv = rng.uniform(-0.02, 0.02, (3000, 2))
+    ij = np.floor((uv - uv.min(axis=0)) / 0.002).astype(np.int64)
+    keep = H.thin_interior(uv, 0.002)
+    # every kept interior cell keeps its first point: the kept set of a cell is a prefix-closed choice
+    cells = {}
+    for k, c in enumerate(map(tuple, ij)):
+        cells.setdefault(c, []).append(k)
+    kept = {tuple(x) for x in keep}
+    for idx in cells.values():
+        got = [k for k in idx if tuple(uv[k]) in kept]
+        assert got and (got == idx or got == idx[:1])

@@ -104,3 +104,17 @@ def test_tracker_is_deterministic_and_says_when_it_sees_nothing(held_scene, trac
     assert np.array_equal(a.T_tcp_object, b.T_tcp_object)
     r = tracker_parts().update(np.zeros((0, 3), np.float32), OPENING)
     assert (r.ok, r.mode, r.T_tcp_object) == (False, "no_points", None)
+
+
+def test_gripper_filter_constants_are_cached_per_opening_and_not_shared():
+    """`GripperFilter` keeps its per-opening primitives and occluders: the same arrays again, new ones for
+    another opening, and a caller's edit of what it got does not change the next frame's."""
+    cell = build_cell(seed=0)
+    gf = GripperFilter(cell)
+    a, b = gf.occluders(0.03), gf.occluders(0.03)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    a[0][:] = 0.0
+    assert not np.array_equal(gf.occluders(0.03)[0], a[0])
+    assert not all(np.array_equal(x, y) for x, y in zip(b, gf.occluders(0.02)))
+    P = np.random.default_rng(0).uniform(-0.1, 0.1, (2000, 3)).astype(np.float32) + [0, 0, 0.15]
+    assert np.array_equal(gf.removed(P, 0.03), GripperFilter(cell).removed(P, 0.03))
