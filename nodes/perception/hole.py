@@ -547,6 +547,26 @@ def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | N
     return x[:2].copy(), float(x[2]), rms
 
 
+def _solve_small(A: list, b: list) -> np.ndarray | None:
+    """x with A x = b for a 2x2 or 3x3 system (nested lists; Cramer's rule on Python floats: np.linalg.solve's
+    call overhead is most of the cost of so small a system), or None when it is singular."""
+    if len(b) == 2:
+        (a, c), (d, e) = A
+        det = a * e - c * d
+        if det == 0.0 or not math.isfinite(det):
+            return None
+        return np.array([(b[0] * e - c * b[1]) / det, (a * b[1] - d * b[0]) / det])
+    (a, c, f), (g, h, i), (j, k, m) = A
+    c0, c1, c2 = h * m - i * k, i * j - g * m, g * k - h * j
+    det = a * c0 + c * c1 + f * c2
+    if det == 0.0 or not math.isfinite(det):
+        return None
+    x0 = (b[0] * c0 + c * (i * b[2] - b[1] * m) + f * (b[1] * k - h * b[2])) / det
+    x1 = (a * (b[1] * m - i * b[2]) + b[0] * c1 + f * (g * b[2] - b[1] * j)) / det
+    x2 = (a * (h * b[2] - b[1] * k) + c * (b[1] * j - g * b[2]) + b[0] * c2) / det
+    return np.array([x0, x1, x2])
+
+
 def _irls_circle(P: np.ndarray, radii: np.ndarray, x: np.ndarray, k: int, loss_scale: float, max_iterations: int,
                  tol: float, damping: float, tol_k: int | None = None) -> np.ndarray:
     """The reweighted Gauss-Newton of `fit_circle` / `fit_circle_offsets`: x = (cx, cy, s), residuals
@@ -569,9 +589,8 @@ def _irls_circle(P: np.ndarray, radii: np.ndarray, x: np.ndarray, k: int, loss_s
         np.divide(dy, dist, out=U[1])
         Uk = U[:k]
         WU = Uk * w  # J = -U: J^T W J = U W U^T, -J^T W e = U W e
-        try:
-            step = np.linalg.solve(WU @ Uk.T + reg, WU @ e)
-        except np.linalg.LinAlgError:
+        step = _solve_small((WU @ Uk.T + reg).tolist(), (WU @ e).tolist())
+        if step is None:
             break
         x[:k] += step
         if float(np.abs(step[:tk]).max()) < tol:
