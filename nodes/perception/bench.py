@@ -101,8 +101,10 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
     gripper filter, the occluders' shadows seen from both imagers, the image's footprint.
 
     Per frame: err_mm_p50/p95 (|estimated - true hole centre|), normal_err_deg_p95, found_rate, wrong_hole_rate
-    (found, but nearer another hole than the true one), ms_p50/ms_p99 (estimator) and filter_ms_p50 (gripper
-    filter); fused_*: the same errors of the fused estimate after the approach's last view. approaches_redrawn:
+    (found, but nearer another hole than the true one), ms_p50/ms_p99 (estimator, wall time) and filter_ms_p50
+    (the cut to the crop's bounding box and the gripper filter, wall time); cpu_ms_p50/cpu_ms_p99: the CPU time
+    of this thread for the whole frame (cut, filter, estimator: what a loaded machine does not inflate the way it
+    does wall time), live_cpu_ms_p50/p99 the same over the live viewpoints' frames; fused_*: the same errors of the fused estimate after the approach's last view. approaches_redrawn:
     approaches drawn again because the truth said the hole was occluded or IK failed (not counted as frames).
 
     live (the master's viewpoints, not redrawn when the hole is hidden): per scene the disk stops up to

@@ -871,6 +871,7 @@ class HoleEstimator:
         self.params = params
         self.object_area = object_projected_area(P, object_axis)
         self.object_radius = math.sqrt(self.object_area / math.pi)
+        self._disks = None
 
     def precut(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None
                ) -> np.ndarray:
@@ -996,8 +997,10 @@ class HoleEstimator:
         if shadow is not None:
             import shapely
 
-            disk = shapely.Point(0.0, 0.0).buffer(r_hole, 32)
-            search = shapely.Point(0.0, 0.0).buffer(p.max_offset, 32)  # where the hole's centre may be
+            if self._disks is None:  # per-estimator constants: the hole at the target, the search area
+                self._disks = (shapely.Point(0.0, 0.0).buffer(r_hole, 32),
+                               shapely.Point(0.0, 0.0).buffer(p.max_offset, 32))  # where the hole's centre may be
+            disk, search = self._disks
             res.hidden_fraction = float(disk.intersection(shadow).area / disk.area)
             if grip_shadow is not None:
                 hid_grip = float(disk.intersection(grip_shadow).area / disk.area)
