@@ -451,9 +451,11 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
     dil = ndimage.binary_dilation(occ, disk)
     closed = ndimage.binary_erosion(dil, disk, border_value=1) | occ  # a closing holds the set
     out: list[RasterRegion] = []
-    bg, _ = ndimage.label(~closed)
-    edge = np.unique(np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]]))
-    outside = np.isin(bg, edge[edge > 0])  # the background around everything
+    bg, nbg = ndimage.label(~closed)
+    lut = np.zeros(nbg + 1, bool)  # the background components that touch the raster's border
+    lut[np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]])] = True
+    lut[0] = False
+    outside = lut[bg]  # the background around everything
     for mask, inner in ((~closed & ~outside, True), (~outside, False)):
         # the hull's parts 8-connected, the background 4-connected (a diagonal step joins cells, never gaps)
         lab, n = ndimage.label(mask, None if inner else np.ones((3, 3), bool))
