@@ -339,3 +339,19 @@ def test_the_fast_forms_equal_their_references():
     for idx in cells.values():
         got = [k for k in idx if tuple(uv[k]) in kept]
         assert got and (got == idx or got == idx[:1])
+
+
+def test_contains_counts_the_boundary_as_inside():
+    """`_contains` (one intersects predicate) is "inside or on the boundary", as the shadow fill needs at the
+    crop's edge, where the fill grid starts on the clipped shadow's border."""
+    import shapely
+
+    g = shapely.box(-0.01, -0.01, 0.01, 0.01).union(shapely.Polygon([(0.01, 0.0), (0.03, 0.0), (0.02, 0.01)]))
+    x, y = np.meshgrid(np.arange(-0.02, 0.0351, 0.0025), np.arange(-0.02, 0.0201, 0.0025))
+    xy = np.column_stack([x.ravel(), y.ravel()])
+    ref = shapely.contains_xy(g, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(g.boundary, xy[:, 0], xy[:, 1])
+    for pts in (xy, np.repeat(xy, 3, axis=0)):  # few points, and enough to prepare the geometry
+        ref_k = np.repeat(ref, len(pts) // len(xy))
+        assert np.array_equal(H._contains(g, pts), ref_k)
+    assert H._contains(g, np.array([[0.01, 0.01], [-0.01, 0.0], [0.0, 0.0], [0.04, 0.0]])).tolist() == [
+        True, True, True, False]

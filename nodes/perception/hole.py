@@ -707,21 +707,13 @@ def fill_polygon(geom, spacing: float, half_extent: float) -> np.ndarray:
 
 
 def _contains(geom, xy: np.ndarray) -> np.ndarray:
-    """Points (k, 2) in a shapely geometry or on its boundary (both prepared for many points)."""
+    """Points (k, 2) in a shapely geometry or on its boundary: a point intersects a polygon exactly when it is
+    inside it or on its boundary (one predicate; the geometry prepared when there are many points)."""
     import shapely
 
-    many = len(xy) > 256  # preparing pays for itself on many points only
-    if many:
+    if len(xy) > 256:  # preparing pays for itself on many points only
         shapely.prepare(geom)
-    inside = shapely.contains_xy(geom, xy[:, 0], xy[:, 1])
-    if inside.all():
-        return inside
-    rest = ~inside
-    b = geom.boundary
-    if many:
-        shapely.prepare(b)
-    inside[rest] = shapely.intersects_xy(b, xy[rest, 0], xy[rest, 1])
-    return inside
+    return shapely.intersects_xy(geom, xy[:, 0], xy[:, 1])
 
 
 def edge_offsets(V: np.ndarray, centre: np.ndarray, cam_uvh: np.ndarray, focal_px: float, rel_jump: float,
