@@ -105,7 +105,8 @@ class HoleParams:
     trace_margin_alphas: a traced region's contour is the alpha shape of the points within this many alphas
         (plus two cells) of its raster cells [1]; 2 makes it provably the full alpha shape's (see
         `traced_contour`); 1 (about half the points) gave the same contours as 2 on all 130 frames of
-        `bench_hole` seeds 0 and 1.
+        `bench_hole` seeds 0 and 1, and 0.5 (the default: Delaunay on about 60% of 1's points, its cost) the
+        same estimates as 1 on 30 frames of the approach and camera-over-target classes.
     occluded_min_arc_deg: given the occluders (`HoleEstimator.estimate`), a contour that borders their shadow on
         the plane (the hole partly hidden by the held sample or the fingers) is a candidate when its visible rim
         (the vertices off the shadow) covers at least this arc about the fitted centre (the sum of the angles
@@ -155,7 +156,7 @@ class HoleParams:
     hull: str = "raster"
     raster_cells_per_alpha: float = 3.0
     raster_ratio_slack: float = 0.7
-    trace_margin_alphas: float = 1.0
+    trace_margin_alphas: float = 0.5
     occluded_min_arc_deg: float = 150.0
     occluded_rms_max: float = 0.0006
     occluded_max_hidden: float = 0.6
@@ -213,10 +214,15 @@ def box_precut(points: np.ndarray, T_points_box: np.ndarray, lo, hi) -> np.ndarr
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     c = corners @ np.asarray(T_points_box, float)[:3, :3].T + np.asarray(T_points_box, float)[:3, 3]
-    a, b = c.min(axis=0), c.max(axis=0)
-    m = (points[:, 2] >= a[2]) & (points[:, 2] <= b[2])
+    a, b = c.min(axis=0).tolist(), c.max(axis=0).tolist()  # Python floats: float32 points stay float32
+    P = np.asarray(points)
+    z = P[:, 2]
+    idx = np.flatnonzero((z >= a[2]) & (z <= b[2]))  # depth first (the slab's), then x, y on what is left
     for k in (0, 1):
-        m &= (points[:, k] >= a[k]) & (points[:, k] <= b[k])
+        x = P[idx, k]
+        idx = idx[(x >= a[k]) & (x <= b[k])]
+    m = np.zeros(len(P), bool)
+    m[idx] = True
     return m
 
 
@@ -260,18 +266,35 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     n, d = m[:3] / s, m[3] / s
     # the inliers among all points (RANSAC saw a subset)
     inl = np.asarray(inl, dtype=np.int64) if step == 1 else np.nonzero(np.abs(P @ n + d) <= distance)[0]
-    # a few least-squares refits on the inliers: a better plane than any sample of 3
-    for _ in range(refine):
-        if len(inl) < 3:
-            break
-        Q = P[inl]
-        c = Q.mean(axis=0)
-        n = np.linalg.svd(Q - c, full_matrices=False)[2][2]
-        d = -float(n @ c)
-        new = np.nonzero(np.abs(P @ n + d) <= distance)[0]
-        if np.array_equal(new, inl):
-            break
-        inl = new
+    # a few least-squares refits on the inliers: a better plane than any sample of 3. Each from the inliers'
+    # first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...) columns
+    # (the points centred on their mean, so the moments do not cancel)
+    if refine > 0 and len(inl) >= 3:
+        Pt = np.ascontiguousarray(P.T)  # (3, N): row-wise reductions are the fast ones
+        o = Pt.mean(axis=1)
+        Pt -= o[:, None]
+        M = np.empty((9, len(P)))
+        M[:3] = Pt
+        for r, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), start=3):
+            np.multiply(Pt[i], Pt[j], out=M[r])
+        d = d + float(n @ o)  # the plane in the centred coordinates
+        mask = np.zeros(len(P), bool)
+        mask[inl] = True
+        for _ in range(refine):
+            cnt = int(np.count_nonzero(mask))
+            if cnt < 3:
+                break
+            m = M @ mask.astype(np.float64) / cnt
+            c = m[:3]
+            S = np.array([[m[3], m[4], m[5]], [m[4], m[6], m[7]], [m[5], m[7], m[8]]]) - np.outer(c, c)
+            n = np.linalg.eigh(S)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
+            d = -float(n @ c)
+            new = np.abs(n @ Pt + d) <= distance
+            if np.array_equal(new, mask):
+                break
+            mask = new
+        d = d - float(n @ o)
+        inl = np.flatnonzero(mask)
     if np.dot(n, up) < 0:
         n, d = -n, -d
     return Plane(n, float(d), inl)
@@ -422,27 +445,35 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
     shape = tuple(ij.max(axis=0) + pad + 1)
     occ = np.zeros(shape, bool)
     occ[ij[:, 0], ij[:, 1]] = True
-    dil = ndimage.distance_transform_edt(~occ) <= r
-    closed = (ndimage.distance_transform_edt(dil) > r) | occ  # a closing holds the set
+    # the closing by the disk of r cells (the cell offsets (i, j) with i^2 + j^2 <= r^2): the same cells as
+    # thresholding distance transforms (EDT(~occ) <= r, then EDT(dil) > r), at half their cost
+    disk = _disk(r)
+    dil = ndimage.binary_dilation(occ, disk)
+    closed = ndimage.binary_erosion(dil, disk, border_value=1) | occ  # a closing holds the set
     out: list[RasterRegion] = []
-    gi, gj = np.indices(shape)
-    bg, _ = ndimage.label(~closed)
-    edge = np.unique(np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]]))
-    outside = np.isin(bg, edge[edge > 0])  # the background around everything
+    bg, nbg = ndimage.label(~closed)
+    lut = np.zeros(nbg + 1, bool)  # the background components that touch the raster's border
+    lut[np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]])] = True
+    lut[0] = False
+    outside = lut[bg]  # the background around everything
     for mask, inner in ((~closed & ~outside, True), (~outside, False)):
         # the hull's parts 8-connected, the background 4-connected (a diagonal step joins cells, never gaps)
         lab, n = ndimage.label(mask, None if inner else np.ones((3, 3), bool))
-        if n == 0:
-            continue
-        flat = lab.ravel()
-        cnt = np.bincount(flat, minlength=n + 1)
-        ci = np.bincount(flat, gi.ravel(), minlength=n + 1)
-        cj = np.bincount(flat, gj.ravel(), minlength=n + 1)
         for k, sl in enumerate(ndimage.find_objects(lab), start=1):
-            cen = lo + (np.array([ci[k], cj[k]]) / cnt[k] + 0.5) * cell
-            out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
+            cells = lab[sl] == k  # area and centroid from the region's own box, not the whole raster
+            ci, cj = np.nonzero(cells)
+            cnt = len(ci)
+            cen = lo + (np.array([ci.mean() + sl[0].start, cj.mean() + sl[1].start]) + 0.5) * cell
+            out.append(RasterRegion(inner, float(cnt) * cell * cell, cen, cells,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
     return out
+
+
+def _disk(r: float) -> np.ndarray:
+    """The structuring element of the raster cells within r cells of the centre cell (bool, odd side)."""
+    k = int(math.floor(r))
+    i, j = np.mgrid[-k:k + 1, -k:k + 1]
+    return i * i + j * j <= r * r
 
 
 def traced_contour(uv: np.ndarray, region: RasterRegion, alpha: float, margin: float) -> Contour | None:
@@ -511,25 +542,62 @@ def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | N
     b = (P**2).sum(1)
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
     x = np.array([sol[0], sol[1], math.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-12)) if radius is None else radius])
-    k = 3 if radius is None else 2
-    for _ in range(max_iterations):
-        D = P - x[:2]
-        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
-        e = dist - x[2]
-        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
-        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(P))])[:, :k]
-        JW = J * w[:, None]
-        try:
-            dx = np.linalg.solve(JW.T @ J + 1e-12 * np.eye(k), -(JW.T @ e))
-        except np.linalg.LinAlgError:
-            break
-        x[:k] += dx
-        if float(np.abs(dx).max()) < tol:
-            break
+    x = _irls_circle(P, np.zeros(len(P)), x, 3 if radius is None else 2, loss_scale, max_iterations, tol, 1e-12)
     e = np.hypot(P[:, 0] - x[0], P[:, 1] - x[1]) - x[2]
     inl = np.abs(e) < 3 * loss_scale
     rms = float(np.sqrt(np.mean(e[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(e**2)))
     return x[:2].copy(), float(x[2]), rms
+
+
+def _solve_small(A: list, b: list) -> np.ndarray | None:
+    """x with A x = b for a 2x2 or 3x3 system (nested lists; Cramer's rule on Python floats: np.linalg.solve's
+    call overhead is most of the cost of so small a system), or None when it is singular."""
+    if len(b) == 2:
+        (a, c), (d, e) = A
+        det = a * e - c * d
+        if det == 0.0 or not math.isfinite(det):
+            return None
+        return np.array([(b[0] * e - c * b[1]) / det, (a * b[1] - d * b[0]) / det])
+    (a, c, f), (g, h, i), (j, k, m) = A
+    c0, c1, c2 = h * m - i * k, i * j - g * m, g * k - h * j
+    det = a * c0 + c * c1 + f * c2
+    if det == 0.0 or not math.isfinite(det):
+        return None
+    x0 = (b[0] * c0 + c * (i * b[2] - b[1] * m) + f * (b[1] * k - h * b[2])) / det
+    x1 = (a * (b[1] * m - i * b[2]) + b[0] * c1 + f * (g * b[2] - b[1] * j)) / det
+    x2 = (a * (h * b[2] - b[1] * k) + c * (b[1] * j - g * b[2]) + b[0] * c2) / det
+    return np.array([x0, x1, x2])
+
+
+def _irls_circle(P: np.ndarray, radii: np.ndarray, x: np.ndarray, k: int, loss_scale: float, max_iterations: int,
+                 tol: float, damping: float, tol_k: int | None = None) -> np.ndarray:
+    """The reweighted Gauss-Newton of `fit_circle` / `fit_circle_offsets`: x = (cx, cy, s), residuals
+    |p_i - c| - radii_i - s, soft-L1 weights (1 + (r / f)^2)^-1/2; the first k of x are fitted; stops when the
+    step's largest of its first tol_k (default k) components is below tol [m]. The normal equations are built
+    from the (3, n) stack of the Jacobian's rows (two matrix products an iteration, no per-point Python)."""
+    x = np.array(x, float)
+    Px, Py = np.ascontiguousarray(P[:, 0]), np.ascontiguousarray(P[:, 1])
+    U = np.ones((3, len(P)))
+    reg = damping * np.eye(k)
+    f2 = 1.0 / (loss_scale * loss_scale)
+    tk = k if tol_k is None else tol_k
+    for _ in range(max_iterations):
+        dx, dy = Px - x[0], Py - x[1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        np.maximum(dist, 1e-12, out=dist)
+        e = dist - radii - x[2]
+        w = 1.0 / np.sqrt(1.0 + e * e * f2)
+        np.divide(dx, dist, out=U[0])
+        np.divide(dy, dist, out=U[1])
+        Uk = U[:k]
+        WU = Uk * w  # J = -U: J^T W J = U W U^T, -J^T W e = U W e
+        step = _solve_small((WU @ Uk.T + reg).tolist(), (WU @ e).tolist())
+        if step is None:
+            break
+        x[:k] += step
+        if float(np.abs(step[:tk]).max()) < tol:
+            break
+    return x
 
 
 def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.ndarray, R_frame_plane: np.ndarray,
@@ -543,20 +611,29 @@ def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.
     import shapely
 
     n, d = plane.normal, plane.d
-    polys = []
-    for C in viewpoints:
-        hc = float(n @ C + d)
-        if hc <= 0:
-            continue
-        for O in occluders:
-            ho = np.maximum(O @ n + d, 0.0)
-            if len(O) < 3 or ho.max() >= 0.95 * hc:
-                continue
-            t = hc / (hc - ho)
-            X = C + t[:, None] * (O - C)
-            polys.append(shapely.convex_hull(shapely.multipoints((X - origin) @ R_frame_plane[:, :2])))
-    if not polys:
+    occ = [np.asarray(O, float) for O in occluders if len(O) >= 3]
+    if not occ:
         return None
+    O = np.vstack(occ)  # every occluder's vertices, projected from each viewpoint at once
+    which = np.repeat(np.arange(len(occ)), [len(o) for o in occ])
+    ho = np.maximum(O @ n + d, 0.0)
+    top = np.maximum.reduceat(ho, np.r_[0, np.cumsum([len(o) for o in occ])[:-1]])
+    coords, ids = [], []
+    for k, C in enumerate(np.asarray(viewpoints, float).reshape(-1, 3)):
+        hc = float(n @ C + d)
+        use = top < 0.95 * hc  # occluders wholly below the lens (none when the viewpoint is under the plane)
+        if hc <= 0 or not use.any():
+            continue
+        m = use[which]
+        t = hc / (hc - ho[m])
+        X = C + t[:, None] * (O[m] - C)
+        coords.append((X - origin) @ R_frame_plane[:, :2])
+        ids.append(k * len(occ) + which[m])
+    if not coords:
+        return None
+    ids = np.concatenate(ids)
+    _, ids = np.unique(ids, return_inverse=True)  # the shadows in the loop's order (viewpoint, occluder)
+    polys = shapely.convex_hull(shapely.multipoints(np.vstack(coords), indices=ids))
     box = shapely.box(-half_extent, -half_extent, half_extent, half_extent)
     s = shapely.union_all(polys).intersection(box)
     return None if s.is_empty or s.area <= 0 else s
@@ -605,11 +682,13 @@ def thin_interior(uv: np.ndarray, cell: float) -> np.ndarray:
     ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64) + 1
     occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
     occ[ij[:, 0], ij[:, 1]] = True
-    inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool))[ij[:, 0], ij[:, 1]]
-    idx = np.nonzero(inside)[0]
-    _, first = np.unique(ij[idx, 0] * occ.shape[1] + ij[idx, 1], return_index=True)
+    cid = ij[:, 0] * occ.shape[1] + ij[:, 1]
+    inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool)).ravel()[cid]
+    idx = np.flatnonzero(inside)
+    first = np.full(occ.size, len(uv), np.int64)  # each inside cell's first point (in order), unsorted
+    np.minimum.at(first, cid[idx], idx)
     keep = ~inside
-    keep[idx[first]] = True
+    keep[first[first < len(uv)]] = True
     return uv[keep]
 
 
@@ -628,9 +707,13 @@ def fill_polygon(geom, spacing: float, half_extent: float) -> np.ndarray:
 
 
 def _contains(geom, xy: np.ndarray) -> np.ndarray:
+    """Points (k, 2) in a shapely geometry or on its boundary: a point intersects a polygon exactly when it is
+    inside it or on its boundary (one predicate; the geometry prepared when there are many points)."""
     import shapely
 
-    return shapely.contains_xy(geom, xy[:, 0], xy[:, 1]) | shapely.intersects_xy(geom.boundary, xy[:, 0], xy[:, 1])
+    if len(xy) > 256:  # preparing pays for itself on many points only
+        shapely.prepare(geom)
+    return shapely.intersects_xy(geom, xy[:, 0], xy[:, 1])
 
 
 def edge_offsets(V: np.ndarray, centre: np.ndarray, cam_uvh: np.ndarray, focal_px: float, rel_jump: float,
@@ -669,20 +752,7 @@ def fit_circle_offsets(V: np.ndarray, radii: np.ndarray, loss_scale: float = 0.0
     V = np.asarray(V, float)
     R = np.asarray(radii, float)
     x = np.array([*(V.mean(axis=0) if centre0 is None else centre0), 0.0])
-    for _ in range(max_iterations):
-        D = V - x[:2]
-        dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-12)
-        e = dist - R - x[2]
-        w = 1.0 / np.sqrt(1.0 + (e / loss_scale) ** 2)
-        J = np.column_stack([-D[:, 0] / dist, -D[:, 1] / dist, -np.ones(len(V))])
-        JW = J * w[:, None]
-        try:
-            dx = np.linalg.solve(JW.T @ J + 1e-15 * np.eye(3), -(JW.T @ e))
-        except np.linalg.LinAlgError:
-            break
-        x += dx
-        if float(np.abs(dx[:2]).max()) < tol:
-            break
+    x = _irls_circle(V, R, x, 3, loss_scale, max_iterations, tol, 1e-15, tol_k=2)
     D = V - x[:2]
     e = np.hypot(D[:, 0], D[:, 1]) - R - x[2]
     inl = np.abs(e) < 3 * loss_scale
@@ -795,6 +865,20 @@ class HoleEstimator:
         self.params = params
         self.object_area = object_projected_area(P, object_axis)
         self.object_radius = math.sqrt(self.object_area / math.pi)
+        self._disks = None
+
+    def precut(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Mask of the points (N, 3) (in base, or in the frame T_base_points) that may lie in the crop
+        (`box_precut`: a superset, no transform). `estimate` cuts with it first; a caller may cut a camera
+        cloud with it before the gripper filter, so the filter only tests the points near the target (the
+        result is the same: both are point-wise)."""
+        p = self.params
+        T_pt = np.asarray(T_base_target, float)  # box (target) coordinates to the points' frame
+        if T_base_points is not None:
+            T_pt = inv_T(np.asarray(T_base_points, float)) @ T_pt
+        h, hz = p.crop_side / 2.0, p.crop_height / 2.0
+        return box_precut(np.asarray(points), T_pt, (-h, -h, -hz), (h, h, hz))
 
     def estimate(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None,
                  camera_position: np.ndarray | None = None, occluders: list | None = None,
@@ -834,8 +918,8 @@ class HoleEstimator:
             res.target_pixel = (float(fx * q[0] / q[2] + cx), float(fy * q[1] / q[2] + cy), float(q[2])) \
                 if q[2] > 1e-6 else (float("nan"), float("nan"), float(q[2]))
             res.image_size = (int(w), int(hgt))
-        h, hz = p.crop_side / 2.0, p.crop_height / 2.0
-        P = P[box_precut(P, inv_T(T_tp), (-h, -h, -hz), (h, h, hz))]  # few points left to transform
+        h = p.crop_side / 2.0
+        P = P[self.precut(P, T_bt, T_base_points)]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
         Pt = Pt[crop_cube(Pt, p.crop_side, p.crop_height)]  # step 3
         Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
@@ -907,8 +991,10 @@ class HoleEstimator:
         if shadow is not None:
             import shapely
 
-            disk = shapely.Point(0.0, 0.0).buffer(r_hole, 32)
-            search = shapely.Point(0.0, 0.0).buffer(p.max_offset, 32)  # where the hole's centre may be
+            if self._disks is None:  # per-estimator constants: the hole at the target, the search area
+                self._disks = (shapely.Point(0.0, 0.0).buffer(r_hole, 32),
+                               shapely.Point(0.0, 0.0).buffer(p.max_offset, 32))  # where the hole's centre may be
+            disk, search = self._disks
             res.hidden_fraction = float(disk.intersection(shadow).area / disk.area)
             if grip_shadow is not None:
                 hid_grip = float(disk.intersection(grip_shadow).area / disk.area)
