@@ -247,82 +247,38 @@ def cmd_bench(args):
     return 0
 
 
-def cmd_demo(args):
-    """The task's main job lives with the nodes (the runtime knows no node type): ``<node package>.demo_cli``."""
+def _node_cli(module: str, func: str, what: str, args):
+    """The task's commands live with the nodes (the runtime knows no node type): ``<node package>.<module>``'s
+    ``func(args)`` in the first node package that has the module."""
     import importlib
 
     from .contract import node_packages
 
     for pkg in node_packages():
         try:
-            mod = importlib.import_module(f"{pkg}.demo_cli")
+            mod = importlib.import_module(f"{pkg}.{module}")
         except ModuleNotFoundError as e:
-            if e.name in (pkg, f"{pkg}.demo_cli"):
+            if e.name in (pkg, f"{pkg}.{module}"):
                 continue
             raise
-        return mod.main(args)
-    print(f"pbd demo: no node package of {', '.join(node_packages())} has a demo_cli module", file=sys.stderr)
+        return getattr(mod, func)(args)
+    print(f"pbd {what}: no node package of {', '.join(node_packages())} has a {module} module", file=sys.stderr)
     return 2
 
 
-def _progress_line(m) -> None:
-    print(f"  sim {m.header.stamp_ns * 1e-9:7.2f} s  cycle {m.cycle}/{m.cycles}  {m.previous:>12} -> "
-          f"{m.state:<12} {m.reason}", file=sys.stderr, flush=True)
+def cmd_demo(args):
+    """``pbd demo``: ``<node package>.demo_cli.main``."""
+    return _node_cli("demo_cli", "main", "demo", args)
 
 
 def cmd_run(args):
-    """``pbd run SKILL --cycles N``: the skill executed for N polishing cycles (the disk at a new angle each),
-    per cycle success and cycle time, then success_rate and cycle_s_p50 (nodes.evaluation.run_skill)."""
-    from nodes.evaluation import run_skill
-
-    if args.cycles < 1:
-        print(f"pbd run: --cycles must be >= 1, got {args.cycles}", file=sys.stderr)
-        return 2
-    fig = run_skill(args.skill, args.cycles, seed=args.seed, inproc=args.inproc, pipeline=args.pipeline,
-                    record=args.record, overrides=args.set, on_state=None if args.json or args.quiet else _progress_line)
-    keys = ("success_rate", "cycle_s_p50", "cycles_run", "successes", "replan_ms_mean", "replan_ms_p99",
-            "hole_err_mm_mean", "wall_s", "sim_s")
-    if args.json:
-        print(json.dumps({**{k: fig[k] for k in keys}, "cycles": fig["cycles"], "pipeline": fig["pipeline"],
-                          "seed": fig["seed"], "inproc": bool(args.inproc)}, default=str))
-    else:
-        for c in fig["cycles"]:
-            print(f"cycle {c['cycle']}: {'success' if c['success'] else 'FAILED'}  {c['cycle_s']:.2f} s"
-                  + ("" if c["success"] else f"  ({c['reason']}; master {'ok' if c['master_ok'] else 'failed'}, "
-                                              f"truth {'in the hole' if c['truth_ok'] else 'not in the hole'})"))
-        p50 = fig["cycle_s_p50"]
-        print(f"success_rate {fig['success_rate']:.3f}  cycle_s_p50 {'-' if p50 is None else f'{p50:.2f}'} s  "
-              f"({fig['cycles_run']} of {args.cycles} cycles run, {fig['wall_s']:.1f} s wall, {fig['sim_s']:.1f} s sim)")
-    return 0 if fig["cycles_run"] == args.cycles and fig["success_rate"] == 1.0 else 1
+    """``pbd run SKILL --cycles N``: ``<node package>.eval_cli.run``."""
+    return _node_cli("eval_cli", "run", "run", args)
 
 
 def cmd_eval(args):
-    """``pbd eval``: the Table I study on synthetic subjects (nodes.evaluation.study)."""
-    from nodes.evaluation import METHOD_NAMES, study
-
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in METHOD_NAMES]
-    if bad or not methods:
-        print(f"pbd eval: --methods: unknown {bad or 'none given'}; one or more of "
-              f"{', '.join(sorted(METHOD_NAMES))}", file=sys.stderr)
-        return 2
-    if args.subjects < 1 or args.trials < 1 or args.jobs < 1:
-        print("pbd eval: --subjects, --trials and --jobs must be >= 1", file=sys.stderr)
-        return 2
-    res = study(args.subjects, args.trials, methods, seed=args.seed, jobs=args.jobs, progress=not args.no_progress,
-                out_dir=args.out or None)
-    keys = ("teach_time_s", "user_len_m", "opt_len_m", "reduction_pct", "replan_ms_mean", "replan_ms_p99",
-            "success_replay", "success_optimized", "wall_s")
-    if args.json:
-        print(json.dumps({"methods": {m: {k: f[k] for k in keys} for m, f in res["methods"].items()},
-                          "wall_s": res["wall_s"], "where_time_goes": res["where_time_goes"]}, default=str))
-    else:
-        if args.out:
-            with open(os.path.join(args.out, "table1.md")) as f:
-                print(f.read())
-        else:
-            print(json.dumps(res["methods"], indent=1, default=str))
-    return 0 if not any(f["errors"] for f in res["methods"].values()) else 1
+    """``pbd eval``: the Table I study, ``<node package>.eval_cli.evaluate``."""
+    return _node_cli("eval_cli", "evaluate", "eval", args)
 
 
 def cmd_schema(args):
