@@ -7,9 +7,13 @@ and returns JSON-able figures:
 
 * ``teach_time_s`` (s), ``user_len_m`` (m): from the run's ``pbd.Demonstration`` (grasp to release, the object's
   path), else the skill's plan (its demonstrated TCP length); None without either;
-* ``opt_len_m`` (m): the object's path as executed, optimised and replanned, grasp to release of the first
-  successful cycle (else the first), from the TCP poses (``sim_robot/ee_pose``) and the held object's offset in
-  the TCP frame (the plan's ``object_in_tcp``); ``plan_len_m``: the global planner's TCP path length;
+* ``opt_len_m`` (m): Table I's optimised trajectory: the held object's path along the optimisation's answer
+  (``global_planner/result``), grasp to release, to the demonstrated target as the user's is
+  (:func:`plan_object_length`); without that answer in the records, the executed one;
+* ``exec_len_m`` (m): the object's path as executed (observation pose and replanned tail included), grasp to
+  release of the first successful cycle (else the first), from the TCP poses (``sim_robot/ee_pose``) and the held
+  object's offset in the TCP frame (the plan's ``object_in_tcp``); ``plan_len_m``: the global planner's TCP path
+  length;
 * ``replan_ms``: the local replanner's search time per answer (ms, wall time it reports);
 * ``hole_err_mm``: per cycle, the hole estimate the master aligned to against the true hole nearest to it (mm);
 * ``success``: every cycle inserted, by the master's verification AND the truth (the released sample's axis
@@ -39,7 +43,8 @@ Record = tuple[str, int, object]
 
 #: the streams :func:`evaluate_run` reads (node/stream under the cell), so that a live run need keep only these
 STREAMS = ("master/task_state", "master/gripper", "master/plan", "sim_robot/ee_pose", "sim_robot/truth/samples",
-           "sim_robot/truth/holes", "hole_estimator/hole", "local_replanner/result", "*/demonstration")
+           "sim_robot/truth/holes", "hole_estimator/hole", "local_replanner/result", "global_planner/result",
+           "*/demonstration")
 
 
 def wanted(key: str) -> bool:
@@ -105,7 +110,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
     release), ``replan_start`` the object where the first spliced tail began (Fig. 6's point B)."""
     from pbd.contract import cell_section as full_section
 
-    demo = plan = None
+    demo = plan = optimised = None
     states: list = []
     ee_t: list[int] = []
     ee_p: list[np.ndarray] = []
@@ -136,6 +141,8 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
                 c.open_ns = stamp
         elif s == "master/plan":
             plan = msg
+        elif s == "global_planner/result" and msg.success and "transport" in msg.segment_kinds:
+            optimised = msg  # the optimisation's answer (the skill), not a free move's
         elif s == "sim_robot/ee_pose":
             ee_t.append(stamp)
             ee_p.append(msg.pose.matrix())
@@ -190,8 +197,10 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
     phases: dict[str, float] = {}
     for (t0, m), (t1, _) in zip(states, states[1:] + [(last_ns, None)]):
         phases[m.phase or m.state] = phases.get(m.phase or m.state, 0.0) + max(0, t1 - t0) * 1e-9
+    skill_len = plan_object_length(cell, optimised) if optimised is not None else None
+    exec_len, opt_len = opt_len, (skill_len if skill_len is not None else opt_len)
     return {
-        "teach_time_s": teach, "user_len_m": user, "opt_len_m": opt_len,
+        "teach_time_s": teach, "user_len_m": user, "opt_len_m": opt_len, "exec_len_m": exec_len,
         "plan_len_m": float(plan.path.tcp_length) if plan is not None and plan.path.tcp_length else None,
         "reduction_pct": (100.0 * (1.0 - opt_len / user) if opt_len is not None and user else None),
         "replan_ms": replan_ms,
@@ -424,7 +433,8 @@ EXECUTED = ("kinesthetic", "teleoperation")
 def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
     """A synthetic subject (``operator.SUBJECTS[subject]``, cycled) teaches ``method`` on the pipeline's cell (the
     disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
-    at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason)."""
+    at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason, the global planner's
+    pbd.PlanResult or None)."""
     import schemas
     from nodes.demonstration.teaching import teach_once
     from pbd.contract import header
@@ -436,7 +446,7 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
     r = teach_once(cell, method, subject, seed=seed)
     demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
     if not (r.completed and r.in_hole):
-        return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}"
+        return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}", None
     mc, gc = p.nodes["master"], p.nodes["global_planner"]
     master = mc.spec.make_logic({**mc.params, "skill_file": str(skill_path)}, cell=cell, node_name="master")
     planner = gc.spec.make_logic(gc.params, cell=cell, node_name="global_planner")
@@ -446,14 +456,15 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
     master.handle("command", TaskCommand(header=header(2_000_000), command="teach", method=method))
     out = dict(master.handle("demonstration", demo))
     if "plan_request" not in out:
-        return r, demo, None, f"the master refused the demonstration: {master.m.reason}"
+        return r, demo, None, f"the master refused the demonstration: {master.m.reason}", None
     res = dict(planner.handle("request", schemas.decode(schemas.encode(out["plan_request"])))).get("result")
     if res is None or not res.success:
-        return r, demo, None, f"optimisation failed: {res.reason if res is not None else 'no answer'}"
-    master.handle("plan_result", schemas.decode(schemas.encode(res)))
+        return r, demo, None, f"optimisation failed: {res.reason if res is not None else 'no answer'}", None
+    res = schemas.decode(schemas.encode(res))
+    master.handle("plan_result", res)
     if master.m.state != "ready":
-        return r, demo, None, f"no skill: {master.m.reason}"
-    return r, demo, master.m.skill, ""
+        return r, demo, None, f"no skill: {master.m.reason}", None
+    return r, demo, master.m.skill, "", res
 
 
 def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str | None = None,
@@ -473,9 +484,8 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     clock = _Stages(row)
     with tempfile.TemporaryDirectory(prefix="pbd-trial-") as tmp:
         skill_path = os.path.join(tmp, "skill.json")
-        r, demo, skill, why = teach_skill(pipeline, method, subject, s, skill_path)
+        r, demo, skill, why, res = teach_skill(pipeline, method, subject, s, skill_path)
         clock.lap("teach_optimise")
-        plan_obj_len = None
         row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
                    demo_ok=bool(r.completed and r.in_hole), reason=why)
         if keep_paths:
@@ -486,7 +496,6 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
         from pbd.pipeline import load
 
         cell = _cell(load(pipeline).cell_section)
-        plan_obj_len = skill_object_length(cell, skill)
         sim_seed, angle = _moved_disk(cell, s)
         rp = replay(cell, demo, seed=s, disk_angle=angle)
         clock.lap("replay")
@@ -494,11 +503,11 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
                    sim_seed=sim_seed)
         demo_key = f"pbd/{load(pipeline).cell}/demonstration/demonstration"
         fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
-                        extra_records=[(demo_key, int(demo.header.stamp_ns), demo)])
+                        extra_records=[(demo_key, int(demo.header.stamp_ns), demo),
+                                       (f"pbd/{load(pipeline).cell}/global_planner/result",
+                                        int(res.header.stamp_ns), res)])
         clock.lap("execute")
-    # Table I's optimised trajectory: the skill's, to the demonstrated target (as the user's); as executed it also
-    # holds the move to the observation pose and the replanned tail to the moved hole (exec_len_m)
-    row.update(success_optimized=bool(fig["success"]), opt_len_m=plan_obj_len, exec_len_m=fig["opt_len_m"],
+    row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], exec_len_m=fig["exec_len_m"],
                plan_len_m=fig["plan_len_m"],
                replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
                exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
@@ -561,27 +570,28 @@ def _pipeline_for(method: str) -> str:
     return os.path.join(repo_root(), METHOD_PIPELINES["kinesthetic"])
 
 
-def skill_object_length(cell, skill, per_knot: int = 8) -> float | None:
-    """The held object's path length [m] along a skill's optimised trajectory, from its close to its open event
-    (Table I's "optimised trajectory": to the demonstrated target, as the demonstration's own
-    ``object_path_length`` is; the local replanning and the observation pose come at execution). The joint path is
-    subdivided ``per_knot`` times between knots (linearly in joint space) before the forward kinematics."""
+HELD = ("grasp_retreat", "transport", "alignment_insertion")  # the segments from the grasp to the release
+
+
+def plan_object_length(cell, result, per_knot: int = 8) -> float | None:
+    """The held object's path length [m] along an optimisation's answer (``pbd.PlanResult`` of a demonstration):
+    its segments from the grasp to the release (``HELD``), to the demonstrated target, as the demonstration's own
+    ``object_path_length`` is: Table I's "optimised trajectory" (the observation pose and the local replanning
+    come at execution). Each segment's joint path is subdivided ``per_knot`` times between knots (linearly in
+    joint space) before the forward kinematics; the object sits at the result's ``object_in_tcp``."""
     from sim.kinematics import Kinematics
 
-    t, Q = np.asarray(skill.times, float), np.asarray(skill.positions, float)
-    ev = sorted((e.time_s, e.action) for e in skill.events)
-    t_close = next((te for te, a in ev if a == "close"), None)
-    t_open = next((te for te, a in ev if a == "open" and t_close is not None and te > t_close), None)
-    if t_close is None or t_open is None or len(t) < 2:
+    parts = [np.asarray(tr.positions, float) for k, tr in zip(result.segment_kinds, result.trajectories)
+             if k in HELD and len(tr.positions)]
+    if not parts:
         return None
+    Q = np.vstack(parts)
     u = np.linspace(0.0, 1.0, per_knot, endpoint=False)
-    td = np.r_[(t[:-1, None] + u[None, :] * np.diff(t)[:, None]).ravel(), t[-1]]
-    td = np.unique(np.r_[td[(td > t_close) & (td < t_open)], t_close, t_open])
-    dense = np.column_stack([np.interp(td, t, Q[:, j]) for j in range(Q.shape[1])])
+    dense = np.vstack([(Q[:-1, None, :] + u[None, :, None] * np.diff(Q, axis=0)[:, None, :]).reshape(-1, Q.shape[1]),
+                       Q[-1:]])
     kin = Kinematics(cell)
-    T_tcp_obj = skill.demonstration.T_tcp_object
-    P = np.array([(kin.T_base_tcp(q) @ T_tcp_obj)[:3, 3] for q in dense])
-    return _path_length(P)
+    T_tcp_obj = result.object_in_tcp.matrix()
+    return _path_length(np.array([(kin.T_base_tcp(q) @ T_tcp_obj)[:3, 3] for q in dense]))
 
 
 def _grasp_to_release(demo) -> slice:

@@ -177,23 +177,31 @@ def test_summary_counts_successful_demonstrations_and_writes_table_csv_and_plot(
     assert str(png) in paths and png.stat().st_size > 10_000
 
 
-def test_skill_object_length_is_the_held_objects_arc_from_close_to_open(cell):
-    """Only the base joint turns between the close and the open: the object draws an arc of radius its distance
-    from the base axis; before the close and after the open the arm moves too, which must not count."""
-    from types import SimpleNamespace
-
-    from nodes.evaluation import skill_object_length
+def test_plan_object_length_is_the_held_objects_arc_from_the_grasp_to_the_release(cell):
+    """Only the base joint turns along the held segments: the object draws an arc of radius its distance from the
+    base axis; the reach and the release retreat move the arm too, which must not count. The evaluator takes it
+    from the optimisation's answer as Table I's optimised trajectory; the executed path stays exec_len_m."""
+    from nodes.evaluation import plan_object_length
+    from schemas import JointTrajectory
     from sim.kinematics import Kinematics
 
     q0 = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
-    turn = np.linspace(0.0, 0.6, 13)
-    Q = np.vstack([q0 + [0, 0.2, 0, 0, 0, 0], q0] + [q0 + [a, 0, 0, 0, 0, 0] for a in turn[1:]]
-                  + [q0 + [0.6, 0.3, 0, 0, 0, 0]])
-    t = np.arange(len(Q)) * 0.1
-    T_tcp_obj = np.eye(4)
-    T_tcp_obj[2, 3] = 0.01
-    skill = SimpleNamespace(times=t, positions=Q, demonstration=SimpleNamespace(T_tcp_object=T_tcp_obj),
-                            events=[SimpleNamespace(time_s=t[1], action="close"),
-                                    SimpleNamespace(time_s=t[-2], action="open")])
-    p = (Kinematics(cell).T_base_tcp(q0) @ T_tcp_obj)[:3, 3]
-    assert skill_object_length(cell, skill, per_knot=16) == pytest.approx(0.6 * np.hypot(p[0], p[1]), rel=1e-3)
+    turn = [q0 + [a, 0, 0, 0, 0, 0] for a in np.linspace(0.0, 0.6, 13)]
+
+    def tr(Q):
+        Q = np.asarray(Q, float)
+        return JointTrajectory(header=header(0), joint_names=[f"j{i}" for i in range(6)],
+                               times=np.arange(len(Q)) * 0.1, positions=Q)
+
+    kinds = ["reach", "grasp_approach", "grasp_retreat", "transport", "alignment_insertion", "release_retreat"]
+    trajs = [tr([q0 + [0, 0.3, 0, 0, 0, 0], q0]), tr([q0, q0]), tr([q0, q0]), tr(turn[:7]), tr(turn[6:]),
+             tr([turn[-1], turn[-1] + [0, 0.3, 0, 0, 0, 0]])]
+    res = PlanResult(header=header(1), request_id="skill", success=True, segment_kinds=kinds,
+                     segment_functional=[k not in ("reach", "transport") for k in kinds], trajectories=trajs,
+                     held_object=cell.sample_body_names[4], object_in_tcp=Pose(position=np.array([0.0, 0.0, 0.01])))
+    T = Kinematics(cell).T_base_tcp(q0)
+    p = T[:3, :3] @ [0.0, 0.0, 0.01] + T[:3, 3]
+    assert plan_object_length(cell, res, per_knot=16) == pytest.approx(0.6 * np.hypot(p[0], p[1]), rel=1e-3)
+    recs = _run(cell) + [(f"{K}/global_planner/result", 150, res)]
+    f = evaluate_run(sorted(recs, key=lambda r: r[1]), CELL)
+    assert f["opt_len_m"] == pytest.approx(plan_object_length(cell, res)) and f["exec_len_m"] == pytest.approx(0.7)

@@ -25,7 +25,7 @@ def skill(tmp_path_factory):
     from nodes.evaluation import _pipeline_for, teach_skill
 
     path = tmp_path_factory.mktemp("skill") / "peg.skill.json"
-    r, demo, sk, why = teach_skill(_pipeline_for("kinesthetic"), "kinesthetic", 0, 0, str(path))
+    r, demo, sk, why, _ = teach_skill(_pipeline_for("kinesthetic"), "kinesthetic", 0, 0, str(path))
     assert sk is not None, why
     return path
 
