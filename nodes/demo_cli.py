@@ -495,6 +495,9 @@ class _Run:
         self.opts, self.p, self.master, self.out, self.evaluator = opts, p, master, out, evaluator
         self.cmd_key = command_key(p, master)
         self.run_dir = resolve_run_dir(opts.record, p.name)
+        mp = p.nodes[master].params
+        if not mp.get("skill_file"):  # the taught skill lands in the run folder, for `pbd run SKILL --cycles N`
+            mp["skill_file"] = str(self.run_dir / "skill.json")
         self.log = open(self.run_dir / "launch.log", "w", buffering=1)  # every node's lines, and the launcher's
         self.la = Launcher(p, record_dir=str(self.run_dir), switches={} if opts.rerun else {"rerun": None},
                            out=self.log)
@@ -672,6 +675,9 @@ def print_table(out, r: RunResult, opts: DemoOptions, wall: dict, message: str, 
     d = Path(r.run_dir)
     out.print(f"recording: {shown(d / 'run.mcap')}" + (f"  rerun: {shown(d / 'run.rrd')}" if opts.rerun else "")
               + f"  node logs: {shown(d / 'launch.log')}", highlight=False, markup=False, soft_wrap=True)
+    if (d / "skill.json").exists():
+        out.print(f"skill: {shown(d / 'skill.json')}  (every cycle: pbd run {shown(d / 'skill.json')} --cycles 20)",
+                  highlight=False, markup=False, soft_wrap=True)
     if r.eval_error:
         out.print(f"evaluation: {r.eval_error}", markup=False, soft_wrap=True)
     if code == EXIT_OK:
