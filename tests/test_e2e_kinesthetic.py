@@ -28,16 +28,23 @@ PIPE = "pipelines/kinesthetic.yaml"
 
 
 class Watch:
-    """The master's task_state and enable streams, as they arrive."""
+    """The master's task_state and enable streams, as they arrive, and the sim's time (joint_states' stamps)."""
 
     def __init__(self, la: Launch):
         self.s = client(la.endpoint)
         self.states, self.enables, self.frames = [], [], []
-        self.subs = [self.s.declare_subscriber(f"pbd/{CELL}/master/task_state", self._state),
+        self.sim_ns = 0
+        self.subs = [self.s.declare_subscriber(f"pbd/{CELL}/sim_robot/joint_states", self._clock),
+                     self.s.declare_subscriber(f"pbd/{CELL}/master/task_state", self._state),
                      self.s.declare_subscriber(f"pbd/{CELL}/master/enable",
                                                lambda smp: self.enables.append(schemas.decode(smp.payload.to_bytes()))),
                      self.s.declare_subscriber(f"pbd/{CELL}/depth_camera/camera_info",
                                                lambda smp: self.frames.append(1))]
+
+    def _clock(self, smp):
+        a = bus.unpack_attachment(smp.attachment.to_bytes() if smp.attachment is not None else None)
+        if a is not None:
+            self.sim_ns = max(self.sim_ns, a[2])
 
     def _state(self, smp):
         m = schemas.decode(smp.payload.to_bytes())
@@ -148,7 +155,11 @@ def _run_skill_and(tmp, skill, act, *extra):
         wait_until(w.finished, timeout=300, poll=0.2)
         if undo:
             undo()
-        time.sleep(2.0)  # the stop and the robot at rest reach the recorder
+        # the robot at rest after the stop: a second of sim time after the end (a frozen paced camera holds the
+        # sim until it resumes or is dropped), then the recorder's share of it
+        end_ns = max((m.header.stamp_ns for m in w.states), default=0)
+        wait_until(lambda: w.sim_ns > end_ns + 1_000_000_000, timeout=120, poll=0.1)
+        time.sleep(2.0)
         w.close()
         return w.states, _messages(tmp / "run")
 
