@@ -7,8 +7,8 @@ semantics of a paced run (DESIGN rule 10) taken to the limit: every node is pace
 
 One step (:meth:`InProcRun.step`):
 
-1. the clock node ticks (the pipeline's ``paced.clock``, else its one ticking node without inputs, else
-   ``sim_robot``): sim time moves to the newest stamp it published (or one tick period on);
+1. the clock node ticks (the pipeline's ``paced.clock``, else its one ticking node without inputs, else the one
+   the caller names with ``clock=``): sim time moves to the newest stamp it published (or one tick period on);
 2. everything published is delivered before the sim moves on: in passes over the nodes (pipeline order), each
    node takes what is queued for it, merged in publish order; an ``all`` input gets every message, a ``latest``
    input only the newest ``queue`` messages of each stream that arrived since it last took them (the others are
@@ -182,11 +182,9 @@ class InProcRun:
             sources = [n for n in self.nodes.values() if n.tick_ns is not None and not n.inputs]
             if len(sources) == 1:
                 name = sources[0].name
-            elif "sim_robot" in self.nodes:
-                name = "sim_robot"
         if name is None or name not in self.nodes:
             raise InProcError(f"{self.p.path}: no clock node to run in process (name one: clock=...; the "
-                              f"pipeline's paced.clock, its one ticking node without inputs, or sim_robot)")
+                              f"pipeline's paced.clock, or its one ticking node without inputs)")
         n = self.nodes[name]
         if n.tick_ns is None:
             raise InProcError(f"{self.p.path}: clock node {name!r} does not tick")
