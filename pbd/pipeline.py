@@ -161,7 +161,7 @@ class NodeConfig:
     max_backoff_s: float = 5.0
     required: bool = True
     startup_timeout_s: float = 60.0
-    stop_timeout_s: float = 3.0
+    stop_timeout_s: float = 10.0  # s from SIGTERM to SIGKILL: a clean stop (inputs closed, session closed) on a loaded machine
 
 
 @dataclasses.dataclass
