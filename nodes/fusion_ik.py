@@ -14,6 +14,12 @@ and on a ``joint_states`` sample when the glove stream is older than ``stale_s``
 (pbd.Stop, once); the mapping re-anchors when frames come again. Logic: `nodes.demonstration.fusion.FusionIK`
 and `nodes.demonstration.teleop.TeleopMapping`.
 
+``enable`` (pbd.Enable from ``master/enable``, optional): fusion_ik follows the switch of the glove (``follow``,
+`nodes.switch`). While the glove is switched on the mapping drives the robot and a stale stream stops it; when the
+master switches the glove off the teaching is over and the master commands the robot: the mapping disengages
+without a stop (the glove's silence is then no fault), buffered frames are discarded and nothing is published until
+the glove is switched on again. Without the input (``start_enabled`` true) the node works from the start.
+
 The three inputs are handled in sim-stamp order (`StampMerge`), not in the order they happen to arrive: a message
 waits until every input has delivered one stamped at or after it, or until a newer one is ``reorder_s`` of sim
 time ahead of it (a stream that went quiet). So which IMU frame and which robot state a Liberty frame meets is
@@ -29,8 +35,10 @@ import dataclasses
 import numpy as np
 
 from pbd.contract import Input, Logic, NodeSpec, Output, param
-from schemas import (EndEffectorTarget, GloveImu, GripperCommand, HandJoints, JointServo, JointState, PoseArray,
-                     Stop, TrackerFrame)
+from schemas import (Enable, EndEffectorTarget, GloveImu, GripperCommand, HandJoints, JointServo, JointState,
+                     PoseArray, Stop, TrackerFrame)
+
+from nodes.switch import Switch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +53,8 @@ class FusionIKNodeParams:
     grip_force: float = param(25.0, unit="N", doc="force limit of the gripper commands", gt=0)
     reorder_s: float = param(0.02, unit="s", doc="how long (sim time) a message waits for the other inputs to "
                                                  "catch up before it is handled in stamp order", ge=0)
+    follow: str = param("glove", doc="the instance whose pbd.Enable (from master/enable) fusion_ik follows")
+    start_enabled: bool = param(True, doc="map the glove onto the robot before any pbd.Enable for ``follow``")
 
     def __post_init__(self):
         if abs(self.w_x + self.w_r + self.w_s - 1.0) > 1e-6:
@@ -86,6 +96,14 @@ class StampMerge:
             out.append((name, m))
         return out
 
+    def clear(self) -> int:
+        """Discard what is buffered (the streams start over); returns how many messages were dropped."""
+        n = len(self.buf)
+        self.buf.clear()
+        self.newest.clear()
+        self.released = None
+        return n
+
     def flush(self) -> list:
         import heapq
 
@@ -111,8 +129,21 @@ class FusionIKLogic(Logic):
         self._names = list(self.cell.arm_joint_names)
         # at equal stamps: the robot state first (the glove publishes what the sim clock made due), then the IMUs
         self.merge = StampMerge(("joint_states", "imu", "liberty"), int(round(p.reorder_s * 1e9)))
+        self.switch = Switch(p.follow, p.start_enabled)
+        self.discarded = 0  # messages buffered when the glove was switched off, or received while it was off
+
+    def on_enable(self, msg: Enable):
+        if not self.switch.update(msg) or self.switch.on:
+            return None
+        # off: the teaching is over, the master commands the robot; the glove's silence is no fault
+        self.discarded += self.merge.clear()
+        self.mapping.disengage(f"glove switched off ({msg.reason})" if msg.reason else "glove switched off")
+        return None
 
     def _merged(self, stream: str, msg):
+        if not self.switch.on:
+            self.discarded += 1
+            return None
         out = []
         for name, m in self.merge.push(stream, msg.header.stamp_ns, msg):
             out += getattr(self, "_" + name)(m) or []
@@ -159,6 +190,8 @@ NODE = NodeSpec(
         "liberty": Input(TrackerFrame, source="glove/liberty", policy="all", doc="Liberty sensor poses"),
         "joint_states": Input(JointState, source="sim_robot/joint_states", policy="all",
                               doc="the robot's joints (IK seed, anchor) and sim clock (staleness)"),
+        "enable": Input(Enable, policy="all", required=False,
+                        doc="wire to master/enable: the glove's switch (follow), teaching on / over"),
     },
     outputs={
         "hand_joints": Output(HandJoints, doc="27 calibrated arm-hand joints"),

@@ -689,7 +689,7 @@ class NodeRunner:
                 if stamp is not None:
                     rate(stamp, t1)
                     if ack is not None:  # handled (even if the handler failed: a paced sim must not hang on it)
-                        ack.handled(stamp)
+                        ack.handled(stamp, name)
                         # the clock waits for this ack before it publishes more: time spent in the handler
                         # is not the input going quiet (a first frame that builds a renderer took seconds)
                         st.last_arrival = max(st.last_arrival, t1)

@@ -6,8 +6,8 @@ is tested on its own (tests/test_pacing.py).
 The protocol
 ------------
 * The clock node (the sim) publishes as usual. Its outputs that paced nodes read are its *paced streams*.
-* Each paced node acknowledges, after its handler has returned (outputs published), the stamp of the latest
-  input message it has handled: a small ``pbd.Ack`` on ``pbd/<cell>/<node>/pace/ack`` (``handled_ns``), sent by
+* Each paced node acknowledges, after its handler has returned (outputs published), the newest stamp among
+  the input messages it has handled (it never goes back: see :class:`AckState`): a small ``pbd.Ack`` on ``pbd/<cell>/<node>/pace/ack`` (``handled_ns``), sent by
   the engine, never by node logic, at most one per handled batch. It also carries ``out_ns``, the stamp of the
   newest message the node published, so that a paced node reading another paced node (camera -> perception)
   is waited for too.
@@ -310,24 +310,36 @@ class PaceGate:
 
 
 class AckState:
-    """The paced node's side: what to acknowledge after a handled batch (the engine publishes it)."""
+    """The paced node's side: what to acknowledge after a handled batch (the engine publishes it).
+
+    ``handled_ns`` is the newest stamp handled on any paced input and ``out_ns`` the newest published: both only
+    grow while the clock runs. A node with several paced inputs (fusion_ik: the robot's joint states and the
+    glove's frames) handles them in arrival order, so a frame stamped a little before the joint state it follows
+    is normal, not a restart: were the ack to go back with it, the clock would wait for a stamp the node has
+    already handled, and nothing more would come to make it ack again (the sim holds until ``timeout_s``). The
+    clock restarted when one input's own stamps go back (each input is handled in publish order)."""
 
     def __init__(self):
         self.handled_ns = -1
         self.out_ns = -1
         self._sent: tuple[int, int] | None = None
+        self._last: dict = {}  # input -> its newest handled stamp
         self.restarts = 0  # times the input stamps went back (the clock restarted)
 
-    def handled(self, stamp_ns: int) -> None:
-        """A message stamped ``stamp_ns`` was handled (its outputs published)."""
-        if stamp_ns < self.handled_ns:
+    def handled(self, stamp_ns: int, stream=None) -> None:
+        """A message stamped ``stamp_ns`` on input ``stream`` (None: the node's only one) was handled (its outputs
+        published)."""
+        last = self._last.get(stream)
+        if last is not None and stamp_ns < last:  # this input's stamps went back: the clock restarted
             self.restarts += 1
-            self.out_ns = -1
-        self.handled_ns = stamp_ns
+            self._last.clear()
+            self.handled_ns = self.out_ns = -1
+        self._last[stream] = stamp_ns
+        self.handled_ns = max(self.handled_ns, stamp_ns)
 
     def published(self, stamp_ns: int) -> None:
         """The node published a message stamped ``stamp_ns``."""
-        self.out_ns = stamp_ns
+        self.out_ns = max(self.out_ns, stamp_ns)
 
     def due(self) -> tuple[int, int] | None:
         """(handled_ns, out_ns) to send now, or None if nothing changed since the last one."""

@@ -53,8 +53,10 @@ nodes:
     restart: on-failure
   fusion_ik:
     type: fusion_ik
-    inputs: {imu: glove/imu, liberty: glove/liberty, joint_states: sim_robot/joint_states}
+    inputs: {imu: glove/imu, liberty: glove/liberty, joint_states: sim_robot/joint_states, enable: master/enable}
     params:
+      follow: glove                       # the master's switch of the glove: on, the hand drives the robot and a
+      start_enabled: false                # stale stream stops it; off (teaching over), the master commands it
       w_x: 0.97                           # Eq. (2) weights, summing to one
       w_r: 0.02
       w_s: 0.01

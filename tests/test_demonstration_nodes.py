@@ -175,3 +175,35 @@ def test_glove_eyes_shift_the_hand_towards_the_sample_seen_in_the_scene(cell):
     assert np.allclose(before, 0.0)
     # 7-8 corrections of gain x period = 0.15 of the seen 5 mm each (the scene does not follow them here)
     assert -0.01 < shift_base[0] < -0.003 and abs(shift_base[1]) < 0.0025
+
+
+def test_fusion_ik_follows_the_gloves_switch_and_does_not_stop_the_master_after_teaching(cell, glove_frames):
+    """pipelines/teleop.yaml: when the master switches the glove off (the demonstration is in), the glove's silence
+    is no fault: fusion_ik must not stop the robot the master now moves (it did, 0.1 s into the execution); it
+    publishes nothing until the glove is switched on again, then maps afresh."""
+    from schemas import Enable
+
+    node = FUSION.make_logic({"start_enabled": False}, cell=cell)
+
+    def enable(t_ns, on, who="glove"):
+        return node.handle("enable", Enable(header=Header(stamp_ns=t_ns), node=who, enabled=on,
+                                            mode="teleoperation", reason="test"))
+
+    half = len(glove_frames) // 2
+    assert _feed(node, cell, glove_frames[:50]) == {}  # not switched on yet: nothing drives the robot
+    enable(0, True, who="depth_camera")  # meant for another node
+    assert _feed(node, cell, glove_frames[50:100]) == {}
+    enable(0, True)
+    on = _feed(node, cell, glove_frames[100:half])
+    assert len(on["servo"]) > 100 and "stop" not in on
+    last = glove_frames[half - 1][1].header.stamp_ns
+    enable(last, False)  # teaching over
+    quiet = [o for k in range(1, 100) for o in node.handle("joint_states", _js(cell, last + k * 4 * MS))]
+    assert quiet == []  # 0.4 s without a frame: no stop, no servo
+    assert _feed(node, cell, glove_frames[half:half + 50]) == {}  # frames while off drive nothing
+    enable(last + 400 * MS, True)
+    again = _feed(node, cell, glove_frames[half + 50:])
+    assert len(again["servo"]) > 100
+    t = glove_frames[-1][1].header.stamp_ns  # switched on, the stale stream stops the robot again
+    tail = [n for k in range(1, 60) for n, _ in node.handle("joint_states", _js(cell, t + k * 4 * MS))]
+    assert tail.count("stop") == 1 and tail[-1] == "stop"  # the frames it released, then the stop

@@ -249,3 +249,22 @@ def test_launcher_paces_only_the_paced_nodes_it_runs():
     assert la._pace_role("recorder") is None
     la = Launcher(p, switches={"record": None, "rerun": None}, quiet=True, replace=["depth_camera"])
     assert la._pace_role("sim_robot") is None
+
+
+def test_ack_of_a_node_with_several_paced_inputs_never_goes_back():
+    """fusion_ik reads the sim's joint states and the glove's frames: a frame stamped before the joint state it
+    follows in arrival order is no restart, and the ack keeps the newest stamp (it went back once, and the sim
+    then waited for a stamp already handled until the pacing timeout dropped the node)."""
+    a = AckState()
+    a.handled(8 * MS, "joint_states")
+    a.published(8 * MS)
+    a.handled(7 * MS, "liberty")  # the glove's frame due by the 8 ms tick, arriving after the joint state
+    a.published(7 * MS)
+    assert a.restarts == 0 and a.due() == (8 * MS, 8 * MS)
+    g = gate(lag_s=0.0)
+    g.published(8 * MS)
+    g.on_ack("cam", a.handled_ns, a.out_ns, 0.0)
+    assert g.ready(8 * MS, 0.0)  # the sim goes on: the joint state at 8 ms was handled
+    a.handled(12 * MS, "liberty")
+    a.handled(0, "joint_states")  # one input's own stamps went back: the clock restarted
+    assert a.restarts == 1 and a.due() == (0, -1)

@@ -210,6 +210,14 @@ class TeleopMapping:
                                                   force=self.p.grip_force)))
         return out
 
+    def disengage(self, reason: str) -> None:
+        """Stop mapping without a stop command (the stream ended on purpose: the master commands the robot now);
+        the next hand frame re-anchors."""
+        self.engaged = False
+        self.last_hand_ns = None
+        self._T_f = None
+        self.stopped_reason = reason
+
     def on_clock(self, stamp_ns: int) -> list:
         self.clock_ns = int(stamp_ns) if self.clock_ns is None else max(self.clock_ns, int(stamp_ns))
         if not self.engaged or self.last_hand_ns is None:
