@@ -100,15 +100,24 @@ class FingerIK:
         self.hd = self.hm.createData()  # own data: the emulator may share the model object
         self.lo, self.hi = self.m.hand_lower, self.m.hand_upper
         self.tip_ids = [int(i) for i in self.m.hand_tip_ids]
-        self._cols = np.arange(20).reshape(5, 4)
         self._eye = np.eye(4)[None]
+        if self.hm.nv != 20 or [self.hm.joints[j].idx_v for j in range(1, self.hm.njoints)] != list(range(20)):
+            raise ValueError("the hand model must have 20 one-dof finger joints, four per finger in order")
+        # p @ _skew -> the skew matrices [p]x (..., 9)
+        self._skew = np.zeros((3, 9))
+        for (r, c), (k, sgn) in {(0, 1): (2, -1), (0, 2): (1, 1), (1, 0): (2, 1), (1, 2): (0, -1),
+                                 (2, 0): (1, -1), (2, 1): (0, 1)}.items():
+            self._skew[k, 3 * r + c] = sgn
+        p = params
+        self._w2 = np.array([p.w_x, p.w_r, p.w_s])
+        self._eps2 = np.array([p.eps_x, p.eps_r, p.eps_s]) ** 2
 
     def tips(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(positions (5, 3), rotations (5, 3, 3)) of the fingertip sensors in the hand frame at ``q`` (20,)."""
         pin.framesForwardKinematics(self.hm, self.hd, q)
         oMf = self.hd.oMf
-        return (np.array([oMf[i].translation for i in self.tip_ids]),
-                np.array([oMf[i].rotation for i in self.tip_ids]))
+        T = np.array([oMf[i].homogeneous for i in self.tip_ids])
+        return T[:, :3, 3], T[:, :3, :3]
 
     def cost(self, q, p_goal, R_goal, q_imu) -> np.ndarray:
         """Eq. (2) per finger (5,) at ``q`` (20,) (unsmoothed)."""
@@ -120,36 +129,39 @@ class FingerIK:
     def solve(self, p_goal: np.ndarray, R_goal: np.ndarray, q_imu: np.ndarray, q0: np.ndarray,
               iterations: int | None = None) -> np.ndarray:
         """Eq. (3) for the five fingers: goals ``p_goal`` (5, 3) [m] and ``R_goal`` (5, 3, 3) in the hand frame,
-        IMU angles ``q_imu`` (20,), warm start ``q0`` (20,); returns q* (20,) within the limits."""
+        IMU angles ``q_imu`` (20,), warm start ``q0`` (20,); returns q* (20,) within the limits.
+
+        One pinocchio pass per iteration (``computeJointJacobians``: the joint Jacobians of the whole hand in the
+        hand frame, then the frame placements); each fingertip's Jacobian is read off the hand's (its four
+        columns, the linear part moved from the frame origin to the tip: v_tip = v + w x p_tip, as pinocchio's
+        LOCAL_WORLD_ALIGNED frame Jacobian), and the five 4x4 systems are solved as one batch. The work per frame
+        is a fixed number of numpy calls on small arrays, whatever the fingers do."""
         w = self.params
-        hm, hd = self.hm, self.hd
+        hm, hd, oMf, ids = self.hm, self.hd, self.hd.oMf, self.tip_ids
+        log3 = pin.log3
         q = np.clip(np.asarray(q0, float), self.lo, self.hi)
         q_imu = np.asarray(q_imu, float)
+        Rg = np.asarray(R_goal, float)
+        wts, eps2 = self._w2, self._eps2
         for _ in range(iterations or w.iterations):
             pin.computeJointJacobians(hm, hd, q)
             pin.updateFramePlacements(hm, hd)
-            J = np.empty((5, 6, 4))
-            p = np.empty((5, 3))
-            R = np.empty((5, 3, 3))
-            for f, fid in enumerate(self.tip_ids):
-                J[f] = pin.getFrameJacobian(hm, hd, fid, pin.LOCAL_WORLD_ALIGNED)[:, 4 * f:4 * f + 4]
-                M = hd.oMf[fid]
-                p[f] = M.translation
-                R[f] = M.rotation
-            rx = p - p_goal
-            rr = log_so3(np.einsum("fji,fjk->fik", R, R_goal))  # log(R^T R_goal), in the tip frame
+            T = np.array([oMf[i].homogeneous for i in ids])  # (5, 4, 4) tip sensor poses in the hand frame
+            p, Rt = T[:, :3, 3], T[:, :3, :3].transpose(0, 2, 1)
+            J = hd.J.reshape(6, 5, 4).transpose(1, 0, 2)  # (5, 6, 4): each finger's own four columns
+            Ja = J[:, 3:]
+            # rows: d(p_tip)/dq = J_lin - [p_tip]x J_ang, d log(R^T R_goal)/dq = -R^T J_ang
+            J6 = np.concatenate([J[:, :3] - (p @ self._skew).reshape(5, 3, 3) @ Ja, -(Rt @ Ja)], axis=1)
+            rr = np.array([log3(m) for m in Rt @ Rg])  # log(R^T R_goal), in the tip frame
+            r6 = np.concatenate([p - p_goal, rr], axis=1)  # (5, 6)
             rs = (q - q_imu).reshape(5, 4)
-            Jx = J[:, :3]
-            Jr = -np.einsum("fji,fjk->fik", R, J[:, 3:])  # d rr / dq = -R^T J_ang
-            ox = w.w_x / np.sqrt(np.einsum("fi,fi->f", rx, rx) + w.eps_x**2)
-            orr = w.w_r / np.sqrt(np.einsum("fi,fi->f", rr, rr) + w.eps_r**2)
-            os_ = w.w_s / np.sqrt(np.einsum("fi,fi->f", rs, rs) + w.eps_s**2)
-            H = (ox[:, None, None] * np.einsum("fji,fjk->fik", Jx, Jx)
-                 + orr[:, None, None] * np.einsum("fji,fjk->fik", Jr, Jr)
-                 + (os_ + w.damping)[:, None, None] * self._eye)
-            g = (ox[:, None] * np.einsum("fji,fj->fi", Jx, rx) + orr[:, None] * np.einsum("fji,fj->fi", Jr, rr)
-                 + os_[:, None] * rs)
-            dq = -np.linalg.solve(H, g[..., None])[..., 0].reshape(20)
+            # IRLS weights w / sqrt(||r||^2 + eps^2) of the position, rotation and similarity norms
+            n2 = np.concatenate([(r6 * r6).reshape(5, 2, 3).sum(axis=2), (rs * rs).sum(axis=1, keepdims=True)], 1)
+            o = wts / np.sqrt(n2 + eps2)  # (5, 3)
+            JtW = J6.transpose(0, 2, 1) * np.repeat(o[:, :2], 3, axis=1)[:, None, :]
+            H = JtW @ J6 + (o[:, 2] + w.damping)[:, None, None] * self._eye
+            g = (JtW @ r6[:, :, None])[:, :, 0] + o[:, 2:] * rs
+            dq = -np.linalg.solve(H, g[:, :, None]).reshape(20)
             s = np.max(np.abs(dq))
             if s > w.max_step:
                 dq *= w.max_step / s
@@ -157,25 +169,55 @@ class FingerIK:
         return q
 
 
+def _quat_maps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant linear maps of the quaternion conversions below (R flattened row-major, index 3 r + c).
+
+    Q2R (16, 9): the outer product q q^T of a unit quaternion (w, x, y, z), flattened, to the rotation matrix in
+    the homogeneous form (R00 = ww + xx - yy - zz, R01 = 2 (xy - wz), ...). R2Q (9, 16) and ONE (16,): the
+    rotation matrix to the four Shepperd candidates, row k = 4 q_k (w, x, y, z): row 0 = (1 + tr, R21 - R12,
+    R02 - R20, R10 - R01), row 1 = (R21 - R12, 1 + R00 - R11 - R22, R01 + R10, R02 + R20), and so on (the
+    candidate matrix is symmetric)."""
+    q2r = np.zeros((16, 9))
+    w, x, y, z = range(4)
+    terms = ({(w, w): 1, (x, x): 1, (y, y): -1, (z, z): -1}, {(x, y): 2, (w, z): -2}, {(x, z): 2, (w, y): 2},
+             {(x, y): 2, (w, z): 2}, {(w, w): 1, (x, x): -1, (y, y): 1, (z, z): -1}, {(y, z): 2, (w, x): -2},
+             {(x, z): 2, (w, y): -2}, {(y, z): 2, (w, x): 2}, {(w, w): 1, (x, x): -1, (y, y): -1, (z, z): 1})
+    for e, t in enumerate(terms):
+        for (i, j), c in t.items():
+            q2r[4 * i + j, e] = c
+    r2q, one = np.zeros((9, 16)), np.zeros(16)
+    for k, signs in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):  # the diagonal: 4 q_k^2
+        one[5 * k] = 1.0
+        for d, sg in enumerate(signs):
+            r2q[4 * d, 5 * k] = sg
+    # off the diagonal, 4 q_k q_l: with w, a difference (R21 - R12, R02 - R20, R10 - R01); else a sum
+    for (k, l), (a, b, sg) in {(w, x): (7, 5, -1), (w, y): (2, 6, -1), (w, z): (3, 1, -1),
+                               (x, y): (1, 3, 1), (x, z): (2, 6, 1), (y, z): (5, 7, 1)}.items():
+        for i, j in ((k, l), (l, k)):
+            r2q[a, 4 * i + j] = 1.0
+            r2q[b, 4 * i + j] = sg
+    return q2r, r2q, one
+
+
+_Q2R, _R2Q, _R2Q_ONE = _quat_maps()
+
+
 def _quat_wxyz_to_R(q: np.ndarray) -> np.ndarray:
-    return quat_to_mat(q)
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) (w, x, y, z), normalized first (as
+    `schemas.geometry.quat_to_mat`, in a few numpy calls: the glove's 18 or 6 sensors every frame)."""
+    q = np.asarray(q, float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    qq = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    return (qq @ _Q2R).reshape(q.shape[:-1] + (3, 3))
 
 
 def _R_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (..., 4) (w, x, y, z), w >= 0, of rotation matrices (..., 3, 3): Shepperd's method,
-    vectorized (each matrix takes the branch of its largest of trace, R00, R11, R22)."""
+    vectorized (each matrix takes the candidate of its largest of 1 + trace, 1 + R00 - R11 - R22, ...: the row
+    4 q_k q with the largest |q_k|)."""
     R = np.asarray(R, float)
-    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    a, b = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0]
-    c, xy, xz, yz = R[..., 1, 0] - R[..., 0, 1], R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0], \
-        R[..., 1, 2] + R[..., 2, 1]
-    diag = np.stack([r00 + r11 + r22, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11], -1)
-    s = 2.0 * np.sqrt(np.maximum(1.0 + diag, 1e-12))
-    cand = np.stack([np.stack([s[..., 0] / 4, a / s[..., 0], b / s[..., 0], c / s[..., 0]], -1),
-                     np.stack([a / s[..., 1], s[..., 1] / 4, xy / s[..., 1], xz / s[..., 1]], -1),
-                     np.stack([b / s[..., 2], xy / s[..., 2], s[..., 2] / 4, yz / s[..., 2]], -1),
-                     np.stack([c / s[..., 3], xz / s[..., 3], yz / s[..., 3], s[..., 3] / 4], -1)], -2)
-    k = np.argmax(diag, axis=-1)[..., None, None]
+    cand = (R.reshape(R.shape[:-2] + (9,)) @ _R2Q + _R2Q_ONE).reshape(R.shape[:-2] + (4, 4))
+    k = np.argmax(np.diagonal(cand, axis1=-2, axis2=-1), axis=-1)[..., None, None]
     q = np.take_along_axis(cand, np.broadcast_to(k, k.shape[:-1] + (4,)), axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
@@ -200,16 +242,21 @@ class FusionIK:
         self._offset = np.zeros(20)  # q* - q_imu per finger joint at the last valid tip frame
         self.T_tx_hand: np.ndarray | None = None
         self.T_hand_ws_inv = np.linalg.inv(self.m.T_hand_wrist_sensor)
-        self._lib_idx = None
-        self._imu_idx = None
+        self._indices: dict = {}  # (stream, sensor names) -> the model's sensors' indices in the message
         self.bridged_frames = 0
 
-    @staticmethod
-    def _index(names, want, what) -> np.ndarray:
-        try:
-            return np.array([list(names).index(n) for n in want])
-        except ValueError as e:
-            raise ValueError(f"{what}: sensor names {list(names)} lack one of {list(want)}") from e
+    def _index(self, names, want, what) -> np.ndarray:
+        key = (what, tuple(names))
+        idx = self._indices.get(key)
+        if idx is None:
+            try:
+                idx = np.array([list(names).index(n) for n in want])
+            except ValueError as e:
+                raise ValueError(f"{what}: sensor names {list(names)} lack one of {list(want)}") from e
+            if len(self._indices) > 16:  # the names of one glove do not change; a bound all the same
+                self._indices.clear()
+            self._indices[key] = idx
+        return idx
 
     def on_imu(self, msg: GloveImu):
         idx = self._index(msg.sensor_names, IMU_SEGMENTS, "imu")

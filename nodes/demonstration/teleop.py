@@ -21,13 +21,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 from scipy.spatial.transform import Rotation
 
 from schemas import EndEffectorTarget, GripperCommand, Header, JointServo, Pose, Stop
 from schemas.geometry import make_T
 from sim.kinematics import Kinematics
 
-from .fusion import log_so3
 
 
 def exp_so3(rv) -> np.ndarray:
@@ -166,8 +166,8 @@ class TeleopMapping:
         a = 1.0 - np.exp(-2.0 * np.pi * self.p.smoothing_hz * dt)
         Tf = self._T_f
         Tf[:3, 3] += a * (T[:3, 3] - Tf[:3, 3])
-        rv = log_so3(Tf[:3, :3].T @ T[:3, :3])
-        Tf[:3, :3] = Tf[:3, :3] @ exp_so3(a * rv)
+        rv = pin.log3(Tf[:3, :3].T @ T[:3, :3])  # the same maps as log_so3 / exp_so3, one matrix each in C++
+        Tf[:3, :3] = Tf[:3, :3] @ pin.exp3(a * rv)
         return Tf
 
     def on_hand(self, stamp_ns: int, T_tx_hand: np.ndarray, thumb_tip, index_tip) -> list:
