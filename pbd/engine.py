@@ -802,7 +802,9 @@ class NodeRunner:
             level, notes = 2, notes + [f"{self._defects} output defects"]
         if self.pace_gate is not None:
             ps = self.pace_gate.summary()
-            notes.append(f"paced: {ps['waits']} waits, {ps['wait_s']:.3f} s")
+            by = sorted(((v, k) for k, v in ps["wait_s_by_node"].items() if v >= 0.0005), reverse=True)
+            notes.append(f"paced: {ps['waits']} waits, {ps['wait_s']:.3f} s"
+                         + (" (" + ", ".join(f"{k} {v:.3f} s" for v, k in by) + ")" if by else ""))
             if ps["dropped_now"]:
                 notes.append("not waiting for " + ", ".join(f"{k} ({v})" for k, v in ps["dropped_now"].items()))
             if ps["degraded"]:
@@ -848,7 +850,10 @@ class NodeRunner:
                 m = st.rate
                 paced = st.name in self._pace_inputs
                 frac = st.dropped / st.received if st.received else 0.0
-                short = bool(st.dropped > 0 if paced else frac > self.DROP_THRESHOLD)
+                # a paced never-drop input must not drop at all; a `latest` one keeps the newest by design (the
+                # clock may publish a stream of every tick once more before the gate waits: pbd/pacing.py), so
+                # its drops are counted as an unpaced input's are
+                short = bool(st.dropped > 0 if paced and st.spec.policy == "all" else frac > self.DROP_THRESHOLD)
                 if short:
                     notes.append(f"{st.name}: dropped {st.dropped} of {st.received}")
                 streams.append(schemas.StreamRate(name=st.name, direction="in", key=st.key, sim_hz=m.sim_hz(),

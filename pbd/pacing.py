@@ -28,8 +28,11 @@ The protocol
   When a dropped node comes back (liveliness again, or a fresh ack after silence) it rejoins: it is due only
   what is published from then on, and pacing resumes.
 * The clock publishes a paced stream's message only after the gate let its tick go, so a paced `latest` input
-  of one slot never drops while its node is in the wait set (the test of that in tests/test_pacing.py replays
-  a loaded machine event by event).
+  of one slot never drops, while its node is in the wait set, a stream the clock publishes at most every other
+  tick (the camera's scene state; the test of that in tests/test_pacing.py replays a loaded machine event by
+  event). Of a stream published every tick (the sim's clock and joint states) the node may find two samples
+  waiting, as the gate waits for the one a control period old only: a `latest` input of one slot keeps the
+  newer (counted as a drop, as an unpaced input's), a never-drop input handles both.
 * Stamps that go back (the sim restarted) are handled on both sides: an ack stamped later than anything the
   gate published is from a previous run of the clock and is ignored; an :class:`AckState` whose input stamps
   go back starts over.
@@ -111,6 +114,7 @@ class PacedNode:
     dropped_reason: str = ""
     last_reason: str = ""  # why it was last dropped (kept after it rejoins)
     drops: int = 0
+    wait_s: float = 0.0  # wall time the clock waited with this node among those it waited for
     outs: deque = field(default_factory=lambda: deque(maxlen=64))  # its published stamps, for downstream nodes
 
 
@@ -129,6 +133,8 @@ class PaceGate:
         self._published_max = -1
         self._t_start = now
         self._blocked_since: float | None = None
+        self._blocked_on: list[PacedNode] = []  # whom the last blocked attempt waited for
+        self._blocked_at = 0.0  # and when
         self._events: list[tuple[str, str, str]] = []
         self.waits = 0  # ticks that had to wait
         self.wait_s = 0.0  # wall time spent waiting
@@ -199,6 +205,8 @@ class PaceGate:
         """May the clock tick on from sim time ``t_ns``? Drops nodes whose timeout passed (then True for them).
         Counts the waits: call it once per attempt, and :meth:`resumed` when a blocked tick goes ahead."""
         with self._lock:
+            for p in self._blocked_on:  # the wall time since the last attempt goes to whom it waited for
+                p.wait_s += max(0.0, now - self._blocked_at)
             waiting = self._waiting_for(t_ns, now)
             if waiting:
                 if self._blocked_since is None:
@@ -217,6 +225,7 @@ class PaceGate:
             if not waiting and self._blocked_since is not None:
                 self.wait_s += now - self._blocked_since
                 self._blocked_since = None
+            self._blocked_on, self._blocked_at = waiting, now
             return not waiting
 
     def waiting_for(self, t_ns: int, now: float) -> list[str]:
@@ -243,9 +252,11 @@ class PaceGate:
                              f"{'back' if p.live else 'still out'})" for p in self.nodes.values() if p.drops)
 
     def summary(self) -> dict:
-        """JSON figures: waits, wall time waited, drops per node, degraded."""
+        """JSON figures: waits, wall time waited (``wait_s_by_node``: the wall time each node was among those
+        waited for; several at once each get it), drops per node, degraded."""
         with self._lock:
             return {"paced": sorted(self.nodes), "waits": self.waits, "wait_s": round(self.wait_s, 6),
+                    "wait_s_by_node": {p.name: round(p.wait_s, 6) for p in self.nodes.values()},
                     "drops": {p.name: p.drops for p in self.nodes.values()},
                     "dropped_now": {p.name: p.dropped_reason for p in self.nodes.values()
                                     if not p.live and p.dropped_reason},

@@ -268,3 +268,17 @@ def test_ack_of_a_node_with_several_paced_inputs_never_goes_back():
     a.handled(12 * MS, "liberty")
     a.handled(0, "joint_states")  # one input's own stamps went back: the clock restarted
     assert a.restarts == 1 and a.due() == (0, -1)
+
+
+def test_the_gate_says_whom_it_waited_for_and_how_long():
+    g = gate(nodes={"cam": ("sim",), "glove": ("sim",)}, lag_s=0.0)
+    g.published(8 * MS)
+    assert not g.ready(8 * MS, 1.0)  # both due the state at 8 ms
+    g.on_ack("glove", 8 * MS, 8 * MS, 1.2)
+    assert not g.ready(8 * MS, 1.25)  # 0.25 s: both waited for; then the camera alone
+    g.on_ack("cam", 8 * MS, 8 * MS, 1.5)
+    assert g.ready(8 * MS, 1.5)
+    by = g.summary()["wait_s_by_node"]
+    assert by["glove"] == pytest.approx(0.25) and by["cam"] == pytest.approx(0.5)
+    assert g.summary()["wait_s"] == pytest.approx(0.5)
+    assert g.ready(8 * MS, 3.0) and g.summary()["wait_s_by_node"]["cam"] == pytest.approx(0.5)  # not blocked
