@@ -46,7 +46,7 @@ class FusionIKNodeParams:
     w_x: float = param(0.97, unit="1/m", doc="Eq. (2) position weight", ge=0)
     w_r: float = param(0.02, unit="1/rad", doc="Eq. (2) rotation weight", ge=0)
     w_s: float = param(0.01, unit="1/rad", doc="Eq. (2) similarity weight (to the IMU angles)", ge=0)
-    iterations: int = param(2, unit="1", doc="Gauss-Newton iterations per Liberty frame (warm-started)", ge=1)
+    iterations: int = param(1, unit="1", doc="Gauss-Newton iterations per Liberty frame (warm-started)", ge=1)
     stale_s: float = param(0.1, unit="s", doc="glove stream age (sim time) that stops the robot", gt=0)
     smoothing_hz: float = param(2.0, unit="Hz", doc="low-pass of the hand pose before the mapping; 0: off", ge=0)
     translation_scale: float = param(1.0, unit="1", doc="robot displacement per hand displacement", gt=0)

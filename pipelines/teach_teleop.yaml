@@ -12,6 +12,13 @@ cell:
   name: teleop
   seed: 0
 router: {port: 0}
+# Pacing (DESIGN rule 10): the sim never outruns the glove and fusion IK. Unpaced, a loaded machine let the sim run
+# ahead of the glove (its start-up builds the operator's motion for seconds): its frames then reached fusion_ik
+# already older than stale_s against the robot's clock, and the mapping never drove the robot.
+paced:
+  nodes: [glove, fusion_ik]
+  clock: sim_robot
+  timeout_s: 10.0               # s of wall time a paced node may hold the sim back before it is dropped (degraded)
 nodes:
   sim_robot:
     type: sim_robot

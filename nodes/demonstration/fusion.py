@@ -57,7 +57,9 @@ class FusionParams:
     w_x: position weight [1/m]; w_r: rotation weight [1/rad]; w_s: similarity weight [1/rad]. Non-negative and
         summing to one (the paper's rule). The defaults trust the Liberty: a 1 mm tip error costs as much as a
         0.1 rad departure from the IMU angles, so the distal joints (2 cm levers) still follow the tip.
-    iterations: Gauss-Newton iterations per frame (warm-started) [1]. eps_x [m], eps_r [rad], eps_s [rad]: the
+    iterations: Gauss-Newton iterations per frame (warm-started) [1]. One: at the Liberty's 240 Hz the solution
+        moves little from frame to frame, and a second step changed the fused fingertips' p95 error by 0.01 mm
+        (`pbd bench fusion`, seeds 0-2) for twice the time. eps_x [m], eps_r [rad], eps_s [rad]: the
         Charbonnier smoothing of the three norms. damping: Levenberg-Marquardt term added to the normal
         equations [1/rad^2]. max_step: largest joint change per iteration [rad].
     reacquire_s: a fingertip sensor back from a dropout is blended in over this long [s] (Liberty frames at
@@ -67,7 +69,7 @@ class FusionParams:
     w_x: float = 0.97
     w_r: float = 0.02
     w_s: float = 0.01
-    iterations: int = 2
+    iterations: int = 1
     eps_x: float = 5e-5
     eps_r: float = 5e-4
     eps_s: float = 5e-4
