@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 from scipy.spatial.transform import Rotation
 
 from schemas import GloveImu, Header, TrackerFrame
@@ -218,13 +219,15 @@ class GloveEmulator:
         self.every = int(round(p.tracker_rate / p.imu_rate))
         m = ArmHandModel(self.model.geometry)  # private: the shoulder's placement follows the torso
         # true sensor poses and segment orientations
-        self.T_true = np.empty((n, 6, 4, 4))
-        R_seg = np.empty((n, 18, 3, 3))
+        ids = [int(f) for f in (m.wrist_sensor_id, *m.tip_ids, *m.imu_ids)]  # the 6 sensors, then 18 segments
+        T_all = np.empty((n, len(ids), 4, 4))
+        oMf, placements, fk = m.data.oMf, m.model.jointPlacements, pin.framesForwardKinematics
         for i in range(n):
-            m.model.jointPlacements[1] = motion.placement(i)
-            m.forward(motion.q[i])
-            self.T_true[i] = [m.data.oMf[int(f)].homogeneous for f in (m.wrist_sensor_id, *m.tip_ids)]
-            R_seg[i] = [m.data.oMf[int(f)].rotation for f in m.imu_ids]
+            placements[1] = motion.placement(i)
+            fk(m.model, m.data, motion.q[i])
+            T_all[i] = [oMf[f].homogeneous for f in ids]
+        self.T_true = T_all[:, :6].copy()
+        R_seg = T_all[:, 6:, :3, :3].copy()
         self.R_seg_true = R_seg
         # --- IMU: drift = integral of a random-walk bias, plus white noise (body-frame errors)
         ni = (n + self.every - 1) // self.every

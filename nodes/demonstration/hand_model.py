@@ -254,14 +254,16 @@ class ArmHandModel:
         (27,) (its finger joints are kept), ``iterations`` steps, clipped to the limits; returns the new q (27,)."""
         q = np.array(q0, float)
         target = pin.SE3(T_tx_hand[:3, :3].copy(), T_tx_hand[:3, 3].copy())
+        model, data, fid = self.model, self.data, int(self.hand_id)
+        d2 = damping**2 * np.eye(6)
+        lo, hi = self.lower[:7], self.upper[:7]
         for _ in range(iterations):
-            pin.computeJointJacobians(self.model, self.data, q)
-            pin.updateFramePlacements(self.model, self.data)
-            cur = self.data.oMf[self.hand_id]
+            pin.computeJointJacobians(model, data, q)
+            cur = pin.updateFramePlacement(model, data, fid)  # the hand frame only (what the Jacobian needs)
             err = pin.log6(cur.actInv(target)).vector
-            J = pin.getFrameJacobian(self.model, self.data, self.hand_id, pin.LOCAL)[:, :7]
-            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), err)
-            q[:7] = np.clip(q[:7] + dq, self.lower[:7], self.upper[:7])
+            J = pin.getFrameJacobian(model, data, fid, pin.LOCAL)[:, :7]
+            dq = J.T @ np.linalg.solve(J @ J.T + d2, err)
+            q[:7] = np.clip(q[:7] + dq, lo, hi)
         return q
 
 
