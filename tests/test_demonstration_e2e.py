@@ -1,6 +1,6 @@
 """End to end over the real Zenoh router: the teaching-only pipelines (pipelines/teach_kinesthetic.yaml: sim at
-rtf 0, teacher, demo_recorder, recorder; pipelines/teach_teleop.yaml: glove, fusion_ik, sim at rtf 1) each end
-with one Demonstration in the MCAP, and the sim's recorded ground truth has the sample in the hole."""
+rtf 0, teacher, demo_recorder, recorder; pipelines/teach_teleop.yaml: glove and fusion_ik paced, sim at rtf 1 at
+most) each end with one Demonstration in the MCAP, and the sim's recorded ground truth has the sample in the hole."""
 
 from __future__ import annotations
 
@@ -72,10 +72,12 @@ def test_teach_kinesthetic_pipeline_records_one_demonstration_with_the_sample_in
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1000)
 def test_teach_teleop_pipeline_records_one_demonstration_with_the_sample_in_the_hole(tmp_path):
-    """The glove's operator (seeing the scene) teleoperates at rtf 1: about 90 s of sim time."""
-    d, cell, last_s, last_h = _teach_over_processes(tmp_path, "teach_teleop.yaml", 240)
+    """The glove's operator (seeing the scene) teleoperates, paced, at rtf 1 at most: about 70 s of sim time, which
+    a loaded machine runs slower (rtf 0.3 with the 2 cores shared by five other runs), never differently: the
+    wait for the demonstration is a generous bound, not a speed figure."""
+    d, cell, last_s, last_h = _teach_over_processes(tmp_path, "teach_teleop.yaml", 720)
     assert d.method == "teleoperation" and [e.action for e in d.gripper_events] == ["close", "open"]
     assert 10.0 < d.teach_time_s < 150.0 and d.object_path_length > 0.3
     _assert_in_hole(d, cell, last_s, last_h)
