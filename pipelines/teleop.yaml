@@ -5,7 +5,8 @@
 #   pbd launch pipelines/teleop.yaml               # then send pbd.TaskCommand on pbd/teleop/<you>/command:
 #                                                  # teach (method teleoperation, auto: optimise + execute after
 #                                                  # it), optimise, execute / run (cycles, skill)
-# Teaching (the master's teach phase): master --enable(node glove, mode teleoperation)--> glove
+# Teaching (the master's teach phase): master --enable(node glove, mode teleoperation)--> glove, fusion_ik (it
+#   follows the glove's switch: when the master switches the glove off, the glove's silence stops nothing)
 #   glove --imu (Cobra, 120 Hz), liberty (Liberty, 240 Hz)--> fusion_ik (Eq. 1-3 + the IV.A mapping)
 #   fusion_ik --servo, gripper--> sim_robot (servo mode); fusion_ik --stop--> sim_robot when the glove goes stale
 #   sim_robot --joint_states--> demo_recorder --demonstration--> master (then enable off: the glove stops)
