@@ -58,8 +58,9 @@ class FusionParams:
         summing to one (the paper's rule). The defaults trust the Liberty: a 1 mm tip error costs as much as a
         0.1 rad departure from the IMU angles, so the distal joints (2 cm levers) still follow the tip.
     iterations: Gauss-Newton iterations per frame (warm-started) [1]. One: at the Liberty's 240 Hz the solution
-        moves little from frame to frame, and a second step changed the fused fingertips' p95 error by 0.01 mm
-        (`pbd bench fusion`, seeds 0-2) for twice the time. eps_x [m], eps_r [rad], eps_s [rad]: the
+        moves little from frame to frame; a second step, for twice the time, lowers the fused fingertips' p95
+        error by 0.01 mm over 30-40 s (`pbd bench fusion`, seeds 0-2) and by 0.09 mm over 120 s (seed 0: 1.38
+        against 1.46 mm, the target being 2 mm). eps_x [m], eps_r [rad], eps_s [rad]: the
         Charbonnier smoothing of the three norms. damping: Levenberg-Marquardt term added to the normal
         equations [1/rad^2]. max_step: largest joint change per iteration [rad].
     reacquire_s: a fingertip sensor back from a dropout is blended in over this long [s] (Liberty frames at
