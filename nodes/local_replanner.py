@@ -35,7 +35,7 @@ class LocalReplannerParams:
     fallback: bool = param(True, doc="use the global planner when the (widened) ball does not connect")
     shifted_tail: bool = param(True, doc="try the running tail shifted onto the new goal (its own timing) before "
                                          "the straight segment and Fig. 5's ball search")
-    shift_share: float = param(0.25, unit="1", gt=0, le=1,
+    shift_share: float = param(0.5, unit="1", gt=0, le=1,
                                doc="share of the joint limits the shifted tail's bend may add (a shorter bend, a "
                                    "later x_start_loc, when it is larger)")
     seed: int = param(0, unit="1", doc="seed of the searches (with the estimate's stamp)", ge=0)

@@ -252,3 +252,43 @@ def test_the_fine_recheck_follows_the_executed_curve(setup):
     np.testing.assert_allclose(D, bulge.sample(np.linspace(0, 1, len(D)))[0], atol=1e-12)
     moved = np.linalg.norm(np.diff([scene.key_points(q) for q in D], axis=0), axis=2).max()
     assert moved <= 0.005  # the resolution (the safety factor covers the uneven speed along a segment)
+
+
+def test_within_limits_gives_the_verdict_of_check_limits():
+    """`within_limits` (the lean test of the shifted tail) says what `check_limits` says, on random cubic Hermite
+    tails near the limits, both ways."""
+    from nodes.planning.local import within_limits
+    from nodes.planning.timing import TimedPath
+    rng = np.random.default_rng(0)
+    vmax, amax = np.full(6, 3.0), np.full(6, 8.0)
+    seen = set()
+    for _ in range(400):
+        k = int(rng.integers(2, 8))
+        t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.02, 0.3, k - 1))])
+        P = np.cumsum(rng.normal(0, 0.1, (k, 6)), axis=0)
+        V = rng.normal(0, 1.0, (k, 6)) * rng.uniform(0.05, 1.5)
+        tp = TimedPath(t, P, V)
+        ok = within_limits(tp, vmax, amax)
+        assert ok == (check_limits(tp, vmax, amax) == "")
+        seen.add(ok)
+    assert seen == {True, False}
+
+
+def test_the_recheck_skips_only_the_splice_state_and_the_checked_goal(setup):
+    """A tail's re-check leaves out its first state when it is the running trajectory's state at the splice and
+    its last when it is the (already checked) goal, bit for bit; any other state is checked, so a colliding one
+    inside the tail is found."""
+    cell, scene, _, running, q_goal_old, _, _ = setup
+    rng = np.random.default_rng(1)
+    lo, hi = np.array(cell.joint_position_lower), np.array(cell.joint_position_upper)
+    bad = next(q for q in rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (500, 6))
+               if scene.in_limits(q) and not scene.valid(q))
+    lr = LocalReplanner(scene)
+    q0, q1 = running.p[0], q_goal_old
+    D = np.vstack([q0, (q0 + q1) / 2, q1])
+    c0 = scene.checks
+    assert lr._check_states(D, q0, q1, "test") == (True, "", 1) and scene.checks - c0 == 1
+    assert lr._check_states(D, q0 + 1e-12, q1, "test")[2] == 2  # not bit-identical: checked
+    ok, why, n = lr._check_states(np.vstack([q0, bad, q1]), q0, q1, "test")
+    assert not ok and n == 1 and "state 0 of 1 (test)" in why
+    assert not lr._check_states(np.vstack([bad, q1]), q0, q1, "test")[0]

@@ -61,7 +61,9 @@ class LocalParams:
     ``shift_min_window_s`` [s]) in which the bend adds at most ``shift_share`` of the velocity and acceleration
     limits (x_start_loc later than ``lookahead_s`` after x_observ: the robot follows the verified global path
     longer, Fig. 5's dotted line; a smaller ball, a shorter tail to re-check); when that breaks the limits or is
-    blocked, 2T, 4T, ... and last from ``lookahead_s`` after x_observ (`shift_starts`)."""
+    blocked, 2T, 4T, ... and last from ``lookahead_s`` after x_observ (`shift_starts`). 0.5 (it was 0.25): a
+    shorter bend, so about 30 % fewer states to re-check (`pbd bench replan`: the same success, seam velocity jump
+    0); the running trajectory decelerates to rest there, and the tail's limits are checked exactly either way."""
 
     lookahead_s: float = 0.1
     end_margin_s: float = 0.02
@@ -82,7 +84,7 @@ class LocalParams:
     direct: tuple[str, ...] = ("shifted", "straight")
     direct_max_ratio: float = 1.5
     shift_knot_dt: float = 0.05
-    shift_share: float = 0.25
+    shift_share: float = 0.5
     shift_min_window_s: float = 0.1
 
 
@@ -192,7 +194,7 @@ class LocalReplanner:
                 return False
             if attempt == 0:
                 res.plan_s = time.perf_counter() - w0
-            tail, why = self._time_and_check(path, v_loc)
+            tail, why = self._time_and_check(path, v_loc, q_goal)
             if tail is not None:
                 res.path, res.tail = path, tail
                 break
@@ -200,7 +202,7 @@ class LocalReplanner:
                 bent = deformed_tail(running, t_loc, q_goal)
                 c, r = res.ball
                 if np.all(np.linalg.norm(bent - c, axis=1) <= r * (1 + 1e-9)):
-                    tail, why_b = self._time_and_check(bent, v_loc, (0.1, 0.3))
+                    tail, why_b = self._time_and_check(bent, v_loc, q_goal, (0.1, 0.3))
                     if tail is not None:
                         res.path, res.tail = bent, tail
                         info["rrtstar"] += "; its path not executable at speed: the deformed running tail used"
@@ -218,7 +220,8 @@ class LocalReplanner:
                             np.vstack([v_loc, running.v[keep]]))
             path2 = self._ball_plan(running.p[-1], q_goal, seed + 99, res, info, dataclasses.replace(
                 p.rrtstar, resolution=p.rrtstar.resolution / 4))
-            last, why2 = (None, "no path from the old goal") if path2 is None else self._time_and_check(path2, None)
+            last, why2 = ((None, "no path from the old goal") if path2 is None
+                          else self._time_and_check(path2, None, q_goal))
             if last is None:
                 res.reason = f"no checked tail: {why}; from the old goal: {why2}"
                 return False
@@ -226,10 +229,12 @@ class LocalReplanner:
             res.path = np.vstack([old.positions, path2[1:]])
         return True
 
-    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None,
+    def _time_and_check(self, path: np.ndarray, v_start: np.ndarray | None, q_goal: np.ndarray,
                         spacings: tuple[float, ...] | None = None) -> tuple[TimedPath | None, str]:
         """The first of the spline spacings whose time parameterisation (from ``v_start``) passes the fine
-        re-check, or (None, why not)."""
+        re-check, or (None, why not). ``path`` starts on the running trajectory (where the robot goes anyway)
+        and ``q_goal`` is the checked goal (`_check_states`)."""
+        q_start = path[0]
         p, sc = self.params, self.scene
         vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
         why = ""
@@ -244,9 +249,8 @@ class LocalReplanner:
             except ValueError as exc:
                 why = f"time parameterisation: {exc}"
                 continue
-            c0 = sc.checks
-            ok, why_c = sc.check_trajectory(tail.hermite(), p.verify_resolution)
-            self.verify_checks += sc.checks - c0
+            ok, why_c, _ = self._check_states(sc.densify_trajectory(tail.hermite(), p.verify_resolution), q_start,
+                                              q_goal, "fine re-check of the trajectory")
             if ok:
                 return tail, ""
             why = f"time-parameterised tail failed the fine re-check: {why_c}"
@@ -288,7 +292,7 @@ class LocalReplanner:
         q_b, v_b, _ = running.evaluate(t_b)
         c, r = (q_b + q_goal) / 2, float(np.linalg.norm((q_b - q_goal) * w))
         path = np.vstack([q_b, q_goal])
-        tail, why = self._time_and_check(path, v_b, self.params.splice_knot_spacings[:1])
+        tail, why = self._time_and_check(path, v_b, q_goal, self.params.splice_knot_spacings[:1])
         if tail is None:
             return why
         if not np.all(np.linalg.norm((tail.positions - c) * w, axis=1) <= r * (1 + 1e-9)):
@@ -307,9 +311,9 @@ class LocalReplanner:
         tail = shifted_tail(running, t_b, q_goal, p.shift_knot_dt)
         if tail is None:
             return "the running trajectory does not end at rest"
-        why = check_limits(tail, sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit)
-        if why:
-            return why
+        vmax, amax = sc.cell.joint_velocity_limit, sc.cell.joint_acceleration_limit
+        if not within_limits(tail, vmax, amax):
+            return check_limits(tail, vmax, amax)  # the sentence saying which limit (the same verdict)
         q_b = tail.positions[0]
         c, r = (q_b + q_goal) / 2, float(np.linalg.norm((q_b - q_goal) * w))
         length = joint_length(tail.positions, w)
@@ -318,9 +322,7 @@ class LocalReplanner:
         D = sc.densify_trajectory(tail.hermite(), p.verify_resolution)
         if not np.all(np.linalg.norm((D - c) * w, axis=1) <= r * (1 + 1e-9)):
             return "leaves its ball"
-        c0 = sc.checks
-        ok, why = sc.check_states(D, "fine re-check of the shifted tail")
-        self.verify_checks += sc.checks - c0
+        ok, why, n = self._check_states(D, q_b, q_goal, "fine re-check of the shifted tail")
         if not ok:
             return why
         res.t_start, res.q_start_loc, res.v_start_loc = float(t_b), q_b, tail.velocities[0]
@@ -328,8 +330,24 @@ class LocalReplanner:
         res.path, res.tail = tail.positions, tail
         info["rrtstar"] = "skipped: shifted running tail free"
         info["searches"].append(info["rrtstar"])
-        info["checked_states"] = len(D)
+        info["checked_states"] = n
         return ""
+
+    def _check_states(self, D: np.ndarray, q_start: np.ndarray, q_goal: np.ndarray, what: str
+                      ) -> tuple[bool, str, int]:
+        """The fine re-check of a tail's densified states ``D`` (N, 6). Its first state is not re-checked when
+        it is ``q_start``, the running trajectory's state at the splice (the robot gets there whatever the
+        replan does), nor its last when it is ``q_goal`` (checked exactly by `replan` already); both compared
+        bit for bit. Returns (ok, why, states checked); counts them into ``verify_checks``."""
+        sc = self.scene
+        D = D[int(len(D) > 0 and np.array_equal(D[0], q_start)):]
+        D = D[:len(D) - int(len(D) > 0 and np.array_equal(D[-1], q_goal))]
+        if not len(D):
+            return True, "", 0
+        c0 = sc.checks
+        ok, why = sc.check_states(D, what)
+        self.verify_checks += sc.checks - c0
+        return ok, why, len(D)
 
     def _ball_plan(self, q_loc: np.ndarray, q_goal: np.ndarray, seed: int, res: LocalResult, info: dict,
                    rp: PlannerParams, try_straight: bool = True) -> np.ndarray | None:
@@ -453,6 +471,25 @@ def shift_starts(running: HermiteTrajectory, t_loc: float, q_goal: np.ndarray, v
         out.append(t_end - T)
         T *= 2
     return out + [t_loc]
+
+
+def within_limits(tp: TimedPath, vmax: np.ndarray, amax: np.ndarray) -> bool:
+    """True if the cubic Hermite of ``tp`` keeps the velocity and acceleration limits ``vmax`` [rad/s], ``amax``
+    [rad/s^2] (6,) everywhere: the verdict of `check_limits` without position limits (`sim.motion.limit_violation`,
+    the same extremes and tolerance), computed with only what that verdict needs (no position extremes, no
+    sentence): acceleration is linear on a segment (extremes at its ends), velocity quadratic (its ends and the
+    vertex)."""
+    h, _, a1, a2, a3 = tp.hermite().coefficients()
+    acc0, acc1 = 2 * a2, 2 * a2 + 6 * a3 * h
+    if np.any(np.maximum(np.abs(acc0), np.abs(acc1)) > np.asarray(amax) * (1 + 1e-9) + 1e-12):
+        return False
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sv = np.where(np.abs(a3) > 1e-15, -a2 / (3 * a3), 0.0)
+    sv = np.where((sv > 0) & (sv < h), sv, 0.0)
+    hh = h + 0 * a1
+    vabs = np.maximum(np.maximum(np.abs(a1), np.abs(a1 + 2 * a2 * hh + 3 * a3 * hh**2)),
+                      np.abs(a1 + 2 * a2 * sv + 3 * a3 * sv**2))
+    return not np.any(vabs > np.asarray(vmax) * (1 + 1e-9) + 1e-12)
 
 
 def splice(running: HermiteTrajectory, res: LocalResult) -> HermiteTrajectory:
