@@ -221,13 +221,16 @@ def bench_track(scenes: int = 10, seed: int = 0, frames: int = 8, mode: str = "4
     over the table, `frames` frames while the sample slips slowly (0.1 mm and 0.1 deg per frame) in the grasp.
 
     pos_err_mm_p95, ang_err_deg_p95 (axis angle; the cylinder's symmetries are blind) over tracked frames;
-    global_ms_p50 (frames that ran a global registration), icp_ms_p50 (ICP-only frames); lost_rate (frames
+    global_ms_p50 (frames that ran a global registration), icp_ms_p50 (ICP-only frames; wall clock) and
+    cpu_global_ms_p50 / p99, cpu_icp_ms_p50 / p99 the same in this process's CPU time (every frame, the
+    recovery frames too; on a loaded machine the better guide to the idle figure); lost_rate (frames
     without a pose); recovered_rate: started from a deliberately wrong pose (8 mm off, 20 deg tilted), the share
     of scenes tracked again within 1 mm and 2 deg after at most 2 frames.
     """
     _warm_up()
     rng = np.random.default_rng(seed)
     pe, ae, gms, ims, lost, rec, npts = [], [], [], [], [], [], []
+    cg, ci = [], []  # CPU time [ms] of global / ICP-only frames (all frames, the recovery's too)
     for i in range(scenes):
         cell = build_cell(seed=seed * 1000 + i)
         sv = SimViews(cell, mode=mode, stride=stride)
@@ -247,9 +250,10 @@ def bench_track(scenes: int = 10, seed: int = 0, frames: int = 8, mode: str = "4
                                                           tool_down_R(rng.uniform(-np.pi, np.pi))))
             def frame():
                 f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 r = tr.update(f.points, opening)
                 dt = 1e3 * (time.perf_counter() - t0)
+                (cg if r.reinitialised else ci).append(1e3 * (time.process_time() - c0))
                 npts.append(r.n_points)
                 if r.ok and r.T_tcp_object is not None:
                     return r, dt, *pose_errors(r.T_tcp_object, T_ts)
@@ -278,6 +282,8 @@ def bench_track(scenes: int = 10, seed: int = 0, frames: int = 8, mode: str = "4
         "pos_err_mm_p50": _pct(pe, 50), "pos_err_mm_p95": _pct(pe, 95),
         "ang_err_deg_p50": _pct(ae, 50), "ang_err_deg_p95": _pct(ae, 95),
         "global_ms_p50": _pct(gms, 50), "icp_ms_p50": _pct(ims, 50), "icp_ms_p99": _pct(ims, 99),
+        "cpu_global_ms_p50": _pct(cg, 50), "cpu_global_ms_p99": _pct(cg, 99),
+        "cpu_icp_ms_p50": _pct(ci, 50), "cpu_icp_ms_p99": _pct(ci, 99),
         "lost_rate": float(np.mean(lost)) if lost else float("nan"),
         "recovered_rate": float(np.mean(rec)) if rec else float("nan"),
         "object_points_p50": _pct(npts, 50),

@@ -39,9 +39,11 @@ class TrackerParams:
         ransac_confidence: its convergence criteria [1]; edge_length_check: similarity of correspondence edge
         lengths for the pre-rejection [1]. global_attempts: global registrations tried per initialisation, each
         with the next seed, until one passes the acceptance tests [1].
-    icp_distance: ICP correspondence distance [m]; icp_iterations [1]. icp_stride: ICP aligns to every
-        icp_stride-th point of the model [1] (1: all of it): Open3D builds a KD-tree of the ICP target on every
-        call; the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
+    icp_distance: ICP correspondence distance [m]; icp_iterations: at most this many iterations [1], fewer when
+        one moves the pose by less than icp_step_translation [m] and icp_step_rotation [rad] (converged; the
+        ICP is `PointToPlaneICP`, with the model's KD-tree built once). icp_stride: ICP aligns to every
+        icp_stride-th point of the model [1] (1: all of it);
+        the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
         side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
         deg p95 on `bench_track` seed 0). 2 makes an ICP frame about 25 % cheaper at the same accuracy on that
         bench, but widens ICP's basin enough that it, not a global registration, recovers the 8 mm / 20 deg
@@ -73,6 +75,8 @@ class TrackerParams:
     icp_distance: float = 0.003
     icp_iterations: int = 30
     icp_stride: int = 1
+    icp_step_translation: float = 1e-5
+    icp_step_rotation: float = 1e-4
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
@@ -148,7 +152,9 @@ class InHandTracker:
         self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
         self.model_down = self.model.voxel_down_sample(params.voxel)
-        self.model_icp = self.model.select_by_index(np.arange(0, len(P), max(1, int(params.icp_stride))))
+        keep = np.arange(0, len(P), max(1, int(params.icp_stride)))
+        self._icp = PointToPlaneICP(P[keep], N[keep] / np.linalg.norm(N[keep], axis=1, keepdims=True),
+                                    axisymmetric=True)  # the samples are cylinders about the model's z
         self.model_fpfh = self._fpfh(self.model_down)
         self.T_tcp_object: np.ndarray | None = None
         self._seed = int(params.seed)
@@ -180,7 +186,7 @@ class InHandTracker:
 
     def _scene(self, P: np.ndarray, normals: bool):
         """The observed points as an Open3D cloud; with normals (oriented to the camera) for the features only:
-        point-to-plane ICP takes the model's."""
+        point-to-plane ICP takes the model's (and works on the numpy points)."""
         o3d = self._o3d
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         if normals:
@@ -211,22 +217,19 @@ class InHandTracker:
         tilt = math.acos(min(1.0, abs(float(T_tcp_object[2, 2]))))
         return float(np.linalg.norm(T_tcp_object[:3, 3])) <= p.max_offset and tilt <= p.max_tilt
 
-    def icp(self, scene, T_object_tcp_init: np.ndarray):
-        """Point-to-plane ICP of the observed cloud to the model from an initial T_object_tcp; Open3D's result."""
-        o3d = self._o3d
-        reg = o3d.pipelines.registration
-        return reg.registration_icp(
-            scene, self.model_icp, self.params.icp_distance, T_object_tcp_init,
-            reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=self.params.icp_iterations))
-
-    def global_registration(self, scene):
-        """FPFH + RANSAC with edge-length and distance checkers, refined by ICP; tries global_attempts seeds.
-        Returns (T_tcp_object or None, the ICP result)."""
-        o3d = self._o3d
-        reg = o3d.pipelines.registration
+    def icp(self, P: np.ndarray, T_object_tcp_init: np.ndarray) -> "IcpResult":
+        """Point-to-plane ICP of the observed points ``P`` (K, 3) [m, tcp] to the model from an initial
+        T_object_tcp (`PointToPlaneICP`)."""
         p = self.params
-        down = scene.voxel_down_sample(p.voxel)
+        return self._icp.align(P, T_object_tcp_init, p.icp_distance, p.icp_iterations, p.icp_step_translation,
+                               p.icp_step_rotation)
+
+    def global_registration(self, P: np.ndarray):
+        """FPFH + RANSAC with edge-length and distance checkers on the observed points ``P`` (K, 3) [m, tcp],
+        refined by ICP; tries global_attempts seeds. Returns (T_tcp_object or None, the ICP result)."""
+        o3d = self._o3d
+        p = self.params
+        down = self._scene(P, normals=True).voxel_down_sample(p.voxel)
         if len(down.points) < 5:
             return None, None
         fpfh = self._fpfh(down)
@@ -235,12 +238,12 @@ class InHandTracker:
         if p.deterministic:
             o3d.utility.set_max_threads(1)  # Open3D's RANSAC is only reproducible for a seed on one thread
         try:
-            best = self._ransac_attempts(scene, down, fpfh)
+            best = self._ransac_attempts(P, down, fpfh)
         finally:
             o3d.utility.set_max_threads(threads)
         return best
 
-    def _ransac_attempts(self, scene, down, fpfh):
+    def _ransac_attempts(self, P, down, fpfh):
         o3d = self._o3d
         reg = o3d.pipelines.registration
         p = self.params
@@ -254,7 +257,7 @@ class InHandTracker:
                 [reg.CorrespondenceCheckerBasedOnEdgeLength(p.edge_length_check),
                  reg.CorrespondenceCheckerBasedOnDistance(p.ransac_distance)],
                 reg.RANSACConvergenceCriteria(p.ransac_iterations, p.ransac_confidence))
-            fine = self.icp(scene, r.transformation)
+            fine = self.icp(P, np.asarray(r.transformation))
             T = canonical_cylinder_pose(inv_T(np.asarray(fine.transformation)))
             if self._acceptable(T) and (best[1] is None or fine.fitness > best[1].fitness):
                 best = (T, fine)
@@ -274,12 +277,12 @@ class InHandTracker:
         if len(P) < p.min_points:
             return TrackResult(False, self.T_tcp_object, 0.0, float("nan"), "no_points", len(P))
         if self.T_tcp_object is not None:
-            r = self.icp(self._scene(P, normals=False), inv_T(self.T_tcp_object))
+            r = self.icp(P, inv_T(self.T_tcp_object))
             T = self.axial_from_edge(P, canonical_cylinder_pose(inv_T(np.asarray(r.transformation))))
             if r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
                 self.T_tcp_object = T
                 return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "icp", len(P))
-        T, r = self.global_registration(self._scene(P, normals=True))
+        T, r = self.global_registration(P)
         if T is None or r.fitness < p.fitness_min or r.inlier_rmse > p.rmse_max:
             fit = 0.0 if r is None else float(r.fitness)
             rmse = float("nan") if r is None else float(r.inlier_rmse)
@@ -288,6 +291,93 @@ class InHandTracker:
         T = self.axial_from_edge(P, T)
         self.T_tcp_object = T
         return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "global", len(P), True)
+
+
+@dataclass
+class IcpResult:
+    """An ICP result, with the fields of Open3D's RegistrationResult that the tracker uses: transformation
+    (4x4, T_model_source), fitness (share of the source points with a model point within the correspondence
+    distance) [1] and inlier_rmse (RMS distance of those pairs) [m], at the final transformation; iterations
+    run [1]."""
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    iterations: int
+
+
+class PointToPlaneICP:
+    """Point-to-plane ICP to a fixed model (points and unit normals (M, 3)) whose KD-tree (scipy's cKDTree) is
+    built once, here, not on every call (Open3D's ``registration_icp`` builds one of its target per call, most of
+    an ICP frame's cost on a model of thousands of points and a frame of a few hundred). Each iteration pairs
+    every source point with its nearest model point within the correspondence distance and takes the
+    Gauss-Newton step of the linearised point-to-plane error (small rotation angles, as Open3D's
+    ``TransformationEstimationPointToPlane``: R = Rz Ry Rx; slightly damped, so what the points cannot fix, like a
+    cylinder's slide along its axis, is not moved; ``axisymmetric``: the turn about the model's z
+    axis is not solved for), until a step moves the pose by less than the given
+    translation [m] and rotation [rad] or the iterations run out. Deterministic."""
+
+    damping = 1e-9  # Levenberg damping of the Gauss-Newton step, relative to the trace of J^T J [1]
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, axisymmetric: bool = False):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, float)
+        self.normals = np.asarray(normals, float)
+        self.tree = cKDTree(self.points)
+        # a model symmetric about its z axis (a cylinder): the turn about it is not solved for (it changes no
+        # residual; left in, the noise and the model's discrete points make it wander from step to step)
+        self._cols = np.array([0, 1, 3, 4, 5] if axisymmetric else [0, 1, 2, 3, 4, 5])
+
+    def pairs(self, S: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, model index) of the source points ``S`` (K, 3) with a model point within ``max_distance``
+        [m], and the mask of those."""
+        d, i = self.tree.query(S, k=1, distance_upper_bound=max_distance)
+        m = np.isfinite(d)
+        return (d[m], i[m]), m
+
+    def align(self, source: np.ndarray, T_init: np.ndarray, max_distance: float, iterations: int = 30,
+              step_translation: float = 1e-6, step_rotation: float = 1e-5) -> IcpResult:
+        """ICP of ``source`` (K, 3) from ``T_init`` (4x4, model <- source)."""
+        src = np.asarray(source, float)
+        T = np.asarray(T_init, float).copy()
+        it = 0
+        for it in range(1, int(iterations) + 1):
+            S = src @ T[:3, :3].T + T[:3, 3]
+            (_, idx), m = self.pairs(S, max_distance)
+            if len(idx) < 6:
+                break
+            s, n = S[m], self.normals[idx]
+            J = np.empty((len(s), 6))  # d residual / d (rx, ry, rz, tx, ty, tz): (s x n, n)
+            J[:, 0] = s[:, 1] * n[:, 2] - s[:, 2] * n[:, 1]
+            J[:, 1] = s[:, 2] * n[:, 0] - s[:, 0] * n[:, 2]
+            J[:, 2] = s[:, 0] * n[:, 1] - s[:, 1] * n[:, 0]
+            J[:, 3:] = n
+            r = np.einsum("ij,ij->i", s - self.points[idx], n)
+            A = J[:, self._cols]
+            H = A.T @ A
+            x = np.zeros(6)  # the damped step: what the points cannot fix does not move
+            x[self._cols] = np.linalg.solve(H + self.damping * np.trace(H) * np.eye(len(H)), -(A.T @ r))
+            T = _small_motion(x) @ T
+            if np.linalg.norm(x[3:]) < step_translation and np.linalg.norm(x[:3]) < step_rotation:
+                break
+        S = src @ T[:3, :3].T + T[:3, 3]
+        (d, _), m = self.pairs(S, max_distance)
+        fit = float(m.sum()) / len(src) if len(src) else 0.0
+        rmse = float(np.sqrt(np.mean(d**2))) if len(d) else 0.0
+        return IcpResult(T, fit, rmse, it)
+
+
+def _small_motion(x: np.ndarray) -> np.ndarray:
+    """4x4 of the step (rx, ry, rz, tx, ty, tz): R = Rz(rz) Ry(ry) Rx(rx), then the translation."""
+    cx, cy, cz = np.cos(x[:3])
+    sx, sy, sz = np.sin(x[:3])
+    T = np.eye(4)
+    T[:3, :3] = [[cy * cz, sx * sy * cz - cx * sz, cx * sy * cz + sx * sz],
+                 [cy * sz, sx * sy * sz + cx * cz, cx * sy * sz - sx * cz],
+                 [-sy, sx * cy, cx * cy]]
+    T[:3, 3] = x[3:]
+    return T
 
 
 def canonical_cylinder_pose(T_tcp_object: np.ndarray) -> np.ndarray:
