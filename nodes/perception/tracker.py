@@ -55,6 +55,12 @@ class TrackerParams:
     max_offset: a pose whose object centre is farther than this from the TCP is rejected [m]; max_tilt: one
         whose axis is farther than this from the tool axis [rad].
     min_points: fewer observed points: nothing to track [1]. seed: Open3D RANSAC seed [1].
+    side_margin, end_margin: once a pose is known (the last frame's, or the global registration's), only the
+        observed points within side_margin [m] of the model's side (radially about its axis) and end_margin [m]
+        of its ends (axially) are the object (`InHandTracker.near_model`): a surface just beside or below the
+        held sample, like the carrier disk around a hole during an insertion, then pulls neither ICP nor the
+        axial fix (before this, the disk a few millimetres below the sample gave poses 10-20 mm off, reported
+        as tracked). 0: no such cut.
     deterministic: run the global registration on one thread (Open3D's parallel RANSAC does not reproduce its
         result for a seed otherwise).
     object_height: the cylinder's height [m]; > 0 turns on the axial fix (`axial_from_edge`): the position along
@@ -90,6 +96,8 @@ class TrackerParams:
     focal_px: float = 216.5
     deterministic: bool = True
     seed: int = 0
+    side_margin: float = 0.0003
+    end_margin: float = 0.001
 
 
 def cylinder_model(radius: float, height: float, spacing: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
@@ -152,6 +160,8 @@ class InHandTracker:
         self.model = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
         self.model.normals = o3d.utility.Vector3dVector(N / np.linalg.norm(N, axis=1, keepdims=True))
         self.model_down = self.model.voxel_down_sample(params.voxel)
+        self.model_radius = float(np.max(np.hypot(P[:, 0], P[:, 1])))  # the cylinder about the model's z
+        self.model_half_height = float(np.max(np.abs(P[:, 2])))
         keep = np.arange(0, len(P), max(1, int(params.icp_stride)))
         self._icp = PointToPlaneICP(P[keep], N[keep] / np.linalg.norm(N[keep], axis=1, keepdims=True),
                                     axisymmetric=True)  # the samples are cylinders about the model's z
@@ -211,6 +221,21 @@ class InHandTracker:
         pushed = self.params.edge_erosion_px * depth / self.params.focal_px / np.maximum(sin_view, 0.2)
         T[:3, 3] += (t_edge + float(np.median(pushed)) - h / 2) * a
         return T
+
+    def near_model(self, P: np.ndarray, T_tcp_object: np.ndarray, side: float | None = None,
+                   end: float | None = None) -> np.ndarray:
+        """The observed points ``P`` (K, 3) [m, tcp] within ``side`` [m] (default ``side_margin``) of the
+        model's side, radially, and ``end`` [m] (default ``end_margin``) of its ends at the pose ``T_tcp_object``
+        (all of them when side_margin is 0)."""
+        p = self.params
+        if p.side_margin <= 0:
+            return P
+        side = p.side_margin if side is None else side
+        end = p.end_margin if end is None else end
+        Q = (P - T_tcp_object[:3, 3]) @ T_tcp_object[:3, :3]
+        keep = (np.hypot(Q[:, 0], Q[:, 1]) <= self.model_radius + side) & (
+            np.abs(Q[:, 2]) <= self.model_half_height + end)
+        return P[keep]
 
     def _acceptable(self, T_tcp_object: np.ndarray) -> bool:
         p = self.params
@@ -277,20 +302,46 @@ class InHandTracker:
         if len(P) < p.min_points:
             return TrackResult(False, self.T_tcp_object, 0.0, float("nan"), "no_points", len(P))
         if self.T_tcp_object is not None:
-            r = self.icp(P, inv_T(self.T_tcp_object))
-            T = self.axial_from_edge(P, canonical_cylinder_pose(inv_T(np.asarray(r.transformation))))
-            if r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
+            T, r = self._refine(P, self.T_tcp_object)
+            if T is not None and r.fitness >= p.fitness_min and r.inlier_rmse <= p.rmse_max and self._acceptable(T):
                 self.T_tcp_object = T
                 return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "icp", len(P))
         T, r = self.global_registration(P)
-        if T is None or r.fitness < p.fitness_min or r.inlier_rmse > p.rmse_max:
+        if T is not None:
+            T, r = self._refine(P, T)
+        if T is None or r.fitness < p.fitness_min or r.inlier_rmse > p.rmse_max or not self._acceptable(T):
             fit = 0.0 if r is None else float(r.fitness)
             rmse = float("nan") if r is None else float(r.inlier_rmse)
             self.T_tcp_object = None
             return TrackResult(False, None, fit, rmse, "lost", len(P), True)
-        T = self.axial_from_edge(P, T)
         self.T_tcp_object = T
         return TrackResult(True, T, float(r.fitness), float(r.inlier_rmse), "global", len(P), True)
+
+    def _refine(self, P: np.ndarray, T_tcp_object: np.ndarray):
+        """ICP from ``T_tcp_object`` on the observed points near the model there (`near_model`), then the axial
+        fix on those near the result: (T_tcp_object, the ICP result), or (None, None) with too few points. The
+        result's fitness is that of all observed points within the model's axial span (``end_margin`` beyond its
+        ends, any distance from its axis): the cut must not hide that a wrong pose leaves most of the object's
+        points unexplained."""
+        p = self.params
+        d = p.icp_distance
+        Pc = self.near_model(P, T_tcp_object, d, d)  # ICP's own reach first: its basin
+        if len(Pc) < p.min_points:
+            return None, None
+        r = self.icp(Pc, inv_T(T_tcp_object))
+        if p.side_margin > 0:  # then only the points on the model's surface there
+            T = inv_T(np.asarray(r.transformation))
+            Pc = self.near_model(P, T)
+            if len(Pc) < p.min_points:
+                return None, None
+            r = self.icp(Pc, r.transformation)
+        T = canonical_cylinder_pose(inv_T(np.asarray(r.transformation)))
+        if p.side_margin > 0:
+            z = (P - T[:3, 3]) @ T[:3, 2]
+            span = P[np.abs(z) <= self.model_half_height + p.end_margin]
+            _, m = self._icp.pairs(span @ r.transformation[:3, :3].T + r.transformation[:3, 3], p.icp_distance)
+            r.fitness = float(np.mean(m)) if len(m) else 0.0
+        return self.axial_from_edge(self.near_model(P, T), T), r
 
 
 @dataclass
