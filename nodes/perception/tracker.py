@@ -41,13 +41,14 @@ class TrackerParams:
         with the next seed, until one passes the acceptance tests [1].
     icp_distance: ICP correspondence distance [m]; icp_iterations: at most this many iterations [1], fewer when
         one moves the pose by less than icp_step_translation [m] and icp_step_rotation [rad] (converged; the
-        ICP is `PointToPlaneICP`, with the model's KD-tree built once). icp_stride: ICP aligns to every
+        ICP is `PointToPlaneICP`, with the model's KD-tree built once), or when one keeps the pairs and lowers
+        their RMSE by less than the share icp_rmse_gain [1]. icp_stride: ICP aligns to every
         icp_stride-th point of the model [1] (1: all of it);
         the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
         side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
-        deg p95 on `bench_track` seed 0). 2 makes an ICP frame about 25 % cheaper at the same accuracy on that
-        bench, but widens ICP's basin enough that it, not a global registration, recovers the 8 mm / 20 deg
-        wrong start of the tests (with a larger RMSE, 0.59 against 0.38 mm): 1 keeps the tracker's behaviour.
+        deg p95 on `bench_track` seed 0). (With Open3D's ICP, 2 made a frame about 25 % cheaper; with the model's
+        KD-tree built once, the model's size matters much less.) ICP alone takes back an 8 mm / 20 deg wrong
+        start (tests/test_perception_tracker.py), a 25 mm / 45 deg one needs the global registration.
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
@@ -83,6 +84,7 @@ class TrackerParams:
     icp_stride: int = 1
     icp_step_translation: float = 1e-5
     icp_step_rotation: float = 1e-4
+    icp_rmse_gain: float = 1e-3
     fitness_min: float = 0.6
     rmse_max: float = 0.0015
     roi_radius: float = 0.022
@@ -247,7 +249,7 @@ class InHandTracker:
         T_object_tcp (`PointToPlaneICP`)."""
         p = self.params
         return self._icp.align(P, T_object_tcp_init, p.icp_distance, p.icp_iterations, p.icp_step_translation,
-                               p.icp_step_rotation)
+                               p.icp_step_rotation, p.icp_rmse_gain)
 
     def global_registration(self, P: np.ndarray):
         """FPFH + RANSAC with edge-length and distance checkers on the observed points ``P`` (K, 3) [m, tcp],
@@ -388,16 +390,23 @@ class PointToPlaneICP:
         return (d[m], i[m]), m
 
     def align(self, source: np.ndarray, T_init: np.ndarray, max_distance: float, iterations: int = 30,
-              step_translation: float = 1e-6, step_rotation: float = 1e-5) -> IcpResult:
-        """ICP of ``source`` (K, 3) from ``T_init`` (4x4, model <- source)."""
+              step_translation: float = 1e-6, step_rotation: float = 1e-5, rmse_gain: float = 0.0) -> IcpResult:
+        """ICP of ``source`` (K, 3) from ``T_init`` (4x4, model <- source). ``rmse_gain`` [1]: also stop when
+        an iteration keeps the same pairs count and lowers their RMSE by less than this share (0: never; on a
+        patch of a cylinder a tilt-and-slide mode is only weakly fixed and ICP creeps along it for many
+        iterations for a few micrometres of RMSE)."""
         src = np.asarray(source, float)
         T = np.asarray(T_init, float).copy()
-        it = 0
+        it, last = 0, (-1, np.inf)
         for it in range(1, int(iterations) + 1):
             S = src @ T[:3, :3].T + T[:3, 3]
-            (_, idx), m = self.pairs(S, max_distance)
+            (dist, idx), m = self.pairs(S, max_distance)
             if len(idx) < 6:
                 break
+            rms = float(np.sqrt(np.mean(dist**2)))
+            if len(idx) == last[0] and rms > last[1] * (1 - rmse_gain):
+                break
+            last = (len(idx), rms)
             s, n = S[m], self.normals[idx]
             J = np.empty((len(s), 6))  # d residual / d (rx, ry, rz, tx, ty, tz): (s x n, n)
             J[:, 0] = s[:, 1] * n[:, 2] - s[:, 2] * n[:, 1]
