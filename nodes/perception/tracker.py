@@ -244,12 +244,12 @@ class InHandTracker:
         tilt = math.acos(min(1.0, abs(float(T_tcp_object[2, 2]))))
         return float(np.linalg.norm(T_tcp_object[:3, 3])) <= p.max_offset and tilt <= p.max_tilt
 
-    def icp(self, P: np.ndarray, T_object_tcp_init: np.ndarray) -> "IcpResult":
+    def icp(self, P: np.ndarray, T_object_tcp_init: np.ndarray, evaluate: bool = True) -> "IcpResult":
         """Point-to-plane ICP of the observed points ``P`` (K, 3) [m, tcp] to the model from an initial
-        T_object_tcp (`PointToPlaneICP`)."""
+        T_object_tcp (`PointToPlaneICP`; ``evaluate``: its fitness and RMSE at the result)."""
         p = self.params
         return self._icp.align(P, T_object_tcp_init, p.icp_distance, p.icp_iterations, p.icp_step_translation,
-                               p.icp_step_rotation, p.icp_rmse_gain)
+                               p.icp_step_rotation, p.icp_rmse_gain, evaluate)
 
     def global_registration(self, P: np.ndarray):
         """FPFH + RANSAC with edge-length and distance checkers on the observed points ``P`` (K, 3) [m, tcp],
@@ -322,27 +322,28 @@ class InHandTracker:
     def _refine(self, P: np.ndarray, T_tcp_object: np.ndarray):
         """ICP from ``T_tcp_object`` on the observed points near the model there (`near_model`), then the axial
         fix on those near the result: (T_tcp_object, the ICP result), or (None, None) with too few points. The
-        result's fitness is that of all observed points within the model's axial span (``end_margin`` beyond its
-        ends, any distance from its axis): the cut must not hide that a wrong pose leaves most of the object's
-        points unexplained."""
+        result's fitness and inlier RMSE are those of all observed points within the model's axial span
+        (``end_margin`` beyond its ends, any distance from its axis): the cut must not hide that a wrong pose
+        leaves most of the object's points unexplained."""
         p = self.params
         d = p.icp_distance
         Pc = self.near_model(P, T_tcp_object, d, d)  # ICP's own reach first: its basin
         if len(Pc) < p.min_points:
             return None, None
-        r = self.icp(Pc, inv_T(T_tcp_object))
+        r = self.icp(Pc, inv_T(T_tcp_object), evaluate=p.side_margin <= 0)
         if p.side_margin > 0:  # then only the points on the model's surface there
             T = inv_T(np.asarray(r.transformation))
             Pc = self.near_model(P, T)
             if len(Pc) < p.min_points:
                 return None, None
-            r = self.icp(Pc, r.transformation)
+            r = self.icp(Pc, r.transformation, evaluate=False)
         T = canonical_cylinder_pose(inv_T(np.asarray(r.transformation)))
-        if p.side_margin > 0:
+        if p.side_margin > 0:  # fitness and inlier RMSE of the points in the axial span
             z = (P - T[:3, 3]) @ T[:3, 2]
             span = P[np.abs(z) <= self.model_half_height + p.end_margin]
-            _, m = self._icp.pairs(span @ r.transformation[:3, :3].T + r.transformation[:3, 3], p.icp_distance)
+            (dist, _), m = self._icp.pairs(span @ r.transformation[:3, :3].T + r.transformation[:3, 3], d)
             r.fitness = float(np.mean(m)) if len(m) else 0.0
+            r.inlier_rmse = float(np.sqrt(np.mean(dist**2))) if len(dist) else 0.0
         return self.axial_from_edge(self.near_model(P, T), T), r
 
 
@@ -390,11 +391,13 @@ class PointToPlaneICP:
         return (d[m], i[m]), m
 
     def align(self, source: np.ndarray, T_init: np.ndarray, max_distance: float, iterations: int = 30,
-              step_translation: float = 1e-6, step_rotation: float = 1e-5, rmse_gain: float = 0.0) -> IcpResult:
+              step_translation: float = 1e-6, step_rotation: float = 1e-5, rmse_gain: float = 0.0,
+              evaluate: bool = True) -> IcpResult:
         """ICP of ``source`` (K, 3) from ``T_init`` (4x4, model <- source). ``rmse_gain`` [1]: also stop when
         an iteration keeps the same pairs count and lowers their RMSE by less than this share (0: never; on a
         patch of a cylinder a tilt-and-slide mode is only weakly fixed and ICP creeps along it for many
-        iterations for a few micrometres of RMSE)."""
+        iterations for a few micrometres of RMSE). ``evaluate`` False: fitness and inlier_rmse are left NaN (not
+        evaluated at the final transformation: one KD-tree query less, for a caller that needs only the pose)."""
         src = np.asarray(source, float)
         T = np.asarray(T_init, float).copy()
         it, last = 0, (-1, np.inf)
@@ -421,6 +424,8 @@ class PointToPlaneICP:
             T = _small_motion(x) @ T
             if np.linalg.norm(x[3:]) < step_translation and np.linalg.norm(x[:3]) < step_rotation:
                 break
+        if not evaluate:
+            return IcpResult(T, float("nan"), float("nan"), it)
         S = src @ T[:3, :3].T + T[:3, 3]
         (d, _), m = self.pairs(S, max_distance)
         fit = float(m.sum()) / len(src) if len(src) else 0.0
