@@ -1,11 +1,13 @@
 """In-hand tracking of the grasped sample (paper, section IV.B): a global pose estimate by FPFH features and
 RANSAC with pre-rejecting correspondence checkers (Open3D ``registration_ransac_based_on_feature_matching``), then
-point-to-plane ICP (Open3D ``registration_icp``) on every frame from the last pose, re-initialised globally when
-the ICP fitness drops or the RMSE grows.
+point-to-plane ICP (`PointToPlaneICP`: numpy steps on a scipy KD-tree of the model built once) on every frame
+from the last pose, re-initialised globally when the ICP fitness drops or the RMSE grows. Once a pose is known,
+ICP and the axial fix use only the points on the model's surface there (`InHandTracker.near_model`), so that a
+surface next to the held sample (the carrier disk just below it) does not pull the pose.
 
 The registration aligns the *observed* points (source, in the tcp frame) to the object model (target, in the
-object frame, with its normals), so the fitness is the fraction of observed points that lie on the model and the
-result is T_object_tcp; the tracker returns its inverse, T_tcp_object.
+object frame, with its normals), so the fitness is the fraction of observed points (in the model's axial span)
+that lie on the model and the result is T_object_tcp; the tracker returns its inverse, T_tcp_object.
 
 The samples are cylinders: rotation about their axis is unobservable, and ICP on the side of a cylinder cannot fix
 the translation along the axis either (this camera sees only the part below the fingertips, the bottom face
@@ -46,9 +48,9 @@ class TrackerParams:
         icp_stride-th point of the model [1] (1: all of it);
         the points kept are the model's own, with their exact normals (a voxel down-sampling blends the
         side's and the caps' normals at the rim, the edge that fixes the pose, and cost accuracy: 0.95 -> 1.3
-        deg p95 on `bench_track` seed 0). (With Open3D's ICP, 2 made a frame about 25 % cheaper; with the model's
-        KD-tree built once, the model's size matters much less.) ICP alone takes back an 8 mm / 20 deg wrong
-        start (tests/test_perception_tracker.py), a 25 mm / 45 deg one needs the global registration.
+        deg p95 on `bench_track` seed 0; with Open3D's ICP, which built the model's KD-tree on every call, 2 made
+        a frame about 25 % cheaper). ICP alone takes back an 8 mm / 20 deg wrong start
+        (tests/test_perception_tracker.py), a 25 mm / 45 deg one needs the global registration.
     fitness_min: below this ICP fitness the track is lost and re-initialised globally [1]; rmse_max: likewise
         for the inlier RMSE [m].
     roi_radius: observed points farther than this from the tool axis are not the held object [m];
