@@ -113,7 +113,8 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
     demo = plan = optimised = None
     states: list = []
     ee_t: list[int] = []
-    ee_p: list[np.ndarray] = []
+    ee_pos: list[np.ndarray] = []  # TCP positions and orientations: the poses are built only where needed
+    ee_quat: list[np.ndarray] = []
     truth_samples: list = []
     truth_holes: list = []
     replan_ms: list[float] = []
@@ -145,7 +146,8 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
             optimised = msg  # the optimisation's answer (the skill), not a free move's
         elif s == "sim_robot/ee_pose":
             ee_t.append(stamp)
-            ee_p.append(msg.pose.matrix())
+            ee_pos.append(msg.pose.position)
+            ee_quat.append(msg.pose.orientation)
         elif s == "sim_robot/truth/samples":
             truth_samples.append((stamp, msg))
         elif s == "sim_robot/truth/holes":
@@ -182,7 +184,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
         end = pick.open_ns if pick.open_ns is not None else pick.end_ns or last_ns
         sel = (ee_t_a >= pick.close_ns) & (ee_t_a <= end)
         if sel.sum() > 1:
-            P = (np.asarray(ee_p)[sel] @ obj_in_tcp)[:, :3, 3]
+            P = (_matrices(np.asarray(ee_pos)[sel], np.asarray(ee_quat)[sel]) @ obj_in_tcp)[:, :3, 3]
             opt_len = _path_length(P)
             paths["executed"] = P.round(5).tolist()
             b = [t for t in replan_starts if pick.close_ns <= t <= end]
@@ -212,6 +214,17 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
         "final_reason": states[-1][1].reason if states else "",
         **({"paths": paths} if keep_paths else {}),
     }
+
+
+def _matrices(positions: np.ndarray, quats: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) transforms of k positions [m] and quaternions (w, x, y, z): ``Pose.matrix`` of each, at once."""
+    from schemas.geometry import quat_to_mat
+
+    T = np.zeros((len(positions), 4, 4))
+    T[:, :3, :3] = quat_to_mat(quats)
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    return T
 
 
 _CELLS: dict = {}
@@ -428,13 +441,17 @@ METHOD_NAMES = {"teleop": "teleoperation", "teleoperation": "teleoperation", "ki
                 "pendant": "pendant"}
 #: the methods whose demonstrations are optimised and executed (the paper: teleoperation and kinesthetic)
 EXECUTED = ("kinesthetic", "teleoperation")
+#: CPU time of one trial per method relative to the pendant's (measured: teach, optimise, replay, execute), to
+#: schedule the study's trials longest first
+TRIAL_COST = {"teleoperation": 4.0, "kinesthetic": 2.5, "pendant": 1.0}
 
 
-def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
+def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str, optimise: bool = True) -> tuple:
     """A synthetic subject (``operator.SUBJECTS[subject]``, cycled) teaches ``method`` on the pipeline's cell (the
-    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
-    at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason, the global planner's
-    pbd.PlanResult or None)."""
+    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's
+    (the pipeline's parameters) turn it into a skill saved at ``skill_path`` (with ``optimise`` False: not, the
+    demonstration alone). Returns (TeachResult, the Demonstration as on the bus, skill or None, reason, the global
+    planner's pbd.PlanResult or None)."""
     import schemas
     from nodes.demonstration.teaching import teach_once
     from pbd.contract import header
@@ -447,6 +464,8 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
     demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
     if not (r.completed and r.in_hole):
         return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}", None
+    if not optimise:
+        return r, demo, None, "", None
     mc, gc = p.nodes["master"], p.nodes["global_planner"]
     master = mc.spec.make_logic({**mc.params, "skill_file": str(skill_path)}, cell=cell, node_name="master")
     planner = gc.spec.make_logic(gc.params, cell=cell, node_name="global_planner")
@@ -484,7 +503,9 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     clock = _Stages(row)
     with tempfile.TemporaryDirectory(prefix="pbd-trial-") as tmp:
         skill_path = os.path.join(tmp, "skill.json")
-        r, demo, skill, why, res = teach_skill(pipeline, method, subject, s, skill_path)
+        # a method only taught (the pendant) is not optimised either: nothing would use the skill
+        r, demo, skill, why, res = teach_skill(pipeline, method, subject, s, skill_path,
+                                               optimise=method in EXECUTED)
         clock.lap("teach_optimise")
         row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
                    demo_ok=bool(r.completed and r.in_hole), reason=why)
@@ -623,8 +644,10 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
     import multiprocessing as mp
 
     methods = [METHOD_NAMES[m] for m in methods]
-    # round robin over the methods (trial, subject, method): a study cut short has some of each
-    jobs_list = [(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods]
+    # the longest trials first (a method's cost, TRIAL_COST), so that the workers finish together: the short ones
+    # fill the gaps at the end; within a method round robin over the trials and subjects
+    jobs_list = sorted([(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods],
+                       key=lambda j: -TRIAL_COST.get(j[0], 1.0))
     t0 = time.perf_counter()
     rows: list = []
     bar = _progress(len(jobs_list)) if progress else None

@@ -40,6 +40,8 @@ from sim.kinematics import Kinematics
 from sim.motion import HermiteTrajectory, limit_violation, pchip_velocities
 
 
+_ZEROS6 = np.zeros(6)
+_ZEROS6.flags.writeable = False  # shared: the zero velocity of a hold
 _GRASP_NORMAL_COS = 0.5  # a finger/pad contact holds a sample if its normal is within 60 deg of the closing axis
 _JOG_DAMPING = 1e-2  # damping of the jog's pseudo-inverse (m or rad): bounded joint rates near singularities
 _JOG_LIMIT_MARGIN = 2e-3  # [rad] a jog brakes to a stop this far inside the joint position limits
@@ -192,6 +194,8 @@ class SimRobot:
         self.names = cell.arm_joint_names
         self.lower, self.upper = cell.joint_position_lower, cell.joint_position_upper
         self.vmax, self.amax = cell.joint_velocity_limit, cell.joint_acceleration_limit
+        # [rad/s] the largest change of a joint's set point velocity in one step
+        self._amax_dt = self.amax * float(self.model.opt.timestep)
         self._qadr = np.array([m.joint(j).qposadr[0] for j in self.names])
         self._dadr = np.array([m.joint(j).dofadr[0] for j in self.names])
         self._act = np.array([m.actuator(j).id for j in self.names])
@@ -208,7 +212,11 @@ class SimRobot:
         self._grip_ctrl = self._grip_target
         m.actuator_forcerange[self._grip_act] = (-gp.default_force, gp.default_force)
         self._wrench = np.zeros(6)
+        self._wrench_on = False  # any(self._wrench): checked every step
         self._wrench_frame = "base"
+        self._qfrc_dirty = True  # qfrc_applied may hold a wrench: zero it before the next step
+        self._dt = float(self.model.opt.timestep)
+        self._grip_step = gp.speed / 2 * self._dt  # [m] the finger set point's largest move per step
         self._kin: Kinematics | None = None
         self.sets = geom_sets(m, cell)
         self._pad_side = np.full(m.ngeom, -1)  # 0: left finger/pad geom, 1: right, -1: neither
@@ -216,6 +224,10 @@ class SimRobot:
             for b in (f"pad_{name}", f"finger_{name}"):
                 self._pad_side[m.geom_bodyid == m.body(b).id] = side
         self._finger_bodies = (m.body("finger_left").id, m.body("finger_right").id)
+        # geoms a grasp contact has at either end (a finger/pad or a sample), as lists for the few such contacts
+        self._grasp_geom = (self._pad_side >= 0) | (self.sets["sample_index"] >= 0)
+        self._pad_side_l = self._pad_side.tolist()
+        self._sample_index_l = self.sets["sample_index"].tolist()
         self._acknowledged: dict[tuple[int, int], float] = {}
         self._reason = ""
         self._cmd = _Command(mode="hold", q_hold=self.data.qpos[self._qadr].copy())
@@ -242,7 +254,7 @@ class SimRobot:
     @property
     def dt(self) -> float:
         """Time step [s] (the cell's ``CellParams.timestep``)."""
-        return float(self.model.opt.timestep)
+        return self._dt
 
     @property
     def kinematics(self) -> Kinematics:
@@ -282,7 +294,7 @@ class SimRobot:
         """Servo set points: position + velocity feed-forward, plus inertial feed-forward M(q) qdd_d / kp (mass
         matrix of the last step) when an acceleration is given."""
         u = q_d + self._kv_over_kp * qd_d
-        if qdd_d is not None and np.any(qdd_d):
+        if qdd_d is not None and qdd_d.any():
             self._acc_full[self._dadr] = qdd_d
             mujoco.mj_mulM(self.model, self.data, self._tau_full, self._acc_full)
             u = u + self._tau_full[self._dadr] / self._kp
@@ -292,53 +304,47 @@ class SimRobot:
     def step(self, n: int = 1) -> None:
         """Advance the sim by ``n`` time steps. Raises :class:`SimUnstable` if MuJoCo reset the state."""
         d, m = self.data, self.model
-        dt = self.dt
+        dt = self._dt
         warn = d.warning
         bad0 = sum(warn[i].number for i in _UNSTABLE)
+        grip_step = self._grip_step
+        act = self._act
         for _ in range(int(n)):
             # the servo force over [t, t + dt] is computed from the state at t, so set points are those of time t
             t_now = d.time
             c = self._cmd
-            if c.mode == "trajectory":
+            mode = c.mode
+            if mode == "trajectory":
                 p, v, a = c.traj.evaluate(t_now)
                 self._apply_ctrl(p, v, a)
                 if t_now >= c.traj.t[-1]:
                     c.mode, c.q_hold, c.traj = "hold", c.traj.p[-1].copy(), None
-            elif c.mode == "servo":
-                sv = c.servo
-                self._apply_ctrl(sv.q, sv.v, sv.a)
-                # advance the set point towards the target: velocity and acceleration limited, no overshoot
-                e = sv.target - sv.q
-                v_des = np.sign(e) * np.minimum(self.vmax, np.sqrt(2.0 * self.amax * np.abs(e)))
-                v_new = sv.v + np.clip(v_des - sv.v, -self.amax * dt, self.amax * dt)
-                step_q = v_new * dt
-                arrive = np.abs(step_q) >= np.abs(e)
-                q_new = np.where(arrive, sv.target, sv.q + step_q)
-                v_new = np.where(arrive, np.where(np.abs(v_new) <= self.amax * dt, 0.0, v_new), v_new)
-                sv.a = (v_new - sv.v) / dt
-                sv.q, sv.v = q_new, v_new
-            elif c.mode == "jog":
+            elif mode == "servo":
+                self._advance_servo(c.servo, dt)
+            elif mode == "jog":
                 jg = c.jog
                 self._apply_ctrl(jg.q, jg.v, jg.a)
                 if self._advance_jog(jg, t_now, dt):
                     c.mode, c.q_hold, c.jog = "hold", jg.q.copy(), None
-            elif c.mode == "freedrive":
-                self.data.ctrl[self._act] = self.data.qpos[self._qadr]
+            elif mode == "freedrive":
+                d.ctrl[act] = d.qpos[self._qadr]
             else:
-                self._apply_ctrl(c.q_hold, np.zeros(6))
+                self._apply_ctrl(c.q_hold, _ZEROS6)
             # gripper set point ramps at the gripper speed (opening rate -> half per finger)
-            dg = np.clip(self._grip_target - self._grip_ctrl, -self.cell.params.gripper.speed / 2 * dt,
-                         self.cell.params.gripper.speed / 2 * dt)
-            self._grip_ctrl += dg
+            dg = self._grip_target - self._grip_ctrl
+            self._grip_ctrl += -grip_step if dg < -grip_step else (grip_step if dg > grip_step else dg)
             d.ctrl[self._grip_act] = self._grip_ctrl
             # external wrench at the TCP
-            d.qfrc_applied[:] = 0.0
-            if np.any(self._wrench):
+            if self._qfrc_dirty:
+                d.qfrc_applied[:] = 0.0
+                self._qfrc_dirty = False
+            if self._wrench_on:
                 f, tq = self._wrench[:3], self._wrench[3:]
                 if self._wrench_frame == "tool":
                     R = d.site_xmat[self._tcp_site].reshape(3, 3)
                     f, tq = R @ f, R @ tq
                 mujoco.mj_applyFT(m, d, f, tq, d.site_xpos[self._tcp_site], self._tcp_body, d.qfrc_applied)
+                self._qfrc_dirty = True
             t_before = d.time
             mujoco.mj_step(m, d)
             if d.time < t_before:  # MuJoCo reset the state (its counters are checked once per call, below)
@@ -346,6 +352,21 @@ class SimRobot:
             self._monitor_contacts()
         if sum(warn[i].number for i in _UNSTABLE) != bad0:
             self._unstable(d.time)
+
+    def _advance_servo(self, sv: _Servo, dt: float) -> None:
+        """Servo mode, one step: the set point's control, then the set point moved towards the target, velocity
+        and acceleration limited, without overshoot."""
+        self._apply_ctrl(sv.q, sv.v, sv.a)
+        e = sv.target - sv.q
+        amax_dt = self._amax_dt
+        v_des = np.sign(e) * np.minimum(self.vmax, np.sqrt(2.0 * self.amax * np.abs(e)))
+        v_new = sv.v + np.minimum(np.maximum(v_des - sv.v, -amax_dt), amax_dt)
+        step_q = v_new * dt
+        arrive = np.abs(step_q) >= np.abs(e)
+        q_new = np.where(arrive, sv.target, sv.q + step_q)
+        v_new = np.where(arrive, np.where(np.abs(v_new) <= amax_dt, 0.0, v_new), v_new)
+        sv.a = (v_new - sv.v) / dt
+        sv.q, sv.v = q_new, v_new
 
     def at_rest(self, tol: float = 1e-3) -> bool:
         """Nothing moves and nothing is driven to: mode hold or stopped, or a servo whose set point has arrived at
@@ -358,7 +379,7 @@ class SimRobot:
                 return False
         elif c.mode not in ("hold", "stopped"):
             return False
-        return (abs(self._grip_ctrl - self._grip_target) < 1e-12 and not np.any(self._wrench)
+        return (abs(self._grip_ctrl - self._grip_target) < 1e-12 and not self._wrench_on
                 and float(np.max(np.abs(self.data.qvel))) < tol)
 
     def rest(self, duration: float, tol: float = 1e-3, settle_steps: int = 10) -> int:
@@ -441,20 +462,27 @@ class SimRobot:
         n = d.ncon
         if n == 0:
             return {}
-        g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
-        if not (np.any(self._touch[g1]) or np.any(self._touch[g2])):
+        con = d.contact
+        g1, g2 = con.geom1[:n], con.geom2[:n]
+        touch = self._touch
+        if not (touch[g1].any() or touch[g2].any()):
             return {}  # nothing touches the robot, so no sample is held either: none is unexpected
-        idx = np.nonzero(unexpected_contacts(g1, g2, self.sets, self._grasped_index()))[0]
+        idx = np.flatnonzero(unexpected_contacts(g1, g2, self.sets, self._grasped_index(g1, g2)))
         out: dict[tuple[int, int], float] = {}
+        if not len(idx):
+            return out
         f6 = np.zeros(6)
-        for i in idx:
-            mujoco.mj_contactForce(self.model, d, int(i), f6)
-            key = (int(min(g1[i], g2[i])), int(max(g1[i], g2[i])))
+        m = self.model
+        for i, a, b in zip(idx.tolist(), g1[idx].tolist(), g2[idx].tolist()):
+            mujoco.mj_contactForce(m, d, i, f6)
+            key = (a, b) if a <= b else (b, a)
             out[key] = out.get(key, 0.0) + float(f6[0])
         return out
 
     def _monitor_contacts(self) -> None:
         pairs = self._unexpected_pairs()
+        if not pairs and not self._acknowledged:
+            return  # the common case, every step: nothing unexpected, nothing acknowledged
         thr = self.cell.params.robot.contact_force_threshold
         # an acknowledged pair is exempt only up to its force at acknowledgement + the threshold, until it separates
         self._acknowledged = {k: v for k, v in self._acknowledged.items() if k in pairs}
@@ -689,6 +717,7 @@ class SimRobot:
             raise CommandRejected(f"apply_wrench: |f| {np.linalg.norm(w[:3]):.1f} N / |t| {np.linalg.norm(w[3:]):.1f} "
                                   f"N m exceed {self.max_wrench_force} N / {self.max_wrench_torque} N m")
         self._wrench, self._wrench_frame = w.copy(), frame
+        self._wrench_on = bool(np.any(w))
 
     def gripper(self, command, force: float | None = None) -> None:
         """Gripper command: "open", "close", or an opening [m] (pad apex to apex) within
@@ -774,36 +803,43 @@ class SimRobot:
         """Flange and TCP poses in the base frame."""
         return EEPose(self.time, self._site_pose(self._flange_site), self._site_pose(self._tcp_site))
 
-    def _grasped_index(self) -> int:
+    def _grasped_index(self, g1: np.ndarray | None = None, g2: np.ndarray | None = None) -> int:
         """Index of the sample held between both pads, or -1: a sample touched by the left and by the right
         finger/pad geoms, each pushing it towards the other finger (contact normal within 60 deg of the closing
-        axis), i.e. squeezed between them. Pads merely resting on a sample's top face do not hold it."""
+        axis), i.e. squeezed between them. Pads merely resting on a sample's top face do not hold it.
+        ``g1``, ``g2``: the active contacts' geoms (default: read from the data)."""
         d = self.data
         n = d.ncon
         if n == 0:
             return -1
-        g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
-        sidx = self.sets["sample_index"]
-        side = self._pad_side
-        # (contact, side, sample, sign) for finger/pad vs sample contacts; sign turns the normal (geom1 -> geom2)
-        # into the direction from the finger/pad into the sample
-        a = (side[g1] >= 0) & (sidx[g2] >= 0)
-        b = (side[g2] >= 0) & (sidx[g1] >= 0)
-        if not (np.any(a) or np.any(b)):
+        if g1 is None or g2 is None:
+            g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+        gg = self._grasp_geom
+        k = np.flatnonzero(gg[g1] & gg[g2])  # finger/pad against sample (or pad/pad, sample/sample: sorted out below)
+        if len(k) < 2:
+            return -1  # fewer than two such contacts: no sample is squeezed
+        side, sidx = self._pad_side_l, self._sample_index_l
+        # (contact, side, sample, sign) for finger/pad vs sample contacts, those with the finger/pad as geom1 first;
+        # sign turns the normal (geom1 -> geom2) into the direction from the finger/pad into the sample
+        ia, ib, sda, sdb, sma, smb = [], [], [], [], [], []
+        for i, a, b in zip(k.tolist(), g1[k].tolist(), g2[k].tolist()):
+            if side[a] >= 0 and sidx[b] >= 0:
+                ia.append(i), sda.append(side[a]), sma.append(sidx[b])
+            elif side[b] >= 0 and sidx[a] >= 0:
+                ib.append(i), sdb.append(side[b]), smb.append(sidx[a])
+        na, nb = len(ia), len(ib)
+        if na + nb < 2:
             return -1
-        ci = np.concatenate([np.nonzero(a)[0], np.nonzero(b)[0]])
-        sd = np.concatenate([side[g1[a]], side[g2[b]]])
-        smp = np.concatenate([sidx[g2[a]], sidx[g1[b]]])
-        sign = np.concatenate([np.ones(int(a.sum())), -np.ones(int(b.sum()))])
         u = d.xpos[self._finger_bodies[1]] - d.xpos[self._finger_bodies[0]]  # closing axis, left -> right finger
         u = u / max(float(np.linalg.norm(u)), 1e-12)
-        push = sign * (d.contact.frame[ci, :3] @ u)  # > 0: pushes the sample towards the right finger
-        inward = np.where(sd == 0, push, -push) > _GRASP_NORMAL_COS
-        for i in np.unique(smp[inward]):
-            on = inward & (smp == i)
-            if np.any(on & (sd == 0)) and np.any(on & (sd == 1)):
-                return int(i)
-        return -1
+        push = (d.contact.frame[ia + ib, :3] @ u).tolist()  # > 0: pushes the sample towards the right finger
+        left, right = set(), set()
+        for j, (sd, smp) in enumerate(zip(sda + sdb, sma + smb)):
+            p = push[j] if j < na else -push[j]  # from the finger/pad into the sample
+            if (p if sd == 0 else -p) > _GRASP_NORMAL_COS:
+                (left if sd == 0 else right).add(smp)
+        both = left & right
+        return min(both) if both else -1  # the lowest index squeezed from both sides
 
     def gripper_state(self) -> GripperState:
         """Gripper opening [m], finger force [N], whether (and which) sample is held between both pads."""
@@ -845,6 +881,11 @@ class SimRobot:
                                         float(c.dist), float(f6[0]), c.pos.copy()))
         return GroundTruth(self.time, self.cell.sample_body_names, sp, self.cell.hole_site_names, hp,
                            disk_angle_of(m, d, self.cell), tuple(contacts))
+
+    @property
+    def stopped(self) -> bool:
+        """Whether the robot is stopped (``status().stopped``, without building the message)."""
+        return self._cmd.mode == "stopped"
 
     def status(self) -> RobotStatus:
         """Mode, whether stopped, and the last stop reason (the node adds what it knows of commands)."""

@@ -77,6 +77,12 @@ class KinestheticSession:
         self._events = list(ip.events)
         self._vel = np.gradient(ip.p, ip.t, axis=0)
         self.end_s = float(ip.t[-1]) + 1.0
+        # contiguous columns for np.interp (it copies a strided column on every call): the same values as
+        # ``ip.at`` and the velocity's columns, without a copy of the whole path per control step
+        self._t = np.ascontiguousarray(ip.t, dtype=float)
+        self._p_cols = [np.ascontiguousarray(ip.p[:, k], dtype=float) for k in range(3)]
+        self._yaw = np.ascontiguousarray(ip.yaw, dtype=float)
+        self._v_cols = [np.ascontiguousarray(self._vel[:, k]) for k in range(3)]
 
     def due_events(self, t: float) -> list[str]:
         out = []
@@ -85,9 +91,10 @@ class KinestheticSession:
         return out
 
     def wrench(self, t: float, T_tcp, v_tcp, w_tcp) -> np.ndarray:
-        ip = self.ip
-        p_goal, yaw = ip.at(t)
-        v_goal = np.array([np.interp(t, ip.t, self._vel[:, k]) for k in range(3)])
+        tt = self._t
+        p_goal = np.array([np.interp(t, tt, c) for c in self._p_cols])  # = self.ip.at(t)
+        yaw = float(np.interp(t, tt, self._yaw))
+        v_goal = np.array([np.interp(t, tt, c) for c in self._v_cols])
         return self.hand.wrench(make_T(R_DOWN @ rot_z(yaw), p_goal), v_goal, T_tcp, v_tcp, w_tcp)
 
 
@@ -287,12 +294,15 @@ class _Sampler:
         self.next = 0.0
         self.kin = robot.kinematics
 
-    def __call__(self, force: bool = False) -> None:
+    def __call__(self, force: bool = False, q=None, T=None) -> None:
+        """Sample if due (or ``force``); ``q``, ``T``: the robot's joints and TCP pose now, if the caller has them
+        (else read and computed here)."""
         t = self.robot.time - self.t_start
         if not force and t < self.next - 1e-9:
             return
-        q = self.robot.q()
-        T = self.kin.T_base_tcp(q)
+        if q is None or T is None:
+            q = self.robot.q()
+            T = self.kin.T_base_tcp(q)
         while self.next < t - self.period + 1e-9:  # grid points passed while resting: the pose did not change
             self.rec.sample(self.next, q, T)
             self.next += self.period
@@ -315,12 +325,12 @@ def _kinesthetic(robot, cell, rec, sampler, op, task, params: KinestheticParams,
             rec.gripper(t, a, gripper_event_opening(cell, a))
         q, qd = robot.q(), robot.qd()
         v, w = tcp_twist(kin, q, qd)
-        robot.apply_wrench(ses.wrench(t, kin.T_base_tcp(q), v, w), frame="base")
-        sampler()
+        T = kin.T_base_tcp(q)
+        robot.apply_wrench(ses.wrench(t, T, v, w), frame="base")
+        sampler(q=q, T=T)  # the arm has not moved since q was read
         robot.step(chunk)
-        st = robot.status()
-        if st.stopped:
-            reason = st.reason
+        if robot.stopped:
+            reason = robot.status().reason
             break
     robot.apply_wrench(np.zeros(6))
     robot.freedrive(False)
@@ -359,9 +369,8 @@ def _pendant(robot, cell, rec, sampler, op, task, t_start: float, max_time: floa
             robot.rest(np.floor(wait / robot.dt) * robot.dt)
         else:
             robot.step(tick)
-        st = robot.status()
-        if st.stopped:
-            reason = st.reason
+        if robot.stopped:
+            reason = robot.status().reason
             break
     return reason
 
@@ -443,9 +452,8 @@ def _teleoperation(robot, cell, rec, sampler, op, task, sample: int, seed: int, 
         sampler()
         robot.step(tick)
         k += 1
-        st = robot.status()
-        if st.stopped and "contact" in st.reason:
-            reason = st.reason
+        if robot.stopped and "contact" in robot.status().reason:
+            reason = robot.status().reason
             break
         if robot.time - t_start > max_time:
             break
@@ -562,7 +570,7 @@ def replay(cell, demo: Demonstration, sample: int = 4, seed: int = 0, jitter: fl
                 robot.rest(np.floor((t_next - t) / robot.dt) * robot.dt)
             else:
                 robot.step(tick)
-            if robot.status().stopped:
+            if robot.stopped:
                 reason = robot.status().reason
                 break
     except CommandRejected as e:
