@@ -592,6 +592,7 @@ def _pipeline_for(method: str) -> str:
 
 
 HELD = ("grasp_retreat", "transport", "alignment_insertion")  # the segments from the grasp to the release
+_KIN: dict = {}  # id(cell) -> (cell, its Kinematics)
 
 
 def plan_object_length(cell, result, per_knot: int = 8) -> float | None:
@@ -610,7 +611,10 @@ def plan_object_length(cell, result, per_knot: int = 8) -> float | None:
     u = np.linspace(0.0, 1.0, per_knot, endpoint=False)
     dense = np.vstack([(Q[:-1, None, :] + u[None, :, None] * np.diff(Q, axis=0)[:, None, :]).reshape(-1, Q.shape[1]),
                        Q[-1:]])
-    kin = Kinematics(cell)
+    entry = _KIN.get(id(cell))
+    if entry is None or entry[0] is not cell:  # one per cell (a study evaluates every trial on the same one)
+        entry = _KIN[id(cell)] = (cell, Kinematics(cell))
+    kin = entry[1]
     T_tcp_obj = result.object_in_tcp.matrix()
     return _path_length(np.array([(kin.T_base_tcp(q) @ T_tcp_obj)[:3, 3] for q in dense]))
 

@@ -21,7 +21,7 @@ import logging
 import numpy as np
 
 from pbd.contract import FatalError, Input, Logic, NodeSpec, Output, RateGate, header, param, to_ns
-from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Jog, JointServo, JointState,
+from schemas import (Contacts, FreeDrive, GripperCommand, GripperState, Header, Jog, JointServo, JointState,
                      JointTrajectory, Pose, PoseArray, PoseStamped, RobotStatus, Scalar, SceneState, Stop)
 from sim.robot import MAX_TRAJECTORY_POINTS, CommandRejected, SimRobot, SimUnstable
 
@@ -162,17 +162,17 @@ class SimRobotLogic(Logic):
         ee = r.ee_pose()
         out = [
             ("joint_states", r.joint_state()),
-            ("ee_pose", PoseStamped(header=header(ns, "base"), child_frame_id="tcp", pose=ee.tcp)),
-            ("flange_pose", PoseStamped(header=header(ns, "base"), child_frame_id="flange", pose=ee.flange)),
+            ("ee_pose", PoseStamped(header=Header(stamp_ns=ns, frame_id="base"), child_frame_id="tcp", pose=ee.tcp)),
+            ("flange_pose", PoseStamped(header=Header(stamp_ns=ns, frame_id="base"), child_frame_id="flange",
+                                        pose=ee.flange)),
             ("gripper_state", r.gripper_state()),
-            ("clock", Scalar(header=header(ns), value=t, unit="s")),
+            ("clock", Scalar(header=Header(stamp_ns=ns), value=t, unit="s")),
         ]
         if self._state_gate.due(ns):
             out.append(("state", r.state()))
         if self._truth_gate is not None and self._truth_gate.due(ns):
             out += self._truth(ns)
-        status = r.status()
-        key = (status.mode, status.reason)
+        key = (r.mode, r.reason)  # = (status().mode, status().reason), without building the message every tick
         if key != self._status_key or t >= self._next_status:
             self._status_key = key
             self._next_status = t + 0.1

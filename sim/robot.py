@@ -858,11 +858,17 @@ class SimRobot:
                           body_names=list(self._movable_names), positions=d.xpos[self._movable].copy(),
                           orientations=d.xquat[self._movable].copy())
 
+    def sample_poses(self) -> np.ndarray:
+        """Ground truth (evaluation only): the samples' poses (n, 7) (``truth().sample_poses``, without the
+        contacts)."""
+        self._sync()
+        d = self.data
+        return np.concatenate([d.xpos[self._sample_bodies], d.xquat[self._sample_bodies]], axis=1)
+
     def truth(self) -> GroundTruth:
         """Ground truth (evaluation only): sample and hole poses, disk angle, all active contacts with forces."""
-        self._sync()
+        sp = self.sample_poses()
         d, m = self.data, self.model
-        sp = np.concatenate([d.xpos[self._sample_bodies], d.xquat[self._sample_bodies]], axis=1)
         hp = np.empty((len(self._hole_sites), 7))
         for i, sid in enumerate(self._hole_sites):
             T = np.eye(4)
@@ -886,6 +892,16 @@ class SimRobot:
     def stopped(self) -> bool:
         """Whether the robot is stopped (``status().stopped``, without building the message)."""
         return self._cmd.mode == "stopped"
+
+    @property
+    def mode(self) -> str:
+        """``status().mode``, without building the message."""
+        return self._cmd.mode
+
+    @property
+    def reason(self) -> str:
+        """``status().reason``: the last stop reason."""
+        return self._reason
 
     def status(self) -> RobotStatus:
         """Mode, whether stopped, and the last stop reason (the node adds what it knows of commands)."""

@@ -493,3 +493,57 @@ def test_same_commands_same_result(cell):
         r.step(10)
         runs.append(r.state().qpos)
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def _held_by_rule(robot) -> int:
+    """The grasp rule of `SimRobot._grasped_index` written contact by contact (the test's oracle): the lowest
+    sample index pushed by a left and by a right finger/pad contact towards the other finger (normal within
+    60 deg of the closing axis), else -1."""
+    d, m = robot.data, robot.model
+    left_id, right_id = m.body("finger_left").id, m.body("finger_right").id
+    u = d.xpos[right_id] - d.xpos[left_id]
+    u = u / np.linalg.norm(u)
+    side_of = {m.body(f"{k}_{s}").id: i for i, s in enumerate(("left", "right")) for k in ("pad", "finger")}
+    sample_of = {m.body(s).id: i for i, s in enumerate(robot.cell.sample_body_names)}
+    pushed = {0: set(), 1: set()}
+    for c in (d.contact[i] for i in range(d.ncon)):
+        b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+        for pad, smp, sign in ((b1, b2, 1.0), (b2, b1, -1.0)):
+            if pad in side_of and smp in sample_of:
+                push = sign * float(np.dot(c.frame[:3], u))  # finger/pad -> sample, along left -> right
+                if (push if side_of[pad] == 0 else -push) > 0.5:
+                    pushed[side_of[pad]].add(sample_of[smp])
+    both = pushed[0] & pushed[1]
+    return min(both) if both else -1
+
+
+def test_grasp_detection_and_cheap_accessors_agree_with_the_rule_at_every_step(robot, cell):
+    """At every step of an approach, a grasp, a lift and a release: the sim's grasp detection equals the rule
+    written contact by contact, and ``stopped`` / ``mode`` / ``reason`` / ``sample_poses()`` equal what
+    ``status()`` and ``truth()`` say."""
+    h, xy = cell.sample_heights[4], cell.sample_xy[4]
+    R_down = np.diag([1.0, -1.0, -1.0])
+    z = cell.params.tray.plate_size[2] + h - min(0.012, h - 0.0165)
+    robot.gripper(0.05)
+    _move_tcp(robot, make_T(R_down, (xy[0], xy[1], z + 0.03)), 1.5)
+    res = robot.kinematics.ik(make_T(R_down, (xy[0], xy[1], z)), robot.reference()[0])
+    ts, P = quintic(robot.reference()[0], res.q, 0.6)
+    robot.set_trajectory(ts, P)
+    held, checked = [], 0
+    for k in range(1400):
+        if k == 400:
+            robot.gripper("close", force=25.0)
+        if k == 700:
+            res = robot.kinematics.ik(make_T(R_down, (xy[0], xy[1], z + 0.05)), robot.reference()[0])
+            robot.set_trajectory(*quintic(robot.reference()[0], res.q, 0.5))
+        if k == 1100:
+            robot.gripper("open")
+        robot.step()
+        i = robot._grasped_index()
+        assert i == _held_by_rule(robot), k
+        held.append(i)
+        checked += robot.data.ncon > 0
+        st = robot.status()
+        assert (robot.stopped, robot.mode, robot.reason) == (st.stopped, st.mode, st.reason)
+    assert np.array_equal(robot.sample_poses(), robot.truth().sample_poses)
+    assert 4 in held and held[-1] == -1 and held[0] == -1 and checked > 1000  # not held, held, released

@@ -410,7 +410,7 @@ def _teleoperation(robot, cell, rec, sampler, op, task, sample: int, seed: int, 
         mapping.on_joint_states(q, now_ns)
         t_rel = robot.time - t_start
         if t_rel >= eyes.t_next - 1e-9:
-            corr = eyes.look(t_rel, kin.T_base_tcp(q)[:3, 3], robot.truth().sample_poses[sample, :3])
+            corr = eyes.look(t_rel, kin.T_base_tcp(q)[:3, 3], robot.sample_poses()[sample, :3])
             if corr is not None:
                 glove.hand_shift = R_tx_base @ corr / tp.translation_scale
         # the frames due this tick: the robot takes the last servo target of a tick, so only the newest Liberty
