@@ -487,11 +487,12 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
 
 
 def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str | None = None,
-          keep_paths: bool = True) -> dict:
+          keep_paths: bool = True, exec_overrides: Iterable[str] = ()) -> dict:
     """One trial of the study: teach (subject ``subject``, seeded), optimise, execute the optimised + replanned
     skill in process for one cycle with the disk at a new angle (``sim_robot.seed`` from the trial's seed), and
     replay the demonstration directly to the moved hole (the same angle). Pendant demonstrations are only taught
-    (the paper optimises the other two). Returns a JSON-able row, with ``wall`` and ``cpu`` (s per stage)."""
+    (the paper optimises the other two). ``exec_overrides``: ``node.param=value`` for the execution's pipeline
+    (e.g. ``sim_robot.sleep=true``). Returns a JSON-able row, with ``wall`` and ``cpu`` (s per stage)."""
     import tempfile
 
     from nodes.demonstration.teaching import replay
@@ -524,6 +525,7 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
                    sim_seed=sim_seed)
         demo_key = f"pbd/{load(pipeline).cell}/demonstration/demonstration"
         fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
+                        overrides=list(exec_overrides),
                         extra_records=[(demo_key, int(demo.header.stamp_ns), demo),
                                        (f"pbd/{load(pipeline).cell}/global_planner/result",
                                         int(res.header.stamp_ns), res)])
@@ -631,7 +633,7 @@ def _trial_job(args):
 
     _logging.disable(_logging.WARNING)  # the workers' node logs would bury the progress bar
     try:
-        return trial(*args)
+        return trial(*args[:4], exec_overrides=args[4] if len(args) > 4 else ())
     except Exception as e:  # noqa: BLE001 -- a trial that breaks is a row that says why, not a lost study
         method, subject, ti, seed = args[:4]
         return {"method": METHOD_NAMES[method], "subject": subject, "trial": ti, "seed": seed,
@@ -639,18 +641,20 @@ def _trial_job(args):
 
 
 def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant", "kinesthetic", "teleoperation"),
-          seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results") -> dict:
+          seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results",
+          exec_overrides: Iterable[str] = ()) -> dict:
     """The Table I study: every (method, subject, trial) combination (:func:`trial`) on a pool of ``jobs``
     processes with a progress bar; per method the means (:func:`summarize`), and, with ``out_dir``, the table
     (``table1.md``, ``table1.csv``), the rows (``study.json``; ``trials.jsonl`` as they finish) and Fig. 6-style
-    plots written there."""
+    plots written there. ``exec_overrides``: :func:`trial`'s, for every execution (``res["exec_overrides"]``)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     methods = [METHOD_NAMES[m] for m in methods]
     # the longest trials first (a method's cost, TRIAL_COST), so that the workers finish together: the short ones
     # fill the gaps at the end; within a method round robin over the trials and subjects
-    jobs_list = sorted([(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods],
+    over = tuple(exec_overrides)
+    jobs_list = sorted([(m, k, t, seed, over) for t in range(trials) for k in range(subjects) for m in methods],
                        key=lambda j: -TRIAL_COST.get(j[0], 1.0))
     t0 = time.perf_counter()
     rows: list = []
@@ -686,6 +690,7 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
     rows.sort(key=lambda r: (methods.index(r["method"]), r["subject"], r["trial"]))
     wall = time.perf_counter() - t0
     res = {"subjects": subjects, "trials": trials, "seed": seed, "jobs": jobs, "wall_s": wall,
+           "exec_overrides": list(over),
            "methods": {m: summarize([r for r in rows if r["method"] == m]) for m in methods},
            "where_time_goes": where_time_goes(rows), "rows": rows}
     for m in res["methods"].values():

@@ -40,6 +40,9 @@ class SimRobotParams:
                                          "tray (the operator reloads it: a skill then grasps the same place every "
                                          "cycle)")
     truth_hz: float = param(10.0, unit="Hz", doc="rate of the ground-truth streams (sim time); 0: off", ge=0)
+    sleep: bool = param(False, doc="MuJoCo's sleeping islands (sim.robot.SimRobot sleep): bodies at rest (the tray's "
+                                   "other samples, the disk) are not integrated until touched; about half the "
+                                   "sim's CPU per tick, outcomes differ by micrometres (the teaching sim sleeps)")
 
     def __post_init__(self):
         if self.tick_hz == 0 or (self.tick_hz < 0 and self.tick_hz != -1):
@@ -49,7 +52,7 @@ class SimRobotParams:
 class SimRobotLogic(Logic):
     def __init__(self, params: SimRobotParams):
         super().__init__(params)
-        self.robot = SimRobot(self.cell, seed=params.seed)
+        self.robot = SimRobot(self.cell, seed=params.seed, sleep=params.sleep)
         self.dt = self.robot.dt
         self.sim_per_tick = params.rtf / params.tick_hz if params.rtf > 0 and params.tick_hz > 0 else params.afap_step_s
         self._carry = 0.0
