@@ -441,9 +441,9 @@ METHOD_NAMES = {"teleop": "teleoperation", "teleoperation": "teleoperation", "ki
                 "pendant": "pendant"}
 #: the methods whose demonstrations are optimised and executed (the paper: teleoperation and kinesthetic)
 EXECUTED = ("kinesthetic", "teleoperation")
-#: CPU time of one trial per method relative to the pendant's (measured: teach, optimise, replay, execute), to
-#: schedule the study's trials longest first
-TRIAL_COST = {"teleoperation": 4.0, "kinesthetic": 2.5, "pendant": 1.0}
+#: CPU time of one trial per method relative to the pendant's, to schedule the study's trials longest first
+#: (measured, one trial each: teleoperation ~70 s, kinesthetic ~25 s, pendant ~6 s: taught only)
+TRIAL_COST = {"teleoperation": 12.0, "kinesthetic": 4.0, "pendant": 1.0}
 
 
 def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str, optimise: bool = True) -> tuple:

@@ -205,3 +205,25 @@ def test_plan_object_length_is_the_held_objects_arc_from_the_grasp_to_the_releas
     recs = _run(cell) + [(f"{K}/global_planner/result", 150, res)]
     f = evaluate_run(sorted(recs, key=lambda r: r[1]), CELL)
     assert f["opt_len_m"] == pytest.approx(plan_object_length(cell, res)) and f["exec_len_m"] == pytest.approx(0.7)
+
+
+def test_the_study_runs_the_longest_trials_first_and_passes_the_execution_overrides(monkeypatch):
+    """The study's schedule: every (method, subject, trial) once, the methods by TRIAL_COST (longest first, so the
+    workers finish together), round robin within a method; the execution overrides reach every trial."""
+    import nodes.evaluation as ev
+
+    calls = []
+
+    def fake_trial(method, subject, trial_index, seed, exec_overrides=()):
+        calls.append((method, subject, trial_index, tuple(exec_overrides)))
+        return {"method": method, "subject": subject, "trial": trial_index, "demo_ok": False, "wall": {"total": 1.0},
+                "cpu": {"total": 1.0}}
+
+    monkeypatch.setattr(ev, "trial", fake_trial)
+    res = ev.study(subjects=2, trials=2, methods=("pendant", "kinesthetic", "teleop"), seed=3, jobs=1,
+                   progress=False, out_dir=None, exec_overrides=["sim_robot.sleep=true"])
+    assert [c[0] for c in calls] == ["teleoperation"] * 4 + ["kinesthetic"] * 4 + ["pendant"] * 4
+    assert [c[1:3] for c in calls[:4]] == [(0, 0), (1, 0), (0, 1), (1, 1)]
+    assert {c[3] for c in calls} == {("sim_robot.sleep=true",)} and res["exec_overrides"] == ["sim_robot.sleep=true"]
+    assert [r["method"] for r in res["rows"]][:4] == ["pendant"] * 4  # the rows in the order asked for
+    assert res["methods"]["teleoperation"]["n"] == 4
