@@ -533,7 +533,8 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], exec_len_m=fig["exec_len_m"],
                plan_len_m=fig["plan_len_m"],
                replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
-               exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
+               exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()},
+               inproc_nodes_cpu_s={k: v.get("cpu_s", 0.0) for k, v in fig["inproc"]["nodes"].items()})
     if keep_paths:
         row["exec_path"] = fig.get("paths", {}).get("executed")
         row["replan_start"] = fig.get("paths", {}).get("replan_start")
@@ -772,6 +773,7 @@ def where_time_goes(rows: list) -> dict:
     stages: dict = {}
     cpu: dict = {}
     nodes: dict = {}
+    nodes_cpu: dict = {}
     for r in rows:
         for k, v in (r.get("wall") or {}).items():
             if k != "total":
@@ -781,10 +783,13 @@ def where_time_goes(rows: list) -> dict:
                 cpu[k] = cpu.get(k, 0.0) + v
         for k, v in (r.get("inproc_nodes_busy_s") or {}).items():
             nodes[k] = nodes.get(k, 0.0) + v
+        for k, v in (r.get("inproc_nodes_cpu_s") or {}).items():
+            nodes_cpu[k] = nodes_cpu.get(k, 0.0) + v
     return {"stages_s": {k: round(v, 2) for k, v in stages.items()},
             "stages_cpu_s": {k: round(v, 2) for k, v in cpu.items()},
             "trials_cpu_s": round(sum((r.get("cpu") or {}).get("total", 0.0) for r in rows), 2),
             "execute_nodes_s": {k: round(v, 2) for k, v in sorted(nodes.items(), key=lambda kv: -kv[1])},
+            "execute_nodes_cpu_s": {k: round(v, 2) for k, v in sorted(nodes_cpu.items(), key=lambda kv: -kv[1])},
             "trials_s": round(sum((r.get("wall") or {}).get("total", 0.0) for r in rows), 2),
             "exec_sim_s": round(sum(r.get("exec_sim_s") or 0.0 for r in rows), 2)}
 
@@ -864,7 +869,9 @@ def write_results(res: dict, out_dir: str) -> list[str]:
     wt = res["where_time_goes"]
     lines += ["", "Where the time went (s summed over trials, wall / CPU): " +
               ", ".join(f"{k} {v:.0f} / {wt.get('stages_cpu_s', {}).get(k, 0):.0f}" for k, v in wt["stages_s"].items()) +
-              "; in the executions, per node: " + ", ".join(f"{k} {v:.0f}" for k, v in wt["execute_nodes_s"].items()),
+              "; in the executions, per node (wall / CPU): " +
+              ", ".join(f"{k} {v:.0f} / {wt.get('execute_nodes_cpu_s', {}).get(k, 0):.0f}"
+                        for k, v in wt["execute_nodes_s"].items()),
               ""]
     fails = {m: f["failures"] + f["errors"] for m, f in res["methods"].items() if f["failures"] or f["errors"]}
     if fails:

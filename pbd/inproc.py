@@ -91,6 +91,7 @@ class _Node:
         self.errors = 0
         self.defects = 0
         self.busy_s = 0.0  # wall time in its handlers (where a run's time goes)
+        self.cpu_s = 0.0  # CPU time of this thread in them (holds on a loaded machine, where wall time stretches)
         self.calls = 0
 
 
@@ -252,7 +253,7 @@ class InProcRun:
             self._publish(node, f"pbd/{self.cell_name}/{node.name}/{oname}", m, oname)
 
     def _call(self, node: _Node, fn, *args) -> None:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         try:
             out = fn(*args)
             if out:
@@ -267,6 +268,7 @@ class InProcRun:
             node.errors += 1
             log.exception("handler of %s failed (%d errors so far)", node.name, node.errors)
         node.busy_s += time.perf_counter() - t
+        node.cpu_s += time.thread_time() - c
         node.calls += 1
 
     def _drain(self) -> None:
@@ -371,12 +373,14 @@ class InProcRun:
         return self.figures()
 
     def figures(self) -> dict:
-        """Where the time went: wall s per node's handlers and in total, sim s, ticks, drops, errors."""
+        """Where the time went: wall s (``busy_s``) and this thread's CPU s (``cpu_s``) per node's handlers and in
+        total, sim s, ticks, drops, errors."""
         sim_s = self.now_ns * 1e-9
         run = self.wall_s["run"]
         return {"sim_s": sim_s, "ticks": self.ticks, "wall_s": dict(self.wall_s),
                 "rtf": sim_s / run if run > 0 else 0.0,
-                "nodes": {n.name: {"busy_s": round(n.busy_s, 4), "calls": n.calls, "errors": n.errors,
+                "nodes": {n.name: {"busy_s": round(n.busy_s, 4), "cpu_s": round(n.cpu_s, 4), "calls": n.calls,
+                                   "errors": n.errors,
                                    "defects": n.defects,
                                    "dropped": {i.name: i.dropped for i in n.inputs if i.dropped}}
                           for n in self._order},

@@ -102,7 +102,9 @@ def test_all_inputs_get_every_message_latest_the_newest_ticks_and_staleness_in_s
     assert n == 100 and run.now_ns == 1_000_000_000
     assert sink.count == [float(i) for i in range(1, n + 1)]  # all: every message, in publish order
     assert sink.burst == [float(i * 10 + 2) for i in range(1, n + 1)]  # latest x1: the newest of each tick
-    assert run.figures()["nodes"]["sink"]["dropped"] == {"burst": 2 * n}
+    fig = run.figures()["nodes"]
+    assert fig["sink"]["dropped"] == {"burst": 2 * n}
+    assert fig["sink"]["calls"] > 2 * n and all(0 < f["cpu_s"] <= f["busy_s"] + 1e-3 for f in fig.values())
     assert sink.ticks == 9  # 10 Hz of sim time: one period after the first clock tick (10 ms), to 1 s
     assert sink.beats == 10 and sink.stale == ["beat"]  # quiet after 0.1 s: stale once, 0.05 s later
     echoes = [(s, v) for k, s, v in recs if k == "pbd/sem/sink/echo"]
