@@ -113,7 +113,8 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
     demo = plan = optimised = None
     states: list = []
     ee_t: list[int] = []
-    ee_p: list[np.ndarray] = []
+    ee_pos: list[np.ndarray] = []  # TCP positions and orientations: the poses are built only where needed
+    ee_quat: list[np.ndarray] = []
     truth_samples: list = []
     truth_holes: list = []
     replan_ms: list[float] = []
@@ -145,7 +146,8 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
             optimised = msg  # the optimisation's answer (the skill), not a free move's
         elif s == "sim_robot/ee_pose":
             ee_t.append(stamp)
-            ee_p.append(msg.pose.matrix())
+            ee_pos.append(msg.pose.position)
+            ee_quat.append(msg.pose.orientation)
         elif s == "sim_robot/truth/samples":
             truth_samples.append((stamp, msg))
         elif s == "sim_robot/truth/holes":
@@ -182,7 +184,7 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
         end = pick.open_ns if pick.open_ns is not None else pick.end_ns or last_ns
         sel = (ee_t_a >= pick.close_ns) & (ee_t_a <= end)
         if sel.sum() > 1:
-            P = (np.asarray(ee_p)[sel] @ obj_in_tcp)[:, :3, 3]
+            P = (_matrices(np.asarray(ee_pos)[sel], np.asarray(ee_quat)[sel]) @ obj_in_tcp)[:, :3, 3]
             opt_len = _path_length(P)
             paths["executed"] = P.round(5).tolist()
             b = [t for t in replan_starts if pick.close_ns <= t <= end]
@@ -212,6 +214,17 @@ def evaluate_run(records: Iterable[Record], cell_section: dict | None, keep_path
         "final_reason": states[-1][1].reason if states else "",
         **({"paths": paths} if keep_paths else {}),
     }
+
+
+def _matrices(positions: np.ndarray, quats: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) transforms of k positions [m] and quaternions (w, x, y, z): ``Pose.matrix`` of each, at once."""
+    from schemas.geometry import quat_to_mat
+
+    T = np.zeros((len(positions), 4, 4))
+    T[:, :3, :3] = quat_to_mat(quats)
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    return T
 
 
 _CELLS: dict = {}
@@ -428,13 +441,17 @@ METHOD_NAMES = {"teleop": "teleoperation", "teleoperation": "teleoperation", "ki
                 "pendant": "pendant"}
 #: the methods whose demonstrations are optimised and executed (the paper: teleoperation and kinesthetic)
 EXECUTED = ("kinesthetic", "teleoperation")
+#: CPU time of one trial per method relative to the pendant's, to schedule the study's trials longest first
+#: (measured, one trial each: teleoperation ~70 s, kinesthetic ~25 s, pendant ~6 s: taught only)
+TRIAL_COST = {"teleoperation": 12.0, "kinesthetic": 4.0, "pendant": 1.0}
 
 
-def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str) -> tuple:
+def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path: str, optimise: bool = True) -> tuple:
     """A synthetic subject (``operator.SUBJECTS[subject]``, cycled) teaches ``method`` on the pipeline's cell (the
-    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's (the pipeline's parameters) turn it into a skill saved
-    at ``skill_path``. Returns (TeachResult, the Demonstration as on the bus, skill or None, reason, the global planner's
-    pbd.PlanResult or None)."""
+    disk as described; ``nodes.demonstration.teaching.teach_once``), the master's logic and the global planner's
+    (the pipeline's parameters) turn it into a skill saved at ``skill_path`` (with ``optimise`` False: not, the
+    demonstration alone). Returns (TeachResult, the Demonstration as on the bus, skill or None, reason, the global
+    planner's pbd.PlanResult or None)."""
     import schemas
     from nodes.demonstration.teaching import teach_once
     from pbd.contract import header
@@ -447,6 +464,8 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
     demo = schemas.decode(schemas.encode(r.demo))  # what the bus would carry
     if not (r.completed and r.in_hole):
         return r, demo, None, f"demonstration failed: {r.reason or 'sample not in the hole'}", None
+    if not optimise:
+        return r, demo, None, "", None
     mc, gc = p.nodes["master"], p.nodes["global_planner"]
     master = mc.spec.make_logic({**mc.params, "skill_file": str(skill_path)}, cell=cell, node_name="master")
     planner = gc.spec.make_logic(gc.params, cell=cell, node_name="global_planner")
@@ -468,11 +487,12 @@ def teach_skill(pipeline: str, method: str, subject: int, seed: int, skill_path:
 
 
 def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str | None = None,
-          keep_paths: bool = True) -> dict:
+          keep_paths: bool = True, exec_overrides: Iterable[str] = ()) -> dict:
     """One trial of the study: teach (subject ``subject``, seeded), optimise, execute the optimised + replanned
     skill in process for one cycle with the disk at a new angle (``sim_robot.seed`` from the trial's seed), and
     replay the demonstration directly to the moved hole (the same angle). Pendant demonstrations are only taught
-    (the paper optimises the other two). Returns a JSON-able row, with ``wall`` and ``cpu`` (s per stage)."""
+    (the paper optimises the other two). ``exec_overrides``: ``node.param=value`` for the execution's pipeline
+    (e.g. ``sim_robot.sleep=true``). Returns a JSON-able row, with ``wall`` and ``cpu`` (s per stage)."""
     import tempfile
 
     from nodes.demonstration.teaching import replay
@@ -484,7 +504,9 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     clock = _Stages(row)
     with tempfile.TemporaryDirectory(prefix="pbd-trial-") as tmp:
         skill_path = os.path.join(tmp, "skill.json")
-        r, demo, skill, why, res = teach_skill(pipeline, method, subject, s, skill_path)
+        # a method only taught (the pendant) is not optimised either: nothing would use the skill
+        r, demo, skill, why, res = teach_skill(pipeline, method, subject, s, skill_path,
+                                               optimise=method in EXECUTED)
         clock.lap("teach_optimise")
         row.update(teach_time_s=float(demo.teach_time_s), user_len_m=float(demo.object_path_length),
                    demo_ok=bool(r.completed and r.in_hole), reason=why)
@@ -503,6 +525,7 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
                    sim_seed=sim_seed)
         demo_key = f"pbd/{load(pipeline).cell}/demonstration/demonstration"
         fig = run_skill(skill_path, 1, seed=sim_seed, pipeline=pipeline, keep_paths=keep_paths,
+                        overrides=list(exec_overrides),
                         extra_records=[(demo_key, int(demo.header.stamp_ns), demo),
                                        (f"pbd/{load(pipeline).cell}/global_planner/result",
                                         int(res.header.stamp_ns), res)])
@@ -510,7 +533,8 @@ def trial(method: str, subject: int, trial_index: int, seed: int, pipeline: str 
     row.update(success_optimized=bool(fig["success"]), opt_len_m=fig["opt_len_m"], exec_len_m=fig["exec_len_m"],
                plan_len_m=fig["plan_len_m"],
                replan_ms=fig["replan_ms"], hole_err_mm=fig["hole_err_mm"], exec_reason=fig["final_reason"],
-               exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()})
+               exec_sim_s=fig["sim_s"], inproc_nodes_busy_s={k: v["busy_s"] for k, v in fig["inproc"]["nodes"].items()},
+               inproc_nodes_cpu_s={k: v.get("cpu_s", 0.0) for k, v in fig["inproc"]["nodes"].items()})
     if keep_paths:
         row["exec_path"] = fig.get("paths", {}).get("executed")
         row["replan_start"] = fig.get("paths", {}).get("replan_start")
@@ -571,6 +595,7 @@ def _pipeline_for(method: str) -> str:
 
 
 HELD = ("grasp_retreat", "transport", "alignment_insertion")  # the segments from the grasp to the release
+_KIN: dict = {}  # id(cell) -> (cell, its Kinematics)
 
 
 def plan_object_length(cell, result, per_knot: int = 8) -> float | None:
@@ -589,7 +614,10 @@ def plan_object_length(cell, result, per_knot: int = 8) -> float | None:
     u = np.linspace(0.0, 1.0, per_knot, endpoint=False)
     dense = np.vstack([(Q[:-1, None, :] + u[None, :, None] * np.diff(Q, axis=0)[:, None, :]).reshape(-1, Q.shape[1]),
                        Q[-1:]])
-    kin = Kinematics(cell)
+    entry = _KIN.get(id(cell))
+    if entry is None or entry[0] is not cell:  # one per cell (a study evaluates every trial on the same one)
+        entry = _KIN[id(cell)] = (cell, Kinematics(cell))
+    kin = entry[1]
     T_tcp_obj = result.object_in_tcp.matrix()
     return _path_length(np.array([(kin.T_base_tcp(q) @ T_tcp_obj)[:3, 3] for q in dense]))
 
@@ -606,7 +634,7 @@ def _trial_job(args):
 
     _logging.disable(_logging.WARNING)  # the workers' node logs would bury the progress bar
     try:
-        return trial(*args)
+        return trial(*args[:4], exec_overrides=args[4] if len(args) > 4 else ())
     except Exception as e:  # noqa: BLE001 -- a trial that breaks is a row that says why, not a lost study
         method, subject, ti, seed = args[:4]
         return {"method": METHOD_NAMES[method], "subject": subject, "trial": ti, "seed": seed,
@@ -614,17 +642,21 @@ def _trial_job(args):
 
 
 def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant", "kinesthetic", "teleoperation"),
-          seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results") -> dict:
+          seed: int = 0, jobs: int = 2, progress: bool = True, out_dir: str | None = "results",
+          exec_overrides: Iterable[str] = ()) -> dict:
     """The Table I study: every (method, subject, trial) combination (:func:`trial`) on a pool of ``jobs``
     processes with a progress bar; per method the means (:func:`summarize`), and, with ``out_dir``, the table
     (``table1.md``, ``table1.csv``), the rows (``study.json``; ``trials.jsonl`` as they finish) and Fig. 6-style
-    plots written there."""
+    plots written there. ``exec_overrides``: :func:`trial`'s, for every execution (``res["exec_overrides"]``)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
     methods = [METHOD_NAMES[m] for m in methods]
-    # round robin over the methods (trial, subject, method): a study cut short has some of each
-    jobs_list = [(m, k, t, seed) for t in range(trials) for k in range(subjects) for m in methods]
+    # the longest trials first (a method's cost, TRIAL_COST), so that the workers finish together: the short ones
+    # fill the gaps at the end; within a method round robin over the trials and subjects
+    over = tuple(exec_overrides)
+    jobs_list = sorted([(m, k, t, seed, over) for t in range(trials) for k in range(subjects) for m in methods],
+                       key=lambda j: -TRIAL_COST.get(j[0], 1.0))
     t0 = time.perf_counter()
     rows: list = []
     bar = _progress(len(jobs_list)) if progress else None
@@ -659,6 +691,7 @@ def study(subjects: int = 5, trials: int = 3, methods: Iterable[str] = ("pendant
     rows.sort(key=lambda r: (methods.index(r["method"]), r["subject"], r["trial"]))
     wall = time.perf_counter() - t0
     res = {"subjects": subjects, "trials": trials, "seed": seed, "jobs": jobs, "wall_s": wall,
+           "exec_overrides": list(over),
            "methods": {m: summarize([r for r in rows if r["method"] == m]) for m in methods},
            "where_time_goes": where_time_goes(rows), "rows": rows}
     for m in res["methods"].values():
@@ -740,6 +773,7 @@ def where_time_goes(rows: list) -> dict:
     stages: dict = {}
     cpu: dict = {}
     nodes: dict = {}
+    nodes_cpu: dict = {}
     for r in rows:
         for k, v in (r.get("wall") or {}).items():
             if k != "total":
@@ -749,10 +783,13 @@ def where_time_goes(rows: list) -> dict:
                 cpu[k] = cpu.get(k, 0.0) + v
         for k, v in (r.get("inproc_nodes_busy_s") or {}).items():
             nodes[k] = nodes.get(k, 0.0) + v
+        for k, v in (r.get("inproc_nodes_cpu_s") or {}).items():
+            nodes_cpu[k] = nodes_cpu.get(k, 0.0) + v
     return {"stages_s": {k: round(v, 2) for k, v in stages.items()},
             "stages_cpu_s": {k: round(v, 2) for k, v in cpu.items()},
             "trials_cpu_s": round(sum((r.get("cpu") or {}).get("total", 0.0) for r in rows), 2),
             "execute_nodes_s": {k: round(v, 2) for k, v in sorted(nodes.items(), key=lambda kv: -kv[1])},
+            "execute_nodes_cpu_s": {k: round(v, 2) for k, v in sorted(nodes_cpu.items(), key=lambda kv: -kv[1])},
             "trials_s": round(sum((r.get("wall") or {}).get("total", 0.0) for r in rows), 2),
             "exec_sim_s": round(sum(r.get("exec_sim_s") or 0.0 for r in rows), 2)}
 
@@ -832,7 +869,9 @@ def write_results(res: dict, out_dir: str) -> list[str]:
     wt = res["where_time_goes"]
     lines += ["", "Where the time went (s summed over trials, wall / CPU): " +
               ", ".join(f"{k} {v:.0f} / {wt.get('stages_cpu_s', {}).get(k, 0):.0f}" for k, v in wt["stages_s"].items()) +
-              "; in the executions, per node: " + ", ".join(f"{k} {v:.0f}" for k, v in wt["execute_nodes_s"].items()),
+              "; in the executions, per node (wall / CPU): " +
+              ", ".join(f"{k} {v:.0f} / {wt.get('execute_nodes_cpu_s', {}).get(k, 0):.0f}"
+                        for k, v in wt["execute_nodes_s"].items()),
               ""]
     fails = {m: f["failures"] + f["errors"] for m, f in res["methods"].items() if f["failures"] or f["errors"]}
     if fails:
