@@ -1,11 +1,20 @@
 """Global optimisation of a demonstration (paper IV.C): segment it, re-plan every non-functional part between its
 demonstrated end points, keep the functional parts bit for bit, time-parameterise everything, re-check every
-planned part at fine resolution (as it will be executed)."""
+planned part at fine resolution (as it will be executed).
+
+A functional part keeps its demonstrated samples (``q``, ``parts``: bit for bit); only its timing path is fitted:
+a spline through a subset of those samples within ``FitParams.tolerance`` of the demonstration on the tool's
+points (`nodes.planning.timing.fit_path`), timed by toppra at ``functional_speed``. Timing the raw samples instead
+lets their tremor's curvature bind the acceleration limit (minutes for a teleoperated grasp approach), and the
+time-optimal profile of the geometry drops the demonstration's hesitations (dwell, hovering). The executed curve
+is re-checked against the cell: a contact is accepted only where the demonstration itself makes one within the
+tolerance (a held sample touching its holder or the hole as demonstrated), else the fit is retried at half the
+tolerance, and failing that the part is timed through its raw samples (``info["fit_failed"]`` says why)."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -13,7 +22,8 @@ from nodes.planning.plan import PlannerParams, plan_between
 from nodes.planning.scene import PlanningScene
 from nodes.planning.segment import Demonstration, Segment, SegmentParams, assemble, segment_demonstration
 from nodes.planning.tcp_shortcut import TcpShortcutParams, tcp_shortcut
-from nodes.planning.timing import TimedPath, TimingParams, concatenate, time_parameterize
+from nodes.planning.timing import (FitParams, TimedPath, TimingParams, concatenate, fit_path, time_parameterize,
+                                   time_parameterize_fitted)
 
 
 @dataclass(frozen=True)
@@ -24,7 +34,9 @@ class OptimizeParams:
     gripper_dwell_s: standing still at a gripper event [s]. keep_if_not_shorter: keep a demonstrated part whose
     re-planned TCP path would not be shorter. tcp_shortcut: straighten the planned parts in the TCP's space
     (`nodes.planning.tcp_shortcut`; None: off). keep_demonstration_on_failure: when the planner finds no path
-    in its budget, keep the demonstrated part (if it passes the re-check; counted in ``planner_failures``)."""
+    in its budget, keep the demonstrated part (if it passes the re-check; counted in ``planner_failures``).
+    functional_fit: how the functional parts' timing path is fitted to their samples (see the module docstring;
+    None: toppra through the raw samples, as before the fit existed)."""
 
     functional_speed: float = 0.2
     transport_velocity_headroom: float = 0.85
@@ -33,6 +45,7 @@ class OptimizeParams:
     keep_if_not_shorter: bool = True
     tcp_shortcut: TcpShortcutParams | None = TcpShortcutParams()
     keep_demonstration_on_failure: bool = True
+    functional_fit: FitParams | None = FitParams()
 
 
 @dataclass
@@ -87,8 +100,11 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
         info = {"kind": s.kind, "functional": s.functional, "samples": len(seg_q)}
         if s.functional:
             path = seg_q
-            tp = time_parameterize(path, vmax * params.functional_speed, amax * params.functional_speed,
-                                   timing)
+            _attach(scene, demo, s)
+            tp, fit_info = time_functional(scene, seg_q, vmax * params.functional_speed,
+                                           amax * params.functional_speed, timing, params.functional_fit)
+            info.update(fit_info, demo_duration_s=float(demo.times[s.end] - demo.times[s.start]),
+                        duration_s=tp.duration)
         else:
             _attach(scene, demo, s)
             demo_len = scene.tcp_length(seg_q)
@@ -149,6 +165,80 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
     out.success = True
     out.planning_time_s = time.perf_counter() - t0
     return out
+
+
+def tool_points(scene: PlanningScene, Q: np.ndarray, lever: float = FitParams.tool_lever) -> np.ndarray:
+    """Features (N, 9) [m] of the states ``Q`` (N, 6): the TCP and the points ``lever`` [m] along the TCP frame's x
+    and y axes, stacked (the distance between two such rows bounds each point's; orientation about lever⁻¹ of it)."""
+    Q = np.atleast_2d(np.asarray(Q, dtype=float))
+    T = np.array([scene.kin.T_base_tcp(q) for q in Q]).reshape(len(Q), 4, 4)
+    p = T[:, :3, 3]
+    return np.hstack([p, p + lever * T[:, :3, 0], p + lever * T[:, :3, 1]])
+
+
+def _valid_exact(scene: PlanningScene, D: np.ndarray) -> np.ndarray:
+    """`PlanningScene.valid_batch` as the fine re-check runs it (`PlanningScene.check_states`: no search clearance,
+    the sphere filter only if ``recheck_filter``)."""
+    on, fast = scene._clearance_on, scene.fast
+    scene.planning_clearance(False)
+    if not scene.params.recheck_filter:
+        scene.fast = None
+    try:
+        return scene.valid_batch(D)
+    finally:
+        scene.planning_clearance(on)
+        scene.fast = fast
+
+
+def contacts_as_demonstrated(scene: PlanningScene, seg_q: np.ndarray, tp: TimedPath, tolerance: float,
+                             lever: float = FitParams.tool_lever) -> tuple[bool, str]:
+    """Re-check the executed curve of ``tp`` (its Hermite knots, `PlanningScene.densify_trajectory`) exactly with
+    the scene's current attachment: every invalid state must lie within ``tolerance`` [m] (on `tool_points`, plus
+    half the demonstration's largest step between checked states) of a state where the demonstrated samples
+    ``seg_q`` (densified) are invalid too. Returns (ok, why not)."""
+    D = scene.densify_trajectory(tp.hermite())
+    bad = ~_valid_exact(scene, D)
+    if not bad.any():
+        return True, ""
+    Dd = scene.densify(seg_q)
+    demo_bad = ~_valid_exact(scene, Dd)
+    new = np.ones(int(bad.sum()), dtype=bool)
+    if demo_bad.any():
+        from scipy.spatial import cKDTree
+
+        F = tool_points(scene, Dd, lever)
+        step = float(np.max(np.linalg.norm(np.diff(F, axis=0), axis=1))) if len(F) > 1 else 0.0
+        d, _ = cKDTree(F[demo_bad]).query(tool_points(scene, D[bad], lever))
+        new = d > tolerance + 0.5 * step
+    if not new.any():
+        return True, ""
+    i = int(np.flatnonzero(bad)[int(np.argmax(new))])
+    return False, scene.describe_invalid(D[i], f"state {i} of {len(D)} (fitted timing path, a contact the "
+                                               f"demonstration does not make)")
+
+
+def time_functional(scene: PlanningScene, seg_q: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
+                    timing: TimingParams = TimingParams(), fit: FitParams | None = FitParams()) -> tuple[TimedPath,
+                                                                                                      dict]:
+    """The trajectory of the functional part ``seg_q`` (N, 6) [rad] under ``vmax`` / ``amax``: along its fitted
+    timing path (`fit_path` on `tool_points`; re-checked by `contacts_as_demonstrated` with the scene's current
+    attachment), at half the tolerance if that fails, else (or with ``fit`` None) through the raw samples.
+    Returns (trajectory, info: fit_vertices, fit_deviation_m, fit_tolerance_m, or fit_failed)."""
+    why = "fit off"
+    if fit is not None:
+        for tol in (fit.tolerance, 0.5 * fit.tolerance):
+            p = replace(fit, tolerance=tol)
+            try:
+                fp = fit_path(seg_q, lambda Q: tool_points(scene, Q, p.tool_lever), p)
+                tp = time_parameterize_fitted(fp, vmax, amax, timing, p.knots_per_interval)
+            except ValueError as exc:
+                why = str(exc)
+                continue
+            ok, why = contacts_as_demonstrated(scene, seg_q, tp, tol, p.tool_lever)
+            if ok:
+                return tp, {"fit_vertices": int(len(fp.indices)), "fit_deviation_m": fp.deviation,
+                            "fit_tolerance_m": tol}
+    return time_parameterize(seg_q, vmax, amax, timing), {"fit_failed": why}
 
 
 def _event_indices(demo: Demonstration) -> set[int]:

@@ -105,13 +105,20 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
     elif len(D) < 4:
         bc = "natural"
     spline = ta.SplineInterpolator(s, D, bc_type=bc)
-    n_grid = max(params.min_gridpoints, int(s[-1] * params.gridpoints_per_rad))
+    grid = np.linspace(0, s[-1], max(params.min_gridpoints, int(s[-1] * params.gridpoints_per_rad)))
+    return _toppra(spline, grid, path[0], path[-1], vmax, amax, params, v_start, sd0)
+
+
+def _toppra(spline, grid: np.ndarray, first: np.ndarray, last: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
+            params: TimingParams, v_start: np.ndarray | None = None, sd0: float = 0.0) -> TimedPath:
+    """toppra along ``spline`` on the grid ``grid`` (path parameters), ending exactly at ``first`` / ``last``,
+    from speed ``sd0`` (velocity ``v_start``) to rest; the limits are tightened until the knots pass."""
     vs, as_ = params.velocity_scale, params.acceleration_scale
     why = ""
     for _ in range(params.tries):
         v, a = vmax * vs, amax * as_
         inst = talgo.TOPPRA(list(_constraints(tuple(map(float, v)), tuple(map(float, a)))), spline,
-                            gridpoints=np.linspace(0, s[-1], n_grid), parametrizer="ParametrizeConstAccel")
+                            gridpoints=grid, parametrizer="ParametrizeConstAccel")
         traj = inst.compute_trajectory(sd0, 0.0)
         if traj is None:
             raise ValueError("toppra found no time parameterisation (start velocity infeasible on this path?)")
@@ -119,7 +126,7 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
         m = max(2, int(np.ceil(T / params.knot_dt)) + 1)
         t = np.linspace(0.0, T, m)
         P, V = traj(t), traj(t, 1)
-        P[0], P[-1] = path[0], path[-1]
+        P[0], P[-1] = first, last
         V[-1] = 0.0
         if v_start is not None:
             V[0] = v_start
@@ -138,6 +145,166 @@ def time_parameterize(path: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
                 return tp
         vs, as_ = vs * params.shrink, as_ * params.shrink
     raise ValueError(f"time parameterisation exceeds the limits after {params.tries} tries: {why}")
+
+
+# ---------------------------------------------------------------- functional parts: a timing path fitted to the
+# demonstration
+
+@dataclass(frozen=True)
+class FitParams:
+    """How the timing path of a functional part is fitted to its demonstrated samples (`fit_path`).
+
+    tolerance: [m] the fitted curve passes within this distance of every demonstrated sample, and every point
+        of it lies within this distance of the demonstrated polyline, in feature space (the caller's features:
+        `nodes.planning.optimize.tool_points`, the TCP and two points ``tool_lever`` along its axes, stacked; so
+        each of those points keeps within it, and the tool's orientation within about tolerance / tool_lever
+        [rad]). Tremor and jitter below it are smoothed away; hesitations (dwell, hovering) cost no time since
+        toppra times the geometry, not the demonstration's clock; corrective motions larger than it are kept.
+    tool_lever: [m] distance of the two orientation points from the TCP (see tolerance).
+    check_step: the fitted curve is checked at samples whose features lie at most check_step * tolerance
+        apart (a fraction, 0..1).
+    max_rounds: refinement rounds (each inserts the worst demonstrated sample of every interval out of
+        tolerance) before the fit gives up (`fit_path` raises ValueError).
+    knots_per_interval: toppra grid points per interval between the fitted curve's vertices (besides the
+        uniform ``TimingParams.gridpoints_per_rad`` grid), so its curvature is resolved where vertices are dense.
+    """
+
+    tolerance: float = 5e-4
+    tool_lever: float = 0.05
+    check_step: float = 0.25
+    max_rounds: int = 40
+    knots_per_interval: int = 3
+
+
+@dataclass
+class FittedPath:
+    """A cubic spline (toppra's) through the demonstrated samples ``indices`` (of the part's (N, 6) samples),
+    ``vertices`` (their values, bit for bit), by joint-space chord length ``s`` [rad]; ``deviation`` [m]: the largest feature distance between the checked
+    curve and the demonstrated polyline (both ways); ``rounds``: refinement rounds used."""
+
+    spline: object
+    s: np.ndarray
+    indices: np.ndarray
+    vertices: np.ndarray
+    deviation: float
+    rounds: int
+
+
+def rdp(Y: np.ndarray, tolerance: float) -> np.ndarray:
+    """Ramer-Douglas-Peucker decimation of the polyline ``Y`` (N, F): indices (sorted, first and last included)
+    of the vertices kept so that every dropped point is within ``tolerance`` of the chord between the kept
+    vertices around it (vectorised per chord)."""
+    n = len(Y)
+    keep = np.zeros(n, dtype=bool)
+    keep[[0, n - 1]] = True
+    stack = [(0, n - 1)]
+    while stack:
+        a, b = stack.pop()
+        if b - a < 2:
+            continue
+        P, A = Y[a + 1:b], Y[a]
+        AB = Y[b] - A
+        L2 = float(AB @ AB)
+        t = np.clip((P - A) @ AB / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(P))
+        d = np.linalg.norm(P - A - t[:, None] * AB, axis=1)
+        i = int(np.argmax(d))
+        if d[i] > tolerance:
+            m = a + 1 + i
+            keep[m] = True
+            stack += [(a, m), (m, b)]
+    return np.flatnonzero(keep)
+
+
+def polyline_distance(Y: np.ndarray, Z: np.ndarray, tree=None) -> np.ndarray:
+    """Distance (M,) of each point of ``Z`` (M, F) to the polyline ``Y`` (N, F), N >= 2: to the two segments
+    around its nearest vertex (an upper bound of the true distance, exact but for rare folds)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(Y) if tree is None else tree
+    _, j = tree.query(Z)
+    best = np.full(len(Z), np.inf)
+    for a in (np.clip(j - 1, 0, len(Y) - 2), np.clip(j, 0, len(Y) - 2)):
+        A, AB = Y[a], Y[a + 1] - Y[a]
+        L2 = np.einsum("ij,ij->i", AB, AB)
+        t = np.clip(np.einsum("ij,ij->i", Z - A, AB) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(Z - A - t[:, None] * AB, axis=1))
+    return best
+
+
+def curve_deviation(Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (N,) of each demonstrated feature ``Y`` (N, F) to the nearest curve sample ``Z`` (M, F),
+    distance (M,) of each curve sample to the demonstrated polyline): both upper bounds of the true distances
+    (the first exceeds it by at most half the curve's sample spacing)."""
+    from scipy.spatial import cKDTree
+
+    d_demo, _ = cKDTree(Z).query(Y)
+    return d_demo, polyline_distance(Y, Z)
+
+
+def _sample_spline(spline, s: np.ndarray, Y: np.ndarray, K: np.ndarray, step: float) -> tuple[np.ndarray,
+                                                                                                np.ndarray]:
+    """Path parameters (M,) along ``spline`` with at least 4 per interval and about ``step`` of feature chord
+    (``Y[K]``) between them, and the interval each lies in."""
+    chord = np.linalg.norm(np.diff(Y[K], axis=0), axis=1)
+    n = np.maximum(4, np.ceil(chord / step).astype(int))
+    u = np.concatenate([np.arange(k) / k for k in n])
+    seg = np.repeat(np.arange(len(n)), n)
+    ss = np.concatenate([s[seg] + u * np.diff(s)[seg], s[-1:]])
+    return ss, np.concatenate([seg, [len(n) - 1]])
+
+
+def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> FittedPath:
+    """A smooth timing path for the demonstrated samples ``Q`` (N, 6) [rad]: a cubic spline by joint-space chord
+    length through a subset of them (first and last included, bit for bit), within ``params.tolerance`` of the
+    demonstration in the space of ``features`` ((M, 6) -> (M, F) [m], e.g. the tool's points). Starts from a
+    Ramer-Douglas-Peucker decimation at half the tolerance, then inserts, in every interval of the spline out of
+    tolerance, its worst demonstrated sample, until none is. Raises ValueError after ``max_rounds``."""
+    Q = np.atleast_2d(np.asarray(Q, dtype=float))
+    Y = np.asarray(features(Q), dtype=float)
+    tol = params.tolerance
+    K = rdp(Y, 0.5 * tol)
+    for rounds in range(1, params.max_rounds + 1):
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Q[K], axis=0), axis=1))])
+        if np.any(np.diff(s) <= 0):  # the same configuration twice: keep the first
+            K = K[np.concatenate([[True], np.diff(s) > 0])]
+            continue
+        spline = ta.SplineInterpolator(s, Q[K], bc_type="not-a-knot" if len(K) >= 4 else "natural")
+        ss, seg = _sample_spline(spline, s, Y, K, params.check_step * tol)
+        Z = np.asarray(features(spline(ss)), dtype=float)
+        d_demo, d_curve = curve_deviation(Y, Z)
+        worst = max(float(d_demo.max()), float(d_curve.max()))
+        if worst <= tol:
+            return FittedPath(spline, s, K, Q[K], worst, rounds)
+        bad = np.zeros(len(K) - 1, dtype=bool)
+        seg_demo = np.clip(np.searchsorted(K, np.arange(len(Y)), side="right") - 1, 0, len(K) - 2)
+        bad[seg_demo[d_demo > tol]] = True
+        bad[seg[d_curve > tol]] = True
+        add = []
+        for j in np.flatnonzero(bad):
+            a, b = K[j], K[j + 1]
+            if b - a >= 2:
+                add.append(a + 1 + int(np.argmax(d_demo[a + 1:b])) if d_demo[a + 1:b].max() > tol
+                           else (a + b) // 2)
+        if not add:
+            raise ValueError(f"the spline through the demonstrated samples deviates {worst * 1e3:.3f} mm "
+                             f"(> {tol * 1e3:.3f} mm) between consecutive samples")
+        K = np.union1d(K, add)
+    raise ValueError(f"no timing path within {tol * 1e3:.3f} mm of the demonstration after {params.max_rounds} "
+                     f"rounds ({len(K)} of {len(Q)} samples)")
+
+
+def time_parameterize_fitted(fit: FittedPath, vmax: np.ndarray, amax: np.ndarray,
+                             params: TimingParams = TimingParams(), knots_per_interval: int = 3) -> TimedPath:
+    """Rest-to-rest time-optimal trajectory along the fitted spline ``fit`` under ``vmax`` [rad/s] and ``amax``
+    [rad/s^2]: its first and last knots are the spline's end vertices (the demonstrated end points, bit for
+    bit). The toppra grid is uniform (``gridpoints_per_rad``) plus ``knots_per_interval`` points in every
+    interval between the spline's vertices."""
+    s = fit.s
+    k = max(1, int(knots_per_interval))
+    inner = (s[:-1, None] + np.diff(s)[:, None] * (np.arange(k) / k)[None]).ravel()
+    uniform = np.linspace(0, s[-1], max(params.min_gridpoints, int(s[-1] * params.gridpoints_per_rad)))
+    grid = np.unique(np.concatenate([inner, uniform, s[-1:]]))
+    return _toppra(fit.spline, grid, fit.vertices[0], fit.vertices[-1], vmax, amax, params)
 
 
 def concatenate(parts: list[TimedPath], dwell: list[float] | None = None) -> TimedPath:
