@@ -3,8 +3,9 @@ demonstrated end points, keep the functional parts bit for bit, time-parameteris
 planned part at fine resolution (as it will be executed).
 
 A functional part keeps its demonstrated samples (``q``, ``parts``: bit for bit); only its timing path is fitted:
-a spline through a subset of those samples within ``FitParams.tolerance`` of the demonstration on the tool's
-points (`nodes.planning.timing.fit_path`), timed by toppra at ``functional_speed``. Timing the raw samples instead
+a spline through a subset of those samples, smoothed over a few samples, within ``FitParams.tolerance`` of the
+demonstration both ways on the tool's points (`nodes.planning.timing.fit_path`), timed by toppra at
+``functional_speed``. Timing the raw samples instead
 lets their tremor's curvature bind the acceleration limit (minutes for a teleoperated grasp approach), and the
 time-optimal profile of the geometry drops the demonstration's hesitations (dwell, hovering). The executed curve
 is re-checked against the cell: a contact is accepted only where the demonstration itself makes one within the

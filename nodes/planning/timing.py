@@ -161,6 +161,9 @@ class FitParams:
         [rad]). Tremor and jitter below it are smoothed away; hesitations (dwell, hovering) cost no time since
         toppra times the geometry, not the demonstration's clock; corrective motions larger than it are kept.
     tool_lever: [m] distance of the two orientation points from the TCP (see tolerance).
+    smoothing: the spline's vertices are the samples smoothed by a Gaussian of this many samples (sigma; 0: the
+        raw samples), so the sensor and hand noise between samples does not become curvature; wherever that
+        leaves the tolerance the raw samples are used.
     check_step: the fitted curve is checked at samples whose features lie at most check_step * tolerance
         apart (a fraction, 0..1).
     max_rounds: refinement rounds (each inserts the worst demonstrated sample of every interval out of
@@ -171,6 +174,7 @@ class FitParams:
 
     tolerance: float = 5e-4
     tool_lever: float = 0.05
+    smoothing: float = 5.0
     check_step: float = 0.25
     max_rounds: int = 40
     knots_per_interval: int = 3
@@ -253,41 +257,67 @@ def _sample_spline(spline, s: np.ndarray, Y: np.ndarray, K: np.ndarray, step: fl
     return ss, np.concatenate([seg, [len(n) - 1]])
 
 
+def smooth_samples(Q: np.ndarray, sigma: float) -> np.ndarray:
+    """``Q`` (N, 6) smoothed along the samples by a Gaussian of ``sigma`` samples, blended back to the raw samples
+    over 3 sigma at both ends (the end points bit for bit); ``sigma`` <= 0: a copy."""
+    Q = np.asarray(Q, dtype=float)
+    if sigma <= 0 or len(Q) < 3:
+        return Q.copy()
+    from scipy.ndimage import gaussian_filter1d
+
+    i = np.arange(len(Q), dtype=float)
+    w = np.clip(np.minimum(i, len(Q) - 1 - i) / (3.0 * sigma), 0.0, 1.0)[:, None]
+    out = Q + w * (gaussian_filter1d(Q, sigma, axis=0, mode="nearest") - Q)
+    out[[0, -1]] = Q[[0, -1]]
+    return out
+
+
 def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> FittedPath:
     """A smooth timing path for the demonstrated samples ``Q`` (N, 6) [rad]: a cubic spline by joint-space chord
-    length through a subset of them (first and last included, bit for bit), within ``params.tolerance`` of the
-    demonstration in the space of ``features`` ((M, 6) -> (M, F) [m], e.g. the tool's points). Starts from a
-    Ramer-Douglas-Peucker decimation at half the tolerance, then inserts, in every interval of the spline out of
-    tolerance, its worst demonstrated sample, until none is. Raises ValueError after ``max_rounds``."""
+    length through a subset of the samples smoothed (`smooth_samples`, ``params.smoothing``; the first and last
+    raw, bit for bit), within ``params.tolerance`` of the raw demonstration both ways in the space of
+    ``features`` ((M, 6) -> (M, F) [m], e.g. the tool's points). Starts from a Ramer-Douglas-Peucker decimation at
+    half the tolerance, then inserts, in every interval of the spline out of tolerance, the sample where the
+    demonstration is farthest from it; where consecutive samples are still out of tolerance, the raw samples
+    replace the smoothed ones there. Raises ValueError after ``max_rounds``."""
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     Y = np.asarray(features(Q), dtype=float)
+    C = smooth_samples(Q, params.smoothing)
+    YC = np.asarray(features(C), dtype=float) if params.smoothing > 0 else Y.copy()
+    raw = np.zeros(len(Q), dtype=bool) if params.smoothing > 0 else np.ones(len(Q), dtype=bool)
     tol = params.tolerance
-    K = rdp(Y, 0.5 * tol)
+    K = rdp(YC, 0.5 * tol)
     for rounds in range(1, params.max_rounds + 1):
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Q[K], axis=0), axis=1))])
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C[K], axis=0), axis=1))])
         if np.any(np.diff(s) <= 0):  # the same configuration twice: keep the first
             K = K[np.concatenate([[True], np.diff(s) > 0])]
             continue
-        spline = ta.SplineInterpolator(s, Q[K], bc_type="not-a-knot" if len(K) >= 4 else "natural")
-        ss, seg = _sample_spline(spline, s, Y, K, params.check_step * tol)
+        spline = ta.SplineInterpolator(s, C[K], bc_type="not-a-knot" if len(K) >= 4 else "natural")
+        ss, seg = _sample_spline(spline, s, YC, K, params.check_step * tol)
         Z = np.asarray(features(spline(ss)), dtype=float)
         d_demo, d_curve = curve_deviation(Y, Z)
         worst = max(float(d_demo.max()), float(d_curve.max()))
         if worst <= tol:
-            return FittedPath(spline, s, K, Q[K], worst, rounds)
+            return FittedPath(spline, s, K, C[K], worst, rounds)
         bad = np.zeros(len(K) - 1, dtype=bool)
         seg_demo = np.clip(np.searchsorted(K, np.arange(len(Y)), side="right") - 1, 0, len(K) - 2)
         bad[seg_demo[d_demo > tol]] = True
         bad[seg[d_curve > tol]] = True
-        add = []
+        add, to_raw = [], []
         for j in np.flatnonzero(bad):
             a, b = K[j], K[j + 1]
             if b - a >= 2:
                 add.append(a + 1 + int(np.argmax(d_demo[a + 1:b])) if d_demo[a + 1:b].max() > tol
                            else (a + b) // 2)
-        if not add:
+            elif not raw[a:b + 1].all():
+                to_raw.append((a, b))
+        if not add and not to_raw:
             raise ValueError(f"the spline through the demonstrated samples deviates {worst * 1e3:.3f} mm "
                              f"(> {tol * 1e3:.3f} mm) between consecutive samples")
+        for a, b in to_raw:  # the smoothing is too coarse here: the raw samples around it
+            lo, hi = max(0, a - 3), min(len(Q), b + 4)
+            C[lo:hi], YC[lo:hi], raw[lo:hi] = Q[lo:hi], Y[lo:hi], True
+            add += list(range(lo, hi))
         K = np.union1d(K, add)
     raise ValueError(f"no timing path within {tol * 1e3:.3f} mm of the demonstration after {params.max_rounds} "
                      f"rounds ({len(K)} of {len(Q)} samples)")
