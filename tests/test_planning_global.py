@@ -189,3 +189,93 @@ def test_the_ball_problem_never_checks_outside_its_ball(scene, demo, parts):
     S = np.array(seen)
     assert len(S) > 300 and prob.outside_ball > 0  # it did propose states outside; none was checked
     assert np.all(np.linalg.norm(S - c, axis=1) <= r * (1 + 1e-9))
+
+
+# ---------------------------------------------------------------- functional parts: the fitted timing path
+
+def test_rdp_keeps_the_corners_and_drops_points_within_tolerance():
+    from nodes.planning.timing import polyline_distance, rdp
+
+    rng = np.random.default_rng(0)
+    corners = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.05, 0], [0.0, 0.05, 0.02]])
+    Y = np.vstack([np.linspace(a, b, 200, endpoint=False) for a, b in zip(corners[:-1], corners[1:])]
+                  + [corners[-1:]])
+    Y[1:-1] += rng.uniform(-1e-4, 1e-4, Y[1:-1].shape)
+    K = rdp(Y, 5e-4)
+    assert K[0] == 0 and K[-1] == len(Y) - 1 and np.all(np.diff(K) > 0)
+    for c in corners[1:-1]:  # every corner kept (a vertex within the noise of it)
+        assert np.min(np.linalg.norm(Y[K] - c, axis=1)) < 4e-4
+    assert len(K) < 20
+    assert np.max(polyline_distance(Y[K], Y)) <= 5e-4
+
+
+def _tremulous_part(scene, demo, parts, rng, hover: int = 250, noise: float = 1e-4):
+    """The synthetic demonstration's grasp approach as a teleoperated one looks: sampled densely, a hover of
+    ``hover`` samples half way, hand tremor of ``noise`` [rad] on every sample but the two ends."""
+    s = parts["grasp_approach"]
+    clean = scene.densify(demo.q[s.start:s.end + 1], 0.0005)
+    m = len(clean) // 2
+    Q = np.vstack([clean[:m], np.repeat(clean[m:m + 1], hover, axis=0), clean[m:]])
+    Q[1:-1] += rng.normal(0.0, noise, Q[1:-1].shape)
+    return Q
+
+
+def _executed_deviation(scene, Q, tp, lever):
+    """(largest distance of a demonstrated sample to the executed curve, of the executed curve to the
+    demonstrated polyline) [m] on the tool points, the executed curve (the Hermite knots, as the sim runs them)
+    sampled every 0.5 ms."""
+    from nodes.planning.optimize import tool_points
+    from nodes.planning.timing import curve_deviation
+
+    P, _, _ = tp.hermite().sample(np.arange(0.0, tp.duration, 5e-4))
+    d_demo, d_curve = curve_deviation(tool_points(scene, Q, lever), tool_points(scene, P, lever))
+    return float(d_demo.max()), float(d_curve.max())
+
+
+def test_a_tremulous_functional_part_is_timed_along_its_fit_within_tolerance(cell, scene, demo, parts):
+    from nodes.planning.optimize import time_functional
+    from nodes.planning.timing import FitParams
+
+    Q = _tremulous_part(scene, demo, parts, np.random.default_rng(4))
+    scene.set_attachment(demo.opening_free, None)
+    vmax, amax = 0.2 * cell.joint_velocity_limit, 0.2 * cell.joint_acceleration_limit
+    fit = FitParams()
+    tp, info = time_functional(scene, Q, vmax, amax, fit=fit)
+    assert "fit_failed" not in info, info
+    assert info["fit_vertices"] < len(Q) / 10
+    assert np.array_equal(tp.positions[0], Q[0]) and np.array_equal(tp.positions[-1], Q[-1])  # the seams
+    assert not np.any(tp.velocities[[0, -1]])
+    assert check_limits(tp, vmax, amax) == ""
+    # the executed curve stays within the tolerance of the demonstration, both ways (sampling slack: 0.5 ms
+    # at the speed of the tool points)
+    d_demo, d_curve = _executed_deviation(scene, Q, tp, fit.tool_lever)
+    assert d_curve <= fit.tolerance + 1e-5 and d_demo <= fit.tolerance + 1e-4, (d_demo, d_curve)
+    # the tremor's curvature made the raw samples' timing crawl; the fit does not
+    raw = time_parameterize(Q, vmax, amax)
+    assert tp.duration < 0.5 * raw.duration, (tp.duration, raw.duration)
+    # the hover costs next to nothing: the same part without it takes about as long
+    tp0, _ = time_functional(scene, _tremulous_part(scene, demo, parts, np.random.default_rng(4), hover=0), vmax,
+                             amax, fit=fit)
+    assert tp.duration < tp0.duration + 0.3, (tp.duration, tp0.duration)
+
+
+def test_the_fitted_timing_path_adds_no_contact_the_demonstration_does_not_make(cell, scene, demo, parts):
+    from nodes.planning.optimize import contacts_as_demonstrated
+
+    s = parts["reach"]
+    scene.set_attachment(demo.opening_free, None)
+    q0 = demo.q[s.start]
+    down = q0.copy()
+    down[1] += 1.2  # shoulder down through the table
+    line = np.linspace(q0, down, 400)
+    ok = np.array([scene.valid(q) for q in line])
+    first = int(np.argmin(ok))
+    assert 0 < first < 300
+    touching = line[:first + 20]  # a demonstration into a contact (as a held sample touches its holder)
+    vmax, amax = 0.2 * cell.joint_velocity_limit, 0.2 * cell.joint_acceleration_limit
+    assert contacts_as_demonstrated(scene, touching, time_parameterize(touching, vmax, amax), 5e-4) == (True, "")
+    deeper = line[:first + 60]  # a timing path going 40 samples (~20 mm) deeper than demonstrated
+    ok, why = contacts_as_demonstrated(scene, touching, time_parameterize(deeper, vmax, amax), 5e-4)
+    assert not ok and "the demonstration does not make" in why and "collision" in why
+    free = line[:first - 10]
+    assert contacts_as_demonstrated(scene, free, time_parameterize(free, vmax, amax), 5e-4) == (True, "")
