@@ -279,3 +279,11 @@ def test_the_fitted_timing_path_adds_no_contact_the_demonstration_does_not_make(
     assert not ok and "the demonstration does not make" in why and "collision" in why
     free = line[:first - 10]
     assert contacts_as_demonstrated(scene, free, time_parameterize(free, vmax, amax), 5e-4) == (True, "")
+
+
+def test_bad_fit_parameters_are_refused():
+    from nodes.planning.timing import FitParams
+
+    for bad in ({"tolerance": 0.0}, {"check_step": 1.5}, {"smoothing": -1.0}, {"max_rounds": 0}):
+        with pytest.raises(ValueError, match="FitParams"):
+            FitParams(**bad)

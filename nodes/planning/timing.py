@@ -179,12 +179,19 @@ class FitParams:
     max_rounds: int = 40
     knots_per_interval: int = 3
 
+    def __post_init__(self):
+        if not (self.tolerance > 0 and self.tool_lever > 0 and 0 < self.check_step <= 1 and self.smoothing >= 0
+                and self.max_rounds >= 1 and self.knots_per_interval >= 1):
+            raise ValueError(f"FitParams: need tolerance > 0 m, tool_lever > 0 m, 0 < check_step <= 1, smoothing >= 0 "
+                             f"samples, max_rounds >= 1, knots_per_interval >= 1; got {self}")
+
 
 @dataclass
 class FittedPath:
-    """A cubic spline (toppra's) through the demonstrated samples ``indices`` (of the part's (N, 6) samples),
-    ``vertices`` (their values, bit for bit), by joint-space chord length ``s`` [rad]; ``deviation`` [m]: the largest feature distance between the checked
-    curve and the demonstrated polyline (both ways); ``rounds``: refinement rounds used."""
+    """A cubic spline (toppra's) by joint-space chord length ``s`` [rad] through ``vertices`` (K, 6) [rad]: the
+    part's samples ``indices``, smoothed (`smooth_samples`; the first and last raw, bit for bit); ``deviation``
+    [m]: the largest feature distance between the checked curve and the demonstrated polyline (both ways);
+    ``rounds``: refinement rounds used."""
 
     spline: object
     s: np.ndarray
@@ -245,14 +252,13 @@ def curve_deviation(Y: np.ndarray, Z: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return d_demo, polyline_distance(Y, Z)
 
 
-def _sample_spline(spline, s: np.ndarray, Y: np.ndarray, K: np.ndarray, step: float) -> tuple[np.ndarray,
-                                                                                                np.ndarray]:
-    """Path parameters (M,) along ``spline`` with at least 4 per interval and about ``step`` of feature chord
-    (``Y[K]``) between them, and the interval each lies in."""
+def _sample_spline(s: np.ndarray, Y: np.ndarray, K: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Path parameters (M,) along a spline through the vertices ``K`` at ``s`` with at least 4 per interval and
+    about ``step`` of feature chord (``Y[K]``) between them, and the interval each lies in."""
     chord = np.linalg.norm(np.diff(Y[K], axis=0), axis=1)
     n = np.maximum(4, np.ceil(chord / step).astype(int))
-    u = np.concatenate([np.arange(k) / k for k in n])
     seg = np.repeat(np.arange(len(n)), n)
+    u = (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)) / n[seg]
     ss = np.concatenate([s[seg] + u * np.diff(s)[seg], s[-1:]])
     return ss, np.concatenate([seg, [len(n) - 1]])
 
@@ -293,7 +299,7 @@ def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> Fitted
             K = K[np.concatenate([[True], np.diff(s) > 0])]
             continue
         spline = ta.SplineInterpolator(s, C[K], bc_type="not-a-knot" if len(K) >= 4 else "natural")
-        ss, seg = _sample_spline(spline, s, YC, K, params.check_step * tol)
+        ss, seg = _sample_spline(s, YC, K, params.check_step * tol)
         Z = np.asarray(features(spline(ss)), dtype=float)
         d_demo, d_curve = curve_deviation(Y, Z)
         worst = max(float(d_demo.max()), float(d_curve.max()))
@@ -303,14 +309,21 @@ def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> Fitted
         seg_demo = np.clip(np.searchsorted(K, np.arange(len(Y)), side="right") - 1, 0, len(K) - 2)
         bad[seg_demo[d_demo > tol]] = True
         bad[seg[d_curve > tol]] = True
-        add, to_raw = [], []
-        for j in np.flatnonzero(bad):
-            a, b = K[j], K[j + 1]
-            if b - a >= 2:
-                add.append(a + 1 + int(np.argmax(d_demo[a + 1:b])) if d_demo[a + 1:b].max() > tol
-                           else (a + b) // 2)
-            elif not raw[a:b + 1].all():
-                to_raw.append((a, b))
+        # in every interval out of tolerance with samples inside: the inner sample farthest from the curve
+        # (the middle one when only the curve is out); intervals of consecutive samples: raw samples there
+        inner = np.ones(len(Y), dtype=bool)
+        inner[K] = False
+        cand = np.flatnonzero(inner & bad[seg_demo])
+        order = cand[np.lexsort((-d_demo[cand], seg_demo[cand]))]
+        first = order[np.r_[True, np.diff(seg_demo[order]) > 0]] if len(order) else order
+        worst_in = np.full(len(K) - 1, -1)
+        worst_in[seg_demo[first]] = first
+        mid = (K[:-1] + K[1:]) // 2
+        far = worst_in >= 0
+        far[far] = d_demo[worst_in[far]] > tol
+        add = list(np.where(far, worst_in, mid)[bad & (np.diff(K) >= 2)])
+        to_raw = [(K[j], K[j + 1]) for j in np.flatnonzero(bad & (np.diff(K) < 2))
+                  if not raw[K[j]:K[j + 1] + 1].all()]
         if not add and not to_raw:
             raise ValueError(f"the spline through the demonstrated samples deviates {worst * 1e3:.3f} mm "
                              f"(> {tol * 1e3:.3f} mm) between consecutive samples")
