@@ -191,16 +191,13 @@ def _valid_exact(scene: PlanningScene, D: np.ndarray) -> np.ndarray:
         scene.fast = fast
 
 
-def contacts_as_demonstrated(scene: PlanningScene, seg_q: np.ndarray, tp: TimedPath, tolerance: float,
-                             lever: float = FitParams.tool_lever) -> tuple[bool, str]:
-    """Re-check the executed curve of ``tp`` (its Hermite knots, `PlanningScene.densify_trajectory`) exactly with
-    the scene's current attachment: every invalid state must lie within ``tolerance`` [m] (on `tool_points`, plus
-    half the demonstration's largest step between checked states) of a state where the demonstrated samples
-    ``seg_q`` (densified) are invalid too. Returns (ok, why not)."""
+def _new_contacts(scene: PlanningScene, seg_q: np.ndarray, tp: TimedPath, tolerance: float,
+                  lever: float) -> tuple[np.ndarray, str]:
+    """The states (M, 6) of `contacts_as_demonstrated` that fail it (M = 0: none), and why the first fails."""
     D = scene.densify_trajectory(tp.hermite())
     bad = ~_valid_exact(scene, D)
     if not bad.any():
-        return True, ""
+        return D[:0], ""
     Dd = scene.densify(seg_q)
     demo_bad = ~_valid_exact(scene, Dd)
     new = np.ones(int(bad.sum()), dtype=bool)
@@ -212,33 +209,58 @@ def contacts_as_demonstrated(scene: PlanningScene, seg_q: np.ndarray, tp: TimedP
         d, _ = cKDTree(F[demo_bad]).query(tool_points(scene, D[bad], lever))
         new = d > tolerance + 0.5 * step
     if not new.any():
-        return True, ""
-    i = int(np.flatnonzero(bad)[int(np.argmax(new))])
-    return False, scene.describe_invalid(D[i], f"state {i} of {len(D)} (fitted timing path, a contact the "
-                                               f"demonstration does not make)")
+        return D[:0], ""
+    idx = np.flatnonzero(bad)[new]
+    return D[idx], scene.describe_invalid(D[idx[0]], f"state {idx[0]} of {len(D)} (fitted timing path, a contact "
+                                                     f"the demonstration does not make)")
+
+
+def contacts_as_demonstrated(scene: PlanningScene, seg_q: np.ndarray, tp: TimedPath, tolerance: float,
+                             lever: float = FitParams.tool_lever) -> tuple[bool, str]:
+    """Re-check the executed curve of ``tp`` (its Hermite knots, `PlanningScene.densify_trajectory`) exactly with
+    the scene's current attachment: every invalid state must lie within ``tolerance`` [m] (on `tool_points`, plus
+    half the demonstration's largest step between checked states) of a state where the demonstrated samples
+    ``seg_q`` (densified) are invalid too. Returns (ok, why not)."""
+    states, why = _new_contacts(scene, seg_q, tp, tolerance, lever)
+    return len(states) == 0, why
 
 
 def time_functional(scene: PlanningScene, seg_q: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
-                    timing: TimingParams = TimingParams(), fit: FitParams | None = FitParams()) -> tuple[TimedPath,
-                                                                                                      dict]:
+                    timing: TimingParams = TimingParams(), fit: FitParams | None = FitParams(),
+                    contact_rounds: int = 4) -> tuple[TimedPath, dict]:
     """The trajectory of the functional part ``seg_q`` (N, 6) [rad] under ``vmax`` / ``amax``: along its fitted
-    timing path (`fit_path` on `tool_points`; re-checked by `contacts_as_demonstrated` with the scene's current
-    attachment), at half the tolerance if that fails, else (or with ``fit`` None) through the raw samples.
-    Returns (trajectory, info: fit_vertices, fit_deviation_m, fit_tolerance_m, or fit_failed)."""
+    timing path (`fit_path` on `tool_points`), re-checked by `contacts_as_demonstrated` with the scene's current
+    attachment; where it makes a contact the demonstration does not, the demonstrated samples nearest it (and 3
+    either side) become raw vertices and it is fitted again (up to ``contact_rounds`` times); then at half the
+    tolerance; failing all that (or with ``fit`` None) through the raw samples. Returns (trajectory, info:
+    fit_vertices, fit_deviation_m, fit_tolerance_m, fit_contact_rounds, or fit_failed)."""
     why = "fit off"
-    if fit is not None:
-        for tol in (fit.tolerance, 0.5 * fit.tolerance):
-            p = replace(fit, tolerance=tol)
+    if fit is None:
+        return time_parameterize(seg_q, vmax, amax, timing), {"fit_failed": why}
+    from scipy.spatial import cKDTree
+
+    tree = None
+    for tol in (fit.tolerance, 0.5 * fit.tolerance):
+        p = replace(fit, tolerance=tol)
+        keep = np.zeros(len(seg_q), dtype=bool)
+        for k in range(contact_rounds + 1):
             try:
-                fp = fit_path(seg_q, lambda Q: tool_points(scene, Q, p.tool_lever), p)
+                fp = fit_path(seg_q, lambda Q: tool_points(scene, Q, p.tool_lever), p, keep_raw=keep)
                 tp = time_parameterize_fitted(fp, vmax, amax, timing, p.knots_per_interval)
             except ValueError as exc:
                 why = str(exc)
-                continue
-            ok, why = contacts_as_demonstrated(scene, seg_q, tp, tol, p.tool_lever)
-            if ok:
+                break
+            states, why = _new_contacts(scene, seg_q, tp, tol, p.tool_lever)
+            if not len(states):
                 return tp, {"fit_vertices": int(len(fp.indices)), "fit_deviation_m": fp.deviation,
-                            "fit_tolerance_m": tol}
+                            "fit_tolerance_m": tol, "fit_contact_rounds": k}
+            if tree is None:
+                tree = cKDTree(tool_points(scene, seg_q, fit.tool_lever))
+            _, j = tree.query(tool_points(scene, states, fit.tool_lever))
+            near = np.clip(np.unique(j)[:, None] + np.arange(-3, 4)[None], 0, len(seg_q) - 1).ravel()
+            if keep[near].all():
+                break
+            keep[near] = True
     return time_parameterize(seg_q, vmax, amax, timing), {"fit_failed": why}
 
 

@@ -278,21 +278,29 @@ def smooth_samples(Q: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
-def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> FittedPath:
+def fit_path(Q: np.ndarray, features, params: FitParams = FitParams(), keep_raw: np.ndarray | None = None
+             ) -> FittedPath:
     """A smooth timing path for the demonstrated samples ``Q`` (N, 6) [rad]: a cubic spline by joint-space chord
     length through a subset of the samples smoothed (`smooth_samples`, ``params.smoothing``; the first and last
     raw, bit for bit), within ``params.tolerance`` of the raw demonstration both ways in the space of
     ``features`` ((M, 6) -> (M, F) [m], e.g. the tool's points). Starts from a Ramer-Douglas-Peucker decimation at
     half the tolerance, then inserts, in every interval of the spline out of tolerance, the sample where the
     demonstration is farthest from it; where consecutive samples are still out of tolerance, the raw samples
-    replace the smoothed ones there. Raises ValueError after ``max_rounds``."""
+    replace the smoothed ones around them (over a stretch doubled each time that is not enough). ``keep_raw``
+    (N,) bool: samples that are vertices, raw, from the start. Raises ValueError after ``max_rounds``."""
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     Y = np.asarray(features(Q), dtype=float)
     C = smooth_samples(Q, params.smoothing)
     YC = np.asarray(features(C), dtype=float) if params.smoothing > 0 else Y.copy()
     raw = np.zeros(len(Q), dtype=bool) if params.smoothing > 0 else np.ones(len(Q), dtype=bool)
+    K = np.arange(0)
+    if keep_raw is not None and np.any(keep_raw):
+        k = np.asarray(keep_raw, dtype=bool)
+        C[k], YC[k], raw[k] = Q[k], Y[k], True
+        K = np.flatnonzero(k)
     tol = params.tolerance
-    K = rdp(YC, 0.5 * tol)
+    K = np.union1d(rdp(YC, 0.5 * tol), K)
+    width = np.full(len(Q), 3)
     for rounds in range(1, params.max_rounds + 1):
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C[K], axis=0), axis=1))])
         if np.any(np.diff(s) <= 0):  # the same configuration twice: keep the first
@@ -322,13 +330,16 @@ def fit_path(Q: np.ndarray, features, params: FitParams = FitParams()) -> Fitted
         far = worst_in >= 0
         far[far] = d_demo[worst_in[far]] > tol
         add = list(np.where(far, worst_in, mid)[bad & (np.diff(K) >= 2)])
-        to_raw = [(K[j], K[j + 1]) for j in np.flatnonzero(bad & (np.diff(K) < 2))
-                  if not raw[K[j]:K[j + 1] + 1].all()]
-        if not add and not to_raw:
-            raise ValueError(f"the spline through the demonstrated samples deviates {worst * 1e3:.3f} mm "
-                             f"(> {tol * 1e3:.3f} mm) between consecutive samples")
-        for a, b in to_raw:  # the smoothing is too coarse here: the raw samples around it
-            lo, hi = max(0, a - 3), min(len(Q), b + 4)
+        for j in np.flatnonzero(bad & (np.diff(K) < 2)):  # the smoothing is too coarse here: raw samples
+            a = K[j]
+            while True:
+                lo, hi = max(0, a - width[a]), min(len(Q), a + 2 + width[a])
+                if not (raw[lo:hi].all() and np.isin(np.arange(lo, hi), K).all()):
+                    break
+                if lo == 0 and hi == len(Q):
+                    raise ValueError(f"the spline through the demonstrated samples deviates {worst * 1e3:.3f} mm "
+                                     f"(> {tol * 1e3:.3f} mm) between consecutive samples")
+                width[a] *= 2
             C[lo:hi], YC[lo:hi], raw[lo:hi] = Q[lo:hi], Y[lo:hi], True
             add += list(range(lo, hi))
         K = np.union1d(K, add)
