@@ -287,3 +287,22 @@ def test_bad_fit_parameters_are_refused():
     for bad in ({"tolerance": 0.0}, {"check_step": 1.5}, {"smoothing": -1.0}, {"max_rounds": 0}):
         with pytest.raises(ValueError, match="FitParams"):
             FitParams(**bad)
+
+
+def test_samples_kept_raw_are_vertices_of_the_fit_bit_for_bit(scene, demo, parts):
+    """time_functional keeps the demonstrated samples raw where a fit made a contact the demonstration does not:
+    fit_path's keep_raw makes them vertices with their demonstrated values, the rest smoothed."""
+    from nodes.planning.optimize import tool_points
+    from nodes.planning.timing import FitParams, fit_path
+
+    Q = _tremulous_part(scene, demo, parts, np.random.default_rng(5), hover=50)
+    keep = np.zeros(len(Q), dtype=bool)
+    keep[100:107] = True
+    fp = fit_path(Q, lambda X: tool_points(scene, X), FitParams(), keep_raw=keep)
+    at = np.searchsorted(fp.indices, np.flatnonzero(keep))
+    assert np.array_equal(fp.indices[at], np.flatnonzero(keep))
+    assert np.array_equal(fp.vertices[at], Q[keep])
+    assert np.array_equal(fp.vertices[[0, -1]], Q[[0, -1]])
+    inner = np.setdiff1d(np.arange(1, len(fp.indices) - 1), at)
+    assert not np.array_equal(fp.vertices[inner], Q[fp.indices[inner]])  # elsewhere: the smoothed samples
+    assert fp.deviation <= FitParams().tolerance
