@@ -5,12 +5,13 @@ planned part at fine resolution (as it will be executed).
 A functional part keeps its demonstrated samples (``q``, ``parts``: bit for bit); only its timing path is fitted:
 a spline through a subset of those samples, smoothed over a few samples, within ``FitParams.tolerance`` of the
 demonstration both ways on the tool's points (`nodes.planning.timing.fit_path`), timed by toppra at
-``functional_speed``. Timing the raw samples instead
-lets their tremor's curvature bind the acceleration limit (minutes for a teleoperated grasp approach), and the
-time-optimal profile of the geometry drops the demonstration's hesitations (dwell, hovering). The executed curve
-is re-checked against the cell: a contact is accepted only where the demonstration itself makes one within the
-tolerance (a held sample touching its holder or the hole as demonstrated), else the fit is retried at half the
-tolerance, and failing that the part is timed through its raw samples (``info["fit_failed"]`` says why)."""
+``functional_speed``. Timing the raw samples instead lets their tremor's curvature bind the acceleration limit
+(minutes for a teleoperated grasp approach); the time-optimal profile of the geometry also drops the
+demonstration's hesitations (dwell, hovering). The executed curve is re-checked against the cell: a contact is
+accepted only where the demonstration itself makes one within the tolerance (a held sample touching its holder or
+the disk as demonstrated); elsewhere the demonstrated samples there are kept raw and the part fitted again, then at
+half the tolerance, and failing that the part is timed through its raw samples (``info["fit_failed"]`` says why;
+`time_functional`)."""
 
 from __future__ import annotations
 
@@ -170,7 +171,8 @@ def optimize_demonstration(scene: PlanningScene, demo: Demonstration, planner: P
 
 def tool_points(scene: PlanningScene, Q: np.ndarray, lever: float = FitParams.tool_lever) -> np.ndarray:
     """Features (N, 9) [m] of the states ``Q`` (N, 6): the TCP and the points ``lever`` [m] along the TCP frame's x
-    and y axes, stacked (the distance between two such rows bounds each point's; orientation about lever⁻¹ of it)."""
+    and y axes, stacked (the distance between two such rows bounds each point's, and the orientation's to about
+    that distance / lever [rad])."""
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     T = np.array([scene.kin.T_base_tcp(q) for q in Q]).reshape(len(Q), 4, 4)
     p = T[:, :3, 3]
