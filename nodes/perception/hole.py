@@ -11,9 +11,9 @@ Algorithm 1 (HoleEstimate(P_base, T_base_target, l, alpha, P_obj, rho)), one fun
 5. `segment_plane`: RANSAC plane (Open3D ``segment_plane``), inliers and model (a, b, c, d);
 6. `project_inliers`: inliers onto the plane, with 2-D coordinates in a plane basis;
 7. `concave_hull`: an alpha shape of the projected points, every closed contour it bounds, the outer boundary
-   and the inner contours the holes make (by default found on an alpha-closed occupancy raster,
-   `raster_regions`, and only the regions whose area may pass rho traced exactly by the alpha shape of the
-   points around them, `traced_contour`: the same contours at a fraction of the cost);
+   and the inner contours the holes make (by default the alpha hull of an alpha-closed occupancy raster,
+   `raster_regions`, and each region whose area may pass rho made a contour from the points an empty disk
+   of radius alpha touches, `raster_contour`: the same holes, without a triangulation; HoleParams.hull);
 8-14. `area_ratio` of each contour against `object_projected_area` (the grasped object's model projected along
    the plane normal); of the contours with ratio > rho the one whose centroid is nearest the target (and nearer
    than max_offset) is the hole (`select_candidate`).
@@ -53,6 +53,7 @@ NO_PLANE = "no_plane"
 NO_CONTOUR = "no_contour"
 OCCLUDED = "occluded"  # the hole's far rim lies in the shadow of the gripper / held sample (`shadow_on_plane`)
 OUT_OF_VIEW = "out_of_view"  # the hole's far rim lies outside the image (`outside_footprint`)
+HULLS = ("raster", "traced", "delaunay")  # HoleParams.hull
 
 
 @dataclass(frozen=True)
@@ -92,15 +93,26 @@ class HoleParams:
         [m] and fits only the centre (0: radius fitted too); the default is the cell's design clearance,
         (30.2 - 29.5) / 2 mm.
     seed: seed of Open3D's RANSAC (open3d.utility.random.seed) [1].
-    ransac_points: RANSAC scores its hypotheses on at most this many points of the crop (an even stride through
-        it) [1]; the least-squares refits that follow use every point of the crop.
-    hull: "raster" (default): the contours are found on an occupancy raster of the projected points closed by
-        a disk of radius alpha (`raster_regions`: the alpha hull's topology), and each region whose area may
-        pass rho is traced exactly by the alpha shape of the points around it (`traced_contour`), so the
-        chosen contour and its area are those of the full alpha shape at a fraction of the cost; "delaunay":
-        the alpha shape of all projected points (`concave_hull`), the reference.
+    ransac_points: RANSAC scores its hypotheses, and the least-squares refits that follow fit the plane, on at
+        most this many points of the crop (an even stride through it) [1]; the plane's inliers are then taken
+        among every point of the crop.
+    hull: how step 7 (ConcaveHull) is computed. "raster" (default): the alpha hull is found on an occupancy
+        raster of the projected points closed by a disk of radius alpha (`raster_regions`: the closing of a
+        point set by a disk of radius alpha is its alpha hull, so alpha keeps its meaning: gaps narrower than
+        2 alpha are bridged, empty disks of radius alpha are the outside), and each inner region whose raster
+        area may pass rho is made a contour from the points that bound it (`raster_contour`: the candidates in
+        the ring of cells about it that an empty disk of radius alpha touches), no triangulation; "traced": the
+        same regions traced exactly by the alpha shape (Delaunay) of the points around them
+        (`traced_contour`); "delaunay": the alpha shape of all projected points (`concave_hull`), the
+        reference. All three give the same holes: the contours' vertices agree to a few hundredths of a
+        millimetre, the estimates within 0.1 mm (tests/test_perception_hole.py).
     raster_cells_per_alpha: raster cells per alpha radius [1] (cell = alpha / this).
-    raster_ratio_slack: a raster region is traced when its raster area ratio exceeds rho x this [1] (the
+    raster_band_cells: `raster_contour` takes its candidates from the cells within this many cells of the
+        region [1].
+    spacing_from_camera: with the intrinsics and the points in the optical frame, the points' spacing comes
+        from the camera (`camera_point_spacing`: the image lattice carried onto the plane) instead of a k-d
+        tree (`point_spacing`), the same figure within a few percent at a third of the cost.
+    raster_ratio_slack: a raster region is made a contour when its raster area ratio exceeds rho x this [1] (the
         raster's area differs from the alpha shape's by up to about a cell along the rim).
     trace_margin_alphas: a traced region's contour is the alpha shape of the points within this many alphas
         (plus two cells) of its raster cells [1]; 2 makes it provably the full alpha shape's (see
@@ -154,7 +166,9 @@ class HoleParams:
     seed: int = 0
     ransac_points: int = 1500
     hull: str = "raster"
-    raster_cells_per_alpha: float = 3.0
+    raster_cells_per_alpha: float = 2.0
+    raster_band_cells: float = 2.0
+    spacing_from_camera: bool = True
     raster_ratio_slack: float = 0.7
     trace_margin_alphas: float = 0.5
     occluded_min_arc_deg: float = 150.0
@@ -175,8 +189,10 @@ class HoleParams:
             raise ValueError("HoleParams.area_ratio_min (rho) must be in (0, 1)")
         if self.ransac_n < 3 or self.ransac_iterations < 1:
             raise ValueError("HoleParams.ransac_n must be >= 3 and ransac_iterations >= 1")
-        if self.hull not in ("raster", "delaunay"):
-            raise ValueError(f"HoleParams.hull must be 'raster' or 'delaunay', got {self.hull!r}")
+        if self.hull not in HULLS:
+            raise ValueError(f"HoleParams.hull must be one of {HULLS}, got {self.hull!r}")
+        if not self.raster_band_cells >= 1.0:
+            raise ValueError("HoleParams.raster_band_cells must be >= 1")
         if self.ransac_points < self.ransac_n or not self.raster_cells_per_alpha >= 1:
             raise ValueError("HoleParams.ransac_points must be >= ransac_n and raster_cells_per_alpha >= 1")
         if not 0.0 < self.raster_ratio_slack <= 1.0:
@@ -203,7 +219,11 @@ def crop_cube(points_target: np.ndarray, side: float, height: float | None = Non
     """Step 3, CropCloud: boolean mask of the points inside the axis-aligned cube of ``side`` [m] centred on the
     target origin (with ``height``, a box of that extent along z [m])."""
     h = np.array([side, side, side if height is None else height]) / 2.0
-    return np.all(np.abs(points_target) <= h, axis=1)
+    P = np.asarray(points_target)
+    m = np.abs(P[:, 0]) <= h[0]  # column by column (a reduction along rows of 3 is numpy's slow one); NaN out
+    m &= np.abs(P[:, 1]) <= h[1]
+    m &= np.abs(P[:, 2]) <= h[2]
+    return m
 
 
 def box_precut(points: np.ndarray, T_points_box: np.ndarray, lo, hi) -> np.ndarray:
@@ -242,10 +262,11 @@ class Plane:
 def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterations: int = 200,
                   seed: int = 0, up=(0.0, 0.0, 1.0), refine: int = 5, max_points: int | None = None) -> Plane:
     """Step 5, SACPlaneSegmentation with Open3D's ``segment_plane`` (seeded, on one thread), then up to ``refine``
-    least-squares refits of the plane to its inliers (inliers recomputed each time, among all points). With
-    ``max_points``, RANSAC runs on at most that many points (an even stride through them): its cost is
-    hypotheses x points, and the refits on all points make the plane as good. The normal is turned to the side
-    of ``up``. Raises ValueError for fewer than ransac_n points."""
+    least-squares refits of the plane to its inliers (inliers recomputed each time). With ``max_points``, RANSAC
+    and the refits run on at most that many points (an even stride through them: RANSAC's cost is hypotheses x
+    points, a refit's is the points, and the least-squares plane of a thousand points of a flat face is within
+    hundredths of a millimetre of that of all of them), and the plane's inliers are then taken among all
+    points. The normal is turned to the side of ``up``. Raises ValueError for fewer than ransac_n points."""
     import open3d as o3d
 
     P = np.asarray(points, dtype=np.float64)
@@ -253,7 +274,8 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
         raise ValueError(f"plane segmentation needs >= {ransac_n} points, got {len(P)}")
     o3d.utility.random.seed(int(seed))
     step = 1 if max_points is None or len(P) <= max_points else -(-len(P) // int(max_points))
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[::step]))
+    S = P[::step] if step > 1 else P
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))
     threads = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)  # Open3D's RANSAC reproduces its result for a seed only on one thread
     try:
@@ -264,21 +286,20 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     m = np.asarray(model, float)
     s = np.linalg.norm(m[:3])
     n, d = m[:3] / s, m[3] / s
-    # the inliers among all points (RANSAC saw a subset)
-    inl = np.asarray(inl, dtype=np.int64) if step == 1 else np.nonzero(np.abs(P @ n + d) <= distance)[0]
-    # a few least-squares refits on the inliers: a better plane than any sample of 3. Each from the inliers'
-    # first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...) columns
-    # (the points centred on their mean, so the moments do not cancel)
+    inl = np.asarray(inl, dtype=np.int64)
+    # a few least-squares refits on the inliers (of S): a better plane than any sample of 3. Each from the
+    # inliers' first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...)
+    # columns (the points centred on their mean, so the moments do not cancel)
     if refine > 0 and len(inl) >= 3:
-        Pt = np.ascontiguousarray(P.T)  # (3, N): row-wise reductions are the fast ones
-        o = Pt.mean(axis=1)
-        Pt -= o[:, None]
-        M = np.empty((9, len(P)))
-        M[:3] = Pt
+        St = np.ascontiguousarray(S.T)  # (3, N): row-wise reductions are the fast ones
+        o = St.mean(axis=1)
+        St -= o[:, None]
+        M = np.empty((9, len(S)))
+        M[:3] = St
         for r, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), start=3):
-            np.multiply(Pt[i], Pt[j], out=M[r])
+            np.multiply(St[i], St[j], out=M[r])
         d = d + float(n @ o)  # the plane in the centred coordinates
-        mask = np.zeros(len(P), bool)
+        mask = np.zeros(len(S), bool)
         mask[inl] = True
         for _ in range(refine):
             cnt = int(np.count_nonzero(mask))
@@ -286,15 +307,17 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
                 break
             m = M @ mask.astype(np.float64) / cnt
             c = m[:3]
-            S = np.array([[m[3], m[4], m[5]], [m[4], m[6], m[7]], [m[5], m[7], m[8]]]) - np.outer(c, c)
-            n = np.linalg.eigh(S)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
+            C = np.array([[m[3], m[4], m[5]], [m[4], m[6], m[7]], [m[5], m[7], m[8]]]) - np.outer(c, c)
+            n = np.linalg.eigh(C)[1][:, 0]  # the scatter's least axis (= the SVD's last right vector)
             d = -float(n @ c)
-            new = np.abs(n @ Pt + d) <= distance
+            new = np.abs(n @ St + d) <= distance
             if np.array_equal(new, mask):
                 break
             mask = new
         d = d - float(n @ o)
         inl = np.flatnonzero(mask)
+    if step > 1:  # the inliers among all points
+        inl = np.flatnonzero(np.abs(P @ n + d) <= distance)
     if np.dot(n, up) < 0:
         n, d = -n, -d
     return Plane(n, float(d), inl)
@@ -412,6 +435,52 @@ def point_spacing(uv: np.ndarray, stride: int = 11) -> float:
     return float(np.median(d[:, 1:])) if k > 1 else 0.0
 
 
+def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: float, fx: float, fy: float,
+                         every: int = 11) -> float | None:
+    """`point_spacing` of a depth camera's points on a plane, from the camera's intrinsics instead of a k-d tree:
+    points_optical (M, 3) [m] in the optical frame, in the image's row-major order (a depth image's pixels, every
+    s-th of each row and column: s, the cloud's stride, is the commonest step in u between successive points of
+    a row), on the plane normal . p + d = 0 (optical frame). At every ``every``-th point the image lattice's
+    two steps (s pixels in u, in v) are carried onto the plane along the rays (a, b [m]); the nearest lattice
+    neighbours lie at |a|, |b|, |a + b|, |a - b|, and the median over the points of the three shortest is the
+    median distance to the 6 nearest neighbours that `point_spacing` measures. fx, fy: focal lengths [px]. None
+    when the points do not lie on a pixel lattice (too few successive points in a row, steps not whole pixels):
+    then `point_spacing` it is."""
+    Q = np.asarray(points_optical)
+    if len(Q) < 40:
+        return None
+    q = Q[:2048].astype(float)  # the stride from a run of rows
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du, dv = np.diff(fx * q[:, 0] / q[:, 2]), np.diff(fy * q[:, 1] / q[:, 2])
+    row = (np.abs(dv) < 0.25) & (du > 0.5) & (du < 16.5)
+    if np.count_nonzero(row) < 20:
+        return None
+    step = du[row]
+    k = np.rint(step)
+    if np.mean(np.abs(step - k) < 0.05) < 0.8:
+        return None
+    s = float(np.argmax(np.bincount(k.astype(np.int64))))
+    n = np.asarray(normal, float)
+    q = Q[::every].astype(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xs, ys = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    nm = n[0] * xs + n[1] * ys + n[2]  # n . m, m = (x, y, 1) the ray through the point
+    ok = np.abs(nm) > 1e-6
+    xs, ys, nm = xs[ok], ys[ok], nm[ok]
+    t = -float(d) / nm  # the plane's point on the ray: t m
+    cols = []
+    for dm, nd in (((s / fx, 0.0), n[0] * s / fx), ((0.0, s / fy), n[1] * s / fy)):
+        f = nd / nm  # X(m + dm) - X(m) = t (dm - m (n . dm) / (n . m)) to first order
+        cols.append(np.column_stack([t * (dm[0] - xs * f), t * (dm[1] - ys * f), t * (-f)]))
+    A, B = cols
+    L = np.column_stack([np.linalg.norm(A, axis=1), np.linalg.norm(B, axis=1), np.linalg.norm(A + B, axis=1),
+                         np.linalg.norm(A - B, axis=1)])
+    L.sort(axis=1)
+    v = L[:, :3]
+    v = v[np.isfinite(v).all(axis=1)]
+    return float(np.median(v)) if len(v) else None
+
+
 @dataclass(frozen=True)
 class RasterRegion:
     """A closed region of the alpha hull found on the raster (`raster_regions`): inner (an enclosed empty region:
@@ -427,17 +496,18 @@ class RasterRegion:
     cell: float
 
 
-def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegion]:
+def raster_regions(uv: np.ndarray, alpha: float, cell: float, index: bool = False):
     """The alpha hull of 2-D points on a raster: cells holding a point, closed (dilated, then eroded) by a disk
     of radius alpha [m] -- the closing of a point set by a disk is its alpha hull, the complement of every empty
     disk of radius alpha -- with cell size ``cell`` [m]. Returns every region: each enclosed empty component
     (inner) and each connected component of the hull with its holes filled (outer). Distance transforms and
-    labelling by scipy.ndimage; the raster's boundary is about a cell off the points' (see `concave_hull`)."""
+    labelling by scipy.ndimage; the raster's boundary is about a cell off the points' (see `concave_hull`).
+    index: return (regions, every point's cell (M, 2), the raster's low corner (2,) [m]) (for `raster_contour`)."""
     from scipy import ndimage
 
     uv = np.asarray(uv, float)
     if len(uv) < 3:
-        return []
+        return ([], np.zeros((0, 2), np.int64), np.zeros(2)) if index else []
     r = alpha / cell
     pad = int(math.ceil(r)) + 2
     lo = uv.min(axis=0) - pad * cell
@@ -466,7 +536,7 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float) -> list[RasterRegi
             cen = lo + (np.array([ci.mean() + sl[0].start, cj.mean() + sl[1].start]) + 0.5) * cell
             out.append(RasterRegion(inner, float(cnt) * cell * cell, cen, cells,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
-    return out
+    return (out, ij, lo) if index else out
 
 
 def _disk(r: float) -> np.ndarray:
@@ -494,6 +564,69 @@ def traced_contour(uv: np.ndarray, region: RasterRegion, alpha: float, margin: f
     if not cs:
         return None
     return min(cs, key=lambda c: float(np.linalg.norm(c.centroid - region.centroid)))
+
+
+# the directions `raster_contour` tries for the empty disk at a rim point, turned from the region's centroid [rad]
+DISK_TURNS = tuple(math.radians(t) for t in (0, 25, -25, 50, -50, 75, -75))
+
+
+def raster_contour(uv: np.ndarray, region: RasterRegion, alpha: float, band_cells: float = 2.0,
+                   ij: np.ndarray | None = None, lo: np.ndarray | None = None,
+                   tolerance: float = 0.02) -> Contour | None:
+    """The contour of an inner raster region (a hole of the alpha hull, `raster_regions`) from the points that
+    bound it, without a triangulation. The candidates are the points (uv (M, 2) [m]) in the raster cells within
+    ``band_cells`` cells of the region's cells (the ring of cells about it); a candidate p is a vertex when the
+    disk of radius ``alpha`` [m] that touches it from the region's side (centred alpha from p towards the
+    region's centroid) holds no other candidate nearer its centre than alpha (1 - tolerance): the alpha shape's
+    test (an empty alpha disk touches each of its vertices) with the disk's direction fixed, which for a hole,
+    whose rim bends round the disk, is the one that matters. So a point behind a gap the alpha shape bridges (an
+    edge shorter than 2 alpha) is no vertex, as in the alpha shape. The vertices in angular order about the
+    centroid make the contour; its area and centroid are that polygon's. ij, lo: every point's raster cell and
+    the raster's low corner [m] when known (else computed). None when fewer than 3 vertices are found."""
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    c = region.cell
+    k = int(math.ceil(band_cells)) + 1
+    if ij is None or lo is None:
+        lo = region.origin
+        ij = np.floor((np.asarray(uv, float) - lo) / c).astype(np.int64)
+    o = np.rint((region.origin - lo) / c).astype(np.int64) - k  # the padded box's first cell in the raster
+    n0, n1 = region.cells.shape[0] + 2 * k, region.cells.shape[1] + 2 * k
+    a, b = ij[:, 0] - o[0], ij[:, 1] - o[1]
+    idx = np.flatnonzero((a >= 0) & (a < n0) & (b >= 0) & (b < n1))
+    if len(idx) < 3:
+        return None
+    cells = np.pad(region.cells, k)
+    near = (ndimage.distance_transform_edt(~cells) <= band_cells) & ~cells
+    idx = idx[near[a[idx], b[idx]]]
+    if len(idx) < 3:
+        return None
+    P = np.asarray(uv, float)[idx]
+    d = region.centroid - P
+    u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+    tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
+    free = np.zeros(len(P), bool)
+    for t in DISK_TURNS:  # the disk touching each candidate from the region's side, turned by t
+        ct, st = math.cos(t), math.sin(t)
+        todo = np.flatnonzero(~free)
+        if not len(todo):
+            break
+        w = np.column_stack([ct * u[todo, 0] - st * u[todo, 1], st * u[todo, 0] + ct * u[todo, 1]])
+        gap, _ = tree.query(P[todo] + alpha * w, k=1)
+        free[todo[gap >= alpha * (1.0 - tolerance)]] = True
+    V = P[free]
+    if len(V) < 3:
+        return None
+    V = V[np.argsort(np.arctan2(V[:, 1] - region.centroid[1], V[:, 0] - region.centroid[0]), kind="stable")]
+    x, y = V[:, 0], V[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cr = x * yn - xn * y
+    A = 0.5 * float(cr.sum())
+    if abs(A) < 1e-15:
+        return None
+    cen = np.array([float(((x + xn) * cr).sum()), float(((y + yn) * cr).sum())]) / (6.0 * A)
+    return Contour(vertices=V, area=abs(A), centroid=cen, inner=True)
 
 
 def _points_in_triangles(p: np.ndarray, uv: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -529,7 +662,7 @@ def area_ratio(contour_area: float, object_area: float) -> float:
 
 
 def fit_circle(points: np.ndarray, loss_scale: float = 0.0005, radius: float | None = None,
-               max_iterations: int = 30, tol: float = 1e-8) -> tuple[np.ndarray, float, float]:
+               max_iterations: int = 30, tol: float = 1e-7) -> tuple[np.ndarray, float, float]:
     """Robust circle fit of 2-D points (k, 2): algebraic (Kasa) start, then soft-L1 least squares on the radial
     residuals r_i = |p_i - c| - R, i.e. minimising sum 2 f^2 (sqrt(1 + (r_i / f)^2) - 1) with f = loss_scale,
     by iteratively reweighted Gauss-Newton (weights (1 + (r / f)^2)^-1/2, the loss's derivative: the same
@@ -745,7 +878,7 @@ def edge_offsets(V: np.ndarray, centre: np.ndarray, cam_uvh: np.ndarray, focal_p
 
 
 def fit_circle_offsets(V: np.ndarray, radii: np.ndarray, loss_scale: float = 0.0005, centre0=None,
-                       max_iterations: int = 30, tol: float = 1e-9) -> tuple[np.ndarray, float, float]:
+                       max_iterations: int = 30, tol: float = 1e-7) -> tuple[np.ndarray, float, float]:
     """Centre of a circle from points (k, 2) expected at known distances ``radii`` (k,) [m] from it, give or
     take one common offset e (fitted: the model's error in the radius): residuals |v - c| - radii - e, soft-L1
     by reweighted Gauss-Newton as in `fit_circle`. Returns (centre (2,), e [m], RMS of the inliers [m])."""
@@ -921,8 +1054,8 @@ class HoleEstimator:
         h = p.crop_side / 2.0
         P = P[self.precut(P, T_bt, T_base_points)]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
-        Pt = Pt[crop_cube(Pt, p.crop_side, p.crop_height)]  # step 3
-        Pt = Pt[np.all(np.isfinite(Pt), axis=1)].astype(np.float64)
+        keep = crop_cube(Pt, p.crop_side, p.crop_height)  # step 3 (NaN and inf fail it)
+        Pt, P = Pt[keep].astype(np.float64), P[keep]
         res.n_crop = len(Pt)
         if len(Pt) < max(p.min_crop_points, p.ransac_n):  # step 4
             res.detail = (f"{len(Pt)} points in the crop: the target is out of the camera's view, or nearer than "
@@ -954,7 +1087,13 @@ class HoleEstimator:
             out_of_view = outside_footprint(intrinsics, T_tp, plane, origin, R_tp, h)
             if out_of_view is not None:
                 shadow = out_of_view if shadow is None else shadow.union(out_of_view)
-        spacing = point_spacing(uv) if len(uv) >= 3 else p.alpha
+        spacing = None
+        if intrinsics is not None and T_base_points is not None and p.spacing_from_camera:
+            R_, t_ = T_tp[:3, :3], T_tp[:3, 3]  # the plane in the optical frame: n_o = R^T n, d_o = n . t + d
+            spacing = camera_point_spacing(P[plane.inliers], R_.T @ plane.normal, float(plane.normal @ t_) + plane.d,
+                                           float(intrinsics[0]), float(intrinsics[1]))
+        if spacing is None:
+            spacing = point_spacing(uv) if len(uv) >= 3 else p.alpha
         if p.thin_cell > 0 and spacing < p.thin_cell:  # a near view: thin the surface's inside, keep its edges
             uv = thin_interior(uv, p.thin_cell)
         if shadow is not None:
@@ -1081,9 +1220,7 @@ class HoleEstimator:
         cc, _, rms = fit_circle(V, p.circle_loss_scale, r_h)
         _, r_free, _ = fit_circle(V, p.circle_loss_scale)
         if cam_uvh is not None and focal_px and p.edge_model:
-            for _ in range(3):
-                off = edge_offsets(V, cc, cam_uvh, focal_px, p.edge_rel_jump, spacing or 0.0, p.edge_near_px)
-                cc, _, rms = fit_circle_offsets(V, r_h + off, p.circle_loss_scale, cc)
+            cc, rms = self._edge_fit(V, cc, r_h, cam_uvh, focal_px, spacing)
         elif cam_uvh is not None:
             to_cam = np.asarray(cam_uvh[:2], float) - cc
             steep = math.degrees(math.atan2(np.linalg.norm(to_cam), max(float(cam_uvh[2]), 1e-9)))
@@ -1107,30 +1244,53 @@ class HoleEstimator:
 
     def contours(self, uv: np.ndarray, spacing: float | None = None) -> tuple[list[Contour], list[RasterRegion]]:
         """Step 7 on the projected inliers (M, 2): (the closed contours with at least min_contour_vertices
-        vertices, the raster regions not traced). hull "delaunay": every contour of the alpha shape of all the
-        points. hull "raster": the regions of `raster_regions` at the effective alpha (max(alpha,
+        vertices, the raster regions not made contours). hull "delaunay": every contour of the alpha shape of all
+        the points. hull "raster" and "traced": the regions of `raster_regions` at the effective alpha (max(alpha,
         alpha_spacing_factor x `point_spacing`)); those whose raster area ratio exceeds rho x raster_ratio_slack
-        are traced by `traced_contour` (the exact alpha-shape contour) and returned as contours, the others
-        (far from the object's area: never candidates) are returned as regions, for the record. spacing: the
-        points' `point_spacing` [m] when known."""
+        are made contours -- "raster": an inner region by `raster_contour` (its bounding points, no
+        triangulation), an outer one (a candidate only without inner_only) by `traced_contour`; "traced": every
+        one by `traced_contour` (the exact alpha-shape contour) -- the others (far from the object's area: never
+        candidates) are returned as regions, for the record. spacing: the points' `point_spacing` [m] when
+        known."""
         p = self.params
         if p.hull == "delaunay":
             return [c for c in concave_hull(uv, p.alpha, p.alpha_spacing_factor)
                     if len(c.vertices) >= p.min_contour_vertices], []
         if len(uv) < 3:
             return [], []
-        a = max(p.alpha, p.alpha_spacing_factor * (point_spacing(uv) if spacing is None else spacing))
+        s = point_spacing(uv) if spacing is None else spacing
+        a = max(p.alpha, p.alpha_spacing_factor * s)
         cell = a / p.raster_cells_per_alpha
         out, untraced = [], []
-        for g in raster_regions(uv, a, cell):
+        regions, ij, lo = raster_regions(uv, a, cell, index=True)
+        for g in regions:
             c = None
             if area_ratio(g.area, self.object_area) > p.area_ratio_min * p.raster_ratio_slack:
-                c = traced_contour(uv, g, a, p.trace_margin_alphas * a + 2 * cell)
+                if p.hull == "raster" and g.inner:
+                    c = raster_contour(uv, g, a, p.raster_band_cells, ij, lo)
+                elif p.hull == "traced" or not p.inner_only:
+                    c = traced_contour(uv, g, a, p.trace_margin_alphas * a + 2 * cell)
             if c is not None and len(c.vertices) >= p.min_contour_vertices:
                 out.append(c)
             else:
                 untraced.append(g)
         return out, untraced
+
+    def _edge_fit(self, V: np.ndarray, cc: np.ndarray, r_h: float, cam_uvh: np.ndarray, focal_px: float,
+                  spacing: float | None, rounds: int = 3, settle: float = 1e-6) -> tuple[np.ndarray, float]:
+        """The rim vertices V (k, 2) fitted by the circle of radius r_h [m] with the D435's edge filter modelled
+        (`edge_offsets`, `fit_circle_offsets`), from the centre cc: the offsets depend on the centre, so up to
+        ``rounds`` refits, each from the last centre, until it moves less than ``settle`` [m]. (centre, RMS)."""
+        p = self.params
+        rms = float("nan")
+        for _ in range(rounds):
+            off = edge_offsets(V, cc, cam_uvh, focal_px, p.edge_rel_jump, spacing or 0.0, p.edge_near_px)
+            c_new, _, rms = fit_circle_offsets(V, r_h + off, p.circle_loss_scale, cc)
+            moved = float(np.hypot(*(c_new - cc)))
+            cc = c_new
+            if moved < settle:
+                break
+        return cc, rms
 
     def refine_centre(self, c: Contour, cam_uvh: np.ndarray | None = None, focal_px: float | None = None,
                       keep: np.ndarray | None = None, spacing: float | None = None):
@@ -1167,9 +1327,7 @@ class HoleEstimator:
             if abs(rr - r_obj) > p.circle_radius_tolerance * r_obj or np.linalg.norm(cc - c.centroid) > r_obj:
                 return coarse
             r_h = r_obj + p.hole_clearance
-            for _ in range(3):  # the offsets depend on the centre: refit from the refined one
-                off = edge_offsets(V, cc, cam_uvh, focal_px, p.edge_rel_jump, spacing or 0.0, p.edge_near_px)
-                cc, _, rms = fit_circle_offsets(V, r_h + off, p.circle_loss_scale, cc)
+            cc, rms = self._edge_fit(V, cc, r_h, cam_uvh, focal_px, spacing)
             return cc, "circle_edge", rms, len(V), r_h
         if cam_uvh is not None:
             to_cam = np.asarray(cam_uvh[:2], float) - cc
