@@ -36,6 +36,22 @@ def _pct(x, q) -> float:
     return float(np.percentile(x, q)) if len(x) else float("nan")
 
 
+def _mean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else float("nan")
+
+
+def _load() -> float:
+    """The machine's 1-minute load average at the end of the run (the figures' context; nan where unknown)."""
+    try:
+        import os
+
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):
+        return float("nan")
+
+
 def sample_model(radius: float, height: float, n: int = 2000, seed: int = 0) -> np.ndarray:
     """P_obj: points (n, 3) on a cylinder's side (the grasped sample's model, object frame, z the axis)."""
     rng = np.random.default_rng(seed)
@@ -55,17 +71,18 @@ LIVE_HEIGHTS = (0.055, 0.08, 0.11, 0.14, 0.17)  # TCP above the disk top [m]
 def _estimate(est: HoleEstimator, gf: GripperFilter, f, target: np.ndarray, opening: float, intrinsics):
     """The hole estimator node's steps on one frame (`nodes.hole_estimator`: the cloud cut to the crop's
     bounding box, the gripper filter on what is left, the estimator): (result, filter ms, estimator ms, CPU ms of
-    the whole frame: this thread's CPU time, which other processes' load does not inflate as it does wall time)."""
+    the whole frame: the process's CPU time (process_time, all its threads), which other processes' load
+    inflates far less than wall time, wall ms of the whole frame)."""
     T_bo = f.T_base_optical
     cam = T_bo[:3, 3]
-    c0, t0 = time.thread_time(), time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     pts = f.points[est.precut(f.points, target, T_bo)]
     pts = gf(pts, opening)
     t1 = time.perf_counter()
     res = est.estimate(pts, target, T_bo, cam, occluders=gf.occluders(opening),
                        viewpoints=[cam, cam + 0.05 * T_bo[:3, 0]], intrinsics=intrinsics)
-    t2, c2 = time.perf_counter(), time.thread_time()
-    return res, 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (c2 - c0)
+    t2, c2 = time.perf_counter(), time.process_time()
+    return res, 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (c2 - c0), 1e3 * (t2 - t0)
 
 
 def _judge(res, holes: np.ndarray, hole: int) -> tuple[bool, float, float]:
@@ -102,9 +119,12 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
 
     Per frame: err_mm_p50/p95 (|estimated - true hole centre|), normal_err_deg_p95, found_rate, wrong_hole_rate
     (found, but nearer another hole than the true one), ms_p50/ms_p99 (estimator, wall time) and filter_ms_p50
-    (the cut to the crop's bounding box and the gripper filter, wall time); cpu_ms_p50/cpu_ms_p99: the CPU time
-    of this thread for the whole frame (cut, filter, estimator: what a loaded machine does not inflate the way it
-    does wall time), live_cpu_ms_p50/p99 the same over the live viewpoints' frames; fused_*: the same errors of the fused estimate after the approach's last view. approaches_redrawn:
+    (the cut to the crop's bounding box and the gripper filter, wall time); cpu_ms_p50/p99/mean: the process's
+    CPU time (process_time) for the whole frame (cut, filter, estimator: what a loaded machine inflates far less
+    than wall time), frame_ms_p50/p99 its wall time; live_cpu_ms_*, live_frame_ms_* the same over the live
+    viewpoints' frames; load_avg_1min: the machine's load when the run ended (wall figures on a loaded machine
+    are not the algorithm's); fused_*: the same errors of the fused estimate after the approach's last view.
+    approaches_redrawn:
     approaches drawn again because the truth said the hole was occluded or IK failed (not counted as frames).
 
     live (the master's viewpoints, not redrawn when the hole is hidden): per scene the disk stops up to
@@ -118,9 +138,11 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
     _warm_up()
     rng = np.random.default_rng(seed)
     errs, nerrs, ms, fms, cpu, found, wrong, ferrs, fnerrs, reasons = [], [], [], [], [], [], [], [], [], {}
+    wall: list = []
     live_rows: dict = {}
     live_fused: dict = {}
     live_cpu: list = []
+    live_wall: list = []
     redrawn, skipped = 0, 0
     for i in range(scenes):
         cell = build_cell(seed=seed * 1000 + i)
@@ -142,9 +164,10 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
             opening = 2 * r_s / math.sin(cell.params.gripper.pad_half_angle)
             for T_bo, q in ap.views:
                 f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-                res, f_ms, e_ms, c_ms = _estimate(est, gf, f, ap.T_base_target, opening, sv.intrinsics)
+                res, f_ms, e_ms, c_ms, w_ms = _estimate(est, gf, f, ap.T_base_target, opening, sv.intrinsics)
                 fms.append(f_ms)
                 cpu.append(c_ms)
+                wall.append(w_ms)
                 ms.append(e_ms)
                 found.append(res.found)
                 if not res.found:
@@ -160,7 +183,7 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
                 fnerrs.append(math.degrees(math.acos(min(1.0, abs(float(fus.normal @ holes[hole][:3, 2]))))))
             if live:
                 _live_views(sv, est, gf, np.random.default_rng([seed, i, 17]), holes, opening, name, max_turn_deg,
-                            live_rows, live_fused, live_cpu)
+                            live_rows, live_fused, live_cpu, live_wall)
         finally:
             sv.close()
     n = len(found)
@@ -171,8 +194,12 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
         "found_rate": float(np.mean(found)) if n else float("nan"),
         "wrong_hole_rate": float(np.mean(wrong)) if wrong else 0.0,
         "ms_p50": _pct(ms, 50), "ms_p99": _pct(ms, 99), "filter_ms_p50": _pct(fms, 50),
-        "cpu_ms_p50": _pct(cpu, 50), "cpu_ms_p99": _pct(cpu, 99),
-        **({"live_cpu_ms_p50": _pct(live_cpu, 50), "live_cpu_ms_p99": _pct(live_cpu, 99)} if live else {}),
+        "cpu_ms_p50": _pct(cpu, 50), "cpu_ms_p99": _pct(cpu, 99), "cpu_ms_mean": _mean(cpu),
+        "frame_ms_p50": _pct(wall, 50), "frame_ms_p99": _pct(wall, 99),
+        **({"live_cpu_ms_p50": _pct(live_cpu, 50), "live_cpu_ms_p99": _pct(live_cpu, 99),
+            "live_cpu_ms_mean": _mean(live_cpu), "live_frame_ms_p50": _pct(live_wall, 50),
+            "live_frame_ms_p99": _pct(live_wall, 99)} if live else {}),
+        "load_avg_1min": _load(),
         "fused_err_mm_p50": _pct(ferrs, 50), "fused_err_mm_p95": _pct(ferrs, 95), "fused_err_mm_max": _pct(ferrs, 100),
         "fused_normal_err_deg_p95": _pct(fnerrs, 95),
         "not_found_reasons": reasons, "approaches_redrawn": redrawn, "scenes_without_approach": skipped,
@@ -186,10 +213,11 @@ def bench_hole(scenes: int = 20, seed: int = 0, views: int = 5, mode: str = "848
 
 
 def _live_views(sv: SimViews, est: HoleEstimator, gf: GripperFilter, rng: np.random.Generator, holes: np.ndarray,
-                opening: float, name: str, max_turn_deg: float, rows: dict, fused: dict, cpu: list) -> None:
+                opening: float, name: str, max_turn_deg: float, rows: dict, fused: dict, cpu: list,
+                wall: list) -> None:
     """The master's viewpoints (`bench_hole`, live) of one scene, appended to rows[(class, height)] as
     (found, wrong, err_mm, reason, ms, camera distance, angle), the fused error of each descent to fused[class] and
-    each frame's CPU ms (filter and estimator) to cpu."""
+    each frame's CPU ms (process time: cut, filter and estimator) to cpu and its wall ms to wall."""
     cell = sv.cell
     h = float(cell.sample_heights[0])
     hole = int(rng.integers(len(holes)))
@@ -204,8 +232,9 @@ def _live_views(sv: SimViews, est: HoleEstimator, gf: GripperFilter, rng: np.ran
                 continue
             q = sol[0]
             f = sv.render(sv.scene_qpos(q, opening, held=(name, T_ts)), rng)
-            res, _, e_ms, c_ms = _estimate(est, gf, f, target, opening, sv.intrinsics)
+            res, _, e_ms, c_ms, w_ms = _estimate(est, gf, f, target, opening, sv.intrinsics)
             cpu.append(c_ms)
+            wall.append(w_ms)
             w, e = (False, float("nan")) if not res.found else _judge(res, holes, hole)[:2]
             rows.setdefault((cls, hh), []).append((res.found, w, e, res.reason, e_ms, res.view_distance,
                                                    res.view_angle_deg))

@@ -340,10 +340,18 @@ def project_inliers(points: np.ndarray, plane: Plane) -> tuple[np.ndarray, np.nd
     P = np.asarray(points, float)[plane.inliers]
     n = plane.normal
     proj = P - np.outer(P @ n + plane.d, n)
-    R = plane_basis(n)
-    origin = -plane.d * n
-    uv = (proj - origin) @ R[:, :2]
+    uv, R = plane_coordinates(P, plane)
     return proj, uv, R
+
+
+def plane_coordinates(points: np.ndarray, plane: Plane) -> tuple[np.ndarray, np.ndarray]:
+    """The 2-D coordinates (M, 2) of points (M, 3) projected onto the plane, in `project_inliers`' plane frame,
+    and R_frame_plane: the projection along the normal leaves the in-plane coordinates as they are, so these
+    are the points' own coordinates along the basis' in-plane axes, less the origin's."""
+    n = plane.normal
+    R = plane_basis(n)
+    E = R[:, :2]
+    return np.asarray(points, float) @ E - (-plane.d * n) @ E, R
 
 
 @dataclass(frozen=True)
@@ -502,41 +510,70 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float, index: bool = Fals
     disk of radius alpha -- with cell size ``cell`` [m]. Returns every region: each enclosed empty component
     (inner) and each connected component of the hull with its holes filled (outer). Distance transforms and
     labelling by scipy.ndimage; the raster's boundary is about a cell off the points' (see `concave_hull`).
-    index: return (regions, every point's cell (M, 2), the raster's low corner (2,) [m]) (for `raster_contour`)."""
+    index: return (regions, every point's cell (2, M), the raster's low corner (2,) [m]) (for `raster_contour`)."""
     from scipy import ndimage
 
     uv = np.asarray(uv, float)
     if len(uv) < 3:
-        return ([], np.zeros((0, 2), np.int64), np.zeros(2)) if index else []
+        return ([], np.zeros((2, 0), np.int64), np.zeros(2)) if index else []
     r = alpha / cell
     pad = int(math.ceil(r)) + 2
-    lo = uv.min(axis=0) - pad * cell
-    ij = np.floor((uv - lo) / cell).astype(np.int64)
-    shape = tuple(ij.max(axis=0) + pad + 1)
+    x, y = uv[:, 0], uv[:, 1]  # column by column (numpy's reductions along a short axis are slow)
+    lo = np.array([x.min(), y.min()]) - pad * cell
+    ij = np.empty((2, len(uv)), np.int64)  # every point's cell (the coordinates are >= 0: truncation floors)
+    ij[0], ij[1] = (x - lo[0]) / cell, (y - lo[1]) / cell
+    shape = (int(ij[0].max()) + pad + 1, int(ij[1].max()) + pad + 1)
     occ = np.zeros(shape, bool)
-    occ[ij[:, 0], ij[:, 1]] = True
+    occ[ij[0], ij[1]] = True
     # the closing by the disk of r cells (the cell offsets (i, j) with i^2 + j^2 <= r^2): the same cells as
-    # thresholding distance transforms (EDT(~occ) <= r, then EDT(dil) > r), at half their cost
-    disk = _disk(r)
-    dil = ndimage.binary_dilation(occ, disk)
-    closed = ndimage.binary_erosion(dil, disk, border_value=1) | occ  # a closing holds the set
+    # thresholding distance transforms (EDT(~occ) <= r, then EDT(dil) > r), by shifted row segments (`_disk_morph`)
+    dil = _disk_morph(occ, r)
+    closed = _disk_morph(dil, r, erode=True) | occ  # a closing holds the set
     out: list[RasterRegion] = []
-    bg, nbg = ndimage.label(~closed)
+    bg, nbg = ndimage.label(~closed)  # the background 4-connected (a diagonal step joins cells, never gaps)
     lut = np.zeros(nbg + 1, bool)  # the background components that touch the raster's border
     lut[np.concatenate([bg[0], bg[-1], bg[:, 0], bg[:, -1]])] = True
     lut[0] = False
-    outside = lut[bg]  # the background around everything
-    for mask, inner in ((~closed & ~outside, True), (~outside, False)):
-        # the hull's parts 8-connected, the background 4-connected (a diagonal step joins cells, never gaps)
-        lab, n = ndimage.label(mask, None if inner else np.ones((3, 3), bool))
+    outside = lut[bg]  # the background around everything; the other background components are the holes
+    lab8, _ = ndimage.label(~outside, np.ones((3, 3), bool))  # the hull's parts (holes filled), 8-connected
+    rows = np.broadcast_to(np.arange(shape[0], dtype=np.float64)[:, None], shape).ravel()
+    cols = np.broadcast_to(np.arange(shape[1], dtype=np.float64)[None, :], shape).ravel()
+    for lab, inner in ((bg, True), (lab8, False)):
+        flat = lab.ravel()
+        cnt = np.bincount(flat)  # every region's cell count and index sums, one pass each over the raster
+        si, sj = np.bincount(flat, rows, len(cnt)), np.bincount(flat, cols, len(cnt))
         for k, sl in enumerate(ndimage.find_objects(lab), start=1):
-            cells = lab[sl] == k  # area and centroid from the region's own box, not the whole raster
-            ci, cj = np.nonzero(cells)
-            cnt = len(ci)
-            cen = lo + (np.array([ci.mean() + sl[0].start, cj.mean() + sl[1].start]) + 0.5) * cell
-            out.append(RasterRegion(inner, float(cnt) * cell * cell, cen, cells,
+            if sl is None or (inner and lut[k]):
+                continue
+            cen = lo + (np.array([si[k], sj[k]]) / cnt[k] + 0.5) * cell
+            out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
     return (out, ij, lo) if index else out
+
+
+def _disk_morph(a: np.ndarray, r: float, erode: bool = False) -> np.ndarray:
+    """Binary dilation (or erosion, the outside counted as set) of a 2-D bool array by the disk of radius r cells
+    (`_disk`), as scipy.ndimage.binary_dilation / binary_erosion(border_value=1) with that element give it: the
+    disk is the union of its rows, the segments of half-width w_j = floor(sqrt(r^2 - j^2)) at row offset j, so
+    the result is the OR (AND) over j of the array dilated (eroded) along its rows by w_j and shifted by j rows;
+    a few whole-array operations instead of one pass per element of the disk."""
+    k = int(math.floor(r))
+    widths = [int(math.floor(math.sqrt(max(r * r - j * j, 0.0)))) for j in range(-k, k + 1)]
+    P = np.pad(a, k, constant_values=erode)
+    op = np.logical_and if erode else np.logical_or
+    rows = {0: P}
+    cur = P
+    for w in range(1, max(widths) + 1):  # along the rows by w: by w - 1, and the array shifted by +-w
+        nxt = cur.copy()
+        op(nxt[:, w:], P[:, :-w], out=nxt[:, w:])
+        op(nxt[:, :-w], P[:, w:], out=nxt[:, :-w])
+        rows[w] = cur = nxt
+    n0, n1 = a.shape
+    out = rows[widths[k]][k:k + n0, k:k + n1].copy()
+    for i, j in enumerate(range(-k, k + 1)):
+        if j:
+            op(out, rows[widths[i]][k + j:k + j + n0, k:k + n1], out=out)
+    return out
 
 
 def _disk(r: float) -> np.ndarray:
@@ -582,7 +619,8 @@ def raster_contour(uv: np.ndarray, region: RasterRegion, alpha: float, band_cell
     whose rim bends round the disk, is the one that matters. So a point behind a gap the alpha shape bridges (an
     edge shorter than 2 alpha) is no vertex, as in the alpha shape. The vertices in angular order about the
     centroid make the contour; its area and centroid are that polygon's. ij, lo: every point's raster cell and
-    the raster's low corner [m] when known (else computed). None when fewer than 3 vertices are found."""
+    the raster's low corner [m] when known (`raster_regions` with index: (2, M) cells; else computed). None when
+    fewer than 3 vertices are found."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
@@ -590,10 +628,10 @@ def raster_contour(uv: np.ndarray, region: RasterRegion, alpha: float, band_cell
     k = int(math.ceil(band_cells)) + 1
     if ij is None or lo is None:
         lo = region.origin
-        ij = np.floor((np.asarray(uv, float) - lo) / c).astype(np.int64)
+        ij = np.floor((np.asarray(uv, float) - lo) / c).astype(np.int64).T
     o = np.rint((region.origin - lo) / c).astype(np.int64) - k  # the padded box's first cell in the raster
     n0, n1 = region.cells.shape[0] + 2 * k, region.cells.shape[1] + 2 * k
-    a, b = ij[:, 0] - o[0], ij[:, 1] - o[1]
+    a, b = ij[0] - o[0], ij[1] - o[1]
     idx = np.flatnonzero((a >= 0) & (a < n0) & (b >= 0) & (b < n1))
     if len(idx) < 3:
         return None
@@ -605,16 +643,13 @@ def raster_contour(uv: np.ndarray, region: RasterRegion, alpha: float, band_cell
     P = np.asarray(uv, float)[idx]
     d = region.centroid - P
     u = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
-    tree = cKDTree(P, balanced_tree=False, compact_nodes=False)
-    free = np.zeros(len(P), bool)
-    for t in DISK_TURNS:  # the disk touching each candidate from the region's side, turned by t
-        ct, st = math.cos(t), math.sin(t)
-        todo = np.flatnonzero(~free)
-        if not len(todo):
-            break
-        w = np.column_stack([ct * u[todo, 0] - st * u[todo, 1], st * u[todo, 0] + ct * u[todo, 1]])
-        gap, _ = tree.query(P[todo] + alpha * w, k=1)
-        free[todo[gap >= alpha * (1.0 - tolerance)]] = True
+    turns = np.asarray(DISK_TURNS)
+    ct, st = np.cos(turns)[:, None], np.sin(turns)[:, None]  # every direction's disk centres, one query
+    centres = P + alpha * np.stack([ct * u[:, 0] - st * u[:, 1], st * u[:, 0] + ct * u[:, 1]], axis=-1)
+    r_free = alpha * (1.0 - tolerance)  # a disk is empty when no candidate lies nearer its centre than this
+    gap, _ = cKDTree(P, balanced_tree=False, compact_nodes=False).query(centres.reshape(-1, 2), k=1,
+                                                                         distance_upper_bound=r_free)
+    free = (gap.reshape(len(turns), len(P)) >= r_free).any(axis=0)
     V = P[free]
     if len(V) < 3:
         return None
@@ -812,10 +847,12 @@ def thin_interior(uv: np.ndarray, cell: float) -> np.ndarray:
     uv = np.asarray(uv, float)
     if len(uv) == 0:
         return uv
-    ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64) + 1
-    occ = np.zeros(tuple(ij.max(axis=0) + 2), bool)
-    occ[ij[:, 0], ij[:, 1]] = True
-    cid = ij[:, 0] * occ.shape[1] + ij[:, 1]
+    x, y = uv[:, 0], uv[:, 1]  # column by column (numpy's reductions along a short axis are slow)
+    i = ((x - x.min()) / cell).astype(np.int64) + 1  # >= 0 before the 1: truncation floors
+    j = ((y - y.min()) / cell).astype(np.int64) + 1
+    occ = np.zeros((int(i.max()) + 2, int(j.max()) + 2), bool)
+    occ[i, j] = True
+    cid = i * occ.shape[1] + j
     inside = ndimage.binary_erosion(occ, np.ones((3, 3), bool)).ravel()[cid]
     idx = np.flatnonzero(inside)
     first = np.full(occ.size, len(uv), np.int64)  # each inside cell's first point (in order), unsorted
@@ -1071,7 +1108,7 @@ class HoleEstimator:
                           f"deg: too little of the top face is seen" + self._where(res))
             return res
         res.plane = plane
-        _, uv, R_tp = project_inliers(Pt, plane)  # step 6
+        uv, R_tp = plane_coordinates(Pt[plane.inliers], plane)  # step 6 (`project_inliers`' 2-D coordinates)
         origin = -plane.d * plane.normal  # the target origin's foot on the plane = (0, 0) in uv
         cam_uvh = None if cam_t is None else (cam_t - origin) @ R_tp  # in-plane coordinates, height above it
         focal = None if intrinsics is None else float(intrinsics[0])
@@ -1277,10 +1314,12 @@ class HoleEstimator:
         return out, untraced
 
     def _edge_fit(self, V: np.ndarray, cc: np.ndarray, r_h: float, cam_uvh: np.ndarray, focal_px: float,
-                  spacing: float | None, rounds: int = 3, settle: float = 1e-6) -> tuple[np.ndarray, float]:
+                  spacing: float | None, rounds: int = 3, settle: float = 2e-5) -> tuple[np.ndarray, float]:
         """The rim vertices V (k, 2) fitted by the circle of radius r_h [m] with the D435's edge filter modelled
         (`edge_offsets`, `fit_circle_offsets`), from the centre cc: the offsets depend on the centre, so up to
-        ``rounds`` refits, each from the last centre, until it moves less than ``settle`` [m]. (centre, RMS)."""
+        ``rounds`` refits, each from the last centre, until it moves less than ``settle`` [m] (on the bench's
+        frames each refit moves the centre some 25 times less than the one before: about 1 mm, 10-50 um,
+        then 2 um at most, so a refit that moved less than 20 um leaves the centre within 1 um). (centre, RMS)."""
         p = self.params
         rms = float("nan")
         for _ in range(rounds):
