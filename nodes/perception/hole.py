@@ -444,7 +444,7 @@ def point_spacing(uv: np.ndarray, stride: int = 11) -> float:
 
 
 def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: float, fx: float, fy: float,
-                         every: int = 11) -> float | None:
+                         every: int = 17) -> float | None:
     """`point_spacing` of a depth camera's points on a plane, from the camera's intrinsics instead of a k-d tree:
     points_optical (M, 3) [m] in the optical frame, in the image's row-major order (a depth image's pixels, every
     s-th of each row and column: s, the cloud's stride, is the commonest step in u between successive points of
@@ -457,7 +457,7 @@ def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: floa
     Q = np.asarray(points_optical)
     if len(Q) < 40:
         return None
-    q = Q[:2048].astype(float)  # the stride from a run of rows
+    q = Q[:1024].astype(float)  # the stride from a run of rows
     with np.errstate(divide="ignore", invalid="ignore"):
         du, dv = np.diff(fx * q[:, 0] / q[:, 2]), np.diff(fy * q[:, 1] / q[:, 2])
     row = (np.abs(dv) < 0.25) & (du > 0.5) & (du < 16.5)
@@ -1155,13 +1155,15 @@ class HoleEstimator:
             ratios.append(r), ok.append(good), centres.append(cen), fits.append(fit)
         best = select_candidate(centres, ok, p.max_offset)
 
-        def to_base(uv2):
-            return transform_points(T_bt, (origin + R_tp[:, :2] @ uv2)[None])[0]
+        def to_base(uv2):  # plane coordinates (k, 2) or (2,) to base
+            X = transform_points(T_bt, origin + np.reshape(uv2, (-1, 2)) @ R_tp[:, :2].T)
+            return X if np.ndim(uv2) == 2 else X[0]
 
-        res.candidates = [Candidate(to_base(cen), c.area, float(r), bool(g), c.inner)
-                          for c, r, g, cen in zip(contours, ratios, ok, centres)]
-        res.candidates += [Candidate(to_base(g.centroid), g.area, area_ratio(g.area, self.object_area), False,
-                                     g.inner) for g in untraced]
+        cb = to_base(np.array([*centres, *(g.centroid for g in untraced)]).reshape(-1, 2))  # one transform
+        res.candidates = [Candidate(x, c.area, float(r), bool(g), c.inner)
+                          for x, c, r, g in zip(cb, contours, ratios, ok)]
+        res.candidates += [Candidate(x, g.area, area_ratio(g.area, self.object_area), False, g.inner)
+                           for x, g in zip(cb[len(contours):], untraced)]
         r_hole = self.object_radius + p.hole_clearance
         hid_grip = hid_view = search_grip = search_view = 0.0
         if shadow is not None:
