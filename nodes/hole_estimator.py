@@ -46,9 +46,10 @@ class HoleEstimatorParams:
     ransac_iterations: int = param(200, unit="1", doc="RANSAC plane hypotheses", ge=1)
     max_plane_tilt_deg: float = param(30.0, unit="deg", doc="max angle of the plane normal from the target's z",
                                       gt=0, le=90)
-    hull: str = param("raster", unit="", doc="concave hull: 'raster' (alpha-closed raster, candidate regions traced "
-                      "by the alpha shape) or 'delaunay' (alpha shape of all points, slower)",
-                      choices=("raster", "delaunay"))
+    hull: str = param("raster", unit="", doc="concave hull: 'raster' (the alpha hull of an alpha-closed occupancy "
+                      "raster, each candidate hole's contour the points an empty alpha disk touches), 'traced' "
+                      "(the same regions traced by the exact alpha shape, slower) or 'delaunay' (alpha shape of "
+                      "all points, slowest)", choices=("raster", "traced", "delaunay"))
     refine_circle: bool = param(True, unit="", doc="refine the centre by a robust circle fit")
     fuse: bool = param(True, unit="", doc="publish the fusion of the views since the target was set")
     gate_chi2: float = param(16.27, unit="1", doc="fusion outlier gate (Mahalanobis^2)", gt=0)

@@ -230,6 +230,61 @@ def test_raster_regions_find_the_hole_and_close_dropped_points():
     assert H.raster_regions(uv[:2], a, a / 3) == []
 
 
+def test_raster_contour_is_the_alpha_shapes_contour_of_the_hole():
+    """`raster_contour` (no triangulation) on a plate with a 20 mm hole and 15 % of its points dropped: its
+    vertices are the full alpha shape's hole contour's (over 80 % of them, nothing else), so its area and
+    centroid are that contour's, and the circle through them is the true hole."""
+    rng = np.random.default_rng(4)
+    uv = _plate(rng, drop=0.15)
+    a = 2.5 * H.point_spacing(uv)
+    regs, ij, lo = H.raster_regions(uv, a, a / 2, index=True)
+    hole = [g for g in regs if g.inner and g.area > 0.05 * math.pi * 0.01**2]
+    assert len(hole) == 1
+    c = H.raster_contour(uv, hole[0], a, 2.0, ij, lo)
+    assert c is not None and c.inner
+    alone = H.raster_contour(uv, hole[0], a, 2.0)  # the same from the points alone
+    assert np.array_equal(alone.vertices, c.vertices) and alone.area == c.area
+    full = [k for k in H.concave_hull(uv, a) if k.inner and k.area > 0.05 * math.pi * 0.01**2]
+    assert len(full) == 1
+    ref = {tuple(v) for v in full[0].vertices}
+    got = {tuple(v) for v in c.vertices}
+    assert got <= ref and len(got) >= 0.8 * len(ref)  # (the disk tried in 7 directions misses a few)
+    assert c.area == pytest.approx(full[0].area, rel=0.02)
+    assert np.linalg.norm(c.centroid - full[0].centroid) < 1e-4
+    centre, radius, _ = H.fit_circle(c.vertices)
+    assert np.linalg.norm(centre - H.fit_circle(full[0].vertices)[0]) < 5e-5
+    assert np.linalg.norm(centre - [0.005, 0.0]) < 2e-4 and abs(radius - 0.01) < 5e-4
+
+
+def test_camera_point_spacing_is_the_k_d_trees(scene):
+    """The points' spacing from the intrinsics (the image lattice carried onto the plane) is the median distance
+    to the 6 nearest neighbours of the projected inliers (`point_spacing`) within 5 %, on every view of the
+    approach (0.45 to 0.25 m); points off a pixel lattice give None."""
+    from sim.camera import D435Params
+
+    fx, fy = D435Params().intrinsics("848x480")[:2]
+    _, ap, frames = scene
+    for pts, T_bo in frames:
+        T_tp = inv_T(ap.T_base_target) @ T_bo
+        Pt = H.transform_points(T_tp, pts)
+        keep = H.crop_cube(Pt, 0.13, 0.012)
+        Po, Pt = pts[keep], Pt[keep]
+        plane = H.segment_plane(Pt, 0.0015, 3, 200, seed=0)
+        uv, _ = H.plane_coordinates(Pt[plane.inliers], plane)
+        n_o = T_tp[:3, :3].T @ plane.normal
+        s = H.camera_point_spacing(Po[plane.inliers], n_o, float(plane.normal @ T_tp[:3, 3]) + plane.d, fx, fy)
+        assert s is not None and s == pytest.approx(H.point_spacing(uv), rel=0.05)
+    rng = np.random.default_rng(0)
+    assert H.camera_point_spacing(rng.uniform(-0.1, 0.1, (3000, 3)) + [0, 0, 0.4], n_o, 0.3, fx, fy) is None
+
+
+def test_plane_coordinates_are_the_projected_inliers(near):
+    _, _, Pc, plane = near
+    proj, uv, R = H.project_inliers(Pc, plane)
+    uv2, R2 = H.plane_coordinates(Pc[plane.inliers], plane)
+    assert np.allclose(uv, uv2, atol=1e-12) and np.array_equal(R, R2)
+
+
 def test_raster_hull_agrees_with_the_full_alpha_shape(scene):
     _, ap, frames = scene
     model = sample_model(0.01475, 0.03)
@@ -309,7 +364,7 @@ def test_precut_then_filter_gives_the_estimate_of_filter_then_crop(scene):
 
 def test_the_fast_forms_equal_their_references():
     """The vectorized forms `raster_regions`, `thin_interior` and `segment_plane` use: the closing by the disk
-    element is the distance-transform thresholding; the moment refit is the SVD one; the first point per cell."""
+    element (ndimage's and `_disk_morph`'s) is the distance-transform thresholding; the moment refit is the SVD one; the first point per cell."""
     from scipy import ndimage
 
     rng = np.random.default_rng(5)
@@ -321,6 +376,8 @@ def test_the_fast_forms_equal_their_references():
         d2 = ndimage.binary_dilation(occ, H._disk(r))
         assert np.array_equal(d2, dil)
         assert np.array_equal(ndimage.binary_erosion(d2, H._disk(r), border_value=1) | occ, closed)
+        assert np.array_equal(H._disk_morph(occ, r), d2)  # the row-segment form raster_regions uses
+        assert np.array_equal(H._disk_morph(d2, r, erode=True) | occ, closed)
     P = np.column_stack([rng.uniform(-0.05, 0.05, (4000, 2)), rng.normal(0.0, 0.0003, 4000)])
     P[:, 2] += 0.01 * P[:, 0] + 0.02
     P[:300, 2] += rng.uniform(0.003, 0.01, 300)  # outliers above

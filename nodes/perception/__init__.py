@@ -5,7 +5,8 @@
   cloud (`GripperFilter(cell).mask(points_optical, opening, T_tcp_object=None)`; `.occluders(opening)`: the hulls
   of what of it can hide the scene).
 * `hole`: Algorithm 1 step by step (`transform_cloud`, `crop_cube`, `segment_plane`, `project_inliers`,
-  `concave_hull` and its fast path `raster_regions` + `traced_contour`, `object_projected_area`, `area_ratio`,
+  `concave_hull` and its fast paths `raster_regions` + `raster_contour` (default) or `traced_contour`,
+  `object_projected_area`, `area_ratio`,
   `select_candidate`), the circle refinement (`fit_circle`, `HoleEstimator.refine_centre` with the D435's edge
   filter modelled: `edge_offsets`, `fit_circle_offsets`), what hides the disk (`shadow_on_plane` of the
   gripper's `occluders`, `outside_footprint` of the image, `HoleEstimator.occluded_candidate`),
