@@ -274,7 +274,7 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
         raise ValueError(f"plane segmentation needs >= {ransac_n} points, got {len(P)}")
     o3d.utility.random.seed(int(seed))
     step = 1 if max_points is None or len(P) <= max_points else -(-len(P) // int(max_points))
-    S = P[::step] if step > 1 else P
+    S = np.ascontiguousarray(P[::step]) if step > 1 else P  # (Open3D copies a contiguous array 3x faster)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(S))
     threads = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)  # Open3D's RANSAC reproduces its result for a seed only on one thread
@@ -286,7 +286,6 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
     m = np.asarray(model, float)
     s = np.linalg.norm(m[:3])
     n, d = m[:3] / s, m[3] / s
-    inl = np.asarray(inl, dtype=np.int64)
     # a few least-squares refits on the inliers (of S): a better plane than any sample of 3. Each from the
     # inliers' first and second moments, one matrix-vector product over the points' (x, y, z, xx, xy, ...)
     # columns (the points centred on their mean, so the moments do not cancel)
@@ -299,8 +298,7 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
         for r, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), start=3):
             np.multiply(St[i], St[j], out=M[r])
         d = d + float(n @ o)  # the plane in the centred coordinates
-        mask = np.zeros(len(S), bool)
-        mask[inl] = True
+        mask = np.abs(n @ St + d) <= distance  # RANSAC's inliers (its list, as a mask, costs more to convert)
         for _ in range(refine):
             cnt = int(np.count_nonzero(mask))
             if cnt < 3:
@@ -316,6 +314,8 @@ def segment_plane(points: np.ndarray, distance: float, ransac_n: int = 3, iterat
             mask = new
         d = d - float(n @ o)
         inl = np.flatnonzero(mask)
+    else:
+        inl = np.asarray(inl, dtype=np.int64)
     if step > 1:  # the inliers among all points
         inl = np.flatnonzero(np.abs(P @ n + d) <= distance)
     if np.dot(n, up) < 0:
@@ -536,17 +536,16 @@ def raster_regions(uv: np.ndarray, alpha: float, cell: float, index: bool = Fals
     lut[0] = False
     outside = lut[bg]  # the background around everything; the other background components are the holes
     lab8, _ = ndimage.label(~outside, np.ones((3, 3), bool))  # the hull's parts (holes filled), 8-connected
-    rows = np.broadcast_to(np.arange(shape[0], dtype=np.float64)[:, None], shape).ravel()
-    cols = np.broadcast_to(np.arange(shape[1], dtype=np.float64)[None, :], shape).ravel()
     for lab, inner in ((bg, True), (lab8, False)):
-        flat = lab.ravel()
-        cnt = np.bincount(flat)  # every region's cell count and index sums, one pass each over the raster
-        si, sj = np.bincount(flat, rows, len(cnt)), np.bincount(flat, cols, len(cnt))
         for k, sl in enumerate(ndimage.find_objects(lab), start=1):
             if sl is None or (inner and lut[k]):
                 continue
-            cen = lo + (np.array([si[k], sj[k]]) / cnt[k] + 0.5) * cell
-            out.append(RasterRegion(inner, float(cnt[k]) * cell * cell, cen, lab[sl] == k,
+            cells = lab[sl] == k  # area and centroid from the region's own box, not the whole raster
+            ri, rj = np.count_nonzero(cells, axis=1), np.count_nonzero(cells, axis=0)  # its row and column counts
+            cnt = int(ri.sum())
+            cen = lo + (np.array([ri @ np.arange(len(ri)) / cnt + sl[0].start,
+                                  rj @ np.arange(len(rj)) / cnt + sl[1].start]) + 0.5) * cell
+            out.append(RasterRegion(inner, float(cnt) * cell * cell, cen, cells,
                                     lo + np.array([sl[0].start, sl[1].start]) * cell, cell))
     return (out, ij, lo) if index else out
 
