@@ -151,7 +151,7 @@ class HoleEstimatorLogic(Logic):
         res = est.estimate(kept, self.T_base_target, T_bo, cam,
                                          occluders=gf.occluders(self.opening),
                                          viewpoints=[cam, cam + self.baseline * T_bo[:3, 0]],
-                                         intrinsics=self.intrinsics)
+                                         intrinsics=self.intrinsics, precut_done=True)
         if self.params.fuse:
             self.fusion.update(res)
             return [("hole", hole_estimate_msg(res, stamp, self.fusion))]

@@ -358,6 +358,8 @@ def test_precut_then_filter_gives_the_estimate_of_filter_then_crop(scene):
     a = est.estimate(gf(f.points, 0.0341), ap.T_base_target, T_bo, T_bo[:3, 3], **kw)
     b = est.estimate(gf(f.points[pre], 0.0341), ap.T_base_target, T_bo, T_bo[:3, 3], **kw)
     assert a.found and b.found and np.array_equal(a.T_base_hole, b.T_base_hole) and a.n_crop == b.n_crop
+    c = est.estimate(gf(f.points[pre], 0.0341), ap.T_base_target, T_bo, T_bo[:3, 3], precut_done=True, **kw)
+    assert np.array_equal(c.T_base_hole, a.T_base_hole) and c.n_crop == a.n_crop  # the node's path: cut once
     pre_base = est.precut(H.transform_points(T_bo, f.points), ap.T_base_target)  # the points in base
     assert np.all(pre_base[H.crop_cube(Pt, p.crop_side, p.crop_height)]) and pre_base.mean() < 0.5
 

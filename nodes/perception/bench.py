@@ -80,7 +80,7 @@ def _estimate(est: HoleEstimator, gf: GripperFilter, f, target: np.ndarray, open
     pts = gf(pts, opening)
     t1 = time.perf_counter()
     res = est.estimate(pts, target, T_bo, cam, occluders=gf.occluders(opening),
-                       viewpoints=[cam, cam + 0.05 * T_bo[:3, 0]], intrinsics=intrinsics)
+                       viewpoints=[cam, cam + 0.05 * T_bo[:3, 0]], intrinsics=intrinsics, precut_done=True)
     t2, c2 = time.perf_counter(), time.process_time()
     return res, 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (c2 - c0), 1e3 * (t2 - t0)
 

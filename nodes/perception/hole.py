@@ -444,7 +444,7 @@ def point_spacing(uv: np.ndarray, stride: int = 11) -> float:
 
 
 def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: float, fx: float, fy: float,
-                         every: int = 17) -> float | None:
+                         every: int = 17, index: np.ndarray | None = None) -> float | None:
     """`point_spacing` of a depth camera's points on a plane, from the camera's intrinsics instead of a k-d tree:
     points_optical (M, 3) [m] in the optical frame, in the image's row-major order (a depth image's pixels, every
     s-th of each row and column: s, the cloud's stride, is the commonest step in u between successive points of
@@ -453,11 +453,13 @@ def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: floa
     neighbours lie at |a|, |b|, |a + b|, |a - b|, and the median over the points of the three shortest is the
     median distance to the 6 nearest neighbours that `point_spacing` measures. fx, fy: focal lengths [px]. None
     when the points do not lie on a pixel lattice (too few successive points in a row, steps not whole pixels):
-    then `point_spacing` it is."""
+    then `point_spacing` it is. index: the points are points_optical[index] (ascending; only the ones used are
+    gathered)."""
     Q = np.asarray(points_optical)
-    if len(Q) < 40:
+    ix = np.arange(len(Q)) if index is None else np.asarray(index)
+    if len(ix) < 40:
         return None
-    q = Q[:1024].astype(float)  # the stride from a run of rows
+    q = Q[ix[:1024]].astype(float)  # the stride from a run of rows
     with np.errstate(divide="ignore", invalid="ignore"):
         du, dv = np.diff(fx * q[:, 0] / q[:, 2]), np.diff(fy * q[:, 1] / q[:, 2])
     row = (np.abs(dv) < 0.25) & (du > 0.5) & (du < 16.5)
@@ -469,7 +471,7 @@ def camera_point_spacing(points_optical: np.ndarray, normal: np.ndarray, d: floa
         return None
     s = float(np.argmax(np.bincount(k.astype(np.int64))))
     n = np.asarray(normal, float)
-    q = Q[::every].astype(float)
+    q = Q[ix[::every]].astype(float)
     with np.errstate(divide="ignore", invalid="ignore"):
         xs, ys = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
     nm = n[0] * xs + n[1] * ys + n[2]  # n . m, m = (x, y, 1) the ray through the point
@@ -1051,7 +1053,7 @@ class HoleEstimator:
 
     def estimate(self, points: np.ndarray, T_base_target: np.ndarray, T_base_points: np.ndarray | None = None,
                  camera_position: np.ndarray | None = None, occluders: list | None = None,
-                 viewpoints: list | None = None, intrinsics=None) -> HoleResult:
+                 viewpoints: list | None = None, intrinsics=None, precut_done: bool = False) -> HoleResult:
         """One view. points: (N, 3) [m] in base, or in the frame T_base_points (e.g. the optical frame, with the
         camera pose), gripper points already filtered. T_base_target: the demonstrated target (4x4).
         camera_position: the camera's optical centre in base [m]; given, the circle fit leaves out the rim's near
@@ -1065,7 +1067,8 @@ class HoleEstimator:
         contour, judged by its visible rim (`occluded_candidate`); a hole hidden behind them is reported as
         OCCLUDED, not as missing. intrinsics: (fx, fy, cx, cy, width, height) [px] of the camera whose optical
         frame T_base_points is: the plane outside the image's footprint is treated as shadow too (a hole at the
-        image's edge)."""
+        image's edge). precut_done: the points are already cut by `precut` (with these frames), as the node
+        cuts the camera cloud before the gripper filter: the cut is not made again."""
         p = self.params
         T_bt = np.asarray(T_base_target, float)
         if T_bt.shape != (4, 4) or not np.all(np.isfinite(T_bt)):
@@ -1088,7 +1091,8 @@ class HoleEstimator:
                 if q[2] > 1e-6 else (float("nan"), float("nan"), float(q[2]))
             res.image_size = (int(w), int(hgt))
         h = p.crop_side / 2.0
-        P = P[self.precut(P, T_bt, T_base_points)]  # few points left to transform
+        if not precut_done:
+            P = P[self.precut(P, T_bt, T_base_points)]  # few points left to transform
         Pt = transform_points(T_tp.astype(np.float32), P.astype(np.float32, copy=False))  # step 2
         keep = crop_cube(Pt, p.crop_side, p.crop_height)  # step 3 (NaN and inf fail it)
         Pt, P = Pt[keep].astype(np.float64), P[keep]
@@ -1126,8 +1130,8 @@ class HoleEstimator:
         spacing = None
         if intrinsics is not None and T_base_points is not None and p.spacing_from_camera:
             R_, t_ = T_tp[:3, :3], T_tp[:3, 3]  # the plane in the optical frame: n_o = R^T n, d_o = n . t + d
-            spacing = camera_point_spacing(P[plane.inliers], R_.T @ plane.normal, float(plane.normal @ t_) + plane.d,
-                                           float(intrinsics[0]), float(intrinsics[1]))
+            spacing = camera_point_spacing(P, R_.T @ plane.normal, float(plane.normal @ t_) + plane.d,
+                                           float(intrinsics[0]), float(intrinsics[1]), index=plane.inliers)
         if spacing is None:
             spacing = point_spacing(uv) if len(uv) >= 3 else p.alpha
         if p.thin_cell > 0 and spacing < p.thin_cell:  # a near view: thin the surface's inside, keep its edges
