@@ -776,7 +776,8 @@ def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.
     (its hull's vertices (k, 3), all in the plane's frame [m]) between C and the plane, the convex hull of its
     vertices projected from C onto the plane (a convex body's shadow is the hull of its vertices' shadows).
     Vertices below the plane are taken on it; an occluder reaching above C (behind the lens) is skipped.
-    Clipped to the square of half_extent [m] about the origin."""
+    Clipped to the square of half_extent [m] about the origin (shadows whose bounding box misses it are left
+    out before the union)."""
     import shapely
 
     n, d = plane.normal, plane.d
@@ -801,8 +802,18 @@ def shadow_on_plane(occluders: list, viewpoints: list, plane: Plane, origin: np.
     if not coords:
         return None
     ids = np.concatenate(ids)
-    _, ids = np.unique(ids, return_inverse=True)  # the shadows in the loop's order (viewpoint, occluder)
-    polys = shapely.convex_hull(shapely.multipoints(np.vstack(coords), indices=ids))
+    XY = np.vstack(coords)
+    # each shadow's vertices are one run (viewpoint by viewpoint, occluder by occluder): the shadows whose
+    # bounding box misses the square cannot reach it (most of them: the fingers' fall beside the crop)
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    lo_, hi_ = np.minimum.reduceat(XY, starts, axis=0), np.maximum.reduceat(XY, starts, axis=0)
+    hit = np.all((hi_ >= -half_extent) & (lo_ <= half_extent), axis=1)
+    if not hit.any():
+        return None
+    run = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(ids)]))
+    sel = hit[run]
+    _, ids = np.unique(run[sel], return_inverse=True)  # the shadows kept, in the loop's order
+    polys = shapely.convex_hull(shapely.multipoints(XY[sel], indices=ids))
     box = shapely.box(-half_extent, -half_extent, half_extent, half_extent)
     s = shapely.union_all(polys).intersection(box)
     return None if s.is_empty or s.area <= 0 else s
