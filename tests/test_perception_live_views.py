@@ -171,6 +171,11 @@ def test_outside_footprint_is_what_the_image_does_not_cover():
     rest = H.outside_footprint(intr, T, plane, np.zeros(3), np.eye(3), 0.1, inset_px=0.0)
     covered = (199 / 200 * 0.2) * (99 / 200 * 0.2)
     assert rest.area == pytest.approx(0.2**2 - covered, rel=1e-3)
+    # a square inside the image (its four corners in view: all of it, the footprint being convex) has no rest,
+    # and one a little larger than the image's short side has the strips beyond it
+    assert H.outside_footprint(intr, T, plane, np.zeros(3), np.eye(3), 0.049, inset_px=0.0) is None
+    strip = H.outside_footprint(intr, T, plane, np.zeros(3), np.eye(3), 0.051, inset_px=0.0)
+    assert strip.area == pytest.approx(0.102**2 - 0.102 * (99 / 200 * 0.2), rel=1e-3)
 
 
 def test_edge_offsets_put_the_near_rim_a_pixel_and_a_half_out_and_the_far_rim_on_it():

@@ -828,6 +828,14 @@ def outside_footprint(intrinsics, T_plane_optical: np.ndarray, plane: Plane, ori
     import shapely
 
     fx, fy, cx, cy, w, h = intrinsics
+    # the image's footprint on a plane is convex (the plane cut by the image's pyramid): when the square's four
+    # corners are in view, all of it is, and no polygon need be made
+    sq = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half_extent
+    Xo = (origin + sq @ R_frame_plane[:, :2].T - T_plane_optical[:3, 3]) @ T_plane_optical[:3, :3]  # optical
+    if np.all(Xo[:, 2] > 1e-6):
+        uc, vc = fx * Xo[:, 0] / Xo[:, 2] + cx, fy * Xo[:, 1] / Xo[:, 2] + cy
+        if np.all((uc >= inset_px) & (uc <= w - 1 - inset_px) & (vc >= inset_px) & (vc <= h - 1 - inset_px)):
+            return None
     u = np.array([inset_px, w - 1 - inset_px, w - 1 - inset_px, inset_px])
     v = np.array([inset_px, inset_px, h - 1 - inset_px, h - 1 - inset_px])
     # the image border sampled densely enough that its projection stays a polygon
