@@ -101,7 +101,8 @@ class HoleParams:
         point set by a disk of radius alpha is its alpha hull, so alpha keeps its meaning: gaps narrower than
         2 alpha are bridged, empty disks of radius alpha are the outside), and each inner region whose raster
         area may pass rho is made a contour from the points that bound it (`raster_contour`: the candidates in
-        the ring of cells about it that an empty disk of radius alpha touches), no triangulation; "traced": the
+        the ring of cells about it that an empty disk of radius alpha touches), no triangulation (a hole that
+        borders the occluders' shadow, judged by its visible rim alone, is traced exactly); "traced": the
         same regions traced exactly by the alpha shape (Delaunay) of the points around them
         (`traced_contour`); "delaunay": the alpha shape of all projected points (`concave_hull`), the
         reference. All three give the same holes: the contours' vertices agree to a few hundredths of a
@@ -358,12 +359,13 @@ def plane_coordinates(points: np.ndarray, plane: Plane) -> tuple[np.ndarray, np.
 class Contour:
     """A closed contour of the concave hull, in plane coordinates: vertices (k, 2) [m] (closed ring without the
     repeated last vertex), area [m^2], centroid (2,) [m], inner: True when it bounds a hole of the point region
-    (an inner ring of the alpha shape)."""
+    (an inner ring of the alpha shape); region: the raster region it was made from (hull "raster"), or None."""
 
     vertices: np.ndarray
     area: float
     centroid: np.ndarray
     inner: bool
+    region: "RasterRegion | None" = field(default=None, compare=False, repr=False)
 
 
 def alpha_radius(uv: np.ndarray, alpha: float, spacing_factor: float, tri: np.ndarray | None = None) -> float:
@@ -662,7 +664,7 @@ def raster_contour(uv: np.ndarray, region: RasterRegion, alpha: float, band_cell
     if abs(A) < 1e-15:
         return None
     cen = np.array([float(((x + xn) * cr).sum()), float(((y + yn) * cr).sum())]) / (6.0 * A)
-    return Contour(vertices=V, area=abs(A), centroid=cen, inner=True)
+    return Contour(vertices=V, area=abs(A), centroid=cen, inner=True, region=region)
 
 
 def _points_in_triangles(p: np.ndarray, uv: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -1161,9 +1163,17 @@ class HoleEstimator:
         a_eff = max(p.alpha, p.alpha_spacing_factor * spacing)
         shade = None if shadow is None else shadow.buffer(p.shadow_buffer_alphas * a_eff)
         ratios, ok, centres, fits = [], [], [], []
-        for c in contours:  # steps 8-14, with the shadow
+        for i, c in enumerate(contours):  # steps 8-14, with the shadow
             virtual = (np.zeros(len(c.vertices), bool) if shade is None else
                        _contains(shade, c.vertices))
+            if virtual.any() and c.region is not None and c.inner:
+                # a hole bordering the shadow is judged by its visible rim alone (`occluded_candidate`): its
+                # contour traced exactly (`traced_contour`; rare, so the Delaunay's cost stays off most frames)
+                t = traced_contour(uv, c.region, a_eff, p.trace_margin_alphas * a_eff
+                                   + 2 * a_eff / p.raster_cells_per_alpha)
+                if t is not None and len(t.vertices) >= p.min_contour_vertices:
+                    contours[i] = c = t
+                    virtual = _contains(shade, c.vertices)
             fit = None
             if p.inner_only and not c.inner:
                 r, good, cen = area_ratio(c.area, self.object_area), False, c.centroid
