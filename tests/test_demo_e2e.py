@@ -97,6 +97,7 @@ def test_ctrl_c_aborts_the_task_and_stops_every_node(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # pbd demo over processes: minutes of wall time on a loaded machine
 def test_pbd_demo_kinesthetic_teaches_optimises_and_inserts(tmp_path):
     """The README's main job on the kinesthetic pipeline: exit 0, a verified insertion by the master and by the
     truth (the evaluator), the figures of the table, and the run on disk."""
