@@ -60,7 +60,7 @@ class DemoError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class DemoOptions:
-    method: str = "kinesthetic"
+    method: str = "teleop"
     seed: int | None = None  # None: the pipeline's seeds as written
     rerun: bool = True
     json: bool = False

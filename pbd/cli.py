@@ -379,7 +379,7 @@ def _main(argv=None):
                                    "and execute once (the disk at a new angle), with a live line per phase; record "
                                    "MCAP and rerun; then a table from the run evaluator (truth read only after the "
                                    "run). Exit 0 only on a verified insertion.")
-    a.add_argument("--method", choices=["teleop", "kinesthetic", "pendant"], default="kinesthetic",
+    a.add_argument("--method", choices=["teleop", "kinesthetic", "pendant"], default="teleop",
                    help="teaching method and pipeline (default %(default)s)")
     a.add_argument("--seed", type=int, metavar="S", help="the cell seeded S, every node's seed S+1 "
                                                          "(default: the pipeline's seeds as written)")

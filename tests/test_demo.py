@@ -68,7 +68,7 @@ def test_the_command_line_defaults_to_teleop_and_passes_every_option():
             cli._main(["demo"])
         assert e.value.code == 0
         assert seen["opts"] == dc.DemoOptions()
-        assert seen["opts"].method == "kinesthetic" and seen["opts"].rerun and seen["opts"].seed is None
+        assert seen["opts"].method == "teleop" and seen["opts"].rerun and seen["opts"].seed is None
         with pytest.raises(SystemExit):
             cli._main(["demo", "--method", "kinesthetic", "--seed", "3", "--no-rerun", "--json", "--timeout", "60",
                        "--set", "sim_robot.rtf=0.5", "--record", "somewhere"])
