@@ -1,7 +1,7 @@
 """The master's run replayed from its MCAP (issue 14): a kinesthetic skill executed for one cycle in process
 (`nodes.evaluation.run_skill`, recorded), then `pbd replay --through` each deciding node on that recording. The
-master, the local replanner and the hole estimator, fed what they heard, give the same outputs: every state
-transition with its reason, every trajectory and tail, every hole estimate. Slow: one teaching and one cycle of
+master, the local replanner, the hole estimator and the tracker, fed what they heard, give the same outputs: every state
+transition with its reason, every trajectory and tail, every hole estimate and in-hand pose. Slow: one teaching and one cycle of
 the cell (about a minute here)."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def recorded(tmp_path_factory):
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("node,least", [("master", 10), ("local_replanner", 1), ("hole_estimator", 20)])
+@pytest.mark.parametrize("node,least", [("master", 10), ("local_replanner", 1), ("hole_estimator", 20), ("tracker", 20)])
 def test_replayed_through_the_deciding_nodes_the_run_decides_the_same(recorded, node, least):
     rep = run_through(str(recorded), node)
     assert not rep.problems, rep.problems
