@@ -3,10 +3,17 @@
 A demonstration is a joint path sampled at ``times`` with the gripper's close (grasp) and open (release) events,
 the TCP pose at the grasp and at the target (the inserted pose). Functional parts carry the task and are kept
 exactly as demonstrated (the same float values, bit for bit): the grasp approach and retreat (the stretch around
-the close event during which the TCP stays within ``grasp_radius`` of the grasp pose) and the alignment and
-insertion (the stretch before the release during which the TCP stays within ``target_radius`` of the target),
-plus the retreat after the release. Everything else (the reach to the grasp, the transport, a return) is
-non-functional: free to change, between its demonstrated end points, which it shares with its neighbours.
+the close event during which the TCP stays in the grasp's *approach region*) and the alignment and insertion (the
+stretch before the release during which the TCP stays in the target's approach region), plus the retreat after the
+release. Everything else (the reach to the grasp, the transport, a return) is non-functional: free to change,
+between its demonstrated end points, which it shares with its neighbours.
+
+An approach region is a cylinder along the approach axis through the event's TCP position (the base's vertical by
+default: the samples stand upright on the tray and the holes' axes are vertical): within ``*_radius`` of that
+axis, from ``below`` under the pose to ``*_height`` above it. It holds what carries the task, the final
+descent onto the sample or into the hole and the lift out along the same axis; the operator's hover, their
+corrective sub-movements off the axis and their way in from the side lie outside it and are re-planned. (A
+sphere of the same reach around the pose, as before, kept all of those as demonstrated.)
 """
 
 from __future__ import annotations
@@ -20,19 +27,52 @@ from sim.collision import HeldObject
 
 @dataclass(frozen=True)
 class SegmentParams:
-    """Thresholds of the segmentation.
+    """Thresholds of the segmentation (the approach regions, see the module's doc).
 
-    grasp_radius: the grasp approach / retreat is where the TCP is within this distance [m] of the grasp pose
-        around the close event.
-    target_radius: the alignment / insertion is where the TCP is within this distance [m] of the target pose
-        before the release event (and the release retreat after it).
+    grasp_radius: the grasp approach / retreat is where the TCP is within this distance [m] of the grasp's
+        approach axis (through the TCP at the grasp, along ``approach_axis``) around the close event (5 mm: the
+        operators' final placement; their first, off-axis tries are corrections, not the grasp).
+    grasp_height: ... and at most this far [m] above the grasp along the axis (the sample clear of the tray).
+    target_radius: the alignment / insertion is where the TCP is within this distance [m] of the target's
+        approach axis before the release event (and the release retreat after it) (5 mm: the insertion's lateral
+        search, the Z, reaches 3 mm).
+    target_height: ... and at most this far [m] above the target along the axis (25 mm: the sample in the hole,
+        13 mm deep at the release in this cell, and its last 12 mm above the hole's mouth; an operator's hover
+        higher up is a pause on the way, re-planned).
+    below: how far [m] below the grasp / target pose along the axis the regions reach (a press a little deeper).
+    approach_axis: the approach direction in the base frame (away from the grasp / target; normalised) [1].
     min_segment_samples: a non-functional part shorter than this many samples is merged into its functional
         neighbour (nothing to optimise).
     """
 
-    grasp_radius: float = 0.06
-    target_radius: float = 0.06
+    grasp_radius: float = 0.005
+    grasp_height: float = 0.05
+    target_radius: float = 0.005
+    target_height: float = 0.025
+    below: float = 0.01
+    approach_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     min_segment_samples: int = 3
+
+    def __post_init__(self):
+        if not (self.grasp_radius > 0 and self.target_radius > 0 and self.grasp_height > 0
+                and self.target_height > 0 and self.below >= 0):
+            raise ValueError("segmentation radii and heights must be > 0 m, below >= 0 m")
+        a = np.asarray(self.approach_axis, dtype=float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-9:
+            raise ValueError(f"approach_axis must be a non-zero 3-vector, got {self.approach_axis}")
+        if self.min_segment_samples < 1:
+            raise ValueError("min_segment_samples must be >= 1")
+
+
+def approach_region(P: np.ndarray, p0: np.ndarray, axis: np.ndarray, radius: float, height: float,
+                    below: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points ``P`` (N, 3) [m]: (inside (N,) bool, lateral distance to the axis through ``p0`` along the unit
+    ``axis`` (N,) [m], height along it above ``p0`` (N,) [m]); inside: lateral <= radius, -below <= height <=
+    height."""
+    d = np.asarray(P, dtype=float) - np.asarray(p0, dtype=float)
+    h = d @ axis
+    lat = np.linalg.norm(d - h[:, None] * axis, axis=1)
+    return (lat <= radius) & (h >= -below) & (h <= height), lat, h
 
 
 @dataclass(frozen=True)
@@ -77,13 +117,14 @@ class Segment:
     holding: bool
 
 
-def _zone(d: np.ndarray, i: int, radius: float, direction: int, limit: int) -> int:
-    """From sample ``i``, walk in ``direction`` (-1/+1) while the next sample's ``d`` <= radius, stopping at
+def _zone(inside: np.ndarray, i: int, direction: int, limit: int) -> int:
+    """From sample ``i``, walk in ``direction`` (-1/+1) while the next sample is ``inside``, stopping at
     ``limit``; returns the last index inside."""
-    j = i
-    while j != limit and d[j + direction] <= radius:
-        j += direction
-    return j
+    if direction < 0:
+        out = np.flatnonzero(~inside[limit:i])
+        return limit if len(out) == 0 else limit + int(out[-1]) + 1
+    out = np.flatnonzero(~inside[i + 1:limit + 1])
+    return limit if len(out) == 0 else i + int(out[0])
 
 
 def segment_demonstration(demo: Demonstration, tcp_positions: np.ndarray,
@@ -94,18 +135,25 @@ def segment_demonstration(demo: Demonstration, tcp_positions: np.ndarray,
     n = len(t)
     i_close = int(np.searchsorted(t, demo.t_close))
     i_open = min(int(np.searchsorted(t, demo.t_open)), n - 1)
-    dg = np.linalg.norm(tcp_positions - demo.T_base_grasp[:3, 3], axis=1)
-    dt = np.linalg.norm(tcp_positions - demo.T_base_target[:3, 3], axis=1)
-    if dg[i_close] > params.grasp_radius:
-        raise ValueError(f"the TCP at the close event is {dg[i_close]:.3f} m from the grasp pose "
-                         f"(> grasp_radius {params.grasp_radius} m)")
-    if dt[i_open] > params.target_radius:
-        raise ValueError(f"the TCP at the open event is {dt[i_open]:.3f} m from the target pose "
-                         f"(> target_radius {params.target_radius} m)")
-    a1 = _zone(dg, i_close, params.grasp_radius, -1, 0)
-    b1 = _zone(dg, i_close, params.grasp_radius, +1, i_open)
-    a2 = _zone(dt, i_open, params.target_radius, -1, b1)
-    b2 = _zone(dt, i_open, params.target_radius, +1, n - 1)
+    P = np.asarray(tcp_positions, dtype=float)
+    if P.shape != (n, 3):
+        raise ValueError(f"tcp_positions must be ({n}, 3), got {P.shape}")
+    axis = np.asarray(params.approach_axis, dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    ing, latg, hg = approach_region(P, demo.T_base_grasp[:3, 3], axis, params.grasp_radius, params.grasp_height,
+                                    params.below)
+    int_, latt, ht = approach_region(P, demo.T_base_target[:3, 3], axis, params.target_radius,
+                                     params.target_height, params.below)
+    if not ing[i_close]:
+        raise ValueError(f"the TCP at the close event is outside the grasp's approach region ({latg[i_close]:.4f} m "
+                         f"off its axis, {hg[i_close]:.4f} m above it; grasp_radius {params.grasp_radius} m)")
+    if not int_[i_open]:
+        raise ValueError(f"the TCP at the open event is outside the target's approach region ({latt[i_open]:.4f} m "
+                         f"off its axis, {ht[i_open]:.4f} m above it; target_radius {params.target_radius} m)")
+    a1 = _zone(ing, i_close, -1, 0)
+    b1 = _zone(ing, i_close, +1, i_open)
+    a2 = _zone(int_, i_open, -1, b1)
+    b2 = _zone(int_, i_open, +1, n - 1)
     m = params.min_segment_samples
     if a1 < m - 1:
         a1 = 0
