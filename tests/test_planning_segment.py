@@ -9,7 +9,7 @@ from nodes.planning.demos import DemoGenerator
 from nodes.planning.optimize import OptimizeParams, optimize_demonstration
 from nodes.planning.plan import PlannerParams
 from nodes.planning.scene import PlanningScene
-from nodes.planning.segment import Demonstration, SegmentParams, assemble, segment_demonstration
+from nodes.planning.segment import Demonstration, SegmentParams, approach_region, assemble, segment_demonstration
 from sim.cell import build_cell
 
 
@@ -34,13 +34,14 @@ def test_segments_cover_the_demonstration_in_order(scene, demo):
     i_close = int(np.searchsorted(demo.times, demo.t_close))
     i_open = int(np.searchsorted(demo.times, demo.t_open))
     assert segs[1].end == i_close and segs[4].end == i_open
-    # functional parts lie within their zones, the samples just outside them do not
-    dg = np.linalg.norm(X - demo.T_base_grasp[:3, 3], axis=1)
-    dt = np.linalg.norm(X - demo.T_base_target[:3, 3], axis=1)
-    assert np.all(dg[segs[1].start:segs[2].end + 1] <= p.grasp_radius)
-    assert dg[segs[1].start - 1] > p.grasp_radius and dg[segs[2].end + 1] > p.grasp_radius
-    assert np.all(dt[segs[4].start:segs[5].end + 1] <= p.target_radius)
-    assert dt[segs[4].start - 1] > p.target_radius
+    # functional parts lie within their approach regions, the samples just outside them do not
+    axis = np.asarray(p.approach_axis) / np.linalg.norm(p.approach_axis)
+    ing = approach_region(X, demo.T_base_grasp[:3, 3], axis, p.grasp_radius, p.grasp_height, p.below)[0]
+    int_ = approach_region(X, demo.T_base_target[:3, 3], axis, p.target_radius, p.target_height, p.below)[0]
+    assert np.all(ing[segs[1].start:segs[2].end + 1])
+    assert not ing[segs[1].start - 1] and not ing[segs[2].end + 1]
+    assert np.all(int_[segs[4].start:segs[5].end + 1])
+    assert not int_[segs[4].start - 1]
 
 
 def test_optimisation_keeps_functional_parts_bit_identical_and_seams_continuous(scene, demo):

@@ -2,7 +2,12 @@
 TCP's path in metres, and a straight joint segment is a curve for the TCP. This pass replaces stretches of a
 planned path by the straight TCP line between their ends (position linear, orientation along the shortest
 rotation), followed by IK seeded with the previous state, when that is continuous, collision free and shorter for
-the TCP. The path's end points stay bit for bit. Randomised (``rng``), bounded by ``attempts``.
+the TCP. The path's end points stay bit for bit.
+
+Two passes: a deterministic string pull (from the start, the farthest state of the path the straight TCP line
+reaches validly, then on from there: around an obstacle's edge, such as the splash guard's rim, the path becomes a
+few straight lines over the edge, where random pairs of states rarely hit the right ones), then ``attempts``
+random shortcuts between pairs of states (``rng``) that smooth what is left.
 """
 
 from __future__ import annotations
@@ -20,13 +25,19 @@ class TcpShortcutParams:
     """attempts: shortcut attempts (the first is the whole path); step: TCP spacing of the straight line [m];
     max_joint_step: largest joint change [rad] between two IK states (else the IK jumped branches);
     end_tolerance: the IK chain must end within this of the stretch's end state [rad]; min_gain: accept a
-    shortcut only if it shortens the TCP path by at least this much [m]."""
+    shortcut only if it shortens the TCP path by at least this much [m]; string_pull: run the string pull first;
+    pull_fractions: from state i of n, the states it tries to reach after the last one, at these fractions of
+    the rest of the path (then the next state: the path itself) [1]; pull_attempts: at most this many lines
+    tried by the string pull (then the rest of the path is kept) [count]."""
 
     attempts: int = 25
     step: float = 0.01
     max_joint_step: float = 0.1
     end_tolerance: float = 1e-3
     min_gain: float = 0.002
+    string_pull: bool = True
+    pull_fractions: tuple[float, ...] = (0.85, 0.7, 0.55, 0.4, 0.28, 0.18, 0.1, 0.05)
+    pull_attempts: int = 60
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -65,12 +76,67 @@ def _tcp_len(P: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
 
 
+def _valid_line(scene: PlanningScene, q_a: np.ndarray, q_b: np.ndarray,
+                params: TcpShortcutParams) -> tuple[np.ndarray, np.ndarray] | None:
+    """(joint states, TCP positions) of the straight TCP line q_a -> q_b if it is continuous and collision free
+    (with the search's clearance, then exactly at fine resolution), else None."""
+    seg = straight_tcp_segment(scene, q_a, q_b, params)
+    if seg is None:
+        return None
+    scene.planning_clearance(True)  # keep the search's clearance from the world (room for later deformation)
+    try:
+        clear = bool(np.all(scene.valid_batch(seg[1:-1]))) if len(seg) > 2 else True
+    finally:
+        scene.planning_clearance(False)
+    if not clear or not scene.check_path(seg)[0]:
+        return None
+    return seg, scene.tcp_positions(seg)
+
+
+def string_pull(scene: PlanningScene, Q: np.ndarray, X: np.ndarray,
+                params: TcpShortcutParams = TcpShortcutParams()) -> tuple[np.ndarray, np.ndarray, int]:
+    """The densified path ``Q`` (n, 6) with TCP positions ``X`` pulled taut: from state i, the straight TCP line
+    to the farthest of the tried states (the last, then ``pull_fractions`` of the rest) that is valid, else the
+    path's own next step; (states, TCP positions, lines used). End points bit for bit."""
+    n = len(Q)
+    parts_q, parts_x, lines, i, tried = [Q[:1]], [X[:1]], 0, 0, 0
+    while i < n - 1:
+        if tried >= params.pull_attempts:
+            parts_q.append(Q[i + 1:])
+            parts_x.append(X[i + 1:])
+            break
+        rest = n - 1 - i
+        cand = sorted({n - 1, *(i + int(round(f * rest)) for f in params.pull_fractions)}, reverse=True)
+        got, j = None, i + 1
+        for j in (c for c in cand if c > i + 1):
+            if _tcp_len(X[i:j + 1]) - float(np.linalg.norm(X[j] - X[i])) < params.min_gain:
+                got = (Q[i:j + 1], X[i:j + 1])  # already straight enough: the path itself
+            else:
+                got = _valid_line(scene, Q[i], Q[j], params)
+                lines += got is not None
+                tried += 1
+            if got is not None:
+                break
+        if got is None:  # no line from i: the path's own next step
+            j = i + 1
+            got = (Q[i:j + 1], X[i:j + 1])
+        parts_q.append(got[0][1:])
+        parts_x.append(got[1][1:])
+        i = j
+    return np.vstack(parts_q), np.vstack(parts_x), lines
+
+
 def tcp_shortcut(scene: PlanningScene, path: np.ndarray, rng: np.random.Generator,
                  params: TcpShortcutParams = TcpShortcutParams()) -> tuple[np.ndarray, dict]:
     """``path`` (K, 6) with stretches replaced by straight TCP lines where valid and shorter; (path, info)."""
     Q = scene.densify(np.asarray(path, dtype=float), params.step)
     X = scene.tcp_positions(Q)
-    info = {"accepted": 0, "tried": 0}
+    info = {"accepted": 0, "tried": 0, "pulled": 0}
+    if params.string_pull and len(Q) > 2:
+        Qp, Xp, lines = string_pull(scene, Q, X, params)
+        if lines and _tcp_len(Xp) < _tcp_len(X) - params.min_gain:
+            Q, X = Qp, Xp
+            info["pulled"] = lines
     for k in range(params.attempts):
         n = len(Q)
         if n < 3:
@@ -85,17 +151,10 @@ def tcp_shortcut(scene: PlanningScene, path: np.ndarray, rng: np.random.Generato
         old = _tcp_len(X[i:j + 1])
         if old - float(np.linalg.norm(X[j] - X[i])) < params.min_gain:
             continue
-        seg = straight_tcp_segment(scene, Q[i], Q[j], params)
-        if seg is None:
+        got = _valid_line(scene, Q[i], Q[j], params)
+        if got is None or _tcp_len(got[1]) > old - params.min_gain:
             continue
-        Xs = scene.tcp_positions(seg)
-        if _tcp_len(Xs) > old - params.min_gain:
-            continue
-        scene.planning_clearance(True)  # keep the search's clearance from the world (room for later deformation)
-        clear = all(scene.valid(q, check_limits=False) for q in seg[1:-1])
-        scene.planning_clearance(False)
-        if not clear or not scene.check_path(seg)[0]:
-            continue
+        seg, Xs = got
         Q = np.vstack([Q[:i], seg, Q[j + 1:]])
         X = np.vstack([X[:i], Xs, X[j + 1:]])
         info["accepted"] += 1
