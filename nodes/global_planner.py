@@ -19,7 +19,7 @@ import numpy as np
 from nodes.planning.optimize import OptimizeParams, optimize_demonstration
 from nodes.planning.plan import PLANNERS, PlannerParams, plan_between
 from nodes.planning.scene import PlanningScene
-from nodes.planning.segment import Demonstration
+from nodes.planning.segment import Demonstration, SegmentParams
 from nodes.planning.tcp_shortcut import TcpShortcutParams
 from nodes.planning.timing import time_parameterize, to_joint_trajectory
 from pbd.contract import Input, Logic, NodeSpec, Output, header, param
@@ -39,6 +39,16 @@ class GlobalPlannerParams:
     simplify_steps: int = param(0, unit="1", ge=0,
                                 doc="0: OMPL's full path simplification (wall-clock capped); > 0: this many "
                                     "vertex-reduction and shortcut attempts (reproducible on any machine and load)")
+    grasp_radius: float = param(SegmentParams.grasp_radius, unit="m", gt=0,
+                                doc="functional grasp approach / retreat: the TCP within this of the grasp's "
+                                    "vertical axis (nodes.planning.segment.SegmentParams)")
+    grasp_height: float = param(SegmentParams.grasp_height, unit="m", gt=0,
+                                doc="... and at most this far above the grasp")
+    target_radius: float = param(SegmentParams.target_radius, unit="m", gt=0,
+                                 doc="functional alignment / insertion: the TCP within this of the target's "
+                                     "vertical axis")
+    target_height: float = param(SegmentParams.target_height, unit="m", gt=0,
+                                 doc="... and at most this far above the target (the release pose)")
 
 
 def _held(msg: PlanRequest) -> HeldObject | None:
@@ -79,7 +89,9 @@ class GlobalPlanner(Logic):
                                  t_open=msg.t_open, T_base_grasp=msg.grasp_pose.matrix(),
                                  T_base_target=msg.target_pose.matrix(), held=_held(msg),
                                  opening_free=msg.opening_free, opening_grasp=msg.opening_grasp)
-            res = optimize_demonstration(self.scene, demo, pp, seed=msg.seed, params=OptimizeParams(
+            seg = SegmentParams(grasp_radius=p.grasp_radius, grasp_height=p.grasp_height,
+                                target_radius=p.target_radius, target_height=p.target_height)
+            res = optimize_demonstration(self.scene, demo, pp, segmentation=seg, seed=msg.seed, params=OptimizeParams(
                 functional_speed=p.functional_speed, tcp_shortcut=TcpShortcutParams() if p.tcp_shortcut else None))
         except ValueError as exc:
             out.reason = f"bad demonstration: {exc}"

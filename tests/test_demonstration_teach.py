@@ -63,6 +63,28 @@ def test_teleoperation_is_slower_with_more_corrections_than_kinesthetic(task):
         assert t.t_release - t.t_grasp > 1.4 * (k.t_release - k.t_grasp)
 
 
+def _transport_and_goal_lengths(ip, task, zone=0.06):
+    """The intended path without its tremor (a 0.1 s moving average): (length [m] from the grasp to where it first
+    comes within ``zone`` of the release, length from there to the release)."""
+    i_g, i_r = np.searchsorted(ip.t, [ip.t_grasp, ip.t_release])
+    p = np.stack([np.convolve(ip.p[:, k], np.ones(24) / 24, mode="same") for k in range(3)], -1)[i_g:i_r - 12]
+    i_n = int(np.argmax(np.linalg.norm(p - task.T_release[:3, 3], axis=1) < zone))
+    return _path_len(p[:i_n + 1]), _path_len(p[i_n:])
+
+
+def test_teleoperators_lose_their_extra_path_in_the_transport_not_over_the_hole(task):
+    """From the safety distance they swing wider and overshoot in the transport (the paper's Fig. 6); over the
+    hole they correct more often, but their extra path there stays below the transport's."""
+    k = [_transport_and_goal_lengths(OperatorModel(sj, "kinesthetic", seed=s).intended_path(task), task)
+         for sj in SUBJECTS for s in (1, 2)]
+    t = [_transport_and_goal_lengths(OperatorModel(sj, "teleoperation", seed=s).intended_path(task), task)
+         for sj in SUBJECTS for s in (1, 2)]
+    (kt, kg), (tt, tg) = np.mean(k, axis=0), np.mean(t, axis=0)
+    assert tt > kt + 0.03   # wider transports
+    assert tg > kg          # more corrections over the hole
+    assert tt - kt > tg - kg
+
+
 def test_kinesthetic_wrench_is_a_clamped_spring_damper():
     h = KinestheticTeacher(KinestheticParams(stiffness=500.0, damping=40.0, max_force=50.0))
     T = make_T(rot_z(0.2), [0.3, 0.1, 0.2])

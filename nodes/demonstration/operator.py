@@ -61,15 +61,19 @@ SUBJECTS = (
             corrections=3.5, precision=0.004, reaction=0.40),
 )
 
-# how the method changes the habits: reach duration, detours, corrections, hesitation, first-placement error,
-# and how far above the task's release pose [m] they let go
+# how the method changes the habits: reach duration, the transport's detour and overshoot, corrective
+# sub-movements over the hole (corrections) and with the sample in it (insert_corrections: its rim guides it, so as
+# many as by hand), hesitation, first-placement error, and how far above the task's release pose [m] they let go
 _METHOD_FACTORS = {
-    "kinesthetic": dict(duration=1.0, detour=1.0, corrections=1.0, hesitation=1.0, precision=1.0),
-    # teleoperated, the operator has no feel for the disk: they release the sample 3 mm higher (the pads clear of
-    # the disk by 5 mm, the sample still deep in the hole)
-    "teleoperation": dict(duration=1.7, detour=1.35, corrections=2.6, hesitation=2.2, precision=2.0,
-                          release_clearance=0.003),
-    "pendant": dict(duration=1.0, detour=0.0, corrections=1.0, hesitation=1.0, precision=1.0),
+    "kinesthetic": dict(duration=1.0, detour=1.0, overshoot=1.0, corrections=1.0, insert_corrections=1.0,
+                        hesitation=1.0, precision=1.0),
+    # teleoperated, from the safety distance: slower, wider and overshooting reaches (depth is hard to judge from
+    # there), more corrections over the hole, and no feel for the disk: they release the sample 3 mm higher (the
+    # pads clear of the disk by 5 mm, the sample still deep in the hole)
+    "teleoperation": dict(duration=2.1, detour=1.8, overshoot=1.3, corrections=1.8, insert_corrections=1.0,
+                          hesitation=1.8, precision=2.0, release_clearance=0.003),
+    "pendant": dict(duration=1.0, detour=0.0, overshoot=1.0, corrections=1.0, insert_corrections=1.0,
+                    hesitation=1.0, precision=1.0),
 }
 
 
@@ -266,10 +270,11 @@ class OperatorModel:
             a = float(np.dot(e[:2], u))
             return e - np.concatenate([u * (a - 0.002), [0.0]]) if a > 0.002 else e
 
-        def fine(goal, err0, lateral=1.0, near_machine=False):
+        def fine(goal, err0, lateral=1.0, near_machine=False, factor="corrections"):
             """corrective sub-movements towards ``goal``, each leaving a smaller error, with hesitations; a
-            ``lateral`` of 0 keeps them vertical (the sample is in the hole: its rim allows no sideways move)."""
-            k = 1 + rng.poisson(max(sj.corrections * f["corrections"] - 1.0, 0.0))
+            ``lateral`` of 0 keeps them vertical (the sample is in the hole: its rim allows no sideways move);
+            ``factor``: the method's factor on the subject's number of corrections."""
+            k = 1 + rng.poisson(max(sj.corrections * f[factor] - 1.0, 0.0))
             for i in range(k):
                 e = rng.normal(0, err0 * 0.55**i, 3) * np.array([lateral, lateral, 0.4])
                 e = wary(e, goal) if near_machine else e
@@ -291,15 +296,15 @@ class OperatorModel:
         pause(0.9)  # the gripper closes
         reach(above_g + np.array([0, 0, 0.01]) + rng.normal(0, 0.01, 3))
         marks["transport"] = now()
-        reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"], overshoot=sj.overshoot,
-              away=task.machine_xy)
+        reach(above_h + rng.normal(0, 0.012, 3), detour=sj.detour * f["detour"],
+              overshoot=sj.overshoot * f["overshoot"], away=task.machine_xy)
         marks["transported"] = now()
         pause(hes)
         reach(pre_h + wary(rng.normal(0, sj.precision * f["precision"], 3), pre_h))
         fine(pre_h, sj.precision * f["precision"], near_machine=True)
         pause(hes * 0.5)
         reach(r + np.array([0, 0, 0.004]), dur=1.6 * f["duration"] / sj.speed)
-        fine(r, sj.precision * f["precision"] * 0.25, lateral=0.0)
+        fine(r, sj.precision * f["precision"] * 0.25, lateral=0.0, factor="insert_corrections")
         pause(0.3)
         marks["release"] = now()
         events.append((now(), "open"))

@@ -28,7 +28,8 @@ class TcpShortcutParams:
     shortcut only if it shortens the TCP path by at least this much [m]; string_pull: run the string pull first;
     pull_fractions: from state i of n, the states it tries to reach after the last one, at these fractions of
     the rest of the path (then the next state: the path itself) [1]; pull_attempts: at most this many lines
-    tried by the string pull (then the rest of the path is kept) [count]."""
+    tried by the string pull (then the rest of the path is kept) [count]; tighten_rounds / tighten_fractions: passes
+    over the pulled corners, and how far towards the line past a corner it is tried to move [1]."""
 
     attempts: int = 25
     step: float = 0.01
@@ -38,6 +39,8 @@ class TcpShortcutParams:
     string_pull: bool = True
     pull_fractions: tuple[float, ...] = (0.85, 0.7, 0.55, 0.4, 0.28, 0.18, 0.1, 0.05)
     pull_attempts: int = 60
+    tighten_rounds: int = 2
+    tighten_fractions: tuple[float, ...] = (1.0, 0.6, 0.35, 0.2, 0.1)
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -93,37 +96,85 @@ def _valid_line(scene: PlanningScene, q_a: np.ndarray, q_b: np.ndarray,
     return seg, scene.tcp_positions(seg)
 
 
-def string_pull(scene: PlanningScene, Q: np.ndarray, X: np.ndarray,
-                params: TcpShortcutParams = TcpShortcutParams()) -> tuple[np.ndarray, np.ndarray, int]:
-    """The densified path ``Q`` (n, 6) with TCP positions ``X`` pulled taut: from state i, the straight TCP line
-    to the farthest of the tried states (the last, then ``pull_fractions`` of the rest) that is valid, else the
-    path's own next step; (states, TCP positions, lines used). End points bit for bit."""
+def _pull_pieces(scene: PlanningScene, Q: np.ndarray, X: np.ndarray,
+                 params: TcpShortcutParams) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """The string pull (see `string_pull`) as consecutive pieces (states, TCP positions, is a new straight line),
+    each starting where the one before ends."""
     n = len(Q)
-    parts_q, parts_x, lines, i, tried = [Q[:1]], [X[:1]], 0, 0, 0
+    pieces, i, tried = [], 0, 0
     while i < n - 1:
         if tried >= params.pull_attempts:
-            parts_q.append(Q[i + 1:])
-            parts_x.append(X[i + 1:])
+            pieces.append((Q[i:], X[i:], False))
             break
         rest = n - 1 - i
         cand = sorted({n - 1, *(i + int(round(f * rest)) for f in params.pull_fractions)}, reverse=True)
-        got, j = None, i + 1
+        got, j, line = None, i + 1, False
         for j in (c for c in cand if c > i + 1):
             if _tcp_len(X[i:j + 1]) - float(np.linalg.norm(X[j] - X[i])) < params.min_gain:
-                got = (Q[i:j + 1], X[i:j + 1])  # already straight enough: the path itself
+                got, line = (Q[i:j + 1], X[i:j + 1]), True  # already straight enough: the path itself
             else:
                 got = _valid_line(scene, Q[i], Q[j], params)
-                lines += got is not None
+                line = got is not None
                 tried += 1
             if got is not None:
                 break
         if got is None:  # no line from i: the path's own next step
             j = i + 1
             got = (Q[i:j + 1], X[i:j + 1])
-        parts_q.append(got[0][1:])
-        parts_x.append(got[1][1:])
+        if not line and pieces and not pieces[-1][2]:  # own steps in a row: one piece
+            pieces[-1] = (np.vstack([pieces[-1][0], got[0][1:]]), np.vstack([pieces[-1][1], got[1][1:]]), False)
+        else:
+            pieces.append((got[0], got[1], line))
         i = j
-    return np.vstack(parts_q), np.vstack(parts_x), lines
+    return pieces
+
+
+def _tighten(scene: PlanningScene, pieces: list, params: TcpShortcutParams) -> int:
+    """Move each corner between two straight pieces towards the straight line between their far ends (by the
+    ``tighten_fractions`` of the way, the largest that keeps both new lines valid and the path shorter), in place:
+    a corner the string pull left at a state of the path, above an edge it clears, comes down onto it. Returns
+    how many corners moved."""
+    moved = 0
+    for _ in range(params.tighten_rounds):
+        for k in range(1, len(pieces)):
+            (Qa, Xa, la), (Qb, Xb, lb) = pieces[k - 1], pieces[k]
+            if not (la and lb):
+                continue
+            xa, xv, xb = Xa[0], Xb[0], Xb[-1]
+            d = xb - xa
+            u = float(np.clip(np.dot(xv - xa, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+            proj = xa + u * d
+            old = _tcp_len(Xa) + _tcp_len(Xb)
+            T = scene.kin.T_base_tcp(Qb[0])
+            for f in params.tighten_fractions:
+                T2 = T.copy()
+                T2[:3, 3] = xv + f * (proj - xv)
+                r = scene.kin.ik(T2, Qb[0], max_iterations=50)
+                if not r.success or np.max(np.abs(r.q - Qb[0])) > 0.5:
+                    continue
+                l1 = _valid_line(scene, Qa[0], r.q, params)
+                l2 = _valid_line(scene, r.q, Qb[-1], params) if l1 is not None else None
+                if l2 is None or _tcp_len(l1[1]) + _tcp_len(l2[1]) > old - params.min_gain:
+                    continue
+                pieces[k - 1], pieces[k] = (l1[0], l1[1], True), (l2[0], l2[1], True)
+                moved += 1
+                break
+    return moved
+
+
+def string_pull(scene: PlanningScene, Q: np.ndarray, X: np.ndarray,
+                params: TcpShortcutParams = TcpShortcutParams()) -> tuple[np.ndarray, np.ndarray, int]:
+    """The densified path ``Q`` (n, 6) with TCP positions ``X`` pulled taut: from state i, the straight TCP line
+    to the farthest of the tried states (the last, then ``pull_fractions`` of the rest) that is valid, else the
+    path's own next step; then the corners between two lines tightened towards the line past them (`_tighten`);
+    (states, TCP positions, lines used + corners moved). End points bit for bit."""
+    pieces = _pull_pieces(scene, Q, X, params)
+    lines = sum(1 for p in pieces if p[2] and len(p[0]) > 1)
+    moved = _tighten(scene, pieces, params) if lines else 0
+    Qp = np.vstack([pieces[0][0]] + [p[0][1:] for p in pieces[1:]])
+    Xp = np.vstack([pieces[0][1]] + [p[1][1:] for p in pieces[1:]])
+    Qp[0], Qp[-1] = Q[0], Q[-1]
+    return Qp, Xp, lines + moved
 
 
 def tcp_shortcut(scene: PlanningScene, path: np.ndarray, rng: np.random.Generator,
