@@ -54,6 +54,10 @@ class PlannerParams:
     bounds_margin: margin [rad] around the start/goal/demonstration box of the search space.
     weight_floor: smallest joint weight [m/rad]. weights: fixed joint weights [m/rad] (None: lever arms).
     stop_ratio: optimising planners stop once cost <= (1 + stop_ratio) * straight-line distance.
+    approach_lift: when the search finds no path, it is repeated between the states this far [m] above its end
+        points (base vertical; 0: off), each joined to its end point by the straight vertical TCP line where that
+        is valid: an end point in a recess (the sample just over a hole, below the splash guard's rim) is hard to
+        hit by sampling, the state above it is not.
     """
 
     planner: str = "rrtstar"
@@ -70,6 +74,7 @@ class PlannerParams:
     weight_floor: float = 0.08
     weights: tuple[float, ...] | None = None
     stop_ratio: float = 0.001
+    approach_lift: float = 0.04
 
     def __post_init__(self):
         if self.planner not in PLANNERS:
@@ -285,6 +290,13 @@ def plan_between(scene: PlanningScene, q_start: np.ndarray, q_goal: np.ndarray, 
         prob = JointSpaceProblem(scene, q_start, q_goal, p, extra_states=extra_states)
         res = prob.solve()
         checks += res.checks
+        if not res.success and p.approach_lift > 0:
+            lifted = _lifted_search(scene, np.asarray(q_start, float), np.asarray(q_goal, float), p, extra_states)
+            if lifted is not None:
+                checks += lifted.checks
+                if lifted.success:
+                    lifted.info["lifted_after"] = res.reason
+                    res = lifted
         if not res.success:
             res.checks, res.planning_time_s = checks, time.perf_counter() - t0
             return res
@@ -298,3 +310,40 @@ def plan_between(scene: PlanningScene, q_start: np.ndarray, q_goal: np.ndarray, 
     return PlanResult(False, np.zeros((0, 6)), reason=f"{params.planner}: path failed the fine re-check "
                       f"{retries + 1} times; last: {why}", planner=params.planner,
                       planning_time_s=time.perf_counter() - t0, checks=checks)
+
+
+def _vertical_leg(scene: PlanningScene, q: np.ndarray, lift: float) -> np.ndarray | None:
+    """Joint states of the straight vertical TCP line from ``q`` up by ``lift`` [m] (from exactly ``q``), if the
+    IK follows it and it passes the fine re-check, else None."""
+    from nodes.planning.tcp_shortcut import straight_tcp_segment
+
+    T = scene.kin.T_base_tcp(q)
+    T[2, 3] += lift
+    r = scene.kin.ik(T, q, max_iterations=100)
+    if not r.success or not scene.in_limits(r.q):
+        return None
+    leg = straight_tcp_segment(scene, q, r.q)
+    if leg is None or not scene.check_path(leg)[0]:
+        return None
+    return leg
+
+
+def _lifted_search(scene: PlanningScene, q_start: np.ndarray, q_goal: np.ndarray, p: PlannerParams,
+                   extra_states: np.ndarray | None) -> PlanResult | None:
+    """The search between the states ``approach_lift`` above the end points (those whose vertical leg is valid),
+    the legs appended: a path from exactly q_start to exactly q_goal, or None (no leg valid)."""
+    up_s = _vertical_leg(scene, q_start, p.approach_lift)
+    up_g = _vertical_leg(scene, q_goal, p.approach_lift)
+    if up_s is None and up_g is None:
+        return None
+    a = q_start if up_s is None else up_s[-1]
+    b = q_goal if up_g is None else up_g[-1]
+    extra = np.vstack([x for x in (extra_states, up_s, up_g) if x is not None])
+    res = JointSpaceProblem(scene, a, b, p, extra_states=extra).solve()
+    if res.success:
+        parts = ([] if up_s is None else [up_s[:-1]]) + [res.path] + ([] if up_g is None else [up_g[::-1][1:]])
+        res.path = np.vstack(parts)
+        res.path[0], res.path[-1] = q_start, q_goal
+        res.joint_length = joint_length(res.path)
+        res.info["lifted"] = [up_s is not None, up_g is not None]
+    return res
