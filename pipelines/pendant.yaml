@@ -87,9 +87,7 @@ nodes:
     params:
       planner: rrtstar
       check_budget: 1500                  # collision checks per non-functional part (deterministic)
-      time_budget_s: 15.0                 # s, wall-clock safety net per part (the check budget, not the clock,
-                                          # should end the search, also on a loaded machine: 1500 checks took 5-8 s
-                                          # at a load of 30 on 2 cores)
+      time_budget_s: 5.0                  # s, wall-clock safety net per part
       # functional parts, kept as demonstrated: the TCP within a vertical cylinder over the grasp / the target
       grasp_radius: 0.005                 # m off the grasp's axis
       grasp_height: 0.05                  # m above the grasp (the lift out of the tray)
