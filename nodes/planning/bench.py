@@ -76,6 +76,8 @@ def bench_plan(demos: int = 5, seed: int = 0, planners: tuple[str, ...] = PLANNE
     """Optimise ``demos`` synthetic demonstrations with each planner (budget ``check_budget`` collision checks per
     non-functional part) and compare (module docstring). ``tcp_shortcut``: the TCP-space shortcutting after each
     planner (off: the planners' own paths, shortcut in joint space only). ``fast_filter``: `SceneParams.fast_filter`."""
+    if isinstance(planners, str):  # from the command line: "rrtstar,rrtconnect"
+        planners = tuple(p.strip() for p in planners.split(",") if p.strip())
     op = OptimizeParams() if tcp_shortcut else OptimizeParams(tcp_shortcut=None)
     cell = build_cell(seed=cell_seed)
     scene = PlanningScene(cell, SceneParams(fast_filter=fast_filter))
