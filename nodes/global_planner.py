@@ -40,15 +40,15 @@ class GlobalPlannerParams:
                                 doc="0: OMPL's full path simplification (wall-clock capped); > 0: this many "
                                     "vertex-reduction and shortcut attempts (reproducible on any machine and load)")
     grasp_radius: float = param(SegmentParams.grasp_radius, unit="m", gt=0,
-                                doc="functional grasp approach / retreat: the TCP within this of the grasp's "
-                                    "vertical axis (nodes.planning.segment.SegmentParams)")
-    grasp_height: float = param(SegmentParams.grasp_height, unit="m", gt=0,
-                                doc="... and at most this far above the grasp")
+                                doc="functional grasp approach / retreat: the TCP within this of the grasp pose "
+                                    "(grasp_height 0) or of its vertical axis (nodes.planning.segment.SegmentParams)")
+    grasp_height: float = param(SegmentParams.grasp_height, unit="m", ge=0,
+                                doc="0: a sphere; > 0: a cylinder up to this far above the grasp")
     target_radius: float = param(SegmentParams.target_radius, unit="m", gt=0,
-                                 doc="functional alignment / insertion: the TCP within this of the target's "
-                                     "vertical axis")
-    target_height: float = param(SegmentParams.target_height, unit="m", gt=0,
-                                 doc="... and at most this far above the target (the release pose)")
+                                 doc="functional alignment / insertion: the TCP within this of the release pose "
+                                     "(target_height 0) or of its vertical axis")
+    target_height: float = param(SegmentParams.target_height, unit="m", ge=0,
+                                 doc="0: a sphere; > 0: a cylinder up to this far above the release pose")
 
 
 def _held(msg: PlanRequest) -> HeldObject | None:

@@ -87,11 +87,16 @@ nodes:
       planner: rrtstar
       check_budget: 1500                  # collision checks per non-functional part (deterministic)
       time_budget_s: 5.0                  # s, wall-clock safety net per part
-      # functional parts, kept as demonstrated: the TCP within a vertical cylinder over the grasp / the target
-      grasp_radius: 0.005                 # m off the grasp's axis
-      grasp_height: 0.05                  # m above the grasp (the lift out of the tray)
-      target_radius: 0.005                # m off the hole's axis (the Z's search reaches 3 mm)
-      target_height: 0.025                # m above the release pose (13 mm in the hole, 12 mm over its mouth)
+      # functional parts, kept as demonstrated: the TCP within *_radius (m) of the grasp / the release pose (a
+      # sphere: *_height 0), or with *_height > 0 within *_radius of its vertical axis up to *_height above it.
+      # The cylinder 0.005 / 0.05 (grasp), 0.005 / 0.025 (target) re-plans the operators' hover and corrections
+      # over the hole: kinesthetic 23 %, teleoperation 35 % shorter in teaching + optimisation, but its transport
+      # ends over the hole and the executed skill then fails (wrist vs machine head in align / verify, or the
+      # sample released beside the hole; 0 of 3 trials): not used until the master's legs cope with it
+      grasp_radius: 0.06
+      grasp_height: 0.0
+      target_radius: 0.06
+      target_height: 0.0
     restart: on-failure
   local_replanner:
     type: local_replanner

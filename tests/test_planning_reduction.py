@@ -12,6 +12,8 @@ from nodes.planning.segment import Demonstration, SegmentParams, approach_region
 from nodes.planning.tcp_shortcut import TcpShortcutParams, string_pull, tcp_shortcut
 from sim.cell import build_cell
 
+#: the approach cylinders (5 mm off the vertical axis, 50 mm over the grasp, 25 mm over the target)
+CYL = SegmentParams(grasp_radius=0.005, grasp_height=0.05, target_radius=0.005, target_height=0.025)
 G = np.array([0.10, 0.45, 0.03])   # grasp TCP [m]
 T = np.array([0.42, -0.20, 0.21])  # target (release) TCP [m]
 
@@ -57,14 +59,16 @@ def test_approach_region_is_a_cylinder_along_the_axis():
                   [0.003, 0.003, 0.049]])
     inside, lat, h = approach_region(P, np.zeros(3), axis, 0.005, 0.05, 0.01)
     assert inside.tolist() == [True, True, False, False, True, False, True]
+    sphere = approach_region(P, np.zeros(3), axis, 0.03, 0.0, 0.01)[0]
+    np.testing.assert_array_equal(sphere, np.linalg.norm(P, axis=1) <= 0.03)
     np.testing.assert_allclose(lat, np.linalg.norm(P[:, :2], axis=1))
     np.testing.assert_allclose(h, P[:, 2])
 
 
 def test_hover_and_off_axis_corrections_over_the_hole_are_not_functional():
     P, i_close, i_open, i_off = _hand_path()
-    segs = {s.kind: s for s in segment_demonstration(_demo(P, i_close, i_open), P)}
-    p = SegmentParams()
+    segs = {s.kind: s for s in segment_demonstration(_demo(P, i_close, i_open), P, CYL)}
+    p = CYL
     ai = segs["alignment_insertion"]
     assert ai.end == i_open and ai.functional
     # the insertion starts on the axis, 25 mm (target_height) above the target at most: the hover at 35 mm and the
@@ -77,9 +81,8 @@ def test_hover_and_off_axis_corrections_over_the_hole_are_not_functional():
     gr = segs["grasp_retreat"]
     assert gr.start == i_close and np.all(np.linalg.norm(P[gr.start:gr.end + 1, :2] - G[:2], axis=1) <= 1e-12)
     assert P[gr.end, 2] - G[2] <= p.grasp_height < P[gr.end + 1, 2] - G[2]
-    # the old 60 mm sphere kept the hover and the corrections as demonstrated
-    old = segment_demonstration(_demo(P, i_close, i_open), P, SegmentParams(
-        target_radius=0.06, target_height=0.06, grasp_radius=0.06, grasp_height=0.06))
+    # the default 60 mm spheres keep the hover and the corrections as demonstrated
+    old = segment_demonstration(_demo(P, i_close, i_open), P)
     assert [s for s in old if s.kind == "alignment_insertion"][0].start < i_off
 
 
@@ -88,7 +91,7 @@ def test_an_event_outside_its_region_is_refused_with_the_distances():
     Q = P.copy()
     Q[i_close] += [0.01, 0, 0]
     with pytest.raises(ValueError, match="close event is outside the grasp's approach region"):
-        segment_demonstration(_demo(Q, i_close, i_open), Q)
+        segment_demonstration(_demo(Q, i_close, i_open), Q, CYL)
     with pytest.raises(ValueError, match="must be > 0"):
         SegmentParams(target_radius=0.0)
 

@@ -26,10 +26,8 @@ def demo(scene):
 def test_segments_cover_the_demonstration_in_order(scene, demo):
     X = scene.tcp_positions(demo.q)
     segs = segment_demonstration(demo, X)
-    # the synthetic retreat rises 50 mm, above the target's region (target_height): its upper part is a return
     assert [s.kind for s in segs] == ["reach", "grasp_approach", "grasp_retreat", "transport",
-                                      "alignment_insertion", "release_retreat", "return"]
-    assert [s.functional for s in segs] == [False, True, True, False, True, True, False]
+                                      "alignment_insertion", "release_retreat"]
     assert segs[0].start == 0 and segs[-1].end == len(demo.q) - 1
     assert all(a.end == b.start for a, b in zip(segs, segs[1:]))
     p = SegmentParams()
@@ -43,7 +41,10 @@ def test_segments_cover_the_demonstration_in_order(scene, demo):
     assert np.all(ing[segs[1].start:segs[2].end + 1])
     assert not ing[segs[1].start - 1] and not ing[segs[2].end + 1]
     assert np.all(int_[segs[4].start:segs[5].end + 1])
-    assert not int_[segs[4].start - 1] and not int_[segs[5].end + 1]
+    assert not int_[segs[4].start - 1]
+    # the default regions are the 60 mm spheres around the poses
+    dg = np.linalg.norm(X - demo.T_base_grasp[:3, 3], axis=1)
+    np.testing.assert_array_equal(ing, dg <= p.grasp_radius)
 
 
 def test_optimisation_keeps_functional_parts_bit_identical_and_seams_continuous(scene, demo):

@@ -57,7 +57,8 @@ class PlannerParams:
     approach_lift: when the search finds no path, it is repeated between the states this far [m] above its end
         points (base vertical; 0: off), each joined to its end point by the straight vertical TCP line where that
         is valid: an end point in a recess (the sample just over a hole, below the splash guard's rim) is hard to
-        hit by sampling, the state above it is not.
+        hit by sampling, the state above it is not. The repeated search has its own ``check_budget`` (off by
+        default: the budget would no longer bound the query).
     """
 
     planner: str = "rrtstar"
@@ -74,7 +75,7 @@ class PlannerParams:
     weight_floor: float = 0.08
     weights: tuple[float, ...] | None = None
     stop_ratio: float = 0.001
-    approach_lift: float = 0.04
+    approach_lift: float = 0.0
 
     def __post_init__(self):
         if self.planner not in PLANNERS:

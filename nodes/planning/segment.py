@@ -8,12 +8,15 @@ stretch before the release during which the TCP stays in the target's approach r
 release. Everything else (the reach to the grasp, the transport, a return) is non-functional: free to change,
 between its demonstrated end points, which it shares with its neighbours.
 
-An approach region is a cylinder along the approach axis through the event's TCP position (the base's vertical by
-default: the samples stand upright on the tray and the holes' axes are vertical): within ``*_radius`` of that
-axis, from ``below`` under the pose to ``*_height`` above it. It holds what carries the task, the final
-descent onto the sample or into the hole and the lift out along the same axis; the operator's hover, their
-corrective sub-movements off the axis and their way in from the side lie outside it and are re-planned. (A
-sphere of the same reach around the pose, as before, kept all of those as demonstrated.)
+An approach region is either a sphere of ``*_radius`` around the event's TCP position (the default, 60 mm) or, with
+``*_height`` > 0, a cylinder along the approach axis through it (the base's vertical by default: the samples stand
+upright on the tray and the holes' axes are vertical): within ``*_radius`` of that axis, from ``below`` under the
+pose to ``*_height`` above it. The cylinder holds only what carries the task, the final descent onto the sample
+or into the hole and the lift out along the same axis; the operator's hover, their corrective sub-movements off
+the axis and their way in from the side lie outside it and are re-planned (the 60 mm sphere keeps them all as
+demonstrated). It is not the default yet: a skill whose transport then ends just over the hole fails in the
+master's execution (the wrist meets the machine's head in the align / verify moves, or the sample is released
+beside the hole), which the master's legs after the transport must learn first.
 """
 
 from __future__ import annotations
@@ -30,33 +33,32 @@ class SegmentParams:
     """Thresholds of the segmentation (the approach regions, see the module's doc).
 
     grasp_radius: the grasp approach / retreat is where the TCP is within this distance [m] of the grasp's
-        approach axis (through the TCP at the grasp, along ``approach_axis``) around the close event (5 mm: the
-        operators' final placement; their first, off-axis tries are corrections, not the grasp).
-    grasp_height: ... and at most this far [m] above the grasp along the axis (the sample clear of the tray).
-    target_radius: the alignment / insertion is where the TCP is within this distance [m] of the target's
-        approach axis before the release event (and the release retreat after it) (5 mm: the insertion's lateral
-        search, the Z, reaches 3 mm).
-    target_height: ... and at most this far [m] above the target along the axis (25 mm: the sample in the hole,
-        13 mm deep at the release in this cell, and its last 12 mm above the hole's mouth; an operator's hover
-        higher up is a pause on the way, re-planned).
-    below: how far [m] below the grasp / target pose along the axis the regions reach (a press a little deeper).
+        approach axis (through the TCP at the grasp, along ``approach_axis``) around the close event; with a
+        ``grasp_height`` of 0, within this distance of the grasp pose (a sphere: the default, 60 mm).
+    grasp_height: if > 0, the region is the cylinder up to this far [m] above the grasp along the axis (e.g.
+        5 mm radius, 50 mm: the lift out of the tray; the operators' off-axis tries are then re-planned).
+    target_radius / target_height: the same for the alignment / insertion before the release event (and the
+        release retreat after it) around the target pose (a cylinder of e.g. 5 mm and 25 mm: 13 mm in the hole,
+        12 mm over its mouth, re-plans the operators' hover and corrections over the hole; the master's
+        execution does not yet cope with a transport that ends over the hole: see the module doc).
+    below: how far [m] below the grasp / target pose along the axis a cylinder reaches.
     approach_axis: the approach direction in the base frame (away from the grasp / target; normalised) [1].
     min_segment_samples: a non-functional part shorter than this many samples is merged into its functional
         neighbour (nothing to optimise).
     """
 
-    grasp_radius: float = 0.005
-    grasp_height: float = 0.05
-    target_radius: float = 0.005
-    target_height: float = 0.025
+    grasp_radius: float = 0.06
+    grasp_height: float = 0.0
+    target_radius: float = 0.06
+    target_height: float = 0.0
     below: float = 0.01
     approach_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     min_segment_samples: int = 3
 
     def __post_init__(self):
-        if not (self.grasp_radius > 0 and self.target_radius > 0 and self.grasp_height > 0
-                and self.target_height > 0 and self.below >= 0):
-            raise ValueError("segmentation radii and heights must be > 0 m, below >= 0 m")
+        if not (self.grasp_radius > 0 and self.target_radius > 0 and self.grasp_height >= 0
+                and self.target_height >= 0 and self.below >= 0):
+            raise ValueError("segmentation radii must be > 0 m, heights and below >= 0 m")
         a = np.asarray(self.approach_axis, dtype=float)
         if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-9:
             raise ValueError(f"approach_axis must be a non-zero 3-vector, got {self.approach_axis}")
@@ -68,10 +70,12 @@ def approach_region(P: np.ndarray, p0: np.ndarray, axis: np.ndarray, radius: flo
                     below: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For points ``P`` (N, 3) [m]: (inside (N,) bool, lateral distance to the axis through ``p0`` along the unit
     ``axis`` (N,) [m], height along it above ``p0`` (N,) [m]); inside: lateral <= radius, -below <= height <=
-    height."""
+    height; a ``height`` of 0: the sphere of ``radius`` around ``p0`` instead."""
     d = np.asarray(P, dtype=float) - np.asarray(p0, dtype=float)
     h = d @ axis
     lat = np.linalg.norm(d - h[:, None] * axis, axis=1)
+    if height <= 0:
+        return np.linalg.norm(d, axis=1) <= radius, lat, h
     return (lat <= radius) & (h >= -below) & (h <= height), lat, h
 
 
