@@ -98,13 +98,18 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     # must run
     q_loc, q_goal = res0.q_start_loc, res0.q_goal
     from scipy.spatial import cKDTree
-    cand = scene.robot_points((q_loc + q_goal) / 2)
     ends = np.vstack([scene.robot_points(q_loc), scene.robot_points(q_goal)])
-    scene.set_obstacles(cand[:1], 0.01)
-    d, _ = cKDTree(ends).query(cand)
-    vox = cand[d > scene._voxel_thr + 0.01]
+    scene.set_obstacles(ends[:1], 0.01)
+    tree, vox = cKDTree(ends), []
+    # two voxels on the robot at each of 7 states about the segment's middle (one state alone may fall between
+    # the states the motion check samples), clear of both ends
+    for u in np.linspace(0.35, 0.65, 7):
+        cand = scene.robot_points(q_loc + u * (q_goal - q_loc))
+        d, _ = tree.query(cand)
+        c = cand[d > scene._voxel_thr + 0.01]
+        vox += list(c[1::max(1, len(c) // 2)][:2])
     assert len(vox)
-    scene.set_obstacles(vox[1::len(vox) // 2], 0.01)  # two of them
+    scene.set_obstacles(np.array(vox), 0.01)
     seen, searching = [], [False]
     orig_valid, orig_ball = scene.valid, lr._ball_plan
 
@@ -129,7 +134,8 @@ def test_the_ball_is_fig5s_and_the_local_search_stays_inside(setup):
     c, r = res.ball
     np.testing.assert_allclose(c, (res.q_start_loc + res.q_goal) / 2)  # O = (x_start_loc + x_goal_final) / 2
     assert r == pytest.approx(np.linalg.norm(res.q_start_loc - res.q_goal))  # r = ||x_start_loc - x_goal_final||
-    assert not any(x.startswith("skipped") for x in res.info["searches"])  # the straight segment blocked: searched
+    # the straight segment x_start_loc -> goal blocked: Fig. 5's search ran (a later, shorter connection may be straight)
+    assert res.info["searches"] and not res.info["searches"][0].startswith("skipped")
     assert "global fallback" not in res.info["searches"]
     S = np.array(seen)
     assert len(S) > 20
