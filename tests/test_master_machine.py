@@ -290,3 +290,23 @@ def test_sample_outside_hole_is_not_success(release_first):
 
 def test_states_are_declared():
     assert set(FULL) | {"idle", "failed"} == set(STATES)
+
+
+@pytest.mark.parametrize("lift", [0.05, 0.0])
+def test_the_path_back_to_the_start_leaves_the_released_sample_straight_up_first(lift):
+    # after a cycle the open gripper stands around the released sample, which the planners do not know: the path
+    # back is planned from depart_lift above, and the robot goes straight up there first
+    w = taught(World(machine(depart_lift=lift)), auto=True, cycles=2)
+    assert w.run_until(lambda: any(r.goal is not None and len(r.times) == 0 for r in w.plan_requests[1:]), 60.0)
+    q_release = w.q.copy()
+    move = [r for r in w.plan_requests if len(r.times) == 0][0]
+    np.testing.assert_allclose(np.asarray(move.start)[:3], q_release[:3] + [0.0, 0.0, lift], atol=1e-9)
+    assert w.run_until(lambda: w.m.state in ("done", "failed") and w.m.cycle == 2, 80.0), w.visited()
+    assert w.m.state == "done", w.states[-1].reason
+    back = [m for t, n, m in w.outputs if n == "trajectory"]
+    back = next(tr for tr in back if np.allclose(tr.positions[0][:3], q_release[:3], atol=1e-6)
+                and np.allclose(tr.positions[-1], w.m.skill.positions[0], atol=1e-9))
+    P = np.asarray(back.positions)[:, :3]
+    k = int(np.argmin(np.abs(P[:, 2] - (q_release[2] + lift)))) if lift else 0
+    np.testing.assert_allclose(P[:k + 1, :2], np.repeat(q_release[None, :2], k + 1, axis=0), atol=1e-9)  # vertical
+    assert np.all(np.diff(back.times) > 0)

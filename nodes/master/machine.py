@@ -158,6 +158,11 @@ class MasterParams:
                                                   "the estimated hole centre (the held sample rests in the hole's "
                                                   "mouth when the estimate is good), before the lateral strokes; "
                                                   "the released sample is verified as always")
+    depart_lift: float = param(0.05, unit="m", doc="a planned move back to the skill's start first takes the TCP "
+                                                  "straight up this far (an open gripper may stand around a "
+                                                  "released sample, which the planners' cell model does not hold: "
+                                                  "a path planned from there may sweep the fingers through it); "
+                                                  "0: off", ge=0)
     verify_lift: float = param(0.0, unit="m", doc="after the release the open gripper rises this far and the "
                                                 "released sample is verified from the camera's points (its top "
                                                 "face lower than on the disk, within the hole's edges); 0: from "
@@ -240,6 +245,7 @@ class _Run:
     verify_from_ns: int = 0  # object poses stamped before this are not used to verify
     replan_ms: float = 0.0
     returning: bool = False  # on the free path back to the start (cycles after the first)
+    depart: tuple | None = None  # (times s, joint states) of the straight lift that precedes the path to the start
     tails: dict = dataclasses.field(default_factory=dict)  # hole stamp -> spliced tail from the local replanner
     answers: dict = dataclasses.field(default_factory=dict)  # hole stamp -> its pbd.ReplanResult
     holes: dict = dataclasses.field(default_factory=dict)  # hole stamp -> T_base_hole (found estimates)
@@ -375,6 +381,8 @@ class TaskMachine:
             self._optimised(res)
         elif kind == "move":
             tr = res.trajectories[0] if res.trajectories else None
+            if tr is not None and self.run.depart is not None:
+                tr = _after_depart(self.run.depart, tr)
             if self._send_motion(tr, "path back to the start"):
                 self._say(f"cycle {self.cycle + 1}/{self.cycles}: returning to the start", transition=False)
         return self._out
@@ -908,10 +916,31 @@ class TaskMachine:
     def _to_start(self, why: str) -> None:
         self.run = _Run(returning=True)
         self._go("execute", why)
+        q_from = self.q.copy()
+        self.run.depart = self._depart()
+        if self.run.depart is not None:
+            q_from = self.run.depart[1][-1].copy()
         rid = self._next_id("move")
         self._pending = (rid, "move", self.now_ns + to_ns(self.p.plan_timeout_s))
-        self._emit("plan_request", query_request(rid, self.now_ns, self.q.copy(), self.skill.positions[0].copy(),
+        self._emit("plan_request", query_request(rid, self.now_ns, q_from, self.skill.positions[0].copy(),
                                                  seed=self.p.plan_seed))
+
+    def _depart(self):
+        """(times s, joint states) of the TCP straight up by ``depart_lift`` from where the robot stands, from
+        rest to rest, or None (off, no pose or inverse kinematics, or the IK does not follow the line: then the
+        planned path starts where the robot stands)."""
+        p, T_now = self.p, (self._ee[-1][1] if self._ee else None)
+        if p.depart_lift <= 0 or self.ik is None or T_now is None:
+            return None
+        T_up = T_now.copy()
+        T_up[2, 3] += p.depart_lift
+        try:
+            t, T = straight_line(T_now, T_up, p.approach_speed * 2.0, p.z_rate_hz)
+            q = self.ik(T[1:], self.q)
+        except ValueError as e:
+            self._say(f"no straight lift before the path to the start ({e}): planning from here", transition=False)
+            return None
+        return np.asarray(t, float), np.vstack([self.q, q])
 
     # ================================================================ helpers
     def _emit(self, output: str, msg) -> None:
@@ -1050,3 +1079,19 @@ def run_summary(results: list[dict]) -> dict:
             "replan_ms_mean": float(rep.mean()) if len(rep) else None,
             "replan_ms_p99": float(np.percentile(rep, 99)) if len(rep) else None,
             "failures": [r["reason"] for r in results if not r["success"]]}
+
+
+def _after_depart(depart: tuple, tr: JointTrajectory) -> JointTrajectory:
+    """The straight lift ``depart`` (times, joint states: rest to rest) followed by the planned trajectory ``tr``
+    (from the lift's last state, at rest): one trajectory, continuous in position and velocity at the seam."""
+    t_d, Q_d = depart
+    t_p, Q_p = np.asarray(tr.times, float), np.asarray(tr.positions, float)
+    times = np.concatenate([t_d, t_d[-1] + t_p[1:]])
+    positions = np.vstack([Q_d, Q_p[1:]])
+    velocities = None
+    if tr.velocities is not None and len(tr.velocities):
+        V_d = np.gradient(Q_d, t_d, axis=0)
+        V_d[0] = V_d[-1] = 0.0
+        velocities = np.vstack([V_d, np.asarray(tr.velocities, float)[1:]])
+    return JointTrajectory(header=tr.header, joint_names=list(tr.joint_names), start_ns=tr.start_ns, times=times,
+                           positions=positions, velocities=velocities)
