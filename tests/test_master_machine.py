@@ -296,7 +296,7 @@ def test_states_are_declared():
 def test_the_path_back_to_the_start_leaves_the_released_sample_straight_up_first(lift):
     # after a cycle the open gripper stands around the released sample, which the planners do not know: the path
     # back is planned from depart_lift above, and the robot goes straight up there first
-    w = taught(World(machine(depart_lift=lift)), auto=True, cycles=2)
+    w = taught(World(machine(depart_lift=lift)), auto=True, cycles=2)  # verify_lift 0: no lift after the release
     assert w.run_until(lambda: any(r.goal is not None and len(r.times) == 0 for r in w.plan_requests[1:]), 60.0)
     q_release = w.q.copy()
     move = [r for r in w.plan_requests if len(r.times) == 0][0]
@@ -310,3 +310,18 @@ def test_the_path_back_to_the_start_leaves_the_released_sample_straight_up_first
     k = int(np.argmin(np.abs(P[:, 2] - (q_release[2] + lift)))) if lift else 0
     np.testing.assert_allclose(P[:k + 1, :2], np.repeat(q_release[None, :2], k + 1, axis=0), atol=1e-9)  # vertical
     assert np.all(np.diff(back.times) > 0)
+
+
+def test_after_a_verified_cycle_whose_lift_rose_as_far_the_path_back_starts_where_the_robot_stands():
+    # the fake world has no camera points to verify with: run to the verification (released, lifted), then ask
+    # for the path back as a finished cycle does
+    w = taught(World(machine(depart_lift=0.05, verify_lift=0.05)), auto=True, cycles=2)
+    assert w.run_until(lambda: w.m.state == "verify" and w.m.run.released, 60.0), w.visited()
+    assert w.run_until(lambda: False, 3.0) is False  # the lift runs out
+    n = len(w.plan_requests)
+    w.m._out = []
+    w.m._to_start("cycle 2/2: planning the path back to the start")
+    w.route(w.m._out)
+    move = w.plan_requests[n]
+    np.testing.assert_allclose(np.asarray(move.start), w.q, atol=1e-9)  # no second lift (not collision-checked)
+    assert w.m.run.depart is None

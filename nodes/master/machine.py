@@ -161,8 +161,9 @@ class MasterParams:
     depart_lift: float = param(0.05, unit="m", doc="a planned move back to the skill's start first takes the TCP "
                                                   "straight up this far (an open gripper may stand around a "
                                                   "released sample, which the planners' cell model does not hold: "
-                                                  "a path planned from there may sweep the fingers through it); "
-                                                  "0: off", ge=0)
+                                                  "a path planned from there may sweep the fingers through it), "
+                                                  "unless a verified cycle's verify_lift rose as far already (the "
+                                                  "lift is not collision-checked: keep it short); 0: off", ge=0)
     verify_lift: float = param(0.0, unit="m", doc="after the release the open gripper rises this far and the "
                                                 "released sample is verified from the camera's points (its top "
                                                 "face lower than on the disk, within the hole's edges); 0: from "
@@ -914,10 +915,12 @@ class TaskMachine:
             self._start_cycle(why)
 
     def _to_start(self, why: str) -> None:
+        # after a verified cycle the open gripper already rose verify_lift above the released sample
+        lifted = self.run.released and self.p.verify_lift >= self.p.depart_lift
         self.run = _Run(returning=True)
         self._go("execute", why)
         q_from = self.q.copy()
-        self.run.depart = self._depart()
+        self.run.depart = None if lifted else self._depart()
         if self.run.depart is not None:
             q_from = self.run.depart[1][-1].copy()
         rid = self._next_id("move")
