@@ -162,8 +162,9 @@ class MasterParams:
                                                   "straight up this far (an open gripper may stand around a "
                                                   "released sample, which the planners' cell model does not hold: "
                                                   "a path planned from there may sweep the fingers through it), "
-                                                  "unless a verified cycle's verify_lift rose as far already (the "
-                                                  "lift is not collision-checked: keep it short); 0: off", ge=0)
+                                                  "unless a verified cycle's verify_lift rose as far already; the "
+                                                  "highest of it, 1/2, 1/4 that is collision free in the described "
+                                                  "cell; 0: off", ge=0)
     verify_lift: float = param(0.0, unit="m", doc="after the release the open gripper rises this far and the "
                                                 "released sample is verified from the camera's points (its top "
                                                 "face lower than on the disk, within the hole's edges); 0: from "
@@ -935,15 +936,22 @@ class TaskMachine:
         p, T_now = self.p, (self._ee[-1][1] if self._ee else None)
         if p.depart_lift <= 0 or self.ik is None or T_now is None:
             return None
-        T_up = T_now.copy()
-        T_up[2, 3] += p.depart_lift
-        try:
-            t, T = straight_line(T_now, T_up, p.approach_speed * 2.0, p.z_rate_hz)
-            q = self.ik(T[1:], self.q)
-        except ValueError as e:
-            self._say(f"no straight lift before the path to the start ({e}): planning from here", transition=False)
-            return None
-        return np.asarray(t, float), np.vstack([self.q, q])
+        free = getattr(self.observer, "free", None)  # the described cell's collision check (None: not checked)
+        why = ""
+        for lift in (p.depart_lift, p.depart_lift / 2, p.depart_lift / 4):  # the highest collision-free lift
+            T_up = T_now.copy()
+            T_up[2, 3] += lift
+            try:
+                t, T = straight_line(T_now, T_up, p.approach_speed * 2.0, p.z_rate_hz)
+                Q = np.vstack([self.q, self.ik(T[1:], self.q)])
+            except ValueError as e:
+                why = str(e)
+                continue
+            if free is None or free(Q, p.free_opening):
+                return np.asarray(t, float), Q
+            why = f"a {lift * 1e3:.0f} mm lift collides"
+        self._say(f"no straight lift before the path to the start ({why}): planning from here", transition=False)
+        return None
 
     # ================================================================ helpers
     def _emit(self, output: str, msg) -> None:

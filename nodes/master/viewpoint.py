@@ -175,6 +175,12 @@ class Observer:
         self.sight = SightCheck(cell)
         self.hole_radius = cell.params.machine.hole_diameter / 2
 
+    def free(self, positions, opening: float) -> bool:
+        """Every state of the joint path ``positions`` (K, 6) [rad], and between its knots, collision free in the
+        described cell with the gripper open at ``opening`` [m] and nothing held."""
+        self.scene.set_attachment(opening, None)
+        return leg_valid(self.scene.valid_batch, positions)
+
     def __call__(self, q_ref, T_base_hole, held: str, T_tcp_object, opening: float):
         from sim.collision import HeldObject
 
