@@ -329,9 +329,6 @@ def test_after_a_verified_cycle_whose_lift_rose_as_far_the_path_back_starts_wher
 
 def test_the_depart_lift_is_the_highest_collision_free_one():
     class Free:  # a cell whose ceiling lets the TCP rise at most 30 mm
-        def __init__(self):
-            self.z0 = None
-
         def free(self, Q, opening):
             return bool(np.max(Q[:, 2]) - Q[0, 2] <= 0.03 + 1e-9)
 
@@ -344,5 +341,5 @@ def test_the_depart_lift_is_the_highest_collision_free_one():
     w = taught(World(machine(depart_lift=0.05, observe=False)), auto=True, cycles=2)
     w.m.observer = type("Blocked", (), {"free": lambda self, Q, opening: False})()
     assert w.run_until(lambda: any(len(r.times) == 0 for r in w.plan_requests), 60.0)
-    assert w.m.run.depart is None and "no straight lift" in w.states[-1].reason or \
-        any("no straight lift" in s.reason for s in w.states)
+    assert w.m.run.depart is None  # the path back is planned from where the robot stands, and the master says so
+    assert any("no straight lift" in s.reason for s in w.states)

@@ -59,7 +59,9 @@ from .zmotion import ZMotionSpec, check_insertion, released_in_hole, straight_li
 Observer = Callable[..., tuple]
 """``observer(q_ref, T_base_hole, held, T_tcp_object, opening) -> (viewpoint, times, positions, velocities)``: the
 move from the transport's end to an observation pose that sees the hole (`nodes.master.viewpoint.Observer`);
-raises ValueError saying why there is none."""
+raises ValueError saying why there is none. Its optional ``free(positions, opening) -> bool`` (every state of a
+joint path collision free in the described cell, gripper open, nothing held) checks the master's own straight
+moves that no planner made (the depart lift); without it they go unchecked."""
 
 STATES = ("idle", "teach", "optimise", "ready", "execute", "observe_hole", "replan", "align", "verify",
           "release", "done", "failed")
